@@ -1,0 +1,3 @@
+from fusionloc.cli import main
+
+main()

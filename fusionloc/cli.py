@@ -1,0 +1,85 @@
+"""The command line.  Each stage registers its own commands (``register(app)`` in its ``commands`` module);
+heavy imports happen inside the commands so that ``--help`` is instant.
+
+Errors a user can cause (FusionlocError) end in one line on stderr and exit code 2; ``--debug`` shows the
+traceback.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+
+import typer
+
+app = typer.Typer(
+    name="fusionloc",
+    help="Localise a vehicle camera against semantic 3D city models (CityGML LoD2/LoD3) and fuse it with GNSS.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+_STATE = {"debug": False}
+
+
+@app.callback()
+def _main(debug: bool = typer.Option(False, "--debug", help="Show full tracebacks and debug logging."),
+          quiet: bool = typer.Option(False, "--quiet", "-q", help="Only warnings and errors.")):
+    """fusionloc: city-model camera localisation fused with GNSS.
+
+    Start with `fusionloc demo`, which simulates a street canyon and compares LoD2 with LoD3 and every estimator.
+    """
+    _STATE["debug"] = debug
+    level = logging.DEBUG if debug else (logging.WARNING if quiet else logging.INFO)
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    for noisy in ("matplotlib", "PIL", "numexpr"):
+        logging.getLogger(noisy).setLevel(logging.WARNING)
+
+
+def _register_all() -> None:
+    import importlib
+
+    for mod in ("fusionloc.citymodel.commands", "fusionloc.render.commands", "fusionloc.datasets.commands",
+                "fusionloc.matching.commands", "fusionloc.pipeline_commands"):
+        try:
+            m = importlib.import_module(mod)
+        except ModuleNotFoundError as e:
+            if e.name == mod:  # stage not built yet
+                continue
+            raise
+        m.register(app)
+
+
+_register_all()
+
+
+def main() -> None:
+    from fusionloc.errors import FusionlocError
+
+    try:
+        app(standalone_mode=False)
+    except FusionlocError as e:
+        if _STATE["debug"]:
+            raise
+        print(f"fusionloc: error: {e}", file=sys.stderr)
+        sys.exit(2)
+    except (typer.Exit, SystemExit) as e:
+        code = getattr(e, "exit_code", getattr(e, "code", 0))
+        sys.exit(code or 0)
+    except KeyboardInterrupt:
+        print("fusionloc: interrupted", file=sys.stderr)
+        sys.exit(130)
+    except Exception as e:  # click usage errors and the like
+        import click
+
+        if isinstance(e, click.exceptions.ClickException):
+            e.show()
+            sys.exit(e.exit_code)
+        if isinstance(e, click.exceptions.Abort):
+            sys.exit(1)
+        raise
+
+
+if __name__ == "__main__":
+    main()

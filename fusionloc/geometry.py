@@ -1,0 +1,95 @@
+"""Small rigid-body helpers shared by every stage (SE(3) in 4x4 matrices, GTSAM tangent order)."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+
+def make_T(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = t
+    return T
+
+
+def inv_T(T: np.ndarray) -> np.ndarray:
+    R, t = T[:3, :3], T[:3, 3]
+    return make_T(R.T, -R.T @ t)
+
+
+def skew(w: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+
+
+def so3_exp(w: np.ndarray) -> np.ndarray:
+    return Rotation.from_rotvec(np.asarray(w, float)).as_matrix()
+
+
+def so3_log(R: np.ndarray) -> np.ndarray:
+    return Rotation.from_matrix(R).as_rotvec()
+
+
+def _V(w: np.ndarray) -> np.ndarray:
+    th = np.linalg.norm(w)
+    W = skew(w)
+    if th < 1e-8:
+        return np.eye(3) + 0.5 * W + W @ W / 6.0
+    return (np.eye(3) + (1 - np.cos(th)) / th**2 * W + (th - np.sin(th)) / th**3 * W @ W)
+
+
+def se3_exp(xi: np.ndarray) -> np.ndarray:
+    """xi = [omega (3), v (3)] (GTSAM order) -> 4x4."""
+    xi = np.asarray(xi, float)
+    return make_T(so3_exp(xi[:3]), _V(xi[:3]) @ xi[3:])
+
+
+def se3_log(T: np.ndarray) -> np.ndarray:
+    w = so3_log(T[:3, :3])
+    return np.concatenate([w, np.linalg.solve(_V(w), T[:3, 3])])
+
+
+def pose_error(T_est: np.ndarray, T_ref: np.ndarray) -> tuple[float, float]:
+    """(position error in m, rotation error in rad) between two poses."""
+    dR = T_ref[:3, :3].T @ T_est[:3, :3]
+    return float(np.linalg.norm(T_est[:3, 3] - T_ref[:3, 3])), float(np.linalg.norm(so3_log(dR)))
+
+
+def position_cov_world(T: np.ndarray, cov6: np.ndarray) -> np.ndarray:
+    """3x3 covariance of the position of pose T in world axes, from a [rot, trans] local-tangent cov.
+
+    With T_true = T * Exp(xi), the position perturbation is R * v to first order.
+    """
+    R = T[:3, :3]
+    return R @ cov6[3:, 3:] @ R.T
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 0.0, 1.0])) -> np.ndarray:
+    """T_world_cam of an OpenCV camera at ``eye`` looking at ``target`` (x right, y down, z forward)."""
+    z = np.asarray(target, float) - np.asarray(eye, float)
+    z /= np.linalg.norm(z)
+    x = np.cross(z, up)
+    if np.linalg.norm(x) < 1e-9:
+        x = np.cross(z, np.array([0.0, 1.0, 0.0]))
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    return make_T(np.column_stack([x, y, z]), eye)
+
+
+#: rotation from an OpenCV camera looking along the body's x axis (forward) to the body frame
+#: (body x forward, y left, z up; camera x right, y down, z forward)
+R_BODY_CAM_FORWARD = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+
+
+def body_pose_from_heading(position: np.ndarray, yaw: float, pitch: float = 0.0, roll: float = 0.0) -> np.ndarray:
+    """T_world_body from a position and yaw (from east, counter-clockwise), pitch, roll (ZYX)."""
+    R = Rotation.from_euler("ZYX", [yaw, pitch, roll]).as_matrix()
+    return make_T(R, position)
+
+
+def quat_xyzw_from_R(R: np.ndarray) -> np.ndarray:
+    return Rotation.from_matrix(R).as_quat()
+
+
+def R_from_quat_xyzw(q: np.ndarray) -> np.ndarray:
+    return Rotation.from_quat(q).as_matrix()

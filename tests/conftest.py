@@ -1,0 +1,34 @@
+"""Shared fixtures: the real data folder (../shared or $FUSIONLOC_SHARED), skipped cleanly when absent."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def shared_dir() -> Path | None:
+    env = os.environ.get("FUSIONLOC_SHARED")
+    p = Path(env) if env else ROOT.parent / "shared"
+    return p if (p / "data").is_dir() else None
+
+
+@pytest.fixture(scope="session")
+def shared() -> Path:
+    p = shared_dir()
+    if p is None:
+        pytest.skip("real data not found: put the shared folder at ../shared or set FUSIONLOC_SHARED")
+    return p
+
+
+@pytest.fixture(scope="session")
+def citymodels(shared) -> Path:
+    return shared / "data" / "citymodels"
+
+
+@pytest.fixture(scope="session")
+def route3(shared) -> Path:
+    return shared / "data" / "route3-munich"
