@@ -93,3 +93,19 @@ def quat_xyzw_from_R(R: np.ndarray) -> np.ndarray:
 
 def R_from_quat_xyzw(q: np.ndarray) -> np.ndarray:
     return Rotation.from_quat(q).as_matrix()
+
+
+def interpolate_poses(t_src: np.ndarray, poses: np.ndarray, t_query: np.ndarray) -> np.ndarray:
+    """Poses at ``t_query``: linear in position, slerp in rotation; clamped at the ends.  (N,4,4)."""
+    from scipy.spatial.transform import Slerp
+
+    t_src = np.asarray(t_src, float)
+    tq = np.clip(np.asarray(t_query, float), t_src[0], t_src[-1])
+    if len(t_src) == 1:
+        return np.repeat(poses[:1], len(tq), axis=0)
+    slerp = Slerp(t_src, Rotation.from_matrix(poses[:, :3, :3]))
+    out = np.tile(np.eye(4), (len(tq), 1, 1))
+    out[:, :3, :3] = slerp(tq).as_matrix()
+    for k in range(3):
+        out[:, k, 3] = np.interp(tq, t_src, poses[:, k, 3])
+    return out

@@ -1,0 +1,196 @@
+"""The validated configuration of a run: one pydantic model composed of every stage's own config.
+
+Files are TOML (``configs/*.toml``).  A file sets only what differs from the defaults; ``preset`` names
+another file in ``configs/`` (or a path) whose values come first.  A wrong key or value ends in one line
+naming the key and what is allowed.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from fusionloc.errors import ConfigError
+from fusionloc.fusion.config import FusionConfig
+from fusionloc.matching.config import MatchingConfig
+from fusionloc.resection.config import ResectionConfig
+
+CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
+ESTIMATORS = ("gnss", "ekf", "isam2", "batch")
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class SimulateConfig(_Strict):
+    """The synthetic drive made when no drive folder is given (the demo's embedded default)."""
+
+    preset: str = "canyon"
+    frames: int = Field(60, ge=2, le=100000)
+    seed: int = 0
+    width: int = Field(616, ge=32)
+    height: int = Field(514, ge=32)
+    rate_hz: float = Field(2.0, gt=0)
+
+
+class DriveConfig(_Strict):
+    """Where the frames, GNSS and city models come from."""
+
+    path: str = Field("", description="drive folder (fusionloc-drive format); empty: simulate one")
+    adapter: Literal["folder", "route3"] = "folder"
+    first_frame: int = Field(0, ge=0)
+    max_frames: int | None = Field(None, ge=1)
+
+
+class GnssDegradeConfig(_Strict):
+    """Replace the drive's GNSS with copies of the reference degraded by the urban error model (seeded)."""
+
+    enabled: bool = False
+    sigma_m: float = Field(5.0, gt=0)
+    seed: int = 0
+
+
+class RunConfig(_Strict):
+    lods: list[int] = [2, 3]
+    method: str = "model_edges"
+    estimators: list[str] = list(ESTIMATORS)
+    out: str = "logs"
+    prior: Literal["causal", "gnss", "reference_perturbed"] = "causal"
+    prior_offset_m: float = Field(5.0, ge=0, description="only for prior = reference_perturbed")
+    prior_offset_deg: float = Field(5.0, ge=0, description="only for prior = reference_perturbed")
+    cull_radius_m: float = Field(250.0, gt=0)
+    generalize_lod3_to_lod2: bool = Field(
+        False, description="LoD2 = the LoD3 model with openings removed (same buildings)")
+
+    @field_validator("lods")
+    @classmethod
+    def _lods(cls, v):
+        if not v or any(x not in (1, 2, 3) for x in v):
+            raise ValueError("lods must be a non-empty list of 1, 2, 3")
+        return v
+
+    @field_validator("estimators")
+    @classmethod
+    def _est(cls, v):
+        bad = [x for x in v if x not in ESTIMATORS]
+        if bad or not v:
+            raise ValueError(f"unknown estimator {bad}; allowed: {', '.join(ESTIMATORS)}")
+        return v
+
+
+class RerunConfig(_Strict):
+    save: bool = True
+    spawn: bool = False
+    connect: str = ""
+    image_scale: float = Field(0.5, gt=0, le=1, description="images in the recording are downscaled by this")
+
+
+class ReportConfig(_Strict):
+    enabled: bool = True
+
+
+class FusionlocConfig(_Strict):
+    drive: DriveConfig = DriveConfig()
+    simulate: SimulateConfig = SimulateConfig()
+    gnss_degrade: GnssDegradeConfig = GnssDegradeConfig()
+    run: RunConfig = RunConfig()
+    matching: MatchingConfig = MatchingConfig()
+    resection: ResectionConfig = ResectionConfig()
+    fusion: FusionConfig = FusionConfig()
+    rerun: RerunConfig = RerunConfig()
+    report: ReportConfig = ReportConfig()
+
+
+def _merge(base: dict, over: dict) -> dict:
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _read_toml(path: Path, seen: tuple = ()) -> dict:
+    if path in seen:
+        raise ConfigError(f"{path}: preset cycle")
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: config file not found") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{path}: invalid TOML ({e})") from None
+    preset = data.pop("preset", None)
+    if preset:
+        p = Path(preset)
+        if not p.suffix:
+            p = CONFIG_DIR / f"{preset}.toml"
+        elif not p.is_absolute():
+            p = (path.parent / p) if (path.parent / p).exists() else CONFIG_DIR / p
+        data = _merge(_read_toml(p, seen + (path,)), data)
+    return data
+
+
+def _error_line(e: ValidationError, source: str) -> str:
+    err = e.errors()[0]
+    key = ".".join(str(x) for x in err["loc"])
+    if err["type"] == "extra_forbidden":
+        parent = FusionlocConfig
+        for part in err["loc"][:-1]:
+            ann = parent.model_fields.get(str(part)) if hasattr(parent, "model_fields") else None
+            parent = ann.annotation if ann is not None else None
+            if parent is None:
+                break
+        allowed = ", ".join(parent.model_fields) if parent is not None and hasattr(parent, "model_fields") else "?"
+        return f"{source}: unknown key '{key}' (allowed here: {allowed})"
+    return f"{source}: {key}: {err['msg']} (got {err.get('input')!r})"
+
+
+def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> FusionlocConfig:
+    """Defaults <- preset chain <- file <- overrides (a nested dict, e.g. {"run": {"lods": [3]}})."""
+    data: dict = {}
+    source = "defaults"
+    if path is not None:
+        path = Path(path)
+        data = _read_toml(path)
+        source = str(path)
+    if overrides:
+        data = _merge(data, overrides)
+    try:
+        return FusionlocConfig.model_validate(data)
+    except ValidationError as e:
+        raise ConfigError(_error_line(e, source)) from None
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {type(v)} to TOML")
+
+
+def to_toml(data: dict, prefix: str = "") -> str:
+    """Write nested dicts of scalars and lists as TOML (None values are left out: they mean 'default')."""
+    lines, tables = [], []
+    for k, v in data.items():
+        if v is None:
+            continue
+        if isinstance(v, dict):
+            tables.append((k, v))
+        else:
+            lines.append(f"{k} = {_toml_value(v)}")
+    out = "\n".join(lines) + ("\n" if lines else "")
+    for k, v in tables:
+        name = f"{prefix}.{k}" if prefix else k
+        out += f"\n[{name}]\n" + to_toml(v, name)
+    return out
+
+
+def dump_config(cfg: FusionlocConfig) -> str:
+    return to_toml(cfg.model_dump(mode="json"))

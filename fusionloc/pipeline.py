@@ -1,0 +1,450 @@
+"""The wiring: drive -> per-frame map fixes (render, match, resect) -> estimators -> metrics, report, recording.
+
+A run folder (``logs/<YYYY-mm-dd_HH-MM-SS>/``) holds everything needed to understand a run afterwards:
+``config.toml`` (effective), ``reference.tum``, ``gnss.csv``, ``metrics.json``, per LoD ``lodN/frames.jsonl``,
+``lodN/trajectories/*.tum`` (+ ``*_cov.npy``), ``lodN/metrics.json``, ``report.html`` and ``run.rrd``.
+
+Per-frame results are cached in ``lodN/cache/`` (one atomically written JSON per frame), so a run killed at
+any point continues where it stopped when the same command is given again, with the same final result: the
+causal frame loop replays cached fixes through the predictor exactly as it first computed them.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from fusionloc.config import FusionlocConfig, dump_config
+from fusionloc.datasets.drive import Drive, load_drive
+from fusionloc.datasets.tum import write_tum
+from fusionloc.errors import FusionlocError, InputError
+from fusionloc.geometry import interpolate_poses, inv_T, se3_exp
+from fusionloc.types import GnssFix, MapFix, Trajectory
+
+log = logging.getLogger("fusionloc.pipeline")
+
+DONE_MARKER = "DONE"
+
+
+# ----------------------------------------------------------------------------------------------- run folders
+def new_run_dir(out: str | Path) -> Path:
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    stamp = time.strftime("%Y-%m-%d_%H-%M-%S")
+    run_dir = out / stamp
+    k = 1
+    while run_dir.exists():
+        run_dir = out / f"{stamp}_{k}"
+        k += 1
+    run_dir.mkdir()
+    return run_dir
+
+
+def point_latest(out: str | Path, run_dir: Path) -> None:
+    latest = Path(out) / "latest"
+    tmp = Path(out) / ".latest.tmp"
+    if tmp.is_symlink() or tmp.exists():
+        tmp.unlink()
+    tmp.symlink_to(run_dir.name)
+    os.replace(tmp, latest)
+
+
+def find_resumable(out: str | Path, config_text: str) -> Path | None:
+    """The newest unfinished run in ``out`` made with the identical effective configuration."""
+    out = Path(out)
+    if not out.is_dir():
+        return None
+    runs = sorted((p for p in out.iterdir() if p.is_dir() and not p.is_symlink() and (p / "config.toml").is_file()),
+                  key=lambda p: p.name, reverse=True)
+    for p in runs[:20]:
+        if not (p / DONE_MARKER).exists() and (p / "config.toml").read_text() == config_text:
+            return p
+    return None
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
+    with open(tmp, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+# ------------------------------------------------------------------------------------------------ fix caching
+def fix_to_json(fix: MapFix) -> dict:
+    return {"t": fix.t, "T_world_cam": np.asarray(fix.T_world_cam).tolist(), "cov": np.asarray(fix.cov).tolist(),
+            "ok": fix.ok, "reason": fix.reason, "method": fix.method, "lod": fix.lod,
+            "n_correspondences": fix.n_correspondences, "n_inliers": fix.n_inliers,
+            "residual_rms_px": fix.residual_rms_px, "sigma0": fix.sigma0, "iterations": fix.iterations}
+
+
+def fix_from_json(d: dict) -> MapFix:
+    return MapFix(t=d["t"], T_world_cam=np.asarray(d["T_world_cam"], float), cov=np.asarray(d["cov"], float),
+                  ok=d["ok"], reason=d["reason"], method=d["method"], lod=d["lod"],
+                  n_correspondences=d["n_correspondences"], n_inliers=d["n_inliers"],
+                  residual_rms_px=d["residual_rms_px"], sigma0=d["sigma0"], iterations=d["iterations"])
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, (np.floating, float)):
+        return float(x) if np.isfinite(x) else None
+    if isinstance(x, np.integer):
+        return int(x)
+    if isinstance(x, np.bool_):
+        return bool(x)
+    return x
+
+
+# ------------------------------------------------------------------------------------------------- the drive
+def prepare_drive(cfg: FusionlocConfig, work_dir: Path | None = None, progress: bool = True) -> Drive:
+    """The drive of a config: a folder, an adapter's output, or a synthetic drive (simulated once, cached)."""
+    if cfg.drive.path:
+        path = Path(cfg.drive.path)
+        if cfg.drive.adapter == "route3":
+            from fusionloc.datasets.route3 import route3_drive
+
+            return route3_drive(path, work_dir or Path(cfg.run.out) / "drives")
+        return load_drive(path)
+    from fusionloc.datasets.synthetic import simulate_drive
+
+    s = cfg.simulate
+    base = work_dir or Path(cfg.run.out) / "drives"
+    folder = base / f"sim_{s.preset}_{s.frames}f_{s.width}x{s.height}_{s.rate_hz:g}hz_seed{s.seed}"
+    if not (folder / "manifest.json").is_file():
+        log.info("simulating a %s drive: %d frames at %dx%d (seed %d) -> %s", s.preset, s.frames, s.width,
+                 s.height, s.seed, folder)
+        tmp = folder.with_name(folder.name + ".partial")
+        if tmp.exists():
+            import shutil
+
+            shutil.rmtree(tmp)
+        simulate_drive(tmp, preset=s.preset, frames=s.frames, seed=s.seed, width=s.width, height=s.height,
+                       rate_hz=s.rate_hz)
+        os.replace(tmp, folder)
+    return load_drive(folder)
+
+
+def degrade_gnss(drive: Drive, cfg: FusionlocConfig) -> list[GnssFix]:
+    """GNSS copies of the reference with the urban error model (for drives whose GNSS is the reference)."""
+    from fusionloc.datasets.synthetic.gnss import degrade_reference_gnss
+
+    if drive.reference is None:
+        raise InputError(drive.root, "gnss_degrade needs a reference trajectory")
+    return degrade_reference_gnss(drive.reference, drive.lever_arm, sigma_m=cfg.gnss_degrade.sigma_m,
+                                  seed=cfg.gnss_degrade.seed)
+
+
+def _load_mesh(drive: Drive, lod: int, cfg: FusionlocConfig):
+    from fusionloc.citymodel import load_city_model
+    from fusionloc.render import cull_near
+
+    generalize = cfg.run.generalize_lod3_to_lod2 and lod == 2 and 3 in drive.models
+    path = drive.model_path(3 if generalize else lod)
+    mesh = load_city_model(path, lod=3 if generalize else lod, generalize_to_lod2=generalize,
+                           source_crs=drive.crs, project_crs=drive.crs, origin=drive.origin)
+    if mesh.n_triangles == 0:
+        raise InputError(path, f"the city model has no triangles at LoD {lod}")
+    track = drive.reference.positions if drive.reference is not None and len(drive.reference) else \
+        np.array([g.position for g in drive.gnss])
+    if len(track):
+        mesh = cull_near(mesh, track, cfg.run.cull_radius_m)
+    return mesh
+
+
+# ----------------------------------------------------------------------------------------------- frame loop
+@dataclass
+class LodResult:
+    lod: int
+    fixes: list[MapFix]
+    records: list[dict]
+    trajectories: dict[str, Trajectory] = field(default_factory=dict)
+    metrics: dict[str, dict] = field(default_factory=dict)
+
+
+def _reference_at(drive: Drive, times: np.ndarray) -> np.ndarray | None:
+    if drive.reference is None or len(drive.reference) == 0:
+        return None
+    return interpolate_poses(drive.reference.t, drive.reference.poses, times)
+
+
+def _read_image(path: Path) -> np.ndarray:
+    import cv2
+
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise InputError(path, "cannot read image")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def _read_mask(path: Path | None):
+    if path is None or not path.is_file():
+        return None
+    from fusionloc.matching.masks import read_building_mask
+
+    return read_building_mask(path)
+
+
+def _perturbed_prior(T: np.ndarray, rng: np.random.Generator, off_m: float, off_deg: float) -> np.ndarray:
+    def rand_dir(n):
+        v = rng.normal(size=n)
+        return v / np.linalg.norm(v)
+
+    xi = np.concatenate([rand_dir(3) * np.deg2rad(off_deg), np.zeros(3)])
+    Tp = T @ se3_exp(xi)
+    Tp[:3, 3] = T[:3, 3] + rand_dir(3) * off_m
+    return Tp
+
+
+def frame_loop(drive: Drive, frames, gnss: list[GnssFix], lod: int, cfg: FusionlocConfig, lod_dir: Path,
+               logger=None, progress: bool = True) -> LodResult:
+    """Causal loop over the frames: prior -> frontend -> map fix; cached per frame."""
+    from tqdm import tqdm
+
+    from fusionloc.frontend import localize_frame
+    from fusionloc.fusion import CausalPredictor
+    from fusionloc.render import VirtualCamera
+
+    cache = lod_dir / "cache"
+    cache.mkdir(parents=True, exist_ok=True)
+    times = np.array([f.t for f in frames])
+    T_ref_body = _reference_at(drive, times)
+    rng = np.random.default_rng(cfg.gnss_degrade.seed + 1000 * lod)
+    predictor = CausalPredictor(drive.T_body_cam, drive.lever_arm, cfg.fusion)
+    gnss_sorted = sorted(gnss, key=lambda g: g.t)
+    gi = 0
+    vc = None
+    mesh = None
+    fixes, records = [], []
+    bar = tqdm(frames, desc=f"LoD{lod} frames", unit="frame", disable=not progress, leave=False)
+    for k, frame in enumerate(bar):
+        while gi < len(gnss_sorted) and gnss_sorted[gi].t <= frame.t + 1e-9:
+            predictor.add_gnss(gnss_sorted[gi])
+            gi += 1
+        T_true_cam = None if T_ref_body is None else T_ref_body[k] @ drive.T_body_cam
+        if cfg.run.prior == "reference_perturbed" and T_true_cam is not None:
+            T_prior_cam = _perturbed_prior(T_true_cam, rng, cfg.run.prior_offset_m, cfg.run.prior_offset_deg)
+        else:
+            T_prior_body, _ = predictor.predict(frame.t)
+            T_prior_cam = T_prior_body @ drive.T_body_cam
+        cpath = cache / f"{frame.index:06d}.json"
+        image = None
+        if cpath.is_file():
+            d = json.loads(cpath.read_text())
+            fix, record = fix_from_json(d["fix"]), d["record"]
+        else:
+            if vc is None:
+                mesh = _load_mesh(drive, lod, cfg)
+                vc = VirtualCamera(mesh)
+            try:
+                image = _read_image(frame.image)
+                mask = _read_mask(frame.mask)
+                fix, record = localize_frame(image, mask, vc, drive.camera, T_prior_cam, t=frame.t, lod=lod,
+                                             method=cfg.run.method, matching_cfg=cfg.matching,
+                                             resection_cfg=cfg.resection, T_world_cam_true=T_true_cam)
+            except FusionlocError as e:  # an unreadable frame is skipped with its reason
+                fix, record = MapFix.failed(frame.t, str(e), cfg.run.method, lod), {"ok": False, "reason": str(e)}
+            record = _jsonable(dict(record, frame=frame.index, t=frame.t, lod=lod,
+                                    prior_pos_error=None if T_true_cam is None else
+                                    float(np.linalg.norm(T_prior_cam[:3, 3] - T_true_cam[:3, 3]))))
+            _atomic_write(cpath, json.dumps({"fix": _jsonable(fix_to_json(fix)), "record": record}))
+            fix = fix_from_json(json.loads(cpath.read_text())["fix"])  # identical to a resumed run's
+        if not fix.ok:
+            log.debug("frame %d (LoD%d): no map fix: %s", frame.index, lod, fix.reason)
+        if fix.ok and cfg.run.prior == "causal":
+            predictor.add_map_fix(fix)
+        fixes.append(fix)
+        records.append(record)
+        if logger is not None:
+            _log_frame(logger, drive, frame, lod, fix, T_prior_cam, image, vc, cfg)
+        bar.set_postfix(ok=sum(f.ok for f in fixes))
+    bar.close()
+    with open(lod_dir / "frames.jsonl", "w") as f:
+        for r in records:
+            f.write(json.dumps(r) + "\n")
+    return LodResult(lod=lod, fixes=fixes, records=records)
+
+
+def _log_frame(logger, drive, frame, lod, fix, T_prior_cam, image, vc, cfg) -> None:
+    """Real image, the virtual image at the final pose and the model edges drawn over the image."""
+    try:
+        from fusionloc.render.images import edge_image, normal_image
+
+        if image is None:
+            image = _read_image(frame.image)
+        cam = drive.camera.scaled(cfg.rerun.image_scale)
+        small = _resize(image, cam)
+        T = fix.T_world_cam if fix.ok else T_prior_cam
+        edges_uv = virt = None
+        if vc is not None:
+            r = vc.render(cam, T)
+            virt = normal_image(r)
+            ev, eu = np.nonzero(edge_image(r))
+            edges_uv = np.column_stack([eu, ev]).astype(float)
+        logger.log_frame(frame.index, frame.t, cam, T, small, virtual_image=virt, edges_uv=edges_uv,
+                         name=f"lod{lod}/camera")
+    except Exception as e:  # the recording must never end a run
+        log.debug("rerun frame %d: %s", frame.index, e)
+
+
+def _resize(image: np.ndarray, cam) -> np.ndarray:
+    import cv2
+
+    if image.shape[1] == cam.width and image.shape[0] == cam.height:
+        return image
+    return cv2.resize(image, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
+
+
+# ------------------------------------------------------------------------------------------------ the run
+@dataclass
+class RunResult:
+    run_dir: Path
+    metrics: dict
+    drive: Drive
+    seconds: float
+
+
+def run_pipeline(cfg: FusionlocConfig, *, run_dir: Path | None = None, resume: bool = True,
+                 progress: bool = True, rerun_save: Path | None = None, rerun_spawn: bool = False,
+                 rerun_connect: str | None = None) -> RunResult:
+    from fusionloc.evaluation import evaluate
+    from fusionloc.fusion import run_estimator
+
+    t_start = time.time()
+    config_text = dump_config(cfg)
+    out = Path(cfg.run.out)
+    if run_dir is None:
+        run_dir = find_resumable(out, config_text) if resume else None
+        if run_dir is not None:
+            log.info("resuming the unfinished run %s", run_dir)
+        else:
+            run_dir = new_run_dir(out)
+        point_latest(out, run_dir)
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    _atomic_write(run_dir / "config.toml", config_text)
+
+    drive = prepare_drive(cfg, out / "drives", progress)
+    frames = drive.frames[cfg.drive.first_frame:]
+    if cfg.drive.max_frames:
+        frames = frames[:cfg.drive.max_frames]
+    if len(frames) < 2:
+        raise InputError(drive.root, f"needs at least 2 frames, has {len(frames)}")
+    gnss = degrade_gnss(drive, cfg) if cfg.gnss_degrade.enabled else list(drive.gnss)
+    if not gnss:
+        raise InputError(drive.root, "the drive has no GNSS fixes")
+    with open(run_dir / "gnss.csv", "w") as f:
+        f.write("t,x,y,z,sigma_x,sigma_y,sigma_z\n")
+        for g in gnss:
+            f.write(",".join(f"{v:.6f}" for v in [g.t, *g.position, *g.sigma]) + "\n")
+    times = np.array([fr.t for fr in frames])
+    ref = None
+    if drive.reference is not None and len(drive.reference):
+        ref = Trajectory(times, _reference_at(drive, times), name="reference")
+        write_tum(run_dir / "reference.tum", ref)
+
+    logger = None
+    want_rrd = cfg.rerun.save or rerun_save or rerun_spawn or rerun_connect or cfg.rerun.spawn or cfg.rerun.connect
+    if want_rrd:
+        from fusionloc.viz.rerun_log import RerunLogger
+
+        save = rerun_save or (run_dir / "run.rrd" if cfg.rerun.save else None)
+        logger = RerunLogger(save=save, spawn=rerun_spawn or cfg.rerun.spawn,
+                             connect=rerun_connect or (cfg.rerun.connect or None))
+        if ref is not None:
+            logger.log_trajectory("reference", ref)
+        gt = np.array([g.t for g in gnss])
+        gp = np.stack([np.eye(4)] * len(gnss))
+        gp[:, :3, 3] = [g.position for g in gnss]
+        logger.log_trajectory("gnss_fixes", Trajectory(gt, gp, name="gnss_fixes"))
+
+    all_metrics: dict[str, dict] = {}
+    mesh_for_report = None
+    for lod in cfg.run.lods:
+        lod_dir = run_dir / f"lod{lod}"
+        lod_dir.mkdir(exist_ok=True)
+        if logger is not None and mesh_for_report is None:
+            mesh_for_report = _load_mesh(drive, lod, cfg)
+            logger.log_model(mesh_for_report)
+        res = frame_loop(drive, frames, gnss, lod, cfg, lod_dir, logger=logger, progress=progress)
+        ok_fixes = [f for f in res.fixes if f.ok]
+        availability = len(ok_fixes) / len(frames)
+        lod_metrics = {}
+        for name in cfg.run.estimators:
+            traj = run_estimator(name, times, gnss, ok_fixes, drive.T_body_cam, drive.lever_arm, cfg.fusion)
+            traj_dir = lod_dir / "trajectories"
+            write_tum(traj_dir / f"{name}.tum", traj)
+            if traj.cov is not None:
+                np.save(traj_dir / f"{name}_cov.npy", traj.cov)
+            if ref is not None:
+                m = evaluate(traj, ref, availability=availability if name != "gnss" else 0.0)
+                lod_metrics[name] = _jsonable(m)
+                if logger is not None:
+                    _log_estimate(logger, f"lod{lod}/{name}", traj, ref)
+        _atomic_write(lod_dir / "metrics.json", json.dumps(lod_metrics, indent=2))
+        all_metrics[f"lod{lod}"] = lod_metrics
+    _atomic_write(run_dir / "metrics.json", json.dumps(all_metrics, indent=2))
+    if logger is not None:
+        logger.close()
+    if cfg.report.enabled:
+        try:
+            from fusionloc.viz.report import write_report
+
+            if mesh_for_report is None:
+                mesh_for_report = _load_mesh(drive, cfg.run.lods[-1], cfg)
+            write_report(run_dir, mesh_for_report)
+        except Exception as e:  # a report problem must not lose the results
+            log.warning("report not written: %s", e)
+            if log.isEnabledFor(logging.DEBUG):
+                log.exception("report")
+    seconds = time.time() - t_start
+    _atomic_write(run_dir / DONE_MARKER, f"{seconds:.1f} s\n")
+    return RunResult(run_dir=run_dir, metrics=all_metrics, drive=drive, seconds=seconds)
+
+
+def _log_estimate(logger, name: str, traj: Trajectory, ref: Trajectory) -> None:
+    logger.log_trajectory(name, traj)
+    from fusionloc.geometry import pose_error
+
+    for k in range(len(traj)):
+        T_err = inv_T(ref.poses[k]) @ traj.poses[k]
+        h = float(np.linalg.norm(traj.poses[k][:2, 3] - ref.poses[k][:2, 3]))
+        _, rot = pose_error(traj.poses[k], ref.poses[k])
+        logger.log_errors(name, float(traj.t[k]), h, float(np.rad2deg(rot)))
+        if traj.cov is not None and np.all(np.isfinite(traj.cov[k])):
+            from fusionloc.geometry import position_cov_world
+
+            logger.log_covariance(name, float(traj.t[k]), traj.poses[k][:3, 3],
+                                  position_cov_world(traj.poses[k], traj.cov[k]))
+        del T_err
+
+
+# ------------------------------------------------------------------------------------------------- tables
+def metrics_table(metrics: dict) -> str:
+    """The comparison table printed at the end of a run (per LoD and estimator)."""
+    head = f"{'LoD':<5}{'estimator':<10}{'h median':>10}{'h RMS':>9}{'v median':>10}{'rot med':>9}" \
+           f"{'<0.5m/1°':>10}{'NEES':>8}{'avail':>7}"
+    lines = [head, "-" * len(head)]
+    for lod_key, per in metrics.items():
+        for name, m in per.items():
+            def f(x, fmt):
+                return format(x, fmt) if isinstance(x, (int, float)) else "—"
+
+            rec = (m.get("recall") or {}).get("0.5m_1deg")
+            lines.append(f"{lod_key.replace('lod', 'LoD'):<5}{name:<10}{f(m.get('h_median'), '9.2f')}m"
+                         f"{f(m.get('h_rmse'), '8.2f')}m{f(m.get('v_median'), '9.2f')}m"
+                         f"{f(m.get('rot_median_deg'), '8.2f')}°{f(None if rec is None else 100 * rec, '9.0f')}%"
+                         f"{f(m.get('nees_mean'), '8.2f')}{f(None if m.get('availability') is None else 100 * m['availability'], '6.0f')}%")
+    return "\n".join(lines)

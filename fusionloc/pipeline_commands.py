@@ -1,0 +1,129 @@
+"""The commands a user meets first: ``demo``, ``run``, ``config dump``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+config_app = typer.Typer(help="Inspect the configuration.", no_args_is_help=True)
+
+
+def _rerun_opts():
+    return (
+        typer.Option(None, "--rerun-save", help="Also write the rerun recording to this .rrd file."),
+        typer.Option(False, "--rerun-spawn", help="Stream the recording to a newly spawned rerun viewer."),
+        typer.Option(None, "--rerun-connect", help="Stream to a running rerun viewer at ADDR (e.g. rerun+http://127.0.0.1:9876/proxy)."),
+    )
+
+
+def _finish(res, title: str) -> None:
+    from fusionloc.pipeline import metrics_table
+
+    typer.echo("")
+    typer.echo(title)
+    typer.echo(metrics_table(res.metrics) if res.metrics else "(no reference trajectory: no metrics)")
+    typer.echo("")
+    typer.echo(f"results:   {res.run_dir}")
+    for name in ("metrics.json", "report.html", "run.rrd"):
+        if (res.run_dir / name).exists():
+            typer.echo(f"  {name:<12} {res.run_dir / name}")
+    typer.echo(f"took {res.seconds:.0f} s")
+
+
+def register(app: typer.Typer) -> None:
+    rs, rspawn, rconn = _rerun_opts()
+
+    @app.command()
+    def demo(
+        frames: int = typer.Option(None, help="Frames of the synthetic drive (default from configs/demo.toml)."),
+        seed: int = typer.Option(None, help="Seed of the synthetic city, drive and GNSS."),
+        out: Path = typer.Option(None, help="Where run folders go (default logs/)."),
+        no_progress: bool = typer.Option(False, "--no-progress", help="No progress bars."),
+        rerun_save: Optional[Path] = rs, rerun_spawn: bool = rspawn, rerun_connect: Optional[str] = rconn,
+    ):
+        """Simulate a street canyon, localise against LoD2 and LoD3, fuse with every estimator, print the table.
+
+        Example: fusionloc demo            (about 2-4 minutes on 2 cores; results in logs/latest/)
+        """
+        from fusionloc.config import CONFIG_DIR, load_config
+        from fusionloc.pipeline import run_pipeline
+
+        over: dict = {}
+        if frames is not None:
+            over.setdefault("simulate", {})["frames"] = frames
+        if seed is not None:
+            over.setdefault("simulate", {})["seed"] = seed
+            over.setdefault("gnss_degrade", {})["seed"] = seed
+        if out is not None:
+            over.setdefault("run", {})["out"] = str(out)
+        cfg = load_config(CONFIG_DIR / "demo.toml", over)
+        res = run_pipeline(cfg, progress=not no_progress, rerun_save=rerun_save, rerun_spawn=rerun_spawn,
+                           rerun_connect=rerun_connect)
+        _finish(res, f"fusionloc demo: {cfg.simulate.preset} drive, {cfg.simulate.frames} frames, "
+                     f"matcher {cfg.run.method}, LoD {' and '.join(map(str, cfg.run.lods))}")
+
+    @app.command()
+    def run(
+        target: Path = typer.Argument(..., help="A config file (.toml) or a drive folder."),
+        estimators: str = typer.Option(None, help="Comma list of gnss,ekf,isam2,batch."),
+        lod: list[int] = typer.Option(None, "--lod", help="LoD to use (2 or 3); repeat for both."),
+        method: str = typer.Option(None, help="Matcher name (see `fusionloc compare-lod --help`)."),
+        out: Path = typer.Option(None, "--out", help="Where run folders go (default logs/)."),
+        run_dir: Path = typer.Option(None, "--run-dir", help="Write into exactly this folder (resumes it)."),
+        fresh: bool = typer.Option(False, "--fresh", help="Do not resume an unfinished identical run."),
+        max_frames: int = typer.Option(None, help="Use only the first N frames."),
+        no_progress: bool = typer.Option(False, "--no-progress"),
+        rerun_save: Optional[Path] = rs, rerun_spawn: bool = rspawn, rerun_connect: Optional[str] = rconn,
+    ):
+        """Run the pipeline on a drive folder or a config file and write a run folder.
+
+        Examples:
+          fusionloc run configs/demo.toml
+          fusionloc run DRIVE --lod 3 --method model_edges --estimators ekf,batch --out logs
+          fusionloc run configs/route3.toml
+        """
+        from fusionloc.config import load_config
+        from fusionloc.errors import FusionlocError
+        from fusionloc.pipeline import run_pipeline
+
+        over: dict = {}
+        if target.is_dir():
+            over["drive"] = {"path": str(target)}
+            cfg_path = None
+        elif target.is_file():
+            cfg_path = target
+        else:
+            raise FusionlocError(f"{target}: neither a config file nor a drive folder")
+        r = over.setdefault("run", {})
+        if estimators:
+            r["estimators"] = [e.strip() for e in estimators.split(",") if e.strip()]
+        if lod:
+            r["lods"] = list(lod)
+        if method:
+            r["method"] = method
+        if out is not None:
+            r["out"] = str(out)
+        if max_frames:
+            over.setdefault("drive", {})["max_frames"] = max_frames
+        cfg = load_config(cfg_path, over)
+        from fusionloc.matching import MATCHERS
+
+        if cfg.run.method not in MATCHERS:
+            raise FusionlocError(f"run.method: unknown matcher '{cfg.run.method}' (allowed: {', '.join(MATCHERS)})")
+        res = run_pipeline(cfg, run_dir=run_dir, resume=not fresh, progress=not no_progress,
+                           rerun_save=rerun_save, rerun_spawn=rerun_spawn, rerun_connect=rerun_connect)
+        _finish(res, f"fusionloc run: {res.drive.name}, matcher {cfg.run.method}")
+
+    @config_app.command("dump")
+    def config_dump(path: Path = typer.Argument(None, help="A config file to resolve (presets included).")):
+        """Print the effective configuration (the defaults, or PATH resolved over them) as TOML.
+
+        Example: fusionloc config dump > my.toml
+        """
+        from fusionloc.config import dump_config, load_config
+
+        typer.echo(dump_config(load_config(path)), nl=False)
+
+    app.add_typer(config_app, name="config")
