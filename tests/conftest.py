@@ -32,3 +32,13 @@ def citymodels(shared) -> Path:
 @pytest.fixture(scope="session")
 def route3(shared) -> Path:
     return shared / "data" / "route3-munich"
+
+
+@pytest.fixture(scope="session")
+def small_drive(tmp_path_factory) -> Path:
+    """A small synthetic canyon drive (10 frames, 320x256, seed 1), simulated once per test session."""
+    from fusionloc.datasets.synthetic import simulate_drive
+
+    out = tmp_path_factory.mktemp("drives") / "canyon_small"
+    simulate_drive(out, preset="canyon", frames=10, seed=1, width=320, height=256, rate_hz=2.0)
+    return out
