@@ -1,0 +1,84 @@
+"""Tunables of the ``model_edges`` matcher (model edges at the prior pose aligned to the image's edges).
+
+Pixels refer to the full-resolution image unless a name says otherwise; pose gates are in metres and
+degrees (converted to radians inside the matcher).
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+EDGE_KINDS = ("silhouette", "depth", "crease", "openings")
+
+
+class ModelEdgesConfig(BaseModel):
+    """Settings of the model-edge alignment (a robust, coarse-to-fine chamfer alignment of the 6-DoF pose)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    # --- working resolution and pyramid
+    work_width: int = Field(640, ge=64, description="the image is first resized to at most this width; the "
+                            "finest pyramid level works at this resolution (speed)")
+    pyramid_levels: int = Field(3, ge=1, le=6, description="coarse-to-fine levels (each halves the resolution)")
+
+    # --- image edges
+    edge_detector: Literal["canny", "gradient"] = "canny"
+    canny_low: float = Field(40.0, gt=0, description="Canny hysteresis low threshold (on the blurred grey image)")
+    canny_high: float = Field(100.0, gt=0, description="Canny hysteresis high threshold")
+    gradient_threshold: float = Field(30.0, gt=0, description="gradient magnitude threshold for 'gradient'")
+    blur_sigma_px: float = Field(1.0, ge=0, description="Gaussian blur before edge detection (0 = none)")
+    use_building_mask: bool = Field(True, description="keep only image edges near the building mask (if given)")
+    mask_dilate_px: int = Field(8, ge=0, description="dilation of the building mask before restricting edges")
+    n_orientation_bins: int = Field(4, ge=1, le=16, description="oriented chamfer: edge-direction bins of the "
+                                    "distance transforms (1 = plain chamfer)")
+    dt_truncate_px: float = Field(30.0, gt=0, description="distance transform values are clipped at this (px "
+                                  "at the working resolution)")
+
+    # --- model edges
+    edge_kinds: list[str] = Field(list(EDGE_KINDS), description="which model edges to use: silhouette (model vs "
+                                  "sky), depth (depth discontinuities), crease (normal change), openings "
+                                  "(window/door outlines, LoD3)")
+    depth_jump_rel: float = Field(0.05, gt=0, description="relative depth jump that makes a depth edge")
+    crease_angle_deg: float = Field(20.0, gt=0, lt=180, description="normal change that makes a crease")
+    max_depth_m: float = Field(150.0, gt=0, description="model edges farther than this are not used")
+    max_points: int = Field(1500, ge=20, description="at most this many model edge samples (subsampled evenly)")
+    min_points: int = Field(40, ge=6, description="fewer model edge samples than this: fail 'too few model edges'")
+    min_image_edge_px: int = Field(200, ge=1, description="fewer image edge pixels than this: fail")
+
+    # --- robust optimisation
+    loss: Literal["huber", "cauchy", "l2"] = "huber"
+    loss_scale_px: float = Field(2.0, gt=0, description="robust loss scale (px at the level's resolution)")
+    iterations: int = Field(15, ge=1, description="Gauss-Newton/LM iterations per pyramid level")
+    convergence_rad: float = Field(1e-5, gt=0, description="stop a level when the rotation step is below this ...")
+    convergence_m: float = Field(1e-3, gt=0, description="... and the translation step is below this")
+    rerenders: int = Field(1, ge=0, le=5, description="re-render the model at the updated pose this often "
+                           "(fresh visibility and edges) before the final level")
+    prior_sigma_m: float = Field(10.0, gt=0, description="weak prior on the position (regularises "
+                                 "unobservable directions); large = almost none")
+    prior_sigma_deg: float = Field(10.0, gt=0, description="weak prior on the orientation")
+
+    # --- gates (a jump beyond these is a failure, not a fix)
+    max_jump_m: float = Field(12.0, gt=0, description="the solution may move at most this far from the prior")
+    max_jump_deg: float = Field(12.0, gt=0, description="... and rotate at most this much")
+    max_final_residual_px: float = Field(3.0, gt=0, description="robust RMS of the final residuals above "
+                                         "this (full-resolution px): fail 'no alignment'")
+    min_inlier_fraction: float = Field(0.3, gt=0, le=1, description="fraction of samples within 3 loss scales "
+                                       "at the end, below this: fail")
+
+    # --- covariance
+    sigma_px: float = Field(1.0, gt=0, description="a-priori std of one edge-distance residual (full-res px)")
+    covariance_scale: Literal["aposteriori", "apriori", "max"] = Field(
+        "max", description="cov = s*Qxx with s = sigma0^2 (aposteriori), 1 (apriori) or the larger of both")
+    correlation_length_px: float = Field(
+        6.0, gt=0, description="neighbouring edge samples closer than this are correlated: the covariance is "
+        "inflated by max(1, correlation_length / sample spacing)")
+
+    @field_validator("edge_kinds")
+    @classmethod
+    def _kinds(cls, v):
+        bad = [k for k in v if k not in EDGE_KINDS]
+        if bad or not v:
+            raise ValueError(f"unknown edge kind {bad}; allowed: {', '.join(EDGE_KINDS)}")
+        return v
