@@ -1,0 +1,118 @@
+"""Tunables of the fusion back end (GTSAM batch / iSAM2 smoother, iterated EKF, causal predictor).
+
+Metres, degrees and seconds at this edge; the estimators convert to radians inside.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class RobustConfig(_Strict):
+    """An M-estimator for one measurement type; ``parameter`` is the kernel width in whitened units
+    (sigmas): Huber k (1.345 = 95 % efficiency), Cauchy c (2.385 = 95 % efficiency)."""
+
+    kernel: Literal["none", "huber", "cauchy"] = "none"
+    parameter: float = Field(1.345, gt=0)
+
+
+class GnssModelConfig(_Strict):
+    """How the GNSS fixes enter: the receiver's sigma, optionally replaced and floored.
+
+    ``sigma_override_m`` (E, N, U) replaces the reported sigma when set; ``sigma_floor_m`` is a lower
+    bound on every axis (receivers report optimistic sigmas in street canyons)."""
+
+    sigma_override_m: tuple[float, float, float] | None = None
+    sigma_floor_m: float = Field(1.0, ge=0)
+    sigma_scale: float = Field(1.0, gt=0, description="multiplies the (reported or overridden) sigma")
+    robust: RobustConfig = RobustConfig(kernel="huber", parameter=1.345)
+
+
+class LodModelError(_Strict):
+    """The city model's own error (generalisation, georeferencing) added to a map fix's covariance."""
+
+    position_m: float = Field(0.3, ge=0)
+    rotation_deg: float = Field(0.5, ge=0)
+
+
+class MapFixModelConfig(_Strict):
+    """How the map fixes (camera poses from resection) enter."""
+
+    model_error: dict[str, LodModelError] = Field(
+        default_factory=lambda: {
+            "1": LodModelError(position_m=1.0, rotation_deg=1.0),
+            "2": LodModelError(position_m=0.3, rotation_deg=0.5),
+            "3": LodModelError(position_m=0.1, rotation_deg=0.2),
+        },
+        description="per LoD ('1', '2', '3'); an unknown LoD uses the LoD2 entry")
+    cov_scale: float = Field(1.0, gt=0, description="multiplies MapFix.cov before the model error is added")
+    robust: RobustConfig = RobustConfig(kernel="cauchy", parameter=2.385)
+
+    def error_for(self, lod: int) -> LodModelError:
+        return self.model_error.get(str(int(lod)), self.model_error.get("2", LodModelError()))
+
+
+class MotionModelConfig(_Strict):
+    """Constant velocity in the body frame, driven by white acceleration and angular-rate noise.
+
+    Spectral densities: position/velocity random walk from ``accel_sigma`` (m/s^2/sqrt(Hz)), attitude
+    random walk from ``gyro_sigma_deg`` (deg/s/sqrt(Hz)).  Vehicles: lateral/vertical accelerations are
+    smaller than longitudinal ones, so the axes are scaled per body axis (x forward, y left, z up)."""
+
+    accel_sigma: float = Field(1.0, gt=0)
+    accel_axis_scale: tuple[float, float, float] = (1.0, 0.5, 0.2)
+    gyro_sigma_deg: float = Field(5.0, gt=0)
+    gyro_axis_scale: tuple[float, float, float] = (0.2, 0.2, 1.0)
+    max_dt: float = Field(5.0, gt=0, description="gaps longer than this are bridged with max_dt's noise "
+                          "scaled by dt (the motion model is weak over long gaps)")
+    first_pose_sigma_m: float = Field(50.0, gt=0, description="weak prior on the first pose (position)")
+    first_pose_sigma_deg: float = Field(180.0, gt=0, description="weak prior on the first pose (rotation)")
+    first_velocity_sigma: float = Field(20.0, gt=0, description="weak prior on the first velocity (m/s)")
+
+
+class Isam2Config(_Strict):
+    relinearize_threshold: float = Field(0.01, gt=0)
+    relinearize_skip: int = Field(1, ge=1)
+    extra_updates: int = Field(1, ge=0, description="extra ISAM2.update() calls per frame (re-linearisation)")
+
+
+class LmConfig(_Strict):
+    max_iterations: int = Field(100, ge=1)
+    relative_error_tol: float = Field(1e-6, gt=0)
+    absolute_error_tol: float = Field(1e-6, gt=0)
+    lambda_initial: float = Field(1e-3, gt=0)
+
+
+class EkfConfig(_Strict):
+    max_iterations: int = Field(10, ge=1, description="iterated update: Gauss-Newton steps per measurement")
+    tolerance: float = Field(1e-6, gt=0, description="stop when the state correction's norm falls below")
+    gate_probability: float = Field(0.999, gt=0, lt=1, description="chi-square innovation gate; "
+                                    "a measurement whose NIS exceeds the quantile is rejected")
+    gate_gnss: bool = True
+    gate_map_fix: bool = True
+    gate_warmup: int = Field(3, ge=0, description="the first N measurements are never gated (the state "
+                             "is still uninformed)")
+
+
+class FusionConfig(_Strict):
+    """Fusion settings; see each sub-model."""
+
+    gnss: GnssModelConfig = GnssModelConfig()
+    map_fix: MapFixModelConfig = MapFixModelConfig()
+    motion: MotionModelConfig = MotionModelConfig()
+    isam2: Isam2Config = Isam2Config()
+    lm: LmConfig = LmConfig()
+    ekf: EkfConfig = EkfConfig()
+    self_calibrate_mount: bool = Field(False, description="estimate T_body_cam (batch, iSAM2): one Pose3 "
+                                       "variable shared by every map-fix factor, prior = the given mount")
+    mount_prior_sigma_m: float = Field(0.05, gt=0)
+    mount_prior_sigma_deg: float = Field(2.0, gt=0)
+    time_tolerance: float = Field(0.05, ge=0, description="a measurement within this many seconds of a "
+                                  "frame time attaches to that frame's state; others get their own state")
+    covariance: bool = Field(True, description="compute marginal covariances per pose (batch, iSAM2)")
