@@ -1,0 +1,184 @@
+"""Absolute trajectory errors against a reference, without alignment (both already in the local ENU frame).
+
+Why no alignment: the system claims *absolute* positions from the city model; aligning the estimate to the
+reference (as evo's ``-a`` does) would hide exactly the bias we want to measure.
+
+Conventions: positions in metres (local east-north-up), rotations reported in degrees at this edge only.
+Covariances are (6,6) [rotation, translation] in the pose's own frame with T_true = T_est * Exp(xi)
+(see fusionloc.types), so the NEES error is xi = Log(T_est^-1 T_ref).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from fusionloc.errors import InputError
+from fusionloc.geometry import inv_T, se3_log, so3_log
+from fusionloc.types import Trajectory
+
+#: (position threshold m, rotation threshold deg) -> key in ``evaluate()["recall"]``
+RECALL_THRESHOLDS: dict[str, tuple[float, float]] = {
+    "0.25m_0.5deg": (0.25, 0.5),
+    "0.5m_1deg": (0.5, 1.0),
+    "1m_2deg": (1.0, 2.0),
+    "5m_5deg": (5.0, 5.0),
+}
+
+#: timestamps of the estimate and the reference must agree to this (s)
+TIME_TOLERANCE_S = 1e-3
+
+#: segment length of the relative error (m of reference path)
+SEGMENT_M = 10.0
+
+
+def match_frames(est: Trajectory, ref: Trajectory, tol: float = TIME_TOLERANCE_S) -> np.ndarray:
+    """Index into ``ref`` for every frame of ``est`` (nearest time); raises InputError if any is > tol away."""
+    if len(ref) == 0:
+        raise InputError(ref.name or "reference", "the reference trajectory is empty")
+    t_ref = np.asarray(ref.t, float)
+    order = np.argsort(t_ref)
+    ts = t_ref[order]
+    t_est = np.asarray(est.t, float)
+    pos = np.clip(np.searchsorted(ts, t_est), 1, max(len(ts) - 1, 1))
+    lo = np.clip(pos - 1, 0, len(ts) - 1)
+    hi = np.clip(pos, 0, len(ts) - 1)
+    pick = np.where(np.abs(ts[lo] - t_est) <= np.abs(ts[hi] - t_est), lo, hi)
+    dt = np.abs(ts[pick] - t_est)
+    bad = np.nonzero(dt > tol)[0]
+    if len(bad):
+        k = int(bad[0])
+        raise InputError(est.name or "estimate",
+                         f"{len(bad)} of {len(est)} timestamps have no reference pose within {tol * 1e3:g} ms "
+                         f"(first: t={t_est[k]:.6f}, nearest reference {ts[pick[k]]:.6f})")
+    return order[pick]
+
+
+def _travel_directions(ref_poses: np.ndarray) -> np.ndarray:
+    """(N,2) unit horizontal direction of travel of the reference (central differences of positions);
+    where the reference stands still, its body x axis (forward) projected onto the ground."""
+    p = ref_poses[:, :2, 3]
+    if len(p) >= 2:
+        d = np.gradient(p, axis=0)
+    else:
+        d = np.zeros_like(p)
+    n = np.linalg.norm(d, axis=1)
+    fwd = ref_poses[:, :2, 0]
+    still = n < 1e-6
+    d[still] = fwd[still]
+    n = np.linalg.norm(d, axis=1)
+    n[n < 1e-12] = 1.0
+    return d / n[:, None]
+
+
+def per_frame_errors(est: Trajectory, ref: Trajectory) -> dict[str, np.ndarray]:
+    """Per-frame errors (arrays of length len(est)) for plots; NaN where the estimate is not finite.
+
+    Keys: t, idx_ref, dx, dy, dz (est - ref, ENU), h, v (|dz|), e3d, along, cross (signed; cross is positive
+    to the left of the direction of travel), rot_deg, nees (NaN without a finite, invertible covariance).
+    """
+    idx = match_frames(est, ref)
+    P = np.asarray(est.poses, float)
+    R = np.asarray(ref.poses, float)[idx]
+    n = len(P)
+    d = P[:, :3, 3] - R[:, :3, 3]
+    h = np.linalg.norm(d[:, :2], axis=1)
+    e3d = np.linalg.norm(d, axis=1)
+    fwd = _travel_directions(R)
+    left = np.column_stack([-fwd[:, 1], fwd[:, 0]])
+    along = np.einsum("ij,ij->i", d[:, :2], fwd)
+    cross = np.einsum("ij,ij->i", d[:, :2], left)
+    finite = np.isfinite(P).all(axis=(1, 2))
+    rot = np.full(n, np.nan)
+    nees = np.full(n, np.nan)
+    cov = None if est.cov is None else np.asarray(est.cov, float)
+    for k in np.nonzero(finite)[0]:
+        rot[k] = np.degrees(np.linalg.norm(so3_log(R[k, :3, :3].T @ P[k, :3, :3])))
+        if cov is not None and np.isfinite(cov[k]).all():
+            xi = se3_log(inv_T(P[k]) @ R[k])
+            try:
+                nees[k] = float(xi @ np.linalg.solve(cov[k], xi))
+            except np.linalg.LinAlgError:
+                pass
+    nan = ~finite
+    for a in (d, h, e3d, along, cross):
+        a[nan] = np.nan
+    return {"t": np.asarray(est.t, float), "idx_ref": idx, "dx": d[:, 0], "dy": d[:, 1], "dz": d[:, 2],
+            "h": h, "v": np.abs(d[:, 2]), "e3d": e3d, "along": along, "cross": cross, "rot_deg": rot,
+            "nees": nees}
+
+
+def relative_errors(est: Trajectory, ref: Trajectory, segment_m: float = SEGMENT_M) -> np.ndarray:
+    """Translation error (m) of the relative motion over every reference segment of ``segment_m`` metres:
+    for each start frame i, the first frame j with path(j) - path(i) >= segment_m;
+    error = |trans(Log((T_ref_i^-1 T_ref_j)^-1 (T_est_i^-1 T_est_j)))| (evo's RPE translation part)."""
+    idx = match_frames(est, ref)
+    P = np.asarray(est.poses, float)
+    R = np.asarray(ref.poses, float)[idx]
+    if len(R) < 2:
+        return np.zeros(0)
+    step = np.linalg.norm(np.diff(R[:, :3, 3], axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(step)])
+    j_of_i = np.searchsorted(s, s + segment_m - 1e-9)
+    out = []
+    for i, j in enumerate(j_of_i):
+        if j >= len(R):
+            break
+        if not (np.isfinite(P[i]).all() and np.isfinite(P[j]).all()):
+            continue
+        d_ref = inv_T(R[i]) @ R[j]
+        d_est = inv_T(P[i]) @ P[j]
+        out.append(np.linalg.norm((inv_T(d_ref) @ d_est)[:3, 3]))
+    return np.asarray(out, float)
+
+
+def _f(x) -> float | None:
+    """A JSON-safe float: None where undefined (no data), never NaN."""
+    x = float(x)
+    return x if np.isfinite(x) else None
+
+
+def _median(a: np.ndarray) -> float | None:
+    a = a[np.isfinite(a)]
+    return _f(np.median(a)) if len(a) else None
+
+
+def _rmse(a: np.ndarray) -> float | None:
+    a = a[np.isfinite(a)]
+    return _f(np.sqrt(np.mean(a**2))) if len(a) else None
+
+
+def evaluate(est: Trajectory, ref: Trajectory, availability: float) -> dict:
+    """Metrics of one estimated trajectory against the reference (same timestamps, within 1 ms).
+
+    Position errors in the local ENU frame; ``recall`` counts a frame when its 3D position error < d AND its
+    rotation error < a (a non-finite pose counts as a miss); ``nees_mean`` is the mean 6-DoF NEES over frames
+    with a finite covariance (dof 6: an honest covariance gives about 6); None where undefined.
+    ``availability`` (share of frames with a map fix) is passed through.
+    """
+    e = per_frame_errors(est, ref)
+    n = len(est)
+    ok = np.isfinite(e["e3d"]) & np.isfinite(e["rot_deg"])
+    recall = {}
+    for key, (dm, da) in RECALL_THRESHOLDS.items():
+        hit = ok & (np.nan_to_num(e["e3d"], nan=np.inf) < dm) & (np.nan_to_num(e["rot_deg"], nan=np.inf) < da)
+        recall[key] = float(hit.sum() / n) if n else 0.0
+    rel = relative_errors(est, ref)
+    nees = e["nees"][np.isfinite(e["nees"])]
+    return {
+        "h_median": _median(e["h"]),
+        "h_rmse": _rmse(e["h"]),
+        "h_p95": _f(np.percentile(e["h"][ok], 95)) if ok.any() else None,
+        "v_median": _median(e["v"]),
+        "e3d_median": _median(e["e3d"]),
+        "e3d_rmse": _rmse(e["e3d"]),
+        "along_median": _median(np.abs(e["along"])),
+        "cross_median": _median(np.abs(e["cross"])),
+        "rot_median_deg": _median(e["rot_deg"]),
+        "recall": recall,
+        "rel_error_per_10m": _f(np.mean(rel)) if len(rel) else None,
+        "nees_mean": _f(np.mean(nees)) if len(nees) else None,
+        "nees_frames": int(len(nees)),
+        "availability": float(availability),
+        "frames": int(n),
+        "valid_frames": int(ok.sum()),
+    }
