@@ -1,0 +1,12 @@
+"""Plug-in measurements: each gives GTSAM factors for the graph and a linearisation for the filter."""
+
+from fusionloc.measurements.base import (STATE_DIM, Linearization, Measurement, State, StateKeys,
+                                         noise_model)
+from fusionloc.measurements.gnss import GnssMeasurement, gnss_sigma
+from fusionloc.measurements.mapfix import MapFixMeasurement, mapfix_covariance
+from fusionloc.measurements.motion import ConstantVelocity, StatePrior, motion_covariance
+from fusionloc.measurements.odometry import RelativePoseMeasurement
+
+__all__ = ["STATE_DIM", "Linearization", "Measurement", "State", "StateKeys", "noise_model",
+           "GnssMeasurement", "gnss_sigma", "MapFixMeasurement", "mapfix_covariance", "ConstantVelocity",
+           "StatePrior", "motion_covariance", "RelativePoseMeasurement"]

@@ -1,0 +1,106 @@
+"""The plug-in measurement interface shared by the factor graph and the iterated EKF.
+
+One object per measurement serves both estimators, so that their comparison is fair:
+
+- ``factors(keys, calib_key=None)`` gives GTSAM factors on the state variables of its time;
+- ``linearize(state)`` gives ``Linearization(r, H, R)`` for the filter: the residual r = h(x) (-) z in the
+  measurement's own tangent space, its Jacobian H with respect to the 9-dim error state and the noise R.
+
+The common state at one time is ``State(T_world_body, v_body)``; its error state is
+``[dtheta (3), dp (3), dv (3)]`` with right perturbation ``T = T_hat * Exp([dtheta, dp])``, ``v = v_hat + dv``,
+i.e. exactly GTSAM's tangent of (Pose3, Vector3), so the Jacobians of both estimators are the same numbers.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import gtsam
+import numpy as np
+
+from fusionloc.fusion.config import RobustConfig
+
+STATE_DIM = 9
+
+
+@dataclass(frozen=True)
+class State:
+    """T_world_body (4,4) and the body-frame velocity v_body (3,) m/s (x forward, y left, z up)."""
+
+    T: np.ndarray
+    v: np.ndarray
+
+    @property
+    def pose(self) -> gtsam.Pose3:
+        return gtsam.Pose3(self.T)
+
+    def retract(self, delta: np.ndarray) -> "State":
+        delta = np.asarray(delta, float)
+        return State(self.pose.retract(delta[:6]).matrix(), self.v + delta[6:9])
+
+    def local(self, other: "State") -> np.ndarray:
+        """The error state d with other = self.retract(d)."""
+        return np.concatenate([self.pose.localCoordinates(other.pose), other.v - self.v])
+
+
+class StateKeys(NamedTuple):
+    """GTSAM keys of one time's state variables."""
+
+    pose: int
+    vel: int
+
+
+class Linearization(NamedTuple):
+    """r = h(x) (-) z (m,), H = dr/d(error state) (m, 9) or (m, 9+6) with a mount block, R (m, m)."""
+
+    r: np.ndarray
+    H: np.ndarray
+    R: np.ndarray
+
+
+def noise_model(cov: np.ndarray, robust: RobustConfig | None = None) -> gtsam.noiseModel.Base:
+    """A Gaussian with full covariance, wrapped in the configured M-estimator."""
+    base = gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov, float))
+    if robust is None or robust.kernel == "none":
+        return base
+    est = {"huber": gtsam.noiseModel.mEstimator.Huber,
+           "cauchy": gtsam.noiseModel.mEstimator.Cauchy}[robust.kernel].Create(robust.parameter)
+    return gtsam.noiseModel.Robust.Create(est, base)
+
+
+class Measurement(ABC):
+    """A measurement at one time ``t`` on that time's state (unary in time)."""
+
+    t: float
+    #: residual dimension
+    dim: int
+
+    @abstractmethod
+    def factors(self, keys: StateKeys, calib_key: int | None = None, robust: bool = True
+                ) -> list[gtsam.NonlinearFactor]:
+        """GTSAM factors on ``keys`` (and the shared mount variable ``calib_key`` where it applies)."""
+
+    @abstractmethod
+    def linearize(self, state: State) -> Linearization:
+        """Residual, Jacobian with respect to the 9-dim error state, and noise at ``state``."""
+
+    def nis(self, state: State, P: np.ndarray) -> float:
+        """Normalised innovation squared of this measurement against a state with covariance P (9x9)."""
+        r, H, R = self.linearize(state)
+        S = H @ P @ H.T + R
+        return float(r @ np.linalg.solve(S, r))
+
+
+def custom_factor(noise: gtsam.noiseModel.Base, keys: list[int], error_fn) -> gtsam.CustomFactor:
+    """A CustomFactor from ``error_fn(values) -> (e, [H per key])``; Jacobians filled only when asked."""
+
+    def _err(this: gtsam.CustomFactor, values: gtsam.Values, jacobians):
+        e, Hs = error_fn(values)
+        if jacobians is not None:
+            for i, H in enumerate(Hs):
+                jacobians[i] = H
+        return e
+
+    return gtsam.CustomFactor(noise, keys, _err)

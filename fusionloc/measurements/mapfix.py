@@ -1,0 +1,74 @@
+"""A map fix: the camera pose from the city model, z = T_world_cam = T_world_body * T_body_cam.
+
+Residual e = Log(Z^-1 * T_world_body * T_body_cam) in the camera's tangent [rot, trans] (right
+perturbation, the convention of MapFix.cov).  Noise = cov_scale * MapFix.cov + the LoD's model error
+(isotropic rotation and position), since a generalised LoD2 wall is off by decimetres regardless of
+how well the image was matched.
+"""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+
+from fusionloc.fusion.config import MapFixModelConfig
+from fusionloc.measurements.base import (Linearization, Measurement, State, StateKeys, custom_factor,
+                                         noise_model)
+from fusionloc.types import MapFix
+
+
+def mapfix_covariance(fix: MapFix, cfg: MapFixModelConfig) -> np.ndarray:
+    me = cfg.error_for(fix.lod)
+    cov = np.asarray(fix.cov, float) * cfg.cov_scale
+    cov = 0.5 * (cov + cov.T)
+    add = np.r_[np.full(3, np.deg2rad(me.rotation_deg) ** 2), np.full(3, me.position_m ** 2)]
+    return cov + np.diag(add)
+
+
+class MapFixMeasurement(Measurement):
+    dim = 6
+
+    def __init__(self, fix: MapFix, T_body_cam: np.ndarray, cfg: MapFixModelConfig | None = None):
+        if not fix.ok:
+            raise ValueError("MapFixMeasurement needs an ok MapFix")
+        self.cfg = cfg or MapFixModelConfig()
+        self.t = float(fix.t)
+        self.lod = int(fix.lod)
+        self.Z = gtsam.Pose3(np.asarray(fix.T_world_cam, float))
+        self.C = gtsam.Pose3(np.asarray(T_body_cam, float))
+        self.R = mapfix_covariance(fix, self.cfg)
+
+    def body_pose(self, T_body_cam: np.ndarray | None = None) -> np.ndarray:
+        """T_world_body implied by the fix."""
+        C = self.C if T_body_cam is None else gtsam.Pose3(T_body_cam)
+        return self.Z.compose(C.inverse()).matrix()
+
+    def error(self, T: gtsam.Pose3, C: gtsam.Pose3):
+        """e and its Jacobians with respect to T_world_body and T_body_cam (each 6x6)."""
+        HT, HC, HZ, HL = (np.zeros((6, 6), order="F") for _ in range(4))
+        TC = T.compose(C, HT, HC)
+        E = self.Z.between(TC, HZ, HL)
+        Hlog = np.zeros((6, 6), order="F")
+        e = gtsam.Pose3.Logmap(E, Hlog)
+        J = Hlog @ HL
+        return e, J @ HT, J @ HC
+
+    def factors(self, keys: StateKeys, calib_key: int | None = None, robust: bool = True):
+        rob = self.cfg.robust if robust else None
+        if calib_key is None:
+            # exact re-expression as a prior on the body pose: e_prior = Ad(C) e_cam
+            Ad = self.C.AdjointMap()
+            noise = noise_model(Ad @ self.R @ Ad.T, rob)
+            return [gtsam.PriorFactorPose3(keys.pose, gtsam.Pose3(self.body_pose()), noise)]
+
+        def fn(values: gtsam.Values):
+            e, HT, HC = self.error(values.atPose3(keys.pose), values.atPose3(calib_key))
+            return e, [HT, HC]
+
+        return [custom_factor(noise_model(self.R, rob), [keys.pose, calib_key], fn)]
+
+    def linearize(self, state: State) -> Linearization:
+        e, HT, _ = self.error(state.pose, self.C)
+        H = np.zeros((6, 9))
+        H[:, :6] = HT
+        return Linearization(e, H, self.R)

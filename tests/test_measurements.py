@@ -1,0 +1,180 @@
+"""Every plug-in's Jacobian (filter linearisation and GTSAM factor) against central differences."""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+from gtsam.symbol_shorthand import C, V, X
+
+from fusionloc.fusion.config import FusionConfig
+from fusionloc.geometry import se3_exp
+from fusionloc.measurements import (ConstantVelocity, GnssMeasurement, MapFixMeasurement, State, StateKeys,
+                                    StatePrior, mapfix_covariance)
+from fusionloc.types import GnssFix, MapFix
+
+EPS = 1e-6
+
+
+def _random_state(rng) -> State:
+    return State(se3_exp(np.r_[rng.normal(0, 0.8, 3), rng.normal(0, 20, 3)]), rng.normal(0, 5, 3))
+
+
+def _num_jac(f, x0: State, dim=9) -> np.ndarray:
+    cols = []
+    for i in range(dim):
+        d = np.zeros(9)
+        d[i] = EPS
+        cols.append((f(x0.retract(d)) - f(x0.retract(-d))) / (2 * EPS))
+    return np.column_stack(cols)
+
+
+def _factor_jacobians(factor, values) -> list[np.ndarray]:
+    """Unwhitened Jacobian blocks of a (non-robust, Gaussian) GTSAM factor, in its key order."""
+    jf = factor.linearize(values)
+    A, _ = jf.jacobian()
+    H = np.linalg.solve(factor.noiseModel().R(), A)
+    dims = [values.dim() and _dim(values, k) for k in factor.keys()]
+    out, c = [], 0
+    for d in dims:
+        out.append(H[:, c:c + d])
+        c += d
+    return out
+
+
+def _dim(values, key) -> int:
+    return 6 if gtsam.Symbol(key).chr() in (ord("x"), ord("c")) else 3
+
+
+def _values(state: State, k: int = 0, values=None) -> gtsam.Values:
+    v = values if values is not None else gtsam.Values()
+    v.insert(X(k), state.pose)
+    v.insert(V(k), state.v)
+    return v
+
+
+def _num_jac_factor(factor, values: gtsam.Values, key, dim) -> np.ndarray:
+    cols = []
+    for i in range(dim):
+        d = np.zeros(dim)
+        d[i] = EPS
+        vp, vm = gtsam.Values(values), gtsam.Values(values)
+        if dim == 6:
+            p = values.atPose3(key)
+            vp.update(key, p.retract(d))
+            vm.update(key, p.retract(-d))
+        else:
+            p = values.atVector(key)
+            vp.update(key, p + d)
+            vm.update(key, p - d)
+        cols.append((factor.unwhitenedError(vp) - factor.unwhitenedError(vm)) / (2 * EPS))
+    return np.column_stack(cols)
+
+
+def _mapfix(rng, lod=2) -> MapFix:
+    A = rng.normal(0, 1, (6, 6))
+    cov = A @ A.T * 1e-3 + np.eye(6) * 1e-4
+    return MapFix(t=1.0, T_world_cam=se3_exp(np.r_[rng.normal(0, 1, 3), rng.normal(0, 20, 3)]), cov=cov, lod=lod)
+
+
+def _mount(rng) -> np.ndarray:
+    return se3_exp(np.r_[rng.normal(0, 1, 3), rng.normal(0, 1, 3)])
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_gnss_linearize_and_factor_jacobians(seed):
+    rng = np.random.default_rng(seed)
+    x = _random_state(rng)
+    m = GnssMeasurement(GnssFix(0.0, rng.normal(0, 10, 3), np.array([3.0, 3.0, 6.0])), rng.normal(0, 1, 3))
+    r, H, R = m.linearize(x)
+    np.testing.assert_allclose(H, _num_jac(lambda s: m.linearize(s).r, x), atol=1e-6)
+    np.testing.assert_allclose(R, np.diag([9.0, 9.0, 36.0]))
+    values = _values(x)
+    (f,) = m.factors(StateKeys(X(0), V(0)), robust=False)
+    np.testing.assert_allclose(f.unwhitenedError(values), r, atol=1e-9)
+    (Hf,) = _factor_jacobians(f, values)
+    np.testing.assert_allclose(Hf, H[:, :6], atol=1e-6)
+
+
+def test_gnss_sigma_floor_and_override():
+    cfg = FusionConfig().gnss
+    fix = GnssFix(0.0, np.zeros(3), np.array([0.1, 0.2, 8.0]))
+    m = GnssMeasurement(fix, np.zeros(3), cfg)
+    np.testing.assert_allclose(np.sqrt(np.diag(m.R)), [1.0, 1.0, 8.0])
+    cfg2 = cfg.model_copy(update={"sigma_override_m": (4.0, 4.0, 9.0)})
+    np.testing.assert_allclose(np.sqrt(np.diag(GnssMeasurement(fix, np.zeros(3), cfg2).R)), [4, 4, 9])
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_mapfix_jacobians_and_prior_equivalence(seed):
+    rng = np.random.default_rng(seed)
+    x = _random_state(rng)
+    fix = _mapfix(rng)
+    Tbc = _mount(rng)
+    m = MapFixMeasurement(fix, Tbc, FusionConfig().map_fix)
+    r, H, R = m.linearize(x)
+    np.testing.assert_allclose(H, _num_jac(lambda s: m.linearize(s).r, x), atol=1e-5)
+    # the fast graph form (a prior on the body pose) has the same Mahalanobis distance as the camera form
+    values = _values(x)
+    (f,) = m.factors(StateKeys(X(0), V(0)), robust=False)
+    np.testing.assert_allclose(2 * f.error(values), r @ np.linalg.solve(R, r), rtol=1e-8)
+    (Hf,) = _factor_jacobians(f, values)
+    np.testing.assert_allclose(Hf, _num_jac_factor(f, values, X(0), 6), atol=1e-5)
+    # self-calibration form: a CustomFactor on (pose, mount)
+    values.insert(C(0), gtsam.Pose3(Tbc))
+    (fc,) = m.factors(StateKeys(X(0), V(0)), calib_key=C(0), robust=False)
+    np.testing.assert_allclose(fc.unwhitenedError(values), r, atol=1e-9)
+    HT, HC = _factor_jacobians(fc, values)
+    np.testing.assert_allclose(HT, _num_jac_factor(fc, values, X(0), 6), atol=1e-5)
+    np.testing.assert_allclose(HC, _num_jac_factor(fc, values, C(0), 6), atol=1e-5)
+
+
+def test_mapfix_model_error_per_lod():
+    rng = np.random.default_rng(0)
+    cfg = FusionConfig().map_fix
+    fix = _mapfix(rng, lod=3)
+    d = np.diag(mapfix_covariance(fix, cfg)) - np.diag(fix.cov)
+    np.testing.assert_allclose(d, np.r_[np.full(3, np.deg2rad(0.2) ** 2), np.full(3, 0.1 ** 2)])
+    fix2 = _mapfix(rng, lod=2)
+    d2 = np.diag(mapfix_covariance(fix2, cfg)) - np.diag(fix2.cov)
+    np.testing.assert_allclose(d2[3:], 0.3 ** 2)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_motion_jacobians(seed):
+    rng = np.random.default_rng(seed)
+    xi, xj = _random_state(rng), _random_state(rng)
+    mm = ConstantVelocity(0.5, FusionConfig().motion)
+    e, A, B = mm.error(xi.pose, xi.v, xj.pose, xj.v)
+    np.testing.assert_allclose(A, _num_jac(lambda s: mm.error(s.pose, s.v, xj.pose, xj.v)[0], xi), atol=1e-5)
+    np.testing.assert_allclose(B, _num_jac(lambda s: mm.error(xi.pose, xi.v, s.pose, s.v)[0], xj), atol=1e-5)
+    values = _values(xj, 1, _values(xi, 0))
+    (f,) = mm.factors(StateKeys(X(0), V(0)), StateKeys(X(1), V(1)))
+    np.testing.assert_allclose(f.unwhitenedError(values), e, atol=1e-9)
+    blocks = _factor_jacobians(f, values)
+    for blk, key, dim in zip(blocks, [X(0), V(0), X(1), V(1)], [6, 3, 6, 3]):
+        np.testing.assert_allclose(blk, _num_jac_factor(f, values, key, dim), atol=1e-5)
+
+
+def test_motion_predict_is_exact_for_constant_twist_and_f_matches_numeric():
+    rng = np.random.default_rng(3)
+    x = _random_state(rng)
+    mm = ConstantVelocity(0.7)
+    pred, F, Q = mm.predict(x)
+    e, _, _ = mm.error(x.pose, x.v, pred.pose, pred.v)
+    np.testing.assert_allclose(e, 0, atol=1e-9)
+    # F maps a perturbation of x to the perturbation of the prediction
+    Fn = _num_jac(lambda s: pred.local(mm.predict(s)[0]), x)
+    np.testing.assert_allclose(F, Fn, atol=1e-5)
+    assert np.all(np.linalg.eigvalsh(Q) > 0)
+
+
+def test_state_prior_jacobian():
+    rng = np.random.default_rng(4)
+    x, x0 = _random_state(rng), _random_state(rng)
+    p = StatePrior(0.0, x0, np.eye(9))
+    r, H, _ = p.linearize(x)
+    np.testing.assert_allclose(H, _num_jac(lambda s: p.linearize(s).r, x), atol=1e-5)
+    values = _values(x)
+    fp, fv = p.factors(StateKeys(X(0), V(0)))
+    np.testing.assert_allclose(np.r_[fp.unwhitenedError(values), fv.unwhitenedError(values)], r, atol=1e-9)
