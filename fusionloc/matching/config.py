@@ -100,6 +100,9 @@ class MatchingConfig(_Strict):
                                              "(2 in the Cityscapes label order)")
     segmentation_input_size: tuple[int, int] | None = Field(
         None, description="(width, height) the ONNX model expects; None: the image size")
+    segmentation_normalize: Literal["imagenet", "unit", "none"] = Field(
+        "imagenet", description="input scaling: imagenet = (rgb/255 - mean) / std with the ImageNet mean and std "
+        "(SegFormer, DeepLab); unit = rgb/255; none = raw 0-255")
     model_edges: ModelEdgesConfig = ModelEdgesConfig()
 
     @classmethod
