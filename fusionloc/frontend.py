@@ -1,0 +1,173 @@
+"""One frame through the map frontend: render the model at the prior, match, resect -> a MapFix and a record.
+
+``localize_frame`` is a pure function of (image, mask, model, prior): it keeps no state between frames, so that
+frames can run in a process pool.  A bad frame never raises: it comes back as ``MapFix.failed`` with a reason
+(and ``record["ok"] = False``).  Only user mistakes that would fail every frame (an unknown method name, a wrong
+config) raise, as ConfigError.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+
+import numpy as np
+
+from fusionloc.geometry import pose_error, position_cov_world
+from fusionloc.matching.config import MatchingConfig
+from fusionloc.matching.registry import get_matcher
+from fusionloc.types import CameraModel, MapFix
+
+log = logging.getLogger("fusionloc.frontend")
+
+_MATCHERS: dict[tuple[str, str], object] = {}
+
+
+def _matcher(method: str, cfg: MatchingConfig):
+    """Matchers are cached per (method, config) so that a run builds each once."""
+    key = (method, cfg.model_dump_json())
+    m = _MATCHERS.get(key)
+    if m is None:
+        if len(_MATCHERS) > 16:
+            _MATCHERS.clear()
+        m = _MATCHERS[key] = get_matcher(method, cfg)  # ConfigError for an unknown name propagates
+    return m
+
+
+def _num(x) -> float | None:
+    """JSON-friendly float: None for NaN/inf."""
+    try:
+        x = float(x)
+    except (TypeError, ValueError):
+        return None
+    return x if math.isfinite(x) else None
+
+
+def _check_image(image, camera: CameraModel) -> tuple[np.ndarray | None, str]:
+    if not isinstance(image, np.ndarray) or image.ndim not in (2, 3) or image.size == 0:
+        return None, f"image is not an (H,W,3) array (got {getattr(image, 'shape', type(image).__name__)})"
+    if image.ndim == 2:
+        image = np.repeat(image[..., None], 3, axis=2)
+    if image.shape[2] == 4:
+        image = image[..., :3]
+    if image.shape[2] != 3:
+        return None, f"image has {image.shape[2]} channels, expected 3 (RGB)"
+    if image.shape[:2] != (camera.height, camera.width):
+        return None, (f"image is {image.shape[1]}x{image.shape[0]} but the camera is "
+                      f"{camera.width}x{camera.height}")
+    if image.dtype != np.uint8:
+        image = np.clip(image, 0, 255).astype(np.uint8)
+    return np.ascontiguousarray(image), ""
+
+
+def localize_frame(image: np.ndarray, mask: np.ndarray | None, vc, camera: CameraModel, T_prior_cam: np.ndarray, *,
+                   t: float, lod: int, method: str, matching_cfg: MatchingConfig | None = None,
+                   resection_cfg=None, T_world_cam_true: np.ndarray | None = None) -> tuple[MapFix, dict]:
+    """The map fix of one image.
+
+    image: (H,W,3) uint8 RGB; mask: (H,W) bool building mask or None (then the ONNX model of
+    ``matching_cfg.segmentation_model`` makes one, if set); vc: VirtualCamera of the city model (local frame);
+    T_prior_cam: (4,4) prior T_world_cam where the model is rendered and the resection starts;
+    T_world_cam_true: the reference camera pose, for the error fields of the record.
+    Returns (MapFix, record) with the record keys listed in the team brief (JSON-serialisable).
+    """
+    cfg = matching_cfg if matching_cfg is not None else MatchingConfig()
+    matcher = _matcher(method, cfg)
+    t_start = time.perf_counter()
+    sec = {"render": 0.0, "match": 0.0, "resect": 0.0, "total": 0.0}
+    rec: dict = {"ok": False, "reason": "", "method": method, "lod": int(lod), "n_features": 0, "n_matched": 0,
+                 "n_off_model": 0, "n_correspondences": 0, "n_inliers": 0, "residual_rms_px": None,
+                 "sigma_pos": None, "sigma_rot_deg": None, "pos_error": None, "rot_error_deg": None,
+                 "seconds": sec}
+    T_prior_cam = np.asarray(T_prior_cam, float)
+    if T_world_cam_true is not None:
+        pe, re = pose_error(T_prior_cam, np.asarray(T_world_cam_true, float))
+        rec["prior_pos_error"], rec["prior_rot_error_deg"] = _num(pe), _num(math.degrees(re))
+
+    def fail(reason: str, n_corr: int = 0) -> tuple[MapFix, dict]:
+        sec["total"] = time.perf_counter() - t_start
+        rec["reason"] = reason
+        log.debug("frame t=%.3f %s LoD%d failed: %s", t, method, lod, reason)
+        return MapFix.failed(t, reason, method=method, lod=int(lod), n_correspondences=n_corr), rec
+
+    if T_prior_cam.shape != (4, 4) or not np.all(np.isfinite(T_prior_cam)):
+        return fail("prior pose is not a finite 4x4 transform")
+    img, why = _check_image(image, camera)
+    if img is None:
+        return fail(why)
+    if mask is None and cfg.segmentation_model and cfg.mask.use:
+        try:
+            from fusionloc.matching.segmentation import segment_buildings
+
+            mask = segment_buildings(img, cfg)
+        except Exception as e:  # a model that cannot run on this frame
+            return fail(f"segmentation failed: {e}")
+    if mask is not None:
+        mask = np.asarray(mask).astype(bool)
+        if mask.shape != img.shape[:2]:
+            return fail(f"mask is {mask.shape[1]}x{mask.shape[0]} but the image is {img.shape[1]}x{img.shape[0]}")
+
+    t0 = time.perf_counter()
+    try:
+        render = vc.render(camera, T_prior_cam)
+    except Exception as e:
+        sec["render"] = time.perf_counter() - t0
+        return fail(f"render failed: {e}")
+    t1 = time.perf_counter()
+    sec["render"] = t1 - t0
+    if not render.hit.any():
+        return fail("the model is not in view at the prior pose")
+
+    try:
+        res = matcher.match(img, mask, render, vc)
+    except Exception as e:
+        sec["match"] = time.perf_counter() - t1
+        log.debug("matcher %s raised", method, exc_info=True)
+        return fail(f"matcher error: {type(e).__name__}: {e}")
+    t2 = time.perf_counter()
+    sec["match"] = t2 - t1
+    corr = res.correspondences
+    rec.update(n_features=int(corr.n_features), n_matched=int(corr.n_matched), n_off_model=int(corr.n_off_model),
+               n_correspondences=len(corr))
+    if res.info:
+        rec["match_info"] = {k: v for k, v in res.info.items() if k != "method"}
+
+    if res.T_world_cam is not None:  # the matcher estimated the pose itself (model_edges)
+        T = np.asarray(res.T_world_cam, float)
+        cov = np.asarray(res.cov, float) if res.cov is not None else np.full((6, 6), np.nan)
+        if not np.all(np.isfinite(T)):
+            return fail(res.info.get("reason") or "matcher returned no pose", len(corr))
+        if res.info.get("ok") is False:
+            return fail(res.info.get("reason") or "matcher reported failure", len(corr))
+        fix = MapFix(t=t, T_world_cam=T, cov=cov, ok=True, method=method, lod=int(lod),
+                     n_correspondences=len(corr), n_inliers=int(res.info.get("n_inliers", len(corr))),
+                     residual_rms_px=float(res.info.get("residual_rms_px", float("nan"))),
+                     sigma0=float(res.info.get("sigma0", float("nan"))),
+                     iterations=int(res.info.get("iterations", 0)))
+    else:
+        if len(corr) == 0:
+            return fail(res.info.get("reason") or "no correspondences")
+        try:
+            from fusionloc.resection import resect
+
+            fix = resect(corr, camera, T_prior_cam, resection_cfg, t=t, method=method, lod=int(lod))
+        except Exception as e:  # resect promises not to raise; a frame loop must survive if it does
+            sec["resect"] = time.perf_counter() - t2
+            log.debug("resection raised", exc_info=True)
+            return fail(f"resection error: {type(e).__name__}: {e}", len(corr))
+        sec["resect"] = time.perf_counter() - t2
+        if not fix.ok:
+            return fail(fix.reason or "resection failed", len(corr))
+
+    rec.update(ok=True, n_inliers=int(fix.n_inliers), residual_rms_px=_num(fix.residual_rms_px),
+               sigma0=_num(fix.sigma0), iterations=int(fix.iterations))
+    if np.all(np.isfinite(fix.cov)):
+        cp = position_cov_world(fix.T_world_cam, fix.cov)
+        rec["sigma_pos"] = [_num(s) for s in np.sqrt(np.clip(np.diag(cp), 0, None))]
+        rec["sigma_rot_deg"] = [_num(math.degrees(s)) for s in np.sqrt(np.clip(np.diag(fix.cov)[:3], 0, None))]
+    if T_world_cam_true is not None:
+        pe, re = pose_error(fix.T_world_cam, np.asarray(T_world_cam_true, float))
+        rec["pos_error"], rec["rot_error_deg"] = _num(pe), _num(math.degrees(re))
+    sec["total"] = time.perf_counter() - t_start
+    return fix, rec

@@ -1,0 +1,116 @@
+"""localize_frame: render at the prior, match, resect; bad frames come back as failed MapFix with a reason."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+from _matching_scene import camera, real_image, street_mesh, true_pose  # noqa: E402
+
+from fusionloc.errors import ConfigError
+from fusionloc.frontend import localize_frame
+from fusionloc.geometry import make_T, se3_exp, so3_exp
+from fusionloc.matching import MatchResult, register_matcher
+from fusionloc.matching.features import empty_correspondences
+from fusionloc.render.camera import VirtualCamera
+from fusionloc.render.images import building_mask
+
+KEYS = {"ok", "reason", "method", "lod", "n_features", "n_matched", "n_off_model", "n_correspondences", "n_inliers",
+        "residual_rms_px", "sigma_pos", "sigma_rot_deg", "pos_error", "rot_error_deg", "seconds"}
+
+
+@pytest.fixture(scope="module")
+def scene():
+    vc = VirtualCamera(street_mesh())
+    cam = camera()
+    T = true_pose()
+    r = vc.render(cam, T)
+    T_prior = make_T(so3_exp(np.radians(1.0) * np.array([0.6, 0.0, 0.8])) @ T[:3, :3],
+                     T[:3, 3] + np.array([0.6, -0.5, 0.3]))
+    return dict(vc=vc, cam=cam, T=T, img=real_image(r), mask=building_mask(r), T_prior=T_prior)
+
+
+@pytest.mark.parametrize("method", ["sobel", "mask_canny"])
+def test_good_frame(scene, method):
+    s = scene
+    fix, rec = localize_frame(s["img"], s["mask"], s["vc"], s["cam"], s["T_prior"], t=1.5, lod=3, method=method,
+                              T_world_cam_true=s["T"])
+    assert KEYS <= set(rec) and set(rec["seconds"]) == {"render", "match", "resect", "total"}
+    json.dumps(rec)
+    assert fix.ok and rec["ok"] and fix.t == 1.5 and fix.lod == 3 and fix.method == method
+    assert rec["prior_pos_error"] > 0.8
+    assert rec["pos_error"] < 0.3 and rec["rot_error_deg"] < 0.3  # from ~0.85 m / 1 deg off
+    assert rec["n_inliers"] >= 20 and rec["n_correspondences"] >= rec["n_inliers"]
+    assert len(rec["sigma_pos"]) == 3 and all(0 < x < 0.5 for x in rec["sigma_pos"])
+    assert rec["seconds"]["total"] >= rec["seconds"]["match"] > 0
+
+
+def test_black_image_fails_with_reason(scene):
+    s = scene
+    fix, rec = localize_frame(np.zeros_like(s["img"]), None, s["vc"], s["cam"], s["T_prior"], t=0.0, lod=2,
+                              method="corresponding", T_world_cam_true=s["T"])
+    assert not fix.ok and fix.reason and rec["reason"] == fix.reason and not rec["ok"]
+    assert np.isnan(fix.T_world_cam).all() and rec["pos_error"] is None
+    json.dumps(rec)
+
+
+@pytest.mark.parametrize("bad", ["size", "mask", "prior", "sky", "no_mask"])
+def test_bad_inputs_fail_not_raise(scene, bad):
+    s = scene
+    img, mask, T_prior, method = s["img"], s["mask"], s["T_prior"], "mask"
+    if bad == "size":
+        img = img[:-1]
+    elif bad == "mask":
+        mask = mask[:, :-2]
+    elif bad == "prior":
+        T_prior = np.full((4, 4), np.nan)
+    elif bad == "sky":  # looking straight up: no model in view
+        T_prior = make_T(np.diag([1.0, -1.0, -1.0]), np.array([5.0, 0.0, 100.0]))
+    elif bad == "no_mask":
+        mask = None
+    fix, rec = localize_frame(img, mask, s["vc"], s["cam"], T_prior, t=0.0, lod=2, method=method)
+    assert not fix.ok and rec["reason"], bad
+
+
+def test_unknown_method_is_a_config_error(scene):
+    s = scene
+    with pytest.raises(ConfigError):
+        localize_frame(s["img"], None, s["vc"], s["cam"], s["T_prior"], t=0.0, lod=2, method="nope")
+
+
+class _PoseMatcher:
+    """A matcher that returns a pose itself (like model_edges), or raises when told to."""
+
+    def __init__(self, cfg):
+        self.cfg = cfg
+
+    def match(self, image, mask, render, vc):
+        if image.mean() < 1:
+            raise RuntimeError("boom")
+        T = render.T_world_cam @ se3_exp(np.array([0, 0, 0, 0.1, 0, 0]))
+        return MatchResult(empty_correspondences("_test_pose"), T, np.eye(6) * 1e-4, {"n_inliers": 42})
+
+
+@pytest.fixture
+def pose_matcher():
+    from fusionloc.matching.registry import MATCHERS
+
+    register_matcher("_test_pose")(_PoseMatcher)
+    yield
+    MATCHERS.pop("_test_pose", None)
+
+
+def test_matcher_pose_and_matcher_exception(scene, pose_matcher):
+    s = scene
+    fix, rec = localize_frame(s["img"], None, s["vc"], s["cam"], s["T_prior"], t=0.0, lod=3, method="_test_pose")
+    assert fix.ok and rec["n_inliers"] == 42
+    assert np.allclose(fix.T_world_cam[:3, 3], (s["T_prior"] @ se3_exp(np.r_[0, 0, 0, 0.1, 0, 0]))[:3, 3])
+    assert np.allclose(rec["sigma_pos"], [0.01] * 3)
+    fix, rec = localize_frame(np.zeros_like(s["img"]), None, s["vc"], s["cam"], s["T_prior"], t=0.0, lod=3,
+                              method="_test_pose")
+    assert not fix.ok and "boom" in rec["reason"]
