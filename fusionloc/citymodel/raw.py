@@ -1,0 +1,268 @@
+"""The readers' common intermediate form, and the steps from it to a SemanticMesh.
+
+Every reader fills a :class:`RawModel`: polygons (rings in the file's own coordinates) with their building, surface,
+class, LoD and CRS name, and/or ready-made triangle chunks (meshes).  :func:`build_mesh` then selects the LoD per
+building, optionally generalises LoD3 to LoD2, triangulates, transforms to the project CRS and moves to the local
+frame.  Keeping this in one place makes CityGML, CityJSON and OBJ behave identically.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from fusionloc.citymodel.triangulate import TriangulationStats, clean_ring, triangulate_polygon
+from fusionloc.errors import InputError
+from fusionloc.types import SemanticMesh, SurfaceClass
+
+OPENING_CLASSES = (SurfaceClass.WINDOW, SurfaceClass.DOOR)
+#: classes a LoD3 -> LoD2 generalisation drops
+GENERALISE_DROP = (SurfaceClass.WINDOW, SurfaceClass.DOOR, SurfaceClass.INSTALLATION)
+
+
+@dataclass
+class RawPolygon:
+    building: int              # index into RawModel.building_ids
+    surface: str               # surface id (semantic surface's id, else polygon id)
+    cls: int                   # SurfaceClass
+    lod: int
+    rings: list                # [exterior (N,3), interior (M,3), ...] in the CRS named by ``srs``
+    srs: str | None = None
+    opening: str | None = None  # id of the Window/Door object this polygon belongs to
+
+
+@dataclass
+class RawTriangles:
+    """Already-triangulated geometry (OBJ/PLY, CityJSON is polygonal): one chunk."""
+
+    vertices: np.ndarray       # (V,3) float64 in ``srs``
+    triangles: np.ndarray      # (T,3) int
+    tri_class: np.ndarray      # (T,) uint8
+    tri_building: np.ndarray   # (T,) int32 index into RawModel.building_ids (-1 none)
+    tri_surface: list          # (T,) surface id strings, or a single id for all
+    lod: int
+    srs: str | None = None
+
+
+@dataclass
+class RawModel:
+    path: str
+    fmt: str
+    building_ids: list = field(default_factory=list)
+    polygons: list = field(default_factory=list)
+    chunks: list = field(default_factory=list)
+    default_srs: str | None = None
+    warnings: Counter = field(default_factory=Counter)
+
+    def add_building(self, bid: str) -> int:
+        self.building_ids.append(bid)
+        return len(self.building_ids) - 1
+
+
+@dataclass
+class ModelStats:
+    """What ``fusionloc model info`` prints."""
+
+    file: str
+    format: str
+    buildings: int
+    triangles: int
+    classes: dict
+    surfaces: dict
+    openings: dict
+    lods: list
+    lods_available: list
+    crs: str | None
+    bbox: list
+    origin: list
+    degenerate_polygons: int
+    buildings_without_lod: int
+    warnings: dict
+
+    def to_json(self) -> dict:
+        return dict(self.__dict__)
+
+
+def _select_lod(raw: RawModel, lod: int | None) -> tuple[list[RawPolygon], list[RawTriangles], dict]:
+    """Per building: the requested LoD or the best lower one (None = the highest the building has)."""
+    lods_of: dict[int, set] = {}
+    for p in raw.polygons:
+        lods_of.setdefault(p.building, set()).add(p.lod)
+    chosen: dict[int, int] = {}
+    missing = 0
+    for b, ls in lods_of.items():
+        cand = [x for x in ls if lod is None or x <= lod]
+        if cand:
+            chosen[b] = max(cand)
+        else:
+            missing += 1
+    polys = [p for p in raw.polygons if chosen.get(p.building, -1) == p.lod]
+    chunks = [c for c in raw.chunks if lod is None or c.lod <= lod]
+    available = sorted({p.lod for p in raw.polygons} | {c.lod for c in raw.chunks})
+    return polys, chunks, {"chosen": chosen, "missing": missing, "available": available}
+
+
+def _generalise(polys: list[RawPolygon]) -> list[RawPolygon]:
+    """LoD3 -> LoD2 look: drop openings and installations, close the holes they sat in."""
+    out = []
+    for p in polys:
+        if p.lod != 3:
+            out.append(p)
+            continue
+        if p.cls in GENERALISE_DROP:
+            continue
+        out.append(RawPolygon(p.building, p.surface, p.cls, 2, p.rings[:1], p.srs, None))
+    return out
+
+
+def build_mesh(raw: RawModel, lod: int | None = None, *, generalize_to_lod2: bool = False, source_crs=None,
+               project_crs=None, origin=None) -> tuple[SemanticMesh, ModelStats]:
+    from fusionloc import geo
+
+    path = raw.path
+    polys, chunks, sel = _select_lod(raw, lod)
+    if generalize_to_lod2:
+        polys = _generalise(polys)
+
+    # ---- triangulate, grouped by the CRS each polygon names
+    groups: dict[str | None, dict] = {}
+    tstats = TriangulationStats()
+    surface_index: dict[str, int] = {}
+    surface_ids: list[str] = []
+
+    def sid(s: str) -> int:
+        i = surface_index.get(s)
+        if i is None:
+            i = surface_index[s] = len(surface_ids)
+            surface_ids.append(s)
+        return i
+
+    def group(srs):
+        g = groups.get(srs)
+        if g is None:
+            g = groups[srs] = {"v": [], "t": [], "cls": [], "bld": [], "srf": [], "lod": [], "nv": 0}
+        return g
+
+    openings: dict[int, set] = {int(c): set() for c in OPENING_CLASSES}
+    for p in polys:
+        tstats.polygons += 1
+        ext = clean_ring(p.rings[0])
+        if len(ext) == 3 and len(p.rings) == 1:
+            res = _triangle(ext)
+        else:
+            res = triangulate_polygon(ext, p.rings[1:])
+        if res is None:
+            tstats.degenerate += 1
+            continue
+        v, t = res
+        g = group(p.srs)
+        g["v"].append(v)
+        g["t"].append(t + g["nv"])
+        g["nv"] += len(v)
+        n = len(t)
+        g["cls"].append(np.full(n, p.cls, np.uint8))
+        g["bld"].append(np.full(n, p.building, np.int32))
+        g["srf"].append(np.full(n, sid(p.surface), np.int32))
+        g["lod"].append(np.full(n, p.lod, np.uint8))
+        tstats.triangles += n
+        if p.opening is not None and p.cls in openings:
+            openings[p.cls].add((p.building, p.opening))
+    for c in chunks:
+        g = group(c.srs)
+        g["v"].append(np.asarray(c.vertices, np.float64))
+        g["t"].append(np.asarray(c.triangles, np.int64) + g["nv"])
+        g["nv"] += len(c.vertices)
+        n = len(c.triangles)
+        g["cls"].append(np.asarray(c.tri_class, np.uint8))
+        g["bld"].append(np.asarray(c.tri_building, np.int32))
+        if isinstance(c.tri_surface, str):
+            g["srf"].append(np.full(n, sid(c.tri_surface), np.int32))
+        else:
+            g["srf"].append(np.array([sid(s) for s in c.tri_surface], np.int32).reshape(n))
+        g["lod"].append(np.full(n, c.lod, np.uint8))
+        tstats.triangles += n
+
+    groups = {k: g for k, g in groups.items() if g["t"]}
+    if not groups:
+        what = f" at LoD {lod}" if lod is not None else ""
+        raise InputError(path, f"the city model has no surfaces{what} (empty model, or no building "
+                               f"geometry; {tstats.degenerate} degenerate polygons skipped)")
+
+    # ---- CRS: each group's source CRS, the project CRS, the local origin
+    crs_of: dict = {}
+    for srs in groups:
+        name = srs if srs is not None else raw.default_srs
+        if name is None:
+            name = source_crs
+        if name is None:
+            raise InputError(path, "the file names no CRS (srsName / referenceSystem); give one in the "
+                                   "configuration (source_crs, e.g. \"EPSG:25832\")")
+        crs_of[srs] = geo.parse_srs(name, path)
+    first = next(iter(groups))
+    if project_crs is not None:
+        dst = geo.parse_srs(project_crs, path)
+    else:
+        dst = geo.default_project_crs(crs_of[first], np.concatenate(groups[first]["v"]))
+    verts, tris, cls, bld, srf, tlod = [], [], [], [], [], []
+    voff = 0
+    for srs, g in groups.items():
+        v = geo.transform_points(np.concatenate(g["v"]), crs_of[srs], dst, path)
+        verts.append(v)
+        tris.append(np.concatenate(g["t"]) + voff)
+        voff += len(v)
+        cls.append(np.concatenate(g["cls"]))
+        bld.append(np.concatenate(g["bld"]))
+        srf.append(np.concatenate(g["srf"]))
+        tlod.append(np.concatenate(g["lod"]))
+    V = np.concatenate(verts)
+    T = np.concatenate(tris)
+    used_v = np.zeros(len(V), bool)
+    used_v[T.ravel()] = True
+    lo, hi = V[used_v].min(axis=0), V[used_v].max(axis=0)
+    org = geo.local_origin(V[used_v]) if origin is None else np.asarray(origin, np.float64).reshape(3)
+    B = np.concatenate(bld)
+    C = np.concatenate(cls)
+    mesh = SemanticMesh(
+        vertices=V - org,
+        triangles=T.astype(np.int32),
+        tri_class=C.astype(np.uint8),
+        tri_building=B.astype(np.int32),
+        tri_surface=np.concatenate(srf).astype(np.int32),
+        tri_lod=np.concatenate(tlod).astype(np.uint8),
+        building_ids=tuple(raw.building_ids),
+        surface_ids=tuple(surface_ids),
+        crs=geo.crs_name(dst),
+        origin=org,
+    )
+    S = mesh.tri_surface
+    classes, surfaces = {}, {}
+    for c in np.unique(C):
+        name = SurfaceClass(int(c)).citygml_name
+        classes[name] = int(np.count_nonzero(C == c))
+        surfaces[name] = int(len(np.unique(S[C == c])))
+    stats = ModelStats(
+        file=path, format=raw.fmt,
+        buildings=int(len(np.unique(B[B >= 0]))),
+        triangles=mesh.n_triangles,
+        classes=classes, surfaces=surfaces,
+        openings={"Window": len(openings[int(SurfaceClass.WINDOW)]), "Door": len(openings[int(SurfaceClass.DOOR)])},
+        lods=sorted(int(x) for x in np.unique(mesh.tri_lod)),
+        lods_available=sel["available"],
+        crs=mesh.crs,
+        bbox=[lo.tolist(), hi.tolist()],
+        origin=org.tolist(),
+        degenerate_polygons=tstats.degenerate,
+        buildings_without_lod=sel["missing"],
+        warnings=dict(raw.warnings),
+    )
+    return mesh, stats
+
+
+def _triangle(ring: np.ndarray):
+    """Fast path for a polygon that is already a triangle."""
+    v = np.asarray(ring[:3], np.float64)
+    if np.linalg.norm(np.cross(v[1] - v[0], v[2] - v[0])) < 2e-8:
+        return None
+    return v, np.array([[0, 1, 2]], np.int32)
