@@ -34,6 +34,8 @@ class ResectionConfig(BaseModel):
     max_iterations: int = Field(30, ge=1)
     step_tol_rad: float = Field(1e-9, gt=0, description="converged when the rotation step is below this ...")
     step_tol_m: float = Field(1e-7, gt=0, description="... and the translation step is below this")
+    step_tol_sigma: float = Field(1e-5, gt=0, description="... or every step component is below this fraction "
+                                  "of its a-priori standard deviation")
     max_condition: float = Field(1e10, gt=1, description="condition number of the (Jacobi-scaled) normal "
                                  "matrix above which the geometry counts as degenerate")
     covariance_scale: Literal["auto", "aposteriori", "apriori"] = Field(
