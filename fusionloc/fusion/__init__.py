@@ -1,0 +1,92 @@
+"""Estimators that fuse GNSS and map fixes: GNSS only, iterated EKF, iSAM2 (causal), batch smoother.
+
+``run_estimator`` gives body poses T_world_body at the frame times with covariances (N,6,6)
+[rot, trans] (right perturbation); ``CausalPredictor`` gives the pipeline each frame's prior from what
+was measured before it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from fusionloc.errors import ConfigError, InputError
+from fusionloc.fusion.common import (CausalInitializer, Timeline, build_measurements, build_timeline,
+                                     gnss_only_states, initial_states)
+from fusionloc.fusion.config import FusionConfig
+from fusionloc.fusion.ekf import CausalEkf, IteratedEKF, run_ekf
+from fusionloc.fusion.graph import GraphResult, solve_batch, solve_isam2
+from fusionloc.measurements import GnssMeasurement, MapFixMeasurement
+from fusionloc.types import GnssFix, MapFix, Trajectory
+
+ESTIMATORS = ("gnss", "ekf", "isam2", "batch")
+
+__all__ = ["ESTIMATORS", "FusionConfig", "run_estimator", "CausalPredictor", "IteratedEKF", "CausalEkf",
+           "solve_batch", "solve_isam2", "run_ekf", "GraphResult", "Timeline", "build_timeline",
+           "build_measurements", "initial_states", "CausalInitializer"]
+
+
+def _gnss_only(frame_times, meas, window_s: float = 6.0) -> Trajectory:
+    g = [m for m in meas if isinstance(m, GnssMeasurement)]
+    states, sig = gnss_only_states(frame_times, g, window_s)
+    poses = np.array([s.T for s in states])
+    cov = np.zeros((len(states), 6, 6))
+    for k, s in enumerate(states):
+        R = s.T[:3, :3]
+        span = max(2 * window_s * abs(s.v[0]), 1.0)
+        sh = float(np.hypot(sig[k, 0], sig[k, 1]))
+        cov[k, :3, :3] = np.diag([np.deg2rad(5.0) ** 2, np.deg2rad(5.0) ** 2, np.arctan2(sh, span) ** 2])
+        lever = float(np.linalg.norm(g[0].lever_arm))
+        cov[k, 3:, 3:] = R.T @ np.diag(sig[k] ** 2 + lever ** 2 * 0.01) @ R
+    return Trajectory(np.asarray(frame_times, float), poses, cov, name="gnss")
+
+
+def run_estimator(name: str, frame_times: np.ndarray, gnss: list[GnssFix], map_fixes: list[MapFix],
+                  T_body_cam: np.ndarray, lever_arm: np.ndarray, cfg: FusionConfig | None = None
+                  ) -> Trajectory:
+    """Body poses at ``frame_times`` from one estimator ('gnss', 'ekf', 'isam2', 'batch')."""
+    cfg = cfg or FusionConfig()
+    if name not in ESTIMATORS:
+        raise ConfigError(f"run.estimators: unknown estimator '{name}' (allowed: {', '.join(ESTIMATORS)})")
+    frame_times = np.asarray(frame_times, float)
+    meas = build_measurements(gnss, [f for f in map_fixes if f.ok], T_body_cam, lever_arm, cfg)
+    if name == "gnss":
+        if not any(isinstance(m, GnssMeasurement) for m in meas):
+            raise InputError("gnss", "the 'gnss' estimator needs GNSS fixes")
+        return _gnss_only(frame_times, meas)
+    if not meas:
+        raise InputError("measurements", f"estimator '{name}' has neither GNSS fixes nor map fixes")
+    tl = build_timeline(frame_times, meas, cfg.time_tolerance)
+    if name == "batch":
+        res = solve_batch(tl, T_body_cam, cfg, covariance_of=tl.frame_state)
+        states, cov = res.states, res.cov
+    elif name == "isam2":
+        res = solve_isam2(tl, T_body_cam, cfg, CausalInitializer(cfg))
+        states, cov = res.states, res.cov
+    else:
+        states, cov = run_ekf(tl, cfg)
+    idx = tl.frame_state
+    poses = np.array([states[i].T for i in idx])
+    return Trajectory(frame_times, poses, None if cov is None else np.asarray(cov)[idx], name=name)
+
+
+class CausalPredictor:
+    """Each frame's prior from the measurements before it: a light iterated EKF over the same plug-ins."""
+
+    def __init__(self, T_body_cam: np.ndarray, lever_arm: np.ndarray, cfg: FusionConfig | None = None):
+        self.cfg = cfg or FusionConfig()
+        self.T_body_cam = np.asarray(T_body_cam, float)
+        self.lever_arm = np.asarray(lever_arm, float)
+        self._f = CausalEkf(self.cfg)
+
+    def add_gnss(self, fix: GnssFix) -> None:
+        if np.all(np.isfinite(fix.position)):
+            self._f.process(fix.t, [GnssMeasurement(fix, self.lever_arm, self.cfg.gnss)])
+
+    def add_map_fix(self, fix: MapFix) -> None:
+        if fix.ok and np.all(np.isfinite(fix.T_world_cam)) and np.all(np.isfinite(fix.cov)):
+            self._f.process(fix.t, [MapFixMeasurement(fix, self.T_body_cam, self.cfg.map_fix)])
+
+    def predict(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """(T_world_body (4,4), cov (6,6) [rot, trans]) at time t."""
+        s, cov = self._f.estimate(float(t))
+        return s.T.copy(), cov

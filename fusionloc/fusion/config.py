@@ -87,6 +87,8 @@ class LmConfig(_Strict):
     relative_error_tol: float = Field(1e-6, gt=0)
     absolute_error_tol: float = Field(1e-6, gt=0)
     lambda_initial: float = Field(1e-3, gt=0)
+    huber_warm_start: bool = Field(True, description="with a Cauchy kernel anywhere, solve with Huber first "
+                                   "(convex) and start the Cauchy solve from there")
 
 
 class EkfConfig(_Strict):

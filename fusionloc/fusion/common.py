@@ -1,0 +1,203 @@
+"""What every estimator shares: the timeline of states, the plug-ins built from the records, the
+GNSS-only track and the initial guess."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from fusionloc.errors import InputError
+from fusionloc.fusion.config import FusionConfig
+from fusionloc.geometry import make_T
+from fusionloc.measurements import GnssMeasurement, MapFixMeasurement, Measurement, State, StatePrior
+from fusionloc.types import GnssFix, MapFix
+
+
+@dataclass
+class Timeline:
+    """States at the union of frame and measurement times (merged within ``tol``).
+
+    times: (M,) sorted state times; frame_state: (N,) the state of each frame time;
+    measurements[m]: the unary plug-ins attached to state m.
+    """
+
+    times: np.ndarray
+    frame_state: np.ndarray
+    measurements: list[list[Measurement]] = field(default_factory=list)
+
+
+def build_measurements(gnss: list[GnssFix], map_fixes: list[MapFix], T_body_cam: np.ndarray,
+                       lever_arm: np.ndarray, cfg: FusionConfig) -> list[Measurement]:
+    out: list[Measurement] = [GnssMeasurement(g, lever_arm, cfg.gnss) for g in gnss
+                              if np.all(np.isfinite(g.position))]
+    out += [MapFixMeasurement(f, T_body_cam, cfg.map_fix) for f in map_fixes
+            if f.ok and np.all(np.isfinite(f.T_world_cam)) and np.all(np.isfinite(f.cov))]
+    return out
+
+
+def build_timeline(frame_times: np.ndarray, measurements: list[Measurement], tol: float) -> Timeline:
+    frame_times = np.asarray(frame_times, float)
+    if frame_times.ndim != 1 or len(frame_times) == 0:
+        raise InputError("frame_times", "need a non-empty 1-d array of frame times")
+    cand = np.sort(np.concatenate([frame_times, [m.t for m in measurements]]))
+    times = [cand[0]]
+    for t in cand[1:]:
+        if t - times[-1] > tol:
+            times.append(t)
+    times = np.array(times)
+
+    def nearest(t):
+        i = int(np.clip(np.searchsorted(times, t), 1, len(times) - 1)) if len(times) > 1 else 0
+        if len(times) > 1 and abs(times[i - 1] - t) <= abs(times[i] - t):
+            i -= 1
+        return i
+
+    # measurements snap to the nearest state; prefer a frame's state when within tol of it
+    frame_state = np.array([nearest(t) for t in frame_times], int)
+    per = [[] for _ in times]
+    for m in sorted(measurements, key=lambda m: m.t):
+        per[nearest(m.t)].append(m)
+    return Timeline(times, frame_state, per)
+
+
+def track_headings(t: np.ndarray, xy: np.ndarray, window_s: float = 6.0) -> np.ndarray:
+    """Yaw (rad, from east counter-clockwise) of a noisy track: the slope of a line fitted over +-window."""
+    yaw = np.zeros(len(t))
+    for i in range(len(t)):
+        sel = np.abs(t - t[i]) <= window_s
+        if sel.sum() < 2:
+            sel = np.argsort(np.abs(t - t[i]))[:2]
+        tt = t[sel] - t[i]
+        A = np.column_stack([tt, np.ones_like(tt)])
+        if np.ptp(tt) <= 0:
+            yaw[i] = yaw[i - 1] if i else 0.0
+            continue
+        vx, vy = np.linalg.lstsq(A, xy[sel], rcond=None)[0][0]
+        yaw[i] = np.arctan2(vy, vx) if np.hypot(vx, vy) > 1e-6 else (yaw[i - 1] if i else 0.0)
+    return np.unwrap(yaw)
+
+
+def gnss_only_states(times: np.ndarray, gnss: list[GnssMeasurement], window_s: float = 6.0
+                     ) -> tuple[list[State], np.ndarray]:
+    """Body states from GNSS alone: antenna positions interpolated at ``times``, yaw from the track,
+    the lever arm removed.  Returns (states, antenna sigma (M,3) interpolated)."""
+    g = sorted(gnss, key=lambda m: m.t)
+    if not g:
+        raise InputError("gnss", "no GNSS fixes to build a trajectory from")
+    gt = np.array([m.t for m in g])
+    gz = np.array([m.z for m in g])
+    gs = np.array([np.sqrt(np.diag(m.R)) for m in g])
+    yaw_g = track_headings(gt, gz[:, :2], window_s)
+    pos = np.column_stack([np.interp(times, gt, gz[:, k]) for k in range(3)])
+    sig = np.column_stack([np.interp(times, gt, gs[:, k]) for k in range(3)])
+    yaw = np.interp(times, gt, yaw_g)
+    speed = np.hypot(*np.gradient(gz[:, :2], gt, axis=0).T) if len(g) > 1 else np.zeros(1)
+    speed_t = np.interp(times, gt, speed) if len(g) > 1 else np.zeros(len(times))
+    states = []
+    for k in range(len(times)):
+        R = Rotation.from_euler("z", yaw[k]).as_matrix()
+        states.append(State(make_T(R, pos[k] - R @ g[0].lever_arm),
+                            np.array([speed_t[k], 0.0, 0.0])))
+    return states, sig
+
+
+def initial_states(tl: Timeline, cfg: FusionConfig, outlier_gate_m: float = 3.0) -> list[State]:
+    """Initial guess for the batch smoother: map-fix body poses (after a running-median outlier check)
+    interpolated between fixes, GNSS where there are none; body velocity from the positions."""
+    from fusionloc.geometry import interpolate_poses
+
+    gnss = [m for ms in tl.measurements for m in ms if isinstance(m, GnssMeasurement)]
+    fixes = [(i, m) for i, ms in enumerate(tl.measurements) for m in ms if isinstance(m, MapFixMeasurement)]
+    M = len(tl.times)
+    if gnss:
+        states, _ = gnss_only_states(tl.times, gnss)
+        poses = np.array([s.T for s in states])
+    else:
+        poses = np.tile(np.eye(4), (M, 1, 1))
+    if len(fixes) >= 1:
+        idx = np.array([i for i, _ in fixes])
+        P = np.array([m.body_pose() for _, m in fixes])
+        keep = np.ones(len(P), bool)
+        if len(P) >= 5:
+            for j in range(len(P)):
+                lo, hi = max(0, j - 3), min(len(P), j + 4)
+                med = np.median(P[lo:hi, :3, 3], axis=0)
+                keep[j] = np.linalg.norm(P[j, :3, 3] - med) < outlier_gate_m
+        if keep.sum() >= 1:
+            idx, P = idx[keep], P[keep]
+            _, first = np.unique(idx, return_index=True)
+            idx, P = idx[first], P[first]
+            inside = (tl.times >= tl.times[idx[0]]) & (tl.times <= tl.times[idx[-1]])
+            if not gnss:
+                inside[:] = True  # nothing better outside the fixes: hold the end poses
+            poses[inside] = interpolate_poses(tl.times[idx], P, tl.times[inside])
+    pos = poses[:, :3, 3]
+    vel_w = np.gradient(pos, tl.times, axis=0) if M > 1 else np.zeros((1, 3))
+    return [State(poses[k], poses[k, :3, :3].T @ vel_w[k]) for k in range(M)]
+
+
+class CausalInitializer:
+    """Decides, from the measurements seen so far, when a causal estimator can start and from what.
+
+    A map fix gives the whole pose at once.  GNSS alone gives the heading only once the track is long
+    enough (``min_span_m`` and 4 sigma); until then ``fallback`` reports the latest GNSS position with an
+    unknown heading (its covariance says so)."""
+
+    def __init__(self, cfg: FusionConfig, min_span_m: float = 20.0):
+        self.cfg = cfg
+        self.min_span_m = min_span_m
+        self.gnss: list[GnssMeasurement] = []
+        self._prior_cov = None
+        self._last_yaw = 0.0
+
+    def feed(self, t: float, ms: list[Measurement]) -> State | None:
+        self.gnss += [m for m in ms if isinstance(m, GnssMeasurement)]
+        v_body = np.zeros(3)
+        yaw, span, dt = self._track()
+        if dt > 0:
+            v_body[0] = span / dt
+        mf = next((m for m in ms if isinstance(m, MapFixMeasurement)), None)
+        if mf is not None:
+            s = StatePrior.weak(t, State(np.eye(4), np.zeros(3)), self.cfg.motion).R
+            self._prior_cov = s
+            return State(mf.body_pose(), v_body)
+        if yaw is None:
+            return None
+        sig_h = float(np.sqrt(np.diag(self.gnss[-1].R)[:2].mean()))
+        R = Rotation.from_euler("z", yaw).as_matrix()
+        p = self.gnss[-1].body_position(R)
+        sy = np.arctan2(2 * sig_h, span)
+        sd = np.r_[np.deg2rad(5.0), np.deg2rad(5.0), sy, 2 * np.sqrt(np.diag(self.gnss[-1].R)),
+                   np.maximum(self.cfg.motion.first_velocity_sigma * np.asarray(self.cfg.motion.accel_axis_scale),
+                              0.5)]
+        self._prior_cov = np.diag(sd ** 2)
+        return State(make_T(R, p), v_body)
+
+    def _track(self):
+        """(yaw or None, span m, dt s) from the first to the latest GNSS fix."""
+        if len(self.gnss) < 2:
+            return None, 0.0, 0.0
+        d = self.gnss[-1].z[:2] - self.gnss[0].z[:2]
+        span = float(np.hypot(*d))
+        dt = self.gnss[-1].t - self.gnss[0].t
+        sig_h = float(np.sqrt(np.diag(self.gnss[-1].R)[:2].mean()))
+        if span < max(self.min_span_m, 4 * sig_h):
+            return None, span, dt
+        self._last_yaw = float(np.arctan2(d[1], d[0]))
+        return self._last_yaw, span, dt
+
+    def prior_cov(self) -> np.ndarray:
+        return self._prior_cov
+
+    def fallback(self, t: float) -> tuple[State, np.ndarray]:
+        """The best guess before the start: latest GNSS position, heading unknown."""
+        cov = np.diag(np.r_[np.full(3, np.pi ** 2), np.full(3, 1e6)])
+        if not self.gnss:
+            return State(np.eye(4), np.zeros(3)), cov
+        R = Rotation.from_euler("z", self._last_yaw).as_matrix()
+        g = self.gnss[-1]
+        lever = float(np.linalg.norm(g.lever_arm))
+        cov[3:, 3:] = R.T @ (g.R + np.eye(3) * lever ** 2) @ R
+        return State(make_T(R, g.body_position(R)), np.zeros(3)), cov

@@ -1,0 +1,134 @@
+"""Iterated extended Kalman filter after Vogel et al. (2018), on FilterPy's ExtendedKalmanFilter.
+
+State: the nominal ``State(T_world_body, v_body)`` with a 9-dim error state [dtheta, dp, dv] (right
+perturbation, GTSAM's tangent), so attitude is handled as an error state.  FilterPy keeps the error
+state ``x`` (reset to zero after each injection), its covariance ``P`` and the process matrices; the
+nominal state lives beside it.  The process model and every measurement are the same plug-ins the
+factor graph uses.  The update re-linearises (Gauss-Newton, iterated EKF) until the correction is below
+the tolerance; an innovation whose NIS exceeds the chi-square quantile is rejected.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter
+from scipy.stats import chi2
+
+from fusionloc.fusion.common import CausalInitializer, Timeline
+from fusionloc.fusion.config import FusionConfig
+from fusionloc.measurements import (STATE_DIM, ConstantVelocity, GnssMeasurement, MapFixMeasurement,
+                                    Measurement, State)
+
+
+class IteratedEKF(ExtendedKalmanFilter):
+    """FilterPy's EKF with a manifold nominal state, an iterated update and chi-square gating."""
+
+    def __init__(self, state: State, P: np.ndarray, t: float, cfg: FusionConfig):
+        super().__init__(dim_x=STATE_DIM, dim_z=3)
+        self.cfg = cfg
+        self.nominal = state
+        self.P = np.array(P, float)
+        self.t = float(t)
+        self.n_updates = 0
+        self.n_rejected = 0
+        self.last_nis = float("nan")
+
+    def predict_to(self, t: float) -> None:
+        dt = float(t) - self.t
+        if dt <= 0:
+            return
+        mm = ConstantVelocity(dt, self.cfg.motion)
+        pred, F, Q = mm.predict(self.nominal)
+        self.F, self.Q = F, Q
+        self.x = np.zeros(STATE_DIM)
+        self.predict()  # FilterPy: x = F x, P = F P F' + Q
+        self.nominal = pred
+        self.t = float(t)
+
+    def _gated(self, m: Measurement) -> bool:
+        e = self.cfg.ekf
+        if self.n_updates < e.gate_warmup:
+            return False
+        if isinstance(m, GnssMeasurement):
+            return e.gate_gnss
+        if isinstance(m, MapFixMeasurement):
+            return e.gate_map_fix
+        return True
+
+    def update_iterated(self, m: Measurement) -> bool:
+        """Iterated update with one plug-in; False when the innovation gate rejected it."""
+        x_hat, P0 = self.nominal, self.P
+        xi = x_hat
+        K = H = R = None
+        for it in range(self.cfg.ekf.max_iterations):
+            r, H, R = m.linearize(xi)
+            e = x_hat.local(xi)
+            PHt = P0 @ H.T
+            S = H @ PHt + R
+            K = np.linalg.solve(S.T, PHt.T).T
+            if it == 0:
+                self.last_nis = float(r @ np.linalg.solve(S, r))
+                if self._gated(m) and self.last_nis > chi2.ppf(self.cfg.ekf.gate_probability, len(r)):
+                    self.n_rejected += 1
+                    return False
+                self.y, self.S = -r, S
+            dx = K @ (-r + H @ e)
+            x_new = x_hat.retract(dx)
+            step = xi.local(x_new)
+            xi = x_new
+            if np.linalg.norm(step) < self.cfg.ekf.tolerance:
+                break
+        I_KH = np.eye(STATE_DIM) - K @ H
+        self.P = I_KH @ P0 @ I_KH.T + K @ R @ K.T  # Joseph form
+        self.P = 0.5 * (self.P + self.P.T)
+        self.K = K
+        self.nominal = xi
+        self.x = np.zeros(STATE_DIM)
+        self.n_updates += 1
+        return True
+
+
+class CausalEkf:
+    """An iterated EKF that starts itself when the measurements allow (see CausalInitializer)."""
+
+    def __init__(self, cfg: FusionConfig):
+        self.cfg = cfg
+        self.init = CausalInitializer(cfg)
+        self.ekf: IteratedEKF | None = None
+
+    def process(self, t: float, ms: list[Measurement]) -> None:
+        # map fixes first: they fix the attitude the GNSS lever arm needs
+        ms = sorted(ms, key=lambda m: not isinstance(m, MapFixMeasurement))
+        if self.ekf is None:
+            s0 = self.init.feed(t, ms)
+            if s0 is None:
+                return
+            self.ekf = IteratedEKF(s0, self.init.prior_cov(), t, self.cfg)
+        else:
+            self.ekf.predict_to(t)
+        for m in ms:
+            self.ekf.update_iterated(m)
+
+    def estimate(self, t: float) -> tuple[State, np.ndarray]:
+        """(state, pose cov 6x6 [rot, trans]) predicted to t (no measurement after the last one is used)."""
+        if self.ekf is None:
+            return self.init.fallback(t)
+        if t <= self.ekf.t:
+            return self.ekf.nominal, self.ekf.P[:6, :6].copy()
+        f = copy.deepcopy(self.ekf)
+        f.predict_to(t)
+        return f.nominal, f.P[:6, :6].copy()
+
+
+def run_ekf(tl: Timeline, cfg: FusionConfig) -> tuple[list[State], np.ndarray]:
+    """The causal filter over a timeline: the estimate of each state right after its measurements."""
+    f = CausalEkf(cfg)
+    states, cov = [], []
+    for t, ms in zip(tl.times, tl.measurements):
+        f.process(t, ms)
+        s, c = f.estimate(t)
+        states.append(s)
+        cov.append(c)
+    return states, np.array(cov)

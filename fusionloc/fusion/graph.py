@@ -1,0 +1,211 @@
+"""GTSAM factor graph over (Pose3 T_world_body, Vector3 v_body) per state: batch LM smoother and iSAM2.
+
+The batch smoother uses every measurement for every pose (offline).  iSAM2 is causal: the pose it reports
+for a frame is the estimate right after that frame's measurements were added (the filtering estimate of
+an incrementally re-linearised smoother), which is what a vehicle has at that moment.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import C, V, X
+
+from fusionloc.fusion.common import Timeline, initial_states
+from fusionloc.fusion.config import FusionConfig
+from fusionloc.measurements import (ConstantVelocity, GnssMeasurement, MapFixMeasurement, State, StateKeys,
+                                    StatePrior)
+
+log = logging.getLogger("fusionloc.fusion")
+
+MOUNT_KEY = C(0)
+
+
+@dataclass
+class GraphResult:
+    """States at the timeline's times, pose covariances (M,6,6) [rot, trans] or None, the mount estimate."""
+
+    states: list[State]
+    cov: np.ndarray | None
+    T_body_cam: np.ndarray | None
+    iterations: int = 0
+    error: float = float("nan")
+
+
+def _keys(k: int) -> StateKeys:
+    return StateKeys(X(k), V(k))
+
+
+def _mount_prior(T_body_cam: np.ndarray, cfg: FusionConfig) -> gtsam.NonlinearFactor:
+    s = np.r_[np.full(3, np.deg2rad(cfg.mount_prior_sigma_deg)), np.full(3, cfg.mount_prior_sigma_m)]
+    return gtsam.PriorFactorPose3(MOUNT_KEY, gtsam.Pose3(T_body_cam), gtsam.noiseModel.Diagonal.Sigmas(s))
+
+
+def _unary_factors(tl: Timeline, k: int, calib: bool, robust: bool) -> list:
+    out = []
+    for m in tl.measurements[k]:
+        ck = MOUNT_KEY if calib and isinstance(m, MapFixMeasurement) else None
+        out += m.factors(_keys(k), calib_key=ck, robust=robust)
+    return out
+
+
+def build_graph(tl: Timeline, init: list[State], T_body_cam: np.ndarray, cfg: FusionConfig,
+                robust: bool = True) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    calib = cfg.self_calibrate_mount and any(isinstance(m, MapFixMeasurement) for ms in tl.measurements
+                                             for m in ms)
+    for f in StatePrior.weak(tl.times[0], init[0], cfg.motion).factors(_keys(0)):
+        graph.add(f)
+    for k in range(len(tl.times)):
+        values.insert(X(k), init[k].pose)
+        values.insert(V(k), init[k].v)
+        if k:
+            for f in ConstantVelocity(tl.times[k] - tl.times[k - 1], cfg.motion).factors(_keys(k - 1), _keys(k)):
+                graph.add(f)
+        for f in _unary_factors(tl, k, calib, robust):
+            graph.add(f)
+    if calib:
+        values.insert(MOUNT_KEY, gtsam.Pose3(T_body_cam))
+        graph.add(_mount_prior(T_body_cam, cfg))
+    return graph, values
+
+
+def _lm(graph, values, cfg: FusionConfig) -> tuple[gtsam.Values, int, float]:
+    p = gtsam.LevenbergMarquardtParams()
+    p.setMaxIterations(cfg.lm.max_iterations)
+    p.setRelativeErrorTol(cfg.lm.relative_error_tol)
+    p.setAbsoluteErrorTol(cfg.lm.absolute_error_tol)
+    p.setlambdaInitial(cfg.lm.lambda_initial)
+    opt = gtsam.LevenbergMarquardtOptimizer(graph, values, p)
+    result = opt.optimize()
+    return result, int(opt.iterations()), float(graph.error(result))
+
+
+def _with_kernel(cfg: FusionConfig, kernel: str) -> FusionConfig:
+    """The config with every robust kernel replaced by ``kernel`` (Huber warm start before Cauchy)."""
+    g = cfg.gnss.model_copy(update={"robust": cfg.gnss.robust.model_copy(update={"kernel": kernel,
+                                                                                  "parameter": 1.345})})
+    m = cfg.map_fix.model_copy(update={"robust": cfg.map_fix.robust.model_copy(update={"kernel": kernel,
+                                                                                        "parameter": 1.345})})
+    return cfg.model_copy(update={"gnss": g, "map_fix": m})
+
+
+def _rebuild_measurements(tl: Timeline, cfg: FusionConfig) -> Timeline:
+    """The same timeline with each plug-in's config swapped (plug-ins carry their own noise settings)."""
+    per = []
+    for ms in tl.measurements:
+        row = []
+        for m in ms:
+            if isinstance(m, GnssMeasurement):
+                m2 = object.__new__(GnssMeasurement)
+                m2.__dict__.update(m.__dict__, cfg=cfg.gnss)
+            elif isinstance(m, MapFixMeasurement):
+                m2 = object.__new__(MapFixMeasurement)
+                m2.__dict__.update(m.__dict__, cfg=cfg.map_fix)
+            else:
+                m2 = m
+            row.append(m2)
+        per.append(row)
+    return Timeline(tl.times, tl.frame_state, per)
+
+
+def _states(values: gtsam.Values, M: int) -> list[State]:
+    return [State(values.atPose3(X(k)).matrix(), values.atVector(V(k))) for k in range(M)]
+
+
+def solve_batch(tl: Timeline, T_body_cam: np.ndarray, cfg: FusionConfig,
+                init: list[State] | None = None, covariance_of: np.ndarray | None = None) -> GraphResult:
+    """Levenberg-Marquardt over the whole drive.  With a redescending kernel (Cauchy) anywhere, a first
+    solve with Huber (convex) brings the estimate into the basin where Cauchy rejects outliers safely."""
+    init = init or initial_states(tl, cfg)
+    kernels = {cfg.gnss.robust.kernel, cfg.map_fix.robust.kernel}
+    iters = 0
+    if "cauchy" in kernels and cfg.lm.huber_warm_start:
+        warm_tl = _rebuild_measurements(tl, _with_kernel(cfg, "huber"))
+        graph, values = build_graph(warm_tl, init, T_body_cam, cfg)
+        values, iters, _ = _lm(graph, values, cfg)
+        init = _states(values, len(tl.times))
+        if cfg.self_calibrate_mount and values.exists(MOUNT_KEY):
+            T_body_cam_init = values.atPose3(MOUNT_KEY).matrix()
+        else:
+            T_body_cam_init = T_body_cam
+    else:
+        T_body_cam_init = T_body_cam
+    graph, values = build_graph(tl, init, T_body_cam, cfg)
+    if values.exists(MOUNT_KEY):
+        values.update(MOUNT_KEY, gtsam.Pose3(T_body_cam_init))
+    result, it2, err = _lm(graph, values, cfg)
+    states = _states(result, len(tl.times))
+    cov = None
+    if cfg.covariance:
+        which = np.arange(len(tl.times)) if covariance_of is None else np.asarray(covariance_of)
+        marg = gtsam.Marginals(graph, result)
+        cov = np.full((len(tl.times), 6, 6), np.nan)
+        for k in np.unique(which):
+            cov[k] = marg.marginalCovariance(X(int(k)))
+    mount = result.atPose3(MOUNT_KEY).matrix() if result.exists(MOUNT_KEY) else None
+    return GraphResult(states, cov, mount, iters + it2, err)
+
+
+def solve_isam2(tl: Timeline, T_body_cam: np.ndarray, cfg: FusionConfig, causal_init) -> GraphResult:
+    """Incremental smoothing, one update per state in time order; reports the causal estimate of each
+    state (right after its own measurements).  ``causal_init`` (a CausalInitializer) decides when there
+    is enough information to start and what the first state is; before that the GNSS-only estimate is
+    reported."""
+    params = gtsam.ISAM2Params()
+    params.setRelinearizeThreshold(cfg.isam2.relinearize_threshold)
+    params.relinearizeSkip = cfg.isam2.relinearize_skip
+    isam = gtsam.ISAM2(params)
+    M = len(tl.times)
+    states: list[State] = [None] * M
+    cov = np.full((M, 6, 6), np.nan)
+    calib = cfg.self_calibrate_mount and any(isinstance(m, MapFixMeasurement) for ms in tl.measurements
+                                             for m in ms)
+    want_cov = np.zeros(M, bool)
+    want_cov[tl.frame_state] = True
+    started = False
+    prev = None
+    k0 = None
+    for k in range(M):
+        ms = tl.measurements[k]
+        if not started:
+            s0 = causal_init.feed(tl.times[k], ms)
+            if s0 is None:
+                states[k], cov[k] = causal_init.fallback(tl.times[k])
+                continue
+            started, k0 = True, k
+            graph = gtsam.NonlinearFactorGraph()
+            values = gtsam.Values()
+            for f in StatePrior(tl.times[k], s0, causal_init.prior_cov()).factors(_keys(k)):
+                graph.add(f)
+            guess = s0
+            if calib:
+                values.insert(MOUNT_KEY, gtsam.Pose3(T_body_cam))
+                graph.add(_mount_prior(T_body_cam, cfg))
+        else:
+            graph = gtsam.NonlinearFactorGraph()
+            values = gtsam.Values()
+            mm = ConstantVelocity(tl.times[k] - tl.times[k - 1], cfg.motion)
+            for f in mm.factors(_keys(k - 1), _keys(k)):
+                graph.add(f)
+            guess, _, _ = mm.predict(prev)
+            fix = next((m for m in ms if isinstance(m, MapFixMeasurement)), None)
+            if fix is not None:  # a map fix is a far better starting point than the prediction
+                guess = State(fix.body_pose(), guess.v)
+        for f in _unary_factors(tl, k, calib, True):
+            graph.add(f)
+        values.insert(X(k), guess.pose)
+        values.insert(V(k), guess.v)
+        isam.update(graph, values)
+        for _ in range(cfg.isam2.extra_updates):
+            isam.update()
+        prev = State(isam.calculateEstimatePose3(X(k)).matrix(), isam.calculateEstimateVector(V(k)))
+        states[k] = prev
+        if cfg.covariance and want_cov[k]:
+            cov[k] = isam.marginalCovariance(X(k))
+    mount = isam.calculateEstimatePose3(MOUNT_KEY).matrix() if calib and started else None
+    return GraphResult(states, cov if cfg.covariance else None, mount)
