@@ -47,8 +47,9 @@ def pixel_rays_cam(camera: CameraModel) -> np.ndarray:
     u, v = np.meshgrid(np.arange(camera.width, dtype=np.float64), np.arange(camera.height, dtype=np.float64))
     uv = np.stack([u.ravel(), v.ravel()], axis=1)
     if np.any(camera.dist_array != 0):
-        xy = cv2.undistortPointsIter(uv.reshape(-1, 1, 2), camera.K, camera.dist_array, None, None,
-                                     (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 1e-9)).reshape(-1, 2)
+        # iterate to convergence (OpenCV's default is a fixed 5 iterations, off in the corners)
+        xy = cv2.undistortPoints(uv.reshape(-1, 1, 2), camera.K, camera.dist_array, None, None,
+                                 criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-9)).reshape(-1, 2)
     else:
         xy = np.column_stack([(uv[:, 0] - camera.cx) / camera.fx, (uv[:, 1] - camera.cy) / camera.fy])
     d = np.column_stack([xy, np.ones(len(xy))])
@@ -57,7 +58,14 @@ def pixel_rays_cam(camera: CameraModel) -> np.ndarray:
 
 
 class VirtualCamera:
-    """Ray caster over one SemanticMesh.  ``render`` is a pure function of (camera, pose)."""
+    """Ray caster over one SemanticMesh.  ``render`` is a pure function of (camera, pose).
+
+    Speed: the camera-frame rays are cached per CameraModel (float32), the rays go to open3d in one float32
+    buffer, and every per-pixel output is computed with whole-array numpy operations (lookup tables with a
+    sentinel for misses, xyz = origin + t * direction).
+    """
+
+    _MAX_CACHED_CAMERAS = 4
 
     def __init__(self, mesh: SemanticMesh):
         if mesh.n_triangles == 0:
@@ -66,19 +74,21 @@ class VirtualCamera:
             raise FusionlocError("cannot render an empty city model (0 triangles)")
         self.mesh = mesh
         self.scene = o3d.t.geometry.RaycastingScene()
-        self.scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)),
-                                 o3d.core.Tensor(mesh.triangles.astype(np.uint32)))
+        self.scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(mesh.vertices, dtype=np.float32)),
+                                 o3d.core.Tensor(np.ascontiguousarray(mesh.triangles, dtype=np.uint32)))
         self._ray_cache: dict[CameraModel, np.ndarray] = {}
+        # per-triangle lookup tables with one extra entry at the end, picked by triangle id -1 (a miss)
+        self._lut_building = np.append(mesh.tri_building.astype(np.int32), np.int32(-1))
+        self._lut_class = np.append(mesh.tri_class.astype(np.uint8), np.uint8(NO_HIT_CLASS))
 
     def cast(self, origins: np.ndarray, directions: np.ndarray) -> dict[str, np.ndarray]:
         """Cast (N,3) rays (local frame).  Returns t_hit (inf = miss), triangle_id (-1 = miss), uv, normal."""
         rays = np.concatenate([origins, directions], axis=-1).astype(np.float32)
-        out = self.scene.cast_rays(o3d.core.Tensor(rays))
-        tri = out["primitive_ids"].numpy().astype(np.int64)
-        tri[tri == o3d.t.geometry.RaycastingScene.INVALID_ID] = -1
+        out = self.scene.cast_rays(o3d.core.Tensor.from_numpy(rays))
         return {
             "t_hit": out["t_hit"].numpy(),
-            "triangle_id": tri.astype(np.int32),
+            # INVALID_ID is 2**32 - 1, which reads as -1 in int32
+            "triangle_id": out["primitive_ids"].numpy().view(np.int32),
             "uv": out["primitive_uvs"].numpy(),
             "normal": out["primitive_normals"].numpy(),
         }
@@ -97,26 +107,37 @@ class VirtualCamera:
         xyz[triangle_id < 0] = np.nan
         return xyz
 
+    def camera_rays(self, camera: CameraModel) -> np.ndarray:
+        """(H*W,3) float32 unit rays in the camera frame, cached for the last few cameras."""
+        rays = self._ray_cache.get(camera)
+        if rays is None:
+            rays = np.ascontiguousarray(pixel_rays_cam(camera).reshape(-1, 3), dtype=np.float32)
+            if len(self._ray_cache) >= self._MAX_CACHED_CAMERAS:
+                self._ray_cache.pop(next(iter(self._ray_cache)))
+            self._ray_cache[camera] = rays
+        return rays
+
     def render(self, camera: CameraModel, T_world_cam: np.ndarray) -> Render:
-        rays_cam = self._ray_cache.get(camera)
-        if rays_cam is None:
-            rays_cam = pixel_rays_cam(camera)
-            self._ray_cache = {camera: rays_cam}  # keep one camera's rays
-        R, t = T_world_cam[:3, :3], T_world_cam[:3, 3]
-        d_world = rays_cam.reshape(-1, 3) @ R.T
-        o = np.broadcast_to(t, d_world.shape)
-        res = self.cast(o, d_world)
+        T_world_cam = np.asarray(T_world_cam, float)
+        rays_cam = self.camera_rays(camera)
         H, W = camera.height, camera.width
-        tri = res["triangle_id"].reshape(H, W)
+        n = H * W
+        t = T_world_cam[:3, 3]
+        buf = np.empty((n, 6), np.float32)
+        # world directions written straight into the ray buffer, then the origin
+        np.matmul(rays_cam, np.ascontiguousarray(T_world_cam[:3, :3].T, dtype=np.float32), out=buf[:, 3:])
+        buf[:, :3] = t.astype(np.float32)
+        out = self.scene.cast_rays(o3d.core.Tensor.from_numpy(buf))
+        tri = out["primitive_ids"].numpy().view(np.int32).reshape(n)  # INVALID_ID (2**32-1) reads as -1
+        t_hit = out["t_hit"].numpy().reshape(n)  # inf where nothing was hit
         hit = tri >= 0
-        t_hit = res["t_hit"].reshape(H, W)
-        t_hit = np.where(hit, t_hit, np.inf).astype(np.float32)
-        depth = (t_hit * rays_cam[..., 2]).astype(np.float32)
-        xyz = self.lift(tri, res["uv"].reshape(H, W, 2))
-        normal = np.where(hit[..., None], res["normal"].reshape(H, W, 3), 0.0).astype(np.float32)
-        safe = np.clip(tri, 0, None)
-        building = np.where(hit, self.mesh.tri_building[safe], -1).astype(np.int32)
-        surface_class = np.where(hit, self.mesh.tri_class[safe], NO_HIT_CLASS).astype(np.uint8)
-        return Render(hit=hit, t_hit=t_hit, depth=depth, xyz=xyz, normal=normal, triangle_id=tri,
-                      building=building, surface_class=surface_class, camera=camera,
-                      T_world_cam=np.asarray(T_world_cam, float))
+        depth = t_hit * rays_cam[:, 2]
+        # xyz = origin + t * direction in float64; a NaN t on a miss makes every component NaN
+        xyz = np.empty((n, 3), np.float64)
+        np.multiply(buf[:, 3:], np.where(hit, t_hit, np.float32(np.nan))[:, None], out=xyz)
+        xyz += t
+        normal = out["primitive_normals"].numpy().reshape(H, W, 3)  # open3d gives 0 on a miss
+        return Render(hit=hit.reshape(H, W), t_hit=t_hit.reshape(H, W), depth=depth.reshape(H, W),
+                      xyz=xyz.reshape(H, W, 3), normal=normal, triangle_id=tri.reshape(H, W),
+                      building=self._lut_building[tri].reshape(H, W),  # a miss (-1) picks the sentinel at the end
+                      surface_class=self._lut_class[tri].reshape(H, W), camera=camera, T_world_cam=T_world_cam)
