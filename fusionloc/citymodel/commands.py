@@ -1,0 +1,60 @@
+"""``fusionloc model info FILE [--lod N] [--json]``: what a city model holds, as the pipeline will see it."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+model_app = typer.Typer(help="Inspect city models (CityGML, CityJSON, OBJ, PLY).", no_args_is_help=True)
+
+
+def format_stats(s) -> str:
+    lines = [
+        f"file       {s.file}",
+        f"format     {s.format}",
+        f"crs        {s.crs}",
+        f"buildings  {s.buildings}",
+        f"triangles  {s.triangles}",
+        f"lods       {', '.join(map(str, s.lods))} (in file: {', '.join(map(str, s.lods_available))})",
+        f"openings   {s.openings['Window']} windows, {s.openings['Door']} doors",
+        "classes    " + ", ".join(f"{k}: {v} triangles / {s.surfaces.get(k, 0)} surfaces"
+                                  for k, v in s.classes.items()),
+        "bbox       min " + " ".join(f"{x:.3f}" for x in s.bbox[0]) + "   max "
+        + " ".join(f"{x:.3f}" for x in s.bbox[1]),
+    ]
+    if s.degenerate_polygons:
+        lines.append(f"skipped    {s.degenerate_polygons} degenerate polygons")
+    if s.buildings_without_lod:
+        lines.append(f"skipped    {s.buildings_without_lod} buildings without the LoD asked for or a lower one")
+    for k, v in s.warnings.items():
+        lines.append(f"warning    {v} x {k}")
+    return "\n".join(lines)
+
+
+@model_app.command("info")
+def info(
+    file: Path = typer.Argument(..., help="A CityGML (.gml/.xml), CityJSON (.json/.jsonl), OBJ or PLY file."),
+    lod: Optional[int] = typer.Option(None, "--lod", min=0, max=3,
+                                      help="LoD to select (a building lacking it falls back to its best lower LoD)."),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object instead of text."),
+    source_crs: Optional[str] = typer.Option(None, "--source-crs",
+                                             help="CRS for files that name none (e.g. EPSG:25832)."),
+    project_crs: Optional[str] = typer.Option(None, "--crs", help="Report in this CRS (default: the file's)."),
+    generalize: bool = typer.Option(False, "--generalize-to-lod2",
+                                    help="Drop LoD3 openings/installations and close their holes."),
+) -> None:
+    """Buildings, triangles, surfaces by class, windows and doors, LoDs, CRS and bounding box."""
+    from fusionloc.citymodel import model_stats
+
+    _, s = model_stats(file, lod, generalize_to_lod2=generalize, source_crs=source_crs, project_crs=project_crs)
+    if as_json:
+        typer.echo(json.dumps(s.to_json()))
+    else:
+        typer.echo(format_stats(s))
+
+
+def register(app: typer.Typer) -> None:
+    app.add_typer(model_app, name="model")
