@@ -108,57 +108,83 @@ def localize_frame(image: np.ndarray, mask: np.ndarray | None, vc, camera: Camer
         if mask.shape != img.shape[:2]:
             return fail(f"mask is {mask.shape[1]}x{mask.shape[0]} but the image is {img.shape[1]}x{img.shape[0]}")
 
-    t0 = time.perf_counter()
-    try:
-        render = vc.render(camera, T_prior_cam)
-    except Exception as e:
-        sec["render"] = time.perf_counter() - t0
-        return fail(f"render failed: {e}")
-    t1 = time.perf_counter()
-    sec["render"] = t1 - t0
-    if not render.hit.any():
-        return fail("the model is not in view at the prior pose")
+    fix = None
+    T_render = T_prior_cam
+    n_rounds = 1 + int(cfg.rerender_rounds)
+    for rnd in range(n_rounds):
+        # later rounds render at the previous fix; a failure there keeps the previous fix
+        t0 = time.perf_counter()
+        try:
+            render = vc.render(camera, T_render)
+        except Exception as e:
+            sec["render"] += time.perf_counter() - t0
+            if fix is None:
+                return fail(f"render failed: {e}")
+            break
+        t1 = time.perf_counter()
+        sec["render"] += t1 - t0
+        if not render.hit.any():
+            if fix is None:
+                return fail("the model is not in view at the prior pose")
+            break
+        try:
+            res = matcher.match(img, mask, render, vc)
+        except Exception as e:
+            sec["match"] += time.perf_counter() - t1
+            log.debug("matcher %s raised", method, exc_info=True)
+            if fix is None:
+                return fail(f"matcher error: {type(e).__name__}: {e}")
+            break
+        t2 = time.perf_counter()
+        sec["match"] += t2 - t1
+        corr = res.correspondences
+        counts = dict(n_features=int(corr.n_features), n_matched=int(corr.n_matched),
+                      n_off_model=int(corr.n_off_model), n_correspondences=len(corr))
+        info = {k: v for k, v in (res.info or {}).items() if k != "method"}
+        if fix is None:
+            rec.update(counts)
+            if info:
+                rec["match_info"] = info
 
-    try:
-        res = matcher.match(img, mask, render, vc)
-    except Exception as e:
-        sec["match"] = time.perf_counter() - t1
-        log.debug("matcher %s raised", method, exc_info=True)
-        return fail(f"matcher error: {type(e).__name__}: {e}")
-    t2 = time.perf_counter()
-    sec["match"] = t2 - t1
-    corr = res.correspondences
-    rec.update(n_features=int(corr.n_features), n_matched=int(corr.n_matched), n_off_model=int(corr.n_off_model),
-               n_correspondences=len(corr))
-    if res.info:
-        rec["match_info"] = {k: v for k, v in res.info.items() if k != "method"}
-
-    if res.T_world_cam is not None:  # the matcher estimated the pose itself (model_edges)
-        T = np.asarray(res.T_world_cam, float)
-        cov = np.asarray(res.cov, float) if res.cov is not None else np.full((6, 6), np.nan)
-        if not np.all(np.isfinite(T)):
-            return fail(res.info.get("reason") or "matcher returned no pose", len(corr))
-        if res.info.get("ok") is False:
-            return fail(res.info.get("reason") or "matcher reported failure", len(corr))
-        fix = MapFix(t=t, T_world_cam=T, cov=cov, ok=True, method=method, lod=int(lod),
-                     n_correspondences=len(corr), n_inliers=int(res.info.get("n_inliers", len(corr))),
-                     residual_rms_px=float(res.info.get("residual_rms_px", float("nan"))),
-                     sigma0=float(res.info.get("sigma0", float("nan"))),
-                     iterations=int(res.info.get("iterations", 0)))
-    else:
+        if res.T_world_cam is not None:  # the matcher estimated the pose itself (model_edges): no re-render
+            T = np.asarray(res.T_world_cam, float)
+            cov = np.asarray(res.cov, float) if res.cov is not None else np.full((6, 6), np.nan)
+            if not np.all(np.isfinite(T)):
+                return fail(res.info.get("reason") or "matcher returned no pose", len(corr))
+            if res.info.get("ok") is False:
+                return fail(res.info.get("reason") or "matcher reported failure", len(corr))
+            fix = MapFix(t=t, T_world_cam=T, cov=cov, ok=True, method=method, lod=int(lod),
+                         n_correspondences=len(corr), n_inliers=int(res.info.get("n_inliers", len(corr))),
+                         residual_rms_px=float(res.info.get("residual_rms_px", float("nan"))),
+                         sigma0=float(res.info.get("sigma0", float("nan"))),
+                         iterations=int(res.info.get("iterations", 0)))
+            rec["rounds"] = 1
+            break
         if len(corr) == 0:
-            return fail(res.info.get("reason") or "no correspondences")
+            if fix is None:
+                return fail(res.info.get("reason") or "no correspondences")
+            break
         try:
             from fusionloc.resection import resect
 
-            fix = resect(corr, camera, T_prior_cam, resection_cfg, t=t, method=method, lod=int(lod))
+            new = resect(corr, camera, T_render, resection_cfg, t=t, method=method, lod=int(lod))
         except Exception as e:  # resect promises not to raise; a frame loop must survive if it does
-            sec["resect"] = time.perf_counter() - t2
+            sec["resect"] += time.perf_counter() - t2
             log.debug("resection raised", exc_info=True)
-            return fail(f"resection error: {type(e).__name__}: {e}", len(corr))
-        sec["resect"] = time.perf_counter() - t2
-        if not fix.ok:
-            return fail(fix.reason or "resection failed", len(corr))
+            if fix is None:
+                return fail(f"resection error: {type(e).__name__}: {e}", len(corr))
+            break
+        sec["resect"] += time.perf_counter() - t2
+        if not new.ok:
+            if fix is None:
+                return fail(new.reason or "resection failed", len(corr))
+            break
+        fix = new
+        rec.update(counts)
+        if info:
+            rec["match_info"] = info
+        rec["rounds"] = rnd + 1
+        T_render = fix.T_world_cam
 
     rec.update(ok=True, n_inliers=int(fix.n_inliers), residual_rms_px=_num(fix.residual_rms_px),
                sigma0=_num(fix.sigma0), iterations=int(fix.iterations))

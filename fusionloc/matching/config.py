@@ -92,6 +92,10 @@ class MatchingConfig(_Strict):
     edges: EdgeFilterConfig = EdgeFilterConfig()
     feature_image: FeatureImageConfig = FeatureImageConfig()
     mask: MaskConfig = MaskConfig()
+    rerender_rounds: int = Field(
+        1, ge=0, le=5, description="correspondence matchers: after a successful resection, render the model again "
+        "at the fix and match + resect again this often (a prior metres off makes the virtual image differ from "
+        "the real one; at the fix they agree and matching is easier). 0 = the paper (one render at the prior)")
     drop_classes: list[int] = Field(
         default_factory=list, description="SurfaceClass values whose lifted points are dropped (e.g. [2] roofs)")
     segmentation_model: str = Field("", description="ONNX model that segments buildings in the real image; "
@@ -107,11 +111,12 @@ class MatchingConfig(_Strict):
 
     @classmethod
     def preset(cls, name: str) -> "MatchingConfig":
-        """Named presets: 'default' (with RANSAC verification) and 'paper' (plain methods, no verification)."""
+        """Named presets: 'default' (RANSAC verification, one re-render) and 'paper' (plain methods: no
+        verification, one render at the prior)."""
         from fusionloc.errors import ConfigError
 
         if name == "default":
             return cls()
         if name == "paper":
-            return cls(verification=GeometricVerificationConfig(enabled=False))
+            return cls(verification=GeometricVerificationConfig(enabled=False), rerender_rounds=0)
         raise ConfigError(f"unknown matching preset {name!r}; allowed: default, paper")
