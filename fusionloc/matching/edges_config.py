@@ -21,6 +21,8 @@ class ModelEdgesConfig(BaseModel):
     # --- working resolution and pyramid
     work_width: int = Field(640, ge=64, description="the image is first resized to at most this width; the "
                             "finest pyramid level works at this resolution (speed)")
+    render_width: int = Field(640, ge=64, description="the virtual image for this matcher is rendered at most "
+                              "this wide (the frontend asks ModelEdgesMatcher.render_camera; re-renders too)")
     pyramid_levels: int = Field(3, ge=1, le=6, description="coarse-to-fine levels (each halves the resolution)")
 
     # --- image edges
@@ -31,15 +33,20 @@ class ModelEdgesConfig(BaseModel):
     blur_sigma_px: float = Field(1.0, ge=0, description="Gaussian blur before edge detection (0 = none)")
     use_building_mask: bool = Field(True, description="keep only image edges near the building mask (if given)")
     mask_dilate_px: int = Field(8, ge=0, description="dilation of the building mask before restricting edges")
+    mask_edges: bool = Field(True, description="the building mask's outline counts as an image edge")
+    mask_only_levels: int = Field(1, ge=0, description="the coarsest this many levels (never the finest) use "
+                                  "only the mask's outline as image edges when a mask is given (clean, wide basin)")
     n_orientation_bins: int = Field(4, ge=1, le=16, description="oriented chamfer: edge-direction bins of the "
                                     "distance transforms (1 = plain chamfer)")
-    dt_truncate_px: float = Field(30.0, gt=0, description="distance transform values are clipped at this (px "
-                                  "at the working resolution)")
+    dt_truncate_px: float = Field(20.0, gt=0, description="image edges farther than this from a projected sample "
+                                  "(px of each pyramid level) do not attract it")
 
     # --- model edges
     edge_kinds: list[str] = Field(list(EDGE_KINDS), description="which model edges to use: silhouette (model vs "
                                   "sky), depth (depth discontinuities), crease (normal change), openings "
                                   "(window/door outlines, LoD3)")
+    coarse_edge_kinds: list[str] = Field(["silhouette", "depth", "crease"], description="model edges used on "
+                                         "the coarser levels (the finest uses edge_kinds)")
     depth_jump_rel: float = Field(0.05, gt=0, description="relative depth jump that makes a depth edge")
     crease_angle_deg: float = Field(20.0, gt=0, lt=180, description="normal change that makes a crease")
     max_depth_m: float = Field(150.0, gt=0, description="model edges farther than this are not used")
@@ -49,7 +56,12 @@ class ModelEdgesConfig(BaseModel):
 
     # --- robust optimisation
     loss: Literal["huber", "cauchy", "l2"] = "huber"
-    loss_scale_px: float = Field(2.0, gt=0, description="robust loss scale (px at the level's resolution)")
+    loss_scale_px: float = Field(2.0, gt=0, description="robust loss scale (px of each pyramid level)")
+    reverse_weight: float = Field(1.0, ge=0, description="weight of the image-to-model chamfer term (each image "
+                                  "edge to its nearest projected model edge) relative to the model-to-image term; "
+                                  "0 = one-sided chamfer")
+    max_reverse_points: int = Field(2000, ge=10, description="image edge pixels used in the reverse term "
+                                    "(subsampled evenly)")
     iterations: int = Field(15, ge=1, description="Gauss-Newton/LM iterations per pyramid level")
     convergence_rad: float = Field(1e-5, gt=0, description="stop a level when the rotation step is below this ...")
     convergence_m: float = Field(1e-3, gt=0, description="... and the translation step is below this")
@@ -75,7 +87,7 @@ class ModelEdgesConfig(BaseModel):
         6.0, gt=0, description="neighbouring edge samples closer than this are correlated: the covariance is "
         "inflated by max(1, correlation_length / sample spacing)")
 
-    @field_validator("edge_kinds")
+    @field_validator("edge_kinds", "coarse_edge_kinds")
     @classmethod
     def _kinds(cls, v):
         bad = [k for k in v if k not in EDGE_KINDS]
