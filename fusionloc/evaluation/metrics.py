@@ -11,9 +11,10 @@ Covariances are (6,6) [rotation, translation] in the pose's own frame with T_tru
 from __future__ import annotations
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from fusionloc.errors import InputError
-from fusionloc.geometry import inv_T, se3_log, so3_log
+from fusionloc.geometry import inv_T
 from fusionloc.types import Trajectory
 
 #: (position threshold m, rotation threshold deg) -> key in ``evaluate()["recall"]``
@@ -70,6 +71,22 @@ def _travel_directions(ref_poses: np.ndarray) -> np.ndarray:
     return d / n[:, None]
 
 
+def _se3_log_batch(T: np.ndarray) -> np.ndarray:
+    """(N,4,4) -> (N,6) [omega, v], the batched form of fusionloc.geometry.se3_log."""
+    w = Rotation.from_matrix(T[:, :3, :3]).as_rotvec()
+    th = np.linalg.norm(w, axis=1)
+    W = np.zeros((len(w), 3, 3))
+    W[:, 0, 1], W[:, 0, 2], W[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
+    W[:, 1, 0], W[:, 2, 0], W[:, 2, 1] = w[:, 2], -w[:, 1], w[:, 0]
+    small = th < 1e-8
+    ths = np.where(small, 1.0, th)
+    a = np.where(small, 0.5, (1 - np.cos(ths)) / ths**2)
+    b = np.where(small, 1.0 / 6.0, (ths - np.sin(ths)) / ths**3)
+    V = np.eye(3)[None] + a[:, None, None] * W + b[:, None, None] * (W @ W)
+    v = np.linalg.solve(V, T[:, :3, 3][:, :, None])[:, :, 0]
+    return np.concatenate([w, v], axis=1)
+
+
 def per_frame_errors(est: Trajectory, ref: Trajectory) -> dict[str, np.ndarray]:
     """Per-frame errors (arrays of length len(est)) for plots; NaN where the estimate is not finite.
 
@@ -90,15 +107,24 @@ def per_frame_errors(est: Trajectory, ref: Trajectory) -> dict[str, np.ndarray]:
     finite = np.isfinite(P).all(axis=(1, 2))
     rot = np.full(n, np.nan)
     nees = np.full(n, np.nan)
+    if finite.any():
+        dR = np.einsum("nji,njk->nik", R[finite, :3, :3], P[finite, :3, :3])  # R_ref^T R_est
+        rot[finite] = np.degrees(np.linalg.norm(Rotation.from_matrix(dR).as_rotvec(), axis=1))
     cov = None if est.cov is None else np.asarray(est.cov, float)
-    for k in np.nonzero(finite)[0]:
-        rot[k] = np.degrees(np.linalg.norm(so3_log(R[k, :3, :3].T @ P[k, :3, :3])))
-        if cov is not None and np.isfinite(cov[k]).all():
-            xi = se3_log(inv_T(P[k]) @ R[k])
+    if cov is not None:
+        use = finite & np.isfinite(cov).all(axis=(1, 2))
+        if use.any():
+            xi = _se3_log_batch(np.linalg.inv(P[use]) @ R[use])
             try:
-                nees[k] = float(xi @ np.linalg.solve(cov[k], xi))
-            except np.linalg.LinAlgError:
-                pass
+                sol = np.linalg.solve(cov[use], xi[:, :, None])[:, :, 0]
+                nees[use] = np.einsum("ni,ni->n", xi, sol)
+            except np.linalg.LinAlgError:  # a singular covariance somewhere: go frame by frame
+                idx_use = np.nonzero(use)[0]
+                for k, x in zip(idx_use, xi):
+                    try:
+                        nees[k] = float(x @ np.linalg.solve(cov[k], x))
+                    except np.linalg.LinAlgError:
+                        pass
     nan = ~finite
     for a in (d, h, e3d, along, cross):
         a[nan] = np.nan

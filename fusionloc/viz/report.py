@@ -154,19 +154,8 @@ def _draw_footprints(ax, mesh: SemanticMesh | None, lo: np.ndarray, hi: np.ndarr
                                              zorder=z))
 
 
-def fig_top_view(run: RunData, mesh: SemanticMesh | None) -> str:
-    """Trajectories of every estimator and LoD over the building footprints (top view, ENU)."""
-    pts = [t.positions[:, :2] for lr in run.lods.values() for t in lr.trajectories.values()]
-    if run.reference is not None:
-        pts.append(run.reference.positions[:, :2])
-    if run.gnss is not None and len(run.gnss):
-        pts.append(run.gnss[:, 1:3])
-    allp = np.concatenate(pts) if pts else np.zeros((1, 2))
-    allp = allp[np.isfinite(allp).all(axis=1)]
-    lo, hi = allp.min(axis=0) - 25.0, allp.max(axis=0) + 25.0
-    dx, dy = hi - lo
-    fig = _figure(12, float(np.clip(9.0 * dy / max(dx, 1e-6) + 1.0, 4.0, 12.0)))
-    ax = fig.add_subplot()
+def _draw_top(ax, run: RunData, mesh: SemanticMesh | None, lo: np.ndarray, hi: np.ndarray,
+              markers: bool = False) -> None:
     _draw_footprints(ax, mesh, lo, hi)
     if run.gnss is not None and len(run.gnss):
         ax.scatter(run.gnss[:, 1], run.gnss[:, 2], s=8, color=estimator_color("gnss", True), alpha=0.6,
@@ -176,20 +165,73 @@ def fig_top_view(run: RunData, mesh: SemanticMesh | None) -> str:
             p = lr.trajectories[name].positions
             ax.plot(p[:, 0], p[:, 1], LOD_STYLE.get(lod, "-."), color=estimator_color(name, True),
                     lw=0.9 if name == "gnss" else 1.5, alpha=0.7 if name == "gnss" else 1.0,
-                    label=f"{name} (LoD{lod})", zorder=4.5 if name == "gnss" else 5)
+                    marker="." if markers else None, ms=5, label=f"{name} (LoD{lod})",
+                    zorder=4.5 if name == "gnss" else 5)
     if run.reference is not None:
         p = run.reference.positions
-        ax.plot(p[:, 0], p[:, 1], "-", color="k", lw=2.2, label="reference", zorder=6)
+        ax.plot(p[:, 0], p[:, 1], "-", color="k", lw=2.2 if not markers else 1.2, marker="o" if markers else None,
+                ms=3, label="reference", zorder=6)
         ax.plot(p[0, 0], p[0, 1], "o", color="k", ms=7, zorder=7)
         ax.annotate("start", p[0, :2], textcoords="offset points", xytext=(6, 6), zorder=7)
     ax.set_xlim(lo[0], hi[0])
     ax.set_ylim(lo[1], hi[1])
     ax.set_aspect("equal")
     ax.set_xlabel("east [m] (local)")
-    ax.set_ylabel("north [m] (local)")
-    ax.set_title("Top view: trajectories over the building footprints (roofs red, walls dark)")
     ax.grid(alpha=0.3)
-    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
+
+
+def _detail_centre(run: RunData, errs) -> tuple[np.ndarray, float, str] | None:
+    """Where the best map-aided estimator is worst: (centre xy, half window m, caption)."""
+    if run.reference is None or not errs:
+        return None
+    best = None
+    for lod, per in errs.items():
+        for name, e in per.items():
+            h = e["h"][np.isfinite(e["h"])]
+            if name != "gnss" and len(h) and (best is None or np.median(h) < best[0]):
+                best = (float(np.median(h)), lod, name)
+    if best is None:
+        return None
+    _, lod, name = best
+    e = errs[lod][name]
+    k = int(np.nanargmax(e["h"]))
+    centre = run.reference.positions[e["idx_ref"][k], :2]
+    half = float(np.clip(2.5 * e["h"][k], 6.0, 40.0))
+    return centre, half, f"detail: {name} (LoD{lod}) at its largest error, {e['h'][k]:.2f} m at t={e['t'][k]:.1f} s"
+
+
+def fig_top_view(run: RunData, mesh: SemanticMesh | None, errs=None) -> str:
+    """Trajectories of every estimator and LoD over the building footprints (top view, ENU), with a detail
+    panel where the best estimator is worst (sub-metre errors are invisible at street scale)."""
+    pts = [t.positions[:, :2] for lr in run.lods.values() for t in lr.trajectories.values()]
+    if run.reference is not None:
+        pts.append(run.reference.positions[:, :2])
+    if run.gnss is not None and len(run.gnss):
+        pts.append(run.gnss[:, 1:3])
+    allp = np.concatenate(pts) if pts else np.zeros((1, 2))
+    allp = allp[np.isfinite(allp).all(axis=1)]
+    if not len(allp):
+        allp = np.zeros((1, 2))
+    lo, hi = allp.min(axis=0) - 25.0, allp.max(axis=0) + 25.0
+    dx, dy = hi - lo
+    detail = _detail_centre(run, errs)
+    ratio = dy / max(dx, 1e-6)
+    fig = _figure(13, float(np.clip(8.0 * ratio + 1.5, 4.5, 11.0)))
+    if detail is None:
+        ax = fig.add_subplot()
+    else:
+        ax, ax_d = fig.subplots(1, 2, width_ratios=[2.0, 1.0])
+    _draw_top(ax, run, mesh, lo, hi)
+    ax.set_ylabel("north [m] (local)")
+    ax.set_title("Top view over the building footprints (roofs red, walls dark)")
+    if detail is not None:
+        c, half, caption = detail
+        _draw_top(ax_d, run, mesh, c - half, c + half, markers=True)
+        ax_d.set_title(caption, fontsize=9)
+        ax.add_patch(__import__("matplotlib.patches", fromlist=["Rectangle"]).Rectangle(
+            c - half, 2 * half, 2 * half, fill=False, ec="m", lw=1.5, zorder=8))
+    handles, labels = ax.get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", ncol=min(len(labels), 6), fontsize=8)
     return _png(fig)
 
 
@@ -448,7 +490,7 @@ def write_report(run_dir: str | Path, mesh: SemanticMesh | None) -> Path:
     parts.append("<p>Errors are absolute (no alignment), body frame, local east-north-up; recall counts frames "
                  "with 3D position error &lt; d and rotation error &lt; a; NEES of an honest 6-DoF covariance "
                  "is about 6.</p>")
-    figure("Top view", lambda: fig_top_view(run, mesh),
+    figure("Top view", lambda: fig_top_view(run, mesh, errs),
            "Reference (black), GNSS fixes (grey dots) and every estimator; LoD3 solid, LoD2 dashed.")
     if errs:
         figure("Error over time", lambda: fig_error_over_time(run, errs),
