@@ -54,11 +54,21 @@ _LOD_OTHER = re.compile(r"^lod([0-4])\w+$")
 _SKIP = {"appearance", "Appearance", "address", "Address", "genericAttribute", "externalReference",
          "boundedBy_Envelope", "Envelope", "name", "description"}
 _BUILDING = "Building"
+_EVENT_TAGS = ["{*}Building", "{*}Envelope", "{*}cityObjectMember", "{*}featureMember", "{*}member",
+               "{*}featureMembers"]
 _BUILDING_PART = "BuildingPart"
 
 
+_LOCAL_CACHE: dict = {}
+
+
 def _local(tag) -> str:
-    return tag.rsplit("}", 1)[-1] if isinstance(tag, str) else ""
+    name = _LOCAL_CACHE.get(tag)
+    if name is None:
+        name = tag.rsplit("}", 1)[-1] if isinstance(tag, str) else ""
+        if isinstance(tag, str):
+            _LOCAL_CACHE[tag] = name
+    return name
 
 
 def _gml_id(el) -> str | None:
@@ -279,9 +289,10 @@ class _Reader:
         check_prolog(self.path)
         others = 0
         try:
-            ctx = etree.iterparse(str(self.path), events=("end",), resolve_entities=False, no_network=True,
-                                  load_dtd=False, dtd_validation=False, huge_tree=False, remove_comments=True,
-                                  remove_pis=True)
+            # events only for the elements we act on: the Python loop is then cheap
+            ctx = etree.iterparse(str(self.path), events=("end",), tag=_EVENT_TAGS, resolve_entities=False,
+                                  no_network=True, load_dtd=False, dtd_validation=False, huge_tree=False,
+                                  remove_comments=True, remove_pis=True)
             root = None
             for _, el in ctx:
                 name = _local(el.tag)
@@ -299,8 +310,6 @@ class _Reader:
                     el.clear(keep_tail=False)
                     while el.getprevious() is not None:
                         del root[0]
-            if root is None:
-                pass
         except etree.XMLSyntaxError as e:
             raise InputError(self.path, f"malformed XML: {_one_line(e)}") from None
         except OSError as e:

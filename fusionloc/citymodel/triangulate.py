@@ -34,12 +34,14 @@ class TriangulationStats:
 def clean_ring(ring: np.ndarray) -> np.ndarray:
     """Drop the closing point and consecutive duplicates (GML rings repeat the first point at the end)."""
     ring = np.asarray(ring, dtype=np.float64).reshape(-1, 3)
-    if len(ring) == 0:
+    if len(ring) < 2:
         return ring
-    keep = np.ones(len(ring), bool)
-    keep[1:] = np.any(np.abs(np.diff(ring, axis=0)) > 1e-9, axis=1)
-    ring = ring[keep]
-    while len(ring) > 1 and np.all(np.abs(ring[-1] - ring[0]) <= 1e-9):
+    d = np.abs(ring - np.roll(ring, 1, axis=0)).max(axis=1) > 1e-9  # differs from its predecessor (cyclic)
+    if d.all():
+        return ring
+    d[0] = True
+    ring = ring[d]
+    while len(ring) > 1 and np.abs(ring[-1] - ring[0]).max() <= 1e-9:
         ring = ring[:-1]
     return ring
 
@@ -48,8 +50,9 @@ def newell_normal(ring: np.ndarray) -> np.ndarray:
     """Newell's vector: its direction is the ring's normal (right-hand rule), its length twice the area."""
     r = np.asarray(ring, np.float64)
     r = r - r.mean(axis=0)  # centre first: big UTM coordinates would cost precision
-    nxt = np.roll(r, -1, axis=0)
-    return np.cross(r, nxt).sum(axis=0)
+    x, y, z = r[:, 0], r[:, 1], r[:, 2]
+    xn, yn, zn = np.roll(x, -1), np.roll(y, -1), np.roll(z, -1)
+    return np.array([(y * zn - z * yn).sum(), (z * xn - x * zn).sum(), (x * yn - y * xn).sum()])
 
 
 def ring_area(ring: np.ndarray) -> float:
@@ -88,7 +91,8 @@ def triangulate_polygon(exterior: np.ndarray, interiors=()) -> tuple[np.ndarray,
         n_fit = -n_fit
     # the in-plane axes with (u, v, n_fit) right-handed, so the exterior keeps its winding in 2D
     u = vt[0]
-    v = np.cross(n_fit, u)
+    v = np.array([n_fit[1] * u[2] - n_fit[2] * u[1], n_fit[2] * u[0] - n_fit[0] * u[2],
+                  n_fit[0] * u[1] - n_fit[1] * u[0]])
     local = pts - centre
     xy = np.column_stack([local @ u, local @ v])
     ends = np.cumsum([len(ext)] + [len(h) for h in holes]).astype(np.uint32)
