@@ -5,7 +5,7 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 import pytest
-from gtsam.symbol_shorthand import C, V, X
+from gtsam.symbol_shorthand import C, V, W, X
 
 from fusionloc.fusion.config import FusionConfig
 from fusionloc.geometry import se3_exp
@@ -17,13 +17,14 @@ EPS = 1e-6
 
 
 def _random_state(rng) -> State:
-    return State(se3_exp(np.r_[rng.normal(0, 0.8, 3), rng.normal(0, 20, 3)]), rng.normal(0, 5, 3))
+    return State(se3_exp(np.r_[rng.normal(0, 0.8, 3), rng.normal(0, 20, 3)]), rng.normal(0, 5, 3),
+                 rng.normal(0, 0.3, 3))
 
 
-def _num_jac(f, x0: State, dim=9) -> np.ndarray:
+def _num_jac(f, x0: State, dim=12) -> np.ndarray:
     cols = []
     for i in range(dim):
-        d = np.zeros(9)
+        d = np.zeros(12)
         d[i] = EPS
         cols.append((f(x0.retract(d)) - f(x0.retract(-d))) / (2 * EPS))
     return np.column_stack(cols)
@@ -50,6 +51,7 @@ def _values(state: State, k: int = 0, values=None) -> gtsam.Values:
     v = values if values is not None else gtsam.Values()
     v.insert(X(k), state.pose)
     v.insert(V(k), state.v)
+    v.insert(W(k), state.w)
     return v
 
 
@@ -90,7 +92,7 @@ def test_gnss_linearize_and_factor_jacobians(seed):
     np.testing.assert_allclose(H, _num_jac(lambda s: m.linearize(s).r, x), atol=1e-6)
     np.testing.assert_allclose(R, np.diag([9.0, 9.0, 36.0]))
     values = _values(x)
-    (f,) = m.factors(StateKeys(X(0), V(0)), robust=False)
+    (f,) = m.factors(StateKeys(X(0), V(0), W(0)), robust=False)
     np.testing.assert_allclose(f.unwhitenedError(values), r, atol=1e-9)
     (Hf,) = _factor_jacobians(f, values)
     np.testing.assert_allclose(Hf, H[:, :6], atol=1e-6)
@@ -116,13 +118,13 @@ def test_mapfix_jacobians_and_prior_equivalence(seed):
     np.testing.assert_allclose(H, _num_jac(lambda s: m.linearize(s).r, x), atol=1e-5)
     # the fast graph form (a prior on the body pose) has the same Mahalanobis distance as the camera form
     values = _values(x)
-    (f,) = m.factors(StateKeys(X(0), V(0)), robust=False)
+    (f,) = m.factors(StateKeys(X(0), V(0), W(0)), robust=False)
     np.testing.assert_allclose(2 * f.error(values), r @ np.linalg.solve(R, r), rtol=1e-8)
     (Hf,) = _factor_jacobians(f, values)
     np.testing.assert_allclose(Hf, _num_jac_factor(f, values, X(0), 6), atol=1e-5)
     # self-calibration form: a CustomFactor on (pose, mount)
     values.insert(C(0), gtsam.Pose3(Tbc))
-    (fc,) = m.factors(StateKeys(X(0), V(0)), calib_key=C(0), robust=False)
+    (fc,) = m.factors(StateKeys(X(0), V(0), W(0)), calib_key=C(0), robust=False)
     np.testing.assert_allclose(fc.unwhitenedError(values), r, atol=1e-9)
     HT, HC = _factor_jacobians(fc, values)
     np.testing.assert_allclose(HT, _num_jac_factor(fc, values, X(0), 6), atol=1e-5)
@@ -145,14 +147,16 @@ def test_motion_jacobians(seed):
     rng = np.random.default_rng(seed)
     xi, xj = _random_state(rng), _random_state(rng)
     mm = ConstantVelocity(0.5, FusionConfig().motion)
-    e, A, B = mm.error(xi.pose, xi.v, xj.pose, xj.v)
-    np.testing.assert_allclose(A, _num_jac(lambda s: mm.error(s.pose, s.v, xj.pose, xj.v)[0], xi), atol=1e-5)
-    np.testing.assert_allclose(B, _num_jac(lambda s: mm.error(xi.pose, xi.v, s.pose, s.v)[0], xj), atol=1e-5)
+    e, A, B = mm.error(xi.pose, xi.v, xi.w, xj.pose, xj.v, xj.w)
+    np.testing.assert_allclose(A, _num_jac(lambda s: mm.error(s.pose, s.v, s.w, xj.pose, xj.v, xj.w)[0], xi),
+                               atol=1e-5)
+    np.testing.assert_allclose(B, _num_jac(lambda s: mm.error(xi.pose, xi.v, xi.w, s.pose, s.v, s.w)[0], xj),
+                               atol=1e-5)
     values = _values(xj, 1, _values(xi, 0))
-    (f,) = mm.factors(StateKeys(X(0), V(0)), StateKeys(X(1), V(1)))
+    (f,) = mm.factors(StateKeys(X(0), V(0), W(0)), StateKeys(X(1), V(1), W(1)))
     np.testing.assert_allclose(f.unwhitenedError(values), e, atol=1e-9)
     blocks = _factor_jacobians(f, values)
-    for blk, key, dim in zip(blocks, [X(0), V(0), X(1), V(1)], [6, 3, 6, 3]):
+    for blk, key, dim in zip(blocks, [X(0), V(0), W(0), X(1), V(1), W(1)], [6, 3, 3, 6, 3, 3]):
         np.testing.assert_allclose(blk, _num_jac_factor(f, values, key, dim), atol=1e-5)
 
 
@@ -161,7 +165,7 @@ def test_motion_predict_is_exact_for_constant_twist_and_f_matches_numeric():
     x = _random_state(rng)
     mm = ConstantVelocity(0.7)
     pred, F, Q = mm.predict(x)
-    e, _, _ = mm.error(x.pose, x.v, pred.pose, pred.v)
+    e, _, _ = mm.error(x.pose, x.v, x.w, pred.pose, pred.v, pred.w)
     np.testing.assert_allclose(e, 0, atol=1e-9)
     # F maps a perturbation of x to the perturbation of the prediction
     Fn = _num_jac(lambda s: pred.local(mm.predict(s)[0]), x)
@@ -172,9 +176,9 @@ def test_motion_predict_is_exact_for_constant_twist_and_f_matches_numeric():
 def test_state_prior_jacobian():
     rng = np.random.default_rng(4)
     x, x0 = _random_state(rng), _random_state(rng)
-    p = StatePrior(0.0, x0, np.eye(9))
+    p = StatePrior(0.0, x0, np.eye(12))
     r, H, _ = p.linearize(x)
     np.testing.assert_allclose(H, _num_jac(lambda s: p.linearize(s).r, x), atol=1e-5)
     values = _values(x)
-    fp, fv = p.factors(StateKeys(X(0), V(0)))
-    np.testing.assert_allclose(np.r_[fp.unwhitenedError(values), fv.unwhitenedError(values)], r, atol=1e-9)
+    fs = p.factors(StateKeys(X(0), V(0), W(0)))
+    np.testing.assert_allclose(np.concatenate([f.unwhitenedError(values) for f in fs]), r, atol=1e-9)

@@ -135,7 +135,10 @@ def initial_states(tl: Timeline, cfg: FusionConfig, outlier_gate_m: float = 3.0)
             poses[inside] = interpolate_poses(tl.times[idx], P, tl.times[inside])
     pos = poses[:, :3, 3]
     vel_w = np.gradient(pos, tl.times, axis=0) if M > 1 else np.zeros((1, 3))
-    return [State(poses[k], poses[k, :3, :3].T @ vel_w[k]) for k in range(M)]
+    yaw = np.unwrap(np.arctan2(poses[:, 1, 0], poses[:, 0, 0]))
+    yaw_rate = np.gradient(yaw, tl.times) if M > 1 else np.zeros(1)
+    return [State(poses[k], poses[k, :3, :3].T @ vel_w[k], np.array([0.0, 0.0, yaw_rate[k]]))
+            for k in range(M)]
 
 
 class CausalInitializer:
@@ -169,9 +172,10 @@ class CausalInitializer:
         R = Rotation.from_euler("z", yaw).as_matrix()
         p = self.gnss[-1].body_position(R)
         sy = np.arctan2(2 * sig_h, span)
+        mc = self.cfg.motion
         sd = np.r_[np.deg2rad(5.0), np.deg2rad(5.0), sy, 2 * np.sqrt(np.diag(self.gnss[-1].R)),
-                   np.maximum(self.cfg.motion.first_velocity_sigma * np.asarray(self.cfg.motion.accel_axis_scale),
-                              0.5)]
+                   np.maximum(mc.first_velocity_sigma * np.asarray(mc.accel_axis_scale), 0.5),
+                   np.deg2rad(mc.first_rate_sigma_deg) * np.asarray(mc.angular_axis_scale)]
         self._prior_cov = np.diag(sd ** 2)
         return State(make_T(R, p), v_body)
 

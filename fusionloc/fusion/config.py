@@ -59,21 +59,24 @@ class MapFixModelConfig(_Strict):
 
 
 class MotionModelConfig(_Strict):
-    """Constant velocity in the body frame, driven by white acceleration and angular-rate noise.
+    """Constant body twist (velocity and angular rate in the body frame), driven by white noise.
 
-    Spectral densities: position/velocity random walk from ``accel_sigma`` (m/s^2/sqrt(Hz)), attitude
-    random walk from ``gyro_sigma_deg`` (deg/s/sqrt(Hz)).  Vehicles: lateral/vertical accelerations are
-    smaller than longitudinal ones, so the axes are scaled per body axis (x forward, y left, z up)."""
+    Spectral densities: linear acceleration ``accel_sigma`` (m/s^2/sqrt(Hz)) and angular acceleration
+    ``angular_accel_sigma_deg`` (deg/s^2/sqrt(Hz)), scaled per body axis (x forward, y left, z up): a car
+    accelerates and yaws much more than it slips sideways, bounces or rolls."""
 
     accel_sigma: float = Field(1.0, gt=0)
-    accel_axis_scale: tuple[float, float, float] = (1.0, 0.5, 0.2)
-    gyro_sigma_deg: float = Field(5.0, gt=0)
-    gyro_axis_scale: tuple[float, float, float] = (0.2, 0.2, 1.0)
-    max_dt: float = Field(5.0, gt=0, description="gaps longer than this are bridged with max_dt's noise "
-                          "scaled by dt (the motion model is weak over long gaps)")
+    accel_axis_scale: tuple[float, float, float] = (1.0, 0.3, 0.2)
+    angular_accel_sigma_deg: float = Field(10.0, gt=0)
+    angular_axis_scale: tuple[float, float, float] = (0.2, 0.2, 1.0)
+    max_dt: float = Field(5.0, gt=0, description="gaps longer than this get their noise inflated by "
+                          "dt / max_dt on top (the model is weak over long gaps)")
     first_pose_sigma_m: float = Field(50.0, gt=0, description="weak prior on the first pose (position)")
     first_pose_sigma_deg: float = Field(180.0, gt=0, description="weak prior on the first pose (rotation)")
-    first_velocity_sigma: float = Field(20.0, gt=0, description="weak prior on the first velocity (m/s)")
+    first_velocity_sigma: float = Field(20.0, gt=0, description="weak prior on the first velocity (m/s), "
+                                        "scaled per axis by accel_axis_scale")
+    first_rate_sigma_deg: float = Field(30.0, gt=0, description="weak prior on the first angular rate "
+                                        "(deg/s), scaled per axis by angular_axis_scale")
 
 
 class Isam2Config(_Strict):

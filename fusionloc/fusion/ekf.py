@@ -1,6 +1,7 @@
 """Iterated extended Kalman filter after Vogel et al. (2018), on FilterPy's ExtendedKalmanFilter.
 
-State: the nominal ``State(T_world_body, v_body)`` with a 9-dim error state [dtheta, dp, dv] (right
+State: the nominal ``State(T_world_body, v_body, w_body)`` (position, attitude, body velocity and the
+angular rate of the constant-twist model) with a 12-dim error state [dtheta, dp, dv, dw] (right
 perturbation, GTSAM's tangent), so attitude is handled as an error state.  FilterPy keeps the error
 state ``x`` (reset to zero after each injection), its covariance ``P`` and the process matrices; the
 nominal state lives beside it.  The process model and every measurement are the same plug-ins the

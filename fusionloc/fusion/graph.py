@@ -1,4 +1,4 @@
-"""GTSAM factor graph over (Pose3 T_world_body, Vector3 v_body) per state: batch LM smoother and iSAM2.
+"""GTSAM factor graph over (Pose3 T_world_body, Vector3 v_body, Vector3 w_body) per state: batch LM smoother and iSAM2.
 
 The batch smoother uses every measurement for every pose (offline).  iSAM2 is causal: the pose it reports
 for a frame is the estimate right after that frame's measurements were added (the filtering estimate of
@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import C, V, X
+from gtsam.symbol_shorthand import C, V, W, X
 
 from fusionloc.fusion.common import Timeline, initial_states
 from fusionloc.fusion.config import FusionConfig
@@ -36,7 +36,7 @@ class GraphResult:
 
 
 def _keys(k: int) -> StateKeys:
-    return StateKeys(X(k), V(k))
+    return StateKeys(X(k), V(k), W(k))
 
 
 def _mount_prior(T_body_cam: np.ndarray, cfg: FusionConfig) -> gtsam.NonlinearFactor:
@@ -63,6 +63,7 @@ def build_graph(tl: Timeline, init: list[State], T_body_cam: np.ndarray, cfg: Fu
     for k in range(len(tl.times)):
         values.insert(X(k), init[k].pose)
         values.insert(V(k), init[k].v)
+        values.insert(W(k), init[k].w)
         if k:
             for f in ConstantVelocity(tl.times[k] - tl.times[k - 1], cfg.motion).factors(_keys(k - 1), _keys(k)):
                 graph.add(f)
@@ -114,7 +115,7 @@ def _rebuild_measurements(tl: Timeline, cfg: FusionConfig) -> Timeline:
 
 
 def _states(values: gtsam.Values, M: int) -> list[State]:
-    return [State(values.atPose3(X(k)).matrix(), values.atVector(V(k))) for k in range(M)]
+    return [State(values.atPose3(X(k)).matrix(), values.atVector(V(k)), values.atVector(W(k))) for k in range(M)]
 
 
 def solve_batch(tl: Timeline, T_body_cam: np.ndarray, cfg: FusionConfig,
@@ -195,15 +196,17 @@ def solve_isam2(tl: Timeline, T_body_cam: np.ndarray, cfg: FusionConfig, causal_
             guess, _, _ = mm.predict(prev)
             fix = next((m for m in ms if isinstance(m, MapFixMeasurement)), None)
             if fix is not None:  # a map fix is a far better starting point than the prediction
-                guess = State(fix.body_pose(), guess.v)
+                guess = State(fix.body_pose(), guess.v, guess.w)
         for f in _unary_factors(tl, k, calib, True):
             graph.add(f)
         values.insert(X(k), guess.pose)
         values.insert(V(k), guess.v)
+        values.insert(W(k), guess.w)
         isam.update(graph, values)
         for _ in range(cfg.isam2.extra_updates):
             isam.update()
-        prev = State(isam.calculateEstimatePose3(X(k)).matrix(), isam.calculateEstimateVector(V(k)))
+        prev = State(isam.calculateEstimatePose3(X(k)).matrix(), isam.calculateEstimateVector(V(k)),
+                     isam.calculateEstimateVector(W(k)))
         states[k] = prev
         if cfg.covariance and want_cov[k]:
             cov[k] = isam.marginalCovariance(X(k))

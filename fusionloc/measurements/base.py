@@ -4,17 +4,19 @@ One object per measurement serves both estimators, so that their comparison is f
 
 - ``factors(keys, calib_key=None)`` gives GTSAM factors on the state variables of its time;
 - ``linearize(state)`` gives ``Linearization(r, H, R)`` for the filter: the residual r = h(x) (-) z in the
-  measurement's own tangent space, its Jacobian H with respect to the 9-dim error state and the noise R.
+  measurement's own tangent space, its Jacobian H with respect to the 12-dim error state and the noise R.
 
-The common state at one time is ``State(T_world_body, v_body)``; its error state is
-``[dtheta (3), dp (3), dv (3)]`` with right perturbation ``T = T_hat * Exp([dtheta, dp])``, ``v = v_hat + dv``,
-i.e. exactly GTSAM's tangent of (Pose3, Vector3), so the Jacobians of both estimators are the same numbers.
+The common state at one time is ``State(T_world_body, v_body, w_body)`` (position, attitude, body velocity
+and body angular rate: a constant body twist predicts a turning car, a random-walk attitude does not);
+its error state is ``[dtheta (3), dp (3), dv (3), dw (3)]`` with right perturbation
+``T = T_hat * Exp([dtheta, dp])``, ``v = v_hat + dv``, ``w = w_hat + dw``, i.e. exactly GTSAM's tangent of
+(Pose3, Vector3, Vector3), so the Jacobians of both estimators are the same numbers.
 """
 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import gtsam
@@ -22,15 +24,17 @@ import numpy as np
 
 from fusionloc.fusion.config import RobustConfig
 
-STATE_DIM = 9
+STATE_DIM = 12
 
 
 @dataclass(frozen=True)
 class State:
-    """T_world_body (4,4) and the body-frame velocity v_body (3,) m/s (x forward, y left, z up)."""
+    """T_world_body (4,4), body-frame velocity v (3,) m/s and angular rate w (3,) rad/s
+    (body x forward, y left, z up)."""
 
     T: np.ndarray
     v: np.ndarray
+    w: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
     @property
     def pose(self) -> gtsam.Pose3:
@@ -38,11 +42,11 @@ class State:
 
     def retract(self, delta: np.ndarray) -> "State":
         delta = np.asarray(delta, float)
-        return State(self.pose.retract(delta[:6]).matrix(), self.v + delta[6:9])
+        return State(self.pose.retract(delta[:6]).matrix(), self.v + delta[6:9], self.w + delta[9:12])
 
     def local(self, other: "State") -> np.ndarray:
         """The error state d with other = self.retract(d)."""
-        return np.concatenate([self.pose.localCoordinates(other.pose), other.v - self.v])
+        return np.concatenate([self.pose.localCoordinates(other.pose), other.v - self.v, other.w - self.w])
 
 
 class StateKeys(NamedTuple):
@@ -50,10 +54,11 @@ class StateKeys(NamedTuple):
 
     pose: int
     vel: int
+    rate: int
 
 
 class Linearization(NamedTuple):
-    """r = h(x) (-) z (m,), H = dr/d(error state) (m, 9) or (m, 9+6) with a mount block, R (m, m)."""
+    """r = h(x) (-) z (m,), H = dr/d(error state) (m, 12), R (m, m)."""
 
     r: np.ndarray
     H: np.ndarray
@@ -84,10 +89,10 @@ class Measurement(ABC):
 
     @abstractmethod
     def linearize(self, state: State) -> Linearization:
-        """Residual, Jacobian with respect to the 9-dim error state, and noise at ``state``."""
+        """Residual, Jacobian with respect to the 12-dim error state, and noise at ``state``."""
 
     def nis(self, state: State, P: np.ndarray) -> float:
-        """Normalised innovation squared of this measurement against a state with covariance P (9x9)."""
+        """Normalised innovation squared of this measurement against a state with covariance P (12x12)."""
         r, H, R = self.linearize(state)
         S = H @ P @ H.T + R
         return float(r @ np.linalg.solve(S, r))

@@ -34,7 +34,7 @@ class GnssMeasurement(Measurement):
     def linearize(self, state: State) -> Linearization:
         Rwb, p = state.T[:3, :3], state.T[:3, 3]
         r = p + Rwb @ self.lever_arm - self.z
-        H = np.zeros((3, 9))
+        H = np.zeros((3, 12))
         H[:, :3] = -Rwb @ skew(self.lever_arm)
         H[:, 3:6] = Rwb
         return Linearization(r, H, self.R)

@@ -69,6 +69,6 @@ class MapFixMeasurement(Measurement):
 
     def linearize(self, state: State) -> Linearization:
         e, HT, _ = self.error(state.pose, self.C)
-        H = np.zeros((6, 9))
+        H = np.zeros((6, 12))
         H[:, :6] = HT
         return Linearization(e, H, self.R)
