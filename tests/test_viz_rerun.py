@@ -97,3 +97,37 @@ def test_logger_without_sinks_is_a_noop(tmp_path):
     logger.log_errors("x", 0.0, 1.0, 1.0)
     logger.close()
     assert not list(tmp_path.iterdir())
+
+
+def test_columnar_series_match_the_per_frame_calls(tmp_path):
+    from fusionloc.viz.rerun_log import RerunLogger
+
+    rng = np.random.default_rng(0)
+    n = 50
+    t = np.arange(n) * 0.5
+    h, rot = rng.random(n), rng.random(n)
+    pos = rng.normal(size=(n, 3))
+    A = rng.normal(size=(n, 3, 3))
+    cov = A @ np.transpose(A, (0, 2, 1)) + 0.1 * np.eye(3)
+    cov[7] = np.nan  # skipped
+    with RerunLogger(save=tmp_path / "cols.rrd") as lg:
+        lg.log_error_series("col", t, h, rot)
+        lg.log_covariances("col", t, pos, cov)
+        for k in range(n):
+            lg.log_errors("row", t[k], h[k], rot[k])
+            lg.log_covariance("row", t[k], pos[k], cov[k])
+    ch = _chunks(tmp_path / "cols.rrd")
+    for comp in ("h", "rot_deg"):
+        a = _column(ch, f"/errors/col/{comp}", "Scalars:scalars")
+        b = _column(ch, f"/errors/row/{comp}", "Scalars:scalars")
+        assert len(a) == n and np.allclose(np.ravel(a), np.ravel(b))
+    hs_c = np.array(_column(ch, "/world/covariance/col", "Ellipsoids3D:half_sizes")).reshape(-1, 3)
+    hs_r = np.array(_column(ch, "/world/covariance/row", "Ellipsoids3D:half_sizes")).reshape(-1, 3)
+    assert len(hs_c) == n - 1 and np.allclose(hs_c, hs_r)
+    # the ellipsoid's axes reproduce the covariance: R diag((hs/3)^2) R^T
+    from scipy.spatial.transform import Rotation
+
+    q = np.array(_column(ch, "/world/covariance/col", "Ellipsoids3D:quaternions")).reshape(-1, 4)
+    R = Rotation.from_quat(q).as_matrix()
+    rebuilt = R @ np.apply_along_axis(np.diag, 1, (hs_c / 3.0) ** 2) @ np.transpose(R, (0, 2, 1))
+    assert np.allclose(rebuilt, np.delete(cov, 7, axis=0), atol=1e-4)

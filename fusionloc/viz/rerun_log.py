@@ -109,9 +109,10 @@ class RerunLogger:
         ok = np.isfinite(p).all(axis=1)
         self.rec.log(f"world/trajectories/{name}",
                      rr.LineStrips3D([p[ok]], colors=[color], radii=[0.08], labels=[name]), static=True)
-        for k in np.nonzero(ok)[0]:
-            self._time(traj.t[k])
-            self.rec.log(f"world/trajectories/{name}/pose", rr.Points3D([p[k]], colors=[color], radii=[0.4]))
+        ent = f"world/trajectories/{name}/pose"
+        self.rec.log(ent, rr.Points3D.from_fields(colors=[color], radii=[0.4]), static=True)
+        self.rec.send_columns(ent, indexes=[rr.TimeColumn(TIME, duration=np.asarray(traj.t, float)[ok])],
+                              columns=rr.Points3D.columns(positions=p[ok]))
 
     def log_frame(self, index: int, t: float, camera: CameraModel, T_world_cam: np.ndarray, image: np.ndarray,
                   virtual_image: np.ndarray | None = None, edges_uv: np.ndarray | None = None,
@@ -141,22 +142,64 @@ class RerunLogger:
             uv = np.asarray(edges_uv, float).reshape(-1, 2)
             self.rec.log(f"world/{name}/image/edges", rr.Points2D(uv, colors=[(0, 255, 255)], radii=[0.6]))
 
+    def _series_style(self, name: str) -> None:
+        if name in self.error_series:
+            return
+        rr = self._rr
+        self.error_series.append(name)
+        color = estimator_color(name.split("/")[-1])
+        self.rec.log(f"errors/{name}/h", rr.SeriesLines(colors=[color], names=[f"{name} horizontal [m]"]),
+                     static=True)
+        self.rec.log(f"errors/{name}/rot_deg", rr.SeriesLines(colors=[color], names=[f"{name} rotation [deg]"]),
+                     static=True)
+
     def log_errors(self, name: str, t: float, h_err_m: float, rot_err_deg: float) -> None:
         """Horizontal (m) and rotation (deg) error of one estimate at time t."""
         if not self.enabled:
             return
         rr = self._rr
         name = _clean(name)
-        if name not in self.error_series:
-            self.error_series.append(name)
-            color = estimator_color(name.split("/")[-1])
-            self.rec.log(f"errors/{name}/h", rr.SeriesLines(colors=[color], names=[f"{name} horizontal [m]"]),
-                         static=True)
-            self.rec.log(f"errors/{name}/rot_deg", rr.SeriesLines(colors=[color], names=[f"{name} rotation [deg]"]),
-                         static=True)
+        self._series_style(name)
         self._time(t)
         self.rec.log(f"errors/{name}/h", rr.Scalars([float(h_err_m)]))
         self.rec.log(f"errors/{name}/rot_deg", rr.Scalars([float(rot_err_deg)]))
+
+    def log_error_series(self, name: str, t: np.ndarray, h_err_m: np.ndarray, rot_err_deg: np.ndarray) -> None:
+        """:meth:`log_errors` for a whole trajectory at once (columnar: fast for long drives)."""
+        if not self.enabled:
+            return
+        rr = self._rr
+        name = _clean(name)
+        self._series_style(name)
+        t = np.asarray(t, float)
+        for comp, v in (("h", h_err_m), ("rot_deg", rot_err_deg)):
+            v = np.asarray(v, float)
+            ok = np.isfinite(v)
+            self.rec.send_columns(f"errors/{name}/{comp}", indexes=[rr.TimeColumn(TIME, duration=t[ok])],
+                                  columns=rr.Scalars.columns(scalars=v[ok]))
+
+    def log_covariances(self, name: str, t: np.ndarray, positions: np.ndarray, cov3: np.ndarray) -> None:
+        """:meth:`log_covariance` for a whole trajectory at once; frames with a non-finite cov are skipped."""
+        if not self.enabled:
+            return
+        rr = self._rr
+        from scipy.spatial.transform import Rotation
+
+        cov3 = np.asarray(cov3, float)
+        positions = np.asarray(positions, float)
+        ok = np.isfinite(cov3).all(axis=(1, 2)) & np.isfinite(positions).all(axis=1)
+        if not ok.any():
+            return
+        w, V = np.linalg.eigh(0.5 * (cov3[ok] + np.transpose(cov3[ok], (0, 2, 1))))
+        V[np.linalg.det(V) < 0, :, 0] *= -1
+        name = _clean(name)
+        ent = f"world/covariance/{name}"
+        self.rec.log(ent, rr.Ellipsoids3D.from_fields(colors=[estimator_color(name.split("/")[-1])],
+                                                      fill_mode=rr.components.FillMode.MajorWireframe), static=True)
+        self.rec.send_columns(ent, indexes=[rr.TimeColumn(TIME, duration=np.asarray(t, float)[ok])],
+                              columns=rr.Ellipsoids3D.columns(
+                                  centers=positions[ok], half_sizes=COV_SIGMAS * np.sqrt(np.maximum(w, 0.0)),
+                                  quaternions=Rotation.from_matrix(V).as_quat()))
 
     def log_covariance(self, name: str, t: float, position: np.ndarray, cov3: np.ndarray) -> None:
         """The position covariance (world axes, m^2) as a 3-sigma ellipsoid around ``position``."""
