@@ -83,3 +83,57 @@ def real_image(render, seed: int = 0) -> np.ndarray:
     img = np.where(render.hit[..., None], img, sky)
     img += rng.normal(0, 3.0, img.shape).astype(np.float32)
     return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def write_ply(path, mesh: SemanticMesh) -> None:
+    """ASCII PLY with a per-face ``class`` property (what fusionloc's mesh reader takes)."""
+    with open(path, "w") as f:
+        f.write(f"ply\nformat ascii 1.0\nelement vertex {len(mesh.vertices)}\nproperty double x\nproperty double y\n"
+                f"property double z\nelement face {mesh.n_triangles}\nproperty list uchar int vertex_indices\n"
+                "property uchar class\nend_header\n")
+        for v in mesh.vertices:
+            f.write(f"{v[0]:.4f} {v[1]:.4f} {v[2]:.4f}\n")
+        for t, c in zip(mesh.triangles, mesh.tri_class):
+            f.write(f"3 {t[0]} {t[1]} {t[2]} {int(c)}\n")
+
+
+def write_box_drive(root, frames: int = 3, width: int = 320, height: int = 256):
+    """A drive folder over the street scene: LoD3 = boxes with window boxes, LoD2 = the boxes alone; images are
+    'photos' of the LoD3 scene from the reference poses; masks binary 0/255."""
+    from pathlib import Path
+
+    from PIL import Image
+
+    from fusionloc.datasets.drive import write_drive_tables
+    from fusionloc.geometry import inv_T
+    from fusionloc.render.camera import VirtualCamera
+    from fusionloc.render.images import building_mask
+    from fusionloc.types import GnssFix, Trajectory
+
+    root = Path(root)
+    (root / "images").mkdir(parents=True, exist_ok=True)
+    (root / "masks").mkdir(exist_ok=True)
+    (root / "models").mkdir(exist_ok=True)
+    lod3 = street_mesh()
+    lod2 = lod3.select(lod3.tri_class != SurfaceClass.WINDOW)
+    write_ply(root / "models" / "lod3.ply", lod3)
+    write_ply(root / "models" / "lod2.ply", lod2)
+    vc = VirtualCamera(lod3)
+    cam = camera(width, height)
+    T_body_cam = np.eye(4)
+    T_body_cam[:3, :3] = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+    rows, poses, ts = [], [], []
+    for k in range(frames):
+        T_cam = true_pose(3.0 + 4.0 * k)
+        r = vc.render(cam, T_cam)
+        Image.fromarray(real_image(r, k)).save(root / "images" / f"{k:04d}.png")
+        Image.fromarray(building_mask(r).astype(np.uint8) * 255).save(root / "masks" / f"{k:04d}.png")
+        rows.append((0.5 * k, f"images/{k:04d}.png", f"masks/{k:04d}.png"))
+        poses.append(T_cam @ inv_T(T_body_cam))
+        ts.append(0.5 * k)
+    ref = Trajectory(np.array(ts), np.array(poses), name="reference")
+    gnss = [GnssFix(t, P[:3, 3].copy(), np.array([1.0, 1.0, 2.0])) for t, P in zip(ts, poses)]
+    write_drive_tables(root, name="box_street", crs="EPSG:25832", origin=np.zeros(3), camera=cam, T_body_cam=T_body_cam,
+                       lever_arm=np.zeros(3), frames=rows, gnss=gnss, reference=ref,
+                       models={2: "models/lod2.ply", 3: "models/lod3.ply"})
+    return root
