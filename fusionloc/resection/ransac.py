@@ -123,20 +123,24 @@ def _score(T, xyz, xn, f, thr2):
     return float(np.sum(e2)), e2 < thr2
 
 
-def _local_optimisation(T, xyz, xn, f, thr2, inl, ideal_cam, uv_ideal, cfg, rounds=4):
-    """Re-fit on the inliers, re-select them, repeat while the consensus grows (LO-RANSAC)."""
+def _local_optimisation(T, xyz, xn, f, thr2, inl, ideal_cam, uv_ideal, cfg, schedule=(4.0, 2.0, 1.0, 1.0)):
+    """LO-RANSAC: re-fit on the points within a shrinking threshold (4, 2, 1, 1 x thr), keeping the
+    best MSAC score.  The wide first pass pulls a hypothesis out of a wrong basin that a re-fit on its
+    own consensus alone would keep (near points with 10+ px errors from a slightly wrong pose)."""
     best_T, (best_s, best_inl) = T, _score(T, xyz, xn, f, thr2)
-    for _ in range(rounds):
-        idx = np.flatnonzero(best_inl)
+    cur = T
+    for mult in schedule:
+        e = reprojection_errors(cur, xyz, xn, f)
+        idx = np.flatnonzero(e * e < thr2 * mult * mult)
         if len(idx) < 6:
-            break
-        adj = gauss_markov(uv_ideal[idx], xyz[idx], ideal_cam, best_T, cfg, max_iterations=10, statistics=False)
+            continue
+        adj = gauss_markov(uv_ideal[idx], xyz[idx], ideal_cam, cur, cfg, max_iterations=10, statistics=False)
         if not adj.ok and not adj.reason.startswith("no convergence"):
-            break
-        s, inl_new = _score(adj.T_world_cam, xyz, xn, f, thr2)
-        if s >= best_s:
-            break
-        best_T, best_s, best_inl = adj.T_world_cam, s, inl_new
+            continue
+        cur = adj.T_world_cam
+        s, inl_new = _score(cur, xyz, xn, f, thr2)
+        if s < best_s:
+            best_T, best_s, best_inl = cur, s, inl_new
     return best_T, best_s, best_inl
 
 
