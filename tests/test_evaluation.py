@@ -53,7 +53,8 @@ def test_known_offsets_split_into_along_cross_vertical_and_rotation():
     assert m["recall"] == {"0.25m_0.5deg": 0.0, "0.5m_1deg": 0.0, "1m_2deg": 1.0, "5m_5deg": 1.0}
     # a constant offset has no relative error; the heading error turns a 10 m segment by 0.75 deg
     assert m["rel_error_per_10m"] == pytest.approx(2 * 10.0 * np.sin(np.radians(0.75) / 2))
-    assert evaluate(shifted(ref, d_world=(3.0, 1.0, 0.0)), ref, 1.0)["rel_error_per_10m"] == pytest.approx(0.0, abs=1e-9)
+    m_offset = evaluate(shifted(ref, d_world=(3.0, 1.0, 0.0)), ref, 1.0)
+    assert m_offset["rel_error_per_10m"] == pytest.approx(0.0, abs=1e-9)
     assert m["nees_mean"] is None and m["availability"] == 0.8 and m["frames"] == len(ref)
     json.dumps(m, allow_nan=False)  # strictly JSON-serialisable
 

@@ -9,7 +9,6 @@ import re
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from fusionloc.datasets.tum import write_tum
 from fusionloc.evaluation import evaluate
