@@ -1,0 +1,151 @@
+"""The synthetic world: a seeded city (LoD2 + LoD3 models), a richer true world, a drive through it with
+photo-like images, masks, true poses and urban GNSS, written as a drive folder (fusionloc.datasets.drive).
+
+    simulate_drive(out_dir, preset="canyon", frames=60, seed=0, width=616, height=514, rate_hz=2.0) -> Path
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["PRESETS", "CityConfig", "CitySpec", "generate_city", "lod2", "lod3", "simulate_drive", "default_camera"]
+
+log = logging.getLogger("fusionloc.synthetic")
+
+_LAZY = {"PRESETS", "CityConfig", "CitySpec", "generate_city", "lod2", "lod3"}
+
+
+def __getattr__(name):  # keep `import fusionloc.datasets.synthetic` light for the CLI
+    if name in _LAZY:
+        from fusionloc.datasets.synthetic import city
+
+        return getattr(city, name)
+    raise AttributeError(name)
+
+#: seconds per stage of the last simulate_drive call (for bench/simulate.py)
+LAST_TIMING: dict[str, float] = {}
+
+
+def default_camera(width: int = 616, height: int = 514, dist=(0.0, 0.0, 0.0, 0.0, 0.0)):
+    """A ~65 deg horizontal field of view pinhole, principal point at the image centre."""
+    from fusionloc.types import CameraModel
+
+    f = 0.8 * width
+    return CameraModel(width, height, f, f, (width - 1) / 2.0, (height - 1) / 2.0, tuple(float(x) for x in dist))
+
+
+def simulate_drive(out_dir, preset: str = "canyon", frames: int = 60, seed: int = 0, width: int = 616,
+                   height: int = 514, rate_hz: float = 2.0, *, mount: str = "forward", gnss_rate_hz: float = 5.0,
+                   distortion=(0.0, 0.0, 0.0, 0.0, 0.0), gnss_model=None, write_cityjson: bool = True,
+                   progress: bool = False) -> Path:
+    """Simulate a drive and write it as a drive folder; returns the folder.  Deterministic for a seed."""
+    import cv2
+
+    from fusionloc.citymodel.writers import write_cityjson as _write_cityjson
+    from fusionloc.datasets.synthetic.city import PRESETS, generate_city, lod2, lod3
+    from fusionloc.citymodel.writers import write_citygml
+    from fusionloc.datasets.drive import write_drive_tables
+    from fusionloc.datasets.synthetic.geom import buildings_to_mesh
+    from fusionloc.datasets.synthetic.gnss import GnssErrorModel, antenna_positions, hidden_sky_fraction, \
+        simulate_gnss
+    from fusionloc.datasets.synthetic.images import PhotoRenderer
+    from fusionloc.datasets.synthetic.trajectory import camera_mount, plan_drive
+    from fusionloc.datasets.synthetic.world import build_true_world
+    from fusionloc.errors import ConfigError
+    from fusionloc.render import VirtualCamera
+
+    if preset not in PRESETS:
+        raise ConfigError(f"unknown preset '{preset}' (have {', '.join(PRESETS)})")
+    if frames < 1 or width < 16 or height < 16 or rate_hz <= 0:
+        raise ConfigError("simulate: frames >= 1, width/height >= 16 and rate_hz > 0 are required")
+    t_start = time.perf_counter()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg = PRESETS[preset]
+    duration = (frames - 1) / rate_hz
+    rng_drive = np.random.default_rng(np.random.SeedSequence([seed, 1]))
+    # the route first (long enough), the drive on it, then the city only where the drive goes
+    route_len = 25.0 + duration * 10.5 + 120.0
+    spec_route = generate_city(seed, preset, length=route_len, s_max=0.0)
+    plan = plan_drive(spec_route.route, cfg, rng_drive, max(duration, 0.5))
+    s_end = float(plan.s.max())
+    spec = generate_city(seed, preset, length=route_len, s_max=s_end + 60.0)
+    T_body_cam, lever = camera_mount(mount, rng=rng_drive)
+    camera = default_camera(width, height, distortion)
+
+    # city models
+    (out / "models").mkdir(exist_ok=True)
+    b2, b3 = lod2(spec), lod3(spec)
+    write_citygml(out / "models" / "lod2.gml", b2, crs=spec.crs, origin=spec.origin)
+    write_citygml(out / "models" / "lod3.gml", b3, crs=spec.crs, origin=spec.origin)
+    if write_cityjson:
+        _write_cityjson(out / "models" / "lod2.city.json", b2, crs=spec.crs, origin=spec.origin)
+        _write_cityjson(out / "models" / "lod3.city.json", b3, crs=spec.crs, origin=spec.origin)
+    t_models = time.perf_counter()
+
+    # true world and images
+    world = build_true_world(spec, seed=seed, s_range=(0.0, min(spec.route.length, s_end + 80.0)))
+    renderer = PhotoRenderer(world.mesh, world.material, seed=seed,
+                             sun_azimuth_deg=float(rng_drive.uniform(100, 250)),
+                             sun_elevation_deg=float(rng_drive.uniform(25, 55)))
+    t_frames = np.arange(frames) / rate_hz
+    ref_t = np.union1d(t_frames, np.arange(0.0, duration + 1e-9, 0.1))
+    reference = plan.trajectory(ref_t)
+    body_frames = plan.trajectory(t_frames).poses
+    (out / "images").mkdir(exist_ok=True)
+    (out / "masks").mkdir(exist_ok=True)
+    rows = []
+    rng_img = np.random.default_rng(np.random.SeedSequence([seed, 2]))
+    it = range(frames)
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(it, desc="simulate", unit="frame")
+    t_world = time.perf_counter()
+    for i in it:
+        T_world_cam = body_frames[i] @ T_body_cam
+        img, mask, _ = renderer.render(camera, T_world_cam, rng_img)
+        name = f"{i:06d}.png"
+        cv2.imwrite(str(out / "images" / name), img[..., ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 1])
+        cv2.imwrite(str(out / "masks" / name), mask[..., ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 1])
+        rows.append((float(t_frames[i]), f"images/{name}", f"masks/{name}"))
+    t_images = time.perf_counter()
+
+    # GNSS: the hidden sky through the LoD2 model
+    gm = gnss_model or GnssErrorModel(rate_hz=gnss_rate_hz)
+    tg = np.arange(0.0, duration + 1e-9, 1.0 / gm.rate_hz)
+    ant = antenna_positions(plan.trajectory(tg).poses, lever)
+    vc_model = VirtualCamera(buildings_to_mesh(b2))
+    hidden = hidden_sky_fraction(vc_model, ant, gm.elevation_mask_deg)
+    rng_gnss = np.random.default_rng(np.random.SeedSequence([seed, 3]))
+    fixes, truth = simulate_gnss(tg, ant, hidden, gm, rng_gnss)
+    with open(out / "gnss_truth.csv", "w") as f:
+        f.write("t,err_x,err_y,err_z,outlier,valid,hidden_sky\n")
+        for k in range(len(tg)):
+            e = truth["error"][k]
+            f.write(f"{tg[k]:.6f},{e[0]:.6f},{e[1]:.6f},{e[2]:.6f},{int(truth['outlier'][k])},"
+                    f"{int(truth['valid'][k])},{hidden[k]:.4f}\n")
+    models = {2: "models/lod2.gml", 3: "models/lod3.gml"}
+    meta = {
+        "generator": "fusionloc.datasets.synthetic", "preset": preset, "rate_hz": rate_hz, "mount": mount,
+        "gnss_model": gm.model_dump(mode="json"), "gnss_truth": "gnss_truth.csv",
+        "cityjson": {"2": "models/lod2.city.json", "3": "models/lod3.city.json"} if write_cityjson else {},
+        "n_buildings": len(spec.buildings), "route_length_m": round(s_end - float(plan.s.min()), 3),
+        "stops": [[round(a, 3), round(b, 3)] for a, b in plan.stops],
+        "sun": renderer.sun.astype(float).round(6).tolist(),
+        "true_world_triangles": int(world.mesh.n_triangles),
+    }
+    write_drive_tables(out, name=f"synthetic-{preset}-seed{seed}", crs=spec.crs, origin=spec.origin, camera=camera,
+                       T_body_cam=T_body_cam, lever_arm=lever, frames=rows, gnss=fixes, reference=reference,
+                       models=models, seed=seed, meta=meta)
+    log.info("simulated %d frames (%s, seed %d) in %.1f s: models %.1f s, world %.1f s, images %.1f s",
+             frames, preset, seed, time.perf_counter() - t_start, t_models - t_start, t_world - t_models,
+             t_images - t_world)
+    LAST_TIMING.clear()
+    LAST_TIMING.update(models_s=t_models - t_start, world_s=t_world - t_models, images_s=t_images - t_world,
+                       total_s=time.perf_counter() - t_start)
+    return out
