@@ -9,6 +9,7 @@ import re
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from fusionloc.datasets.tum import write_tum
 from fusionloc.evaluation import evaluate
@@ -164,3 +165,27 @@ if __name__ == "__main__":  # write a sample report and its PNGs to look at: pyt
     for k, b64 in enumerate(re.findall(r"src='data:image/png;base64,([A-Za-z0-9+/=]+)'", html_text)):
         (d / f"fig{k}.png").write_bytes(base64.b64decode(b64))
     print(d)
+
+
+def test_report_and_evaluate_commands(tmp_path):
+    import typer
+    from typer.testing import CliRunner
+
+    from fusionloc.datasets.tum import read_tum
+    from fusionloc.viz.commands import register
+
+    app = typer.Typer()
+    register(app)
+    run_dir, metrics = make_run_folder(tmp_path / "run")
+    r = CliRunner().invoke(app, ["report", str(run_dir), "--no-model"])
+    assert r.exit_code == 0, r.output
+    assert (run_dir / "report.html").is_file() and len(_images((run_dir / "report.html").read_text())) == 5
+
+    tum = run_dir / "lod3" / "trajectories" / "batch.tum"
+    r = CliRunner().invoke(app, ["evaluate", str(tum), str(run_dir / "reference.tum"), "--json",
+                                 "--cov", str(tum.with_name("batch_cov.npy"))])
+    assert r.exit_code == 0, r.output
+    m = json.loads(r.output)
+    assert m["h_median"] == pytest.approx(metrics["lod3"]["batch"]["h_median"], abs=1e-6)
+    assert m["nees_mean"] == pytest.approx(metrics["lod3"]["batch"]["nees_mean"], rel=1e-3)
+    assert m["frames"] == len(read_tum(tum))
