@@ -137,8 +137,8 @@ def _scaled_condition(N: np.ndarray) -> float:
     d = np.sqrt(np.diag(N))
     if not np.all(np.isfinite(d)) or np.any(d <= 0):
         return float("inf")
-    s = np.linalg.svd(N / np.outer(d, d), compute_uv=False)
-    return float(s[0] / s[-1]) if s[-1] > 0 else float("inf")
+    s = np.linalg.eigvalsh(N / np.outer(d, d))
+    return float(s[-1] / s[0]) if s[0] > 0 else float("inf")
 
 
 def _cost(T, uv, xyz, camera):
@@ -178,8 +178,9 @@ def gauss_markov(uv: np.ndarray, xyz: np.ndarray, camera: CameraModel, T_init: n
         if cond > cfg.max_condition:
             return Adjustment(T, ok=False, reason=f"degenerate geometry: condition {cond:.3g} of the normal "
                               f"matrix > {cfg.max_condition:.3g}", n=n, iterations=it, condition=cond)
-        dx_gn = np.linalg.solve(N, g)
-        sd = cfg.sigma_px * np.sqrt(np.abs(np.diag(np.linalg.inv(N))))  # a-priori sd of the parameters
+        Ninv = np.linalg.inv(N)
+        dx_gn = Ninv @ g
+        sd = cfg.sigma_px * np.sqrt(np.abs(np.diag(Ninv)))  # a-priori sd of the parameters
         if _small(dx_gn, cfg) or np.all(np.abs(dx_gn) <= cfg.step_tol_sigma * sd):  # the Gauss-Newton step itself is negligible: at the minimum
             T_new = T @ se3_exp(dx_gn)
             cost_new = _cost(T_new, uv, xyz, camera)

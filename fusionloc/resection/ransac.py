@@ -123,8 +123,8 @@ def _score(T, xyz, xn, f, thr2):
     return float(np.sum(e2)), e2 < thr2
 
 
-def _local_optimisation(T, xyz, xn, f, thr2, inl, ideal_cam, uv_ideal, cfg, schedule=(4.0, 2.0, 1.0, 1.0)):
-    """LO-RANSAC: re-fit on the points within a shrinking threshold (4, 2, 1, 1 x thr), keeping the
+def _local_optimisation(T, xyz, xn, f, thr2, inl, ideal_cam, uv_ideal, cfg, schedule=(4.0, 2.0, 1.0)):
+    """LO-RANSAC: re-fit on the points within a shrinking threshold (4, 2, 1 x thr), keeping the
     best MSAC score.  The wide first pass pulls a hypothesis out of a wrong basin that a re-fit on its
     own consensus alone would keep (near points with 10+ px errors from a slightly wrong pose)."""
     best_T, (best_s, best_inl) = T, _score(T, xyz, xn, f, thr2)
@@ -134,7 +134,7 @@ def _local_optimisation(T, xyz, xn, f, thr2, inl, ideal_cam, uv_ideal, cfg, sche
         idx = np.flatnonzero(e * e < thr2 * mult * mult)
         if len(idx) < 6:
             continue
-        adj = gauss_markov(uv_ideal[idx], xyz[idx], ideal_cam, cur, cfg, max_iterations=10, statistics=False)
+        adj = gauss_markov(uv_ideal[idx], xyz[idx], ideal_cam, cur, cfg, max_iterations=6, statistics=False)
         if not adj.ok and not adj.reason.startswith("no convergence"):
             continue
         cur = adj.T_world_cam
