@@ -332,18 +332,21 @@ def fig_features(run: RunData) -> str | None:
     width = 0.8 / max(len(lods), 1)
     x = np.arange(len(methods))
     for i, lod in enumerate(lods):
-        feats, inl = [], []
-        for m in methods:
+        def med(key, m):
             rs = groups.get((m, lod), [])
-            feats.append(np.median([r.get("n_features") or 0 for r in rs]) if rs else 0)
-            inl.append(np.median([r.get("n_inliers") or 0 for r in rs]) if rs else 0)
+            return float(np.median([r.get(key) or 0 for r in rs])) if rs else 0.0
+
         col = _LOD_COLOR.get(lod, (0.4, 0.6, 0.3))
         pos = x - 0.4 + width * (i + 0.5)
-        ax_b.bar(pos, feats, width * 0.95, color=col, alpha=0.4, label=f"features LoD{lod}")
-        ax_b.bar(pos, inl, width * 0.55, color=col, label=f"inliers LoD{lod}")
+        ax_b.bar(pos, [med("n_features", m) for m in methods], width * 0.95, color=col, alpha=0.3,
+                 label=f"features LoD{lod}")
+        ax_b.bar(pos, [med("n_matched", m) for m in methods], width * 0.75, color=col, alpha=0.6,
+                 label=f"matched LoD{lod}")
+        ax_b.bar(pos, [med("n_inliers", m) for m in methods], width * 0.5, color=col,
+                 label=f"inliers LoD{lod}")
     ax_b.set_xticks(x, methods)
     ax_b.set_ylabel("per frame (median)")
-    ax_b.set_title("Features and inliers per method")
+    ax_b.set_title("Features, matches and inliers per method")
     ax_b.legend(fontsize=8)
     ax_b.grid(alpha=0.3, axis="y")
     failed_labelled = False
@@ -500,7 +503,7 @@ def write_report(run_dir: str | Path, mesh: SemanticMesh | None) -> Path:
         figure("NEES over time", lambda: fig_nees(errs),
                "Normalised estimation error squared of the reported 6-DoF covariance.")
     figure("Features per method", lambda: fig_features(run),
-           "Median features found and inliers kept per frame, per matching method, for each LoD.")
+           "Median features found, 2D-2D matches and resection inliers per frame, per matching method, for each LoD.")
     parts.append("<h2>Map fixes per frame</h2>" + frames_table_html(run))
     if run.notes:
         parts.append("<h2>Notes</h2><ul>" + "".join(f"<li class='note'>{html.escape(n)}</li>"
