@@ -69,13 +69,13 @@ def _edge_normal_angle(edge: np.ndarray, sigma: float = 1.5) -> np.ndarray:
 def model_edge_maps(render, cfg: ModelEdgesConfig) -> np.ndarray:
     """(H,W) int8 edge kind per render pixel (-1 = no edge), marked on the nearer / model side of the edge."""
     hit = render.hit
-    depth = np.where(hit, render.depth, np.inf).astype(np.float32)
-    nrm = render.normal
-    xyz = render.xyz
+    depth = np.where(hit, render.depth, np.float32(1e9)).astype(np.float32)
+    nrm = [np.ascontiguousarray(render.normal[..., k], dtype=np.float32) for k in range(3)]
     cls = render.surface_class
     H, W = hit.shape
     kind = np.full((H, W), -1, np.int8)
-    cos_c = np.cos(np.deg2rad(cfg.crease_angle_deg))
+    cos_c = np.float32(np.cos(np.deg2rad(cfg.crease_angle_deg)))
+    rel = np.float32(cfg.depth_jump_rel)
     want = set(cfg.edge_kinds)
     is_open = np.isin(cls, _OPENING_CLASSES)
     for axis in (0, 1):  # compare each pixel with its neighbour below / to the right
@@ -85,13 +85,17 @@ def model_edge_maps(render, cfg: ModelEdgesConfig) -> np.ndarray:
         da, db = depth[a], depth[b]
         both = ha & hb
         dmin = np.minimum(da, db)
-        with np.errstate(invalid="ignore"):
-            jump = both & (np.abs(da - db) > cfg.depth_jump_rel * dmin)
+        jump = both & (np.abs(da - db) > rel * dmin)
         # a grazing plane has large depth steps too: a true jump leaves the neighbour off the near plane
-        dX = np.nan_to_num(xyz[b] - xyz[a])
-        off_a = np.abs(np.sum(nrm[a] * dX, axis=-1))
-        off_b = np.abs(np.sum(nrm[b] * dX, axis=-1))
-        jump &= np.minimum(off_a, off_b) > 0.5 * cfg.depth_jump_rel * np.where(np.isfinite(dmin), dmin, 0)
+        ja = np.nonzero(jump)
+        if len(ja[0]):
+            ia = (ja[0], ja[1])
+            ib = (ja[0] + (axis == 0), ja[1] + (axis == 1))
+            dX = render.xyz[ib] - render.xyz[ia]
+            off_a = np.abs(np.sum(render.normal[ia] * dX, axis=-1))
+            off_b = np.abs(np.sum(render.normal[ib] * dX, axis=-1))
+            keep = np.minimum(off_a, off_b) > 0.5 * cfg.depth_jump_rel * dmin[ia]
+            jump[ia[0][~keep], ia[1][~keep]] = False
         a_near = da <= db
         marks = []
         if "silhouette" in want:
@@ -99,7 +103,7 @@ def model_edge_maps(render, cfg: ModelEdgesConfig) -> np.ndarray:
         if "depth" in want:
             marks.append((jump & a_near, jump & ~a_near, 1))
         if "crease" in want:
-            dot = np.sum(nrm[a] * nrm[b], axis=-1)
+            dot = nrm[0][a] * nrm[0][b] + nrm[1][a] * nrm[1][b] + nrm[2][a] * nrm[2][b]
             cr = both & ~jump & (dot < cos_c)
             marks.append((cr & a_near, cr & ~a_near, 2))
         if "openings" in want:
@@ -329,7 +333,7 @@ def _add_reverse(out: "_Assoc", uv, inside, ui, vi, Ju, Jv, theta_pts, lvl: Edge
     pix = vi[pts] * W + ui[pts]
     src = np.full(H * W, 255, np.uint8)
     src[pix] = 0
-    dt, lab = cv2.distanceTransformWithLabels(src.reshape(H, W), cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL)
+    dt, lab = cv2.distanceTransformWithLabels(src.reshape(H, W), cv2.DIST_L2, 3, labelType=cv2.DIST_LABEL_PIXEL)
     lut = np.zeros(int(lab.max()) + 1, np.int64)
     lut[lab.ravel()[pix]] = pts
     e = lvl.edge_idx
@@ -391,6 +395,67 @@ class ModelEdgesMatcher:
                                 method=self.name, n_features=int(info.get("n_model_edge_px", 0)))
         return MatchResult(correspondences=empty, T_world_cam=None, cov=None, info=info)
 
+    def _starts(self, T_prior: np.ndarray) -> list[np.ndarray]:
+        """Start poses: the prior and, with search_m > 0, shifts along the camera's horizontal forward and
+        sideways directions (the weakly constrained ones in a street canyon)."""
+        cfg = self.cfg
+        if cfg.search_m <= 0 or cfg.search_steps < 1:
+            return [T_prior.copy()]
+        R = T_prior[:3, :3]
+        dirs = []
+        for col in (2, 0):
+            d = R[:, col].copy()
+            d[2] = 0.0
+            n = np.linalg.norm(d)
+            dirs.append(d / n if n > 1e-6 else R[:, col])
+        steps = np.linspace(-cfg.search_m, cfg.search_m, 2 * cfg.search_steps + 1)
+        out = []
+        for a in steps:
+            for b in (steps if cfg.search_lateral else [0.0]):
+                T = T_prior.copy()
+                T[:3, 3] += a * dirs[0] + b * dirs[1]
+                out.append(T)
+        out.sort(key=lambda T: np.linalg.norm(T[:3, 3] - T_prior[:3, 3]))
+        return out
+
+    def _lm(self, T: np.ndarray, me: ModelEdges, lvl: EdgeLevel, T_prior: np.ndarray, lv: int):
+        """Levenberg-Marquardt on one pyramid level (re-associating every evaluation): (T, cost, iterations)."""
+        cfg = self.cfg
+        bins = _bins_for(me.theta, cfg.n_orientation_bins)
+        k, trunc, rw = cfg.loss_scale_px, cfg.dt_truncate_px, cfg.reverse_weight
+        a = _associate(T, me, lvl, trunc, bins, True, rw)
+        cost = _level_cost(a, cfg, k, trunc) + _prior_terms(T, T_prior, cfg)[2]
+        lam = 1e-3
+        it = 0
+        for it in range(1, cfg.iterations + 1):
+            w = np.where(a.valid, a.w * _robust_weight(a.r, cfg.loss, k), 0.0)
+            J = a.J[a.valid]
+            wv = w[a.valid]
+            Hp, gp, _ = _prior_terms(T, T_prior, cfg)
+            Hn = J.T @ (wv[:, None] * J) + Hp
+            gn = J.T @ (wv * a.r[a.valid]) + gp
+            accepted = False
+            delta = np.zeros(6)
+            for _ in range(6):
+                try:
+                    delta = -np.linalg.solve(Hn + lam * np.diag(np.diag(Hn)), gn)
+                except np.linalg.LinAlgError:
+                    lam *= 10
+                    continue
+                Tn = T @ se3_exp(delta)
+                an = _associate(Tn, me, lvl, trunc, bins, True, rw)
+                cn = _level_cost(an, cfg, k, trunc) + _prior_terms(Tn, T_prior, cfg)[2]
+                if cn <= cost:
+                    T, a, cost = Tn, an, cn
+                    lam = max(lam / 3, 1e-7)
+                    accepted = True
+                    break
+                lam *= 4
+            if not accepted or (np.linalg.norm(delta[:3]) < cfg.convergence_rad
+                                and np.linalg.norm(delta[3:]) < cfg.convergence_m * (2 ** lv)):
+                break
+        return T, cost, it
+
     # -------------------------------------------------------------------------------------------- match
     def match(self, image: np.ndarray, mask: np.ndarray | None, render, vc) -> MatchResult:
         cfg = self.cfg
@@ -434,76 +499,60 @@ class ModelEdgesMatcher:
         if len(me_fine.xyz) < cfg.min_points:
             return self._fail("too few model edges", info, t0)
 
-        # ---- coarse to fine
+        # ---- coarse to fine: multi-start on the coarsest level, best candidates through the finer levels
         t2 = time.perf_counter()
-        T = T_prior.copy()
-        self.trace = [(-1, T.copy())]  # (level, pose after it): for debugging and plots
-        B = cfg.n_orientation_bins
-        total_it = 0
-        renders = 0
-        level_log = []
         order = list(range(len(levels) - 1, -1, -1))
-        rerender_at = set(order[-cfg.rerenders - 1:-1]) if cfg.rerenders > 0 else set()
-        lam = 1e-3
-        for lv in order:
-            lvl = levels[lv]
-            if lv in rerender_at and vc is not None:
-                tr = time.perf_counter()
-                rr = vc.render(self.render_camera(full_cam), T)
-                renders += 1
-                re_ = RenderEdges(rr, cfg, Wf)
-                me_fine, me_coarse, me_sil = re_.sample(), re_.sample(coarse_kinds), re_.sample(("silhouette",))
-                sec["rerender"] = sec.get("rerender", 0.0) + time.perf_counter() - tr
+        edges_prior = (me_fine, me_coarse, me_sil)
+
+        def edges_for(lv, sets):
+            fine, coarse, sil = sets
             mask_only = mask is not None and lv >= L - cfg.mask_only_levels and lv > 0
-            me = me_sil if mask_only else (me_coarse if lv > 0 else me_fine)
-            if len(me.xyz) < cfg.min_points:
-                me = me_fine
-            bins = _bins_for(me.theta, B)
-            k = cfg.loss_scale_px
-            trunc = cfg.dt_truncate_px
-            rw = cfg.reverse_weight
-            a = _associate(T, me, lvl, trunc, bins, True, rw)
-            cost = _level_cost(a, cfg, k, trunc) + _prior_terms(T, T_prior, cfg)[2]
-            it = 0
-            for it in range(1, cfg.iterations + 1):
-                w = np.where(a.valid, a.w * _robust_weight(a.r, cfg.loss, k), 0.0)
-                J = a.J[a.valid]
-                wv = w[a.valid]
-                Hd = J.T @ (wv[:, None] * J)
-                g = J.T @ (wv * a.r[a.valid])
-                Hp, gp, _ = _prior_terms(T, T_prior, cfg)
-                Hn, gn = Hd + Hp, g + gp
-                accepted = False
-                for _ in range(6):
-                    try:
-                        delta = -np.linalg.solve(Hn + lam * np.diag(np.diag(Hn)), gn)
-                    except np.linalg.LinAlgError:
-                        lam *= 10
-                        continue
-                    Tn = T @ se3_exp(delta)
-                    an = _associate(Tn, me, lvl, trunc, bins, True, rw)
-                    cn = _level_cost(an, cfg, k, trunc) + _prior_terms(Tn, T_prior, cfg)[2]
-                    if cn <= cost:
-                        T, a, cost = Tn, an, cn
-                        lam = max(lam / 3, 1e-7)
-                        accepted = True
-                        break
-                    lam *= 4
-                total_it += 1
-                if not accepted or (np.linalg.norm(delta[:3]) < cfg.convergence_rad
-                                    and np.linalg.norm(delta[3:]) < cfg.convergence_m * (2 ** lv)):
-                    break
-            self.trace.append((lv, T.copy()))
-            level_log.append({"level": lv, "width": lvl.camera.width, "points": int(len(me.xyz)),
-                              "valid": int(a.valid.sum()), "iterations": it, "cost": cost,
-                              "jump_m": float(np.linalg.norm(T[:3, 3] - T_prior[:3, 3]))})
+            me = sil if mask_only else (coarse if lv > 0 else fine)
+            return me if len(me.xyz) >= cfg.min_points else fine
+
+        n_it = [0]
+
+        def run(T, lvs, sets, trace=None):
+            cost = np.inf
+            for lv in lvs:
+                T, cost, it = self._lm(T, edges_for(lv, sets), levels[lv], T_prior, lv)
+                n_it[0] += it
+                if trace is not None:
+                    trace.append((lv, T.copy()))
+            return T, cost
+
+        starts = self._starts(T_prior)
+        # every start through the coarsest two levels; then the best search_keep through the rest.  Starts
+        # that end at the same pose are merged (they would cost the same time again).
+        cands = [(np.inf, Ts, [(-1, Ts.copy())]) for Ts in starts]
+        for j, lv in enumerate(order):
+            nxt = []
+            for _, Tc, tr in cands:
+                Tn, cn = run(Tc, [lv], edges_prior, tr)
+                if not any(np.linalg.norm(Tn[:3, 3] - Tq[:3, 3]) < 0.05 * 2**lv for _, Tq, _ in nxt):
+                    nxt.append((cn, Tn, tr))
+            cands = sorted(nxt, key=lambda c: c[0])
+            if j >= 1:
+                cands = cands[:max(1, cfg.search_keep)]
+        cost, T, self.trace = cands[0]
+        renders = 0
+        final_lvs = order[-2:] if len(order) > 1 else order
+        for _ in range(cfg.rerenders if vc is not None else 0):
+            tr0 = time.perf_counter()
+            rr = vc.render(self.render_camera(full_cam), T)
+            renders += 1
+            re_ = RenderEdges(rr, cfg, Wf)
+            sets = (re_.sample(), re_.sample(coarse_kinds), re_.sample(("silhouette",)))
+            me_fine = sets[0]
+            sec["rerender"] = sec.get("rerender", 0.0) + time.perf_counter() - tr0
+            T, cost = run(T, final_lvs, sets, self.trace)
         sec["optimise"] = time.perf_counter() - t2 - sec.get("rerender", 0.0)
-        info.update(iterations=total_it, rerenders=renders, levels=level_log)
+        info.update(iterations=n_it[0], rerenders=renders, starts=len(starts), final_cost=float(cost))
 
         # ---- final residuals, covariance, gates (finest level, full-image pixels)
         lvl = levels[0]
         me = me_fine
-        bins = _bins_for(me.theta, B)
+        bins = _bins_for(me.theta, cfg.n_orientation_bins)
         a = _associate(T, me, lvl, cfg.dt_truncate_px, bins, True)
         sx = lvl.camera.width / Wf
         k = cfg.loss_scale_px
