@@ -114,3 +114,12 @@ def test_lift_without_vc_uses_render_pixels(scene):
     ys, xs = np.nonzero(~r.hit)  # the sky
     off = lift_pixels(np.array([[xs[0], ys[0]]], float), r, scene["vc"])
     assert not off.on_model[0] and np.isnan(off.xyz[0]).all()
+
+
+def test_guided_matching_stays_near_the_prior(scene):
+    """With max_pixel_distance every match pairs keypoints at most that far apart, and still finds the truth."""
+    cfg = MatchingConfig(descriptor={"max_pixel_distance": 25.0})
+    c = get_matcher("sobel", cfg).match(scene["img"], scene["mask"], scene["render"], scene["vc"]).correspondences
+    assert len(c) >= 15
+    assert np.all(np.linalg.norm(c.uv - c.uv_virtual, axis=1) <= 25.0 + 1e-9)
+    assert np.median(_reproj_err(scene["T"], scene["cam"], c.xyz, c.uv)) < 3.0

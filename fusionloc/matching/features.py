@@ -115,12 +115,19 @@ def detect(orb: cv2.ORB, img: np.ndarray, mask: np.ndarray | None = None) -> tup
     return np.array([k.pt for k in kps], float), desc
 
 
-def match_descriptors(d_real: np.ndarray | None, d_virt: np.ndarray | None,
-                      cfg: DescriptorMatchConfig) -> np.ndarray:
-    """(M,2) int index pairs (real, virtual) after the ratio test, cross-check and distance gate, best first."""
+def match_descriptors(d_real: np.ndarray | None, d_virt: np.ndarray | None, cfg: DescriptorMatchConfig,
+                      uv_real: np.ndarray | None = None, uv_virt: np.ndarray | None = None) -> np.ndarray:
+    """(M,2) int index pairs (real, virtual) after the ratio test, cross-check and distance gate, best first.
+
+    With ``cfg.max_pixel_distance`` and the keypoint pixels given, matching is *guided*: a real keypoint is only
+    compared with virtual keypoints within that radius (the virtual image is rendered at the prior, so the true
+    partner is near), and the ratio test and cross-check run within those candidates."""
     if d_real is None or d_virt is None or len(d_real) == 0 or len(d_virt) == 0:
         return np.zeros((0, 2), int)
     bf = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=False)
+    gate = cfg.max_pixel_distance if (uv_real is not None and uv_virt is not None) else None
+    if gate is not None:
+        return _guided(d_real, d_virt, np.asarray(uv_real), np.asarray(uv_virt), gate, cfg)
     k = 2 if (cfg.ratio is not None and len(d_virt) >= 2) else 1
     fwd = bf.knnMatch(d_real, d_virt, k=k)
     pairs, dist = [], []
@@ -146,6 +153,35 @@ def match_descriptors(d_real: np.ndarray | None, d_virt: np.ndarray | None,
         pairs, dist = pairs[keep], dist[keep]
     order = np.argsort(dist, kind="stable")[: cfg.max_matches]
     return pairs[order]
+
+
+def _guided(d_r, d_v, uv_r, uv_v, gate, cfg: DescriptorMatchConfig) -> np.ndarray:
+    from scipy.spatial import cKDTree
+
+    pairs = cKDTree(uv_v).query_ball_point(uv_r, r=gate)
+    big = np.int32(10_000)
+    D = np.full((len(d_r), len(d_v)), big, np.int32)
+    rows = np.repeat(np.arange(len(d_r)), [len(p) for p in pairs])
+    cols = np.fromiter((j for p in pairs for j in p), int, count=len(rows))
+    if len(rows) == 0:
+        return np.zeros((0, 2), int)
+    # distances only for the candidate pairs, in chunks to bound memory
+    for s0 in range(0, len(rows), 200_000):
+        r, c = rows[s0:s0 + 200_000], cols[s0:s0 + 200_000]
+        D[r, c] = np.unpackbits(np.bitwise_xor(d_r[r], d_v[c]), axis=1).sum(axis=1, dtype=np.int32)
+    best = np.argmin(D, axis=1)
+    d1 = D[np.arange(len(d_r)), best]
+    keep = d1 <= min(cfg.max_distance, big - 1)
+    if cfg.ratio is not None:
+        D2 = D.copy()
+        D2[np.arange(len(d_r)), best] = big
+        d2 = D2.min(axis=1)
+        keep &= (d2 >= big) | (d1 <= cfg.ratio * d2)
+    if cfg.cross_check:
+        keep &= np.argmin(D, axis=0)[best] == np.arange(len(d_r))
+    idx = np.nonzero(keep)[0]
+    order = idx[np.argsort(d1[idx], kind="stable")][: cfg.max_matches]
+    return np.column_stack([order, best[order]]).astype(int)
 
 
 def verify(uv_real: np.ndarray, uv_virt: np.ndarray, cfg: GeometricVerificationConfig) -> np.ndarray:

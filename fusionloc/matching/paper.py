@@ -72,13 +72,9 @@ class PaperMatcher:
         t1 = time.perf_counter()
         uv_r, d_r = F.detect(self.orb, img_r)
         uv_v, d_v = F.detect(self.orb, img_v)
-        pairs = F.match_descriptors(d_r, d_v, self.cfg.descriptor)
+        pairs = F.match_descriptors(d_r, d_v, self.cfg.descriptor, uv_r, uv_v)
         ur, uvv = uv_r[pairs[:, 0]], uv_v[pairs[:, 1]]
         info.update(n_keypoints_real=len(uv_r), n_keypoints_virtual=len(uv_v), n_descriptor_matches=len(pairs))
-        gate = self.cfg.descriptor.max_pixel_distance
-        if gate is not None and len(ur):
-            keep = np.linalg.norm(ur - uvv, axis=1) <= gate
-            ur, uvv = ur[keep], uvv[keep]
         inl = F.verify(ur, uvv, self.cfg.verification)
         ur, uvv = ur[inl], uvv[inl]
         n_matched = len(ur)
