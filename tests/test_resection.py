@@ -43,6 +43,7 @@ def test_noise_and_outliers_keep_true_inliers():
         dp, dr = pose_error(fix.T_world_cam, pb.T_world_cam)
         assert dp < 0.1 and dr < np.deg2rad(0.2)
         assert fix.n_inliers == res.inliers.sum() and fix.n_correspondences == 150
+        assert res.ransac_iterations <= 40    # adaptive: 70 % inliers need ~17 P3P samples at 0.999
         assert 0.8 < fix.sigma0 < 1.2
         assert 1.0 < fix.residual_rms_px < 1.7   # sqrt(2) px expected for a 2-D residual of 1 px/axis
         # diagnostics line up with the inlier mask
@@ -146,6 +147,18 @@ def test_far_from_prior_fails():
     fix = resect(pb.corr, pb.camera, turned, ResectionConfig(prior_gate_m=None, prior_gate_deg=30.0))
     assert not fix.ok and fix.reason.startswith("far from prior")
     assert resect(pb.corr, pb.camera, far, ResectionConfig(prior_gate_m=None, prior_gate_deg=None)).ok
+
+
+def test_prior_is_a_ransac_hypothesis():
+    """90 % outliers: 1000 P3P samples rarely find the 10 inliers, the prior (a hypothesis, refined) does."""
+    pb = make_problem(n=100, noise_px=1.0, outlier_fraction=0.9, seed=14, prior_m=0.1, prior_deg=0.2)
+    res = resect_detailed(pb.corr, pb.camera, pb.T_prior, ResectionConfig(ransac_max_iterations=50))
+    assert res.fix.ok, res.fix.reason
+    assert res.init == "prior"
+    assert np.sum(res.inliers & pb.is_inlier) >= 9 and np.sum(res.inliers & ~pb.is_inlier) == 0
+    assert pose_error(res.fix.T_world_cam, pb.T_world_cam)[0] < 0.3
+    # without the prior the same budget finds no consensus
+    assert resect(pb.corr, pb.camera, None, ResectionConfig(ransac_max_iterations=50)).ok is False
 
 
 def test_seeded_ransac_is_reproducible():

@@ -159,31 +159,36 @@ def lo_ransac(uv: np.ndarray, xyz: np.ndarray, camera: CameraModel, cfg: Resecti
     best_T, best_s, best_inl, from_prior = None, math.inf, np.zeros(n, bool), False
     hyps = 0
 
+    needed = cfg.ransac_max_iterations
+    log_fail = math.log(1.0 - cfg.ransac_confidence)
+
     def consider(T, prior=False):
-        nonlocal best_T, best_s, best_inl, from_prior
+        """Score a hypothesis; on a new best, optimise it locally and update the number of samples needed."""
+        nonlocal best_T, best_s, best_inl, from_prior, needed
         s, inl = _score(T, xyz, xn, f, thr2)
-        if s < best_s:
-            if cfg.local_optimisation and inl.sum() >= 6:
-                T, s, inl = _local_optimisation(T, xyz, xn, f, thr2, inl, ideal_cam, uv_ideal, cfg)
-            best_T, best_s, best_inl, from_prior = T, s, inl, prior
-            return True
-        return False
+        if s >= best_s:
+            return
+        if cfg.local_optimisation and (prior or inl.sum() >= 6):
+            # the prior may be metres off: a wider threshold schedule pulls it in
+            sched = (8.0, 4.0, 2.0, 1.0) if prior else (4.0, 2.0, 1.0)
+            T, s, inl = _local_optimisation(T, xyz, xn, f, thr2, inl, ideal_cam, uv_ideal, cfg, sched)
+        best_T, best_s, best_inl, from_prior = T, s, inl, prior
+        w = best_inl.sum() / n
+        if w >= 1.0:
+            needed = cfg.ransac_min_iterations
+        elif w > 0.0:
+            needed = max(cfg.ransac_min_iterations, int(math.ceil(log_fail / math.log(1.0 - w**3))))
 
     if T_prior is not None and np.all(np.isfinite(T_prior)):
         hyps += 1
         consider(np.asarray(T_prior, float), prior=True)
-    needed = cfg.ransac_max_iterations
     it = 0
-    log_fail = math.log(1.0 - cfg.ransac_confidence)
     while it < min(needed, cfg.ransac_max_iterations):
         it += 1
         sample = rng.choice(n, 3, replace=False)
         for T in p3p(xyz[sample], xn[sample]):
             hyps += 1
-            if consider(T):
-                w = best_inl.sum() / n
-                denom = math.log(max(1.0 - w**3, 1e-12)) if w < 1.0 else -math.inf
-                needed = max(cfg.ransac_min_iterations, int(math.ceil(log_fail / denom)) if denom < 0 else 0)
+            consider(T)
     if best_T is None:
         return RansacResult(None, best_inl, it, hyps, reason="no pose hypothesis")
     return RansacResult(best_T, best_inl, it, hyps, from_prior)
