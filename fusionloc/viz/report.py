@@ -150,7 +150,7 @@ def _draw_footprints(ax, mesh: SemanticMesh | None, lo: np.ndarray, hi: np.ndarr
             ax.add_collection(PolyCollection(tri[:, :, :2], facecolors="none", edgecolors=(0.3, 0.3, 0.3),
                                              linewidths=0.6, zorder=z))
         else:
-            ax.add_collection(PolyCollection(tri[:, :, :2], facecolors=face, edgecolors=face, linewidths=0.3,
+            ax.add_collection(PolyCollection(tri[:, :, :2], facecolors=face, edgecolors=face, linewidths=0.8,
                                              zorder=z))
 
 
