@@ -1,6 +1,6 @@
 """Benchmark: fusionloc's resection vs OpenCV solvePnPRansac + solvePnPRefineLM on the same correspondences.
 
-    .venv/bin/python bench/resection.py [--trials 30] [--points 200]
+    .venv/bin/python bench/resection.py [--trials 30] [--points 200] [--nees 1000]
 
 Synthetic problems (fusionloc.resection.simulate.make_problem: 616x514 camera with distortion, points at
 5-60 m, Gaussian pixel noise, outliers uniform over the image, prior 5 m / 5 deg off) at several noise and
@@ -78,14 +78,37 @@ def _one(pb, T, inl, dt, nees):
     return [dp, np.rad2deg(dr), rec, float(np.sum(inl & ~pb.is_inlier)), dt, nees]
 
 
+def nees_check(trials: int, points: int = 20):
+    """The consistency figure of tests/test_resection.py: NEES over many trials (1 px, 30 % outliers)."""
+    from scipy import stats as st
+    nees, kept, total, fails = [], 0, 0, 0
+    for k in range(trials):
+        pb = make_problem(n=points, noise_px=1.0, outlier_fraction=0.3, seed=10_000 + k, prior_m=2.0, prior_deg=3.0)
+        res = resect_detailed(pb.corr, pb.camera, pb.T_prior)
+        if not res.fix.ok:
+            fails += 1
+            continue
+        e = se3_log(inv_T(res.fix.T_world_cam) @ pb.T_world_cam)
+        nees.append(e @ np.linalg.solve(res.fix.cov, e))
+        kept, total = kept + np.sum(res.inliers & pb.is_inlier), total + pb.is_inlier.sum()
+    nees = np.array(nees)
+    half = 1.96 * np.sqrt(12 / len(nees))
+    print(f"NEES over {len(nees)} trials ({points} points, 1 px, 30 % outliers, {fails} failed): mean {nees.mean():.3f} "
+          f"(95 % band of the mean of chi2(6): {6 - half:.3f}..{6 + half:.3f}); share below chi2_0.95(6) "
+          f"{np.mean(nees < st.chi2.ppf(0.95, 6)):.3f}; inlier recall {kept / total:.4f}")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--trials", type=int, default=30)
+    ap.add_argument("--trials", type=int, default=50)
     ap.add_argument("--points", type=int, default=200)
+    ap.add_argument("--nees", type=int, default=0, help="also run the NEES consistency check with this many trials")
     args = ap.parse_args()
+    if args.nees:
+        nees_check(args.nees)
     levels = [(0.5, 0.0), (1.0, 0.0), (1.0, 0.3), (1.0, 0.5), (2.0, 0.3), (1.0, 0.7)]
     rows = run(args.trials, args.points, levels)
-    print(f"{args.trials} trials x {args.points} points per level; medians over trials "
+    print(f"{args.trials} trials x {args.points} points per level; medians over trials, NEES = mean over trials "
           f"(recall = kept true inliers, false = accepted outliers per trial)")
     hdr = (f"{'noise px':>8} {'outl':>5} {'method':>10} {'fail':>4} {'pos cm':>8} {'rot deg':>8} {'recall %':>8} "
            f"{'false':>6} {'NEES':>6} {'ms':>7}")

@@ -28,6 +28,15 @@ def test_exact_correspondences_recover_pose(init):
     assert fix.residual_rms_px < 1e-6 and fix.iterations >= 1
 
 
+def test_few_points_skip_ransac_and_still_recover():
+    """Below ransac_min_points the start is the best of SQPnP, EPnP and the prior."""
+    pb = make_problem(n=7, noise_px=0.0, seed=22, prior_m=5.0, prior_deg=5.0)
+    res = resect_detailed(pb.corr, pb.camera, pb.T_prior)
+    assert res.fix.ok and res.init == "pnp" and res.ransac_iterations == 0
+    dp, dr = pose_error(res.fix.T_world_cam, pb.T_world_cam)
+    assert dp < 1e-6 and dr < 1e-6
+
+
 def test_noise_and_outliers_keep_true_inliers():
     """1 px noise, 30 % gross outliers: >= 95 % of the true inliers kept, (almost) no outlier accepted."""
     kept, total, false_inl = 0, 0, 0
@@ -167,3 +176,24 @@ def test_seeded_ransac_is_reproducible():
     b = resect_detailed(pb.corr, pb.camera, None, ResectionConfig(seed=3))
     assert a.fix.ok and np.array_equal(a.fix.T_world_cam, b.fix.T_world_cam)
     assert np.array_equal(a.inliers, b.inliers)
+
+
+def test_underestimated_sigma_is_rescaled():
+    """Real noise 2.5 px, sigma_px = 1: the global test rejects, the covariance is scaled by sigma0^2 and
+    Pope's test (a-posteriori sigma) replaces Baarda's, so inliers are kept and the NEES stays consistent."""
+    trials, nees, kept, total = 200, [], 0, 0
+    for k in range(trials):
+        pb = make_problem(n=100, noise_px=2.5, outlier_fraction=0.3, seed=k, prior_m=3.0, prior_deg=3.0)
+        res = resect_detailed(pb.corr, pb.camera, pb.T_prior, ResectionConfig(sigma_px=1.0, ransac_threshold_px=10))
+        assert res.fix.ok and 2.0 < res.fix.sigma0 < 3.0
+        e = se3_log(inv_T(res.fix.T_world_cam) @ pb.T_world_cam)
+        nees.append(e @ np.linalg.solve(res.fix.cov, e))
+        kept, total = kept + np.sum(res.inliers & pb.is_inlier), total + pb.is_inlier.sum()
+    assert abs(np.mean(nees) - 6) < 1.96 * np.sqrt(12 / trials)
+    assert kept / total > 0.99
+    # with the a-priori scale the same estimates look far too good
+    pb = make_problem(n=100, noise_px=2.5, outlier_fraction=0.3, seed=0, prior_m=3.0, prior_deg=3.0)
+    a = resect(pb.corr, pb.camera, pb.T_prior, ResectionConfig(sigma_px=1.0, ransac_threshold_px=10))
+    b = resect(pb.corr, pb.camera, pb.T_prior, ResectionConfig(sigma_px=1.0, ransac_threshold_px=10,
+                                                                covariance_scale="apriori", snooping="baarda"))
+    assert np.trace(a.cov) > 4 * np.trace(b.cov)
