@@ -147,7 +147,8 @@ def degrade_gnss(drive: Drive, cfg: FusionlocConfig) -> list[GnssFix]:
                                   seed=cfg.gnss_degrade.seed)
 
 
-def _load_mesh(drive: Drive, lod: int, cfg: FusionlocConfig):
+def load_run_mesh(drive: Drive, lod: int, cfg: FusionlocConfig):
+    """The drive's city model at ``lod`` in the drive's local frame, culled to the buildings near the track."""
     from fusionloc.citymodel import load_city_model
     from fusionloc.render import cull_near
 
@@ -246,7 +247,7 @@ def frame_loop(drive: Drive, frames, gnss: list[GnssFix], lod: int, cfg: Fusionl
             fix, record = fix_from_json(d["fix"]), d["record"]
         else:
             if vc is None:
-                mesh = _load_mesh(drive, lod, cfg)
+                mesh = load_run_mesh(drive, lod, cfg)
                 vc = VirtualCamera(mesh)
             try:
                 image = _read_image(frame.image)
@@ -376,7 +377,7 @@ def run_pipeline(cfg: FusionlocConfig, *, run_dir: Path | None = None, resume: b
         lod_dir = run_dir / f"lod{lod}"
         lod_dir.mkdir(exist_ok=True)
         if logger is not None and mesh_for_report is None:
-            mesh_for_report = _load_mesh(drive, lod, cfg)
+            mesh_for_report = load_run_mesh(drive, lod, cfg)
             logger.log_model(mesh_for_report)
         res = frame_loop(drive, frames, gnss, lod, cfg, lod_dir, logger=logger, progress=progress)
         ok_fixes = [f for f in res.fixes if f.ok]
@@ -403,7 +404,7 @@ def run_pipeline(cfg: FusionlocConfig, *, run_dir: Path | None = None, resume: b
             from fusionloc.viz.report import write_report
 
             if mesh_for_report is None:
-                mesh_for_report = _load_mesh(drive, cfg.run.lods[-1], cfg)
+                mesh_for_report = load_run_mesh(drive, cfg.run.lods[-1], cfg)
             write_report(run_dir, mesh_for_report)
         except Exception as e:  # a report problem must not lose the results
             log.warning("report not written: %s", e)
@@ -415,20 +416,16 @@ def run_pipeline(cfg: FusionlocConfig, *, run_dir: Path | None = None, resume: b
 
 
 def _log_estimate(logger, name: str, traj: Trajectory, ref: Trajectory) -> None:
+    """An estimator's path, its errors against the reference over time, and its 3-sigma position ellipsoids."""
+    from fusionloc.geometry import pose_error, position_cov_world
+
     logger.log_trajectory(name, traj)
-    from fusionloc.geometry import pose_error
-
-    for k in range(len(traj)):
-        T_err = inv_T(ref.poses[k]) @ traj.poses[k]
-        h = float(np.linalg.norm(traj.poses[k][:2, 3] - ref.poses[k][:2, 3]))
-        _, rot = pose_error(traj.poses[k], ref.poses[k])
-        logger.log_errors(name, float(traj.t[k]), h, float(np.rad2deg(rot)))
-        if traj.cov is not None and np.all(np.isfinite(traj.cov[k])):
-            from fusionloc.geometry import position_cov_world
-
-            logger.log_covariance(name, float(traj.t[k]), traj.poses[k][:3, 3],
-                                  position_cov_world(traj.poses[k], traj.cov[k]))
-        del T_err
+    h = np.linalg.norm(traj.poses[:, :2, 3] - ref.poses[:, :2, 3], axis=1)
+    rot = np.array([np.rad2deg(pose_error(T, R)[1]) for T, R in zip(traj.poses, ref.poses)])
+    logger.log_error_series(name, traj.t, h, rot)
+    if traj.cov is not None:
+        cov3 = np.array([position_cov_world(T, c) for T, c in zip(traj.poses, traj.cov)])
+        logger.log_covariances(name, traj.t, traj.poses[:, :3, 3], cov3)
 
 
 # ------------------------------------------------------------------------------------------------- tables

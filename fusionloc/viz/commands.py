@@ -16,11 +16,11 @@ def _run_mesh(run_dir: Path):
     """The city model of a run (from its config.toml), culled as the run did; None when it cannot be had."""
     try:
         from fusionloc.config import load_config
-        from fusionloc.pipeline import _load_mesh, prepare_drive
+        from fusionloc.pipeline import load_run_mesh, prepare_drive
 
         cfg = load_config(run_dir / "config.toml")
         drive = prepare_drive(cfg, Path(cfg.run.out) / "drives", progress=False)
-        return _load_mesh(drive, cfg.run.lods[-1], cfg)
+        return load_run_mesh(drive, cfg.run.lods[-1], cfg)
     except Exception as e:  # the report is still useful without footprints
         log.warning("no building footprints in the report (%s)", e)
         return None
