@@ -99,7 +99,6 @@ def simulate_drive(out_dir, preset: str = "canyon", frames: int = 60, seed: int 
     (out / "images").mkdir(exist_ok=True)
     (out / "masks").mkdir(exist_ok=True)
     rows = []
-    rng_img = np.random.default_rng(np.random.SeedSequence([seed, 2]))
     it = range(frames)
     if progress:
         from tqdm import tqdm
@@ -108,7 +107,7 @@ def simulate_drive(out_dir, preset: str = "canyon", frames: int = 60, seed: int 
     t_world = time.perf_counter()
     for i in it:
         T_world_cam = body_frames[i] @ T_body_cam
-        img, mask, _ = renderer.render(camera, T_world_cam, rng_img)
+        img, mask, _ = renderer.render(camera, T_world_cam, np.random.default_rng(np.random.SeedSequence([seed, 2, i])))
         name = f"{i:06d}.png"
         cv2.imwrite(str(out / "images" / name), img[..., ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 1])
         cv2.imwrite(str(out / "masks" / name), mask[..., ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 1])

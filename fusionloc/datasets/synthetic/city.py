@@ -69,7 +69,7 @@ PRESETS: dict[str, CityConfig] = {
     "lod2_blocks": CityConfig(description="blocks with LoD2 models only (no LoD3 available)",
                               lod3_left=False, lod3_right=False, underpass_prob=0.0),
     "square": CityConfig(description="open squares: few, distant buildings, trees on the plaza",
-                         setback=(18.0, 35.0), gap_prob=0.8, gap=(6.0, 20.0), trees=0.06, square=True,
+                         setback=(18.0, 35.0), gap_prob=1.0, gap=(10.0, 30.0), trees=0.06, square=True,
                          underpass_prob=0.0),
 }
 
@@ -472,7 +472,9 @@ def building_geometry(b: BuildingSpec, lod: int, *, materials: bool = False) -> 
     up = b.underpass if lod3 else None
 
     def poly(ring, holes=(), mat=wall_mat, kind="poly"):
-        return Polygon(np.asarray(ring, float), [np.asarray(h, float) for h in holes], ids(kind), mat)
+        # millimetre corners, as the model files store them, so our meshes equal the read-back ones
+        return Polygon(np.round(np.asarray(ring, float), 3), [np.round(np.asarray(h, float), 3) for h in holes],
+                       ids(kind), mat)
 
     for i, f in enumerate(facades):
         Li = f.length

@@ -97,9 +97,10 @@ class PhotoRenderer:
         az, el = np.deg2rad(sun_azimuth_deg), np.deg2rad(sun_elevation_deg)
         self.sun = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], np.float32)
         self.shadows = shadows
+        self.seed = seed
+        self._prep: dict = {}
         codes = np.arange(20 * 100)
         self.lut = M.base_colour(codes).astype(np.float32)
-        self.exposure = None
 
     # ---------------------------------------------------------------------------------------- textures
     def _tex(self, a: np.ndarray, b: np.ndarray, scale: float, fine: bool = False) -> np.ndarray:
@@ -167,55 +168,79 @@ class PhotoRenderer:
         return np.clip(col, 0, 1.5)
 
     # ------------------------------------------------------------------------------------------ render
-    def render(self, camera: CameraModel, T_world_cam: np.ndarray, rng: np.random.Generator | None = None,
-               exposure_jitter: float = 0.06) -> tuple[np.ndarray, np.ndarray, object]:
-        """(image (H,W,3) uint8 RGB, mask (H,W,3) uint8 Cityscapes RGB, Render)."""
-        rng = rng or np.random.default_rng(0)
-        r = self.vc.render(camera, T_world_cam)
-        H, W = camera.height, camera.width
-        hit = r.hit.ravel()
-        from fusionloc.render.camera import pixel_rays_cam
+    def _prepare(self, camera: CameraModel) -> dict:
+        prep = self._prep.get(camera)
+        if prep is None:
+            from fusionloc.render.camera import pixel_rays_cam
 
-        rays = self.vc._ray_cache.get(camera)
-        if rays is None:
-            rays = pixel_rays_cam(camera)
-        d_world = (rays.reshape(-1, 3) @ T_world_cam[:3, :3].T).astype(np.float32)
-        img = np.empty((H * W, 3), np.float32)
-        img[~hit] = sky_colour(d_world[~hit], self.noise)
-        if hit.any():
-            tri = r.triangle_id.ravel()[hit]
-            xyz = r.xyz.reshape(-1, 3)[hit]
-            nrm = r.normal.reshape(-1, 3)[hit].astype(np.float32)
-            v = d_world[hit]
-            flip = np.sum(nrm * v, axis=1) > 0
-            nrm[flip] *= -1
-            mat = self.material[tri]
-            alb = self.albedo(mat, xyz, nrm, v, tri)
-            ndl = nrm @ self.sun
-            lit = ndl > 0.0
-            shadow = np.zeros(len(tri), bool)
-            if self.shadows and lit.any():
-                o = xyz[lit] + nrm[lit] * 0.03
-                shadow[lit] = self.vc.occluded(o, np.broadcast_to(self.sun, o.shape))
-            sun = np.where(lit & ~shadow, ndl, 0.0).astype(np.float32)
-            amb = (0.42 + 0.18 * nrm[:, 2]).astype(np.float32)
-            light = (amb[:, None] * np.array([0.85, 0.9, 1.0], np.float32)
-                     + 1.1 * sun[:, None] * np.array([1.0, 0.95, 0.85], np.float32))
-            img[hit] = alb * light
-        img = img.reshape(H, W, 3)
-        # auto exposure towards a mean of 0.42, slowly adapting, with jitter
-        mean = float(img[::4, ::4].mean())
-        target = 0.42 / max(mean, 1e-3)
-        self.exposure = target if self.exposure is None else 0.6 * self.exposure + 0.4 * target
-        img *= self.exposure * float(np.exp(rng.normal(0, exposure_jitter)))
-        yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
-        rr = ((xx - W / 2) ** 2 + (yy - H / 2) ** 2) / (0.25 * (W * W + H * H))
-        img *= (1 - 0.25 * rr)[..., None]
-        img = np.clip(img, 0, 1) ** (1 / 2.2)
+            H, W = camera.height, camera.width
+            yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
+            rr = ((xx - W / 2) ** 2 + (yy - H / 2) ** 2) / (0.25 * (W * W + H * H))
+            rng = np.random.default_rng(np.random.SeedSequence([self.seed, W, H]))
+            prep = {"rays": pixel_rays_cam(camera).reshape(-1, 3).astype(np.float32),
+                    "vignette": np.repeat((1 - 0.25 * rr)[..., None], 3, axis=2),
+                    "noise": rng.standard_normal((H + 32, W + 32, 3), dtype=np.float32)}
+            self._prep = {camera: prep}
+        return prep
+
+    def exposure_for(self, mean_linear: float, jitter: float) -> float:
+        """Auto exposure towards a mean of 0.42, with a per-frame jitter (log-normal factor)."""
+        return 0.42 / max(mean_linear, 1e-3) ** 0.85 * float(np.exp(jitter))
+
+    def render(self, camera: CameraModel, T_world_cam: np.ndarray, rng: np.random.Generator | None = None,
+               exposure_jitter: float = 0.06) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(image (H,W,3) uint8 RGB, mask (H,W,3) uint8 Cityscapes RGB, surface class (H,W) uint8).
+
+        ``rng`` draws this frame's exposure jitter and noise offset (seed it per frame for determinism)."""
         import cv2
 
+        rng = rng or np.random.default_rng(0)
+        prep = self._prepare(camera)
+        H, W = camera.height, camera.width
+        R = T_world_cam[:3, :3].astype(np.float32)
+        d = cv2.transform(prep["rays"].reshape(-1, 1, 3), R).reshape(-1, 3)
+        eye = T_world_cam[:3, 3]
+        res = self.vc.cast(np.broadcast_to(eye.astype(np.float32), d.shape), d)
+        tri_all = res["triangle_id"]
+        idx = np.flatnonzero(tri_all >= 0)
+        miss = np.flatnonzero(tri_all < 0)
+        img = np.empty((H * W, 3), np.float32)
+        img[miss] = sky_colour(d[miss], self.noise)
+        cls = np.full(H * W, NO_HIT_CLASS, np.uint8)
+        if len(idx):
+            tri = tri_all[idx]
+            cls[idx] = self.vc.mesh.tri_class[tri]
+            v = d[idx]
+            xyz = (eye.astype(np.float32) + res["t_hit"][idx, None] * v).astype(np.float32)
+            nrm = res["normal"][idx].astype(np.float32)
+            flip = np.einsum("ij,ij->i", nrm, v) > 0
+            nrm[flip] *= -1
+            alb = self.albedo(self.material[tri], xyz, nrm, v, tri)
+            ndl = nrm @ self.sun
+            lit = np.flatnonzero(ndl > 0.0)
+            sun = np.zeros(len(tri), np.float32)
+            if len(lit):
+                if self.shadows:
+                    o = xyz[lit] + nrm[lit] * 0.03
+                    occ = self.vc.occluded(o, np.broadcast_to(self.sun, o.shape))
+                    lit = lit[~occ]
+                sun[lit] = ndl[lit]
+            amb = 0.42 + 0.18 * nrm[:, 2]
+            light = amb[:, None] * _AMBIENT + 1.1 * sun[:, None] * _SUN
+            img[idx] = alb * light
+        img = img.reshape(H, W, 3)
+        mean = float(img[::8, ::8].mean())
+        img *= prep["vignette"]
+        img *= self.exposure_for(mean, rng.normal(0, exposure_jitter))
+        np.clip(img, 0, 1, out=img)
+        img = cv2.pow(img, 1 / 2.2)
         img = cv2.GaussianBlur(img, (0, 0), 0.6)
-        noise = rng.standard_normal(img.shape, dtype=np.float32) * (0.006 + 0.012 * img)
-        out = np.clip((img + noise) * 255 + 0.5, 0, 255).astype(np.uint8)
-        mask = MASK_LUT[r.surface_class]
-        return out, mask, r
+        dy, dx = rng.integers(0, 32, 2)
+        noise = prep["noise"][dy:dy + H, dx:dx + W]
+        out = cv2.convertScaleAbs(img * 255.0 + noise * (1.5 + 3.0 * img))
+        cls = cls.reshape(H, W)
+        return out, MASK_LUT[cls], cls
+
+
+_AMBIENT = np.array([0.85, 0.9, 1.0], np.float32)
+_SUN = np.array([1.0, 0.95, 0.85], np.float32)
