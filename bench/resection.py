@@ -93,7 +93,8 @@ def nees_check(trials: int, points: int = 20):
         kept, total = kept + np.sum(res.inliers & pb.is_inlier), total + pb.is_inlier.sum()
     nees = np.array(nees)
     half = 1.96 * np.sqrt(12 / len(nees))
-    print(f"NEES over {len(nees)} trials ({points} points, 1 px, 30 % outliers, {fails} failed): mean {nees.mean():.3f} "
+    print(f"NEES over {len(nees)} trials ({points} points, 1 px, 30 % outliers, {fails} failed): "
+          f"mean {nees.mean():.3f} "
           f"(95 % band of the mean of chi2(6): {6 - half:.3f}..{6 + half:.3f}); share below chi2_0.95(6) "
           f"{np.mean(nees < st.chi2.ppf(0.95, 6)):.3f}; inlier recall {kept / total:.4f}")
 

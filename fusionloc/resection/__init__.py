@@ -1,7 +1,8 @@
 """Spatial resection: robust initialisation (LO-RANSAC / PnP / DLT), Gauss-Markov adjustment of the
 collinearity equations with covariance, data snooping.  ``resect`` never raises for bad data: a frame
 that cannot be resected gives ``MapFix.failed`` whose reason starts with one of
-"too few points", "degenerate geometry", "no convergence", "far from prior", "bad input".
+"too few points", "degenerate geometry", "no convergence", "far from prior", "bad input" (or
+"internal error" for a bug, logged as a warning).
 """
 
 from __future__ import annotations
@@ -65,10 +66,10 @@ def resect_detailed(corr: Correspondences, camera: CameraModel, T_world_cam_init
     method = method or getattr(corr, "method", "") or ""
     try:
         res = _resect(corr, camera, T_world_cam_init, cfg, t, method, lod)
-    except (np.linalg.LinAlgError, cv2.error, ValueError, FloatingPointError) as e:  # last line of defence
+    except Exception as e:  # the contract: never raise out of the frame loop (logged, so bugs stay visible)
         log.warning("resection failed unexpectedly: %s", e, exc_info=True)
-        n = len(np.asarray(corr.uv)) if np.ndim(corr.uv) == 2 else 0
-        res = _failed(t, f"no convergence: {type(e).__name__}: {e}", method, lod, n, n)
+        n = len(corr.uv) if np.ndim(getattr(corr, "uv", None)) == 2 else 0
+        res = _failed(t, f"internal error: {type(e).__name__}: {e}", method, lod, n, n)
     res.seconds = time.perf_counter() - t0
     return res
 

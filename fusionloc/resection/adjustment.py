@@ -152,8 +152,9 @@ def gauss_markov(uv: np.ndarray, xyz: np.ndarray, camera: CameraModel, T_init: n
                  cfg: ResectionConfig, max_iterations: int | None = None, statistics: bool = True) -> Adjustment:
     """Gauss-Newton on the collinearity equations; a step that does not lower the cost switches to
     Levenberg-Marquardt damping until one does.  Converged when the Gauss-Newton step is below the
-    config's tolerances (rotation and translation) or below ``step_tol_sigma`` of each parameter's standard
-    deviation (the round-off floor of far-away, weakly determined poses lies above fixed tolerances); degenerate when the scaled normal matrix is ill-conditioned."""
+    config's tolerances (rotation and translation) or below ``step_tol_sigma`` of each parameter's
+    standard deviation (the round-off floor of far, weakly determined poses lies above fixed tolerances).
+    Degenerate when the Jacobi-scaled normal matrix is ill-conditioned."""
     uv = np.asarray(uv, float)
     xyz = np.asarray(xyz, float)
     n = len(uv)
@@ -181,7 +182,7 @@ def gauss_markov(uv: np.ndarray, xyz: np.ndarray, camera: CameraModel, T_init: n
         Ninv = np.linalg.inv(N)
         dx_gn = Ninv @ g
         sd = cfg.sigma_px * np.sqrt(np.abs(np.diag(Ninv)))  # a-priori sd of the parameters
-        if _small(dx_gn, cfg) or np.all(np.abs(dx_gn) <= cfg.step_tol_sigma * sd):  # the Gauss-Newton step itself is negligible: at the minimum
+        if _small(dx_gn, cfg) or np.all(np.abs(dx_gn) <= cfg.step_tol_sigma * sd):  # at the minimum
             T_new = T @ se3_exp(dx_gn)
             cost_new = _cost(T_new, uv, xyz, camera)
             if cost_new <= cost:
