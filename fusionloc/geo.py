@@ -133,6 +133,18 @@ def is_geographic(crs: CRS) -> bool:
     return bool(horizontal.is_geographic)
 
 
+def lat_first(crs: CRS) -> bool:
+    """True for geographic CRS whose official axis order is latitude first (EPSG:4326, 4258, 4979 ...).
+
+    GML writes coordinates in the CRS's own axis order; projected CRS are left alone because German GK/UTM files
+    write easting first whatever the EPSG order says."""
+    if not is_geographic(crs):
+        return False
+    horizontal = crs.sub_crs_list[0] if crs.is_compound else crs
+    axes = horizontal.axis_info
+    return bool(axes) and axes[0].direction.lower() == "north"
+
+
 @lru_cache(maxsize=64)
 def _transformer(src_wkt: str, dst_wkt: str) -> Transformer:
     return Transformer.from_crs(CRS.from_wkt(src_wkt), CRS.from_wkt(dst_wkt), always_xy=True)

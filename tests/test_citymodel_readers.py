@@ -334,3 +334,19 @@ def test_model_info_json_cli(two_buildings):
     assert d["triangles"] == sum(d["classes"].values())
     r2 = CliRunner().invoke(app, ["model", "info", str(two_buildings), "--lod", "2"])
     assert r2.exit_code == 0 and "buildings  2" in r2.output and "0 windows" in r2.output
+
+
+def test_geographic_gml_is_read_lat_lon_and_put_in_utm(tmp_path):
+    # a 0.0001 deg square near the TUM main building, written lat lon h as GML does for EPSG:4979
+    lat, lon = 48.1497, 11.5679
+    ring = [(lat, lon, 520), (lat, lon + 1e-4, 520), (lat + 1e-4, lon + 1e-4, 520), (lat + 1e-4, lon, 520)]
+    p = tmp_path / "geo.gml"
+    p.write_text(_doc(_building("G", "<bldg:lod2MultiSurface><gml:MultiSurface><gml:surfaceMember>" +
+                                _poly(None, ring) + "</gml:surfaceMember></gml:MultiSurface>"
+                                "</bldg:lod2MultiSurface>"), srs='srsName="urn:ogc:def:crs:EPSG::4979"'))
+    m, s = model_stats(p)
+    assert s.crs == "EPSG:32632"
+    lo = np.array(s.bbox[0])
+    assert 690800 < lo[0] < 691200 and 5335900 < lo[1] < 5336100  # TUM in UTM 32N
+    size = np.array(s.bbox[1]) - lo
+    assert size[0] == pytest.approx(7.44, abs=0.1) and size[1] == pytest.approx(11.1, abs=0.1)

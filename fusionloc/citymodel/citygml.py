@@ -122,7 +122,7 @@ class _Ctx:
 class _Reader:
     def __init__(self, path: Path):
         self.path = path
-        self.raw = RawModel(path=str(path), fmt="CityGML")
+        self.raw = RawModel(path=str(path), fmt="CityGML", axis_order_of_crs=True)
         self.geom: dict[str, tuple] = {}         # polygon key -> (rings, srs)
         self.aggregates: dict[str, list] = {}    # aggregate gml:id -> refs [("poly", key) | ("href", id)]
         self.occ: list[tuple[str, _Ctx]] = []    # (polygon key, context) direct occurrences

@@ -55,6 +55,7 @@ class RawModel:
     chunks: list = field(default_factory=list)
     default_srs: str | None = None
     warnings: Counter = field(default_factory=Counter)
+    axis_order_of_crs: bool = False  # coordinates follow the CRS's axis order (GML), not always x/y
 
     def add_building(self, bid: str) -> int:
         self.building_ids.append(bid)
@@ -204,11 +205,17 @@ def build_mesh(raw: RawModel, lod: int | None = None, *, generalize_to_lod2: boo
     if project_crs is not None:
         dst = geo.parse_srs(project_crs, path)
     else:
-        dst = geo.default_project_crs(crs_of[first], np.concatenate(groups[first]["v"]))
+        v0 = np.concatenate(groups[first]["v"])
+        if raw.axis_order_of_crs and geo.lat_first(crs_of[first]) and np.all(np.abs(v0[:, 0]) <= 90.0):
+            v0 = v0[:, [1, 0, 2]]
+        dst = geo.default_project_crs(crs_of[first], v0)
     verts, tris, cls, bld, srf, tlod = [], [], [], [], [], []
     voff = 0
     for srs, g in groups.items():
-        v = geo.transform_points(np.concatenate(g["v"]), crs_of[srs], dst, path)
+        v = np.concatenate(g["v"])
+        if raw.axis_order_of_crs and geo.lat_first(crs_of[srs]) and np.all(np.abs(v[:, 0]) <= 90.0):
+            v = v[:, [1, 0, 2]]  # GML lat/lon -> lon/lat (pyproj runs always_xy)
+        v = geo.transform_points(v, crs_of[srs], dst, path)
         verts.append(v)
         tris.append(np.concatenate(g["t"]) + voff)
         voff += len(v)
