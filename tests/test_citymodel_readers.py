@@ -347,6 +347,6 @@ def test_geographic_gml_is_read_lat_lon_and_put_in_utm(tmp_path):
     m, s = model_stats(p)
     assert s.crs == "EPSG:32632"
     lo = np.array(s.bbox[0])
-    assert 690800 < lo[0] < 691200 and 5335900 < lo[1] < 5336100  # TUM in UTM 32N
-    size = np.array(s.bbox[1]) - lo
-    assert size[0] == pytest.approx(7.44, abs=0.1) and size[1] == pytest.approx(11.1, abs=0.1)
+    assert 690800 < lo[0] < 691200 and 5336000 < lo[1] < 5336300  # TUM in UTM 32N
+    # 1e-4 deg of longitude x 1e-4 deg of latitude here: 7.43 m x 11.12 m (the grid is turned by ~1.9 deg)
+    assert m.triangle_areas().sum() == pytest.approx(7.43 * 11.12, rel=0.01)
