@@ -73,11 +73,12 @@ def true_pose(x: float = 5.0) -> np.ndarray:
 
 
 def real_image(render, seed: int = 0) -> np.ndarray:
-    """A 'photo' of the scene: the normal colouring with a gain, offset, a sky gradient and noise."""
+    """A 'photo' of the scene: the normal colouring with a gain, offset, dark windows, a sky gradient and noise."""
     from fusionloc.render.images import normal_image
 
     rng = np.random.default_rng(seed)
     img = normal_image(render).astype(np.float32) * 0.8 + 20.0
+    img[render.surface_class == SurfaceClass.WINDOW] *= 0.4  # glass is dark
     H, W = render.hit.shape
     sky = np.linspace(200, 150, H, dtype=np.float32)[:, None, None] * np.array([0.8, 0.9, 1.0], np.float32)
     img = np.where(render.hit[..., None], img, sky)

@@ -53,6 +53,29 @@ def summarise(records: list[dict]) -> dict:
     }
 
 
+def perturbed_prior(T: np.ndarray, rng: np.random.Generator, off_m: float, off_deg: float) -> np.ndarray:
+    """T moved by exactly ``off_m`` in a random direction and rotated by exactly ``off_deg`` about a random axis."""
+    from fusionloc.geometry import so3_exp
+
+    d, a = rng.normal(size=3), rng.normal(size=3)
+    out = np.array(T, float, copy=True)
+    out[:3, :3] = T[:3, :3] @ so3_exp(a / np.linalg.norm(a) * np.radians(off_deg))
+    out[:3, 3] = T[:3, 3] + d / np.linalg.norm(d) * off_m
+    return out
+
+
+def read_image(path: Path) -> np.ndarray:
+    """(H,W,3) uint8 RGB; InputError when unreadable."""
+    import cv2
+
+    from fusionloc.errors import InputError
+
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise InputError(path, "cannot read image")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
 def compare_lod(drive, cfg, methods: list[str], lods=(2, 3), max_frames: int | None = None, seed: int = 0,
                 progress: bool = True) -> dict:
     """Run every method with every LoD on the drive's frames; returns the JSON document of ``compare-lod``."""
@@ -60,7 +83,9 @@ def compare_lod(drive, cfg, methods: list[str], lods=(2, 3), max_frames: int | N
 
     from fusionloc.errors import FusionlocError, InputError
     from fusionloc.frontend import localize_frame
-    from fusionloc.pipeline import _load_mesh, _perturbed_prior, _read_image, _read_mask, _reference_at
+    from fusionloc.matching.masks import read_building_mask
+    from fusionloc.geometry import interpolate_poses
+    from fusionloc.pipeline import load_run_mesh
     from fusionloc.render import VirtualCamera
 
     if drive.reference is None or len(drive.reference) == 0:
@@ -71,11 +96,11 @@ def compare_lod(drive, cfg, methods: list[str], lods=(2, 3), max_frames: int | N
         frames = frames[:max_frames]
     if not frames:
         raise InputError(drive.root, "no frames to compare")
-    T_ref_body = _reference_at(drive, np.array([f.t for f in frames]))
+    T_ref_body = interpolate_poses(drive.reference.t, drive.reference.poses, np.array([f.t for f in frames]))
     T_true = [T @ drive.T_body_cam for T in T_ref_body]
     off_m, off_deg = cfg.run.prior_offset_m, cfg.run.prior_offset_deg
     # one prior per frame, the same for every method and LoD
-    priors = [_perturbed_prior(T, np.random.default_rng([seed, f.index]), off_m, off_deg)
+    priors = [perturbed_prior(T, np.random.default_rng([seed, f.index]), off_m, off_deg)
               for T, f in zip(T_true, frames)]
     out: dict = {"drive": str(drive.root), "frames": len(frames), "prior": {"offset_m": off_m, "offset_deg": off_deg,
                  "seed": seed}, "lods": {}, "methods": {m: {} for m in methods}, "records": {m: {} for m in methods}}
@@ -83,7 +108,7 @@ def compare_lod(drive, cfg, methods: list[str], lods=(2, 3), max_frames: int | N
         if lod not in drive.models:
             log.warning("drive has no LoD%d model; LoD%d uses %s", lod, lod, drive.model_path(lod).name)
         t0 = time.perf_counter()
-        vc = VirtualCamera(_load_mesh(drive, lod, cfg))
+        vc = VirtualCamera(load_run_mesh(drive, lod, cfg))
         out["lods"][f"LoD{lod}"] = {"model": str(drive.model_path(lod)), "triangles": vc.mesh.n_triangles,
                                     "load_seconds": time.perf_counter() - t0}
         recs: dict[str, list[dict]] = {m: [] for m in methods}
@@ -91,7 +116,8 @@ def compare_lod(drive, cfg, methods: list[str], lods=(2, 3), max_frames: int | N
                    leave=False)
         for frame, T_prior, T_cam in bar:
             try:
-                image, mask = _read_image(frame.image), _read_mask(frame.mask)
+                image = read_image(frame.image)
+                mask = read_building_mask(frame.mask, image.shape[:2]) if frame.mask is not None else None
             except FusionlocError as e:
                 for m in methods:
                     recs[m].append({"ok": False, "reason": str(e), "frame": frame.index})
@@ -174,7 +200,7 @@ def register(app: typer.Typer) -> None:
         offset_m: float = typer.Option(None, "--offset-m", min=0, help="Prior position offset (default 5 m)."),
         offset_deg: float = typer.Option(None, "--offset-deg", min=0, help="Prior rotation offset (default 5 deg)."),
         seed: int = typer.Option(0, help="Seed of the prior offsets."),
-        paper: bool = typer.Option(False, "--paper", help="The paper preset: no RANSAC on the 2D-2D matches, no re-render."),
+        paper: bool = typer.Option(False, "--paper", help="The paper preset: no RANSAC on the 2D-2D matches, no re-render, plain |normal| image."),
         no_progress: bool = typer.Option(False, "--no-progress"),
     ):
         """Every matcher with LoD2 and LoD3, in the layout of the paper's tables, with the true errors.
@@ -201,7 +227,8 @@ def register(app: typer.Typer) -> None:
         if offset_deg is not None:
             r["prior_offset_deg"] = offset_deg
         if paper:
-            over["matching"] = {"verification": {"enabled": False}, "rerender_rounds": 0}
+            over["matching"] = {"verification": {"enabled": False}, "rerender_rounds": 0,
+                               "openings_shade": 1.0}
         cfg = load_config(cfg_path, over)
         try:
             lod_list = [int(x) for x in lods.split(",") if x.strip()]

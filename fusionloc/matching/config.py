@@ -92,6 +92,10 @@ class MatchingConfig(_Strict):
     edges: EdgeFilterConfig = EdgeFilterConfig()
     feature_image: FeatureImageConfig = FeatureImageConfig()
     mask: MaskConfig = MaskConfig()
+    openings_shade: float = Field(
+        0.35, ge=0, le=1, description="the virtual image's windows and doors (LoD3 semantics) are darkened by this "
+        "factor: glass is darker than walls in photos, and openings flush with the wall have the wall's normal, so "
+        "the paper's |normal| image alone does not show them. 1 = the paper's image")
     rerender_rounds: int = Field(
         1, ge=0, le=5, description="correspondence matchers: after a successful resection, render the model again "
         "at the fix and match + resect again this often (a prior metres off makes the virtual image differ from "
@@ -111,12 +115,13 @@ class MatchingConfig(_Strict):
 
     @classmethod
     def preset(cls, name: str) -> "MatchingConfig":
-        """Named presets: 'default' (RANSAC verification, one re-render) and 'paper' (plain methods: no
-        verification, one render at the prior)."""
+        """Named presets: 'default' (RANSAC verification, one re-render, shaded openings) and 'paper' (plain
+        methods: no verification, one render at the prior, the |normal| image)."""
         from fusionloc.errors import ConfigError
 
         if name == "default":
             return cls()
         if name == "paper":
-            return cls(verification=GeometricVerificationConfig(enabled=False), rerender_rounds=0)
+            return cls(verification=GeometricVerificationConfig(enabled=False), rerender_rounds=0,
+                       openings_shade=1.0)
         raise ConfigError(f"unknown matching preset {name!r}; allowed: default, paper")

@@ -30,7 +30,10 @@ import numpy as np
 from fusionloc.matching import features as F
 from fusionloc.matching.config import MatchingConfig
 from fusionloc.matching.registry import MatchResult, register_matcher
-from fusionloc.types import Correspondences
+from fusionloc.types import Correspondences, SurfaceClass
+
+#: classes darkened in the virtual image (``MatchingConfig.openings_shade``)
+OPENING_CLASSES = (int(SurfaceClass.WINDOW), int(SurfaceClass.DOOR))
 
 
 class PaperMatcher:
@@ -54,9 +57,22 @@ class PaperMatcher:
     def _masked_virtual(self, virtual: np.ndarray, virtual_mask: np.ndarray) -> np.ndarray:
         return F.apply_mask(virtual, virtual_mask) if self.cfg.mask.virtual_from_render else virtual
 
+    def virtual_image(self, render) -> np.ndarray:
+        """The paper's |normal| colouring, with windows and doors darkened by ``openings_shade`` (LoD3)."""
+        from fusionloc.render.images import normal_image
+
+        img = normal_image(render)
+        shade = self.cfg.openings_shade
+        if shade < 1.0:
+            op = np.isin(render.surface_class, OPENING_CLASSES)
+            if op.any():
+                img = img.copy()
+                img[op] = (img[op].astype(np.float32) * shade).astype(np.uint8)
+        return img
+
     # -- the common part
     def match(self, image: np.ndarray, mask: np.ndarray | None, render, vc=None) -> MatchResult:
-        from fusionloc.render.images import building_mask, normal_image
+        from fusionloc.render.images import building_mask
 
         t0 = time.perf_counter()
         info: dict = {"method": self.name}
@@ -66,7 +82,7 @@ class PaperMatcher:
         if mask is not None and np.asarray(mask).shape != image.shape[:2]:
             info["reason"] = f"mask shape {np.asarray(mask).shape} differs from image {image.shape[:2]}"
             return MatchResult(F.empty_correspondences(self.name), None, None, info)
-        virtual = normal_image(render)
+        virtual = self.virtual_image(render)
         vmask = building_mask(render)
         img_r, img_v = self.feature_pair(image, mask, virtual, vmask)
         t1 = time.perf_counter()
