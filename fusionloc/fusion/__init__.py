@@ -55,7 +55,7 @@ def run_estimator(name: str, frame_times: np.ndarray, gnss: list[GnssFix], map_f
         return _gnss_only(frame_times, meas)
     if not meas:
         raise InputError("measurements", f"estimator '{name}' has neither GNSS fixes nor map fixes")
-    tl = build_timeline(frame_times, meas, cfg.time_tolerance)
+    tl = build_timeline(frame_times, meas, cfg.time_tolerance, cfg.motion.nonholonomic_sigma)
     if name == "batch":
         res = solve_batch(tl, T_body_cam, cfg, covariance_of=tl.frame_state)
         states, cov = res.states, res.cov

@@ -11,7 +11,8 @@ from scipy.spatial.transform import Rotation
 from fusionloc.errors import InputError
 from fusionloc.fusion.config import FusionConfig
 from fusionloc.geometry import make_T
-from fusionloc.measurements import GnssMeasurement, MapFixMeasurement, Measurement, State, StatePrior
+from fusionloc.measurements import (GnssMeasurement, MapFixMeasurement, Measurement, NonHolonomic, State,
+                                    StatePrior)
 from fusionloc.types import GnssFix, MapFix
 
 
@@ -37,7 +38,10 @@ def build_measurements(gnss: list[GnssFix], map_fixes: list[MapFix], T_body_cam:
     return out
 
 
-def build_timeline(frame_times: np.ndarray, measurements: list[Measurement], tol: float) -> Timeline:
+def build_timeline(frame_times: np.ndarray, measurements: list[Measurement], tol: float,
+                   nonholonomic_sigma: float = 0.0) -> Timeline:
+    """States at frame and measurement times; with ``nonholonomic_sigma`` > 0 every state also gets
+    the no-side-slip pseudo-measurement."""
     frame_times = np.asarray(frame_times, float)
     if frame_times.ndim != 1 or len(frame_times) == 0:
         raise InputError("frame_times", "need a non-empty 1-d array of frame times")
@@ -59,6 +63,9 @@ def build_timeline(frame_times: np.ndarray, measurements: list[Measurement], tol
     per = [[] for _ in times]
     for m in sorted(measurements, key=lambda m: m.t):
         per[nearest(m.t)].append(m)
+    if nonholonomic_sigma > 0:
+        for t, ms in zip(times, per):
+            ms.append(NonHolonomic(t, nonholonomic_sigma))
     return Timeline(times, frame_state, per)
 
 

@@ -69,6 +69,8 @@ class MotionModelConfig(_Strict):
     accel_axis_scale: tuple[float, float, float] = (1.0, 0.3, 0.2)
     angular_accel_sigma_deg: float = Field(10.0, gt=0)
     angular_axis_scale: tuple[float, float, float] = (0.2, 0.2, 1.0)
+    nonholonomic_sigma: float = Field(0.1, ge=0, description="pseudo-measurement v_body[y, z] = 0 at every "
+                                      "state (m/s); 0 switches it off")
     max_dt: float = Field(5.0, gt=0, description="gaps longer than this get their noise inflated by "
                           "dt / max_dt on top (the model is weak over long gaps)")
     first_pose_sigma_m: float = Field(50.0, gt=0, description="weak prior on the first pose (position)")

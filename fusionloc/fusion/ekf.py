@@ -20,7 +20,7 @@ from scipy.stats import chi2
 from fusionloc.fusion.common import CausalInitializer, Timeline
 from fusionloc.fusion.config import FusionConfig
 from fusionloc.measurements import (STATE_DIM, ConstantVelocity, GnssMeasurement, MapFixMeasurement,
-                                    Measurement, State)
+                                    Measurement, NonHolonomic, State)
 
 
 class IteratedEKF(ExtendedKalmanFilter):
@@ -50,7 +50,7 @@ class IteratedEKF(ExtendedKalmanFilter):
 
     def _gated(self, m: Measurement) -> bool:
         e = self.cfg.ekf
-        if self.n_updates < e.gate_warmup:
+        if self.n_updates < e.gate_warmup or not m.gate:
             return False
         if isinstance(m, GnssMeasurement):
             return e.gate_gnss
@@ -102,6 +102,8 @@ class CausalEkf:
     def process(self, t: float, ms: list[Measurement]) -> None:
         # map fixes first: they fix the attitude the GNSS lever arm needs
         ms = sorted(ms, key=lambda m: not isinstance(m, MapFixMeasurement))
+        if self.cfg.motion.nonholonomic_sigma > 0 and not any(isinstance(m, NonHolonomic) for m in ms):
+            ms.append(NonHolonomic(t, self.cfg.motion.nonholonomic_sigma))
         if self.ekf is None:
             s0 = self.init.feed(t, ms)
             if s0 is None:

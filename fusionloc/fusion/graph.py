@@ -31,6 +31,7 @@ class GraphResult:
     states: list[State]
     cov: np.ndarray | None
     T_body_cam: np.ndarray | None
+    T_body_cam_cov: np.ndarray | None = None
     iterations: int = 0
     error: float = float("nan")
 
@@ -148,8 +149,12 @@ def solve_batch(tl: Timeline, T_body_cam: np.ndarray, cfg: FusionConfig,
         cov = np.full((len(tl.times), 6, 6), np.nan)
         for k in np.unique(which):
             cov[k] = marg.marginalCovariance(X(int(k)))
-    mount = result.atPose3(MOUNT_KEY).matrix() if result.exists(MOUNT_KEY) else None
-    return GraphResult(states, cov, mount, iters + it2, err)
+    mount = mount_cov = None
+    if result.exists(MOUNT_KEY):
+        mount = result.atPose3(MOUNT_KEY).matrix()
+        if cfg.covariance:
+            mount_cov = marg.marginalCovariance(MOUNT_KEY)
+    return GraphResult(states, cov, mount, mount_cov, iters + it2, err)
 
 
 def solve_isam2(tl: Timeline, T_body_cam: np.ndarray, cfg: FusionConfig, causal_init) -> GraphResult:

@@ -24,6 +24,7 @@ class SimDrive:
     map_fixes: list[MapFix]
     T_body_cam: np.ndarray
     lever_arm: np.ndarray
+    T_body_cam_true: np.ndarray | None = None
 
 
 def simulate_trajectory(frames: int, rate_hz: float = 2.0, speed: float = 8.0, seed: int = 0) -> Trajectory:
@@ -118,20 +119,22 @@ def simulate_map_fixes(ref: Trajectory, T_body_cam: np.ndarray, lod: int = 2, se
 
 def simulate_drive(frames: int = 300, seed: int = 0, lod: int = 2, gnss_outliers: float = 0.0,
                    fix_outliers: float = 0.0, availability: float = 0.8, mount_error_deg: float = 0.0,
-                   rate_hz: float = 2.0, cfg: FusionConfig | None = None) -> SimDrive:
-    """Everything the estimators need, with the truth.  ``mount_error_deg``: the given T_body_cam is
-    rotated by this much (about a fixed axis) from the one that made the map fixes."""
+                   mount_axis_body=(0.0, 0.6, 0.8), rate_hz: float = 2.0, cfg: FusionConfig | None = None,
+                   gnss_time_offset: float = 0.1) -> SimDrive:
+    """Everything the estimators need, with the truth.  ``mount_error_deg``: the camera that made the map
+    fixes is rotated by this much about ``mount_axis_body`` (body axes, about the camera centre) from the
+    given T_body_cam; ``SimDrive.T_body_cam_true`` is that mount."""
     ref = simulate_trajectory(frames, rate_hz=rate_hz, seed=seed)
     T_body_cam = make_T(R_BODY_CAM_FORWARD, np.array([1.6, 0.0, 1.4]))
     lever = np.array([0.4, 0.0, 1.7])
-    T_true = T_body_cam
+    T_true = T_body_cam.copy()
     if mount_error_deg:
-        axis = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
-        T_true = T_body_cam @ make_T(so3_exp(axis * np.deg2rad(mount_error_deg)), np.zeros(3))
-    gnss = simulate_gnss(ref, lever, seed=seed, outlier_rate=gnss_outliers)
+        axis = np.asarray(mount_axis_body, float) / np.linalg.norm(mount_axis_body)
+        T_true[:3, :3] = so3_exp(axis * np.deg2rad(mount_error_deg)) @ T_body_cam[:3, :3]
+    gnss = simulate_gnss(ref, lever, seed=seed, outlier_rate=gnss_outliers, time_offset=gnss_time_offset)
     fixes = simulate_map_fixes(ref, T_body_cam, lod=lod, seed=seed, availability=availability, cfg=cfg,
                                outlier_rate=fix_outliers, T_body_cam_true=T_true)
-    return SimDrive(ref.t.copy(), ref, gnss, fixes, T_body_cam if not mount_error_deg else T_body_cam, lever)
+    return SimDrive(ref.t.copy(), ref, gnss, fixes, T_body_cam, lever, T_true)
 
 
 def errors(est: Trajectory, ref: Trajectory) -> dict:

@@ -81,6 +81,8 @@ class Measurement(ABC):
     t: float
     #: residual dimension
     dim: int
+    #: whether the filter may reject it by the innovation gate (pseudo-measurements: no)
+    gate: bool = True
 
     @abstractmethod
     def factors(self, keys: StateKeys, calib_key: int | None = None, robust: bool = True

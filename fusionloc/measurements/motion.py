@@ -111,3 +111,28 @@ class StatePrior(Measurement):
         H[:6, :6] = Hl
         H[6:, 6:] = np.eye(6)
         return Linearization(r, H, self.R)
+
+
+class NonHolonomic(Measurement):
+    """A car does not slip sideways or jump: pseudo-measurement v_body[y, z] = 0 (sigma in m/s).
+
+    This is what ties the body's yaw and pitch to the driven track (and so makes the camera mount's yaw
+    and pitch observable); without it a constant lateral velocity would cost nothing."""
+
+    dim = 2
+    gate = False
+
+    def __init__(self, t: float, sigma: float):
+        self.t = float(t)
+        self.sigma = float(sigma)
+        self.R = np.eye(2) * self.sigma ** 2
+
+    def factors(self, keys: StateKeys, calib_key: int | None = None, robust: bool = True):
+        # a built-in factor (fast); the forward axis is left free by a huge sigma
+        noise = gtsam.noiseModel.Diagonal.Sigmas(np.r_[1e4, self.sigma, self.sigma])
+        return [gtsam.PriorFactorVector(keys.vel, np.zeros(3), noise)]
+
+    def linearize(self, state: State) -> Linearization:
+        H = np.zeros((2, STATE_DIM))
+        H[0, 7] = H[1, 8] = 1.0
+        return Linearization(np.asarray(state.v[1:3], float), H, self.R)

@@ -1,0 +1,132 @@
+"""The estimators on simulated drives with a known answer: order, consistency, robustness, calibration."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fusionloc.errors import ConfigError, InputError
+from fusionloc.fusion import (CausalPredictor, FusionConfig, build_measurements, build_timeline, run_estimator,
+                              solve_batch)
+from fusionloc.fusion.simulate import errors, simulate_drive
+from fusionloc.geometry import so3_log
+
+FRAMES = 160
+NONROBUST = {"gnss": {"robust": {"kernel": "none"}}, "map_fix": {"robust": {"kernel": "none"}}}
+
+
+def _run_all(drive, cfg, names=("gnss", "ekf", "isam2", "batch")):
+    out = {}
+    for n in names:
+        tr = run_estimator(n, drive.frame_times, drive.gnss, drive.map_fixes, drive.T_body_cam, drive.lever_arm, cfg)
+        assert len(tr) == len(drive.frame_times) and tr.cov.shape == (len(tr), 6, 6)
+        out[n] = errors(tr, drive.reference)
+    return out
+
+
+@pytest.fixture(scope="module")
+def lod2():
+    d = simulate_drive(frames=FRAMES, seed=0, lod=2)
+    return d, _run_all(d, FusionConfig())
+
+
+@pytest.fixture(scope="module")
+def lod3():
+    d = simulate_drive(frames=FRAMES, seed=0, lod=3)
+    return d, _run_all(d, FusionConfig(), names=("ekf", "batch"))
+
+
+def _hmed(res, name):
+    return float(np.median(res[name]["h"]))
+
+
+def test_order_batch_isam2_ekf_gnss(lod2):
+    _, res = lod2
+    b, i, e, g = (_hmed(res, n) for n in ("batch", "isam2", "ekf", "gnss"))
+    # iSAM2's causal estimate and the iterated EKF solve the same causal problem: equal within 5 %
+    assert b < 0.85 * i, (b, i)
+    assert i <= 1.05 * e, (i, e)
+    assert e < 0.2 * g, (e, g)
+    assert g > 3.0  # the urban GNSS is really bad
+
+
+def test_accuracy_lod3_beats_lod2(lod2, lod3):
+    b2, b3 = _hmed(lod2[1], "batch"), _hmed(lod3[1], "batch")
+    assert b2 < 0.4 and b3 < 0.2 and b3 < b2, (b2, b3)
+    assert _hmed(lod3[1], "ekf") < _hmed(lod2[1], "ekf")
+
+
+def test_batch_nees_is_honest(lod2, lod3):
+    for _, res in (lod2, lod3):
+        n6, n3 = res["batch"]["nees6"].mean(), res["batch"]["nees3"].mean()
+        assert 0.5 * 6 <= n6 <= 2 * 6, n6
+        assert 0.5 * 3 <= n3 <= 2 * 3, n3
+
+
+def test_robust_graph_survives_outliers(lod2):
+    clean = _hmed(lod2[1], "batch")
+    dirty = simulate_drive(frames=FRAMES, seed=0, lod=2, gnss_outliers=0.1, fix_outliers=0.1)
+    n_bad = sum(np.linalg.norm(f.T_world_cam[:3, 3] - (T @ dirty.T_body_cam)[:3, 3]) > 2.5
+                for f, T in zip(dirty.map_fixes, dirty.reference.poses[[int(round(f.t * 2)) for f in dirty.map_fixes]]))
+    assert n_bad >= 0.05 * len(dirty.map_fixes)  # the outliers are there
+    robust = _run_all(dirty, FusionConfig(), names=("batch",))
+    plain = _run_all(dirty, FusionConfig(**NONROBUST), names=("batch",))
+    assert _hmed(robust, "batch") <= 1.5 * clean, (_hmed(robust, "batch"), clean)
+    assert _hmed(plain, "batch") > 1.2 * _hmed(robust, "batch")  # without kernels the outliers do harm
+
+
+@pytest.mark.parametrize("axis", [(0.0, 0.0, 1.0), (0.0, 1.0, 0.0)], ids=["yaw", "pitch"])
+def test_mount_self_calibration(axis):
+    d = simulate_drive(frames=200, seed=2, lod=3, mount_error_deg=1.0, mount_axis_body=axis, gnss_time_offset=0)
+    cfg = FusionConfig(self_calibrate_mount=True)
+    tl = build_timeline(d.frame_times, build_measurements(d.gnss, d.map_fixes, d.T_body_cam, d.lever_arm, cfg),
+                        cfg.time_tolerance, cfg.motion.nonholonomic_sigma)
+    res = solve_batch(tl, d.T_body_cam, cfg, covariance_of=[0])
+    err0 = np.rad2deg(so3_log(d.T_body_cam[:3, :3] @ d.T_body_cam_true[:3, :3].T))
+    err = np.rad2deg(so3_log(res.T_body_cam[:3, :3] @ d.T_body_cam_true[:3, :3].T))  # body axes
+    assert np.linalg.norm(err0) == pytest.approx(1.0)
+    # yaw and pitch follow from the driven track (no side slip); roll needs gravity, which we do not have
+    assert np.all(np.abs(err[1:]) < 0.1), err
+    # the mount's covariance is in camera axes (right perturbation); in body axes roll is x
+    R_bc = res.T_body_cam[:3, :3]
+    sig = np.rad2deg(np.sqrt(np.diag(R_bc @ res.T_body_cam_cov[:3, :3] @ R_bc.T)))
+    assert np.all(sig[1:] < 0.15)  # yaw, pitch: well determined, and it says so
+    assert sig[0] > 0.5 and abs(err[0]) < 3 * sig[0], (err, sig)  # roll: it knows it does not know
+
+
+def test_causal_predictor_uses_only_the_past():
+    d = simulate_drive(frames=60, seed=3, lod=2, gnss_time_offset=0)
+    p = CausalPredictor(d.T_body_cam, d.lever_arm, FusionConfig())
+    T0, c0 = p.predict(0.0)
+    assert c0[3, 3] > 1e4  # nothing measured yet: the prior says so
+    fixes = {f.t: f for f in d.map_fixes}
+    errs = []
+    for k, t in enumerate(d.frame_times):
+        if k > 5:
+            T, cov = p.predict(t)
+            errs.append(np.linalg.norm(T[:3, 3] - d.reference.poses[k, :3, 3]))
+            assert cov.shape == (6, 6) and np.all(np.linalg.eigvalsh(cov) > 0)
+        p.add_gnss(d.gnss[k])
+        if t in fixes:
+            p.add_map_fix(fixes[t])
+    # a one-frame prediction (0.5 s at ~8 m/s) from map fixes is within a metre
+    assert np.median(errs) < 1.0, np.median(errs)
+    # predicting does not change the filter
+    a, _ = p.predict(d.frame_times[-1] + 1.0)
+    b, _ = p.predict(d.frame_times[-1] + 1.0)
+    np.testing.assert_array_equal(a, b)
+
+
+def test_gnss_only_heading_from_track():
+    d = simulate_drive(frames=80, seed=4, lod=2, gnss_time_offset=0)
+    tr = run_estimator("gnss", d.frame_times, d.gnss, [], d.T_body_cam, d.lever_arm, FusionConfig())
+    e = errors(tr, d.reference)
+    assert 1.0 < np.median(e["h"]) < 15.0
+    assert np.median(e["rot_deg"]) < 30.0  # heading from a 5 m noisy track over +-6 s
+
+
+def test_bad_estimator_name_and_no_measurements():
+    with pytest.raises(ConfigError, match="unknown estimator"):
+        run_estimator("kalman", np.arange(3.0), [], [], np.eye(4), np.zeros(3), FusionConfig())
+    with pytest.raises(InputError):
+        run_estimator("batch", np.arange(3.0), [], [], np.eye(4), np.zeros(3), FusionConfig())
