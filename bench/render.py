@@ -1,0 +1,120 @@
+"""Benchmark: virtual-camera speed on the Route 3 LoD2 model, and loading the TUM campus CityGML.
+
+    .venv/bin/python bench/render.py [--shared ../shared] [--repeats 7] [--json]
+
+Renders from Route 3's first GNSS/INS pose (adapter camera and mount) at 2464x2056 and 616x514 and prints
+rays per second for VirtualCamera.render (every per-pixel output) next to open3d's bare cast_rays on the same
+rays (the ceiling).  Then loads TUM_Munich.gml (Gauss-Krüger zone 4 -> EPSG:25832) in a fresh process and
+prints the load time and the process's peak resident memory above a bare `import fusionloc.citymodel`.
+Wall-clock medians on this machine: inflated when the cores are shared.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+
+_LOAD_CHILD = """
+import sys, time
+from fusionloc.citymodel import load_city_model
+
+def hwm_kb():  # peak resident memory of this process (VmHWM is fresh after exec, unlike ru_maxrss)
+    for line in open("/proc/self/status"):
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1])
+    return 0
+
+base = hwm_kb()
+t = time.perf_counter()
+m = load_city_model(sys.argv[1], project_crs="EPSG:25832")
+dt = time.perf_counter() - t
+print(dt, base, hwm_kb(), m.n_triangles, len(m.building_ids))
+"""
+
+
+def _median_time(fn, repeats: int) -> float:
+    fn()  # warm-up: builds the ray cache and open3d's threads
+    ts = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t)
+    return float(np.median(ts))
+
+
+def bench_render(route3: Path, repeats: int) -> dict:
+    import open3d as o3d
+
+    from fusionloc.citymodel import load_city_model
+    from fusionloc.datasets.route3 import CRS, T_body_cam, camera_model, read_route3, track_poses
+    from fusionloc.render import VirtualCamera
+
+    src = read_route3(route3)
+    origin = np.floor(src["enh"][0])
+    t = time.perf_counter()
+    mesh = load_city_model(src["mesh"], lod=2, source_crs=CRS, project_crs=CRS, origin=origin)
+    load_s = time.perf_counter() - t
+    vc = VirtualCamera(mesh)
+    T = track_poses(src["enh"] - origin)[0] @ T_body_cam()
+    out = {"route3_obj": {"triangles": mesh.n_triangles, "load_s": load_s}, "render": []}
+    for scale in (1.0, 0.25):
+        cam = camera_model().scaled(scale)
+        n = cam.width * cam.height
+        dt = _median_time(lambda: vc.render(cam, T), repeats)
+        rays = np.empty((n, 6), np.float32)
+        rays[:, :3] = T[:3, 3]
+        rays[:, 3:] = vc.camera_rays(cam) @ T[:3, :3].T.astype(np.float32)
+        tensor = o3d.core.Tensor.from_numpy(rays)
+        dt_raw = _median_time(lambda: vc.scene.cast_rays(tensor), repeats)
+        hit = float(vc.render(cam, T).hit.mean())
+        out["render"].append({"width": cam.width, "height": cam.height, "render_s": dt, "rays_per_s": n / dt,
+                              "open3d_cast_s": dt_raw, "open3d_rays_per_s": n / dt_raw, "hit_fraction": hit})
+    return out
+
+
+def bench_load(gml: Path) -> dict:
+    """Load in a fresh process so that the peak memory is the loader's own."""
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    r = subprocess.run([sys.executable, "-c", _LOAD_CHILD, str(gml)], capture_output=True, text=True, env=env,
+                       cwd=ROOT, check=True)
+    dt, base, peak, n, b = (float(x) for x in r.stdout.split())
+    return {"file": str(gml), "size_mb": gml.stat().st_size / 2**20, "load_s": dt, "triangles": int(n),
+            "buildings": int(b), "peak_rss_mb": peak / 1024.0, "peak_rss_above_import_mb": (peak - base) / 1024.0}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--shared", type=Path, default=Path(os.environ.get("FUSIONLOC_SHARED", ROOT.parent / "shared")))
+    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--json", action="store_true", help="print the figures as JSON")
+    args = ap.parse_args()
+    data = args.shared / "data"
+    res = bench_render(data / "route3-munich", args.repeats)
+    res["tum_munich_gml"] = bench_load(data / "citymodels" / "tum-campus-lod2-gk4" / "TUM_Munich.gml")
+    res["cpus"] = os.cpu_count()
+    if args.json:
+        print(json.dumps(res, indent=2))
+        return
+    r3 = res["route3_obj"]
+    print(f"Route 3 TUM_LoD2.obj: {r3['triangles']} triangles, loaded in {r3['load_s']:.2f} s; {res['cpus']} CPUs")
+    print(f"{'resolution':>12} {'render ms':>10} {'M rays/s':>9} {'open3d ms':>10} {'open3d M rays/s':>16} {'hit':>5}")
+    for r in res["render"]:
+        print(f"{r['width']:>5}x{r['height']:<6} {1000 * r['render_s']:10.1f} {r['rays_per_s'] / 1e6:9.2f} "
+              f"{1000 * r['open3d_cast_s']:10.1f} {r['open3d_rays_per_s'] / 1e6:16.2f} {r['hit_fraction']:5.2f}")
+    g = res["tum_munich_gml"]
+    print(f"TUM_Munich.gml ({g['size_mb']:.1f} MB, {g['buildings']} buildings, {g['triangles']} triangles): "
+          f"loaded in {g['load_s']:.2f} s, peak RSS {g['peak_rss_mb']:.0f} MB "
+          f"({g['peak_rss_above_import_mb']:.0f} MB above the bare import)")
+
+
+if __name__ == "__main__":
+    main()
