@@ -350,3 +350,19 @@ def test_geographic_gml_is_read_lat_lon_and_put_in_utm(tmp_path):
     assert 690800 < lo[0] < 691200 and 5336000 < lo[1] < 5336300  # TUM in UTM 32N
     # 1e-4 deg of longitude x 1e-4 deg of latitude here: 7.43 m x 11.12 m (the grid is turned by ~1.9 deg)
     assert m.triangle_areas().sum() == pytest.approx(7.43 * 11.12, rel=0.01)
+
+
+def test_binary_ply_and_summary(tmp_path):
+    from fusionloc.citymodel import summarize_mesh
+
+    V = np.array([[0, 0, 0], [4, 0, 0], [4, 0, 3], [0, 0, 3]], "<f8")
+    header = ("ply\nformat binary_little_endian 1.0\nelement vertex 4\nproperty double x\nproperty double y\n"
+              "property double z\nelement face 1\nproperty list uchar int vertex_indices\nproperty uchar label\n"
+              "end_header\n").encode()
+    face = np.array([4], "u1").tobytes() + np.array([0, 1, 2, 3], "<i4").tobytes() + np.array([1], "u1").tobytes()
+    p = tmp_path / "quad.ply"
+    p.write_bytes(header + V.tobytes() + face)
+    m = load_city_model(p, source_crs="EPSG:25832", origin=[0, 0, 0])
+    assert m.n_triangles == 2 and m.triangle_areas().sum() == pytest.approx(12.0)
+    s = summarize_mesh(m)
+    assert s["classes"] == {"WallSurface": 2} and s["bbox"] == [[0, 0, 0], [4, 0, 3]] and s["crs"] == "EPSG:25832"

@@ -8,11 +8,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from fusionloc.citymodel.raw import ModelStats, RawModel, build_mesh
+from fusionloc.citymodel.raw import ModelStats, RawModel, build_mesh, summarize_mesh
 from fusionloc.errors import InputError
 from fusionloc.types import SemanticMesh
 
-__all__ = ["load_city_model", "model_stats", "read_raw", "ModelStats"]
+__all__ = ["load_city_model", "model_stats", "read_raw", "summarize_mesh", "ModelStats"]
 
 
 def _sniff(path: Path) -> str:

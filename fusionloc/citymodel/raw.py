@@ -8,6 +8,7 @@ frame.  Keeping this in one place makes CityGML, CityJSON and OBJ behave identic
 
 from __future__ import annotations
 
+import logging
 from collections import Counter
 from dataclasses import dataclass, field
 
@@ -16,6 +17,8 @@ import numpy as np
 from fusionloc.citymodel.triangulate import TriangulationStats, clean_ring, triangulate_polygon
 from fusionloc.errors import InputError
 from fusionloc.types import SemanticMesh, SurfaceClass
+
+log = logging.getLogger(__name__)
 
 OPENING_CLASSES = (SurfaceClass.WINDOW, SurfaceClass.DOOR)
 #: classes a LoD3 -> LoD2 generalisation drops
@@ -264,7 +267,29 @@ def build_mesh(raw: RawModel, lod: int | None = None, *, generalize_to_lod2: boo
         buildings_without_lod=sel["missing"],
         warnings=dict(raw.warnings),
     )
+    if stats.degenerate_polygons:
+        log.warning("%s: %d degenerate polygons skipped (fewer than 3 distinct points or no area)", path,
+                    stats.degenerate_polygons)
+    if stats.buildings_without_lod:
+        log.warning("%s: %d buildings have neither LoD %s nor a lower one", path, stats.buildings_without_lod, lod)
+    for k, v in stats.warnings.items():
+        log.warning("%s: %d x %s", path, v, k)
     return mesh, stats
+
+
+def summarize_mesh(mesh: SemanticMesh) -> dict:
+    """The ``model info`` figures of a mesh already in memory (bbox in the mesh's CRS, absolute)."""
+    C, B = mesh.tri_class, mesh.tri_building
+    used = np.unique(mesh.triangles.ravel()) if mesh.n_triangles else np.zeros(0, int)
+    v = mesh.vertices[used] + mesh.origin if len(used) else np.zeros((0, 3))
+    return {
+        "buildings": int(len(np.unique(B[B >= 0]))),
+        "triangles": mesh.n_triangles,
+        "classes": {SurfaceClass(int(c)).citygml_name: int(np.count_nonzero(C == c)) for c in np.unique(C)},
+        "lods": sorted(int(x) for x in np.unique(mesh.tri_lod)),
+        "crs": mesh.crs,
+        "bbox": [v.min(axis=0).tolist(), v.max(axis=0).tolist()] if len(v) else None,
+    }
 
 
 def _triangle(ring: np.ndarray):
