@@ -366,3 +366,18 @@ def test_binary_ply_and_summary(tmp_path):
     assert m.n_triangles == 2 and m.triangle_areas().sum() == pytest.approx(12.0)
     s = summarize_mesh(m)
     assert s["classes"] == {"WallSurface": 2} and s["bbox"] == [[0, 0, 0], [4, 0, 3]] and s["crs"] == "EPSG:25832"
+
+
+def test_generalisation_keeps_a_courtyard_and_merges_building_parts(tmp_path):
+    # a flat roof with a 4 x 4 courtyard hole and no opening in it; the building is written as a BuildingPart
+    roof = [(0, 0, 6), (12, 0, 6), (12, 12, 6), (0, 12, 6)]
+    yard = [(4, 4, 6), (4, 8, 6), (8, 8, 6), (8, 4, 6)]
+    part = ('<bldg:consistsOfBuildingPart><bldg:BuildingPart gml:id="P1"><bldg:boundedBy><bldg:RoofSurface>'
+            '<bldg:lod3MultiSurface><gml:MultiSurface><gml:surfaceMember>' + _poly("R1", roof, [yard]) +
+            '</gml:surfaceMember></gml:MultiSurface></bldg:lod3MultiSurface></bldg:RoofSurface></bldg:boundedBy>'
+            '</bldg:BuildingPart></bldg:consistsOfBuildingPart>')
+    p = tmp_path / "yard.gml"
+    p.write_text(_doc(_building("Y", part)))
+    m, s = model_stats(p, generalize_to_lod2=True)
+    assert s.buildings == 1 and m.building_ids == ("Y",)
+    assert m.triangle_areas().sum() == pytest.approx(144.0 - 16.0)

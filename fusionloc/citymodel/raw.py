@@ -109,7 +109,16 @@ def _select_lod(raw: RawModel, lod: int | None) -> tuple[list[RawPolygon], list[
 
 
 def _generalise(polys: list[RawPolygon]) -> list[RawPolygon]:
-    """LoD3 -> LoD2 look: drop openings and installations, close the holes they sat in."""
+    """LoD3 -> LoD2 look: drop openings and installations and close the holes they sat in.
+
+    Wall holes are always closed (that is where windows and doors sit).  A hole in another surface (a roof
+    window, a courtyard in a ground surface) is closed only if a dropped opening/installation lies in it, so a
+    real courtyard stays open.
+    """
+    dropped: dict[int, list[np.ndarray]] = {}
+    for p in polys:
+        if p.lod == 3 and p.cls in GENERALISE_DROP:
+            dropped.setdefault(p.building, []).append(np.asarray(p.rings[0]).mean(axis=0))
     out = []
     for p in polys:
         if p.lod != 3:
@@ -117,7 +126,16 @@ def _generalise(polys: list[RawPolygon]) -> list[RawPolygon]:
             continue
         if p.cls in GENERALISE_DROP:
             continue
-        out.append(RawPolygon(p.building, p.surface, p.cls, 2, p.rings[:1], p.srs, None))
+        if p.cls == SurfaceClass.WALL or len(p.rings) == 1:
+            rings = p.rings[:1]
+        else:
+            centres = np.asarray(dropped.get(p.building, np.zeros((0, 3)))).reshape(-1, 3)
+            rings = [p.rings[0]]
+            for h in p.rings[1:]:
+                lo, hi = h.min(axis=0) - 0.5, h.max(axis=0) + 0.5
+                if not np.any(np.all((centres >= lo) & (centres <= hi), axis=1)):
+                    rings.append(h)
+        out.append(RawPolygon(p.building, p.surface, p.cls, 2, rings, p.srs, None))
     return out
 
 
