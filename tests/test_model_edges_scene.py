@@ -48,6 +48,7 @@ def _facade(b: _Builder, origin, along, out, width, height, bld, lod3, rng):
     LoD3: windows (0.15 m recess with reveals) on a storey grid and a door; LoD2: one quad."""
     up = np.array([0.0, 0.0, 1.0])
     P = lambda s, z, d=0.0: origin + along * s + up * z - out * d  # noqa: E731
+    door_pick = int(rng.integers(1 << 30))  # drawn for LoD2 too, so both LoDs get the same buildings
     if not lod3:
         b.quad(P(0, 0), P(width, 0), P(width, height), P(0, height), C.WALL, bld)
         return
@@ -58,7 +59,7 @@ def _facade(b: _Builder, origin, along, out, width, height, bld, lod3, rng):
     pitch = width / n_cols
     cols = [(pitch * (k + 0.5) - ww / 2, pitch * (k + 0.5) + ww / 2) for k in range(n_cols)]
     rows = [(storey * r + 0.9, storey * r + 0.9 + wh) for r in range(1, n_rows)]
-    door_col = int(rng.integers(n_cols))
+    door_col = door_pick % n_cols
     # ground floor: a door in one column, windows elsewhere
     openings = []
     for k, (s0, s1) in enumerate(cols):

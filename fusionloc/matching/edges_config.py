@@ -34,7 +34,7 @@ class ModelEdgesConfig(BaseModel):
     use_building_mask: bool = Field(True, description="keep only image edges near the building mask (if given)")
     mask_dilate_px: int = Field(8, ge=0, description="dilation of the building mask before restricting edges")
     mask_edges: bool = Field(True, description="the building mask's outline counts as an image edge")
-    mask_only_levels: int = Field(1, ge=0, description="the coarsest this many levels (never the finest) use "
+    mask_only_levels: int = Field(2, ge=0, description="the coarsest this many levels (never the finest) use "
                                   "only the mask's outline as image edges when a mask is given (clean, wide basin)")
     n_orientation_bins: int = Field(4, ge=1, le=16, description="oriented chamfer: edge-direction bins of the "
                                     "distance transforms (1 = plain chamfer)")
@@ -90,8 +90,9 @@ class ModelEdgesConfig(BaseModel):
     covariance_scale: Literal["aposteriori", "apriori", "max"] = Field(
         "max", description="cov = s*Qxx with s = sigma0^2 (aposteriori), 1 (apriori) or the larger of both")
     correlation_length_px: float = Field(
-        6.0, gt=0, description="neighbouring edge samples closer than this are correlated: the covariance is "
-        "inflated by max(1, correlation_length / sample spacing)")
+        250.0, gt=0, description="errors of neighbouring edge samples are correlated (a model edge that is off is "
+        "off along its whole length): the covariance is inflated by max(1, this / sample spacing), both in px of "
+        "the finest working level; calibrated on synthetic streets for NEES ~ 6")
 
     @field_validator("edge_kinds", "coarse_edge_kinds")
     @classmethod

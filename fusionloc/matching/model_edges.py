@@ -588,7 +588,7 @@ class ModelEdgesMatcher:
             return self._fail("degenerate edge geometry", info, t0)
         sigma0_sq = float(np.sum(p * r_full**2) / max(n_in - 6, 1))
         s = {"aposteriori": sigma0_sq, "apriori": 1.0, "max": max(1.0, sigma0_sq)}[cfg.covariance_scale]
-        inflation = max(1.0, cfg.correlation_length_px / max(me.spacing_px, 1e-9))
+        inflation = max(1.0, cfg.correlation_length_px / max(me.spacing_px * sx, 1e-9))
         cov = s * inflation * Qxx
         cov = 0.5 * (cov + cov.T)
         info.update(sigma0=float(np.sqrt(sigma0_sq)), cov_inflation=inflation, spacing_px=me.spacing_px)

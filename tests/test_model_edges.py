@@ -1,0 +1,167 @@
+"""model_edges: the model-edge alignment matcher on a synthetic street with known poses."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from pydantic import ValidationError
+
+from fusionloc.geometry import inv_T, pose_error, se3_exp, se3_log
+from fusionloc.matching.edges_config import ModelEdgesConfig
+from fusionloc.matching.model_edges import (KIND_CODES, ModelEdgesMatcher, _jacobian_uv, model_edge_maps,
+                                            project)
+from fusionloc.render.camera import VirtualCamera
+from fusionloc.types import CameraModel
+
+from test_model_edges_scene import camera, perturb, photo, street, true_pose, with_road
+
+
+@pytest.fixture(scope="module")
+def scene():
+    lod3 = street(True, seed=0)
+    lod2 = street(False, seed=0)
+    return {"world": VirtualCamera(with_road(lod3)), 3: VirtualCamera(lod3), 2: VirtualCamera(lod2)}
+
+
+def _frame(scene, cam, x, y=-1.5, yaw=0.0, seed=0):
+    T = true_pose(x, y=y, yaw_deg=yaw)
+    rw = scene["world"].render(cam, T)
+    return T, photo(rw, seed=seed), rw.hit & (rw.building >= 0)
+
+
+def test_config_is_strict():
+    with pytest.raises(ValidationError):
+        ModelEdgesConfig(canny_hi=3)
+    with pytest.raises(ValidationError):
+        ModelEdgesConfig(edge_kinds=["silhouette", "windows"])
+    assert ModelEdgesConfig().edge_kinds == ["silhouette", "depth", "crease", "openings"]
+
+
+def test_projection_jacobian_matches_numerical_derivative():
+    cam = CameraModel(640, 480, 500.0, 510.0, 320.0, 240.0)
+    rng = np.random.default_rng(0)
+    T = se3_exp(rng.normal(size=6) * 0.3)
+    X = (T[:3, :3] @ (rng.normal(size=(20, 3)) + [0, 0, 8]).T).T + T[:3, 3]
+    Xc = (X - T[:3, 3]) @ T[:3, :3]
+    Ju, Jv = _jacobian_uv(Xc, cam)
+    num = np.zeros((20, 2, 6))
+    for k in range(6):
+        d = np.zeros(6)
+        d[k] = 1e-6
+        T2 = T @ se3_exp(d)
+        num[:, :, k] = (project((X - T2[:3, 3]) @ T2[:3, :3], cam) - project(Xc, cam)) / 1e-6
+    np.testing.assert_allclose(Ju, num[:, 0], atol=1e-3 * np.abs(Ju).max())
+    np.testing.assert_allclose(Jv, num[:, 1], atol=1e-3 * np.abs(Jv).max())
+
+
+def test_model_edge_kinds(scene):
+    cam = camera(320, 267)
+    T = true_pose(30.0)
+    cfg = ModelEdgesConfig()
+    r3 = scene[3].render(cam, T)
+    k3 = model_edge_maps(r3, cfg)
+    counts3 = {name: int((k3 == code).sum()) for name, code in KIND_CODES.items()}
+    assert all(c > 50 for c in counts3.values()), counts3
+    # edges lie on the model, silhouettes next to a pixel that hit nothing
+    assert r3.hit[k3 >= 0].all()
+    v, u = np.nonzero(k3 == KIND_CODES["silhouette"])
+    nb = np.zeros(len(u), bool)
+    for dv, du in ((0, 1), (0, -1), (1, 0), (-1, 0)):
+        vv, uu = np.clip(v + dv, 0, cam.height - 1), np.clip(u + du, 0, cam.width - 1)
+        nb |= ~r3.hit[vv, uu]
+    assert nb.all()
+    # LoD2 has no openings
+    k2 = model_edge_maps(scene[2].render(cam, T), cfg)
+    assert (k2 == KIND_CODES["openings"]).sum() == 0
+    assert (k2 == KIND_CODES["silhouette"]).sum() > 50
+
+
+@pytest.mark.parametrize("lod,trials,tol_m", [(3, 3, 0.3), (2, 2, 0.6)])
+def test_converges_from_5m_5deg_prior(scene, lod, trials, tol_m):
+    """From priors 5 m and 5 deg off (random directions) the pose comes back within 0.3 m (LoD3; LoD2 0.6 m,
+    the issue's targets) and 0.5 deg."""
+    cam = camera(480, 400)
+    M = ModelEdgesMatcher(ModelEdgesConfig())
+    rng = np.random.default_rng(lod)
+    for i in range(trials):
+        T, img, mask = _frame(scene, cam, 22.0 + 11 * i, y=-1.5 + rng.uniform(-1, 1), yaw=rng.uniform(-5, 5), seed=i)
+        Tp = perturb(T, rng, 5.0, 5.0)
+        res = M.match(img, mask, scene[lod].render(M.render_camera(cam), Tp), scene[lod])
+        assert res.T_world_cam is not None, res.info
+        dp, dr = pose_error(res.T_world_cam, T)
+        assert dp < tol_m and np.rad2deg(dr) < 0.5, (i, dp, np.rad2deg(dr), res.info)
+        # the result carries what the frontend needs
+        assert res.cov.shape == (6, 6) and np.all(np.linalg.eigvalsh(res.cov) > 0)
+        c = res.correspondences
+        assert len(c) >= 100 and c.method == "model_edges"
+        assert np.isfinite(c.xyz).all()
+        # observed pixels sit on the projected model edges at the solution (point-to-line: within ~2 px)
+        Tw = res.T_world_cam
+        uv = project((c.xyz - Tw[:3, 3]) @ Tw[:3, :3], cam)
+        assert np.median(np.linalg.norm(uv - c.uv, axis=1)) < 2.0
+        for key in ("n_model_edge_px", "n_image_edge_px", "iterations", "final_residual_px", "seconds"):
+            assert key in res.info
+
+
+def test_without_mask_still_converges_from_a_moderate_prior(scene):
+    cam = camera(480, 400)
+    M = ModelEdgesMatcher(ModelEdgesConfig())
+    T, img, _ = _frame(scene, cam, 40.0, seed=3)
+    Tp = T @ se3_exp(np.r_[np.deg2rad([1.0, -1.5, 0.5]), 0.8, 0.3, -1.0])
+    res = M.match(img, None, scene[3].render(cam, Tp), scene[3])
+    assert res.T_world_cam is not None, res.info
+    assert pose_error(res.T_world_cam, T)[0] < 0.3
+
+
+def test_blank_image_fails_with_a_reason(scene):
+    cam = camera(320, 267)
+    M = ModelEdgesMatcher()
+    T = true_pose(30.0)
+    img = np.full((cam.height, cam.width, 3), 128, np.uint8)
+    res = M.match(img, None, scene[3].render(cam, T), scene[3])
+    assert res.T_world_cam is None and res.cov is None and len(res.correspondences) == 0
+    assert res.info["reason"] == "too few image edges"
+
+
+def test_image_of_another_place_is_not_a_fix(scene):
+    """An image of open sky and road (no buildings) must fail, not return a confident wrong pose."""
+    cam = camera(320, 267)
+    M = ModelEdgesMatcher()
+    T = true_pose(30.0)
+    far = true_pose(500.0)  # beyond the street: only road and sky
+    img = photo(scene["world"].render(cam, far))
+    res = M.match(img, None, scene[3].render(cam, T), scene[3])
+    assert res.T_world_cam is None, res.info
+    assert res.info["reason"]
+
+
+def test_registered_and_config_from_matching_config():
+    from fusionloc.matching import matcher_names
+    from fusionloc.matching.registry import MATCHERS
+
+    assert "model_edges" in matcher_names()
+    cfg = ModelEdgesConfig(max_points=300)
+
+    class Holder:
+        model_edges = cfg
+
+    assert MATCHERS["model_edges"](Holder()).cfg.max_points == 300
+    cam = CameraModel(1232, 1028, 980.0, 980.0, 615.5, 513.5)
+    rc = ModelEdgesMatcher().render_camera(cam)
+    assert rc.width == 640
+
+
+def test_covariance_consistency_over_frames(scene):
+    """NEES of the 6-DoF pose over several frames stays in a plausible band (mean 6 if honest)."""
+    cam = camera(480, 400)
+    M = ModelEdgesMatcher()
+    rng = np.random.default_rng(11)
+    nees = []
+    for i in range(4):
+        T, img, mask = _frame(scene, cam, 18.0 + 13 * i, y=-1.5 + rng.uniform(-1, 1), yaw=rng.uniform(-4, 4), seed=i)
+        Tp = perturb(T, rng, 5.0, 5.0)
+        res = M.match(img, mask, scene[3].render(M.render_camera(cam), Tp), scene[3])
+        assert res.T_world_cam is not None
+        xi = se3_log(inv_T(res.T_world_cam) @ T)
+        nees.append(float(xi @ np.linalg.solve(res.cov, xi)))
+    assert 0.3 < np.mean(nees) < 40.0, nees
