@@ -36,7 +36,8 @@ def clean_ring(ring: np.ndarray) -> np.ndarray:
     ring = np.asarray(ring, dtype=np.float64).reshape(-1, 3)
     if len(ring) < 2:
         return ring
-    d = np.abs(ring - np.roll(ring, 1, axis=0)).max(axis=1) > 1e-9  # differs from its predecessor (cyclic)
+    prev = np.concatenate((ring[-1:], ring[:-1]))
+    d = np.abs(ring - prev).max(axis=1) > 1e-9  # differs from its predecessor (cyclic)
     if d.all():
         return ring
     d[0] = True
@@ -50,8 +51,9 @@ def newell_normal(ring: np.ndarray) -> np.ndarray:
     """Newell's vector: its direction is the ring's normal (right-hand rule), its length twice the area."""
     r = np.asarray(ring, np.float64)
     r = r - r.mean(axis=0)  # centre first: big UTM coordinates would cost precision
-    x, y, z = r[:, 0], r[:, 1], r[:, 2]
-    xn, yn, zn = np.roll(x, -1), np.roll(y, -1), np.roll(z, -1)
+    n = np.concatenate((r[1:], r[:1]))
+    x, y, z = r.T
+    xn, yn, zn = n.T
     return np.array([(y * zn - z * yn).sum(), (z * xn - x * zn).sum(), (x * yn - y * xn).sum()])
 
 
