@@ -1,0 +1,339 @@
+"""Route 3 (Munich, the seed paper's real drive): every figure of the README's Route 3 section.
+
+For each city model (the OBJ mesh shipped with the paper's code, and the campus CityGML in Gauss-Krüger,
+transformed to EPSG:25832) and each GNSS (the high-grade track as given, and a copy degraded by the seeded urban
+error model), this script
+
+1. makes the prior of every frame from the GNSS alone (the ``gnss`` estimator's body pose at the frame time,
+   i.e. position from the fixes and heading from the track, times the mount ``T_body_cam``);
+2. runs the frontend (``fusionloc.frontend.localize_frame``) with every matcher from that prior and measures the
+   single-image map fix against the reference camera pose (3D position error, rotation error, failures, time);
+3. fuses the best matcher's fixes with the GNSS in every estimator and evaluates the trajectories;
+4. prints the tables in the paper's layout next to the reference implementation's figures
+   (``../shared/docs/reference-findings.md``) and, with ``--json``, writes everything to a file.
+
+Diagnostics that explain the figures (``--diagnose``): the OBJ's coordinate quantisation (spacing of its vertex
+coordinates), the OBJ vs CityGML vertex offsets, and the mean fix-minus-reference offset in the body frame
+(a systematic along-track offset points at the lever arm or the mount, a random one at the matcher).
+
+Runs on the CPU; the frontend works at ``--scale`` of the full 2464 x 2056 images (0.25 = 616 x 514, the
+matchers' working resolution).  Example::
+
+    .venv/bin/python bench/route3.py --json logs/bench_route3.json
+    .venv/bin/python bench/route3.py --methods model_edges --models obj --priors given --frames 8
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_ROUTE3 = ROOT.parent / "shared" / "data" / "route3-munich"
+DEFAULT_GML = ROOT.parent / "shared" / "data" / "citymodels" / "tum-campus-lod2-gk4" / "TUM_Munich.gml"
+
+#: the paper's code on Route 3 (../shared/docs/reference-findings.md): images 1-14, LoD2 mesh
+#: method -> (ORB matches, on the model, median deviation m, worst m, failed of 14, s per image)
+REFERENCE = {
+    "corresponding": (23, 13, 68, 82, 7, 1.4),
+    "feature_images": (38, 20, 104, 715, 1, 3.2),
+    "sobel": (16, 12, 58, 177, 5, 1.8),
+    "canny": (31, 17, 96, 158, 2, 1.6),
+    "mask": (34, 14, 101, 457, 5, 1.6),
+    "mask_sobel": (20, 12, 72, 217, 6, 1.6),
+    "mask_canny": (44, 23, 42, 302, 2, 2.5),
+}
+METHOD_LABEL = {"corresponding": "corresponding images", "feature_images": "feature images", "sobel": "Sobel",
+                "canny": "Canny", "mask": "mask", "mask_sobel": "mask + Sobel", "mask_canny": "mask + Canny",
+                "model_edges": "model edges (ours)"}
+
+
+# ----------------------------------------------------------------------------------------------- inputs
+def load_models(drive, which: list[str], gml: Path, cull_m: float) -> dict:
+    """The city models in the drive's local frame, culled to the track: name -> SemanticMesh."""
+    from fusionloc.citymodel import load_city_model
+    from fusionloc.render import cull_near
+
+    out = {}
+    for name in which:
+        t0 = time.perf_counter()
+        if name == "obj":
+            mesh = load_city_model(drive.model_path(2), lod=2, source_crs=drive.crs, project_crs=drive.crs,
+                                   origin=drive.origin)
+        elif name == "citygml":
+            if not gml.is_file():
+                print(f"# CityGML {gml} not found: skipped", file=sys.stderr)
+                continue
+            mesh = load_city_model(gml, lod=2, project_crs=drive.crs, origin=drive.origin)
+        else:
+            raise SystemExit(f"unknown model {name!r} (obj, citygml)")
+        out[name] = cull_near(mesh, drive.reference.positions, cull_m)
+        print(f"# model {name}: {out[name].n_triangles} triangles near the track "
+              f"({time.perf_counter() - t0:.1f} s)", file=sys.stderr)
+    return out
+
+
+def gnss_for(drive, prior: str, sigma_m: float, seed: int, vc) -> list:
+    """The GNSS fed to the prior and the estimators: as given, or degraded by the urban model (seeded)."""
+    if prior == "given":
+        return list(drive.gnss)
+    from fusionloc.datasets.synthetic.gnss import degrade_reference_gnss
+
+    return degrade_reference_gnss(drive.reference, drive.lever_arm, sigma_m=sigma_m, seed=seed, vc=vc)
+
+
+def gnss_priors(drive, times: np.ndarray, gnss: list, fusion_cfg) -> np.ndarray:
+    """(N,4,4) prior T_world_cam per frame from the GNSS alone (the 'gnss' estimator: position + track heading)."""
+    from fusionloc.fusion import run_estimator
+
+    traj = run_estimator("gnss", times, gnss, [], drive.T_body_cam, drive.lever_arm, fusion_cfg)
+    return traj.poses @ drive.T_body_cam
+
+
+def _scaled_inputs(frame, cam):
+    import cv2
+
+    from fusionloc.pipeline import _read_image, _read_mask
+
+    img = _read_image(frame.image)
+    mask = _read_mask(frame.mask)
+    if (img.shape[1], img.shape[0]) != (cam.width, cam.height):
+        img = cv2.resize(img, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
+        if mask is not None:
+            mask = cv2.resize(mask.astype(np.uint8), (cam.width, cam.height), interpolation=cv2.INTER_NEAREST) > 0
+    return img, mask
+
+
+# ----------------------------------------------------------------------------------------------- runs
+def run_frames(drive, vc, frames, priors, T_true, method: str, scale: float, cfg) -> list[dict]:
+    """Frontend records of one method over the frames (errors against the reference camera pose)."""
+    from fusionloc.frontend import localize_frame
+
+    cam = drive.camera.scaled(scale) if scale != 1.0 else drive.camera
+    recs = []
+    for frame, Tp, Tt in zip(frames, priors, T_true):
+        img, mask = _scaled_inputs(frame, cam)
+        fix, rec = localize_frame(img, mask, vc, cam, Tp, t=frame.t, lod=2, method=method,
+                                  matching_cfg=cfg.matching, resection_cfg=cfg.resection, T_world_cam_true=Tt)
+        rec = dict(rec, frame=frame.index, t=frame.t)
+        if fix.ok:
+            rec["T_world_cam"] = fix.T_world_cam.tolist()
+            rec["cov"] = np.asarray(fix.cov).tolist()
+            # the fix's offset from the reference camera in the reference *body* frame (x fwd, y left, z up)
+            T_body_ref = Tt @ np.linalg.inv(drive.T_body_cam)
+            rec["offset_body"] = (T_body_ref[:3, :3].T @ (fix.T_world_cam[:3, 3] - Tt[:3, 3])).tolist()
+        recs.append(rec)
+    return recs
+
+
+def fixes_from(records: list[dict], method: str):
+    from fusionloc.types import MapFix
+
+    out = []
+    for r in records:
+        if r.get("ok") and r.get("T_world_cam") is not None:
+            out.append(MapFix(t=float(r["t"]), T_world_cam=np.asarray(r["T_world_cam"]), cov=np.asarray(r["cov"]),
+                              ok=True, method=method, lod=2, n_correspondences=int(r.get("n_correspondences", 0)),
+                              n_inliers=int(r.get("n_inliers", 0)),
+                              residual_rms_px=float(r.get("residual_rms_px") or np.nan)))
+    return out
+
+
+def summarise(records: list[dict]) -> dict:
+    ok = [r for r in records if r.get("ok")]
+    pe = np.array([r["pos_error"] for r in ok if r.get("pos_error") is not None])
+    re = np.array([r["rot_error_deg"] for r in ok if r.get("rot_error_deg") is not None])
+    off = np.array([r["offset_body"] for r in ok if r.get("offset_body")])
+    prior = np.array([r["prior_pos_error"] for r in records if r.get("prior_pos_error") is not None])
+    sec = [r.get("seconds", {}).get("total") for r in records if r.get("seconds")]
+
+    def med(a):
+        return float(np.median(a)) if len(a) else None
+
+    return {"frames": len(records), "failed": len(records) - len(ok),
+            "matches_median": med([r.get("n_matched") or r.get("n_correspondences") or 0 for r in records]),
+            "on_model_median": med([r.get("n_correspondences", 0) for r in records]),
+            "pos_error_median": med(pe), "pos_error_max": float(pe.max()) if len(pe) else None,
+            "rot_error_median_deg": med(re), "prior_pos_error_median": med(prior),
+            "within_1m": int((pe < 1.0).sum()),
+            "offset_body_mean": off.mean(axis=0).tolist() if len(off) else None,
+            "offset_body_std": off.std(axis=0).tolist() if len(off) else None,
+            "seconds_median": med(sec),
+            "reasons": sorted({(r.get("reason") or "?").split(":")[0][:50] for r in records if not r.get("ok")})}
+
+
+def fuse(drive, times, gnss, fixes, estimators, cfg) -> dict:
+    from fusionloc.evaluation import evaluate
+    from fusionloc.fusion import run_estimator
+    from fusionloc.types import Trajectory
+
+    ref = Trajectory(times, _ref_at(drive, times), name="reference")
+    out = {}
+    for name in estimators:
+        try:
+            traj = run_estimator(name, times, gnss, fixes if name != "gnss" else [], drive.T_body_cam,
+                                 drive.lever_arm, cfg.fusion)
+            m = evaluate(traj, ref, availability=len(fixes) / len(times) if name != "gnss" else 0.0)
+        except Exception as e:  # one estimator failing must not lose the others
+            m = {"error": f"{type(e).__name__}: {e}"}
+        out[name] = m
+    return out
+
+
+def _ref_at(drive, times):
+    from fusionloc.geometry import interpolate_poses
+
+    return interpolate_poses(drive.reference.t, drive.reference.poses, times)
+
+
+# ----------------------------------------------------------------------------------------------- diagnostics
+def obj_quantisation(path: Path) -> dict:
+    """Spacing of the OBJ's absolute vertex coordinates (float32 at UTM magnitudes: 0.5 m in northing)."""
+    v = np.array([[float(x) for x in ln.split()[1:4]] for ln in path.read_text().splitlines()
+                  if ln.startswith("v ")])
+    out = {"vertices": len(v)}
+    for k, name in enumerate("ENh"):
+        u = np.unique(v[:, k])
+        steps = np.diff(u)
+        out[name] = {"min_step_m": float(steps[steps > 0].min()), "fraction_on_0.5m_grid":
+                     float(np.mean(np.isclose(np.mod(v[:, k] * 2, 1.0), 0.0, atol=1e-6)))}
+        out[name]["float32_ulp_m"] = float(np.spacing(np.float32(np.abs(v[:, k]).max())))
+    return out
+
+
+def model_agreement(meshes: dict) -> dict | None:
+    """Nearest-vertex offsets of the CityGML from the OBJ (metres, local frame) around the track."""
+    if "obj" not in meshes or "citygml" not in meshes:
+        return None
+    from scipy.spatial import cKDTree
+
+    a, b = meshes["obj"].vertices, meshes["citygml"].vertices
+    d, i = cKDTree(a).query(b)
+    near = d < 2.0
+    delta = b[near] - a[i[near]]
+    return {"gml_vertices": len(b), "matched_within_2m": int(near.sum()),
+            "median_distance_m": float(np.median(d[near])) if near.any() else None,
+            "median_offset_enu_m": np.median(delta, axis=0).tolist() if near.any() else None}
+
+
+# ----------------------------------------------------------------------------------------------- tables
+def _f(x, fmt="{:.2f}"):
+    return "—" if x is None else fmt.format(x)
+
+
+def frames_table(res: dict) -> str:
+    lines = []
+    for key, per in res["single"].items():
+        model, prior = key.split("/")
+        lines.append(f"\n### Single-image map fixes — model {model}, GNSS prior {prior} "
+                     f"(median prior error {_f(next(iter(per.values()))['prior_pos_error_median'])} m)\n")
+        lines.append("| method | matches (median) | on the model | median 3D error | worst | median rot. error "
+                     "| within 1 m | failed of N | s per image | reference: median / worst / failed of 14 / s |")
+        lines.append("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+        for m, s in per.items():
+            ref = REFERENCE.get(m)
+            rs = f"{ref[2]} m / {ref[3]} m / {ref[4]} / {ref[5]}" if ref else "—"
+            lines.append(f"| {METHOD_LABEL.get(m, m)} | {_f(s['matches_median'], '{:.0f}')} | "
+                         f"{_f(s['on_model_median'], '{:.0f}')} | {_f(s['pos_error_median'])} m | "
+                         f"{_f(s['pos_error_max'])} m | {_f(s['rot_error_median_deg'])}° | {s['within_1m']} | "
+                         f"{s['failed']} of {s['frames']} | {_f(s['seconds_median'])} | {rs} |")
+    return "\n".join(lines)
+
+
+def fused_table(res: dict) -> str:
+    lines = []
+    for key, per in res["fused"].items():
+        model, prior = key.split("/")
+        lines.append(f"\n### Fused trajectories — model {model}, GNSS {prior}, map fixes of {res['best_method']}\n")
+        lines.append("| estimator | h median | h RMSE | v median | rot. median | recall 0.5 m/1° | NEES | availability |")
+        lines.append("| --- | --- | --- | --- | --- | --- | --- | --- |")
+        for name, m in per.items():
+            if "error" in m:
+                lines.append(f"| {name} | {m['error']} | | | | | | |")
+                continue
+            rec = (m.get("recall") or {}).get("0.5m_1deg")
+            lines.append(f"| {name} | {_f(m.get('h_median'))} m | {_f(m.get('h_rmse'))} m | {_f(m.get('v_median'))} m"
+                         f" | {_f(m.get('rot_median_deg'))}° | {_f(None if rec is None else 100 * rec, '{:.0f}')}% | "
+                         f"{_f(m.get('nees_mean'))} | {_f(100 * (m.get('availability') or 0), '{:.0f}')}% |")
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------------------------- main
+def main(argv=None) -> dict:
+    from fusionloc.config import load_config
+    from fusionloc.datasets.route3 import route3_drive
+    from fusionloc.matching import PAPER_METHODS
+    from fusionloc.render import VirtualCamera
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--route3", type=Path, default=DEFAULT_ROUTE3)
+    ap.add_argument("--gml", type=Path, default=DEFAULT_GML)
+    ap.add_argument("--config", type=Path, default=ROOT / "configs" / "route3.toml")
+    ap.add_argument("--work", type=Path, default=ROOT / "logs" / "drives")
+    ap.add_argument("--methods", default=",".join(("model_edges",) + PAPER_METHODS))
+    ap.add_argument("--models", default="obj,citygml")
+    ap.add_argument("--priors", default="given,degraded", help="given, degraded, reference (diagnosis: the prior "
+                    "is the reference camera pose itself)")
+    ap.add_argument("--frames", type=int, default=None, help="first N frames only")
+    ap.add_argument("--scale", type=float, default=0.25, help="image scale for the frontend (0.25 = 616x514)")
+    ap.add_argument("--sigma", type=float, default=5.0, help="degraded GNSS: multipath sigma with the sky hidden (m)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--diagnose", action="store_true", help="OBJ quantisation and OBJ vs CityGML offsets")
+    ap.add_argument("--json", type=Path, default=None)
+    a = ap.parse_args(argv)
+
+    if not (a.route3 / "images").is_dir():
+        raise SystemExit(f"Route 3 data not found at {a.route3}")
+    cfg = load_config(a.config)
+    drive = route3_drive(a.route3, a.work)
+    frames = drive.frames[: a.frames] if a.frames else drive.frames
+    times = np.array([f.t for f in frames])
+    T_true = _ref_at(drive, times) @ drive.T_body_cam
+    methods = [m for m in a.methods.split(",") if m]
+    meshes = load_models(drive, [m for m in a.models.split(",") if m], a.gml, cfg.run.cull_radius_m)
+    res: dict = {"command": "bench/route3.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+                 "scale": a.scale, "frames": len(frames), "seed": a.seed, "sigma_m": a.sigma,
+                 "single": {}, "fused": {}, "best_method": None, "records": {}}
+    if a.diagnose:
+        res["obj_quantisation"] = obj_quantisation(drive.model_path(2))
+        res["model_agreement"] = model_agreement(meshes)
+    for model, mesh in meshes.items():
+        vc = VirtualCamera(mesh)
+        for prior in [p for p in a.priors.split(",") if p]:
+            gnss = gnss_for(drive, "given" if prior == "reference" else prior, a.sigma, a.seed, vc)
+            priors = T_true.copy() if prior == "reference" else gnss_priors(drive, times, gnss, cfg.fusion)
+            key = f"{model}/{prior}"
+            res["single"][key], res["records"][key] = {}, {}
+            for m in methods:
+                t0 = time.perf_counter()
+                recs = run_frames(drive, vc, frames, priors, T_true, m, a.scale, cfg)
+                s = summarise(recs)
+                res["single"][key][m], res["records"][key][m] = s, recs
+                print(f"# {key} {m}: median {_f(s['pos_error_median'])} m, failed {s['failed']}/{s['frames']} "
+                      f"({time.perf_counter() - t0:.0f} s)", file=sys.stderr)
+            # the best matcher: fewest failures, then the smallest median error
+            best = min(methods, key=lambda m: (res["single"][key][m]["failed"] > 1,
+                                               res["single"][key][m]["pos_error_median"] or 1e9))
+            res["best_method"] = res["best_method"] or best
+            res["fused"][key] = fuse(drive, times, gnss, fixes_from(res["records"][key][best], best),
+                                     cfg.run.estimators, cfg)
+    print(frames_table(res))
+    print(fused_table(res))
+    if a.diagnose:
+        print("\nOBJ quantisation:", json.dumps(res["obj_quantisation"]))
+        print("OBJ vs CityGML:", json.dumps(res["model_agreement"]))
+    if a.json:
+        from fusionloc.pipeline import _jsonable
+
+        a.json.parent.mkdir(parents=True, exist_ok=True)
+        a.json.write_text(json.dumps(_jsonable(res), indent=1))
+    return res
+
+
+if __name__ == "__main__":
+    main()
