@@ -219,8 +219,8 @@ def build_mesh(raw: RawModel, lod: int | None = None, *, generalize_to_lod2: boo
         if name is None:
             name = source_crs
         if name is None:
-            raise InputError(path, "the file names no CRS (srsName / referenceSystem); give one in the "
-                                   "configuration (source_crs, e.g. \"EPSG:25832\")")
+            raise InputError(path, "the file names no CRS (srsName / referenceSystem); give one: source_crs "
+                                   "in the configuration or --source-crs (e.g. EPSG:25832)")
         crs_of[srs] = geo.parse_srs(name, path)
     first = next(iter(groups))
     if project_crs is not None:
