@@ -170,3 +170,20 @@ def test_cull_near_keeps_what_is_near_the_track():
                        tri_building=np.zeros(1, np.int32), tri_surface=np.zeros(1, np.int32),
                        tri_lod=np.zeros(1, np.uint8))
     assert cull_near(big, np.array([[0.0, 0.0, 0.0]]), 10.0).n_triangles == 1
+
+
+def test_renders_are_independent_and_thread_safe(canyon):
+    """The ray buffer is reused between renders: earlier Renders keep their values, threads do not mix."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    poses = [street_pose(x=x, pitch_deg=p) for x, p in [(10, 0), (30, 5), (50, -5), (70, 10)]]
+    seq = [canyon.render(CAM, T) for T in poses]
+    first_again = canyon.render(CAM, poses[0])
+    assert np.array_equal(seq[0].triangle_id, first_again.triangle_id)
+    assert not np.array_equal(seq[0].triangle_id, seq[1].triangle_id)
+    with ThreadPoolExecutor(4) as ex:
+        par = list(ex.map(lambda T: canyon.render(CAM, T), poses * 3))
+    for k, r in enumerate(par):
+        s = seq[k % 4]
+        assert np.array_equal(r.triangle_id, s.triangle_id)
+        assert np.allclose(r.xyz, s.xyz, equal_nan=True)

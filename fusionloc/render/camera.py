@@ -6,6 +6,7 @@ local frame (never absolute CRS coordinates: 0.5 m steps in UTM northing at floa
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import cv2
@@ -77,6 +78,10 @@ class VirtualCamera:
         self.scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(mesh.vertices, dtype=np.float32)),
                                  o3d.core.Tensor(np.ascontiguousarray(mesh.triangles, dtype=np.uint32)))
         self._ray_cache: dict[CameraModel, np.ndarray] = {}
+        # the (N,6) float32 ray buffer of the last camera, reused so that its pages are not faulted in per frame;
+        # the lock keeps concurrent renders from sharing it (a second one allocates its own)
+        self._buf: np.ndarray | None = None
+        self._buf_lock = threading.Lock()
         # per-triangle lookup tables with one extra entry at the end, picked by triangle id -1 (a miss)
         self._lut_building = np.append(mesh.tri_building.astype(np.int32), np.int32(-1))
         self._lut_class = np.append(mesh.tri_class.astype(np.uint8), np.uint8(NO_HIT_CLASS))
@@ -120,10 +125,22 @@ class VirtualCamera:
     def render(self, camera: CameraModel, T_world_cam: np.ndarray) -> Render:
         T_world_cam = np.asarray(T_world_cam, float)
         rays_cam = self.camera_rays(camera)
+        n = camera.height * camera.width
+        own = self._buf_lock.acquire(blocking=False)
+        try:
+            reuse = own and self._buf is not None and len(self._buf) == n
+            buf = self._buf if reuse else np.empty((n, 6), np.float32)
+            if own:
+                self._buf = buf
+            return self._render(camera, T_world_cam, rays_cam, buf)
+        finally:
+            if own:
+                self._buf_lock.release()
+
+    def _render(self, camera: CameraModel, T_world_cam: np.ndarray, rays_cam: np.ndarray, buf: np.ndarray) -> Render:
         H, W = camera.height, camera.width
         n = H * W
         t = T_world_cam[:3, 3]
-        buf = np.empty((n, 6), np.float32)
         # world directions written straight into the ray buffer, then the origin
         np.matmul(rays_cam, np.ascontiguousarray(T_world_cam[:3, :3].T, dtype=np.float32), out=buf[:, 3:])
         buf[:, :3] = t.astype(np.float32)
