@@ -381,3 +381,15 @@ def test_generalisation_keeps_a_courtyard_and_merges_building_parts(tmp_path):
     m, s = model_stats(p, generalize_to_lod2=True)
     assert s.buildings == 1 and m.building_ids == ("Y",)
     assert m.triangle_areas().sum() == pytest.approx(144.0 - 16.0)
+
+
+@pytest.mark.parametrize("bad", ["1 2 x", "1 2 nan"])
+def test_bad_coordinates_name_the_polygon(tmp_path, bad):
+    p = tmp_path / "coords.gml"
+    body = ('<bldg:lod2MultiSurface><gml:MultiSurface><gml:surfaceMember><gml:Polygon gml:id="BADPOLY">'
+            '<gml:exterior><gml:LinearRing><gml:posList>0 0 0 1 0 0 ' + bad + ' 0 0 0</gml:posList>'
+            '</gml:LinearRing></gml:exterior></gml:Polygon></gml:surfaceMember></gml:MultiSurface>'
+            '</bldg:lod2MultiSurface>')
+    p.write_text(_doc(_building("C", body)))
+    with pytest.raises(InputError, match=r"\[BADPOLY\]"):
+        load_city_model(p)

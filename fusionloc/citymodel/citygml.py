@@ -142,7 +142,7 @@ class _Reader:
                     d = c.get("srsDimension") or c.get("dimension")
                     if d:
                         dim = int(d)
-                    vals.extend(float(x) for x in (c.text or "").split())
+                    vals.extend(np.array((c.text or "").split(), dtype=np.float64).tolist())  # C-speed parse
                 elif name == "pos":
                     p = [float(x) for x in (c.text or "").split()]
                     if len(p) in (2, 3):
@@ -163,6 +163,8 @@ class _Reader:
             self.raw.warnings["rings with a coordinate count not a multiple of srsDimension"] += 1
             return None
         a = np.asarray(vals, np.float64).reshape(-1, dim)
+        if not np.all(np.isfinite(a)):
+            raise InputError(self.path, "a coordinate is not finite (nan/inf)", obj=owner)
         if dim == 2:
             a = np.column_stack([a, np.zeros(len(a))])
         return a
