@@ -21,7 +21,7 @@ from fusionloc.errors import InputError
 _ADV_VERTICAL = {
     "DE_DHHN92_NH": 5783,
     "DE_DHHN2016_NH": 7837,
-    "DE_DHHN12_NOH": 5784,  # DHHN12 normal-orthometric heights (old West German network)
+    "DE_DHHN85_NOH": 5784,  # DHHN85 normal-orthometric heights (old West German network)
 }
 _ADV_HORIZONTAL_FIXED = {
     "ETRS89_LAT-LON": 4258,
@@ -29,7 +29,8 @@ _ADV_HORIZONTAL_FIXED = {
     "ETRS89_X-Y-Z": 4936,
     "DE_DHDN_LAT-LON": 4314,
 }
-_ADV_GK = re.compile(r"^(?:DE_)?DHDN_3GK([2-5])$")
+# state realisations (DE_DHDN_3GK4_BY120, ..._BW100) are read as plain DHDN: the datum shift then costs ~1 m
+_ADV_GK = re.compile(r"^(?:DE_)?DHDN_3GK([2-5])(?:_[A-Z]{2}\d*)?$")
 _ADV_UTM = re.compile(r"^(?:DE_)?ETRS89_UTM(3[1-3])$")
 
 _EPSG_CODE = re.compile(r"EPSG(?::[\d.]*)?:+(\d+)$", re.IGNORECASE)

@@ -21,6 +21,7 @@ from fusionloc.geo import crs_name, default_project_crs, local_origin, parse_srs
     ("urn:adv:crs:ETRS89_UTM33*DE_DHHN2016_NH", "EPSG:25833+7837"),
     ("urn:adv:crs:DE_DHDN_3GK4*DE_DHHN92_NH", "EPSG:31468+5783"),
     ("urn:adv:crs:DE_DHDN_3GK3", "EPSG:31467"),
+    ("urn:adv:crs:DE_DHDN_3GK4_BY120*DE_DHHN92_NH", "EPSG:31468+5783"),
     ("urn:adv:crs:ETRS89_UTM32", "EPSG:25832"),
     (25832, "EPSG:25832"),
 ])
