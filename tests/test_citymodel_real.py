@@ -201,3 +201,12 @@ def test_both_cityjson_files_load(citymodels):
     m, s = model_stats(d / "denhaag_DH_01_subs_v1.1.city.json", source_crs="EPSG:7415")
     assert s.buildings >= 2 and s.lods == [2] and s.crs == "EPSG:7415"
     assert 78000 < s.bbox[0][0] < 79000 and 457000 < s.bbox[0][1] < 459000  # The Hague in RD
+
+
+def test_fzk_haus_lod0_footprint_and_roof_edge(citymodels):
+    m, s = model_stats(citymodels / "fzk-haus" / "fzk_haus_lod0_v2.gml")
+    assert s.lods == [0] and s.classes == {"RoofSurface": 2, "GroundSurface": 2}
+    # the FZK-Haus footprint is 12 m x 10 m; the roof edge (with overhang) 13 m x 11 m
+    a = m.triangle_areas()
+    assert a[m.tri_class == SurfaceClass.GROUND].sum() == pytest.approx(120.0, rel=1e-6)
+    assert a[m.tri_class == SurfaceClass.ROOF].sum() == pytest.approx(143.0, rel=1e-6)

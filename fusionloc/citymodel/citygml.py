@@ -256,6 +256,8 @@ class _Reader:
                     self.raw.warnings["LoD4 (indoor) geometry skipped"] += 1
                     continue
                 c = replace(c, lod=lod)
+                if c.cls == SurfaceClass.OTHER and m.group(2) in ("FootPrint", "RoofEdge"):
+                    c = replace(c, cls=int(SurfaceClass.GROUND if m.group(2) == "FootPrint" else SurfaceClass.ROOF))
             elif _LOD_OTHER.match(name):
                 if "Implicit" in name:
                     self.raw.warnings["implicit geometries skipped"] += 1
