@@ -7,19 +7,23 @@ high-grade GNSS/INS), building masks and the LoD2 mesh ``mesh/TUM_LoD2.obj`` (ab
 Frames (body = the GNSS/INS reference point, x forward along the track, y left, z up):
 - reference T_world_body: the GNSS/INS position, yaw and pitch from the track (central differences), roll 0
   (the file has positions only);
-- T_body_cam: rotation from the mount angles (see ``R_BODY_CAM``), translation = the lever arm read as a
-  body-frame vector (x forward), i.e. the camera 2.31 m ahead of the reference point;
+- T_body_cam: rotation from the mount angles (``mount_rotation``), translation = the lever arm read as an
+  x-forward body vector, i.e. the camera 2.31 m ahead of and 0.75 m right of the reference point (the mask
+  overlap cannot tell this from the x-back reading: mean IoU 0.78 either way; ahead is where a forward camera sits);
 - the GNSS table is the reference positions themselves with a stated sigma, so lever_arm (antenna in body) = 0.
 
-Mount convention, measured (``tests/test_route3.py``, bench notes in the README): reading the angles as
+Mount convention, measured (``tests/test_route3.py`` checks it): reading the angles as
 ``R = Rz(yaw) Ry(pitch) Rx(roll)`` (scipy ``from_euler('ZYX', [yaw, pitch, roll])``) with an OpenCV camera
 puts the optical axis 11.2° below the horizon but along the body's **-x**: the angles are given in a vehicle frame
 with x pointing backwards (x back, y right, z up).  In our x-forward body frame
-``R_body_cam = Rz(180°) · Rz(yaw) Ry(pitch) Rx(roll)``.  Rendered building masks against the segmentation masks
-(616x514, all 16 frames, GNSS height as given): IoU mean 0.78 (min 0.64) for this reading, 0.68 for the literal
-x-forward reading (it looks backwards, and a symmetric street looks alike both ways), 0.59 for x-forward /
-y-right / z-down with a photogrammetric camera (z backwards); the road's vanishing point then sits 198 px left of
-and 473 px above the image centre, as seen in the images (about 150 px left, 450 px up).
+``R_body_cam = Rz(180°) · Rz(yaw) Ry(pitch) Rx(roll)``.  Rendered LoD2 building masks against the segmentation
+masks (all 16 frames at 308x257 and 616x514, reference pose, GNSS height as given): IoU mean 0.771 (min 0.64,
+max 0.89) for this reading; 0.675 (min 0.56) for the literal x-forward reading, which looks backwards (a
+symmetric street looks alike both ways); 0.576 (min 0.41) for x forward / y right / z down with a
+photogrammetric camera (z backwards).  This reading puts the road's vanishing point 198 px left of and 473 px
+above the image centre, as the images show (about 150 px left, 450 px up).  A grid over +-2° of yaw, pitch and
+roll and 0-1 m of height raises the mean IoU only to 0.796 (1° more nose-up), so the angles as read are right
+to about a degree; what the IoU misses is trees, cars and the LoD2 generalisation.
 
 Distortion: the reference's terms (A1 = -0.0648 p, A2 = 0.0720 p, B1, B2, p = pixel size) have no stated
 model or units and were unused there; they are not applied (dist = 0).  The principal point is the image centre.
