@@ -393,3 +393,34 @@ def test_bad_coordinates_name_the_polygon(tmp_path, bad):
     p.write_text(_doc(_building("C", body)))
     with pytest.raises(InputError, match=r"\[BADPOLY\]"):
         load_city_model(p)
+
+
+def test_orientable_surface_minus_flips_the_winding(tmp_path):
+    ring = [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)]  # counter-clockwise from above: normal +z
+    body = ('<bldg:lod2MultiSurface><gml:MultiSurface><gml:surfaceMember><gml:OrientableSurface orientation="-">'
+            '<gml:baseSurface>' + _poly("F", ring) + '</gml:baseSurface></gml:OrientableSurface></gml:surfaceMember>'
+            '<gml:surfaceMember>' + _poly("G", [(x + 2, y, z) for x, y, z in ring]) + '</gml:surfaceMember>'
+            '</gml:MultiSurface></bldg:lod2MultiSurface>')
+    p = tmp_path / "orient.gml"
+    p.write_text(_doc(_building("O", body)))
+    m = load_city_model(p)
+    tv = m.triangle_vertices()
+    nz = np.cross(tv[:, 1] - tv[:, 0], tv[:, 2] - tv[:, 0])[:, 2]
+    flipped = tv[:, :, 0].mean(axis=1) < 1.5
+    assert np.all(nz[flipped] < 0) and np.all(nz[~flipped] > 0)
+
+
+def test_cityjson_multisolid_and_obj_materials(tmp_path):
+    d = _cityjson_2(with_template=False)
+    g = d["CityObjects"]["b1-p"]["geometry"][0]
+    g["type"] = "MultiSolid"
+    g["boundaries"] = [g["boundaries"]]
+    g["semantics"]["values"] = [g["semantics"]["values"]]
+    p = tmp_path / "ms.json"
+    p.write_text(json.dumps(d))
+    m, s = model_stats(p)
+    assert s.classes == {"WallSurface": 4, "RoofSurface": 2, "GroundSurface": 2, "Window": 2, "Other": 2}
+    obj = tmp_path / "mtl.obj"
+    obj.write_text("v 0 0 0\nv 1 0 0\nv 1 1 0\nusemtl roof_tiles\nf 1 2 3\nusemtl glass_window\nf 1 3 2\n")
+    m, s = model_stats(obj, source_crs="EPSG:25832")
+    assert s.classes == {"RoofSurface": 1, "Window": 1} and m.building_ids == ()

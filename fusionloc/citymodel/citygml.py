@@ -262,7 +262,7 @@ class _Reader:
                 if "Implicit" in name:
                     self.raw.warnings["implicit geometries skipped"] += 1
                 continue  # curves, terrain intersections
-            elif name == "OrientableSurface" and child.get("orientation") == "-":
+            elif name in ("OrientableSurface", "TexturedSurface") and child.get("orientation") == "-":
                 c = replace(c, flip=not c.flip)
             if href is not None:
                 if c.lod is not None:
