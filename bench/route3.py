@@ -32,6 +32,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_ROUTE3 = ROOT.parent / "shared" / "data" / "route3-munich"
@@ -127,6 +128,9 @@ def run_frames(drive, vc, frames, priors, T_true, method: str, scale: float, cfg
             # the fix's offset from the reference camera in the reference *body* frame (x fwd, y left, z up)
             T_body_ref = Tt @ np.linalg.inv(drive.T_body_cam)
             rec["offset_body"] = (T_body_ref[:3, :3].T @ (fix.T_world_cam[:3, 3] - Tt[:3, 3])).tolist()
+            # ... and its rotation from the reference camera as a rotation vector in the camera frame (degrees)
+            rec["rot_offset_cam_deg"] = np.degrees(
+                Rotation.from_matrix(Tt[:3, :3].T @ fix.T_world_cam[:3, :3]).as_rotvec()).tolist()
         recs.append(rec)
     return recs
 
@@ -149,6 +153,7 @@ def summarise(records: list[dict]) -> dict:
     pe = np.array([r["pos_error"] for r in ok if r.get("pos_error") is not None])
     re = np.array([r["rot_error_deg"] for r in ok if r.get("rot_error_deg") is not None])
     off = np.array([r["offset_body"] for r in ok if r.get("offset_body")])
+    rot = np.array([r["rot_offset_cam_deg"] for r in ok if r.get("rot_offset_cam_deg")])
     prior = np.array([r["prior_pos_error"] for r in records if r.get("prior_pos_error") is not None])
     sec = [r.get("seconds", {}).get("total") for r in records if r.get("seconds")]
 
@@ -163,6 +168,8 @@ def summarise(records: list[dict]) -> dict:
             "within_1m": int((pe < 1.0).sum()),
             "offset_body_mean": off.mean(axis=0).tolist() if len(off) else None,
             "offset_body_std": off.std(axis=0).tolist() if len(off) else None,
+            "rot_offset_cam_mean_deg": rot.mean(axis=0).tolist() if len(rot) else None,
+            "rot_offset_cam_std_deg": rot.std(axis=0).tolist() if len(rot) else None,
             "seconds_median": med(sec),
             "reasons": sorted({(r.get("reason") or "?").split(":")[0][:50] for r in records if not r.get("ok")})}
 
