@@ -424,3 +424,10 @@ def test_cityjson_multisolid_and_obj_materials(tmp_path):
     obj.write_text("v 0 0 0\nv 1 0 0\nv 1 1 0\nusemtl roof_tiles\nf 1 2 3\nusemtl glass_window\nf 1 3 2\n")
     m, s = model_stats(obj, source_crs="EPSG:25832")
     assert s.classes == {"RoofSurface": 1, "Window": 1} and m.building_ids == ()
+
+
+def test_utf16_doctype_is_refused(tmp_path):
+    p = tmp_path / "u16.gml"
+    p.write_bytes(XXE.replace('<?xml version="1.0"?>', '<?xml version="1.0" encoding="UTF-16"?>').encode("utf-16"))
+    with pytest.raises(InputError, match="DOCTYPE"):
+        load_city_model(p)

@@ -91,6 +91,8 @@ def check_prolog(path: Path) -> None:
             if not chunk:
                 break
             head += chunk
+            if head[:2] in (b"\xff\xfe", b"\xfe\xff"):  # UTF-16: look at it as text
+                head = head.decode("utf-16", "ignore").encode("utf-8")
             # strip XML declaration, comments and processing instructions, then look at what comes first
             text = re.sub(rb"<\?.*?\?>|<!--.*?-->", b"", head, flags=re.S)
             m = re.search(rb"<\s*(!?)([A-Za-z_][\w:.-]*)?", text)
@@ -298,7 +300,12 @@ class _Reader:
                                   no_network=True, load_dtd=False, dtd_validation=False, huge_tree=False,
                                   remove_comments=True, remove_pis=True)
             root = None
+            first = True
             for _, el in ctx:
+                if first:  # second line of defence: lxml saw a DOCTYPE the prolog scan missed
+                    first = False
+                    if el.getroottree().docinfo.doctype:
+                        raise InputError(self.path, "the document declares a DOCTYPE; refused")
                 name = _local(el.tag)
                 parent = el.getparent()
                 if name == "Envelope" and self.raw.default_srs is None and el.get("srsName"):
