@@ -431,3 +431,27 @@ def test_utf16_doctype_is_refused(tmp_path):
     p.write_bytes(XXE.replace('<?xml version="1.0"?>', '<?xml version="1.0" encoding="UTF-16"?>').encode("utf-16"))
     with pytest.raises(InputError, match="DOCTYPE"):
         load_city_model(p)
+
+
+@pytest.mark.parametrize("mutate", [
+    lambda d: d["CityObjects"]["b2"]["geometry"][0].update(boundaries=[99]),      # reference point missing
+    lambda d: d["CityObjects"]["b1-p"]["geometry"][0].update(boundaries=[[[[0, 1, 77]]]]),  # vertex missing
+    lambda d: d.update(vertices=[[0, 0]]),                                        # 2D vertices
+])
+def test_broken_cityjson_is_one_input_error(tmp_path, mutate):
+    d = _cityjson_2()
+    mutate(d)
+    p = tmp_path / "broken.json"
+    p.write_text(json.dumps(d))
+    with pytest.raises(InputError) as e:
+        load_city_model(p)
+    assert str(e.value).startswith(str(p)) and "\n" not in str(e.value)
+
+
+def test_bad_template_reference_is_a_counted_warning(tmp_path):
+    d = _cityjson_2()
+    d["CityObjects"]["b2"]["geometry"][0]["template"] = "x"
+    p = tmp_path / "tpl.json"
+    p.write_text(json.dumps(d))
+    m, s = model_stats(p)
+    assert s.buildings == 1 and s.warnings == {"geometries without a LoD skipped": 1}

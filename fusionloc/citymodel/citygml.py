@@ -135,7 +135,7 @@ class _Reader:
     # ------------------------------------------------------------------ coordinates
     def _coords(self, el, ctx: _Ctx, owner: str) -> np.ndarray | None:
         """The points of a LinearRing (posList, pos list or coordinates), (N,3)."""
-        dim = int(el.get("srsDimension") or ctx.dim)
+        dim = self._dim(el.get("srsDimension"), ctx.dim)
         vals: list[float] = []
         try:
             for c in el:
@@ -143,7 +143,7 @@ class _Reader:
                 if name == "posList":
                     d = c.get("srsDimension") or c.get("dimension")
                     if d:
-                        dim = int(d)
+                        dim = self._dim(d, dim)
                     vals.extend(np.array((c.text or "").split(), dtype=np.float64).tolist())  # C-speed parse
                 elif name == "pos":
                     p = [float(x) for x in (c.text or "").split()]
@@ -180,7 +180,7 @@ class _Reader:
         owner = pid or ctx.surface or self.raw.building_ids[ctx.building]
         exterior, interiors = None, []
         srs = el.get("srsName") or ctx.srs
-        dim = int(el.get("srsDimension") or ctx.dim)
+        dim = self._dim(el.get("srsDimension"), ctx.dim)
         c2 = replace(ctx, dim=dim)
         for part in el:
             name = _local(part.tag)
@@ -208,6 +208,14 @@ class _Reader:
         self.geom[key] = (rings, srs)
         return key
 
+    def _dim(self, value, default: int) -> int:
+        if not value:
+            return default
+        try:
+            return int(value)
+        except ValueError:
+            raise InputError(self.path, f"srsDimension {value!r} is not an integer") from None
+
     def _next(self) -> int:
         self.auto += 1
         return self.auto
@@ -229,7 +237,7 @@ class _Reader:
                 c = replace(c, srs=srs)
             dim = child.get("srsDimension")
             if dim:
-                c = replace(c, dim=int(dim))
+                c = replace(c, dim=self._dim(dim, c.dim))
             href = child.get(XLINK_HREF)
             if name in _POLYGONS:
                 if c.lod is None:

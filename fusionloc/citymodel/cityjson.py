@@ -190,7 +190,7 @@ class _Reader:
             raise InputError(self.path, f"malformed JSON: {e}") from None
         except UnicodeDecodeError:
             raise InputError(self.path, "not UTF-8 text") from None
-        except (AttributeError, KeyError, TypeError) as e:
+        except (AttributeError, KeyError, TypeError, IndexError, ValueError) as e:
             raise InputError(self.path, f"unexpected CityJSON structure ({type(e).__name__}: {e})") from None
         return self.raw
 
