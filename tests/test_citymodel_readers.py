@@ -455,3 +455,14 @@ def test_bad_template_reference_is_a_counted_warning(tmp_path):
     p.write_text(json.dumps(d))
     m, s = model_stats(p)
     assert s.buildings == 1 and s.warnings == {"geometries without a LoD skipped": 1}
+
+
+def test_mesh_lod_from_file_name_then_request(tmp_path):
+    text = "v 0 0 0\nv 1 0 0\nv 1 1 0\nf 1 2 3\n"
+    (tmp_path / "city_LoD2.obj").write_text(text)
+    (tmp_path / "city.obj").write_text(text)
+    assert set(load_city_model(tmp_path / "city_LoD2.obj", lod=3, source_crs="EPSG:25832").tri_lod) == {2}
+    assert set(load_city_model(tmp_path / "city.obj", lod=3, source_crs="EPSG:25832").tri_lod) == {3}
+    assert set(load_city_model(tmp_path / "city.obj", source_crs="EPSG:25832").tri_lod) == {2}
+    with pytest.raises(InputError, match="no surfaces at LoD 1"):
+        load_city_model(tmp_path / "city_LoD2.obj", lod=1, source_crs="EPSG:25832")

@@ -1,7 +1,7 @@
 """OBJ and PLY triangle meshes as city models.
 
-Meshes carry no CRS (give ``source_crs``) and no LoD (taken from the ``lod`` asked for, else a "LoD<n>" in the
-file name, else 2).  Classes come from names where the names reveal them: OBJ group/object/material names
+Meshes carry no CRS (give ``source_crs``) and no LoD (taken from a "LoD<n>" in the file name, else the ``lod``
+asked for, else 2).  Classes come from names where the names reveal them: OBJ group/object/material names
 containing "wall", "roof", "ground", "window", ... ; PLY per-face integer properties ``class``/``label``/
 ``semantic`` holding SurfaceClass values.  Anything else is OTHER.  OBJ ``o`` objects (else groups whose name
 is no class) become buildings.
@@ -38,10 +38,10 @@ def class_from_name(name: str | None) -> SurfaceClass:
 
 
 def _lod_from_name(path: Path, lod_hint: int | None) -> int:
-    if lod_hint is not None:
-        return int(lod_hint)
     m = re.search(r"lod[_-]?([0-3])", path.name, re.IGNORECASE)
-    return int(m.group(1)) if m else 2
+    if m:
+        return int(m.group(1))
+    return int(lod_hint) if lod_hint is not None else 2
 
 
 def _read_obj(path: Path, raw: RawModel, lod: int) -> None:
