@@ -2,8 +2,8 @@
 
 ``localize_frame`` is a pure function of (image, mask, model, prior): it keeps no state between frames, so that
 frames can run in a process pool.  A bad frame never raises: it comes back as ``MapFix.failed`` with a reason
-(and ``record["ok"] = False``).  Only user mistakes that would fail every frame (an unknown method name, a wrong
-config) raise, as ConfigError.
+(and ``record["ok"] = False``).  Only user mistakes that would fail every frame (an unknown method name, a missing
+segmentation model) raise, as ConfigError / InputError.
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ import time
 
 import numpy as np
 
+from fusionloc.errors import FusionlocError
 from fusionloc.geometry import pose_error, position_cov_world
 from fusionloc.matching.config import MatchingConfig
 from fusionloc.matching.registry import get_matcher
@@ -101,6 +102,8 @@ def localize_frame(image: np.ndarray, mask: np.ndarray | None, vc, camera: Camer
             from fusionloc.matching.segmentation import segment_buildings
 
             mask = segment_buildings(img, cfg)
+        except FusionlocError:  # a missing or broken model file: the user's mistake, for every frame
+            raise
         except Exception as e:  # a model that cannot run on this frame
             return fail(f"segmentation failed: {e}")
     if mask is not None:

@@ -114,3 +114,21 @@ def test_matcher_pose_and_matcher_exception(scene, pose_matcher):
     fix, rec = localize_frame(np.zeros_like(s["img"]), None, s["vc"], s["cam"], s["T_prior"], t=0.0, lod=3,
                               method="_test_pose")
     assert not fix.ok and "boom" in rec["reason"]
+
+
+def test_mask_from_onnx_segmentation(scene, tmp_path):
+    """Without a mask file the frontend asks the ONNX model of the config for one (a mask method then runs)."""
+    from test_matching_masks import _tiny_model
+
+    from fusionloc.matching.config import MatchingConfig
+
+    s = scene
+    img = s["img"].copy()
+    img[..., 0] = np.where(s["mask"], 230, 0)  # the tiny model calls red pixels buildings
+    cfg = MatchingConfig(segmentation_model=str(_tiny_model(tmp_path / "seg.onnx")), segmentation_normalize="unit")
+    fix, rec = localize_frame(img, None, s["vc"], s["cam"], s["T_prior"], t=0.0, lod=3, method="mask",
+                              matching_cfg=cfg)
+    assert rec["n_correspondences"] > 0, rec["reason"]
+    cfg_bad = MatchingConfig(segmentation_model=str(tmp_path / "missing.onnx"))
+    with pytest.raises(ConfigError, match="missing.onnx"):  # a user mistake, not a bad frame
+        localize_frame(img, None, s["vc"], s["cam"], s["T_prior"], t=0.0, lod=3, method="mask", matching_cfg=cfg_bad)

@@ -55,3 +55,21 @@ def test_compare_lod_bad_method(box_drive):
 
     with pytest.raises(ConfigError, match="nope"):
         _run(["compare-lod", str(box_drive), "--methods", "sobel,nope"])
+
+
+def test_compare_lod_on_simulated_drive(small_drive, tmp_path):
+    """The synthetic canyon (CityGML LoD2/LoD3, photo-like images, Cityscapes masks) goes through end to end;
+    every frame gives a record with the true errors or a reason."""
+    from fusionloc.config import load_config
+    from fusionloc.datasets.drive import load_drive
+    from fusionloc.matching.commands import compare_lod
+
+    cfg = load_config(None, {"drive": {"path": str(small_drive)}})
+    res = compare_lod(load_drive(small_drive), cfg, ["mask_canny"], max_frames=2, progress=False)
+    for lod in ("LoD2", "LoD3"):
+        s = res["methods"]["mask_canny"][lod]
+        assert s["frames"] == 2 and s["features_median"] > 0
+        for r in res["records"]["mask_canny"][lod]:
+            assert r["prior_pos_error"] == pytest.approx(5.0)
+            assert r["ok"] == (r["pos_error"] is not None) and (r["ok"] or r["reason"])
+            assert r["n_features"] > 100  # ORB finds keypoints in the photo
