@@ -63,29 +63,42 @@ def edge_image(render: Render, *, depth_rel: float = 0.02, crease_deg: float = 2
     The edge pixel is the one nearer the camera (the sky counts as infinitely far), so that lifting an edge
     pixel to 3D lands on the occluding surface.
     """
-    hit = render.hit
-    H, W = hit.shape
-    depth = np.where(hit, render.depth, np.inf).astype(np.float32)
-    xyz = render.xyz
-    n = render.normal
-    lab = render.building.astype(np.int64)
+    H, W = render.hit.shape
+    n_px = H * W
+    hit = render.hit.reshape(n_px)
+    depth = np.where(hit, render.depth.reshape(n_px), np.inf).astype(np.float32)
+    # components as contiguous float32 rows (structure of arrays: fast elementwise dot products); points
+    # relative to the camera, so that neighbour differences stay exact to well under 1 mm
+    xyz = np.empty((3, n_px), np.float32)
+    nrm = np.empty((3, n_px), np.float32)
+    for k in range(3):
+        np.subtract(render.xyz[..., k].reshape(n_px), render.T_world_cam[k, 3], out=xyz[k], casting="same_kind")
+        nrm[k] = render.normal[..., k].reshape(n_px)
+    lab = render.building.reshape(n_px).astype(np.int64)
     if classes:
-        lab = lab * 256 + render.surface_class
+        lab = lab * 256 + render.surface_class.reshape(n_px)
     cos_crease = np.float32(np.cos(np.radians(crease_deg)))
-    edge = np.zeros((H, W), bool)
-    for axis in (0, 1):
-        a = (slice(None, -1), slice(None)) if axis == 0 else (slice(None), slice(None, -1))
-        b = (slice(1, None), slice(None)) if axis == 0 else (slice(None), slice(1, None))
+    edge = np.zeros(n_px, bool)
+
+    def dot(p, q):
+        return p[0] * q[0] + p[1] * q[1] + p[2] * q[2]
+
+    # neighbours in the flattened image: +1 (right; not across a row end) and +W (down); contiguous slices
+    for step in (1, W):
+        m = n_px - step
+        a, b = slice(0, m), slice(step, n_px)
         ha, hb = hit[a], hit[b]
         both = ha & hb
         e = (ha != hb) | (both & (lab[a] != lab[b]))
-        dx = (xyz[b] - xyz[a]).astype(np.float32)
-        na, nb = n[a], n[b]
-        off = np.maximum(np.abs(np.einsum("ijk,ijk->ij", na, dx)), np.abs(np.einsum("ijk,ijk->ij", nb, dx)))
+        dx = xyz[:, b] - xyz[:, a]
+        na, nb = nrm[:, a], nrm[:, b]
+        off = np.maximum(np.abs(dot(na, dx)), np.abs(dot(nb, dx)))
         with np.errstate(invalid="ignore"):
             e |= both & (off > depth_rel * np.minimum(depth[a], depth[b]))
-            e |= both & (np.abs(np.einsum("ijk,ijk->ij", na, nb)) < cos_crease)
+            e |= both & (np.abs(dot(na, nb)) < cos_crease)
+        if step == 1:
+            e[W - 1::W] = False  # the last pixel of a row and the first of the next are not neighbours
         a_near = depth[a] <= depth[b]
         edge[a] |= e & a_near
         edge[b] |= e & ~a_near
-    return edge
+    return edge.reshape(H, W)
