@@ -466,3 +466,27 @@ def test_mesh_lod_from_file_name_then_request(tmp_path):
     assert set(load_city_model(tmp_path / "city.obj", source_crs="EPSG:25832").tri_lod) == {2}
     with pytest.raises(InputError, match="no surfaces at LoD 1"):
         load_city_model(tmp_path / "city_LoD2.obj", lod=1, source_crs="EPSG:25832")
+
+
+def test_building_parts_choose_their_lod_independently(tmp_path):
+    # part P1 has LoD2 and LoD3, part P2 LoD2 only, the building itself a LoD1 block: LoD3 keeps P2 at LoD2
+    # and drops the LoD1 block that the parts refine
+    walls, roof, ground = _box(0, 0, 4, 4, 3)
+    lod1 = "<bldg:lod1Solid><gml:Solid><gml:exterior><gml:CompositeSurface>" + "".join(
+        f"<gml:surfaceMember>{_poly(None, r)}</gml:surfaceMember>" for r in walls + [roof, ground]) + \
+        "</gml:CompositeSurface></gml:exterior></gml:Solid></bldg:lod1Solid>"
+    part = lambda pid, inner: (f'<bldg:consistsOfBuildingPart><bldg:BuildingPart gml:id="{pid}">{inner}'
+                               f'</bldg:BuildingPart></bldg:consistsOfBuildingPart>')
+    body = lod1 + part("P1", _lod2_with_solid_links("p1") + _lod3_wall_with_window("p1")) + \
+        part("P2", _lod2_with_solid_links("p2", x0=20.0))
+    p = tmp_path / "parts.gml"
+    p.write_text(_doc(_building("B", body)))
+    m, s = model_stats(p, lod=3)
+    assert s.buildings == 1 and m.building_ids == ("B",)
+    assert s.lods == [2, 3]
+    xs = m.triangle_vertices()[:, :, 0].mean(axis=1)
+    assert set(m.tri_lod[xs > 15]) == {2} and set(m.tri_lod[xs < 15]) == {3}
+    m1, s1 = model_stats(p, lod=1)
+    assert s1.lods == [1] and m1.n_triangles == 12
+    m2, s2 = model_stats(p, lod=2)
+    assert s2.lods == [2] and m2.n_triangles == 24

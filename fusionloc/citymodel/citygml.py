@@ -119,6 +119,7 @@ class _Ctx:
     dim: int = 3
     flip: bool = False
     installation: bool = False
+    part: int = -1
 
 
 class _Reader:
@@ -248,6 +249,8 @@ class _Reader:
                     self.occ.append((key, c))
                     refs.append(("poly", key))
                 continue
+            if name == _BUILDING_PART:
+                c = replace(c, part=self._next())
             if name in _SEMANTIC:
                 gid = _gml_id(child) or f"{self.raw.building_ids[ctx.building]}_{name}{self._next()}"
                 cls = _SEMANTIC[name]
@@ -376,7 +379,7 @@ class _Reader:
                                     f"{self.raw.building_ids[c.building]}{key}")
             self.raw.polygons.append(RawPolygon(building=c.building, surface=surface, cls=c.cls, lod=lod,
                                                 rings=rings, srs=srs or c.srs or self.raw.default_srs,
-                                                opening=c.opening))
+                                                opening=c.opening, part=c.part))
         self.geom.clear()
         self.aggregates.clear()
 

@@ -3,8 +3,8 @@
 CityJSON stores one shared vertex list (integers with a ``transform`` scale/translate), boundaries as nested
 vertex-index arrays, semantics as a ``surfaces`` list plus a ``values`` array of the boundaries' shape, and
 repeated geometry as templates (``GeometryInstance``: template vertices, a 4x4 matrix and a reference point).
-BuildingParts and installations are merged into their top-level Building; each integer LoD keeps the most
-refined geometry (3D BAG's 1.2/1.3 -> the 1.3 one).
+BuildingParts and installations are merged into their top-level Building (parts choose their LoD on their own);
+each integer LoD keeps the most refined geometry (3D BAG's 1.2/1.3 -> the 1.3 one).
 """
 
 from __future__ import annotations
@@ -64,6 +64,7 @@ class _Reader:
         self.path = path
         self.raw = RawModel(path=str(path), fmt="CityJSON")
         self.building_index: dict[str, int] = {}
+        self.part_index: dict[str, int] = {}
         self.templates = None
         self.template_vertices = None
 
@@ -112,6 +113,11 @@ class _Reader:
             b = self.building_index.get(root)
             if b is None:
                 b = self.building_index[root] = self.raw.add_building(root)
+            part = -1 if root == oid else self._part(oid)
+            if typ in ("BuildingInstallation", "BuildingConstructiveElement"):
+                # installations go with the (part of the) building they are attached to
+                parent = (obj.get("parents") or [root])[0]
+                part = -1 if parent == root or parent not in objs else self._part(parent)
             base = SurfaceClass.INSTALLATION if typ in ("BuildingInstallation", "BuildingConstructiveElement") \
                 else SurfaceClass.OTHER
             geoms = [g for g in obj.get("geometry", []) or [] if isinstance(g, dict)]
@@ -132,9 +138,15 @@ class _Reader:
                 if L not in best or lv > best[L][0]:
                     best[L] = (lv, gi)
             for L, (_, gi) in best.items():
-                self._geometry(geoms[gi], V, b, oid, gi, L, base)
+                self._geometry(geoms[gi], V, b, oid, gi, L, base, part)
 
-    def _geometry(self, g: dict, V: np.ndarray, b: int, oid: str, gi: int, lod: int, base) -> None:
+    def _part(self, oid: str) -> int:
+        i = self.part_index.get(oid)
+        if i is None:
+            i = self.part_index[oid] = len(self.part_index)
+        return i
+
+    def _geometry(self, g: dict, V: np.ndarray, b: int, oid: str, gi: int, lod: int, base, part: int) -> None:
         if g.get("type") == "GeometryInstance":
             if self.templates is None:
                 self.raw.warnings["geometry instances without templates skipped"] += 1
@@ -164,7 +176,7 @@ class _Reader:
                 continue
             opening = sem_id if cls in (SurfaceClass.WINDOW, SurfaceClass.DOOR) else None
             self.raw.polygons.append(RawPolygon(building=b, surface=sem_id or f"{oid}/g{gi}/p{k}", cls=int(cls),
-                                                lod=lod, rings=rings, srs=None, opening=opening))
+                                                lod=lod, rings=rings, srs=None, opening=opening, part=part))
 
     def read(self, seq: bool) -> RawModel:
         try:

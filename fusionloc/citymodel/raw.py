@@ -34,6 +34,7 @@ class RawPolygon:
     rings: list                # [exterior (N,3), interior (M,3), ...] in the CRS named by ``srs``
     srs: str | None = None
     opening: str | None = None  # id of the Window/Door object this polygon belongs to
+    part: int = -1             # BuildingPart (or CityJSON child object) it belongs to; -1 = the building itself
 
 
 @dataclass
@@ -90,22 +91,34 @@ class ModelStats:
 
 
 def _select_lod(raw: RawModel, lod: int | None) -> tuple[list[RawPolygon], list[RawTriangles], dict]:
-    """Per building: the requested LoD or the best lower one (None = the highest the building has)."""
-    lods_of: dict[int, set] = {}
+    """Per building part: the requested LoD or the best lower one (None = the highest it has).
+
+    Parts choose independently, so a LoD3 part does not hide its LoD2-only sibling.  The building's own geometry
+    (e.g. a LoD0 footprint of a building whose parts carry the solids) is dropped where a part has a higher LoD.
+    """
+    lods_of: dict[tuple, set] = {}
     for p in raw.polygons:
-        lods_of.setdefault(p.building, set()).add(p.lod)
-    chosen: dict[int, int] = {}
-    missing = 0
-    for b, ls in lods_of.items():
+        lods_of.setdefault((p.building, p.part), set()).add(p.lod)
+    chosen: dict[tuple, int] = {}
+    missing_b: set = set()
+    for key, ls in lods_of.items():
         cand = [x for x in ls if lod is None or x <= lod]
         if cand:
-            chosen[b] = max(cand)
+            chosen[key] = max(cand)
         else:
-            missing += 1
-    polys = [p for p in raw.polygons if chosen.get(p.building, -1) == p.lod]
+            missing_b.add(key[0])
+    best_part: dict[int, int] = {}
+    for (b, part), L in chosen.items():
+        if part >= 0:
+            best_part[b] = max(best_part.get(b, -1), L)
+    for b, L in best_part.items():
+        if chosen.get((b, -1), 99) < L:
+            del chosen[(b, -1)]
+    have = {b for b, _ in chosen}
+    polys = [p for p in raw.polygons if chosen.get((p.building, p.part), -1) == p.lod]
     chunks = [c for c in raw.chunks if lod is None or c.lod <= lod]
     available = sorted({p.lod for p in raw.polygons} | {c.lod for c in raw.chunks})
-    return polys, chunks, {"chosen": chosen, "missing": missing, "available": available}
+    return polys, chunks, {"chosen": chosen, "missing": len(missing_b - have), "available": available}
 
 
 def _generalise(polys: list[RawPolygon]) -> list[RawPolygon]:
@@ -135,7 +148,7 @@ def _generalise(polys: list[RawPolygon]) -> list[RawPolygon]:
                 lo, hi = h.min(axis=0) - 0.5, h.max(axis=0) + 0.5
                 if not np.any(np.all((centres >= lo) & (centres <= hi), axis=1)):
                     rings.append(h)
-        out.append(RawPolygon(p.building, p.surface, p.cls, 2, rings, p.srs, None))
+        out.append(RawPolygon(p.building, p.surface, p.cls, 2, rings, p.srs, None, p.part))
     return out
 
 
