@@ -41,8 +41,12 @@ def default_camera(width: int = 616, height: int = 514, dist=(0.0, 0.0, 0.0, 0.0
 def simulate_drive(out_dir, preset: str = "canyon", frames: int = 60, seed: int = 0, width: int = 616,
                    height: int = 514, rate_hz: float = 2.0, *, mount: str = "forward", gnss_rate_hz: float = 5.0,
                    distortion=(0.0, 0.0, 0.0, 0.0, 0.0), gnss_model=None, write_cityjson: bool = True,
-                   progress: bool = False) -> Path:
-    """Simulate a drive and write it as a drive folder; returns the folder.  Deterministic for a seed."""
+                   progress: bool = False, workers: int = 0) -> Path:
+    """Simulate a drive and write it as a drive folder; returns the folder.  Deterministic for a seed
+    (whatever ``workers``: each frame's noise and exposure jitter are seeded by the frame index).
+
+    workers: processes rendering the frames (0 = as many as CPUs, up to 4, for big drives; 1 = in process).
+    """
     import cv2
 
     from fusionloc.citymodel.writers import write_cityjson as _write_cityjson
@@ -52,7 +56,6 @@ def simulate_drive(out_dir, preset: str = "canyon", frames: int = 60, seed: int 
     from fusionloc.datasets.synthetic.geom import buildings_to_mesh
     from fusionloc.datasets.synthetic.gnss import GnssErrorModel, antenna_positions, hidden_sky_fraction, \
         simulate_gnss
-    from fusionloc.datasets.synthetic.images import PhotoRenderer
     from fusionloc.datasets.synthetic.trajectory import camera_mount, plan_drive
     from fusionloc.datasets.synthetic.world import build_true_world
     from fusionloc.errors import ConfigError
@@ -89,29 +92,42 @@ def simulate_drive(out_dir, preset: str = "canyon", frames: int = 60, seed: int 
 
     # true world and images
     world = build_true_world(spec, seed=seed, s_range=(0.0, min(spec.route.length, s_end + 80.0)))
-    renderer = PhotoRenderer(world.mesh, world.material, seed=seed,
-                             sun_azimuth_deg=float(rng_drive.uniform(100, 250)),
-                             sun_elevation_deg=float(rng_drive.uniform(25, 55)))
+    sun_az, sun_el = float(rng_drive.uniform(100, 250)), float(rng_drive.uniform(25, 55))
     t_frames = np.arange(frames) / rate_hz
     ref_t = np.union1d(t_frames, np.arange(0.0, duration + 1e-9, 0.1))
     reference = plan.trajectory(ref_t)
     body_frames = plan.trajectory(t_frames).poses
     (out / "images").mkdir(exist_ok=True)
     (out / "masks").mkdir(exist_ok=True)
-    rows = []
-    it = range(frames)
-    if progress:
-        from tqdm import tqdm
+    rows = [(float(t_frames[i]), f"images/{i:06d}.png", f"masks/{i:06d}.png") for i in range(frames)]
+    jobs = [(i, body_frames[i] @ T_body_cam) for i in range(frames)]
+    if workers <= 0:
+        import os
 
-        it = tqdm(it, desc="simulate", unit="frame")
+        workers = min(os.cpu_count() or 1, 4) if frames * width * height > 30e6 else 1
+    rargs = dict(seed=seed, sun_azimuth_deg=sun_az, sun_elevation_deg=sun_el)
     t_world = time.perf_counter()
-    for i in it:
-        T_world_cam = body_frames[i] @ T_body_cam
-        img, mask, _ = renderer.render(camera, T_world_cam, np.random.default_rng(np.random.SeedSequence([seed, 2, i])))
-        name = f"{i:06d}.png"
-        cv2.imwrite(str(out / "images" / name), img[..., ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 1])
-        cv2.imwrite(str(out / "masks" / name), mask[..., ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 1])
-        rows.append((float(t_frames[i]), f"images/{name}", f"masks/{name}"))
+    if workers == 1:
+        _worker_init(world.mesh, world.material, rargs, camera, str(out))
+        it = jobs
+        if progress:
+            from tqdm import tqdm
+
+            it = tqdm(jobs, desc="simulate", unit="frame")
+        for job in it:
+            _worker_frame(job)
+        _worker_flush()
+        _W["writer"].shutdown()
+        _W.clear()
+    else:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_worker_init,
+                                 initargs=(world.mesh, world.material, rargs, camera, str(out))) as ex:
+            chunks = [jobs[k::workers * 4] for k in range(workers * 4)]
+            list(ex.map(_worker_frames, chunks))
+    sun = _sun_vector(sun_az, sun_el)
     t_images = time.perf_counter()
 
     # GNSS: the hidden sky through the LoD2 model
@@ -135,7 +151,7 @@ def simulate_drive(out_dir, preset: str = "canyon", frames: int = 60, seed: int 
         "cityjson": {"2": "models/lod2.city.json", "3": "models/lod3.city.json"} if write_cityjson else {},
         "n_buildings": len(spec.buildings), "route_length_m": round(s_end - float(plan.s.min()), 3),
         "stops": [[round(a, 3), round(b, 3)] for a, b in plan.stops],
-        "sun": renderer.sun.astype(float).round(6).tolist(),
+        "sun": np.round(sun, 6).tolist(), 
         "true_world_triangles": int(world.mesh.n_triangles),
     }
     write_drive_tables(out, name=f"synthetic-{preset}-seed{seed}", crs=spec.crs, origin=spec.origin, camera=camera,
@@ -148,3 +164,49 @@ def simulate_drive(out_dir, preset: str = "canyon", frames: int = 60, seed: int 
     LAST_TIMING.update(models_s=t_models - t_start, world_s=t_world - t_models, images_s=t_images - t_world,
                        total_s=time.perf_counter() - t_start)
     return out
+
+
+# ------------------------------------------------------------------------------------ frame rendering
+_W: dict = {}
+
+
+def _sun_vector(az_deg: float, el_deg: float) -> np.ndarray:
+    az, el = np.deg2rad(az_deg), np.deg2rad(el_deg)
+    return np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+
+
+def _worker_init(mesh, material, rargs, camera, out):
+    from fusionloc.datasets.synthetic.images import PhotoRenderer
+
+    from concurrent.futures import ThreadPoolExecutor
+
+    # PNG compression runs in threads (OpenCV releases the GIL) while the next frame renders
+    _W.update(renderer=PhotoRenderer(mesh, material, **rargs), camera=camera, out=Path(out), seed=rargs["seed"],
+              writer=ThreadPoolExecutor(2), pending=[])
+
+
+def _worker_flush() -> None:
+    for f in _W.get("pending", []):
+        f.result()
+    _W["pending"] = []
+
+
+def _worker_frame(job) -> None:
+    import cv2
+
+    i, T_world_cam = job
+    img, mask, _ = _W["renderer"].render(_W["camera"], T_world_cam,
+                                         np.random.default_rng(np.random.SeedSequence([_W["seed"], 2, i])))
+    name = f"{i:06d}.png"
+    if len(_W["pending"]) > 4:
+        _worker_flush()
+    for sub, arr in (("images", img), ("masks", mask)):
+        _W["pending"].append(_W["writer"].submit(cv2.imwrite, str(_W["out"] / sub / name),
+                                                 np.ascontiguousarray(arr[..., ::-1]),
+                                                 [cv2.IMWRITE_PNG_COMPRESSION, 1]))
+
+
+def _worker_frames(jobs) -> None:
+    for job in jobs:
+        _worker_frame(job)
+    _worker_flush()

@@ -20,6 +20,7 @@ def register(app: typer.Typer) -> None:
         rate: float = typer.Option(2.0, help="Camera rate in Hz."),
         gnss_rate: float = typer.Option(5.0, help="GNSS rate in Hz."),
         mount: str = typer.Option("forward", help="Camera mount: forward (looking ahead, 7 deg down) or side."),
+        workers: int = typer.Option(0, help="Processes rendering frames (0 = auto)."),
         list_presets: bool = typer.Option(False, "--list", help="List the presets and exit."),
     ):
         """Simulate a drive through a synthetic city.
@@ -37,5 +38,6 @@ def register(app: typer.Typer) -> None:
             raise ConfigError(f"--mount must be 'forward' or 'side', not '{mount}'")
         out = out or Path("drives") / f"{preset}-seed{seed}"
         path = simulate_drive(out, preset=preset, frames=frames, seed=seed, width=width, height=height,
-                              rate_hz=rate, mount=mount, gnss_rate_hz=gnss_rate, progress=True)
+                              rate_hz=rate, mount=mount, gnss_rate_hz=gnss_rate, progress=True,
+                              workers=workers)
         typer.echo(f"drive written to {path}")

@@ -51,8 +51,17 @@ class BuildingGeometry:
 
 
 def newell(ring: np.ndarray) -> np.ndarray:
-    r = ring - ring.mean(axis=0)
-    return np.cross(r, np.roll(r, -1, axis=0)).sum(axis=0)
+    """Newell's normal (length = twice the area); plain floats: called for every small polygon."""
+    r = ring.tolist() if isinstance(ring, np.ndarray) else ring
+    nx = ny = nz = 0.0
+    x2, y2, z2 = r[0]
+    for k in range(len(r) - 1, -1, -1):
+        x1, y1, z1 = r[k]
+        nx += (y1 - y2) * (z1 + z2)
+        ny += (z1 - z2) * (x1 + x2)
+        nz += (x1 - x2) * (y1 + y2)
+        x2, y2, z2 = x1, y1, z1
+    return np.array([nx, ny, nz])
 
 
 def oriented(ring: np.ndarray, normal: np.ndarray) -> np.ndarray:

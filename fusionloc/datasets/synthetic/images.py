@@ -40,20 +40,20 @@ _SKY_HORIZON = np.array([0.78, 0.84, 0.92], np.float32)
 
 
 def _value_noise(rng: np.random.Generator, size: int = 256) -> np.ndarray:
-    """Tileable fractal noise, zero mean, unit std (float32, size x size)."""
+    """Tileable fractal value noise (bilinear octaves), zero mean, unit std (float32, size x size)."""
+    import cv2
+
     out = np.zeros((size, size), np.float32)
     amp = 1.0
     for cells in (4, 8, 16, 32, 64, 128, 256):
         g = rng.standard_normal((cells, cells)).astype(np.float32)
         rep = size // cells
-        up = np.kron(g, np.ones((rep, rep), np.float32))
-        # smooth the blocks (periodic box blur) for value-noise look
         if rep > 1:
-            k = rep
-            up = (np.roll(up, k // 2, 0) + up) * 0.5
-            up = (np.roll(up, k // 2, 1) + up) * 0.5
-        out += amp * up
-        amp *= 0.7
+            gp = np.pad(g, 1, mode="wrap")  # periodic: the texture tiles without seams
+            up = cv2.resize(gp, ((cells + 2) * rep, (cells + 2) * rep), interpolation=cv2.INTER_LINEAR)
+            g = up[rep + rep // 2: rep + rep // 2 + size, rep + rep // 2: rep + rep // 2 + size]
+        out += amp * g
+        amp *= 0.65
     out -= out.mean()
     out /= out.std() + 1e-6
     return out
@@ -98,74 +98,61 @@ class PhotoRenderer:
         self.sun = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], np.float32)
         self.shadows = shadows
         self.seed = seed
+        self.shadow_full_res_max_width = 800
         self._prep: dict = {}
         codes = np.arange(20 * 100)
         self.lut = M.base_colour(codes).astype(np.float32)
 
     # ---------------------------------------------------------------------------------------- textures
     def _tex(self, a: np.ndarray, b: np.ndarray, scale: float, fine: bool = False) -> np.ndarray:
-        n = self.noise_fine if fine else self.noise
-        size = n.shape[0]
-        return n[(b * scale).astype(np.int64) % size, (a * scale).astype(np.int64) % size]
+        n = self.noise_fine if fine else self.noise  # 256 x 256, tiling
+        return n[(b * scale).astype(np.int32) & 255, (a * scale).astype(np.int32) & 255]
 
     def albedo(self, mat: np.ndarray, xyz: np.ndarray, nrm: np.ndarray, view: np.ndarray, tri: np.ndarray
                ) -> np.ndarray:
+        """(N,3) albedo of the hit points from their material code, position and normal."""
         pat = mat // 100
-        col = self.lut[mat].copy()
+        col = self.lut[mat]
         vertical = np.abs(nrm[:, 2]) < 0.7
-        # facade coordinates (s along the wall, z up) or ground coordinates (x, y)
-        hn = np.linalg.norm(nrm[:, :2], axis=1) + 1e-6
-        s_w = (xyz[:, 0] * -nrm[:, 1] + xyz[:, 1] * nrm[:, 0]) / hn
-        a = np.where(vertical, s_w, xyz[:, 0]).astype(np.float32)
-        b = np.where(vertical, xyz[:, 2], xyz[:, 1]).astype(np.float32)
-        coarse = self._tex(a, b, 1.5)
-        fine = self._tex(a, b, 35.0, fine=True)
-        k = np.full(len(mat), 0.05, np.float32)  # fine-noise strength per pattern
-        kc = np.full(len(mat), 0.04, np.float32)
+        # texture coordinates: on facades (s along the wall, z up), elsewhere ground (x, y)
+        hn = np.hypot(nrm[:, 0], nrm[:, 1]) + 1e-6
+        a = np.where(vertical, (xyz[:, 1] * nrm[:, 0] - xyz[:, 0] * nrm[:, 1]) / hn, xyz[:, 0])
+        b = np.where(vertical, xyz[:, 2], xyz[:, 1])
+        shade = 1 + _K_FINE[pat] * self._tex(a, b, 35.0, fine=True) + _K_COARSE[pat] * self._tex(a, b, 1.5)
 
-        sel = pat == M.PLASTER
-        k[sel], kc[sel] = 0.05, 0.06
-        sel = pat == M.BRICK
-        if sel.any():
-            row = np.floor(b[sel] / 0.075)
-            sb = a[sel] + (row % 2) * 0.12
-            col_i = np.floor(sb / 0.25)
-            mortar = (b[sel] / 0.075 - row < 0.16) | (sb / 0.25 - col_i < 0.06)
-            var = 0.82 + 0.36 * _hash01(row, col_i)
-            c = col[sel] * var[:, None]
-            c[mortar] = np.array([0.62, 0.60, 0.56], np.float32)
+        sel = np.flatnonzero(pat == M.BRICK)
+        if len(sel):
+            bs, as_ = b[sel] / 0.075, a[sel]
+            row = np.floor(bs)
+            sb = (as_ + (row % 2) * 0.12) / 0.25
+            col_i = np.floor(sb)
+            mortar = (bs - row < 0.16) | (sb - col_i < 0.06)
+            c = col[sel] * (0.82 + 0.36 * _hash01(row, col_i))[:, None]
+            c[mortar] = _MORTAR
             col[sel] = c
-            k[sel] = 0.06
-        sel = np.isin(pat, [M.GLASS, M.CAR_GLASS])
-        if sel.any():
-            v = view[sel]
-            n = nrm[sel]
-            r = v - 2 * np.sum(v * n, axis=1, keepdims=True) * n
-            refl = sky_colour(r)
+        sel = np.flatnonzero((pat == M.GLASS) | (pat == M.CAR_GLASS))
+        if len(sel):
+            v, n = view[sel], nrm[sel]
+            r = v - 2 * np.einsum("ij,ij->i", v, n)[:, None] * n
             var = _hash01(tri[sel] // 2)[:, None]
-            col[sel] = col[sel] * (0.7 + 0.6 * var) + 0.45 * refl * (0.5 + 0.5 * var)
-            k[sel], kc[sel] = 0.02, 0.1
-        sel = pat == M.ROOF_TILE
-        if sel.any():
+            col[sel] = col[sel] * (0.7 + 0.6 * var) + 0.45 * sky_colour(r) * (0.5 + 0.5 * var)
+        sel = np.flatnonzero(pat == M.ROOF_TILE)
+        if len(sel):
             zz = b[sel] / 0.16
             line = (zz - np.floor(zz)) < 0.2
             tile = _hash01(np.floor(zz), np.floor(a[sel] / 0.3))
-            col[sel] = col[sel] * (0.85 + 0.3 * tile[:, None]) * np.where(line, 0.7, 1.0)[:, None]
-        sel = pat == M.PAVING
-        if sel.any():
+            shade[sel] *= (0.85 + 0.3 * tile) * np.where(line, 0.7, 1.0)
+        sel = np.flatnonzero(pat == M.PAVING)
+        if len(sel):
             ga, gb = a[sel] / 0.3, b[sel] / 0.3
             joint = ((ga - np.floor(ga)) < 0.06) | ((gb - np.floor(gb)) < 0.06)
             tile = _hash01(np.floor(ga), np.floor(gb))
-            col[sel] = col[sel] * (0.9 + 0.2 * tile[:, None]) * np.where(joint, 0.7, 1.0)[:, None]
-        for p, kf, kk in ((M.ASPHALT, 0.18, 0.12), (M.FOLIAGE, 0.45, 0.25), (M.GRASS, 0.35, 0.2),
-                          (M.ROOF_FLAT, 0.2, 0.1), (M.MARKING, 0.06, 0.1), (M.BARK, 0.3, 0.1)):
-            sel = pat == p
-            k[sel], kc[sel] = kf, kk
-        col *= (1 + k * fine + kc * coarse)[:, None]
+            shade[sel] *= (0.9 + 0.2 * tile) * np.where(joint, 0.7, 1.0)
         # dirt towards the ground on facades
-        low = vertical & (xyz[:, 2] < 1.0) & np.isin(pat, [M.PLASTER, M.BRICK])
-        col[low] *= (0.85 + 0.15 * np.clip(xyz[low, 2], 0, 1))[:, None].astype(np.float32)
-        return np.clip(col, 0, 1.5)
+        low = np.flatnonzero(vertical & (xyz[:, 2] < 1.0) & ((pat == M.PLASTER) | (pat == M.BRICK)))
+        shade[low] *= 0.85 + 0.15 * np.clip(xyz[low, 2], 0, 1)
+        col *= np.clip(shade, 0.25, 2.0)[:, None]
+        return col
 
     # ------------------------------------------------------------------------------------------ render
     def _prepare(self, camera: CameraModel) -> dict:
@@ -183,6 +170,27 @@ class PhotoRenderer:
             self._prep = {camera: prep}
         return prep
 
+    def _shadowed(self, lit, idx, hit_all, xyz, nrm, ndl, H, W) -> np.ndarray:
+        """(len(lit),) bool: the sun is hidden from these hit points (occlusion rays towards the sun).
+
+        Above ``shadow_full_res_max_width`` the rays go from every second pixel in both directions and the
+        answer is shared by the 2x2 block (4x fewer rays; shadow edges 1 px coarser, hidden by the blur)."""
+        if W <= self.shadow_full_res_max_width:
+            o = xyz[lit] + nrm[lit] * 0.03
+            return self.vc.occluded(o, np.broadcast_to(self.sun, o.shape))
+        pos = np.cumsum(hit_all, dtype=np.int64) - 1  # pixel -> index into the hit arrays
+        sub = np.arange(0, H, 2)[:, None] * W + np.arange(0, W, 2)[None, :]
+        sub_hit = hit_all[sub]
+        k = pos[sub[sub_hit]]
+        ok = ndl[k] > 0
+        k = k[ok]
+        occ_sub = np.zeros(sub.shape, bool)
+        rows, cols = np.nonzero(sub_hit)
+        o = xyz[k] + nrm[k] * 0.03
+        occ_sub[rows[ok], cols[ok]] = self.vc.occluded(o, np.broadcast_to(self.sun, o.shape))
+        occ = np.repeat(np.repeat(occ_sub, 2, axis=0), 2, axis=1)[:H, :W].ravel()
+        return occ[idx[lit]]
+
     def exposure_for(self, mean_linear: float, jitter: float) -> float:
         """Auto exposure towards a mean of 0.42, with a per-frame jitter (log-normal factor)."""
         return 0.42 / max(mean_linear, 1e-3) ** 0.85 * float(np.exp(jitter))
@@ -199,48 +207,54 @@ class PhotoRenderer:
         H, W = camera.height, camera.width
         R = T_world_cam[:3, :3].astype(np.float32)
         d = cv2.transform(prep["rays"].reshape(-1, 1, 3), R).reshape(-1, 3)
-        eye = T_world_cam[:3, 3]
-        res = self.vc.cast(np.broadcast_to(eye.astype(np.float32), d.shape), d)
+        eye = T_world_cam[:3, 3].astype(np.float32)
+        res = self.vc.cast(np.broadcast_to(eye, d.shape), d)
         tri_all = res["triangle_id"]
-        idx = np.flatnonzero(tri_all >= 0)
-        miss = np.flatnonzero(tri_all < 0)
-        img = np.empty((H * W, 3), np.float32)
-        img[miss] = sky_colour(d[miss], self.noise)
+        hit_all = tri_all >= 0
+        idx = np.flatnonzero(hit_all)
         cls = np.full(H * W, NO_HIT_CLASS, np.uint8)
+        img = np.empty((H * W, 3), np.float32)
+        if len(idx) < H * W:
+            miss = np.flatnonzero(~hit_all)
+            img[miss] = sky_colour(d[miss], self.noise)
         if len(idx):
             tri = tri_all[idx]
             cls[idx] = self.vc.mesh.tri_class[tri]
             v = d[idx]
-            xyz = (eye.astype(np.float32) + res["t_hit"][idx, None] * v).astype(np.float32)
-            nrm = res["normal"][idx].astype(np.float32)
-            flip = np.einsum("ij,ij->i", nrm, v) > 0
-            nrm[flip] *= -1
+            xyz = eye + res["t_hit"][idx, None] * v
+            nrm = res["normal"][idx]
+            nrm *= np.where(np.einsum("ij,ij->i", nrm, v) > 0, -1.0, 1.0).astype(np.float32)[:, None]
             alb = self.albedo(self.material[tri], xyz, nrm, v, tri)
             ndl = nrm @ self.sun
             lit = np.flatnonzero(ndl > 0.0)
+            if self.shadows and len(lit):
+                lit = lit[~self._shadowed(lit, idx, hit_all, xyz, nrm, ndl, H, W)]
             sun = np.zeros(len(tri), np.float32)
-            if len(lit):
-                if self.shadows:
-                    o = xyz[lit] + nrm[lit] * 0.03
-                    occ = self.vc.occluded(o, np.broadcast_to(self.sun, o.shape))
-                    lit = lit[~occ]
-                sun[lit] = ndl[lit]
+            sun[lit] = ndl[lit]
             amb = 0.42 + 0.18 * nrm[:, 2]
-            light = amb[:, None] * _AMBIENT + 1.1 * sun[:, None] * _SUN
-            img[idx] = alb * light
+            alb *= amb[:, None] * _AMBIENT + (1.1 * sun)[:, None] * _SUN
+            img[idx] = alb
         img = img.reshape(H, W, 3)
-        mean = float(img[::8, ::8].mean())
-        img *= prep["vignette"]
-        img *= self.exposure_for(mean, rng.normal(0, exposure_jitter))
-        np.clip(img, 0, 1, out=img)
+        exposure = self.exposure_for(float(img[::8, ::8].mean()), rng.normal(0, exposure_jitter))
+        img = cv2.multiply(img, prep["vignette"], scale=exposure)
+        np.clip(img, 0.0, 1.0, out=img)
         img = cv2.pow(img, 1 / 2.2)
         img = cv2.GaussianBlur(img, (0, 0), 0.6)
         dy, dx = rng.integers(0, 32, 2)
         noise = prep["noise"][dy:dy + H, dx:dx + W]
-        out = cv2.convertScaleAbs(img * 255.0 + noise * (1.5 + 3.0 * img))
+        sig = cv2.addWeighted(img, 255.0, noise, 1.5, 0.0)
+        out = cv2.convertScaleAbs(cv2.scaleAdd(cv2.multiply(noise, img), 3.0, sig))
         cls = cls.reshape(H, W)
         return out, MASK_LUT[cls], cls
 
 
 _AMBIENT = np.array([0.85, 0.9, 1.0], np.float32)
+_MORTAR = np.array([0.62, 0.60, 0.56], np.float32)
+#: fine and coarse noise strength per pattern
+_K_FINE = np.full(32, 0.05, np.float32)
+_K_COARSE = np.full(32, 0.04, np.float32)
+for _p, _kf, _kc in ((M.PLASTER, 0.05, 0.06), (M.BRICK, 0.06, 0.04), (M.GLASS, 0.02, 0.1), (M.CAR_GLASS, 0.02, 0.1),
+                     (M.ASPHALT, 0.18, 0.12), (M.FOLIAGE, 0.45, 0.25), (M.GRASS, 0.35, 0.2), (M.ROOF_FLAT, 0.2, 0.1),
+                     (M.MARKING, 0.06, 0.1), (M.BARK, 0.3, 0.1)):
+    _K_FINE[_p], _K_COARSE[_p] = _kf, _kc
 _SUN = np.array([1.0, 0.95, 0.85], np.float32)

@@ -1,0 +1,63 @@
+"""Benchmark of the drive simulator: seconds per stage for a drive (default: the two cases of issue #3).
+
+    .venv/bin/python bench/simulate.py                      # 60 x 616x514 and 200 x 1232x1028, canyon
+    .venv/bin/python bench/simulate.py --frames 200 --width 1232 --height 1028 --workers 2
+
+Targets on 2 unloaded cores: 60 frames at 616x514 well under 30 s; 200 frames at 1232x1028 under 60 s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+
+def run(frames: int, width: int, height: int, preset: str, seed: int, workers: int, keep: Path | None) -> dict:
+    from fusionloc.datasets import synthetic
+
+    out = keep or Path(tempfile.mkdtemp(prefix="fusionloc-bench-sim-"))
+    t0 = time.perf_counter()
+    synthetic.simulate_drive(out, preset=preset, frames=frames, seed=seed, width=width, height=height,
+                             workers=workers)
+    total = time.perf_counter() - t0
+    res = {"frames": frames, "width": width, "height": height, "preset": preset, "workers": workers,
+           "total_s": round(total, 2), "per_frame_ms": round(1000 * synthetic.LAST_TIMING["images_s"] / frames, 1),
+           **{k: round(v, 2) for k, v in synthetic.LAST_TIMING.items()},
+           "bytes": sum(p.stat().st_size for p in out.rglob("*") if p.is_file())}
+    if keep is None:
+        shutil.rmtree(out, ignore_errors=True)
+    return res
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--frames", type=int, nargs="*", default=None)
+    ap.add_argument("--width", type=int, default=None)
+    ap.add_argument("--height", type=int, default=None)
+    ap.add_argument("--preset", default="canyon")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--workers", type=int, default=0, help="frame-rendering processes (0 = auto)")
+    ap.add_argument("--keep", type=Path, default=None, help="write the drive here and keep it")
+    ap.add_argument("--json", type=Path, default=None, help="also write the results as JSON")
+    a = ap.parse_args()
+    if a.frames is None:
+        cases = [(60, 616, 514), (200, 1232, 1028)]
+    else:
+        cases = [(f, a.width or 616, a.height or 514) for f in a.frames]
+    results = []
+    for f, w, h in cases:
+        r = run(f, w, h, a.preset, a.seed, a.workers, a.keep)
+        results.append(r)
+        print(f"{f:4d} frames {w}x{h} ({a.preset}, workers {r['workers']}): total {r['total_s']:.1f} s = models "
+              f"{r['models_s']:.1f} + world {r['world_s']:.1f} + images {r['images_s']:.1f} "
+              f"({r['per_frame_ms']:.0f} ms/frame) + gnss/tables; {r['bytes'] / 1e6:.0f} MB", flush=True)
+    if a.json:
+        a.json.write_text(json.dumps(results, indent=2))
+
+
+if __name__ == "__main__":
+    main()
