@@ -130,3 +130,20 @@ def test_bad_estimator_name_and_no_measurements():
         run_estimator("kalman", np.arange(3.0), [], [], np.eye(4), np.zeros(3), FusionConfig())
     with pytest.raises(InputError):
         run_estimator("batch", np.arange(3.0), [], [], np.eye(4), np.zeros(3), FusionConfig())
+
+
+def test_sparse_batch_solver_equals_gtsam():
+    """The O(N) path used for long drives solves the same problem as GTSAM's LM (robust kernels on)."""
+    from fusionloc.fusion import initial_states, solve_batch_sparse
+
+    d = simulate_drive(frames=80, seed=5, lod=2, gnss_outliers=0.1, fix_outliers=0.1)
+    cfg = FusionConfig(lm={"relative_error_tol": 1e-9, "absolute_error_tol": 1e-9})
+    tl = build_timeline(d.frame_times, build_measurements(d.gnss, d.map_fixes, d.T_body_cam, d.lever_arm, cfg),
+                        cfg.time_tolerance, cfg.motion.nonholonomic_sigma)
+    init = initial_states(tl, cfg)
+    ref = solve_batch(tl, d.T_body_cam, cfg, init=init)
+    states, cov, _ = solve_batch_sparse(tl, cfg, init=init)
+    dp = max(np.linalg.norm(a.T[:3, 3] - b.T[:3, 3]) for a, b in zip(ref.states, states))
+    assert dp < 1e-3, dp
+    rel = np.abs(ref.cov - cov).max(axis=(1, 2)) / np.abs(ref.cov).max(axis=(1, 2))
+    assert rel.max() < 1e-2, rel.max()

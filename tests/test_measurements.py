@@ -182,3 +182,31 @@ def test_state_prior_jacobian():
     values = _values(x)
     fs = p.factors(StateKeys(X(0), V(0), W(0)))
     np.testing.assert_allclose(np.concatenate([f.unwhitenedError(values) for f in fs]), r, atol=1e-9)
+
+
+def test_nonholonomic_jacobian_and_factor():
+    from fusionloc.measurements import NonHolonomic
+
+    rng = np.random.default_rng(5)
+    x = _random_state(rng)
+    m = NonHolonomic(0.0, 0.1)
+    r, H, R = m.linearize(x)
+    np.testing.assert_allclose(r, x.v[1:])
+    np.testing.assert_allclose(H, _num_jac(lambda s: m.linearize(s).r, x), atol=1e-6)
+    (f,) = m.factors(StateKeys(X(0), V(0), W(0)))
+    values = _values(x)
+    np.testing.assert_allclose(2 * f.error(values), r @ np.linalg.solve(R, r), rtol=1e-6)
+
+
+def test_batched_se3_of_the_sparse_solver_matches_gtsam():
+    from fusionloc.fusion.sparse import adjoint, jr_inv, se3_exp, se3_log
+
+    rng = np.random.default_rng(6)
+    xi = np.column_stack([rng.normal(0, 0.3, (20, 3)), rng.normal(0, 5, (20, 3))])  # per-step motions
+    xi[0, :3] = 1e-9  # the small-angle branch
+    T = se3_exp(xi)
+    for k in range(len(xi)):
+        np.testing.assert_allclose(T[k], gtsam.Pose3.Expmap(xi[k]).matrix(), atol=1e-12)
+        np.testing.assert_allclose(jr_inv(xi[k:k + 1])[0], gtsam.Pose3.LogmapDerivative(xi[k]), atol=1e-6)
+        np.testing.assert_allclose(adjoint(T[k:k + 1])[0], gtsam.Pose3(T[k]).AdjointMap(), atol=1e-12)
+    np.testing.assert_allclose(se3_log(T), xi, atol=1e-9)

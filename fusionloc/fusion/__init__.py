@@ -15,13 +15,14 @@ from fusionloc.fusion.common import (CausalInitializer, Timeline, build_measurem
 from fusionloc.fusion.config import FusionConfig
 from fusionloc.fusion.ekf import CausalEkf, IteratedEKF, run_ekf
 from fusionloc.fusion.graph import GraphResult, solve_batch, solve_isam2
+from fusionloc.fusion.sparse import solve_batch_sparse
 from fusionloc.measurements import GnssMeasurement, MapFixMeasurement
 from fusionloc.types import GnssFix, MapFix, Trajectory
 
 ESTIMATORS = ("gnss", "ekf", "isam2", "batch")
 
 __all__ = ["ESTIMATORS", "FusionConfig", "run_estimator", "CausalPredictor", "IteratedEKF", "CausalEkf",
-           "solve_batch", "solve_isam2", "run_ekf", "GraphResult", "Timeline", "build_timeline",
+           "solve_batch", "solve_batch_sparse", "solve_isam2", "run_ekf", "GraphResult", "Timeline", "build_timeline",
            "build_measurements", "initial_states", "CausalInitializer"]
 
 
@@ -57,8 +58,16 @@ def run_estimator(name: str, frame_times: np.ndarray, gnss: list[GnssFix], map_f
         raise InputError("measurements", f"estimator '{name}' has neither GNSS fixes nor map fixes")
     tl = build_timeline(frame_times, meas, cfg.time_tolerance, cfg.motion.nonholonomic_sigma)
     if name == "batch":
-        res = solve_batch(tl, T_body_cam, cfg, covariance_of=tl.frame_state)
-        states, cov = res.states, res.cov
+        solver = cfg.lm.solver
+        if solver == "auto":
+            solver = "gtsam" if cfg.self_calibrate_mount or len(tl.times) <= cfg.lm.gtsam_max_states else "sparse"
+        if solver == "sparse":
+            if cfg.self_calibrate_mount:
+                raise ConfigError("fusion.lm.solver = 'sparse' cannot self-calibrate the mount; use 'gtsam'")
+            states, cov, _ = solve_batch_sparse(tl, cfg)
+        else:
+            res = solve_batch(tl, T_body_cam, cfg, covariance_of=tl.frame_state)
+            states, cov = res.states, res.cov
     elif name == "isam2":
         res = solve_isam2(tl, T_body_cam, cfg, CausalInitializer(cfg))
         states, cov = res.states, res.cov

@@ -88,6 +88,12 @@ class Isam2Config(_Strict):
 
 
 class LmConfig(_Strict):
+    solver: Literal["auto", "gtsam", "sparse"] = Field(
+        "auto", description="gtsam: GTSAM's LevenbergMarquardtOptimizer over the factor graph; sparse: the "
+        "same model solved by fusion/sparse.py (vectorised, O(N)); auto: gtsam up to gtsam_max_states "
+        "states and whenever the mount is self-calibrated, sparse above (GTSAM's Python custom factors "
+        "cost O(N) per call inside its optimizers)")
+    gtsam_max_states: int = Field(1000, ge=1)
     max_iterations: int = Field(100, ge=1)
     relative_error_tol: float = Field(1e-6, gt=0)
     absolute_error_tol: float = Field(1e-6, gt=0)

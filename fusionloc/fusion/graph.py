@@ -54,12 +54,15 @@ def _unary_factors(tl: Timeline, k: int, calib: bool, robust: bool) -> list:
 
 
 def build_graph(tl: Timeline, init: list[State], T_body_cam: np.ndarray, cfg: FusionConfig,
-                robust: bool = True) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+                robust: bool = True, prior_state: State | None = None
+                ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+    """The graph and initial values; the weak anchor of the first state sits at ``prior_state``
+    (default: the initial guess of the first state)."""
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
     calib = cfg.self_calibrate_mount and any(isinstance(m, MapFixMeasurement) for ms in tl.measurements
                                              for m in ms)
-    for f in StatePrior.weak(tl.times[0], init[0], cfg.motion).factors(_keys(0)):
+    for f in StatePrior.weak(tl.times[0], prior_state or init[0], cfg.motion).factors(_keys(0)):
         graph.add(f)
     for k in range(len(tl.times)):
         values.insert(X(k), init[k].pose)
@@ -124,6 +127,7 @@ def solve_batch(tl: Timeline, T_body_cam: np.ndarray, cfg: FusionConfig,
     """Levenberg-Marquardt over the whole drive.  With a redescending kernel (Cauchy) anywhere, a first
     solve with Huber (convex) brings the estimate into the basin where Cauchy rejects outliers safely."""
     init = init or initial_states(tl, cfg)
+    anchor = init[0]
     kernels = {cfg.gnss.robust.kernel, cfg.map_fix.robust.kernel}
     iters = 0
     if "cauchy" in kernels and cfg.lm.huber_warm_start:
@@ -137,7 +141,7 @@ def solve_batch(tl: Timeline, T_body_cam: np.ndarray, cfg: FusionConfig,
             T_body_cam_init = T_body_cam
     else:
         T_body_cam_init = T_body_cam
-    graph, values = build_graph(tl, init, T_body_cam, cfg)
+    graph, values = build_graph(tl, init, T_body_cam, cfg, prior_state=anchor)
     if values.exists(MOUNT_KEY):
         values.update(MOUNT_KEY, gtsam.Pose3(T_body_cam_init))
     result, it2, err = _lm(graph, values, cfg)

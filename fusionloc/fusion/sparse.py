@@ -1,0 +1,312 @@
+"""The batch smoother's fast path: the same factor graph, linearised vectorised in numpy and solved as a
+block-tridiagonal sparse system.
+
+Why: GTSAM's Python ``CustomFactor`` copies the optimizer's whole ``Values`` into Python on every call,
+so a graph of N custom motion factors costs O(N^2) per iteration (2,000 frames: seconds per iteration;
+10,000: minutes).  The states form a chain (each motion factor links neighbours, every other factor is
+unary), so the normal matrix is block tridiagonal: Levenberg-Marquardt steps are one banded sparse
+solve and the marginal covariances follow from one backward recursion (as in an RTS smoother).
+The model, the robust kernels and the Jacobians are those of the GTSAM graph (tests compare both).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spl
+from scipy.spatial.transform import Rotation
+
+from fusionloc.fusion.common import Timeline, initial_states
+from fusionloc.fusion.config import FusionConfig, RobustConfig
+from fusionloc.measurements import (STATE_DIM, GnssMeasurement, MapFixMeasurement, NonHolonomic, State,
+                                    StatePrior, motion_covariance)
+
+D = STATE_DIM
+
+
+# ---------------------------------------------------------------- batched SE(3) in GTSAM's [rot, trans] order
+def _hat(w):
+    z = np.zeros(w.shape[:-1])
+    return np.stack([np.stack([z, -w[..., 2], w[..., 1]], -1), np.stack([w[..., 2], z, -w[..., 0]], -1),
+                     np.stack([-w[..., 1], w[..., 0], z], -1)], -2)
+
+
+def _V(w, inverse=False):
+    th2 = np.sum(w * w, -1)[..., None, None]
+    th = np.sqrt(th2)
+    W = _hat(w)
+    W2 = W @ W
+    small = th2 < 1e-10
+    ths = np.where(small, 1.0, th)
+    I = np.eye(3)
+    if not inverse:
+        a = np.where(small, 0.5 - th2 / 24, (1 - np.cos(ths)) / ths ** 2)
+        b = np.where(small, 1 / 6 - th2 / 120, (ths - np.sin(ths)) / ths ** 3)
+        return I + a * W + b * W2
+    c = np.where(small, 1 / 12 + th2 / 720, (1 - ths * np.sin(ths) / (2 * (1 - np.cos(ths)))) / ths ** 2)
+    return I - 0.5 * W + c * W2
+
+
+def se3_exp(xi):
+    """(...,6) -> (...,4,4)."""
+    T = np.zeros(xi.shape[:-1] + (4, 4))
+    T[..., :3, :3] = Rotation.from_rotvec(xi[..., :3].reshape(-1, 3)).as_matrix().reshape(xi.shape[:-1] + (3, 3))
+    T[..., :3, 3] = np.einsum("...ij,...j->...i", _V(xi[..., :3]), xi[..., 3:])
+    T[..., 3, 3] = 1.0
+    return T
+
+
+def se3_log(T):
+    """(...,4,4) -> (...,6)."""
+    w = Rotation.from_matrix(T[..., :3, :3].reshape(-1, 3, 3)).as_rotvec().reshape(T.shape[:-2] + (3,))
+    rho = np.einsum("...ij,...j->...i", _V(w, inverse=True), T[..., :3, 3])
+    return np.concatenate([w, rho], -1)
+
+
+def inv_T(T):
+    out = np.zeros_like(T)
+    Rt = np.swapaxes(T[..., :3, :3], -1, -2)
+    out[..., :3, :3] = Rt
+    out[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, T[..., :3, 3])
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def adjoint(T):
+    """Ad_T for [rot, trans] twists: [[R, 0], [t^ R, R]]."""
+    R, t = T[..., :3, :3], T[..., :3, 3]
+    A = np.zeros(T.shape[:-2] + (6, 6))
+    A[..., :3, :3] = R
+    A[..., 3:, 3:] = R
+    A[..., 3:, :3] = _hat(t) @ R
+    return A
+
+
+def ad(xi):
+    A = np.zeros(xi.shape[:-1] + (6, 6))
+    W = _hat(xi[..., :3])
+    A[..., :3, :3] = W
+    A[..., 3:, 3:] = W
+    A[..., 3:, :3] = _hat(xi[..., 3:])
+    return A
+
+
+def jr_inv(xi):
+    """Inverse right Jacobian of SE(3): Log(Exp(xi) Exp(d)) = xi + Jr^-1(xi) d + O(d^2).
+    Bernoulli series; ad^n carries |omega|^(n-1), so it converges fast for per-step rotations."""
+    a = ad(xi)
+    a2 = a @ a
+    a4 = a2 @ a2
+    a6 = a4 @ a2
+    return np.eye(6) + 0.5 * a + a2 / 12 - a4 / 720 + a6 / 30240 - a6 @ a2 / 1209600
+
+
+# ---------------------------------------------------------------- robust kernels (GTSAM's Block reweighting)
+def _robust(e_norm, rc: RobustConfig | None):
+    """(weight, cost) for whitened residual norms, as GTSAM's Huber/Cauchy M-estimators."""
+    if rc is None or rc.kernel == "none":
+        return np.ones_like(e_norm), 0.5 * e_norm ** 2
+    k = rc.parameter
+    if rc.kernel == "huber":
+        w = np.where(e_norm <= k, 1.0, k / np.maximum(e_norm, 1e-300))
+        return w, np.where(e_norm <= k, 0.5 * e_norm ** 2, k * e_norm - 0.5 * k * k)
+    return 1.0 / (1.0 + (e_norm / k) ** 2), 0.5 * k * k * np.log1p((e_norm / k) ** 2)
+
+
+class _Problem:
+    """Arrays of every factor of a timeline, grouped by type."""
+
+    def __init__(self, tl: Timeline, cfg: FusionConfig, first: State):
+        self.cfg = cfg
+        self.M = len(tl.times)
+        self.dt = np.diff(tl.times)
+        Q = np.array([motion_covariance(dt, cfg.motion) for dt in self.dt]) if self.M > 1 else np.zeros((0, D, D))
+        self.Lq = np.linalg.inv(np.linalg.cholesky(Q)) if self.M > 1 else Q  # whitening: Lq e
+        self.prior = StatePrior.weak(tl.times[0], first, cfg.motion)
+        g_idx, g_z, g_l, g_W = [], [], [], []
+        f_idx, f_Zi, f_C, f_W = [], [], [], []
+        n_idx, n_sig = [], []
+        for k, ms in enumerate(tl.measurements):
+            for m in ms:
+                if isinstance(m, GnssMeasurement):
+                    g_idx.append(k), g_z.append(m.z), g_l.append(m.lever_arm)
+                    g_W.append(np.linalg.inv(np.linalg.cholesky(m.R)))
+                elif isinstance(m, MapFixMeasurement):
+                    f_idx.append(k), f_Zi.append(m.Z.inverse().matrix()), f_C.append(m.C.matrix())
+                    f_W.append(np.linalg.inv(np.linalg.cholesky(m.R)))
+                elif isinstance(m, NonHolonomic):
+                    n_idx.append(k), n_sig.append(m.sigma)
+                else:
+                    raise TypeError(f"the sparse batch solver has no vectorised form of {type(m).__name__}")
+        self.g = (np.array(g_idx, int), np.array(g_z).reshape(-1, 3), np.array(g_l).reshape(-1, 3),
+                  np.array(g_W).reshape(-1, 3, 3))
+        self.f = (np.array(f_idx, int), np.array(f_Zi).reshape(-1, 4, 4), np.array(f_C).reshape(-1, 4, 4),
+                  np.array(f_W).reshape(-1, 6, 6))
+        self.n = (np.array(n_idx, int), np.array(n_sig, float))
+
+    def evaluate(self, T, v, w, jacobians=True):
+        """Total cost and (if asked) the normal equations: diag blocks (M,12,12), upper blocks (M-1,12,12),
+        gradient (M,12), with robust weights at the current state (IRLS)."""
+        M, cfg = self.M, self.cfg
+        Dg = np.zeros((M, D, D))
+        Eu = np.zeros((max(M - 1, 0), D, D))
+        gr = np.zeros((M, D))
+        cost = 0.0
+
+        def add_unary(idx, rw, Hw, rc):
+            nonlocal cost
+            wgt, c = _robust(np.linalg.norm(rw, axis=1), rc)
+            cost += float(c.sum())
+            if jacobians and len(idx):
+                Hs = Hw * np.sqrt(wgt)[:, None, None]
+                rs = rw * np.sqrt(wgt)[:, None]
+                np.add.at(Dg, idx, np.einsum("nki,nkj->nij", Hs, Hs))
+                np.add.at(gr, idx, np.einsum("nki,nk->ni", Hs, rs))
+
+        # prior on the first state (one factor)
+        st0 = State(T[0], v[0], w[0])
+        r, H, R = self.prior.linearize(st0)
+        L = np.linalg.inv(np.linalg.cholesky(R))
+        add_unary(np.array([0]), (L @ r)[None], (L @ H)[None], None)
+        # GNSS: r = p + R l - z
+        idx, z, lev, W = self.g
+        if len(idx):
+            Rw, p = T[idx, :3, :3], T[idx, :3, 3]
+            r = p + np.einsum("nij,nj->ni", Rw, lev) - z
+            H = np.zeros((len(idx), 3, D))
+            H[:, :, :3] = -Rw @ _hat(lev)
+            H[:, :, 3:6] = Rw
+            add_unary(idx, np.einsum("nij,nj->ni", W, r), W @ H, cfg.gnss.robust)
+        # map fixes: e = Log(Z^-1 T C), de/dT = Jr^-1(e) Ad(C^-1)
+        idx, Zi, C, W = self.f
+        if len(idx):
+            E = Zi @ T[idx] @ C
+            e = se3_log(E)
+            H = np.zeros((len(idx), 6, D))
+            H[:, :, :6] = jr_inv(e) @ adjoint(inv_T(C))
+            add_unary(idx, np.einsum("nij,nj->ni", W, e), W @ H, cfg.map_fix.robust)
+        # no side slip
+        idx, sig = self.n
+        if len(idx):
+            H = np.zeros((len(idx), 2, D))
+            H[:, 0, 7] = H[:, 1, 8] = 1.0 / sig
+            add_unary(idx, v[idx, 1:3] / sig[:, None], H, None)
+        # constant body twist between neighbours
+        if M > 1:
+            d = inv_T(T[:-1]) @ T[1:]
+            xi = se3_log(d)
+            e = np.concatenate([xi - np.concatenate([w[:-1], v[:-1]], 1) * self.dt[:, None],
+                                v[1:] - v[:-1], w[1:] - w[:-1]], 1)
+            rw = np.einsum("nij,nj->ni", self.Lq, e)
+            cost += 0.5 * float(np.sum(rw * rw))
+            if jacobians:
+                Jr = jr_inv(xi)
+                A = np.zeros((M - 1, D, D))
+                B = np.zeros((M - 1, D, D))
+                A[:, :6, :6] = -Jr @ adjoint(inv_T(d))
+                A[:, 0:3, 9:12] = -self.dt[:, None, None] * np.eye(3)
+                A[:, 3:6, 6:9] = -self.dt[:, None, None] * np.eye(3)
+                A[:, 6:12, 6:12] = -np.eye(6)
+                B[:, :6, :6] = Jr
+                B[:, 6:12, 6:12] = np.eye(6)
+                Aw, Bw = self.Lq @ A, self.Lq @ B
+                Dg[:-1] += np.einsum("nki,nkj->nij", Aw, Aw)
+                Dg[1:] += np.einsum("nki,nkj->nij", Bw, Bw)
+                Eu[:] += np.einsum("nki,nkj->nij", Aw, Bw)
+                gr[:-1] += np.einsum("nki,nk->ni", Aw, rw)
+                gr[1:] += np.einsum("nki,nk->ni", Bw, rw)
+        return cost, Dg, Eu, gr
+
+
+def _solve(Dg, Eu, rhs):
+    """Solve the symmetric block-tridiagonal system.  SuperLU in natural order (the band does not fill
+    in); LAPACK's banded Cholesky is slower here because OpenBLAS threads tiny band updates."""
+    M = len(Dg)
+    a, b = np.meshgrid(np.arange(D), np.arange(D), indexing="ij")
+    a, b = a.ravel(), b.ravel()
+    k = np.arange(M)[:, None]
+    rows = [(k * D + a).ravel()]
+    cols = [(k * D + b).ravel()]
+    vals = [Dg[:, a, b].ravel()]
+    if M > 1:
+        k = np.arange(M - 1)[:, None]
+        i, j = (k * D + a).ravel(), ((k + 1) * D + b).ravel()
+        e = Eu[:, a, b].ravel()
+        rows += [i, j]
+        cols += [j, i]
+        vals += [e, e]
+    A = sp.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(M * D, M * D))
+    return spl.splu(A, permc_spec="NATURAL").solve(rhs)
+
+
+def _retract(T, v, w, delta):
+    d = delta.reshape(-1, D)
+    return T @ se3_exp(d[:, :6]), v + d[:, 6:9], w + d[:, 9:12]
+
+
+def _marginals(Dg, Eu) -> np.ndarray:
+    """Diagonal blocks of the inverse of a block-tridiagonal SPD matrix (forward Schur, backward RTS)."""
+    M = len(Dg)
+    Sinv = np.zeros((M, D, D))
+    S = Dg[0]
+    Sinv[0] = np.linalg.inv(S)
+    for k in range(1, M):
+        S = Dg[k] - Eu[k - 1].T @ Sinv[k - 1] @ Eu[k - 1]
+        Sinv[k] = np.linalg.inv(S)
+    cov = np.zeros((M, D, D))
+    cov[-1] = Sinv[-1]
+    for k in range(M - 2, -1, -1):
+        G = Sinv[k] @ Eu[k]
+        cov[k] = Sinv[k] + G @ cov[k + 1] @ G.T
+    return cov
+
+
+def solve_batch_sparse(tl: Timeline, cfg: FusionConfig, init: list[State] | None = None):
+    """Levenberg-Marquardt on the chain; returns (states, pose covariances (M,6,6) or None, iterations)."""
+    from fusionloc.fusion.graph import _with_kernel
+
+    init = init or initial_states(tl, cfg)
+    T = np.array([s.T for s in init])
+    v = np.array([s.v for s in init])
+    w = np.array([s.w for s in init])
+    stages = [cfg]
+    if "cauchy" in {cfg.gnss.robust.kernel, cfg.map_fix.robust.kernel} and cfg.lm.huber_warm_start:
+        stages = [_with_kernel(cfg, "huber"), cfg]
+    iters = 0
+    for stage_cfg in stages:
+        prob = _Problem(tl, stage_cfg, init[0])
+        lam = cfg.lm.lambda_initial
+        cost, Dg, Eu, gr = prob.evaluate(T, v, w)
+        for _ in range(cfg.lm.max_iterations):
+            iters += 1
+            improved = False
+            while lam < 1e10:
+                Dd = Dg.copy()
+                idx = np.arange(D)
+                Dd[:, idx, idx] += lam * np.maximum(Dg[:, idx, idx], 1e-9)
+                try:
+                    delta = _solve(Dd, Eu, -gr.ravel())
+                except RuntimeError:  # singular
+                    lam *= 10
+                    continue
+                if not np.all(np.isfinite(delta)):
+                    lam *= 10
+                    continue
+                Tn, vn, wn = _retract(T, v, w, delta)
+                cost_n = prob.evaluate(Tn, vn, wn, jacobians=False)[0]
+                if cost_n < cost:
+                    improved = True
+                    break
+                lam *= 10
+            if not improved:
+                break
+            dec = cost - cost_n
+            rel = dec / max(cost, 1e-300)
+            T, v, w = Tn, vn, wn
+            lam = max(lam / 10, 1e-12)
+            cost, Dg, Eu, gr = prob.evaluate(T, v, w)
+            if rel < cfg.lm.relative_error_tol or dec < cfg.lm.absolute_error_tol:
+                break
+    cov = _marginals(Dg, Eu)[:, :6, :6] if cfg.covariance else None
+    states = [State(T[k], v[k], w[k]) for k in range(len(T))]
+    return states, cov, iters
