@@ -107,3 +107,47 @@ def test_mount_convention_matches_the_building_masks(drive, vc):
     assert best.min() > 0.6 and best.mean() > 0.72, ious
     for other in ("literal", "frd_photogrammetric"):
         assert best.mean() > np.mean(ious[other]) + 0.05, ious
+
+
+def _fake_route3(root, names, rows):
+    """A Route 3-shaped folder with tiny images (no real data needed)."""
+    from PIL import Image
+
+    (root / "images").mkdir(parents=True)
+    (root / "gnss").mkdir()
+    (root / "mesh").mkdir()
+    for n in names:
+        Image.fromarray(np.zeros((4, 4, 3), np.uint8)).save(root / "images" / n)
+    np.savetxt(root / "gnss" / "9_Route3.txt", np.asarray(rows, float), fmt="%.6f")
+    (root / "mesh" / "TUM_LoD2.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    return root
+
+
+def test_adapter_on_a_small_fake_folder(tmp_path):
+    from fusionloc.datasets.route3 import image_time
+
+    names = [f"307t_2021_031121_{s}_9.jpg" for s in ("000010_500", "000011_000", "000009_999")]
+    # row k belongs to the k-th image in sorted name order (000009_999, 000010_500, 000011_000)
+    rows = [[690006.0, 5336000.0, 517.0], [690010.0, 5336000.0, 517.0], [690014.0, 5336000.0, 517.0]]
+    d = route3_drive(_fake_route3(tmp_path / "r3", names, rows), tmp_path / "work")
+    t = [f.t for f in d.frames]
+    assert t == pytest.approx([9.999, 10.5, 11.0])  # time order, from the names
+    assert image_time("x_123456_007_9.jpg") == pytest.approx(123456.007)
+    assert np.allclose(d.reference.positions[:, 0] + d.origin[0], [690006.0, 690010.0, 690014.0])
+    assert np.allclose(d.reference.poses[:, :3, 0], [1, 0, 0])  # heading east
+    assert all(f.mask is None for f in d.frames)
+    assert d.root == tmp_path / "work" / "route3-munich"
+
+
+def test_adapter_refuses_bad_folders(tmp_path):
+    from fusionloc.errors import InputError
+
+    with pytest.raises(InputError, match="not a Route 3 folder"):
+        route3_drive(tmp_path, tmp_path / "work")
+    names = [f"307t_2021_031121_0000{i}0_000_9.jpg" for i in range(3)]
+    root = _fake_route3(tmp_path / "rows", names, [[0, 0, 0], [1, 0, 0]])
+    with pytest.raises(InputError, match="one 'E N h' row per image"):
+        route3_drive(root, tmp_path / "work")
+    root = _fake_route3(tmp_path / "names", ["a.jpg", "b.jpg"], [[0, 0, 0], [1, 0, 0]])
+    with pytest.raises(InputError, match="not a Route 3 image name"):
+        route3_drive(root, tmp_path / "work")
