@@ -69,7 +69,8 @@ def load_city_model(path, lod: int | None = None, *, generalize_to_lod2: bool = 
                     project_crs=None, origin=None) -> SemanticMesh:
     """Read a city model into a SemanticMesh in the local frame of ``project_crs``.
 
-    lod: None = the highest LoD each building has; N = LoD N, or a building's best lower LoD where it lacks N.
+    lod: None = the highest LoD each building has; N = LoD N, or a building's best lower LoD where it lacks N
+        (BuildingParts choose on their own; BuildingParts are merged into their Building's id).
     generalize_to_lod2: LoD3 buildings lose windows, doors and installations and their wall holes are closed
         (those triangles get tri_lod 2), so LoD2 and LoD3 can be compared on the same buildings.
     source_crs: the CRS for coordinates whose file names none (a srsName in the file wins).
