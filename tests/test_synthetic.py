@@ -272,3 +272,45 @@ def test_simulate_command_lists_presets():
     assert res.exit_code == 0
     for name in PRESETS:
         assert name in res.output
+
+
+def test_drive_plan_is_smooth_with_stops_curves_and_lane_changes():
+    from fusionloc.datasets.synthetic.trajectory import plan_drive
+
+    found = {"stop": False, "lane_change": False, "curve": False}
+    for seed in range(4):
+        spec = generate_city(seed=seed, preset="canyon", length=1400.0, s_max=0.0)
+        plan = plan_drive(spec.route, spec.config, np.random.default_rng(seed), duration=100.0)
+        v = plan.speed
+        acc = np.gradient(v, plan.t)
+        assert v.max() < 10.5 and v.min() >= -1e-9
+        assert np.percentile(np.abs(acc), 99) < 2.5
+        pos = plan.poses[:, :3, 3]
+        # body x axis along the velocity (where moving)
+        vel = np.gradient(pos, plan.t, axis=0)
+        moving = v > 1.0
+        fwd = plan.poses[moving, :3, 0]
+        cosang = np.einsum("ij,ij->i", fwd[:, :2], vel[moving, :2]) / np.linalg.norm(vel[moving, :2], axis=1)
+        assert cosang.min() > np.cos(np.deg2rad(3.0))
+        # pitch and roll stay small, rotations orthonormal
+        assert np.abs(plan.poses[:, 2, 0]).max() < 0.03 and np.abs(plan.poses[:, 2, 1]).max() < 0.03
+        R = plan.poses[:, :3, :3]
+        assert np.allclose(R @ R.transpose(0, 2, 1), np.eye(3), atol=1e-9)
+        found["stop"] |= any(b - a >= 3.0 for a, b in plan.stops) and (v < 0.05).any()
+        p, t, n = spec.route.frame(plan.s)
+        lateral = np.einsum("ij,ij->i", pos[:, :2] - p, n)
+        found["lane_change"] |= lateral.max() - lateral.min() > 2.5
+        found["curve"] |= np.abs(np.interp(plan.s, spec.route.s, spec.route.curvature)).max() > 1 / 150
+    assert all(found.values()), found
+
+
+def test_distorted_camera_images_match_the_model(tmp_path):
+    dist = (-0.12, 0.03, 0.0, 0.0, 0.0)
+    root = simulate_drive(tmp_path / "d", frames=2, seed=2, width=200, height=160, distortion=dist)
+    drive = load_drive(root)
+    assert drive.camera.dist == dist
+    vc = VirtualCamera(load_city_model(drive.models[2], origin=drive.origin))
+    k = int(np.searchsorted(drive.reference.t, drive.frames[1].t))
+    r = vc.render(drive.camera, drive.reference.poses[k] @ drive.T_body_cam)
+    mask = np.all(cv2.imread(str(drive.frames[1].mask))[..., ::-1] == (70, 70, 70), axis=2)
+    assert (mask & r.hit).sum() / (mask | r.hit).sum() > 0.8

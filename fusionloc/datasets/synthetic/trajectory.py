@@ -69,25 +69,33 @@ def plan_drive(route: Route, cfg: CityConfig, rng: np.random.Generator, duration
         v[i] = min(v[i], np.sqrt(v[i - 1] ** 2 + 2 * a_acc * ds))
     for i in range(len(v) - 2, -1, -1):
         v[i] = min(v[i], np.sqrt(v[i + 1] ** 2 + 2 * a_dec * ds))
+    # time nodes; between nodes the acceleration is constant (speed continuous), stops add a dwell
     dt = 2 * ds / np.maximum(v[:-1] + v[1:], 1e-6)
-    t_nodes = [0.0]
-    s_nodes = [s[0]]
+    t_n, s_n, v_n, a_n = [0.0], [s[0]], [v[0]], []
     stop_times = []
     for i in range(len(dt)):
-        t_nodes.append(t_nodes[-1] + dt[i])
-        s_nodes.append(s[i + 1])
+        a_n.append((v[i + 1] ** 2 - v[i] ** 2) / (2 * ds))
+        t_n.append(t_n[-1] + dt[i])
+        s_n.append(s[i + 1])
+        v_n.append(v[i + 1])
         if (i + 1) in stop_idx:
-            t0 = t_nodes[-1]
-            t_nodes.append(t0 + stop_idx[i + 1])
-            s_nodes.append(s[i + 1])
+            t0 = t_n[-1]
+            a_n.append(0.0)
+            t_n.append(t0 + stop_idx[i + 1])
+            s_n.append(s[i + 1])
+            v_n.append(0.0)
             stop_times.append((t0, t0 + stop_idx[i + 1]))
-        if t_nodes[-1] > duration + 2.0:
+        if t_n[-1] > duration + 2.0:
             break
-    t_nodes, s_nodes = np.asarray(t_nodes), np.asarray(s_nodes)
-    if t_nodes[-1] < duration:
+    a_n.append(0.0)
+    t_n, s_n, v_n, a_n = map(np.asarray, (t_n, s_n, v_n, a_n))
+    if t_n[-1] < duration:
         raise ValueError("route too short for the drive duration")
     t = np.arange(0.0, duration + 1.0 + 1e-9, 0.01)
-    s_t = np.interp(t, t_nodes, s_nodes)
+    k = np.clip(np.searchsorted(t_n, t, side="right") - 1, 0, len(t_n) - 1)
+    tau = t - t_n[k]
+    s_t = s_n[k] + v_n[k] * tau + 0.5 * a_n[k] * tau ** 2
+    speed = v_n[k] + a_n[k] * tau
     # lateral offset: outer right lane, with lane changes to the inner lane and back
     lw = cfg.lane_width
     lanes = [-(cfg.lanes_per_direction - 0.5) * lw, -0.5 * lw]
@@ -109,8 +117,7 @@ def plan_drive(route: Route, cfg: CityConfig, rng: np.random.Generator, duration
     yaw_grid = np.unwrap(np.arctan2(dpath[:, 1], dpath[:, 0]))
     xy = np.column_stack([np.interp(s_t, s_grid, path[:, 0]), np.interp(s_t, s_grid, path[:, 1])])
     yaw = np.interp(s_t, s_grid, yaw_grid)
-    speed = np.gradient(s_t, t)
-    acc = np.gradient(np.convolve(speed, np.ones(25) / 25, mode="same"), t)
+    acc = np.convolve(a_n[k], np.ones(50) / 50, mode="same")  # the body pitches smoothly (0.5 s)
     yaw_rate = np.gradient(yaw, t)
     pitch = -0.006 * acc
     roll = 0.004 * speed * yaw_rate

@@ -203,7 +203,7 @@ def build_true_world(spec: CitySpec, seed: int = 0, s_range: tuple[float, float]
                 _strip(mb, route, s_stop - 0.25, s_stop + 0.25, lo, hi, 0.004, SC.ROAD, M.mat(M.MARKING, 0))
     for side in (-1, 1):
         for a, b_ in free:
-            lo, hi = sorted((side * hr, side * bl))
+            lo, hi = sorted((side * hr, side * (bl + cfg.setback[1] + 0.5 if not cfg.square else bl)))
             _strip(mb, route, a, b_, lo, hi, SIDEWALK_Z, SC.SIDEWALK, M.mat(M.PAVING, 0))
             _kerb(mb, route, a, b_, side * hr, side)
     # cross streets
