@@ -490,3 +490,10 @@ def test_building_parts_choose_their_lod_independently(tmp_path):
     assert s1.lods == [1] and m1.n_triangles == 12
     m2, s2 = model_stats(p, lod=2)
     assert s2.lods == [2] and m2.n_triangles == 24
+
+
+def test_generalise_with_lod2_request_starts_from_lod3(two_buildings):
+    a = load_city_model(two_buildings, lod=2, generalize_to_lod2=True)
+    b = load_city_model(two_buildings, lod=3, generalize_to_lod2=True)
+    assert a.n_triangles == b.n_triangles and set(a.tri_lod) == {2}
+    assert not np.any(a.tri_class == SurfaceClass.WINDOW)

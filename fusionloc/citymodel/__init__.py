@@ -72,7 +72,8 @@ def load_city_model(path, lod: int | None = None, *, generalize_to_lod2: bool = 
     lod: None = the highest LoD each building has; N = LoD N, or a building's best lower LoD where it lacks N
         (BuildingParts choose on their own; BuildingParts are merged into their Building's id).
     generalize_to_lod2: LoD3 buildings lose windows, doors and installations and their wall holes are closed
-        (those triangles get tri_lod 2), so LoD2 and LoD3 can be compared on the same buildings.
+        (those triangles get tri_lod 2), so LoD2 and LoD3 can be compared on the same buildings; with lod=2 the
+        LoD3 geometry is taken where a building has it.
     source_crs: the CRS for coordinates whose file names none (a srsName in the file wins).
     project_crs: the output CRS (default: the file's, or its UTM zone if the file is geographic).
     origin: (3,) float64 local-frame origin in project_crs (default: bounding-box minimum rounded to 1 m).

@@ -157,7 +157,8 @@ def build_mesh(raw: RawModel, lod: int | None = None, *, generalize_to_lod2: boo
     from fusionloc import geo
 
     path = raw.path
-    polys, chunks, sel = _select_lod(raw, lod)
+    # generalising *to* LoD2 starts from LoD3 where a building has it
+    polys, chunks, sel = _select_lod(raw, 3 if generalize_to_lod2 and lod == 2 else lod)
     if generalize_to_lod2:
         polys = _generalise(polys)
 
@@ -222,8 +223,12 @@ def build_mesh(raw: RawModel, lod: int | None = None, *, generalize_to_lod2: boo
     groups = {k: g for k, g in groups.items() if g["t"]}
     if not groups:
         what = f" at LoD {lod}" if lod is not None else ""
-        raise InputError(path, f"the city model has no surfaces{what} (empty model, or no building "
-                               f"geometry; {tstats.degenerate} degenerate polygons skipped)")
+        if lod is not None and sel["available"]:
+            why = (f"the file has LoD {', '.join(map(str, sel['available']))} only"
+                   + ("; generalize_to_lod2 turns LoD3 into LoD2" if lod == 2 and 3 in sel["available"] else ""))
+        else:
+            why = f"empty model, or no building geometry; {tstats.degenerate} degenerate polygons skipped"
+        raise InputError(path, f"the city model has no surfaces{what} ({why})")
 
     # ---- CRS: each group's source CRS, the project CRS, the local origin
     crs_of: dict = {}
