@@ -77,8 +77,12 @@ def read_image(path: Path) -> np.ndarray:
 
 
 def compare_lod(drive, cfg, methods: list[str], lods=(2, 3), max_frames: int | None = None, seed: int = 0,
-                progress: bool = True) -> dict:
-    """Run every method with every LoD on the drive's frames; returns the JSON document of ``compare-lod``."""
+                progress: bool = True, scale: float = 1.0) -> dict:
+    """Run every method with every LoD on the drive's frames; returns the JSON document of ``compare-lod``.
+
+    scale < 1 works on downscaled images (and masks, and the camera) for speed."""
+    import cv2
+
     from tqdm import tqdm
 
     from fusionloc.errors import FusionlocError, InputError
@@ -102,7 +106,9 @@ def compare_lod(drive, cfg, methods: list[str], lods=(2, 3), max_frames: int | N
     # one prior per frame, the same for every method and LoD
     priors = [perturbed_prior(T, np.random.default_rng([seed, f.index]), off_m, off_deg)
               for T, f in zip(T_true, frames)]
-    out: dict = {"drive": str(drive.root), "frames": len(frames), "prior": {"offset_m": off_m, "offset_deg": off_deg,
+    camera = drive.camera if scale == 1.0 else drive.camera.scaled(scale)
+    out: dict = {"drive": str(drive.root), "frames": len(frames), "scale": scale,
+                 "image_size": [camera.width, camera.height], "prior": {"offset_m": off_m, "offset_deg": off_deg,
                  "seed": seed}, "lods": {}, "methods": {m: {} for m in methods}, "records": {m: {} for m in methods}}
     for lod in lods:
         if lod not in drive.models:
@@ -118,12 +124,17 @@ def compare_lod(drive, cfg, methods: list[str], lods=(2, 3), max_frames: int | N
             try:
                 image = read_image(frame.image)
                 mask = read_building_mask(frame.mask, image.shape[:2]) if frame.mask is not None else None
+                if (image.shape[1], image.shape[0]) != (camera.width, camera.height):
+                    image = cv2.resize(image, (camera.width, camera.height), interpolation=cv2.INTER_AREA)
+                    if mask is not None:
+                        mask = cv2.resize(mask.astype(np.uint8), (camera.width, camera.height),
+                                          interpolation=cv2.INTER_NEAREST).astype(bool)
             except FusionlocError as e:
                 for m in methods:
                     recs[m].append({"ok": False, "reason": str(e), "frame": frame.index})
                 continue
             for m in methods:
-                _, rec = localize_frame(image, mask, vc, drive.camera, T_prior, t=frame.t, lod=lod, method=m,
+                _, rec = localize_frame(image, mask, vc, camera, T_prior, t=frame.t, lod=lod, method=m,
                                         matching_cfg=cfg.matching, resection_cfg=cfg.resection,
                                         T_world_cam_true=T_cam)
                 rec["frame"] = frame.index
@@ -167,7 +178,7 @@ def format_table(res: dict) -> str:
     lines = ["  ".join(c.rjust(w[i]) if i else c.ljust(w[i]) for i, c in enumerate(r)) for r in rows]
     lines.insert(1, "-" * len(lines[0]))
     p = res["prior"]
-    lines.append(f"{res['frames']} frames of {res['drive']}; priors {p['offset_m']:g} m / {p['offset_deg']:g} deg "
+    lines.append(f"{res['frames']} frames ({res['image_size'][0]}x{res['image_size'][1]}) of {res['drive']}; priors {p['offset_m']:g} m / {p['offset_deg']:g} deg "
                  f"off the reference (seed {p['seed']}). Medians; sigma and errors over the fixes only. "
                  "gain: LoD3 over LoD2, positive = LoD3 better (more features, smaller sigma).")
     return "\n".join(lines)
@@ -200,6 +211,7 @@ def register(app: typer.Typer) -> None:
         offset_m: float = typer.Option(None, "--offset-m", min=0, help="Prior position offset (default 5 m)."),
         offset_deg: float = typer.Option(None, "--offset-deg", min=0, help="Prior rotation offset (default 5 deg)."),
         seed: int = typer.Option(0, help="Seed of the prior offsets."),
+        scale: float = typer.Option(1.0, min=0.05, max=1.0, help="Work on images downscaled by this (speed)."),
         paper: bool = typer.Option(False, "--paper", help="The paper preset: no RANSAC on the 2D-2D matches, no re-render, plain |normal| image."),
         no_progress: bool = typer.Option(False, "--no-progress"),
     ):
@@ -239,7 +251,7 @@ def register(app: typer.Typer) -> None:
         names = resolve_methods(methods)
         drive = prepare_drive(cfg, progress=not no_progress)
         res = compare_lod(drive, cfg, names, lod_list, max_frames or cfg.drive.max_frames, seed,
-                          progress=not no_progress)
+                          progress=not no_progress, scale=scale)
         typer.echo(format_table(res))
         if json_out is not None:
             json_out.parent.mkdir(parents=True, exist_ok=True)
