@@ -41,14 +41,15 @@ print(dt, base, hwm_kb(), m.n_triangles, len(m.building_ids))
 """
 
 
-def _median_time(fn, repeats: int) -> float:
+def _times(fn, repeats: int) -> tuple[float, float]:
+    """(best, median) wall-clock seconds; the best is the figure least inflated by other load."""
     fn()  # warm-up: builds the ray cache and open3d's threads
     ts = []
     for _ in range(repeats):
         t = time.perf_counter()
         fn()
         ts.append(time.perf_counter() - t)
-    return float(np.median(ts))
+    return float(np.min(ts)), float(np.median(ts))
 
 
 def bench_render(route3: Path, repeats: int) -> dict:
@@ -69,15 +70,22 @@ def bench_render(route3: Path, repeats: int) -> dict:
     for scale in (1.0, 0.25):
         cam = camera_model().scaled(scale)
         n = cam.width * cam.height
-        dt = _median_time(lambda: vc.render(cam, T), repeats)
         rays = np.empty((n, 6), np.float32)
         rays[:, :3] = T[:3, 3]
         rays[:, 3:] = vc.camera_rays(cam) @ T[:3, :3].T.astype(np.float32)
         tensor = o3d.core.Tensor.from_numpy(rays)
-        dt_raw = _median_time(lambda: vc.scene.cast_rays(tensor), repeats)
+        # interleaved, so that both see the same load
+        best, med, best_raw, med_raw = [], [], [], []
+        for _ in range(3):
+            b, m = _times(lambda: vc.render(cam, T), max(repeats // 3, 1))
+            br, mr = _times(lambda: vc.scene.cast_rays(tensor), max(repeats // 3, 1))
+            best.append(b), med.append(m), best_raw.append(br), med_raw.append(mr)
+        dt, dt_med, dt_raw, dt_raw_med = min(best), float(np.median(med)), min(best_raw), float(np.median(med_raw))
         hit = float(vc.render(cam, T).hit.mean())
-        out["render"].append({"width": cam.width, "height": cam.height, "render_s": dt, "rays_per_s": n / dt,
-                              "open3d_cast_s": dt_raw, "open3d_rays_per_s": n / dt_raw, "hit_fraction": hit})
+        out["render"].append({"width": cam.width, "height": cam.height, "render_s": dt, "render_median_s": dt_med,
+                              "rays_per_s": n / dt, "rays_per_s_median": n / dt_med, "open3d_cast_s": dt_raw,
+                              "open3d_rays_per_s": n / dt_raw, "open3d_rays_per_s_median": n / dt_raw_med,
+                              "hit_fraction": hit})
     return out
 
 
@@ -94,7 +102,7 @@ def bench_load(gml: Path) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--shared", type=Path, default=Path(os.environ.get("FUSIONLOC_SHARED", ROOT.parent / "shared")))
-    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--repeats", type=int, default=9)
     ap.add_argument("--json", action="store_true", help="print the figures as JSON")
     args = ap.parse_args()
     data = args.shared / "data"
@@ -106,10 +114,13 @@ def main() -> None:
         return
     r3 = res["route3_obj"]
     print(f"Route 3 TUM_LoD2.obj: {r3['triangles']} triangles, loaded in {r3['load_s']:.2f} s; {res['cpus']} CPUs")
-    print(f"{'resolution':>12} {'render ms':>10} {'M rays/s':>9} {'open3d ms':>10} {'open3d M rays/s':>16} {'hit':>5}")
+    print("M rays/s, best (median) of the repeats; open3d = bare cast_rays on the same rays")
+    print(f"{'resolution':>12} {'render ms':>10} {'render M rays/s':>16} {'open3d M rays/s':>16} {'hit':>5}")
     for r in res["render"]:
-        print(f"{r['width']:>5}x{r['height']:<6} {1000 * r['render_s']:10.1f} {r['rays_per_s'] / 1e6:9.2f} "
-              f"{1000 * r['open3d_cast_s']:10.1f} {r['open3d_rays_per_s'] / 1e6:16.2f} {r['hit_fraction']:5.2f}")
+        print(f"{r['width']:>5}x{r['height']:<6} {1000 * r['render_s']:10.1f} "
+              f"{r['rays_per_s'] / 1e6:7.2f} ({r['rays_per_s_median'] / 1e6:5.2f}) "
+              f"{r['open3d_rays_per_s'] / 1e6:7.2f} ({r['open3d_rays_per_s_median'] / 1e6:5.2f}) "
+              f"{r['hit_fraction']:5.2f}")
     g = res["tum_munich_gml"]
     print(f"TUM_Munich.gml ({g['size_mb']:.1f} MB, {g['buildings']} buildings, {g['triangles']} triangles): "
           f"loaded in {g['load_s']:.2f} s, peak RSS {g['peak_rss_mb']:.0f} MB "
