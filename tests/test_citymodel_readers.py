@@ -497,3 +497,23 @@ def test_generalise_with_lod2_request_starts_from_lod3(two_buildings):
     b = load_city_model(two_buildings, lod=3, generalize_to_lod2=True)
     assert a.n_triangles == b.n_triangles and set(a.tri_lod) == {2}
     assert not np.any(a.tri_class == SurfaceClass.WINDOW)
+
+
+def test_gzip_compressed_models(tmp_path, two_buildings):
+    import gzip
+
+    gz = tmp_path / "two.gml.gz"
+    gz.write_bytes(gzip.compress(two_buildings.read_bytes()))
+    assert load_city_model(gz).n_triangles == load_city_model(two_buildings).n_triangles
+    cj = tmp_path / "c.city.json.gz"
+    cj.write_bytes(gzip.compress(json.dumps(_cityjson_2()).encode()))
+    assert model_stats(cj)[1].buildings == 2
+    cut = tmp_path / "cut.gml.gz"
+    cut.write_bytes(gzip.compress(two_buildings.read_bytes())[:300])
+    with pytest.raises(InputError) as e:
+        load_city_model(cut)
+    assert str(e.value).startswith(str(cut)) and "\n" not in str(e.value)
+    laughs = tmp_path / "laughs.gml.gz"
+    laughs.write_bytes(gzip.compress(LAUGHS.encode()))
+    with pytest.raises(InputError, match="DOCTYPE"):
+        load_city_model(laughs)

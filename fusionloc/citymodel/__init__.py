@@ -16,7 +16,9 @@ __all__ = ["load_city_model", "model_stats", "read_raw", "summarize_mesh", "Mode
 
 
 def _sniff(path: Path) -> str:
-    name = path.name.lower()
+    from fusionloc.citymodel._io import GZIP_ERRORS, base_name, open_binary
+
+    name = base_name(path)
     if name.endswith((".gml", ".xml", ".citygml")):
         return "citygml"
     if name.endswith((".jsonl", ".city.jsonl")):
@@ -27,8 +29,11 @@ def _sniff(path: Path) -> str:
         return "obj"
     if name.endswith(".ply"):
         return "ply"
-    with open(path, "rb") as f:
-        head = f.read(4096).lstrip()
+    try:
+        with open_binary(path) as f:
+            head = f.read(4096).lstrip()
+    except GZIP_ERRORS as e:
+        raise InputError(path, f"broken gzip file ({e})") from None
     if head.startswith(b"<"):
         return "citygml"
     if head.startswith(b"{"):

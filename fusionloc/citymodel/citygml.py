@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 from lxml import etree
 
+from fusionloc.citymodel._io import GZIP_ERRORS, open_binary
 from fusionloc.citymodel.raw import RawModel, RawPolygon
 from fusionloc.errors import InputError
 from fusionloc.types import SurfaceClass
@@ -84,10 +85,13 @@ def check_prolog(path: Path) -> None:
 
     A DOCTYPE may only stand before the root element, so reading up to the first element start suffices.
     """
-    with open(path, "rb") as f:
+    with open_binary(path) as f:
         head = b""
         while True:
-            chunk = f.read(65536)
+            try:
+                chunk = f.read(65536)
+            except GZIP_ERRORS as e:
+                raise InputError(path, f"broken gzip file ({_one_line(e)})") from None
             if not chunk:
                 break
             head += chunk
@@ -305,9 +309,11 @@ class _Reader:
     def read(self) -> RawModel:
         check_prolog(self.path)
         others = 0
+        stream = None
         try:
             # events only for the elements we act on: the Python loop is then cheap
-            ctx = etree.iterparse(str(self.path), events=("end",), tag=_EVENT_TAGS, resolve_entities=False,
+            stream = open_binary(self.path)
+            ctx = etree.iterparse(stream, events=("end",), tag=_EVENT_TAGS, resolve_entities=False,
                                   no_network=True, load_dtd=False, dtd_validation=False, huge_tree=False,
                                   remove_comments=True, remove_pis=True)
             root = None
@@ -334,8 +340,13 @@ class _Reader:
                         del root[0]
         except etree.XMLSyntaxError as e:
             raise InputError(self.path, f"malformed XML: {_one_line(e)}") from None
+        except GZIP_ERRORS as e:
+            raise InputError(self.path, f"broken gzip file ({_one_line(e)})") from None
         except OSError as e:
             raise InputError(self.path, f"cannot read: {_one_line(e)}") from None
+        finally:
+            if stream is not None:
+                stream.close()
         if others:
             self.raw.warnings["non-building city objects skipped"] += others
         self._resolve()

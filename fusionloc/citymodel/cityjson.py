@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fusionloc.citymodel._io import GZIP_ERRORS, open_text
 from fusionloc.citymodel.raw import RawModel, RawPolygon
 from fusionloc.errors import InputError
 from fusionloc.types import SurfaceClass
@@ -181,7 +182,7 @@ class _Reader:
     def read(self, seq: bool) -> RawModel:
         try:
             if seq:
-                with open(self.path, "r", encoding="utf-8") as f:
+                with open_text(self.path) as f:
                     lines = [ln for ln in f if ln.strip()]
                 if not lines:
                     raise InputError(self.path, "the file is empty")
@@ -192,7 +193,7 @@ class _Reader:
                         raise InputError(self.path, f"line {n} is not a CityJSONFeature")
                     self._objects(feat.get("CityObjects", {}), self._vertices(feat.get("vertices", [])))
             else:
-                with open(self.path, "r", encoding="utf-8") as f:
+                with open_text(self.path) as f:
                     d = json.load(f)
                 if not isinstance(d, dict):
                     raise InputError(self.path, "not a CityJSON document")
@@ -200,6 +201,8 @@ class _Reader:
                 self._objects(d.get("CityObjects", {}), self._vertices(d.get("vertices", [])))
         except json.JSONDecodeError as e:
             raise InputError(self.path, f"malformed JSON: {e}") from None
+        except GZIP_ERRORS as e:
+            raise InputError(self.path, f"broken gzip file ({e})") from None
         except UnicodeDecodeError:
             raise InputError(self.path, "not UTF-8 text") from None
         except (AttributeError, KeyError, TypeError, IndexError, ValueError) as e:
