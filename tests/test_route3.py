@@ -86,6 +86,24 @@ def test_render_at_the_first_position_sees_buildings_on_both_sides(drive, vc, tm
     # the street itself (lower middle) is open, the sky above the road's vanishing point too
     assert bm[int(0.8 * cam.height):, int(0.4 * cam.width):int(0.6 * cam.width)].mean() < 0.05
     assert bm[:int(0.1 * cam.height), int(0.4 * cam.width):int(0.5 * cam.width)].mean() < 0.5
+    # on the real model, xyz = origin + t * dir is within 1 mm of the exact (float64) intersection of the pixel
+    # ray with the hit triangle's plane, everywhere; the barycentric lift of open3d's float32 (u, v) agrees within
+    # 1 mm except at grazing incidence (< 0.6 deg), where it is itself off by a few mm
+    h = r.hit
+    d = (vc.camera_rays(cam) @ T[:3, :3].T).astype(np.float64)[h.ravel()]
+    tri = vc.mesh.triangles[r.triangle_id[h]]
+    v0, v1, v2 = (vc.mesh.vertices[tri[:, k]] for k in range(3))
+    nrm = np.cross(v1 - v0, v2 - v0)
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    t_exact = np.einsum("ij,ij->i", v0 - T[:3, 3], nrm) / np.einsum("ij,ij->i", d, nrm)
+    exact = T[:3, 3] + t_exact[:, None] * d
+    assert np.abs(r.xyz[h] - exact).max() < 1e-3
+    res = vc.cast(np.broadcast_to(T[:3, 3], d.shape), d)
+    lifted = vc.lift(res["triangle_id"], res["uv"])
+    err = np.linalg.norm(lifted - r.xyz[h], axis=1)
+    not_grazing = np.abs(np.einsum("ij,ij->i", d, nrm)) > 0.01
+    assert err[not_grazing].max() < 1e-3 and err.max() < 5e-3 and np.percentile(err, 99.9) < 2e-4
+    assert np.nanmax(r.depth[r.hit]) > 50.0  # the far end of the street is in view
     import matplotlib.image as mpimg
 
     mpimg.imsave(tmp_path / "route3_first.png", normal_image(r))

@@ -23,7 +23,8 @@ class Render:
     hit:           (H,W) bool, the ray hit a triangle
     t_hit:         (H,W) float32 distance along the unit ray (inf where no hit)
     depth:         (H,W) float32 z in the camera frame (inf where no hit)
-    xyz:           (H,W,3) float64 world point (local frame), barycentric lift of the hit triangle (NaN where no hit)
+    xyz:           (H,W,3) float64 world point (local frame), origin + t_hit * ray (NaN where no hit); within
+                   1 mm of the exact ray/triangle intersection and of ``VirtualCamera.lift`` (away from grazing rays)
     normal:        (H,W,3) float32 unit triangle normal in world axes (0 where no hit)
     triangle_id:   (H,W) int32 triangle index into the mesh (-1 where no hit)
     building:      (H,W) int32 index into mesh.building_ids (-1 where no hit)
