@@ -47,6 +47,8 @@ class ModelEdgesConfig(BaseModel):
                                   "(window/door outlines, LoD3)")
     coarse_edge_kinds: list[str] = Field(["silhouette", "depth", "crease"], description="model edges used on "
                                          "the coarser levels (the finest uses edge_kinds)")
+    bottom_outlines: bool = Field(True, description="use the model's and the mask's lower outlines (facade "
+                                  "on the ground): in photos they are mostly hidden by cars, kerbs and people")
     depth_jump_rel: float = Field(0.05, gt=0, description="relative depth jump that makes a depth edge")
     crease_angle_deg: float = Field(20.0, gt=0, lt=180, description="normal change that makes a crease")
     max_depth_m: float = Field(150.0, gt=0, description="model edges farther than this are not used")

@@ -99,7 +99,10 @@ def model_edge_maps(render, cfg: ModelEdgesConfig) -> np.ndarray:
         a_near = da <= db
         marks = []
         if "silhouette" in want:
-            marks.append((ha & ~hb, hb & ~ha, 0))
+            # axis 0, a hit above a miss: the model's bottom outline (facade on the ground), in photos mostly
+            # hidden by cars, kerbs and people; left out unless bottom_outlines
+            below = (ha & ~hb) if (axis == 1 or cfg.bottom_outlines) else np.zeros_like(ha)
+            marks.append((below, hb & ~ha, 0))
         if "depth" in want:
             marks.append((jump & a_near, jump & ~a_near, 1))
         if "crease" in want:
@@ -202,6 +205,8 @@ def _image_edge_level(grey: np.ndarray, mask: np.ndarray | None, camera: CameraM
             mf = cv2.GaussianBlur(m8.astype(np.float32), (0, 0), 1.0)
             mgx = cv2.Sobel(mf, cv2.CV_32F, 1, 0, ksize=3)
             mgy = cv2.Sobel(mf, cv2.CV_32F, 0, 1, ksize=3)
+            if not cfg.bottom_outlines:  # the mask's lower outline: building above, occluders or ground below
+                outline &= ~(mgy < -0.5 * np.abs(mgx))
             theta = np.where(outline & ~edges, np.arctan2(mgy, mgx), theta)
             edges = edges | outline
     theta = np.mod(theta, np.pi)

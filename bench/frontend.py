@@ -1,0 +1,170 @@
+"""Benchmark + accuracy check of the ``model_edges`` frontend (render + match) on a synthetic canyon drive.
+
+    .venv/bin/python bench/frontend.py [--drive DIR | --frames 12 --seed 3] [--lods 3 2] [--scales 1 2]
+                                       [--offset-m 5 --offset-deg 5] [--json FILE] [--overlay DIR]
+
+Without --drive a canyon drive (616x514) is simulated into a temporary folder (fusionloc.datasets.synthetic).
+For every frame the prior is the true camera pose moved by --offset-m in a random direction and rotated by
+--offset-deg about a random axis (seeded; the pipeline's ``reference_perturbed`` prior).  The model is
+rendered at the prior (at ``ModelEdgesMatcher.render_camera``, i.e. at most render_width wide) and
+``model_edges`` aligns it.  Per LoD and image size it prints the median / 90 % position and rotation error,
+the fraction under 0.3 m, failures, the mean NEES of the 6-DoF covariance (6 if honest) and per-stage
+seconds (render, image edges, model edges, optimisation, re-render, total).  --scales 2 upsamples the
+drive's images, masks and camera to 1232x1028, which measures the time at that size (the accuracy is that
+of the 616 px content).  Wall-clock times on a shared 2-core machine are inflated by the other load.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from fusionloc.geometry import inv_T, interpolate_poses, pose_error, se3_exp, se3_log  # noqa: E402
+
+
+def perturbed(T: np.ndarray, rng: np.random.Generator, off_m: float, off_deg: float) -> np.ndarray:
+    def rand_dir(n):
+        v = rng.normal(size=n)
+        return v / np.linalg.norm(v)
+
+    Tp = T @ se3_exp(np.concatenate([rand_dir(3) * np.deg2rad(off_deg), np.zeros(3)]))
+    Tp[:3, 3] = T[:3, 3] + rand_dir(3) * off_m
+    return Tp
+
+
+def draw_overlay(path: Path, image, vc, camera, cfg, poses_colours):
+    from fusionloc.matching.model_edges import RenderEdges, project
+
+    out = image.copy()
+    for T, col in poses_colours:
+        me = RenderEdges(vc.render(camera, T), cfg, camera.width).sample(max_points=4000)
+        uv = project((me.xyz - T[:3, 3]) @ T[:3, :3], camera)
+        for u, v in np.rint(uv).astype(int):
+            if 0 <= u < camera.width and 0 <= v < camera.height:
+                cv2.circle(out, (int(u), int(v)), 1, col, -1)
+    cv2.imwrite(str(path), out[..., ::-1])
+
+
+def run(drive_dir: Path, lods, scales, off_m, off_deg, max_frames, overlay_dir, seed, cfg_over) -> dict:
+    from fusionloc.citymodel import load_city_model
+    from fusionloc.datasets.drive import load_drive
+    from fusionloc.matching.edges_config import ModelEdgesConfig
+    from fusionloc.matching.masks import read_building_mask
+    from fusionloc.matching.model_edges import ModelEdgesMatcher
+    from fusionloc.render import VirtualCamera, cull_near
+
+    drive = load_drive(drive_dir)
+    frames = drive.frames[:max_frames] if max_frames else drive.frames
+    ref = drive.reference
+    T_cam = interpolate_poses(ref.t, ref.poses, np.array([f.t for f in frames])) @ drive.T_body_cam
+    cfg = ModelEdgesConfig(**cfg_over)
+    M = ModelEdgesMatcher(cfg)
+    results: dict = {}
+    for lod in lods:
+        mesh = load_city_model(drive.model_path(lod), lod=lod, origin=drive.origin)
+        mesh = cull_near(mesh, T_cam[:, :3, 3], 200.0)
+        vc = VirtualCamera(mesh)
+        for scale in scales:
+            cam = drive.camera if scale == 1 else drive.camera.scaled(scale)
+            rng = np.random.default_rng(seed)
+            rows = []
+            for i, fr in enumerate(frames):
+                img = cv2.cvtColor(cv2.imread(str(fr.image)), cv2.COLOR_BGR2RGB)
+                mask = read_building_mask(fr.mask) if fr.mask else None
+                if scale != 1:
+                    img = cv2.resize(img, (cam.width, cam.height), interpolation=cv2.INTER_LINEAR)
+                    if mask is not None:
+                        mask = cv2.resize(mask.astype(np.uint8), (cam.width, cam.height),
+                                          interpolation=cv2.INTER_NEAREST) > 0
+                T = T_cam[i]
+                Tp = perturbed(T, rng, off_m, off_deg)
+                t0 = time.perf_counter()
+                render = vc.render(M.render_camera(cam), Tp)
+                t_render = time.perf_counter() - t0
+                res = M.match(img, mask, render, vc)
+                t_total = time.perf_counter() - t0
+                sec = {k: round(float(v), 4) for k, v in res.info.get("seconds", {}).items()}
+                row = {"frame": i, "render": t_render, "total": t_total, **{f"t_{k}": v for k, v in sec.items()},
+                       "ok": res.T_world_cam is not None, "reason": res.info.get("reason", "")}
+                if res.T_world_cam is not None:
+                    dp, dr = pose_error(res.T_world_cam, T)
+                    xi = se3_log(inv_T(res.T_world_cam) @ T)
+                    row.update(pos_error=dp, rot_error_deg=float(np.rad2deg(dr)),
+                               nees=float(xi @ np.linalg.solve(res.cov, xi)),
+                               sigma_pos=np.sqrt(np.diag(res.cov)[3:]).tolist(),
+                               residual_px=res.info.get("final_residual_px"))
+                rows.append(row)
+                if overlay_dir is not None and i < 3 and scale == 1:
+                    overlay_dir.mkdir(parents=True, exist_ok=True)
+                    sol = [(res.T_world_cam, (0, 255, 0))] if res.T_world_cam is not None else []
+                    draw_overlay(overlay_dir / f"lod{lod}_frame{i:02d}.png", img, vc, cam, cfg,
+                                 [(Tp, (255, 0, 0))] + sol)
+            ok = [r for r in rows if r["ok"]]
+            pe = np.array([r["pos_error"] for r in ok] + [np.inf] * (len(rows) - len(ok)))
+            re = np.array([r["rot_error_deg"] for r in ok] + [np.inf] * (len(rows) - len(ok)))
+
+            def med(k, rr=rows):
+                v = [r[k] for r in rr if k in r]
+                return float(np.median(v)) if v else float("nan")
+
+            summ = {
+                "frames": len(rows), "failures": len(rows) - len(ok),
+                "pos_error_median": float(np.median(pe)), "pos_error_p90": float(np.percentile(pe, 90)),
+                "rot_error_median_deg": float(np.median(re)), "frac_below_0.3m": float(np.mean(pe < 0.3)),
+                "nees_mean": float(np.mean([r["nees"] for r in ok])) if ok else float("nan"),
+                "nees_median": float(np.median([r["nees"] for r in ok])) if ok else float("nan"),
+                "seconds_median": {k: med(k) for k in ("render", "t_image_edges", "t_model_edges", "t_optimise",
+                                                       "t_rerender", "total")},
+                "reasons": sorted({r["reason"] for r in rows if not r["ok"]}),
+            }
+            key = f"LoD{lod}@{cam.width}x{cam.height}"
+            results[key] = {"summary": summ, "rows": rows}
+            s = summ["seconds_median"]
+            print(f"{key}: pos median {summ['pos_error_median']:.3f} m  p90 {summ['pos_error_p90']:.3f} m  "
+                  f"rot median {summ['rot_error_median_deg']:.3f} deg  <0.3 m {summ['frac_below_0.3m']:.0%}  "
+                  f"failed {summ['failures']}/{summ['frames']}  NEES mean {summ['nees_mean']:.1f} "
+                  f"median {summ['nees_median']:.1f}")
+            print(f"    seconds (median): render {s['render']:.3f}  image edges {s['t_image_edges']:.3f}  "
+                  f"model edges {s['t_model_edges']:.3f}  optimise {s['t_optimise']:.3f}  "
+                  f"re-render {s['t_rerender']:.3f}  total {s['total']:.3f}", flush=True)
+    return results
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--drive", type=Path, default=None)
+    ap.add_argument("--frames", type=int, default=12, help="frames to simulate / use")
+    ap.add_argument("--seed", type=int, default=3)
+    ap.add_argument("--lods", type=int, nargs="+", default=[3, 2])
+    ap.add_argument("--scales", type=float, nargs="+", default=[1, 2])
+    ap.add_argument("--offset-m", type=float, default=5.0)
+    ap.add_argument("--offset-deg", type=float, default=5.0)
+    ap.add_argument("--overlay", type=Path, default=None, help="write overlay PNGs of the first frames here")
+    ap.add_argument("--cfg", type=str, default="{}", help="ModelEdgesConfig overrides as JSON")
+    ap.add_argument("--json", type=Path, default=None)
+    a = ap.parse_args(argv)
+    with tempfile.TemporaryDirectory() as tmp:
+        drive = a.drive
+        if drive is None:
+            from fusionloc.datasets.synthetic import simulate_drive
+
+            drive = simulate_drive(Path(tmp) / "canyon", preset="canyon", frames=a.frames, seed=a.seed,
+                                   width=616, height=514, rate_hz=1.0, workers=1)
+        res = run(drive, a.lods, [int(s) if float(s).is_integer() else s for s in a.scales], a.offset_m,
+                  a.offset_deg, a.frames, a.overlay, a.seed, json.loads(a.cfg))
+    if a.json:
+        a.json.write_text(json.dumps(res, indent=1, default=float))
+
+
+if __name__ == "__main__":
+    main()
