@@ -154,6 +154,10 @@ def _gain(a, b, larger_is_better: bool) -> str:
     return f"{100 * g:+.0f}%"
 
 
+def _xyz(s) -> str:
+    return "/".join(f"{x:.2f}" for x in s) if s else "-"
+
+
 def _f(x, fmt="{:.2f}") -> str:
     return "-" if x is None else fmt.format(x)
 
@@ -170,17 +174,18 @@ def format_table(res: dict) -> str:
         gains = "/".join(_gain(sa[i], sb[i], False) for i in range(3)) if sa and sb else "-"
         rows.append([m, _f(a.get("features_median"), "{:.0f}"), _f(b.get("features_median"), "{:.0f}"),
                      _gain(a.get("features_median"), b.get("features_median"), True),
-                     "/".join(f"{x:.2f}" for x in sa) if sa else "-", "/".join(f"{x:.2f}" for x in sb) if sb else "-",
-                     gains, _f(a.get("pos_error_median")), _f(b.get("pos_error_median")),
+                     _xyz(sa), _xyz(sb), gains, _f(a.get("pos_error_median")), _f(b.get("pos_error_median")),
                      _f(a.get("rot_error_median_deg")), _f(b.get("rot_error_median_deg")),
-                     f"{a.get('failures', '-')}/{a.get('frames', '-')}", f"{b.get('failures', '-')}/{b.get('frames', '-')}"])
+                     f"{a.get('failures', '-')}/{a.get('frames', '-')}",
+                     f"{b.get('failures', '-')}/{b.get('frames', '-')}"])
     w = [max(len(r[i]) for r in rows) for i in range(len(head))]
     lines = ["  ".join(c.rjust(w[i]) if i else c.ljust(w[i]) for i, c in enumerate(r)) for r in rows]
     lines.insert(1, "-" * len(lines[0]))
     p = res["prior"]
-    lines.append(f"{res['frames']} frames ({res['image_size'][0]}x{res['image_size'][1]}) of {res['drive']}; priors {p['offset_m']:g} m / {p['offset_deg']:g} deg "
-                 f"off the reference (seed {p['seed']}). Medians; sigma and errors over the fixes only. "
-                 "gain: LoD3 over LoD2, positive = LoD3 better (more features, smaller sigma).")
+    size = "x".join(map(str, res.get("image_size", []))) or "?"
+    lines.append(f"{res['frames']} frames ({size}) of {res['drive']}; priors {p['offset_m']:g} m / "
+                 f"{p['offset_deg']:g} deg off the reference (seed {p['seed']}). Medians; sigma and errors over the "
+                 "fixes only. gain: LoD3 over LoD2, positive = LoD3 better (more features, smaller sigma).")
     return "\n".join(lines)
 
 
@@ -212,7 +217,8 @@ def register(app: typer.Typer) -> None:
         offset_deg: float = typer.Option(None, "--offset-deg", min=0, help="Prior rotation offset (default 5 deg)."),
         seed: int = typer.Option(0, help="Seed of the prior offsets."),
         scale: float = typer.Option(1.0, min=0.05, max=1.0, help="Work on images downscaled by this (speed)."),
-        paper: bool = typer.Option(False, "--paper", help="The paper preset: no RANSAC on the 2D-2D matches, no re-render, plain |normal| image."),
+        paper: bool = typer.Option(False, "--paper", help="The paper preset: no RANSAC on the 2D-2D matches, "
+                                   "no re-render, the plain |normal| image."),
         no_progress: bool = typer.Option(False, "--no-progress"),
     ):
         """Every matcher with LoD2 and LoD3, in the layout of the paper's tables, with the true errors.
