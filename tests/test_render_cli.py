@@ -37,12 +37,15 @@ def test_render_command_writes_images_and_arrays(tmp_path):
     cam = {"width": 64, "height": 48, "fx": 50.0, "fy": 50.0, "cx": 31.5, "cy": 23.5, "dist": [0, 0, 0, 0, 0]}
     (tmp_path / "camera.json").write_text(json.dumps(cam))
     out = tmp_path / "out"
+    from PIL import Image
+
+    Image.fromarray(np.full((96, 128, 3), 100, np.uint8)).save(tmp_path / "photo.png")
     # camera 2 m above the ground at local x = 10, looking east (yaw 0), level
     res = CliRunner().invoke(app, ["render", str(obj), "--camera", str(tmp_path / "camera.json"), "--pose",
                                    f"{E0 + 10} {N0} {H0 + 2} 0 0 0", "--out", str(out),
-                                   "--source-crs", "EPSG:25832"])
+                                   "--source-crs", "EPSG:25832", "--overlay", str(tmp_path / "photo.png")])
     assert res.exit_code == 0, res.output
-    for name in ("normal.png", "semantic.png", "edges.png", "building_mask.png", "render.npz"):
+    for name in ("normal.png", "semantic.png", "edges.png", "building_mask.png", "render.npz", "overlay.png"):
         assert (out / name).is_file()
     z = np.load(out / "render.npz")
     assert z["hit"].shape == (48, 64) and z["xyz"].shape == (48, 64, 3)
@@ -51,11 +54,13 @@ def test_render_command_writes_images_and_arrays(tmp_path):
     assert centre == pytest.approx([E0 + 40, N0, H0 + 2], abs=0.5)
     assert z["depth"][24, 32] == pytest.approx(30.0, abs=0.1)
     assert abs(z["normal"][24, 32][0]) == pytest.approx(1.0)
-    from PIL import Image
-
     normal = np.asarray(Image.open(out / "normal.png"))
     assert tuple(normal[24, 32]) == (255, 0, 0)
     assert (normal[~z["hit"]] == 0).all()
+    ov = np.asarray(Image.open(out / "overlay.png"))
+    assert ov.shape == (48, 64, 3)
+    edges = np.asarray(Image.open(out / "edges.png")) > 0
+    assert edges.any() and (ov[edges] == [0, 255, 255]).all() and (ov[~z["hit"]] == 100).all()
 
 
 def test_parse_pose_forms_and_errors(tmp_path):

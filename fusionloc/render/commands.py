@@ -65,6 +65,20 @@ def _save_png(path: Path, img: np.ndarray) -> None:
     Image.fromarray(np.ascontiguousarray(img)).save(path)
 
 
+def _overlay(image_path: Path, edges: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """The real image with the rendered building area tinted and the model edges in cyan (to check a pose)."""
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(image_path) as im:
+            img = np.asarray(im.convert("RGB").resize((edges.shape[1], edges.shape[0]), Image.BILINEAR)).copy()
+    except (OSError, UnidentifiedImageError) as e:
+        raise InputError(image_path, f"cannot read the overlay image ({e})") from None
+    img[mask] = (0.6 * img[mask] + [0, 0, 0.4 * 255]).astype(np.uint8)
+    img[edges] = (0, 255, 255)
+    return img
+
+
 def render_command(
     file: Path = typer.Argument(..., help="City model (CityGML, CityJSON, OBJ, PLY)."),
     camera: Path = typer.Option(..., "--camera", help="camera.json (width, height, fx, fy, cx, cy, dist)."),
@@ -74,6 +88,8 @@ def render_command(
     scale: float = typer.Option(1.0, "--scale", min=0.01, max=4.0, help="Render at this times the resolution."),
     source_crs: Optional[str] = typer.Option(None, "--source-crs", help="CRS for files that name none."),
     project_crs: Optional[str] = typer.Option(None, "--crs", help="Project CRS of the pose (default: the file's)."),
+    overlay: Optional[Path] = typer.Option(None, "--overlay", help="A real image to draw the model edges on "
+                                           "(overlay.png; resized to the camera)."),
 ) -> None:
     """Ray-cast one virtual image: normal, semantic and edge PNGs and the per-pixel arrays (render.npz)."""
     from fusionloc.citymodel import load_city_model
@@ -103,6 +119,8 @@ def render_command(
                         triangle_id=r.triangle_id, building=r.building, surface_class=r.surface_class, K=cam.K,
                         dist=cam.dist_array, T_world_cam=T, T_world_cam_abs=T_abs, origin=mesh.origin,
                         crs=np.array(mesh.crs or ""))
+    if overlay is not None:
+        _save_png(out / "overlay.png", _overlay(overlay, edge_image(r), building_mask(r)))
     seen = np.unique(r.building[r.hit & (r.building >= 0)])
     typer.echo(f"{cam.width}x{cam.height}: {100 * r.hit.mean():.1f}% of pixels on the model, {len(seen)} buildings "
                f"-> {out}/normal.png, semantic.png, edges.png, building_mask.png, render.npz "
