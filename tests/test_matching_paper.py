@@ -143,3 +143,19 @@ def test_openings_shade_darkens_only_windows(scene):
     assert win.any()
     assert np.array_equal(plain[~win], shaded[~win])
     assert shaded[win].mean() < 0.5 * plain[win].mean()
+
+
+def test_lift_with_distortion_matches_the_render(scene):
+    """Sub-pixel lifting undistorts like the renderer: at pixel centres both give the same world point."""
+    from dataclasses import replace
+
+    from fusionloc.matching.features import lift_pixels
+
+    cam = replace(scene["cam"], dist=(-0.2, 0.05, 0.001, -0.001, 0.0))
+    r = scene["vc"].render(cam, scene["render"].T_world_cam)
+    ys, xs = np.nonzero(r.hit)
+    sel = np.linspace(0, len(xs) - 1, 40).astype(int)
+    uv = np.column_stack([xs[sel], ys[sel]]).astype(float)
+    got = lift_pixels(uv, r, scene["vc"])
+    assert got.on_model.all()
+    assert np.allclose(got.xyz, r.xyz[ys[sel], xs[sel]], atol=2e-3)

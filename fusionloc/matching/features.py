@@ -228,8 +228,10 @@ def lift_pixels(uv_virt: np.ndarray, render, vc=None) -> Lifted:
         return Lifted(np.zeros((0, 3)), np.zeros(0, np.uint8), np.zeros(0, bool))
     if vc is not None:
         if np.any(cam.dist_array != 0):
-            xy = cv2.undistortPointsIter(uv_virt.reshape(-1, 1, 2), cam.K, cam.dist_array, None, None,
-                                         (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 1e-9)).reshape(-1, 2)
+            # the same iterative undistortion as the renderer's rays (the 5-iteration default is not enough)
+            xy = cv2.undistortPoints(uv_virt.reshape(-1, 1, 2), cam.K, cam.dist_array,
+                                     criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-9)
+                                     ).reshape(-1, 2)
         else:
             xy = np.column_stack([(uv_virt[:, 0] - cam.cx) / cam.fx, (uv_virt[:, 1] - cam.cy) / cam.fy])
         d = np.column_stack([xy, np.ones(n)])
