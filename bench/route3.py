@@ -88,12 +88,13 @@ def gnss_for(drive, prior: str, sigma_m: float, seed: int, vc) -> list:
     return degrade_reference_gnss(drive.reference, drive.lever_arm, sigma_m=sigma_m, seed=seed, vc=vc)
 
 
-def gnss_priors(drive, times: np.ndarray, gnss: list, fusion_cfg) -> np.ndarray:
+def gnss_priors(drive, times: np.ndarray, gnss: list, fusion_cfg, T_body_cam=None) -> np.ndarray:
     """(N,4,4) prior T_world_cam per frame from the GNSS alone (the 'gnss' estimator: position + track heading)."""
     from fusionloc.fusion import run_estimator
 
-    traj = run_estimator("gnss", times, gnss, [], drive.T_body_cam, drive.lever_arm, fusion_cfg)
-    return traj.poses @ drive.T_body_cam
+    T_bc = drive.T_body_cam if T_body_cam is None else T_body_cam
+    traj = run_estimator("gnss", times, gnss, [], T_bc, drive.lever_arm, fusion_cfg)
+    return traj.poses @ T_bc
 
 
 def _scaled_inputs(frame, cam):
@@ -111,10 +112,11 @@ def _scaled_inputs(frame, cam):
 
 
 # ----------------------------------------------------------------------------------------------- runs
-def run_frames(drive, vc, frames, priors, T_true, method: str, scale: float, cfg) -> list[dict]:
+def run_frames(drive, vc, frames, priors, T_true, method: str, scale: float, cfg, T_body_cam=None) -> list[dict]:
     """Frontend records of one method over the frames (errors against the reference camera pose)."""
     from fusionloc.frontend import localize_frame
 
+    T_bc = drive.T_body_cam if T_body_cam is None else T_body_cam
     cam = drive.camera.scaled(scale) if scale != 1.0 else drive.camera
     recs = []
     for frame, Tp, Tt in zip(frames, priors, T_true):
@@ -126,7 +128,7 @@ def run_frames(drive, vc, frames, priors, T_true, method: str, scale: float, cfg
             rec["T_world_cam"] = fix.T_world_cam.tolist()
             rec["cov"] = np.asarray(fix.cov).tolist()
             # the fix's offset from the reference camera in the reference *body* frame (x fwd, y left, z up)
-            T_body_ref = Tt @ np.linalg.inv(drive.T_body_cam)
+            T_body_ref = Tt @ np.linalg.inv(T_bc)
             rec["offset_body"] = (T_body_ref[:3, :3].T @ (fix.T_world_cam[:3, 3] - Tt[:3, 3])).tolist()
             # ... and its rotation from the reference camera as a rotation vector in the camera frame (degrees)
             rec["rot_offset_cam_deg"] = np.degrees(
@@ -174,16 +176,17 @@ def summarise(records: list[dict]) -> dict:
             "reasons": sorted({(r.get("reason") or "?").split(":")[0][:50] for r in records if not r.get("ok")})}
 
 
-def fuse(drive, times, gnss, fixes, estimators, cfg) -> dict:
+def fuse(drive, times, gnss, fixes, estimators, cfg, T_body_cam=None) -> dict:
     from fusionloc.evaluation import evaluate
     from fusionloc.fusion import run_estimator
     from fusionloc.types import Trajectory
 
     ref = Trajectory(times, _ref_at(drive, times), name="reference")
+    T_bc = drive.T_body_cam if T_body_cam is None else T_body_cam
     out = {}
     for name in estimators:
         try:
-            traj = run_estimator(name, times, gnss, fixes if name != "gnss" else [], drive.T_body_cam,
+            traj = run_estimator(name, times, gnss, fixes if name != "gnss" else [], T_bc,
                                  drive.lever_arm, cfg.fusion)
             m = evaluate(traj, ref, availability=len(fixes) / len(times) if name != "gnss" else 0.0)
         except Exception as e:  # one estimator failing must not lose the others
@@ -196,6 +199,52 @@ def _ref_at(drive, times):
     from fusionloc.geometry import interpolate_poses
 
     return interpolate_poses(drive.reference.t, drive.reference.poses, times)
+
+
+# ----------------------------------------------------------------------------------------------- calibration
+def mount_correction(records: list[dict], T_true: np.ndarray, idx=None) -> np.ndarray:
+    """T_corr (camera frame) with T_world_cam_fix ~ T_world_cam_ref @ T_corr: the median of the fixes' offsets
+    from the reference camera (translation per axis, rotation vector per axis) over the frames ``idx``.
+
+    A constant offset of every fix is a mount (lever arm / boresight) error or a bias of the matcher on this
+    street; either way the calibrated mount is T_body_cam @ T_corr."""
+    idx = range(len(records)) if idx is None else idx
+    dt, dr = [], []
+    for k in idx:
+        r = records[k]
+        if not r.get("ok") or r.get("T_world_cam") is None:
+            continue
+        D = np.linalg.inv(T_true[k]) @ np.asarray(r["T_world_cam"])
+        dt.append(D[:3, 3])
+        dr.append(Rotation.from_matrix(D[:3, :3]).as_rotvec())
+    T = np.eye(4)
+    if dt:
+        T[:3, :3] = Rotation.from_rotvec(np.median(dr, axis=0)).as_matrix()
+        T[:3, 3] = np.median(dt, axis=0)
+    return T
+
+
+def cross_validated_errors(records: list[dict], T_true: np.ndarray) -> dict:
+    """Errors of each fix against the reference camera with the mount calibrated on the *other* frames
+    (2-fold: even frames calibrate the odd ones and back), so no fix is judged by a calibration it made."""
+    from fusionloc.geometry import pose_error
+
+    n = len(records)
+    folds = [list(range(0, n, 2)), list(range(1, n, 2))]
+    pos, rot = np.full(n, np.nan), np.full(n, np.nan)
+    for test, train in ((folds[0], folds[1]), (folds[1], folds[0])):
+        C = mount_correction(records, T_true, train)
+        for k in test:
+            r = records[k]
+            if r.get("ok") and r.get("T_world_cam") is not None:
+                pe, re = pose_error(np.asarray(r["T_world_cam"]), T_true[k] @ C)
+                pos[k], rot[k] = pe, np.degrees(re)
+    ok = np.isfinite(pos)
+    return {"pos_error_median": float(np.median(pos[ok])) if ok.any() else None,
+            "pos_error_max": float(pos[ok].max()) if ok.any() else None,
+            "rot_error_median_deg": float(np.median(rot[ok])) if ok.any() else None,
+            "within_1m": int((pos[ok] < 1.0).sum()), "failed": int((~ok).sum()), "frames": n,
+            "pos_error": [None if not np.isfinite(x) else float(x) for x in pos]}
 
 
 # ----------------------------------------------------------------------------------------------- diagnostics
@@ -235,10 +284,22 @@ def _f(x, fmt="{:.2f}"):
 
 def frames_table(res: dict) -> str:
     lines = []
+    for model, c in res.get("calibration", {}).items():
+        lines.append(f"\nMount calibration ({model}, from the {c['method']} fixes with the GNSS as given): camera "
+                     f"offset in the body frame (x fwd, y left, z up) {np.round(c['translation_body_m'], 2).tolist()} m,"
+                     f" rotation (camera frame) {np.round(c['rotation_cam_deg'], 2).tolist()}°")
     for key, per in res["single"].items():
         model, prior = key.split("/")
-        lines.append(f"\n### Single-image map fixes — model {model}, GNSS prior {prior} "
+        mount = "calibrated mount" if res.get("calibrate") and prior != "given" else "mount as given"
+        lines.append(f"\n### Single-image map fixes — model {model}, GNSS prior {prior}, {mount} "
                      f"(median prior error {_f(next(iter(per.values()))['prior_pos_error_median'])} m)\n")
+        cv = res.get("single_cv", {}).get(key)
+        if cv:
+            lines.append("Calibrated mount, 2-fold cross-validated (even frames calibrate the odd ones and back): "
+                         + "; ".join(f"{METHOD_LABEL.get(m, m)}: median {_f(c['pos_error_median'])} m, worst "
+                                     f"{_f(c['pos_error_max'])} m, rot. {_f(c['rot_error_median_deg'])}°, within 1 m "
+                                     f"{c['within_1m']} of {c['frames']}"
+                                     for m, c in cv.items() if c["pos_error_median"] is not None) + "\n")
         lines.append("| method | matches (median) | on the model | median 3D error | worst | median rot. error "
                      "| within 1 m | failed of N | s per image | reference: median / worst / failed of 14 / s |")
         lines.append("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
@@ -256,7 +317,9 @@ def fused_table(res: dict) -> str:
     lines = []
     for key, per in res["fused"].items():
         model, prior = key.split("/")
-        lines.append(f"\n### Fused trajectories — model {model}, GNSS {prior}, map fixes of {res['best_method']}\n")
+        mount = "calibrated mount" if res.get("calibrate") else "mount as given"
+        lines.append(f"\n### Fused trajectories — model {model}, GNSS {prior}, map fixes of {res['best_method']}, "
+                     f"{mount}\n")
         lines.append("| estimator | h median | h RMSE | v median | rot. median | recall 0.5 m/1° | NEES | availability |")
         lines.append("| --- | --- | --- | --- | --- | --- | --- | --- |")
         for name, m in per.items():
@@ -290,6 +353,15 @@ def main(argv=None) -> dict:
     ap.add_argument("--scale", type=float, default=0.25, help="image scale for the frontend (0.25 = 616x514)")
     ap.add_argument("--sigma", type=float, default=5.0, help="degraded GNSS: multipath sigma with the sky hidden (m)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--calibrate", action="store_true", help="calibrate the mount (a constant camera offset) "
+                    "from the best matcher's fixes with the GNSS as given; the given-prior table adds 2-fold "
+                    "cross-validated errors, the later priors and all fusion use the calibrated mount")
+    ap.add_argument("--map-fix-error", default=None, help="'M,DEG': the LoD2 map-fix model error added to each "
+                    "fix's covariance in the fusion (config default: fusion.map_fix.model_error['2'])")
+    ap.add_argument("--gnss-floor-given", type=float, default=None, help="fusion.gnss.sigma_floor_m for the GNSS "
+                    "as given (the config's floor, 1 m by default, is meant for urban receivers, not the 5 cm track)")
+    ap.add_argument("--reuse", type=Path, default=None, help="a JSON of an earlier run: take its per-frame records "
+                    "(same model/prior/method) instead of running the frontend again (fusion settings only)")
     ap.add_argument("--diagnose", action="store_true", help="OBJ quantisation and OBJ vs CityGML offsets")
     ap.add_argument("--json", type=Path, default=None)
     a = ap.parse_args(argv)
@@ -297,6 +369,15 @@ def main(argv=None) -> dict:
     if not (a.route3 / "images").is_dir():
         raise SystemExit(f"Route 3 data not found at {a.route3}")
     cfg = load_config(a.config)
+    cfg_given = cfg
+    if a.map_fix_error:
+        pm, pd = (float(x) for x in a.map_fix_error.split(","))
+        cfg = load_config(a.config, {"fusion": {"map_fix": {"model_error": {"2": {"position_m": pm,
+                                                                                 "rotation_deg": pd}}}}})
+        cfg_given = cfg
+    if a.gnss_floor_given is not None:
+        cfg_given = cfg.model_copy(deep=True)
+        cfg_given.fusion.gnss.sigma_floor_m = a.gnss_floor_given
     drive = route3_drive(a.route3, a.work)
     frames = drive.frames[: a.frames] if a.frames else drive.frames
     times = np.array([f.t for f in frames])
@@ -305,20 +386,37 @@ def main(argv=None) -> dict:
     meshes = load_models(drive, [m for m in a.models.split(",") if m], a.gml, cfg.run.cull_radius_m)
     res: dict = {"command": "bench/route3.py " + " ".join(argv if argv is not None else sys.argv[1:]),
                  "scale": a.scale, "frames": len(frames), "seed": a.seed, "sigma_m": a.sigma,
-                 "single": {}, "fused": {}, "best_method": None, "records": {}}
+                 "single": {}, "fused": {}, "best_method": None, "records": {},
+                 "calibrate": a.calibrate, "calibration": {}, "single_cv": {},
+                 "map_fix_model_error_lod2": cfg.fusion.map_fix.error_for(2).model_dump(),
+                 "gnss_sigma_floor_m": {"given": cfg_given.fusion.gnss.sigma_floor_m,
+                                        "degraded": cfg.fusion.gnss.sigma_floor_m}}
     if a.diagnose:
         res["obj_quantisation"] = obj_quantisation(drive.model_path(2))
         res["model_agreement"] = model_agreement(meshes)
+    old = json.loads(a.reuse.read_text())["records"] if a.reuse else {}
+    prior_modes = [p for p in a.priors.split(",") if p]
+    if a.calibrate and prior_modes[0] != "given":
+        raise SystemExit("--calibrate needs 'given' as the first prior (the fixes that calibrate the mount)")
+    # one degraded GNSS for every model: the hidden sky from the most complete model (the OBJ has both sides of
+    # the street; the campus CityGML only the north side), so that the models are compared on the same GNSS
+    sky_vc = VirtualCamera(meshes["obj"] if "obj" in meshes else next(iter(meshes.values())))
     for model, mesh in meshes.items():
         vc = VirtualCamera(mesh)
-        for prior in [p for p in a.priors.split(",") if p]:
-            gnss = gnss_for(drive, "given" if prior == "reference" else prior, a.sigma, a.seed, vc)
-            priors = T_true.copy() if prior == "reference" else gnss_priors(drive, times, gnss, cfg.fusion)
+        C = np.eye(4)  # mount correction (camera frame): identity until calibrated
+        for prior in prior_modes:
+            T_bc = drive.T_body_cam @ C
+            T_ref_cam = T_true @ C
+            gnss = gnss_for(drive, "given" if prior == "reference" else prior, a.sigma, a.seed, sky_vc)
+            priors = (T_ref_cam.copy() if prior == "reference"
+                      else gnss_priors(drive, times, gnss, cfg.fusion, T_body_cam=T_bc))
             key = f"{model}/{prior}"
             res["single"][key], res["records"][key] = {}, {}
             for m in methods:
                 t0 = time.perf_counter()
-                recs = run_frames(drive, vc, frames, priors, T_true, m, a.scale, cfg)
+                recs = old.get(key, {}).get(m)
+                if recs is None:
+                    recs = run_frames(drive, vc, frames, priors, T_ref_cam, m, a.scale, cfg, T_body_cam=T_bc)
                 s = summarise(recs)
                 res["single"][key][m], res["records"][key][m] = s, recs
                 print(f"# {key} {m}: median {_f(s['pos_error_median'])} m, failed {s['failed']}/{s['frames']} "
@@ -327,8 +425,19 @@ def main(argv=None) -> dict:
             best = min(methods, key=lambda m: (res["single"][key][m]["failed"] > 1,
                                                res["single"][key][m]["pos_error_median"] or 1e9))
             res["best_method"] = res["best_method"] or best
+            if a.calibrate and prior == "given":
+                C = mount_correction(res["records"][key][best], T_true)
+                T_bc = drive.T_body_cam @ C
+                res["calibration"][model] = {
+                    "method": best, "T_corr_cam": C, "translation_cam_m": C[:3, 3],
+                    "translation_body_m": drive.T_body_cam[:3, :3] @ C[:3, 3],
+                    "rotation_cam_deg": np.degrees(Rotation.from_matrix(C[:3, :3]).as_rotvec()),
+                    "T_body_cam": T_bc}
+                res["single_cv"][key] = {m: cross_validated_errors(res["records"][key][m], T_true)
+                                         for m in methods}
             res["fused"][key] = fuse(drive, times, gnss, fixes_from(res["records"][key][best], best),
-                                     cfg.run.estimators, cfg)
+                                     cfg.run.estimators, cfg_given if prior != "degraded" else cfg,
+                                     T_body_cam=T_bc)
     print(frames_table(res))
     print(fused_table(res))
     if a.diagnose:
