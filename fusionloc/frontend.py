@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+import weakref
 
 import numpy as np
 
@@ -34,6 +35,25 @@ def _matcher(method: str, cfg: MatchingConfig):
             _MATCHERS.clear()
         m = _MATCHERS[key] = get_matcher(method, cfg)  # ConfigError for an unknown name propagates
     return m
+
+
+_LAST_RENDER: list = []  # [(weakref to vc, camera, pose bytes, Render)]: one entry
+
+
+def _render(vc, camera: CameraModel, T: np.ndarray):
+    """vc.render, remembering the last result: compare-lod runs every method on the same frame and prior, and
+    the render at the prior is the same for all of them.  Only one render is kept (they are large)."""
+    key = np.ascontiguousarray(T, float).tobytes()
+    if _LAST_RENDER:
+        ref, cam, k, r = _LAST_RENDER[0]
+        if ref() is vc and cam == camera and k == key:
+            return r, True
+    r = vc.render(camera, T)
+    try:
+        _LAST_RENDER[:] = [(weakref.ref(vc), camera, key, r)]
+    except TypeError:  # an object that cannot be weakly referenced: no caching
+        _LAST_RENDER.clear()
+    return r, False
 
 
 def _num(x) -> float | None:
@@ -118,7 +138,9 @@ def localize_frame(image: np.ndarray, mask: np.ndarray | None, vc, camera: Camer
         # later rounds render at the previous fix; a failure there keeps the previous fix
         t0 = time.perf_counter()
         try:
-            render = vc.render(camera, T_render)
+            render, cached = _render(vc, camera, T_render)
+            if cached:
+                rec["render_cached"] = True  # seconds.render then excludes the first ray cast
         except Exception as e:
             sec["render"] += time.perf_counter() - t0
             if fix is None:
