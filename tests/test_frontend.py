@@ -132,3 +132,13 @@ def test_mask_from_onnx_segmentation(scene, tmp_path):
     cfg_bad = MatchingConfig(segmentation_model=str(tmp_path / "missing.onnx"))
     with pytest.raises(ConfigError, match="missing.onnx"):  # a user mistake, not a bad frame
         localize_frame(img, None, s["vc"], s["cam"], s["T_prior"], t=0.0, lod=3, method="mask", matching_cfg=cfg_bad)
+
+
+def test_repeat_is_identical(scene):
+    """A frame run twice (the second time from the remembered render) gives the same fix."""
+    s = scene
+    args = (s["img"], s["mask"], s["vc"], s["cam"], s["T_prior"])
+    f1, r1 = localize_frame(*args, t=0.0, lod=3, method="canny")
+    f2, r2 = localize_frame(*args, t=0.0, lod=3, method="canny")
+    assert r2.get("render_cached") and f1.ok == f2.ok
+    assert np.array_equal(f1.T_world_cam, f2.T_world_cam)
