@@ -98,3 +98,35 @@ def test_fused_with_given_gnss_stays_on_the_reference(setup, fixes):
     traj = run_estimator("batch", times, list(drive.gnss), mfixes, drive.T_body_cam, drive.lever_arm, cfg.fusion)
     m = evaluate(traj, ref, availability=len(mfixes) / len(times))
     assert m["h_median"] < 1.0, m["h_median"]
+
+
+def test_along_track_position_is_weakly_observed_by_the_lod2_model(setup):
+    """Why the fixes err along the street: sliding the camera 3-6 m along Arcisstraße barely changes the overlap
+    of the LoD2 buildings with the building masks (measured < 0.005 IoU per metre), sliding it across changes it
+    several times faster (measured ~0.02 per metre).  Silhouettes and LoD2 edges of a straight canyon pin the
+    lateral position and the height, not the position along the street."""
+    import cv2
+
+    from fusionloc.matching.masks import read_building_mask
+    from fusionloc.render import building_mask
+
+    drive, vc, _ = setup
+    cam = drive.camera.scaled(0.125)
+    along, across = [], []
+    for k in (0, 6, 11):
+        m = cv2.resize(read_building_mask(drive.frames[k].mask).astype(np.float32), (cam.width, cam.height),
+                       interpolation=cv2.INTER_AREA) > 0.5
+        Tb = drive.reference.poses[k]
+
+        def iou(axis, s):
+            T = Tb.copy()
+            T[:3, 3] += s * Tb[:3, axis]  # body axes: x along the track, y across
+            bm = building_mask(vc.render(cam, T @ drive.T_body_cam))
+            return (bm & m).sum() / (bm | m).sum()
+
+        i0 = iou(0, 0.0)
+        along.append(max(abs(iou(0, s) - i0) / abs(s) for s in (-6.0, -3.0)))
+        across.append((i0 - min(iou(1, -1.5), iou(1, 1.5))) / 1.5)
+        assert i0 > 0.65  # the mount and the model line up with the masks at the reference
+    assert np.mean(along) < 0.005, along
+    assert np.mean(across) > 3 * np.mean(along), (along, across)
