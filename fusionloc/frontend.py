@@ -138,7 +138,8 @@ def localize_frame(image: np.ndarray, mask: np.ndarray | None, vc, camera: Camer
         # later rounds render at the previous fix; a failure there keeps the previous fix
         t0 = time.perf_counter()
         try:
-            render, cached = _render(vc, camera, T_render)
+            # the render at the prior is remembered; later rounds' renders are used once
+            render, cached = _render(vc, camera, T_render) if rnd == 0 else (vc.render(camera, T_render), False)
             if cached:
                 rec["render_cached"] = True  # seconds.render then excludes the first ray cast
         except Exception as e:
