@@ -62,15 +62,18 @@ class ModelEdgesConfig(BaseModel):
     reverse_weight: float = Field(1.0, ge=0, description="weight of the image-to-model chamfer term (each image "
                                   "edge to its nearest projected model edge) relative to the model-to-image term; "
                                   "0 = one-sided chamfer")
+    reverse_on_finest: bool = Field(True, description="use the reverse term on the finest level too (costs a "
+                                    "distance transform per evaluation)")
     max_reverse_points: int = Field(2000, ge=10, description="image edge pixels used in the reverse term "
                                     "(subsampled evenly)")
     search_m: float = Field(4.0, ge=0, description="multi-start: the coarsest level also starts from the prior "
                             "shifted by up to this along the camera's horizontal forward and sideways axes")
-    search_steps: int = Field(2, ge=0, le=4, description="shifts per side (2: -s, -s/2, 0, s/2, s)")
+    search_steps: int = Field(1, ge=0, le=4, description="shifts per side (1: -s, 0, s; 2: -s, -s/2, 0, s/2, s)")
     search_lateral: bool = Field(False, description="shift sideways too (a grid of starts; sideways is usually "
                                  "well constrained by the facades and the mask)")
     search_keep: int = Field(2, ge=1, description="best coarse candidates carried through the finer levels")
-    iterations: int = Field(15, ge=1, description="Gauss-Newton/LM iterations per pyramid level")
+    iterations: int = Field(12, ge=1, description="Levenberg-Marquardt iterations on the finest level")
+    coarse_iterations: int = Field(8, ge=1, description="... and on each coarser level (per start)")
     convergence_rad: float = Field(1e-5, gt=0, description="stop a level when the rotation step is below this ...")
     convergence_m: float = Field(1e-3, gt=0, description="... and the translation step is below this")
     rerenders: int = Field(1, ge=0, le=5, description="re-render the model at the updated pose this often "

@@ -427,12 +427,13 @@ class ModelEdgesMatcher:
         """Levenberg-Marquardt on one pyramid level (re-associating every evaluation): (T, cost, iterations)."""
         cfg = self.cfg
         bins = _bins_for(me.theta, cfg.n_orientation_bins)
-        k, trunc, rw = cfg.loss_scale_px, cfg.dt_truncate_px, cfg.reverse_weight
+        k, trunc = cfg.loss_scale_px, cfg.dt_truncate_px
+        rw = cfg.reverse_weight if (lv > 0 or cfg.reverse_on_finest) else 0.0
         a = _associate(T, me, lvl, trunc, bins, True, rw)
         cost = _level_cost(a, cfg, k, trunc) + _prior_terms(T, T_prior, cfg)[2]
         lam = 1e-3
         it = 0
-        for it in range(1, cfg.iterations + 1):
+        for it in range(1, (cfg.iterations if lv == 0 else cfg.coarse_iterations) + 1):
             w = np.where(a.valid, a.w * _robust_weight(a.r, cfg.loss, k), 0.0)
             J = a.J[a.valid]
             wv = w[a.valid]
@@ -541,7 +542,7 @@ class ModelEdgesMatcher:
                 cands = cands[:max(1, cfg.search_keep)]
         cost, T, self.trace = cands[0]
         renders = 0
-        final_lvs = order[-2:] if len(order) > 1 else order
+        final_lvs = order[-1:]
         for _ in range(cfg.rerenders if vc is not None else 0):
             tr0 = time.perf_counter()
             rr = vc.render(self.render_camera(full_cam), T)
@@ -571,6 +572,7 @@ class ModelEdgesMatcher:
         info["inlier_fraction"] = n_in / max(1, int(a.valid.sum() + (~a.valid).sum()))
         rms = float(np.sqrt(np.sum(w * r_full**2) / max(np.sum(w), 1e-9))) if n_in else float("inf")
         info["final_residual_px"] = rms
+        info["residual_rms_px"] = rms  # the frontend's record key
         jump_m = float(np.linalg.norm(T[:3, 3] - T_prior[:3, 3]))
         jump_deg = float(np.rad2deg(np.linalg.norm(se3_log(inv_T(T_prior) @ T)[:3])))
         info["jump_m"], info["jump_deg"] = jump_m, jump_deg
