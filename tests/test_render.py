@@ -187,3 +187,19 @@ def test_renders_are_independent_and_thread_safe(canyon):
         s = seq[k % 4]
         assert np.array_equal(r.triangle_id, s.triangle_id)
         assert np.allclose(r.xyz, s.xyz, equal_nan=True)
+
+
+def test_a_building_corner_is_a_crease_edge():
+    """Two walls of one building meet at a corner: same class and building, no depth jump, only the crease."""
+    vc = VirtualCamera(box_mesh([(0, 20, 0, 20, 30)]))
+    # looking at the corner (0, 0) diagonally from outside, level, both walls at 45 degrees
+    r = vc.render(CAM, look_at(np.array([-30.0, -30.0, 10.0]), np.array([0.0, 0.0, 10.0])))
+    walls = r.hit & (r.surface_class == SurfaceClass.WALL)
+    row = CAM.height // 2
+    u = np.where(walls[row])[0]
+    assert len(u) > 40
+    inside = slice(u.min() + 2, u.max() - 1)
+    e = edge_image(r)[row, inside]
+    assert 1 <= e.sum() <= 2  # the corner line, one pixel wide (two where it falls between pixels)
+    assert abs(np.where(e)[0].mean() + u.min() + 2 - CAM.cx) <= 1.5  # in the middle of the view
+    assert not edge_image(r, crease_deg=100.0)[row, inside].any()
