@@ -180,9 +180,13 @@ def _worker_init(mesh, material, rargs, camera, out):
 
     from concurrent.futures import ThreadPoolExecutor
 
+    import cv2
+
     # PNG compression runs in threads (OpenCV releases the GIL) while the next frame renders
     _W.update(renderer=PhotoRenderer(mesh, material, **rargs), camera=camera, out=Path(out), seed=rargs["seed"],
-              writer=ThreadPoolExecutor(2), pending=[])
+              writer=ThreadPoolExecutor(2), pending=[],
+              # RLE deflate: faster than level 1 and smaller, for noisy photos and flat masks alike
+              png=[cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE])
 
 
 def _worker_flush() -> None:
@@ -203,7 +207,7 @@ def _worker_frame(job) -> None:
     for sub, arr in (("images", img), ("masks", mask)):
         _W["pending"].append(_W["writer"].submit(cv2.imwrite, str(_W["out"] / sub / name),
                                                  np.ascontiguousarray(arr[..., ::-1]),
-                                                 [cv2.IMWRITE_PNG_COMPRESSION, 1]))
+                                                 _W["png"]))
 
 
 def _worker_frames(jobs) -> None:

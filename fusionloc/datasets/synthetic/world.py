@@ -217,15 +217,22 @@ def build_true_world(spec: CitySpec, seed: int = 0, s_range: tuple[float, float]
                                            M.mat(M.PAVING, 0)),
                                           (-cross_half - cross_walk, -cross_half, SIDEWALK_Z, SC.SIDEWALK,
                                            M.mat(M.PAVING, 0))):
-                r = np.array([[*(a + off0 * t), z], [*(b2 + off0 * t), z], [*(b2 + off1 * t), z],
-                              [*(a + off1 * t), z]])
-                mb.add_rings([oriented(r, Z_UP)], cls, m)
+                for f0 in np.arange(0.0, 1.0, 0.1):  # 8 m pieces (see the terrain tiles)
+                    a0, a1 = a + f0 * (b2 - a), a + (f0 + 0.1) * (b2 - a)
+                    r = np.array([[*(a0 + off0 * t), z], [*(a1 + off0 * t), z], [*(a1 + off1 * t), z],
+                                  [*(a0 + off1 * t), z]])
+                    mb.add_rings([oriented(r, Z_UP)], cls, m)
     # terrain under everything
     lo = route.xy.min(0) - 120
     hi = route.xy.max(0) + 120
     ground_mat = M.mat(M.PAVING, 1) if cfg.square else M.mat(M.GRASS, 0)
-    mb.add_rings([oriented(np.array([[lo[0], lo[1], -0.05], [hi[0], lo[1], -0.05], [hi[0], hi[1], -0.05],
-                                     [lo[0], hi[1], -0.05]]), Z_UP)], SC.TERRAIN, ground_mat)
+    # in 20 m tiles: huge triangles overlap every box of the ray caster's BVH and slow every ray
+    xs = np.arange(lo[0], hi[0] + 20.0, 20.0)
+    ys = np.arange(lo[1], hi[1] + 20.0, 20.0)
+    for x0, x1 in zip(xs[:-1], xs[1:]):
+        for y0, y1 in zip(ys[:-1], ys[1:]):
+            mb.add_rings([np.array([[x0, y0, -0.05], [x1, y0, -0.05], [x1, y1, -0.05], [x0, y1, -0.05]])],
+                         SC.TERRAIN, ground_mat)
     # parked cars in the parking strips, trees and lights on the sidewalk
     park_off = nl * lw + cfg.parking_width / 2
     for side in (-1, 1):
