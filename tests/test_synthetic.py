@@ -245,6 +245,10 @@ def test_gnss_outages_and_degrade_reference(drive_dir):
     model = GnssErrorModel(rate_hz=10.0, outage_per_min=2.0)
     sim = simulate_errors(np.arange(0, 600, 0.1), np.full(6000, 0.3), model, np.random.default_rng(1))
     assert 0.5 < sim["valid"].mean() < 0.99
+    # NLOS comes in episodes of about nlos_burst_s (2 s = 20 epochs at 10 Hz), not single epochs
+    o = sim["outlier"].astype(int)
+    starts = np.flatnonzero(np.diff(o) == 1)
+    assert len(starts) >= 5 and o.sum() / len(starts) > 8
     drive = load_drive(drive_dir)
     fixes = degrade_reference_gnss(drive.reference, drive.lever_arm, sigma_m=5.0, seed=3)
     assert len(fixes) > 15 and all(f.position.shape == (3,) and (f.sigma > 0).all() for f in fixes)

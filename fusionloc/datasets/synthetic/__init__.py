@@ -144,10 +144,15 @@ def simulate_drive(out_dir, preset: str = "canyon", frames: int = 60, seed: int 
             e = truth["error"][k]
             f.write(f"{tg[k]:.6f},{e[0]:.6f},{e[1]:.6f},{e[2]:.6f},{int(truth['outlier'][k])},"
                     f"{int(truth['valid'][k])},{hidden[k]:.4f}\n")
+    from fusionloc.datasets.tum import write_tum
+    from fusionloc.types import Trajectory
+
+    write_tum(out / "camera_reference.tum", Trajectory(t_frames, body_frames @ T_body_cam, name="camera"))
     models = {2: "models/lod2.gml", 3: "models/lod3.gml"}
     meta = {
         "generator": "fusionloc.datasets.synthetic", "preset": preset, "rate_hz": rate_hz, "mount": mount,
         "gnss_model": gm.model_dump(mode="json"), "gnss_truth": "gnss_truth.csv",
+        "camera_reference": "camera_reference.tum",
         "cityjson": {"2": "models/lod2.city.json", "3": "models/lod3.city.json"} if write_cityjson else {},
         "n_buildings": len(spec.buildings), "route_length_m": round(s_end - float(plan.s.min()), 3),
         "stops": [[round(a, 3), round(b, 3)] for a, b in plan.stops],

@@ -40,4 +40,24 @@ def register(app: typer.Typer) -> None:
         path = simulate_drive(out, preset=preset, frames=frames, seed=seed, width=width, height=height,
                               rate_hz=rate, mount=mount, gnss_rate_hz=gnss_rate, progress=True,
                               workers=workers)
+        typer.echo(summary(path))
         typer.echo(f"drive written to {path}")
+
+
+def summary(path: Path) -> str:
+    """A few lines on a simulated drive: city, route, GNSS errors against the truth."""
+    import json
+
+    import numpy as np
+
+    man = json.loads((path / "manifest.json").read_text())
+    meta = man.get("meta", {})
+    a = np.loadtxt(path / meta.get("gnss_truth", "gnss_truth.csv"), delimiter=",", skiprows=1, ndmin=2)
+    out, valid = a[:, 4] > 0, a[:, 5] > 0
+    h = np.hypot(a[:, 1], a[:, 2])
+    inl = valid & ~out
+    rms = float(np.sqrt(np.mean(h[inl] ** 2))) if inl.any() else float("nan")
+    return (f"{man['name']}: {meta.get('n_buildings')} buildings, route {meta.get('route_length_m', 0):.0f} m, "
+            f"{len(meta.get('stops', []))} stops\n"
+            f"GNSS: {int(valid.sum())} fixes of {len(a)} epochs, horizontal RMS {rms:.2f} m without outliers, "
+            f"{100 * out[valid].mean():.1f} % outliers, sky hidden {100 * a[:, 6].mean():.0f} % on average")

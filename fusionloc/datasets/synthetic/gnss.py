@@ -33,6 +33,7 @@ class GnssErrorModel(BaseModel):
     nlos_prob_open: float = 0.0        # outlier probability per fix under open sky
     nlos_prob_blocked: float = 0.12    # ... with the whole sky hidden (linear in between)
     nlos_range_m: tuple[float, float] = (15.0, 50.0)  # horizontal outlier size
+    nlos_burst_s: float = 2.0          # mean duration of one NLOS episode (same reflection, same offset)
     outage_per_min: float = 0.3        # random outages per minute
     outage_s: tuple[float, float] = (3.0, 8.0)
     outage_hidden: float = 0.85        # no fix where more of the sky is hidden
@@ -92,13 +93,31 @@ def simulate_errors(t: np.ndarray, hidden: np.ndarray, model: GnssErrorModel, rn
     smp = model.sigma_mp(hidden)
     swh = np.array([model.sigma_white_h, model.sigma_white_h, model.sigma_white_v])
     err = smp[:, None] * vf * b + rng.standard_normal((n, 3)) * swh
-    outlier = rng.random(n) < model.nlos_prob(hidden)
-    k = int(outlier.sum())
-    ang = rng.uniform(0, 2 * np.pi, k)
-    mag = rng.uniform(*model.nlos_range_m, k)
-    err[outlier, 0] += mag * np.cos(ang)
-    err[outlier, 1] += mag * np.sin(ang)
-    err[outlier, 2] += rng.normal(0, 0.5 * model.nlos_range_m[0], k)
+    # NLOS episodes: a two-state Markov chain whose stationary probability is nlos_prob(hidden); one offset
+    # per episode (one reflecting facade), with a small drift
+    p = np.clip(model.nlos_prob(hidden), 0.0, 0.95)
+    u = rng.random(n)
+    ang = rng.uniform(0, 2 * np.pi, n)
+    mag = rng.uniform(*model.nlos_range_m, n)
+    vert = rng.normal(0, 0.5 * model.nlos_range_m[0], n)
+    outlier = np.zeros(n, bool)
+    offset = np.zeros((n, 3))
+    dts = np.diff(t, prepend=t[0] - (t[1] - t[0] if n > 1 else 1.0))
+    cur = None
+    for k in range(n):
+        q_exit = min(1.0, dts[k] / model.nlos_burst_s) if model.nlos_burst_s > 0 else 1.0
+        q_enter = min(1.0, p[k] / max(1 - p[k], 1e-9) * q_exit)
+        if cur is None:
+            if (u[k] < p[k]) if k == 0 or q_exit >= 1.0 else (u[k] < q_enter):
+                cur = np.array([mag[k] * np.cos(ang[k]), mag[k] * np.sin(ang[k]), vert[k]])
+        elif u[k] < q_exit:
+            cur = None
+            if q_exit >= 1.0 and rng.random() < p[k]:  # independent epochs
+                cur = np.array([mag[k] * np.cos(ang[k]), mag[k] * np.sin(ang[k]), vert[k]])
+        if cur is not None:
+            outlier[k] = True
+            offset[k] = cur * (1 + 0.05 * w[k, 0])
+    err += offset
     # reported sigma
     honest = np.sqrt(swh ** 2 + (smp[:, None] * vf) ** 2) * rng.uniform(0.8, 1.25, (n, 1))
     optimistic = (rng.random(n) < model.optimistic_prob) | outlier
