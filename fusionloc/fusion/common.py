@@ -70,20 +70,35 @@ def build_timeline(frame_times: np.ndarray, measurements: list[Measurement], tol
 
 
 def track_headings(t: np.ndarray, xy: np.ndarray, window_s: float = 6.0) -> np.ndarray:
-    """Yaw (rad, from east counter-clockwise) of a noisy track: the slope of a line fitted over +-window."""
-    yaw = np.zeros(len(t))
-    for i in range(len(t)):
-        sel = np.abs(t - t[i]) <= window_s
-        if sel.sum() < 2:
-            sel = np.argsort(np.abs(t - t[i]))[:2]
-        tt = t[sel] - t[i]
-        A = np.column_stack([tt, np.ones_like(tt)])
-        if np.ptp(tt) <= 0:
-            yaw[i] = yaw[i - 1] if i else 0.0
-            continue
-        vx, vy = np.linalg.lstsq(A, xy[sel], rcond=None)[0][0]
-        yaw[i] = np.arctan2(vy, vx) if np.hypot(vx, vy) > 1e-6 else (yaw[i - 1] if i else 0.0)
-    return np.unwrap(yaw)
+    """Yaw (rad, from east counter-clockwise) of a noisy track: the slope of a line fitted over +-window
+    (moving least squares from cumulative sums, O(N))."""
+    t = np.asarray(t, float) - float(t[0])
+    n = len(t)
+    if n < 2:
+        return np.zeros(n)
+    lo = np.searchsorted(t, t - window_s, side="left")
+    hi = np.searchsorted(t, t + window_s, side="right")
+    few = hi - lo < 2  # widen to the two nearest fixes
+    lo[few] = np.clip(np.arange(n)[few] - 1, 0, n - 2)
+    hi[few] = lo[few] + 2
+
+    def csum(a):
+        return np.concatenate([np.zeros((1,) + a.shape[1:]), np.cumsum(a, axis=0)])
+
+    St, Stt = csum(t), csum(t * t)
+    Sx, Stx = csum(xy), csum(t[:, None] * xy)
+    cnt = (hi - lo).astype(float)
+    st, stt = St[hi] - St[lo], Stt[hi] - Stt[lo]
+    sx, stx = Sx[hi] - Sx[lo], Stx[hi] - Stx[lo]
+    den = cnt * stt - st * st
+    vel = (cnt[:, None] * stx - st[:, None] * sx) / np.where(den > 1e-12, den, np.inf)[:, None]
+    speed = np.hypot(vel[:, 0], vel[:, 1])
+    yaw = np.arctan2(vel[:, 1], vel[:, 0])
+    ok = speed > 1e-6
+    if not ok.any():
+        return np.zeros(n)
+    yaw = np.interp(np.arange(n), np.flatnonzero(ok), np.unwrap(yaw[ok]))  # standing still: keep the last
+    return yaw
 
 
 def gnss_only_states(times: np.ndarray, gnss: list[GnssMeasurement], window_s: float = 6.0
@@ -102,11 +117,9 @@ def gnss_only_states(times: np.ndarray, gnss: list[GnssMeasurement], window_s: f
     yaw = np.interp(times, gt, yaw_g)
     speed = np.hypot(*np.gradient(gz[:, :2], gt, axis=0).T) if len(g) > 1 else np.zeros(1)
     speed_t = np.interp(times, gt, speed) if len(g) > 1 else np.zeros(len(times))
-    states = []
-    for k in range(len(times)):
-        R = Rotation.from_euler("z", yaw[k]).as_matrix()
-        states.append(State(make_T(R, pos[k] - R @ g[0].lever_arm),
-                            np.array([speed_t[k], 0.0, 0.0])))
+    Rs = Rotation.from_euler("z", np.asarray(yaw, float)[:, None]).as_matrix().reshape(-1, 3, 3)
+    body = pos - Rs @ g[0].lever_arm
+    states = [State(make_T(Rs[k], body[k]), np.array([speed_t[k], 0.0, 0.0])) for k in range(len(times))]
     return states, sig
 
 

@@ -95,11 +95,12 @@ class LmConfig(_Strict):
         "cost O(N) per call inside its optimizers)")
     gtsam_max_states: int = Field(1000, ge=1)
     max_iterations: int = Field(100, ge=1)
-    relative_error_tol: float = Field(1e-6, gt=0)
+    relative_error_tol: float = Field(1e-5, gt=0)
     absolute_error_tol: float = Field(1e-6, gt=0)
     lambda_initial: float = Field(1e-3, gt=0)
     huber_warm_start: bool = Field(True, description="with a Cauchy kernel anywhere, solve with Huber first "
                                    "(convex) and start the Cauchy solve from there")
+    warm_start_iterations: int = Field(5, ge=1, description="LM iterations of the Huber warm start")
 
 
 class EkfConfig(_Strict):

@@ -79,9 +79,9 @@ def build_graph(tl: Timeline, init: list[State], T_body_cam: np.ndarray, cfg: Fu
     return graph, values
 
 
-def _lm(graph, values, cfg: FusionConfig) -> tuple[gtsam.Values, int, float]:
+def _lm(graph, values, cfg: FusionConfig, max_iterations: int | None = None) -> tuple[gtsam.Values, int, float]:
     p = gtsam.LevenbergMarquardtParams()
-    p.setMaxIterations(cfg.lm.max_iterations)
+    p.setMaxIterations(max_iterations or cfg.lm.max_iterations)
     p.setRelativeErrorTol(cfg.lm.relative_error_tol)
     p.setAbsoluteErrorTol(cfg.lm.absolute_error_tol)
     p.setlambdaInitial(cfg.lm.lambda_initial)
@@ -133,7 +133,7 @@ def solve_batch(tl: Timeline, T_body_cam: np.ndarray, cfg: FusionConfig,
     if "cauchy" in kernels and cfg.lm.huber_warm_start:
         warm_tl = _rebuild_measurements(tl, _with_kernel(cfg, "huber"))
         graph, values = build_graph(warm_tl, init, T_body_cam, cfg)
-        values, iters, _ = _lm(graph, values, cfg)
+        values, iters, _ = _lm(graph, values, cfg, cfg.lm.warm_start_iterations)
         init = _states(values, len(tl.times))
         if cfg.self_calibrate_mount and values.exists(MOUNT_KEY):
             T_body_cam_init = values.atPose3(MOUNT_KEY).matrix()

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spl
+from scipy.linalg.lapack import dposv
 from scipy.spatial.transform import Rotation
 
 from fusionloc.fusion.common import Timeline, initial_states
@@ -120,7 +120,10 @@ class _Problem:
         self.cfg = cfg
         self.M = len(tl.times)
         self.dt = np.diff(tl.times)
-        Q = np.array([motion_covariance(dt, cfg.motion) for dt in self.dt]) if self.M > 1 else np.zeros((0, D, D))
+        # the motion noise depends on dt only: whiten each distinct dt once
+        udt, inv_idx = np.unique(np.round(self.dt, 9), return_inverse=True)
+        Q = np.array([motion_covariance(dt, cfg.motion) for dt in udt]).reshape(-1, D, D)
+        Q = Q[inv_idx] if self.M > 1 else np.zeros((0, D, D))
         self.Lq = np.linalg.inv(np.linalg.cholesky(Q)) if self.M > 1 else Q  # whitening: Lq e
         self.prior = StatePrior.weak(tl.times[0], first, cfg.motion)
         g_idx, g_z, g_l, g_W = [], [], [], []
@@ -130,18 +133,22 @@ class _Problem:
             for m in ms:
                 if isinstance(m, GnssMeasurement):
                     g_idx.append(k), g_z.append(m.z), g_l.append(m.lever_arm)
-                    g_W.append(np.linalg.inv(np.linalg.cholesky(m.R)))
+                    g_W.append(m.R)
                 elif isinstance(m, MapFixMeasurement):
                     f_idx.append(k), f_Zi.append(m.Z.inverse().matrix()), f_C.append(m.C.matrix())
-                    f_W.append(np.linalg.inv(np.linalg.cholesky(m.R)))
+                    f_W.append(m.R)
                 elif isinstance(m, NonHolonomic):
                     n_idx.append(k), n_sig.append(m.sigma)
                 else:
                     raise TypeError(f"the sparse batch solver has no vectorised form of {type(m).__name__}")
+        def whiten(covs, n):
+            c = np.array(covs).reshape(-1, n, n)
+            return np.linalg.inv(np.linalg.cholesky(c)) if len(c) else c
+
         self.g = (np.array(g_idx, int), np.array(g_z).reshape(-1, 3), np.array(g_l).reshape(-1, 3),
-                  np.array(g_W).reshape(-1, 3, 3))
+                  whiten(g_W, 3))
         self.f = (np.array(f_idx, int), np.array(f_Zi).reshape(-1, 4, 4), np.array(f_C).reshape(-1, 4, 4),
-                  np.array(f_W).reshape(-1, 6, 6))
+                  whiten(f_W, 6))
         self.n = (np.array(n_idx, int), np.array(n_sig, float))
 
     def evaluate(self, T, v, w, jacobians=True):
@@ -160,8 +167,10 @@ class _Problem:
             if jacobians and len(idx):
                 Hs = Hw * np.sqrt(wgt)[:, None, None]
                 rs = rw * np.sqrt(wgt)[:, None]
-                np.add.at(Dg, idx, np.einsum("nki,nkj->nij", Hs, Hs))
-                np.add.at(gr, idx, np.einsum("nki,nk->ni", Hs, rs))
+                Ht = np.swapaxes(Hs, 1, 2)
+                S = sp.csr_matrix((np.ones(len(idx)), (idx, np.arange(len(idx)))), shape=(M, len(idx)))
+                Dg[...] += (S @ (Ht @ Hs).reshape(len(idx), -1)).reshape(M, D, D)
+                gr[...] += S @ (Ht @ rs[:, :, None])[:, :, 0]
 
         # prior on the first state (one factor)
         st0 = State(T[0], v[0], w[0])
@@ -197,7 +206,7 @@ class _Problem:
             xi = se3_log(d)
             e = np.concatenate([xi - np.concatenate([w[:-1], v[:-1]], 1) * self.dt[:, None],
                                 v[1:] - v[:-1], w[1:] - w[:-1]], 1)
-            rw = np.einsum("nij,nj->ni", self.Lq, e)
+            rw = (self.Lq @ e[:, :, None])[:, :, 0]
             cost += 0.5 * float(np.sum(rw * rw))
             if jacobians:
                 Jr = jr_inv(xi)
@@ -210,33 +219,43 @@ class _Problem:
                 B[:, :6, :6] = Jr
                 B[:, 6:12, 6:12] = np.eye(6)
                 Aw, Bw = self.Lq @ A, self.Lq @ B
-                Dg[:-1] += np.einsum("nki,nkj->nij", Aw, Aw)
-                Dg[1:] += np.einsum("nki,nkj->nij", Bw, Bw)
-                Eu[:] += np.einsum("nki,nkj->nij", Aw, Bw)
-                gr[:-1] += np.einsum("nki,nk->ni", Aw, rw)
-                gr[1:] += np.einsum("nki,nk->ni", Bw, rw)
+                At, Bt = np.swapaxes(Aw, 1, 2), np.swapaxes(Bw, 1, 2)
+                Dg[:-1] += At @ Aw
+                Dg[1:] += Bt @ Bw
+                Eu[:] += At @ Bw
+                gr[:-1] += (At @ rw[:, :, None])[:, :, 0]
+                gr[1:] += (Bt @ rw[:, :, None])[:, :, 0]
         return cost, Dg, Eu, gr
 
 
 def _solve(Dg, Eu, rhs):
-    """Solve the symmetric block-tridiagonal system.  SuperLU in natural order (the band does not fill
-    in); LAPACK's banded Cholesky is slower here because OpenBLAS threads tiny band updates."""
+    """Solve the symmetric block-tridiagonal system by block forward elimination and back substitution
+    (12x12 blocks; O(M)).  Raises LinAlgError when a pivot block is not positive definite."""
     M = len(Dg)
-    a, b = np.meshgrid(np.arange(D), np.arange(D), indexing="ij")
-    a, b = a.ravel(), b.ravel()
-    k = np.arange(M)[:, None]
-    rows = [(k * D + a).ravel()]
-    cols = [(k * D + b).ravel()]
-    vals = [Dg[:, a, b].ravel()]
-    if M > 1:
-        k = np.arange(M - 1)[:, None]
-        i, j = (k * D + a).ravel(), ((k + 1) * D + b).ravel()
-        e = Eu[:, a, b].ravel()
-        rows += [i, j]
-        cols += [j, i]
-        vals += [e, e]
-    A = sp.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(M * D, M * D))
-    return spl.splu(A, permc_spec="NATURAL").solve(rhs)
+    b = rhs.reshape(M, D)
+    y = np.zeros((M, D))
+    G = np.zeros((max(M - 1, 0), D, D))  # S_k^-1 E_k
+    rhs_k = np.zeros((D, D + 1))
+    for k in range(M):
+        if k:
+            S = Dg[k] - Eu[k - 1].T @ G[k - 1]
+            rhs_k[:, 0] = b[k] - Eu[k - 1].T @ y[k - 1]
+        else:
+            S = Dg[0]
+            rhs_k[:, 0] = b[0]
+        if k < M - 1:
+            rhs_k[:, 1:] = Eu[k]
+        _, sol, info = dposv(S, rhs_k)  # Cholesky solve: one LAPACK call per block
+        if info != 0:
+            raise np.linalg.LinAlgError("block not positive definite")
+        y[k] = sol[:, 0]
+        if k < M - 1:
+            G[k] = sol[:, 1:]
+    x = np.zeros((M, D))
+    x[-1] = y[-1]
+    for k in range(M - 2, -1, -1):
+        x[k] = y[k] - G[k] @ x[k + 1]
+    return x.ravel()
 
 
 def _retract(T, v, w, delta):
@@ -273,11 +292,12 @@ def solve_batch_sparse(tl: Timeline, cfg: FusionConfig, init: list[State] | None
     if "cauchy" in {cfg.gnss.robust.kernel, cfg.map_fix.robust.kernel} and cfg.lm.huber_warm_start:
         stages = [_with_kernel(cfg, "huber"), cfg]
     iters = 0
-    for stage_cfg in stages:
+    for si, stage_cfg in enumerate(stages):
         prob = _Problem(tl, stage_cfg, init[0])
         lam = cfg.lm.lambda_initial
         cost, Dg, Eu, gr = prob.evaluate(T, v, w)
-        for _ in range(cfg.lm.max_iterations):
+        n_it = cfg.lm.warm_start_iterations if si < len(stages) - 1 else cfg.lm.max_iterations
+        for _ in range(n_it):
             iters += 1
             improved = False
             while lam < 1e10:
@@ -286,7 +306,7 @@ def solve_batch_sparse(tl: Timeline, cfg: FusionConfig, init: list[State] | None
                 Dd[:, idx, idx] += lam * np.maximum(Dg[:, idx, idx], 1e-9)
                 try:
                     delta = _solve(Dd, Eu, -gr.ravel())
-                except RuntimeError:  # singular
+                except np.linalg.LinAlgError:  # not positive definite
                     lam *= 10
                     continue
                 if not np.all(np.isfinite(delta)):
