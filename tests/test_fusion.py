@@ -147,3 +147,31 @@ def test_sparse_batch_solver_equals_gtsam():
     assert dp < 1e-3, dp
     rel = np.abs(ref.cov - cov).max(axis=(1, 2)) / np.abs(ref.cov).max(axis=(1, 2))
     assert rel.max() < 1e-2, rel.max()
+
+
+@pytest.mark.parametrize("name", ["isam2", "ekf"])
+def test_causal_estimators_do_not_see_the_future(name):
+    """iSAM2 reports each frame's estimate right after its own measurements (unlike the batch smoother):
+    changing everything after frame k leaves frames 0..k untouched."""
+    import dataclasses
+
+    d = simulate_drive(frames=40, seed=6, lod=2, gnss_time_offset=0)
+    k = 25
+    t_cut = d.frame_times[k] + 1e-6
+    shifted = dataclasses.replace(
+        d, gnss=[g if g.t <= t_cut else dataclasses.replace(g, position=g.position + 30.0) for g in d.gnss],
+        map_fixes=[f for f in d.map_fixes if f.t <= t_cut])
+    cfg = FusionConfig()
+    a = run_estimator(name, d.frame_times, d.gnss, d.map_fixes, d.T_body_cam, d.lever_arm, cfg)
+    b = run_estimator(name, d.frame_times, shifted.gnss, shifted.map_fixes, d.T_body_cam, d.lever_arm, cfg)
+    np.testing.assert_allclose(a.poses[:k + 1], b.poses[:k + 1], atol=1e-9)
+    assert np.abs(a.poses[k + 2:, :3, 3] - b.poses[k + 2:, :3, 3]).max() > 0.1  # the future did change
+    batch_a = run_estimator("batch", d.frame_times, d.gnss, d.map_fixes, d.T_body_cam, d.lever_arm, cfg)
+    batch_b = run_estimator("batch", d.frame_times, shifted.gnss, shifted.map_fixes, d.T_body_cam, d.lever_arm, cfg)
+    assert np.abs(batch_a.poses[k, :3, 3] - batch_b.poses[k, :3, 3]).max() > 1e-4  # the smoother does look ahead
+
+
+def test_gnss_estimator_needs_gnss():
+    d = simulate_drive(frames=10, seed=0)
+    with pytest.raises(InputError, match="GNSS"):
+        run_estimator("gnss", d.frame_times, [], d.map_fixes, d.T_body_cam, d.lever_arm, FusionConfig())
