@@ -11,7 +11,8 @@ rendered at the prior (at ``ModelEdgesMatcher.render_camera``, i.e. at most rend
 the fraction under 0.3 m, failures, the mean NEES of the 6-DoF covariance (6 if honest) and per-stage
 seconds (render, image edges, model edges, optimisation, re-render, total).  --scales 2 upsamples the
 drive's images, masks and camera to 1232x1028, which measures the time at that size (the accuracy is that
-of the 616 px content).  Wall-clock times on a shared 2-core machine are inflated by the other load.
+of the 616 px content).  Wall-clock times on a shared 2-core machine are inflated by the other load; the
+process CPU seconds (all threads) are printed too: on two free cores the wall time is at most that.
 """
 
 from __future__ import annotations
@@ -89,12 +90,14 @@ def run(drive_dir: Path, lods, scales, off_m, off_deg, max_frames, overlay_dir, 
                 T = T_cam[i]
                 Tp = perturbed(T, rng, off_m, off_deg)
                 t0 = time.perf_counter()
+                c0 = time.process_time()
                 render = vc.render(M.render_camera(cam), Tp)
                 t_render = time.perf_counter() - t0
                 res = M.match(img, mask, render, vc)
                 t_total = time.perf_counter() - t0
+                cpu = time.process_time() - c0
                 sec = {k: round(float(v), 4) for k, v in res.info.get("seconds", {}).items()}
-                row = {"frame": i, "render": t_render, "total": t_total, **{f"t_{k}": v for k, v in sec.items()},
+                row = {"frame": i, "render": t_render, "total": t_total, "cpu": cpu, **{f"t_{k}": v for k, v in sec.items()},
                        "ok": res.T_world_cam is not None, "reason": res.info.get("reason", "")}
                 if res.T_world_cam is not None:
                     dp, dr = pose_error(res.T_world_cam, T)
@@ -119,12 +122,12 @@ def run(drive_dir: Path, lods, scales, off_m, off_deg, max_frames, overlay_dir, 
 
             summ = {
                 "frames": len(rows), "failures": len(rows) - len(ok),
-                "pos_error_median": float(np.median(pe)), "pos_error_p90": float(np.percentile(pe, 90)),
+                "pos_error_median": float(np.median(pe)), "pos_error_p90": float(np.percentile(pe, 90, method="nearest")),
                 "rot_error_median_deg": float(np.median(re)), "frac_below_0.3m": float(np.mean(pe < 0.3)),
                 "nees_mean": float(np.mean([r["nees"] for r in ok])) if ok else float("nan"),
                 "nees_median": float(np.median([r["nees"] for r in ok])) if ok else float("nan"),
                 "seconds_median": {k: med(k) for k in ("render", "t_image_edges", "t_model_edges", "t_optimise",
-                                                       "t_rerender", "total")},
+                                                       "t_rerender", "total", "cpu")},
                 "reasons": sorted({r["reason"] for r in rows if not r["ok"]}),
             }
             key = f"LoD{lod}@{cam.width}x{cam.height}"
@@ -136,7 +139,7 @@ def run(drive_dir: Path, lods, scales, off_m, off_deg, max_frames, overlay_dir, 
                   f"median {summ['nees_median']:.1f}")
             print(f"    seconds (median): render {s['render']:.3f}  image edges {s['t_image_edges']:.3f}  "
                   f"model edges {s['t_model_edges']:.3f}  optimise {s['t_optimise']:.3f}  "
-                  f"re-render {s['t_rerender']:.3f}  total {s['total']:.3f}", flush=True)
+                  f"re-render {s['t_rerender']:.3f}  total {s['total']:.3f}  (process CPU {s['cpu']:.3f})", flush=True)
     return results
 
 

@@ -52,7 +52,7 @@ class ModelEdgesConfig(BaseModel):
     depth_jump_rel: float = Field(0.05, gt=0, description="relative depth jump that makes a depth edge")
     crease_angle_deg: float = Field(20.0, gt=0, lt=180, description="normal change that makes a crease")
     max_depth_m: float = Field(150.0, gt=0, description="model edges farther than this are not used")
-    max_points: int = Field(1500, ge=20, description="at most this many model edge samples (subsampled evenly)")
+    max_points: int = Field(1000, ge=20, description="at most this many model edge samples (subsampled evenly)")
     min_points: int = Field(40, ge=6, description="fewer model edge samples than this: fail 'too few model edges'")
     min_image_edge_px: int = Field(200, ge=1, description="fewer image edge pixels than this: fail")
 
@@ -64,7 +64,7 @@ class ModelEdgesConfig(BaseModel):
                                   "0 = one-sided chamfer")
     reverse_on_finest: bool = Field(True, description="use the reverse term on the finest level too (costs a "
                                     "distance transform per evaluation)")
-    max_reverse_points: int = Field(2000, ge=10, description="image edge pixels used in the reverse term "
+    max_reverse_points: int = Field(1000, ge=10, description="image edge pixels used in the reverse term "
                                     "(subsampled evenly)")
     search_m: float = Field(4.0, ge=0, description="multi-start: the coarsest level also starts from the prior "
                             "shifted by up to this along the camera's horizontal forward and sideways axes")
@@ -86,7 +86,7 @@ class ModelEdgesConfig(BaseModel):
     max_jump_m: float = Field(12.0, gt=0, description="the solution may move at most this far from the prior")
     max_jump_deg: float = Field(12.0, gt=0, description="... and rotate at most this much")
     max_final_residual_px: float = Field(3.0, gt=0, description="robust RMS of the final residuals above "
-                                         "this (full-resolution px): fail 'no alignment'")
+                                         "this (px of the finest working level): fail 'no alignment'")
     min_inlier_fraction: float = Field(0.3, gt=0, le=1, description="fraction of samples within 3 loss scales "
                                        "at the end, below this: fail")
 

@@ -334,16 +334,21 @@ def _add_reverse(out: "_Assoc", uv, inside, ui, vi, Ju, Jv, theta_pts, lvl: Edge
     image edges (moving the camera back along the street); the reverse term penalises image edges that the
     model leaves unexplained, which makes the along-track minimum sharp."""
     H, W = lvl.dist.shape[1:]
+    # the nearest model sample is looked up on a grid of at most ~320 px width (speed); the residual itself
+    # is exact (point-to-line from the chosen sample)
+    f = max(1, W // 320)
+    Hs, Ws = (H + f - 1) // f, (W + f - 1) // f
     pts = np.flatnonzero(inside)
-    pix = vi[pts] * W + ui[pts]
-    src = np.full(H * W, 255, np.uint8)
+    pix = (vi[pts] // f) * Ws + ui[pts] // f
+    src = np.full(Hs * Ws, 255, np.uint8)
     src[pix] = 0
-    dt, lab = cv2.distanceTransformWithLabels(src.reshape(H, W), cv2.DIST_L2, 3, labelType=cv2.DIST_LABEL_PIXEL)
+    dt, lab = cv2.distanceTransformWithLabels(src.reshape(Hs, Ws), cv2.DIST_L2, 3, labelType=cv2.DIST_LABEL_PIXEL)
     lut = np.zeros(int(lab.max()) + 1, np.int64)
     lut[lab.ravel()[pix]] = pts
     e = lvl.edge_idx
-    d = dt.ravel()[e]
-    j = lut[lab.ravel()[e]]
+    es = ((e // W) // f) * Ws + (e % W) // f
+    d = dt.ravel()[es] * f
+    j = lut[lab.ravel()[es]]
     nx, ny = lvl.nx[e], lvl.ny[e]
     r = nx * (uv[j, 0] - (e % W)) + ny * (uv[j, 1] - (e // W))
     dth = np.abs(np.mod(theta_pts[j] - lvl.theta[e] + np.pi / 2, np.pi) - np.pi / 2)
@@ -582,7 +587,7 @@ class ModelEdgesMatcher:
             return self._fail("jump beyond the gates", info, t0)
         if info["inlier_fraction"] < cfg.min_inlier_fraction:
             return self._fail("too few edge inliers", info, t0)
-        if rms > cfg.max_final_residual_px:
+        if rms * sx > cfg.max_final_residual_px:
             return self._fail("no alignment (residual too large)", info, t0)
 
         p = w / cfg.sigma_px**2
