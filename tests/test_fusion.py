@@ -175,3 +175,26 @@ def test_gnss_estimator_needs_gnss():
     d = simulate_drive(frames=10, seed=0)
     with pytest.raises(InputError, match="GNSS"):
         run_estimator("gnss", d.frame_times, [], d.map_fixes, d.T_body_cam, d.lever_arm, FusionConfig())
+
+
+def test_ekf_gate_rejects_outliers_and_bad_records_are_skipped():
+    import dataclasses
+
+    from fusionloc.fusion import CausalEkf
+    from fusionloc.types import MapFix
+
+    d = simulate_drive(frames=120, seed=7, lod=2, gnss_outliers=0.1, fix_outliers=0.1, gnss_time_offset=0)
+    cfg = FusionConfig()
+    tl = build_timeline(d.frame_times, build_measurements(d.gnss, d.map_fixes, d.T_body_cam, d.lever_arm, cfg),
+                        cfg.time_tolerance, cfg.motion.nonholonomic_sigma)
+    f = CausalEkf(cfg)
+    for t, ms in zip(tl.times, tl.measurements):
+        f.process(t, ms)
+    n_outliers = 0.1 * (len(d.gnss) + len(d.map_fixes))
+    assert 0.5 * n_outliers < f.ekf.n_rejected < 3 * n_outliers, (f.ekf.n_rejected, n_outliers)
+    # a NaN fix and a singular covariance are left out instead of breaking the solve
+    bad = [dataclasses.replace(d.map_fixes[0], cov=np.full((6, 6), np.nan)),
+           MapFix.failed(1.0, "no edges")]
+    cfg0 = FusionConfig(map_fix={"model_error": {"2": {"position_m": 0.0, "rotation_deg": 0.0}}})
+    bad.append(dataclasses.replace(d.map_fixes[1], cov=np.zeros((6, 6))))
+    assert build_measurements([], bad, d.T_body_cam, d.lever_arm, cfg0) == []

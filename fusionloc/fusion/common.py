@@ -3,6 +3,7 @@ GNSS-only track and the initial guess."""
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -14,6 +15,8 @@ from fusionloc.geometry import make_T
 from fusionloc.measurements import (GnssMeasurement, MapFixMeasurement, Measurement, NonHolonomic, State,
                                     StatePrior)
 from fusionloc.types import GnssFix, MapFix
+
+log = logging.getLogger("fusionloc.fusion")
 
 
 @dataclass
@@ -31,10 +34,29 @@ class Timeline:
 
 def build_measurements(gnss: list[GnssFix], map_fixes: list[MapFix], T_body_cam: np.ndarray,
                        lever_arm: np.ndarray, cfg: FusionConfig) -> list[Measurement]:
-    out: list[Measurement] = [GnssMeasurement(g, lever_arm, cfg.gnss) for g in gnss
-                              if np.all(np.isfinite(g.position))]
-    out += [MapFixMeasurement(f, T_body_cam, cfg.map_fix) for f in map_fixes
-            if f.ok and np.all(np.isfinite(f.T_world_cam)) and np.all(np.isfinite(f.cov))]
+    """The plug-ins of the usable records; a record with non-finite values or a covariance that is not
+    positive definite (after the floors and model errors) is left out with a log line."""
+    out: list[Measurement] = []
+    skipped = 0
+    for g in gnss:
+        if np.all(np.isfinite(g.position)) and np.all(np.isfinite(g.sigma)):
+            m = GnssMeasurement(g, lever_arm, cfg.gnss)
+            if np.all(np.diag(m.R) > 0):
+                out.append(m)
+                continue
+        skipped += 1
+    for f in map_fixes:
+        if f.ok and np.all(np.isfinite(f.T_world_cam)) and np.all(np.isfinite(f.cov)):
+            m = MapFixMeasurement(f, T_body_cam, cfg.map_fix)
+            try:
+                np.linalg.cholesky(m.R)
+                out.append(m)
+                continue
+            except np.linalg.LinAlgError:
+                pass
+        skipped += 1
+    if skipped:
+        log.warning("fusion: %d GNSS/map-fix records left out (non-finite or singular covariance)", skipped)
     return out
 
 
