@@ -68,7 +68,7 @@ class ModelEdgesConfig(BaseModel):
                                     "(subsampled evenly)")
     search_m: float = Field(4.0, ge=0, description="multi-start: the coarsest level also starts from the prior "
                             "shifted by up to this along the camera's horizontal forward and sideways axes")
-    search_steps: int = Field(1, ge=0, le=4, description="shifts per side (1: -s, 0, s; 2: -s, -s/2, 0, s/2, s)")
+    search_steps: int = Field(2, ge=0, le=4, description="shifts per side (1: -s, 0, s; 2: -s, -s/2, 0, s/2, s)")
     search_lateral: bool = Field(False, description="shift sideways too (a grid of starts; sideways is usually "
                                  "well constrained by the facades and the mask)")
     search_keep: int = Field(2, ge=1, description="best coarse candidates carried through the finer levels")
