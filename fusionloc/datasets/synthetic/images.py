@@ -108,9 +108,14 @@ class PhotoRenderer:
         n = self.noise_fine if fine else self.noise  # 256 x 256, tiling
         return n[(b * scale).astype(np.int32) & 255, (a * scale).astype(np.int32) & 255]
 
-    def albedo(self, mat: np.ndarray, xyz: np.ndarray, nrm: np.ndarray, view: np.ndarray, tri: np.ndarray
-               ) -> np.ndarray:
-        """(N,3) albedo of the hit points from their material code, position and normal."""
+    def albedo(self, mat: np.ndarray, xyz: np.ndarray, nrm: np.ndarray, view: np.ndarray, tri: np.ndarray,
+               footprint: np.ndarray | None = None) -> np.ndarray:
+        """(N,3) albedo of the hit points from their material code, position and normal.
+
+        footprint: (N,) metres one pixel covers on the surface; fine patterns (mortar, joints) fade to their
+        mean colour where they get thinner than a pixel, as a lens would blur them (no moire)."""
+        if footprint is None:
+            footprint = np.zeros(len(mat), np.float32)
         pat = mat // 100
         col = self.lut[mat]
         vertical = np.abs(nrm[:, 2]) < 0.7
@@ -127,9 +132,11 @@ class PhotoRenderer:
             sb = (as_ + (row % 2) * 0.12) / 0.25
             col_i = np.floor(sb)
             mortar = (bs - row < 0.16) | (sb - col_i < 0.06)
-            c = col[sel] * (0.82 + 0.36 * _hash01(row, col_i))[:, None]
+            brick = col[sel] * (0.82 + 0.36 * _hash01(row, col_i))[:, None]
+            c = brick.copy()
             c[mortar] = _MORTAR
-            col[sel] = c
+            fade = np.clip((footprint[sel] - 0.008) / 0.04, 0, 1)[:, None]  # mortar 1.2 cm, courses 7.5 cm
+            col[sel] = c * (1 - fade) + (0.8 * brick + 0.2 * _MORTAR) * fade
         sel = np.flatnonzero((pat == M.GLASS) | (pat == M.CAR_GLASS))
         if len(sel):
             v, n = view[sel], nrm[sel]
@@ -141,13 +148,15 @@ class PhotoRenderer:
             zz = b[sel] / 0.16
             line = (zz - np.floor(zz)) < 0.2
             tile = _hash01(np.floor(zz), np.floor(a[sel] / 0.3))
-            shade[sel] *= (0.85 + 0.3 * tile) * np.where(line, 0.7, 1.0)
+            fade = np.clip((footprint[sel] - 0.02) / 0.06, 0, 1)
+            shade[sel] *= (0.85 + 0.3 * tile) * (np.where(line, 0.7, 1.0) * (1 - fade) + 0.94 * fade)
         sel = np.flatnonzero(pat == M.PAVING)
         if len(sel):
             ga, gb = a[sel] / 0.3, b[sel] / 0.3
             joint = ((ga - np.floor(ga)) < 0.06) | ((gb - np.floor(gb)) < 0.06)
             tile = _hash01(np.floor(ga), np.floor(gb))
-            shade[sel] *= (0.9 + 0.2 * tile) * np.where(joint, 0.7, 1.0)
+            fade = np.clip((footprint[sel] - 0.01) / 0.04, 0, 1)
+            shade[sel] *= (0.9 + 0.2 * tile) * (np.where(joint, 0.7, 1.0) * (1 - fade) + 0.965 * fade)
         # dirt towards the ground on facades
         low = np.flatnonzero(vertical & (xyz[:, 2] < 1.0) & ((pat == M.PLASTER) | (pat == M.BRICK)))
         shade[low] *= 0.85 + 0.15 * np.clip(xyz[low, 2], 0, 1)
@@ -224,7 +233,9 @@ class PhotoRenderer:
             xyz = eye + res["t_hit"][idx, None] * v
             nrm = res["normal"][idx]
             nrm *= np.where(np.einsum("ij,ij->i", nrm, v) > 0, -1.0, 1.0).astype(np.float32)[:, None]
-            alb = self.albedo(self.material[tri], xyz, nrm, v, tri)
+            cosang = np.abs(np.einsum("ij,ij->i", nrm, v))
+            fp = res["t_hit"][idx] / camera.fx / np.maximum(cosang, 0.15)
+            alb = self.albedo(self.material[tri], xyz, nrm, v, tri, fp)
             ndl = nrm @ self.sun
             lit = np.flatnonzero(ndl > 0.0)
             if self.shadows and len(lit):
