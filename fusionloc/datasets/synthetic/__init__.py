@@ -2,6 +2,14 @@
 photo-like images, masks, true poses and urban GNSS, written as a drive folder (fusionloc.datasets.drive).
 
     simulate_drive(out_dir, preset="canyon", frames=60, seed=0, width=616, height=514, rate_hz=2.0) -> Path
+
+Besides the drive folder proper (fusionloc.datasets.drive) a simulated drive holds the truth behind it:
+models/lod{2,3}.city.json (CityJSON copies of the CityGML models), gnss_truth.csv (t, error x/y/z, outlier,
+valid, hidden_sky per GNSS epoch, also the epochs without a fix) and camera_reference.tum (T_world_cam at the
+frame times); manifest meta names them and records preset, error model, stops, sun and sizes.
+
+Modules: city (description, LoD2/LoD3), world (true world), images (photo renderer), trajectory (drive and
+mount), gnss (urban error model), geom/materials (polygons, meshes, material codes).
 """
 
 from __future__ import annotations
