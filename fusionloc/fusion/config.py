@@ -93,7 +93,7 @@ class LmConfig(_Strict):
         "same model solved by fusion/sparse.py (vectorised, O(N)); auto: gtsam up to gtsam_max_states "
         "states and whenever the mount is self-calibrated, sparse above (GTSAM's Python custom factors "
         "cost O(N) per call inside its optimizers)")
-    gtsam_max_states: int = Field(1000, ge=1)
+    gtsam_max_states: int = Field(600, ge=1)
     max_iterations: int = Field(100, ge=1)
     relative_error_tol: float = Field(1e-5, gt=0)
     absolute_error_tol: float = Field(1e-6, gt=0)
