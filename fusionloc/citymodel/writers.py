@@ -185,8 +185,7 @@ def write_cityjson(path, buildings, crs: str | None = None, origin=None, scale: 
         objects[b.id] = obj
         for inst in b.installations:
             g = geometry([inst], b.lod, False)
-            g["semantics"]["surfaces"][0]["type"] = "BuildingInstallation"  # not a semantic surface type
-            del g["semantics"]  # CityJSON installations carry no boundary-surface semantics
+            del g["semantics"]  # an installation is its own city object; no boundary-surface semantics
             objects[inst.id] = {"type": "BuildingInstallation", "parents": [b.id], "geometry": [g]}
     lo, hi = _bbox(buildings)
     doc = {
