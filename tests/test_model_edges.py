@@ -165,3 +165,38 @@ def test_covariance_consistency_over_frames(scene):
         xi = se3_log(inv_T(res.T_world_cam) @ T)
         nees.append(float(xi @ np.linalg.solve(res.cov, xi)))
     assert 0.3 < np.mean(nees) < 40.0, nees
+
+
+def test_small_drive_through_the_frontend(small_drive):
+    """On the simulator's canyon drive (photo-like images with cars, trees, balconies; 320x256), through
+    ``localize_frame``: from priors 1 m / 1 deg off the LoD3 fixes are better than the priors, and a failed
+    frame is a failed MapFix with a reason."""
+    import cv2
+
+    from fusionloc.citymodel import load_city_model
+    from fusionloc.datasets.drive import load_drive
+    from fusionloc.frontend import localize_frame
+    from fusionloc.geometry import interpolate_poses
+    from fusionloc.matching.masks import read_building_mask
+
+    drive = load_drive(small_drive)
+    frames = drive.frames
+    T_cam = interpolate_poses(drive.reference.t, drive.reference.poses, np.array([f.t for f in frames])) \
+        @ drive.T_body_cam
+    vc = VirtualCamera(load_city_model(drive.model_path(3), lod=3, origin=drive.origin))
+    rng = np.random.default_rng(0)
+    errs = []
+    for i, fr in enumerate(frames):
+        img = cv2.cvtColor(cv2.imread(str(fr.image)), cv2.COLOR_BGR2RGB)
+        mask = read_building_mask(fr.mask) if fr.mask else None
+        Tp = perturb(T_cam[i], rng, 1.0, 1.0)
+        fix, rec = localize_frame(img, mask, vc, drive.camera, Tp, t=fr.t, lod=3, method="model_edges",
+                                  T_world_cam_true=T_cam[i])
+        if fix.ok:
+            assert np.all(np.isfinite(fix.cov)) and rec["sigma_pos"] is not None
+            errs.append(rec["pos_error"])
+        else:
+            assert fix.reason and rec["reason"] == fix.reason
+            errs.append(np.inf)
+    print("small_drive LoD3 errors from 1 m / 1 deg priors:", np.round(errs, 2))
+    assert np.median(errs) < 0.9, errs
