@@ -85,6 +85,10 @@ class Isam2Config(_Strict):
     relinearize_threshold: float = Field(0.01, gt=0)
     relinearize_skip: int = Field(1, ge=1)
     extra_updates: int = Field(1, ge=0, description="extra ISAM2.update() calls per frame (re-linearisation)")
+    lag_s: float | None = Field(30.0, gt=0, description="keep only the last lag_s seconds of states in iSAM2 "
+                                "(GTSAM's IncrementalFixedLagSmoother; older ones are marginalised, which does "
+                                "not change the causal estimate but keeps each update O(1)); None: keep all. "
+                                "With mount self-calibration all states are kept.")
 
 
 class LmConfig(_Strict):

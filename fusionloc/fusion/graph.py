@@ -169,12 +169,13 @@ def solve_isam2(tl: Timeline, T_body_cam: np.ndarray, cfg: FusionConfig, causal_
     params = gtsam.ISAM2Params()
     params.setRelinearizeThreshold(cfg.isam2.relinearize_threshold)
     params.relinearizeSkip = cfg.isam2.relinearize_skip
-    isam = gtsam.ISAM2(params)
     M = len(tl.times)
     states: list[State] = [None] * M
     cov = np.full((M, 6, 6), np.nan)
     calib = cfg.self_calibrate_mount and any(isinstance(m, MapFixMeasurement) for ms in tl.measurements
                                              for m in ms)
+    lagged = cfg.isam2.lag_s is not None and not calib
+    isam = gtsam.IncrementalFixedLagSmoother(cfg.isam2.lag_s, params) if lagged else gtsam.ISAM2(params)
     want_cov = np.zeros(M, bool)
     want_cov[tl.frame_state] = True
     started = False
@@ -211,7 +212,10 @@ def solve_isam2(tl: Timeline, T_body_cam: np.ndarray, cfg: FusionConfig, causal_
         values.insert(X(k), guess.pose)
         values.insert(V(k), guess.v)
         values.insert(W(k), guess.w)
-        isam.update(graph, values)
+        if lagged:
+            isam.update(graph, values, {X(k): tl.times[k], V(k): tl.times[k], W(k): tl.times[k]})
+        else:
+            isam.update(graph, values)
         for _ in range(cfg.isam2.extra_updates):
             isam.update()
         prev = State(isam.calculateEstimatePose3(X(k)).matrix(), isam.calculateEstimateVector(V(k)),
