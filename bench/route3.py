@@ -137,13 +137,17 @@ def run_frames(drive, vc, frames, priors, T_true, method: str, scale: float, cfg
     return recs
 
 
-def fixes_from(records: list[dict], method: str):
+def fixes_from(records: list[dict], method: str, forward_sigma_m: float = 0.0):
+    """MapFixes of the ok records; ``forward_sigma_m`` adds that std to the covariance along the camera's optical
+    axis (tangent index 5 = camera z: the along-street direction the LoD2 model leaves almost free)."""
     from fusionloc.types import MapFix
 
     out = []
     for r in records:
         if r.get("ok") and r.get("T_world_cam") is not None:
-            out.append(MapFix(t=float(r["t"]), T_world_cam=np.asarray(r["T_world_cam"]), cov=np.asarray(r["cov"]),
+            cov = np.array(r["cov"], float)
+            cov[5, 5] += forward_sigma_m ** 2
+            out.append(MapFix(t=float(r["t"]), T_world_cam=np.asarray(r["T_world_cam"]), cov=cov,
                               ok=True, method=method, lod=2, n_correspondences=int(r.get("n_correspondences", 0)),
                               n_inliers=int(r.get("n_inliers", 0)),
                               residual_rms_px=float(r.get("residual_rms_px") or np.nan)))
@@ -360,6 +364,8 @@ def main(argv=None) -> dict:
                     "fix's covariance in the fusion (config default: fusion.map_fix.model_error['2'])")
     ap.add_argument("--gnss-floor-given", type=float, default=None, help="fusion.gnss.sigma_floor_m for the GNSS "
                     "as given (the config's floor, 1 m by default, is meant for urban receivers, not the 5 cm track)")
+    ap.add_argument("--forward-sigma", type=float, default=0.0, help="fusion: add this std (m) to each map "
+                    "fix's covariance along the camera's optical axis (the along-street direction)")
     ap.add_argument("--reuse", type=Path, default=None, help="a JSON of an earlier run: take its per-frame records "
                     "(same model/prior/method) instead of running the frontend again (fusion settings only)")
     ap.add_argument("--diagnose", action="store_true", help="OBJ quantisation and OBJ vs CityGML offsets")
@@ -387,7 +393,7 @@ def main(argv=None) -> dict:
     res: dict = {"command": "bench/route3.py " + " ".join(argv if argv is not None else sys.argv[1:]),
                  "scale": a.scale, "frames": len(frames), "seed": a.seed, "sigma_m": a.sigma,
                  "single": {}, "fused": {}, "best_method": None, "records": {},
-                 "calibrate": a.calibrate, "calibration": {}, "single_cv": {},
+                 "calibrate": a.calibrate, "calibration": {}, "single_cv": {}, "forward_sigma_m": a.forward_sigma,
                  "map_fix_model_error_lod2": cfg.fusion.map_fix.error_for(2).model_dump(),
                  "gnss_sigma_floor_m": {"given": cfg_given.fusion.gnss.sigma_floor_m,
                                         "degraded": cfg.fusion.gnss.sigma_floor_m}}
@@ -435,7 +441,7 @@ def main(argv=None) -> dict:
                     "T_body_cam": T_bc}
                 res["single_cv"][key] = {m: cross_validated_errors(res["records"][key][m], T_true)
                                          for m in methods}
-            res["fused"][key] = fuse(drive, times, gnss, fixes_from(res["records"][key][best], best),
+            res["fused"][key] = fuse(drive, times, gnss, fixes_from(res["records"][key][best], best, a.forward_sigma),
                                      cfg.run.estimators, cfg_given if prior != "degraded" else cfg,
                                      T_body_cam=T_bc)
     print(frames_table(res))
