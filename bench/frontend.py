@@ -1,6 +1,6 @@
 """Benchmark + accuracy check of the ``model_edges`` frontend (render + match) on a synthetic canyon drive.
 
-    .venv/bin/python bench/frontend.py [--drive DIR | --frames 12 --seed 3] [--lods 3 2] [--scales 1 2]
+    .venv/bin/python bench/frontend.py [--drive DIR | --street | --frames 12 --seed 3] [--lods 3 2] [--scales 1 2]
                                        [--offset-m 5 --offset-deg 5] [--json FILE] [--overlay DIR]
 
 Without --drive a canyon drive (616x514) is simulated into a temporary folder (fusionloc.datasets.synthetic).
@@ -112,35 +112,93 @@ def run(drive_dir: Path, lods, scales, off_m, off_deg, max_frames, overlay_dir, 
                     sol = [(res.T_world_cam, (0, 255, 0))] if res.T_world_cam is not None else []
                     draw_overlay(overlay_dir / f"lod{lod}_frame{i:02d}.png", img, vc, cam, cfg,
                                  [(Tp, (255, 0, 0))] + sol)
-            ok = [r for r in rows if r["ok"]]
-            pe = np.array([r["pos_error"] for r in ok] + [np.inf] * (len(rows) - len(ok)))
-            re = np.array([r["rot_error_deg"] for r in ok] + [np.inf] * (len(rows) - len(ok)))
-
-            def med(k, rr=rows):
-                v = [r[k] for r in rr if k in r]
-                return float(np.median(v)) if v else float("nan")
-
-            summ = {
-                "frames": len(rows), "failures": len(rows) - len(ok),
-                "pos_error_median": float(np.median(pe)), "pos_error_p90": float(np.percentile(pe, 90, method="nearest")),
-                "rot_error_median_deg": float(np.median(re)), "frac_below_0.3m": float(np.mean(pe < 0.3)),
-                "nees_mean": float(np.mean([r["nees"] for r in ok])) if ok else float("nan"),
-                "nees_median": float(np.median([r["nees"] for r in ok])) if ok else float("nan"),
-                "seconds_median": {k: med(k) for k in ("render", "t_image_edges", "t_model_edges", "t_optimise",
-                                                       "t_rerender", "total", "cpu")},
-                "reasons": sorted({r["reason"] for r in rows if not r["ok"]}),
-            }
             key = f"LoD{lod}@{cam.width}x{cam.height}"
-            results[key] = {"summary": summ, "rows": rows}
-            s = summ["seconds_median"]
-            print(f"{key}: pos median {summ['pos_error_median']:.3f} m  p90 {summ['pos_error_p90']:.3f} m  "
-                  f"rot median {summ['rot_error_median_deg']:.3f} deg  <0.3 m {summ['frac_below_0.3m']:.0%}  "
-                  f"failed {summ['failures']}/{summ['frames']}  NEES mean {summ['nees_mean']:.1f} "
-                  f"median {summ['nees_median']:.1f}")
-            print(f"    seconds (median): render {s['render']:.3f}  image edges {s['t_image_edges']:.3f}  "
-                  f"model edges {s['t_model_edges']:.3f}  optimise {s['t_optimise']:.3f}  "
-                  f"re-render {s['t_rerender']:.3f}  total {s['total']:.3f}  (process CPU {s['cpu']:.3f})", flush=True)
+            results[key] = {"summary": _summary(rows), "rows": rows}
+            _print(key, results[key]["summary"])
     return results
+
+
+def run_street(lods, scales, n, off_m, off_deg, overlay_dir, seed, cfg_over) -> dict:
+    """The same on the tests' synthetic street (tests/test_model_edges_scene.py): exact LoD3 geometry, a
+    shaded photo with road, texture and noise, the building mask from the true render."""
+    sys.path.insert(0, str(ROOT / "tests"))
+    from test_model_edges_scene import camera, photo, street, true_pose, with_road
+
+    from fusionloc.matching.edges_config import ModelEdgesConfig
+    from fusionloc.matching.model_edges import ModelEdgesMatcher
+    from fusionloc.render import VirtualCamera
+
+    lod3 = street(True, seed=0)
+    vcw = VirtualCamera(with_road(lod3))
+    cfg = ModelEdgesConfig(**cfg_over)
+    M = ModelEdgesMatcher(cfg)
+    results = {}
+    for lod in lods:
+        vc = VirtualCamera(lod3 if lod == 3 else street(False, seed=0))
+        for scale in scales:
+            cam = camera(int(616 * scale), int(514 * scale))
+            rng = np.random.default_rng(seed)
+            rows = []
+            for i in range(n):
+                T = true_pose(20.0 + 7 * i, y=-1.5 + rng.uniform(-1, 1), yaw_deg=rng.uniform(-5, 5))
+                rw = vcw.render(cam, T)
+                img, mask = photo(rw, seed=i), rw.hit & (rw.building >= 0)
+                Tp = perturbed(T, rng, off_m, off_deg)
+                t0, c0 = time.perf_counter(), time.process_time()
+                render = vc.render(M.render_camera(cam), Tp)
+                t_render = time.perf_counter() - t0
+                res = M.match(img, mask, render, vc)
+                row = {"frame": i, "render": t_render, "total": time.perf_counter() - t0,
+                       "cpu": time.process_time() - c0, "ok": res.T_world_cam is not None,
+                       "reason": res.info.get("reason", ""),
+                       **{f"t_{k}": float(v) for k, v in res.info.get("seconds", {}).items()}}
+                if res.T_world_cam is not None:
+                    dp, dr = pose_error(res.T_world_cam, T)
+                    xi = se3_log(inv_T(res.T_world_cam) @ T)
+                    row.update(pos_error=dp, rot_error_deg=float(np.rad2deg(dr)),
+                               nees=float(xi @ np.linalg.solve(res.cov, xi)))
+                rows.append(row)
+                if overlay_dir is not None and i < 2 and scale == 1:
+                    overlay_dir.mkdir(parents=True, exist_ok=True)
+                    sol = [(res.T_world_cam, (0, 255, 0))] if res.T_world_cam is not None else []
+                    draw_overlay(overlay_dir / f"street_lod{lod}_frame{i:02d}.png", img, vc, cam, cfg,
+                                 [(Tp, (255, 0, 0))] + sol)
+            results[f"street LoD{lod}@{cam.width}x{cam.height}"] = {"summary": _summary(rows), "rows": rows}
+            _print(f"street LoD{lod}@{cam.width}x{cam.height}", results[f"street LoD{lod}@{cam.width}x{cam.height}"]["summary"])
+    return results
+
+
+def _summary(rows) -> dict:
+    ok = [r for r in rows if r["ok"]]
+    pe = np.array([r["pos_error"] for r in ok] + [np.inf] * (len(rows) - len(ok)))
+    re = np.array([r["rot_error_deg"] for r in ok] + [np.inf] * (len(rows) - len(ok)))
+
+    def med(k):
+        v = [r[k] for r in rows if k in r]
+        return float(np.median(v)) if v else float("nan")
+
+    return {
+        "frames": len(rows), "failures": len(rows) - len(ok),
+        "pos_error_median": float(np.median(pe)), "pos_error_p90": float(np.percentile(pe, 90, method="nearest")),
+        "rot_error_median_deg": float(np.median(re)), "frac_below_0.3m": float(np.mean(pe < 0.3)),
+        "nees_mean": float(np.mean([r["nees"] for r in ok])) if ok else float("nan"),
+        "nees_median": float(np.median([r["nees"] for r in ok])) if ok else float("nan"),
+        "seconds_median": {k: med(k) for k in ("render", "t_image_edges", "t_model_edges", "t_optimise",
+                                               "t_rerender", "total", "cpu")},
+        "reasons": sorted({r["reason"] for r in rows if not r["ok"]}),
+    }
+
+
+def _print(key, summ):
+    s = summ["seconds_median"]
+    print(f"{key}: pos median {summ['pos_error_median']:.3f} m  p90 {summ['pos_error_p90']:.3f} m  "
+          f"rot median {summ['rot_error_median_deg']:.3f} deg  <0.3 m {summ['frac_below_0.3m']:.0%}  "
+          f"failed {summ['failures']}/{summ['frames']}  NEES mean {summ['nees_mean']:.1f} "
+          f"median {summ['nees_median']:.1f}")
+    print(f"    seconds (median): render {s['render']:.3f}  image edges {s.get('t_image_edges', 0):.3f}  "
+          f"model edges {s.get('t_model_edges', 0):.3f}  optimise {s.get('t_optimise', 0):.3f}  "
+          f"re-render {s.get('t_rerender', 0):.3f}  total {s['total']:.3f}  (process CPU {s['cpu']:.3f})",
+          flush=True)
 
 
 def main(argv=None):
@@ -155,7 +213,14 @@ def main(argv=None):
     ap.add_argument("--overlay", type=Path, default=None, help="write overlay PNGs of the first frames here")
     ap.add_argument("--cfg", type=str, default="{}", help="ModelEdgesConfig overrides as JSON")
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--street", action="store_true", help="use the tests' synthetic street instead of a drive")
     a = ap.parse_args(argv)
+    scales = [int(s) if float(s).is_integer() else s for s in a.scales]
+    if a.street:
+        res = run_street(a.lods, scales, a.frames, a.offset_m, a.offset_deg, a.overlay, a.seed, json.loads(a.cfg))
+        if a.json:
+            a.json.write_text(json.dumps(res, indent=1, default=float))
+        return
     with tempfile.TemporaryDirectory() as tmp:
         drive = a.drive
         if drive is None:
@@ -163,7 +228,7 @@ def main(argv=None):
 
             drive = simulate_drive(Path(tmp) / "canyon", preset="canyon", frames=a.frames, seed=a.seed,
                                    width=616, height=514, rate_hz=1.0, workers=1)
-        res = run(drive, a.lods, [int(s) if float(s).is_integer() else s for s in a.scales], a.offset_m,
+        res = run(drive, a.lods, scales, a.offset_m,
                   a.offset_deg, a.frames, a.overlay, a.seed, json.loads(a.cfg))
     if a.json:
         a.json.write_text(json.dumps(res, indent=1, default=float))

@@ -99,6 +99,10 @@ class ModelEdgesConfig(BaseModel):
         "off along its whole length): the covariance is inflated by max(1, this / sample spacing), both in px of "
         "the finest working level; calibrated on synthetic streets for NEES ~ 6")
 
+    rival_cost_ratio: float = Field(1.1, ge=1.0, description="a distinct final candidate whose cost is within "
+                                    "this factor of the best one is a rival: the pose difference is added to "
+                                    "the covariance (ambiguity made visible instead of a confident wrong fix)")
+
     @field_validator("edge_kinds", "coarse_edge_kinds")
     @classmethod
     def _kinds(cls, v):

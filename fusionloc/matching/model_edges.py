@@ -546,6 +546,11 @@ class ModelEdgesMatcher:
             if j >= 1:
                 cands = cands[:max(1, cfg.search_keep)]
         cost, T, self.trace = cands[0]
+        # rival solutions: distinct candidates whose finest-level cost is close to the best one's (repetitive
+        # facades, a street that looks alike along its length); their spread goes into the covariance
+        rivals = [se3_log(inv_T(T) @ Tc) for c, Tc, _ in cands[1:]
+                  if c <= cfg.rival_cost_ratio * cost and np.linalg.norm(Tc[:3, 3] - T[:3, 3]) > 0.2]
+        info["rivals"] = len(rivals)
         renders = 0
         final_lvs = order[-1:]
         for _ in range(cfg.rerenders if vc is not None else 0):
@@ -602,6 +607,8 @@ class ModelEdgesMatcher:
         s = {"aposteriori": sigma0_sq, "apriori": 1.0, "max": max(1.0, sigma0_sq)}[cfg.covariance_scale]
         inflation = max(1.0, cfg.correlation_length_px / max(me.spacing_px * sx, 1e-9))
         cov = s * inflation * Qxx
+        for xi in rivals:  # a two-point mixture around the solution: its second moment
+            cov = cov + np.outer(xi, xi)
         cov = 0.5 * (cov + cov.T)
         info.update(sigma0=float(np.sqrt(sigma0_sq)), cov_inflation=inflation, spacing_px=me.spacing_px)
 
