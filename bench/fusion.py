@@ -3,8 +3,9 @@
     .venv/bin/python bench/fusion.py [--frames 1000 5000 10000] [--solver auto|gtsam|sparse]
 
 Simulated drive (fusionloc.fusion.simulate): 2 Hz frames, a map fix on 80 % of them, one GNSS fix per
-frame 0.1 s after it (so the graph has two states per frame; ``--gnss-offset 0``: one).  Peak memory: tracemalloc's peak of the
-solve (Python + numpy allocations) and the process's max RSS (includes GTSAM's C++ heap)."""
+frame 0.1 s after it (so the graph has two states per frame; ``--gnss-offset 0``: one).  Peak memory:
+tracemalloc's peak of the solve (Python + numpy allocations) and the process's max RSS (includes GTSAM's
+C++ heap and the simulation)."""
 
 from __future__ import annotations
 
@@ -29,7 +30,8 @@ def bench(frames: int, solver: str, gnss_offset: float = 0.1) -> dict:
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
     e = errors(tr, d.reference)
-    return {"frames": frames, "states": frames * (2 if gnss_offset else 1), "wall_s": wall, "cpu_s": cpu, "peak_traced_mb": peak / 2**20,
+    return {"frames": frames, "states": frames * (2 if gnss_offset else 1), "wall_s": wall, "cpu_s": cpu,
+            "peak_traced_mb": peak / 2**20,
             "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
             "h_median_m": float(np.median(e["h"])), "nees6": float(np.mean(e["nees6"]))}
 
