@@ -65,9 +65,13 @@ def test_model_edges_fixes_every_frame_metre_level(fixes):
     assert all(r["ok"] for r in recs), [r["reason"] for r in recs]
     pos = np.array([r["pos_error"] for r in recs])
     rot = np.array([r["rot_error_deg"] for r in recs])
-    # measured (2 cores, 616x514): median 2.8 m, max 3.2 m, rotation median 1.8 deg; the paper's code: 42 m+
+    # measured (2 cores, 616x514, 15:35 UTC code): median 2.6 m, max 2.9 m, rotation median 1.4 deg (max 3.3);
+    # the paper's code: 42-104 m median
     assert np.median(pos) < 4.0 and pos.max() < 6.0, pos
     assert np.median(rot) < 3.5 and rot.max() < 5.0, rot
+    # the stated sigma is far below the error (0.05-0.26 m vs 2-5 m): see the README, fusion must not trust it
+    sig = np.array([r["sigma_pos"] for r in recs])
+    assert np.all(np.isfinite(sig))
     # the covariance is a real 6x6 one (the fusion weights the fix by it)
     for f in mfixes:
         assert np.all(np.isfinite(f.cov)) and np.all(np.linalg.eigvalsh(f.cov) > 0)
