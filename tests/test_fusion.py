@@ -77,19 +77,18 @@ def test_robust_graph_survives_outliers(lod2):
 
 @pytest.mark.parametrize("axis", [(0.0, 0.0, 1.0), (0.0, 1.0, 0.0)], ids=["yaw", "pitch"])
 def test_mount_self_calibration(axis):
+    from fusionloc.fusion import calibrate_mount
+
     d = simulate_drive(frames=200, seed=2, lod=3, mount_error_deg=1.0, mount_axis_body=axis, gnss_time_offset=0)
-    cfg = FusionConfig(self_calibrate_mount=True)
-    tl = build_timeline(d.frame_times, build_measurements(d.gnss, d.map_fixes, d.T_body_cam, d.lever_arm, cfg),
-                        cfg.time_tolerance, cfg.motion.nonholonomic_sigma)
-    res = solve_batch(tl, d.T_body_cam, cfg, covariance_of=[0])
+    T_est, T_cov = calibrate_mount(d.frame_times, d.gnss, d.map_fixes, d.T_body_cam, d.lever_arm, FusionConfig())
     err0 = np.rad2deg(so3_log(d.T_body_cam[:3, :3] @ d.T_body_cam_true[:3, :3].T))
-    err = np.rad2deg(so3_log(res.T_body_cam[:3, :3] @ d.T_body_cam_true[:3, :3].T))  # body axes
+    err = np.rad2deg(so3_log(T_est[:3, :3] @ d.T_body_cam_true[:3, :3].T))  # body axes
     assert np.linalg.norm(err0) == pytest.approx(1.0)
     # yaw and pitch follow from the driven track (no side slip); roll needs gravity, which we do not have
     assert np.all(np.abs(err[1:]) < 0.1), err
     # the mount's covariance is in camera axes (right perturbation); in body axes roll is x
-    R_bc = res.T_body_cam[:3, :3]
-    sig = np.rad2deg(np.sqrt(np.diag(R_bc @ res.T_body_cam_cov[:3, :3] @ R_bc.T)))
+    R_bc = T_est[:3, :3]
+    sig = np.rad2deg(np.sqrt(np.diag(R_bc @ T_cov[:3, :3] @ R_bc.T)))
     assert np.all(sig[1:] < 0.15)  # yaw, pitch: well determined, and it says so
     assert sig[0] > 0.5 and abs(err[0]) < 3 * sig[0], (err, sig)  # roll: it knows it does not know
 

@@ -21,7 +21,7 @@ from fusionloc.types import GnssFix, MapFix, Trajectory
 
 ESTIMATORS = ("gnss", "ekf", "isam2", "batch")
 
-__all__ = ["ESTIMATORS", "FusionConfig", "run_estimator", "CausalPredictor", "IteratedEKF", "CausalEkf",
+__all__ = ["ESTIMATORS", "FusionConfig", "run_estimator", "CausalPredictor", "calibrate_mount", "IteratedEKF", "CausalEkf",
            "solve_batch", "solve_batch_sparse", "solve_isam2", "run_ekf", "GraphResult", "Timeline", "build_timeline",
            "build_measurements", "initial_states", "CausalInitializer"]
 
@@ -76,6 +76,23 @@ def run_estimator(name: str, frame_times: np.ndarray, gnss: list[GnssFix], map_f
     idx = tl.frame_state
     poses = np.array([states[i].T for i in idx])
     return Trajectory(frame_times, poses, None if cov is None else np.asarray(cov)[idx], name=name)
+
+
+def calibrate_mount(frame_times: np.ndarray, gnss: list[GnssFix], map_fixes: list[MapFix], T_body_cam: np.ndarray,
+                    lever_arm: np.ndarray, cfg: FusionConfig | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Self-calibrated T_body_cam (4,4) and its covariance (6,6, [rot, trans] in camera axes, right
+    perturbation) from the batch smoother with one mount variable shared by every map fix.
+
+    Yaw and pitch of the mount follow from the driven track (no side slip); roll and the mount's position
+    are only as good as their priors (``mount_prior_sigma_*``) unless the lever arms make them visible:
+    the covariance says which."""
+    cfg = (cfg or FusionConfig()).model_copy(update={"self_calibrate_mount": True})
+    meas = build_measurements(gnss, [f for f in map_fixes if f.ok], T_body_cam, lever_arm, cfg)
+    if not any(isinstance(m, MapFixMeasurement) for m in meas):
+        raise InputError("map_fixes", "mount calibration needs map fixes")
+    tl = build_timeline(np.asarray(frame_times, float), meas, cfg.time_tolerance, cfg.motion.nonholonomic_sigma)
+    res = solve_batch(tl, T_body_cam, cfg, covariance_of=tl.frame_state[:1])
+    return res.T_body_cam, res.T_body_cam_cov
 
 
 class CausalPredictor:
