@@ -317,6 +317,29 @@ def frames_table(res: dict) -> str:
     return "\n".join(lines)
 
 
+def per_frame_table(res: dict) -> str:
+    """The best matcher's fixes frame by frame: prior error, fix error and its offset in the body frame."""
+    m = res["best_method"]
+    lines = []
+    for key, per in res["records"].items():
+        recs = per.get(m)
+        if not recs:
+            continue
+        cv = (res.get("single_cv", {}).get(key) or {}).get(m)
+        lines.append(f"\n### {METHOD_LABEL.get(m, m)} frame by frame — {key}\n")
+        lines.append("| frame | prior error | fix 3D error | along | across (left) | up | rot. error |"
+                     + (" calibrated (2-fold) |" if cv else "") + " reason |")
+        lines.append("| --- | --- | --- | --- | --- | --- | --- |" + (" --- |" if cv else "") + " --- |")
+        for k, r in enumerate(recs):
+            off = r.get("offset_body") or [None] * 3
+            row = (f"| {r.get('frame')} | {_f(r.get('prior_pos_error'))} m | {_f(r.get('pos_error'))} m | "
+                   f"{_f(off[0])} | {_f(off[1])} | {_f(off[2])} | {_f(r.get('rot_error_deg'))}° |")
+            if cv:
+                row += f" {_f(cv['pos_error'][k])} m |"
+            lines.append(row + f" {r.get('reason') or ''} |")
+    return "\n".join(lines)
+
+
 def fused_table(res: dict) -> str:
     lines = []
     for key, per in res["fused"].items():
@@ -366,6 +389,8 @@ def main(argv=None) -> dict:
                     "as given (the config's floor, 1 m by default, is meant for urban receivers, not the 5 cm track)")
     ap.add_argument("--forward-sigma", type=float, default=0.0, help="fusion: add this std (m) to each map "
                     "fix's covariance along the camera's optical axis (the along-street direction)")
+    ap.add_argument("--prior-shift", type=float, default=0.0, help="diagnosis: move every prior this far along "
+                    "the track (m, body x); e.g. -4.62 = the lever arm read in the x-back frame of the mount angles")
     ap.add_argument("--reuse", type=Path, default=None, help="a JSON of an earlier run: take its per-frame records "
                     "(same model/prior/method) instead of running the frontend again (fusion settings only)")
     ap.add_argument("--diagnose", action="store_true", help="OBJ quantisation and OBJ vs CityGML offsets")
@@ -394,6 +419,7 @@ def main(argv=None) -> dict:
                  "scale": a.scale, "frames": len(frames), "seed": a.seed, "sigma_m": a.sigma,
                  "single": {}, "fused": {}, "best_method": None, "records": {},
                  "calibrate": a.calibrate, "calibration": {}, "single_cv": {}, "forward_sigma_m": a.forward_sigma,
+                 "prior_shift_m": a.prior_shift,
                  "map_fix_model_error_lod2": cfg.fusion.map_fix.error_for(2).model_dump(),
                  "gnss_sigma_floor_m": {"given": cfg_given.fusion.gnss.sigma_floor_m,
                                         "degraded": cfg.fusion.gnss.sigma_floor_m}}
@@ -416,6 +442,9 @@ def main(argv=None) -> dict:
             gnss = gnss_for(drive, "given" if prior == "reference" else prior, a.sigma, a.seed, sky_vc)
             priors = (T_ref_cam.copy() if prior == "reference"
                       else gnss_priors(drive, times, gnss, cfg.fusion, T_body_cam=T_bc))
+            if a.prior_shift:  # start the matcher this far along the track (body x) from the prior
+                T_ref_body = T_ref_cam @ np.linalg.inv(T_bc)
+                priors[:, :3, 3] += a.prior_shift * T_ref_body[:, :3, 0]
             key = f"{model}/{prior}"
             res["single"][key], res["records"][key] = {}, {}
             for m in methods:
@@ -445,6 +474,7 @@ def main(argv=None) -> dict:
                                      cfg.run.estimators, cfg_given if prior != "degraded" else cfg,
                                      T_body_cam=T_bc)
     print(frames_table(res))
+    print(per_frame_table(res))
     print(fused_table(res))
     if a.diagnose:
         print("\nOBJ quantisation:", json.dumps(res["obj_quantisation"]))
