@@ -27,6 +27,8 @@ class ModelEdgesConfig(BaseModel):
 
     # --- image edges
     edge_detector: Literal["canny", "gradient"] = "canny"
+    clahe_clip: float = Field(0.0, ge=0, description="contrast-limited histogram equalisation before edge "
+                              "detection (clip limit; 0 = off)")
     canny_low: float = Field(40.0, gt=0, description="Canny hysteresis low threshold (on the blurred grey image)")
     canny_high: float = Field(100.0, gt=0, description="Canny hysteresis high threshold")
     gradient_threshold: float = Field(30.0, gt=0, description="gradient magnitude threshold for 'gradient'")

@@ -181,6 +181,9 @@ class EdgeLevel:
 def _image_edge_level(grey: np.ndarray, mask: np.ndarray | None, camera: CameraModel, cfg: ModelEdgesConfig,
                       mask_only: bool) -> EdgeLevel:
     g = grey
+    if cfg.clahe_clip > 0:  # local contrast: windows in a shaded facade are as visible as in a sunlit one
+        tiles = max(2, int(round(g.shape[1] / 80)))
+        g = cv2.createCLAHE(clipLimit=cfg.clahe_clip, tileGridSize=(tiles, tiles)).apply(g)
     if cfg.blur_sigma_px > 0:
         g = cv2.GaussianBlur(g, (0, 0), cfg.blur_sigma_px)
     gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3)
