@@ -14,7 +14,7 @@ import numpy as np
 
 from fusionloc.datasets.synthetic import materials as M
 from fusionloc.datasets.synthetic.city import SIDEWALK_Z, Z_UP, CitySpec, _Facade, building_geometry, perturbed
-from fusionloc.datasets.synthetic.geom import MeshBuilder, box_rings, cylinder_rings, oriented, quad
+from fusionloc.datasets.synthetic.geom import MeshBuilder, box_rings, cylinder_rings, oriented
 from fusionloc.types import SemanticMesh
 from fusionloc.types import SurfaceClass as SC
 
@@ -120,6 +120,18 @@ def _sign(mb, base, towards):
                  SC.POLE, M.mat(M.SIGN, 0))
 
 
+def _traffic_light(mb, base, towards):
+    """A pole with a three-lamp head facing ``towards`` (2D unit vector)."""
+    mb.add_rings(cylinder_rings(base, 0.07, 3.2, n=6), SC.POLE, M.mat(M.METAL, 1))
+    t = np.array([*towards, 0.0])
+    R = np.column_stack([np.cross(Z_UP, t), t, Z_UP])
+    head = np.asarray(base, float) + [0, 0, 3.6] + 0.05 * t
+    mb.add_rings(box_rings(head, [0.17, 0.12, 0.45], R), SC.POLE, M.mat(M.METAL, 1))
+    for k, dz in enumerate((0.28, 0.0, -0.28)):  # red, amber, green lenses
+        lens = head + t * 0.125 + [0, 0, dz]
+        mb.add_rings(box_rings(lens, [0.09, 0.01, 0.09], R), SC.POLE, M.mat(M.SIGN, 1 if k == 0 else 2))
+
+
 def _bench(mb, base, heading):
     R = np.array([[np.cos(heading), -np.sin(heading), 0], [np.sin(heading), np.cos(heading), 0], [0, 0, 1.0]])
     b = np.asarray(base, float)
@@ -199,8 +211,13 @@ def build_true_world(spec: CitySpec, seed: int = 0, s_range: tuple[float, float]
     for si in inter:  # stop lines
         for sgn, s_stop in ((-1, si - cross_half - 1.5), (1, si + cross_half + 1.5)):
             if s0 < s_stop < s1:
-                lo, hi = sorted((0.0, sgn * -nl * lw))
+                lo, hi = sorted((0.0, sgn * nl * lw))  # our lanes (right) before, the oncoming ones after
                 _strip(mb, route, s_stop - 0.25, s_stop + 0.25, lo, hi, 0.004, SC.ROAD, M.mat(M.MARKING, 0))
+            # a traffic light at the kerb next to the stop line, facing the traffic that stops there
+            p, t, n = route.frame(s_stop)
+            base = [*(p + sgn * (hr + 0.5) * n), SIDEWALK_Z]
+            if s0 < s_stop < s1:
+                _traffic_light(mb, base, sgn * t)
     for side in (-1, 1):
         for a, b_ in free:
             lo, hi = sorted((side * hr, side * (bl + cfg.setback[1] + 0.5 if not cfg.square else bl)))
