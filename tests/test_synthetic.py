@@ -318,3 +318,20 @@ def test_distorted_camera_images_match_the_model(tmp_path):
     r = vc.render(drive.camera, drive.reference.poses[k] @ drive.T_body_cam)
     mask = np.all(cv2.imread(str(drive.frames[1].mask))[..., ::-1] == (70, 70, 70), axis=2)
     assert (mask & r.hit).sum() / (mask | r.hit).sum() > 0.8
+
+
+def test_simulate_command_writes_a_drive_and_rejects_unknown_presets(tmp_path):
+    import subprocess
+    import sys
+
+    out = tmp_path / "cli"
+    res = subprocess.run([sys.executable, "-m", "fusionloc", "simulate", "--preset", "square", "--frames", "3",
+                          "--width", "64", "--height", "48", "--seed", "2", "--out", str(out)],
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert "GNSS:" in res.stdout and (out / "manifest.json").is_file()
+    assert len(load_drive(out).frames) == 3
+    bad = subprocess.run([sys.executable, "-m", "fusionloc", "simulate", "--preset", "nowhere", "--out",
+                          str(tmp_path / "bad")], capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2
+    assert bad.stderr.strip().count("\n") == 0 and "unknown preset 'nowhere'" in bad.stderr
