@@ -179,7 +179,7 @@ class PhotoRenderer:
             self._prep = {camera: prep}
         return prep
 
-    def _shadowed(self, lit, idx, hit_all, xyz, nrm, ndl, H, W) -> np.ndarray:
+    def _shadowed(self, lit, idx, hit_all, xyz, nrm, ndl, H, W, res, d, eye) -> np.ndarray:
         """(len(lit),) bool: the sun is hidden from these hit points (occlusion rays towards the sun).
 
         Above ``shadow_full_res_max_width`` the rays go from every second pixel in both directions and the
@@ -187,17 +187,18 @@ class PhotoRenderer:
         if W <= self.shadow_full_res_max_width:
             o = xyz[lit] + nrm[lit] * 0.03
             return self.vc.occluded(o, np.broadcast_to(self.sun, o.shape))
-        pos = np.cumsum(hit_all, dtype=np.int64) - 1  # pixel -> index into the hit arrays
-        sub = np.arange(0, H, 2)[:, None] * W + np.arange(0, W, 2)[None, :]
-        sub_hit = hit_all[sub]
-        k = pos[sub[sub_hit]]
-        ok = ndl[k] > 0
-        k = k[ok]
-        occ_sub = np.zeros(sub.shape, bool)
-        rows, cols = np.nonzero(sub_hit)
-        o = xyz[k] + nrm[k] * 0.03
-        occ_sub[rows[ok], cols[ok]] = self.vc.occluded(o, np.broadcast_to(self.sun, o.shape))
-        occ = np.repeat(np.repeat(occ_sub, 2, axis=0), 2, axis=1)[:H, :W].ravel()
+        sub = (np.arange(0, H, 2)[:, None] * W + np.arange(0, W, 2)[None, :]).ravel()
+        sub = sub[hit_all[sub]]
+        n = res["normal"][sub]
+        dv = d[sub]
+        n *= np.where(np.einsum("ij,ij->i", n, dv) > 0, -1.0, 1.0).astype(np.float32)[:, None]
+        up = n @ self.sun > 0
+        sub, n, dv = sub[up], n[up], dv[up]
+        o = eye + res["t_hit"][sub, None] * dv + n * 0.03
+        occ_full = np.zeros(H * W, bool)
+        occ_full[sub] = self.vc.occluded(o, np.broadcast_to(self.sun, o.shape))
+        blocks = occ_full.reshape(H, W)[::2, ::2]
+        occ = np.repeat(np.repeat(blocks, 2, axis=0), 2, axis=1)[:H, :W].ravel()
         return occ[idx[lit]]
 
     def exposure_for(self, mean_linear: float, jitter: float) -> float:
@@ -232,14 +233,14 @@ class PhotoRenderer:
             v = d[idx]
             xyz = eye + res["t_hit"][idx, None] * v
             nrm = res["normal"][idx]
-            nrm *= np.where(np.einsum("ij,ij->i", nrm, v) > 0, -1.0, 1.0).astype(np.float32)[:, None]
-            cosang = np.abs(np.einsum("ij,ij->i", nrm, v))
-            fp = res["t_hit"][idx] / camera.fx / np.maximum(cosang, 0.15)
+            nv = np.einsum("ij,ij->i", nrm, v)
+            nrm *= np.where(nv > 0, -1.0, 1.0).astype(np.float32)[:, None]  # face the camera
+            fp = res["t_hit"][idx] / camera.fx / np.maximum(np.abs(nv), 0.15)
             alb = self.albedo(self.material[tri], xyz, nrm, v, tri, fp)
             ndl = nrm @ self.sun
             lit = np.flatnonzero(ndl > 0.0)
             if self.shadows and len(lit):
-                lit = lit[~self._shadowed(lit, idx, hit_all, xyz, nrm, ndl, H, W)]
+                lit = lit[~self._shadowed(lit, idx, hit_all, xyz, nrm, ndl, H, W, res, d, eye)]
             sun = np.zeros(len(tri), np.float32)
             sun[lit] = ndl[lit]
             amb = 0.42 + 0.18 * nrm[:, 2]
