@@ -59,6 +59,7 @@ class CityConfig(BaseModel):
     trees: float = 0.03          # trees per metre of sidewalk
     parked_cars: float = 0.06    # cars per metre of parking strip
     poles: float = 1 / 30.0      # street lights per metre
+    traffic_lights: bool = False  # at the stop lines (off: the shared test drives predate them)
     square: bool = False         # open square: large setback, sparse buildings, trees on the plaza
 
 

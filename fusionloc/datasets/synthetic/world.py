@@ -216,7 +216,7 @@ def build_true_world(spec: CitySpec, seed: int = 0, s_range: tuple[float, float]
             # a traffic light at the kerb next to the stop line, facing the traffic that stops there
             p, t, n = route.frame(s_stop)
             base = [*(p + sgn * (hr + 0.5) * n), SIDEWALK_Z]
-            if s0 < s_stop < s1:
+            if cfg.traffic_lights and s0 < s_stop < s1:
                 _traffic_light(mb, base, sgn * t)
     for side in (-1, 1):
         for a, b_ in free:
