@@ -313,7 +313,8 @@ def solve_batch_sparse(tl: Timeline, cfg: FusionConfig, init: list[State] | None
                     lam *= 10
                     continue
                 Tn, vn, wn = _retract(T, v, w, delta)
-                cost_n = prob.evaluate(Tn, vn, wn, jacobians=False)[0]
+                # with Jacobians: a step is accepted far more often than not, so this saves an evaluation
+                cost_n, Dn, En, gn = prob.evaluate(Tn, vn, wn)
                 if cost_n < cost:
                     improved = True
                     break
@@ -324,7 +325,7 @@ def solve_batch_sparse(tl: Timeline, cfg: FusionConfig, init: list[State] | None
             rel = dec / max(cost, 1e-300)
             T, v, w = Tn, vn, wn
             lam = max(lam / 10, 1e-12)
-            cost, Dg, Eu, gr = prob.evaluate(T, v, w)
+            cost, Dg, Eu, gr = cost_n, Dn, En, gn
             if rel < cfg.lm.relative_error_tol or dec < cfg.lm.absolute_error_tol:
                 break
     cov = _marginals(Dg, Eu)[:, :6, :6] if cfg.covariance else None
