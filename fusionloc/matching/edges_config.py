@@ -74,6 +74,8 @@ class ModelEdgesConfig(BaseModel):
     search_lateral: bool = Field(False, description="shift sideways too (a grid of starts; sideways is usually "
                                  "well constrained by the facades and the mask)")
     search_keep: int = Field(2, ge=1, description="best coarse candidates carried through the finer levels")
+    local_candidate: bool = Field(True, description="also refine the prior on the finest level alone and keep "
+                                  "it if its cost is the lowest")
     iterations: int = Field(12, ge=1, description="Levenberg-Marquardt iterations on the finest level")
     coarse_iterations: int = Field(8, ge=1, description="... and on each coarser level (per start)")
     convergence_rad: float = Field(1e-5, gt=0, description="stop a level when the rotation step is below this ...")

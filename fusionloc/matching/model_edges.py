@@ -548,6 +548,12 @@ class ModelEdgesMatcher:
             cands = sorted(nxt, key=lambda c: c[0])
             if j >= 1:
                 cands = cands[:max(1, cfg.search_keep)]
+        if cfg.local_candidate and len(order) > 1:
+            # the prior refined on the finest level only: wins when the prior is already good (the coarse
+            # levels can be pulled away by occluders that a photo has and the model lacks)
+            tr = [(-1, T_prior.copy())]
+            T_l, c_l = run(T_prior.copy(), order[-1:], edges_prior, tr)
+            cands = sorted(cands + [(c_l, T_l, tr)], key=lambda c: c[0])
         cost, T, self.trace = cands[0]
         # rival solutions: distinct candidates whose finest-level cost is close to the best one's (repetitive
         # facades, a street that looks alike along its length); their spread goes into the covariance
