@@ -242,7 +242,12 @@ class CausalInitializer:
         cov = np.diag(np.r_[np.full(3, np.pi ** 2), np.full(3, 1e6)])
         if not self.gnss:
             return State(np.eye(4), np.zeros(3)), cov
-        R = Rotation.from_euler("z", self._last_yaw).as_matrix()
+        yaw = self._last_yaw
+        if len(self.gnss) >= 2:  # a short track still beats a fixed guess once it exceeds the noise
+            d = self.gnss[-1].z[:2] - self.gnss[0].z[:2]
+            if np.hypot(*d) > 2 * np.sqrt(np.diag(self.gnss[-1].R)[:2].mean()):
+                yaw = float(np.arctan2(d[1], d[0]))
+        R = Rotation.from_euler("z", yaw).as_matrix()
         g = self.gnss[-1]
         lever = float(np.linalg.norm(g.lever_arm))
         cov[3:, 3:] = R.T @ (g.R + np.eye(3) * lever ** 2) @ R
