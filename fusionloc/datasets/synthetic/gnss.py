@@ -27,7 +27,7 @@ class GnssErrorModel(BaseModel):
     sigma_white_h: float = 0.3
     sigma_white_v: float = 0.6
     sigma_mp_open: float = 0.4         # multipath bias under open sky
-    sigma_mp_blocked: float = 5.0      # ... with the whole sky hidden (linear in between)
+    sigma_mp_blocked: float = 8.0      # ... with the whole sky hidden (linear in between)
     mp_vertical_factor: float = 1.6
     tau_s: float = 30.0                # Gauss-Markov correlation time (10-60 s)
     nlos_prob_open: float = 0.0        # outlier probability per fix under open sky
