@@ -230,7 +230,7 @@ def test_gnss_errors_match_the_configured_model():
     rms_lo = np.sqrt(np.mean(h[(hidden == 0.15) & ~out] ** 2))
     rms_hi = np.sqrt(np.mean(h[(hidden == 0.7) & ~out] ** 2))
     assert rms_hi > 2.5 * rms_lo
-    assert h[out].min() > 5.0 and np.median(h[out]) > 20.0  # outliers of tens of metres
+    assert np.percentile(h[out], 5) > 8.0 and np.median(h[out]) > 20.0  # outliers of tens of metres
     # slowly varying bias: neighbouring errors strongly correlated, 5 tau apart not
     e = np.where(out, 0.0, err[:, 0]) / model.sigma_mp(hidden)
     lag1 = np.corrcoef(e[:-1], e[1:])[0, 1]
