@@ -19,8 +19,17 @@ coordinates), the OBJ vs CityGML vertex offsets, and the mean fix-minus-referenc
 Runs on the CPU; the frontend works at ``--scale`` of the full 2464 x 2056 images (0.25 = 616 x 514, the
 matchers' working resolution).  Example::
 
-    .venv/bin/python bench/route3.py --json logs/bench_route3.json
-    .venv/bin/python bench/route3.py --methods model_edges --models obj --priors given --frames 8
+    # the README's Route 3 tables (about 6 min on 2 busy cores)
+    .venv/bin/python bench/route3.py --diagnose --calibrate --gnss-floor-given 0.05 --json logs/bench/route3.json
+    # the same tables again from the stored frames (fusion settings only), e.g. another map-fix model error
+    .venv/bin/python bench/route3.py --calibrate --reuse logs/bench/route3.json --gnss-floor-given 0.05
+    # along-track start dependence: start every fix 4.62 m behind the reference camera
+    .venv/bin/python bench/route3.py --methods model_edges --models obj --priors reference --prior-shift -4.62
+
+The mount calibration (``--calibrate``) takes the median offset of the fixes from the reference camera as a
+constant correction.  On Route 3 that offset is mostly the matcher's along-street drift (it depends on where the
+matcher starts, see ``--prior-shift``), so the calibrated figures measure how repeatable the fixes are, not the
+lever arm.
 """
 
 from __future__ import annotations
