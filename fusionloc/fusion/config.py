@@ -116,6 +116,10 @@ class EkfConfig(_Strict):
     gate_map_fix: bool = True
     gate_warmup: int = Field(3, ge=0, description="the first N measurements are never gated (the state "
                              "is still uninformed)")
+    gate_reset_after: int = Field(
+        4, ge=1, description="after this many consecutive rejected GNSS fixes the filter's position "
+        "uncertainty is inflated to the innovation and the fix is taken: an over-confident state (e.g. after "
+        "wrong map fixes) must not lock out the GNSS that would correct it")
 
 
 class FusionConfig(_Strict):

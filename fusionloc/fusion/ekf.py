@@ -34,6 +34,8 @@ class IteratedEKF(ExtendedKalmanFilter):
         self.t = float(t)
         self.n_updates = 0
         self.n_rejected = 0
+        self.gnss_rejected_in_row = 0
+        self.n_gate_resets = 0
         self.last_nis = float("nan")
 
     def predict_to(self, t: float) -> None:
@@ -72,8 +74,22 @@ class IteratedEKF(ExtendedKalmanFilter):
             if it == 0:
                 self.last_nis = float(r @ np.linalg.solve(S, r))
                 if self._gated(m) and self.last_nis > chi2.ppf(self.cfg.ekf.gate_probability, len(r)):
-                    self.n_rejected += 1
-                    return False
+                    if not isinstance(m, GnssMeasurement):
+                        self.n_rejected += 1
+                        return False
+                    self.gnss_rejected_in_row += 1
+                    if self.gnss_rejected_in_row < self.cfg.ekf.gate_reset_after:
+                        self.n_rejected += 1
+                        return False
+                    # lock-out: the state has drifted away from GNSS with too small a covariance
+                    P0 = P0.copy()
+                    P0[3:6, 3:6] += float(r @ r) * np.eye(3)
+                    self.n_gate_resets += 1
+                    PHt = P0 @ H.T
+                    S = H @ PHt + R
+                    K = np.linalg.solve(S.T, PHt.T).T
+                if isinstance(m, GnssMeasurement):
+                    self.gnss_rejected_in_row = 0
                 self.y, self.S = -r, S
             dx = K @ (-r + H @ e)
             x_new = x_hat.retract(dx)

@@ -1,0 +1,42 @@
+"""The causal filter must not lock out GNSS after wrong, over-confident map fixes (the demo's LoD2 failure)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from fusionloc.fusion import CausalPredictor
+from fusionloc.fusion.config import FusionConfig
+from fusionloc.geometry import R_BODY_CAM_FORWARD, body_pose_from_heading, make_T
+from fusionloc.types import GnssFix, MapFix
+
+T_BODY_CAM = make_T(R_BODY_CAM_FORWARD, np.zeros(3))
+LEVER = np.zeros(3)
+
+
+def _truth(t: float) -> np.ndarray:
+    return body_pose_from_heading(np.array([10.0 * t, 0.0, 0.0]), 0.0)  # 10 m/s east
+
+
+def _drive(reset_after: int) -> float:
+    cfg = FusionConfig.model_validate({"ekf": {"gate_reset_after": reset_after, "gate_map_fix": False}})
+    p = CausalPredictor(T_BODY_CAM, LEVER, cfg)
+    for t in np.arange(0.0, 10.0, 0.5):  # settle on GNSS (1 m sigma)
+        p.add_gnss(GnssFix(float(t), _truth(t)[:3, 3], np.ones(3)))
+    for t in np.arange(10.0, 15.0, 0.5):  # 5 s of map fixes 15 m north of the truth, claiming 1 cm
+        T = _truth(t).copy()
+        T[1, 3] += 15.0
+        p.add_map_fix(MapFix(float(t), T @ T_BODY_CAM, np.diag([1e-6] * 3 + [1e-4] * 3)))
+        p.add_gnss(GnssFix(float(t) + 0.25, _truth(t + 0.25)[:3, 3], np.ones(3)))
+    for t in np.arange(15.0, 18.0, 0.5):  # then GNSS alone for 3 s
+        p.add_gnss(GnssFix(float(t), _truth(t)[:3, 3], np.ones(3)))
+    T_pred, _ = p.predict(18.0)
+    return float(np.linalg.norm(T_pred[:3, 3] - _truth(18.0)[:3, 3]))
+
+
+def test_gnss_recovers_a_filter_misled_by_confident_map_fixes():
+    assert _drive(reset_after=4) < 2.0
+
+
+def test_without_the_reset_the_filter_stays_locked_out():
+    """The control: the same inputs with the reset effectively off leave the filter metres away."""
+    assert _drive(reset_after=1000) > 5.0
