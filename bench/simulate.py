@@ -16,15 +16,17 @@ import time
 from pathlib import Path
 
 
-def run(frames: int, width: int, height: int, preset: str, seed: int, workers: int, keep: Path | None) -> dict:
+def run(frames: int, width: int, height: int, preset: str, seed: int, workers: int, keep: Path | None,
+        image_format: str = "png") -> dict:
     from fusionloc.datasets import synthetic
 
     out = keep or Path(tempfile.mkdtemp(prefix="fusionloc-bench-sim-"))
     t0 = time.perf_counter()
     synthetic.simulate_drive(out, preset=preset, frames=frames, seed=seed, width=width, height=height,
-                             workers=workers)
+                             workers=workers, image_format=image_format)
     total = time.perf_counter() - t0
     res = {"frames": frames, "width": width, "height": height, "preset": preset, "workers": workers,
+           "image_format": image_format,
            "total_s": round(total, 2), "per_frame_ms": round(1000 * synthetic.LAST_TIMING["images_s"] / frames, 1),
            **{k: round(v, 2) for k, v in synthetic.LAST_TIMING.items()},
            "bytes": sum(p.stat().st_size for p in out.rglob("*") if p.is_file())}
@@ -41,6 +43,7 @@ def main() -> None:
     ap.add_argument("--preset", default="canyon")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--workers", type=int, default=0, help="frame-rendering processes (0 = auto)")
+    ap.add_argument("--image-format", default="png", choices=["png", "jpg"])
     ap.add_argument("--keep", type=Path, default=None, help="write the drive here and keep it")
     ap.add_argument("--json", type=Path, default=None, help="also write the results as JSON")
     a = ap.parse_args()
@@ -50,9 +53,9 @@ def main() -> None:
         cases = [(f, a.width or 616, a.height or 514) for f in a.frames]
     results = []
     for f, w, h in cases:
-        r = run(f, w, h, a.preset, a.seed, a.workers, a.keep)
+        r = run(f, w, h, a.preset, a.seed, a.workers, a.keep, a.image_format)
         results.append(r)
-        print(f"{f:4d} frames {w}x{h} ({a.preset}, workers {r['workers']}): total {r['total_s']:.1f} s = models "
+        print(f"{f:4d} frames {w}x{h} ({a.preset}, {a.image_format}, workers {r['workers']}): total {r['total_s']:.1f} s = models "
               f"{r['models_s']:.1f} + world {r['world_s']:.1f} + images {r['images_s']:.1f} "
               f"({r['per_frame_ms']:.0f} ms/frame) + gnss/tables; {r['bytes'] / 1e6:.0f} MB", flush=True)
     if a.json:

@@ -49,11 +49,13 @@ def default_camera(width: int = 616, height: int = 514, dist=(0.0, 0.0, 0.0, 0.0
 def simulate_drive(out_dir, preset: str = "canyon", frames: int = 60, seed: int = 0, width: int = 616,
                    height: int = 514, rate_hz: float = 2.0, *, mount: str = "forward", gnss_rate_hz: float = 5.0,
                    distortion=(0.0, 0.0, 0.0, 0.0, 0.0), gnss_model=None, write_cityjson: bool = True,
-                   progress: bool = False, workers: int = 0) -> Path:
+                   progress: bool = False, workers: int = 0, image_format: str = "png") -> Path:
     """Simulate a drive and write it as a drive folder; returns the folder.  Deterministic for a seed
     (whatever ``workers``: each frame's noise and exposure jitter are seeded by the frame index).
 
     workers: processes rendering the frames (0 = as many as CPUs, up to 4, for big drives; 1 = in process).
+    image_format: "png" (lossless, default) or "jpg" (quality 92: 5x smaller, much faster to write); masks are
+    always PNG.
     """
     import cv2
 
@@ -107,13 +109,16 @@ def simulate_drive(out_dir, preset: str = "canyon", frames: int = 60, seed: int 
     body_frames = plan.trajectory(t_frames).poses
     (out / "images").mkdir(exist_ok=True)
     (out / "masks").mkdir(exist_ok=True)
-    rows = [(float(t_frames[i]), f"images/{i:06d}.png", f"masks/{i:06d}.png") for i in range(frames)]
+    ext = {"png": "png", "jpg": "jpg", "jpeg": "jpg"}.get(image_format.lower())
+    if ext is None:
+        raise ConfigError(f"simulate: image_format must be 'png' or 'jpg', not '{image_format}'")
+    rows = [(float(t_frames[i]), f"images/{i:06d}.{ext}", f"masks/{i:06d}.png") for i in range(frames)]
     jobs = [(i, body_frames[i] @ T_body_cam) for i in range(frames)]
     if workers <= 0:
         import os
 
         workers = min(os.cpu_count() or 1, 4) if frames * width * height > 30e6 else 1
-    rargs = dict(seed=seed, sun_azimuth_deg=sun_az, sun_elevation_deg=sun_el)
+    rargs = dict(seed=seed, sun_azimuth_deg=sun_az, sun_elevation_deg=sun_el, image_ext=ext)
     t_world = time.perf_counter()
     if workers == 1:
         _worker_init(world.mesh, world.material, rargs, camera, str(out))
@@ -196,10 +201,13 @@ def _worker_init(mesh, material, rargs, camera, out):
     import cv2
 
     # PNG compression runs in threads (OpenCV releases the GIL) while the next frame renders
+    rargs = dict(rargs)
+    ext = rargs.pop("image_ext", "png")
+    # RLE deflate: faster than level 1 and smaller, for noisy photos and flat masks alike
+    png = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
     _W.update(renderer=PhotoRenderer(mesh, material, **rargs), camera=camera, out=Path(out), seed=rargs["seed"],
-              writer=ThreadPoolExecutor(2), pending=[],
-              # RLE deflate: faster than level 1 and smaller, for noisy photos and flat masks alike
-              png=[cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE])
+              writer=ThreadPoolExecutor(2), pending=[], png=png, ext=ext,
+              img_params=png if ext == "png" else [cv2.IMWRITE_JPEG_QUALITY, 92])
 
 
 def _worker_flush() -> None:
@@ -214,13 +222,12 @@ def _worker_frame(job) -> None:
     i, T_world_cam = job
     img, mask, _ = _W["renderer"].render(_W["camera"], T_world_cam,
                                          np.random.default_rng(np.random.SeedSequence([_W["seed"], 2, i])))
-    name = f"{i:06d}.png"
     if len(_W["pending"]) > 4:
         _worker_flush()
-    for sub, arr in (("images", img), ("masks", mask)):
-        _W["pending"].append(_W["writer"].submit(cv2.imwrite, str(_W["out"] / sub / name),
-                                                 np.ascontiguousarray(arr[..., ::-1]),
-                                                 _W["png"]))
+    for path, arr, params in ((_W["out"] / "images" / f"{i:06d}.{_W['ext']}", img, _W["img_params"]),
+                              (_W["out"] / "masks" / f"{i:06d}.png", mask, _W["png"])):
+        _W["pending"].append(_W["writer"].submit(cv2.imwrite, str(path), np.ascontiguousarray(arr[..., ::-1]),
+                                                 params))
 
 
 def _worker_frames(jobs) -> None:

@@ -21,6 +21,7 @@ def register(app: typer.Typer) -> None:
         gnss_rate: float = typer.Option(5.0, help="GNSS rate in Hz."),
         mount: str = typer.Option("forward", help="Camera mount: forward (looking ahead, 7 deg down) or side."),
         workers: int = typer.Option(0, help="Processes rendering frames (0 = auto)."),
+        image_format: str = typer.Option("png", "--image-format", help="png (lossless) or jpg (smaller, faster)."),
         list_presets: bool = typer.Option(False, "--list", help="List the presets and exit."),
     ):
         """Simulate a drive through a synthetic city.
@@ -39,7 +40,7 @@ def register(app: typer.Typer) -> None:
         out = out or Path("drives") / f"{preset}-seed{seed}"
         path = simulate_drive(out, preset=preset, frames=frames, seed=seed, width=width, height=height,
                               rate_hz=rate, mount=mount, gnss_rate_hz=gnss_rate, progress=True,
-                              workers=workers)
+                              workers=workers, image_format=image_format)
         typer.echo(summary(path))
         typer.echo(f"drive written to {path}")
 
