@@ -65,6 +65,11 @@ class RunConfig(_Strict):
     prior: Literal["causal", "gnss", "reference_perturbed"] = "causal"
     prior_offset_m: float = Field(5.0, ge=0, description="only for prior = reference_perturbed")
     prior_offset_deg: float = Field(5.0, ge=0, description="only for prior = reference_perturbed")
+    align_heading_window_s: float = Field(
+        5.0, ge=0, description="initial alignment: while the causal prior's heading is still unknown (its "
+        "sigma above align_heading_sigma_deg, i.e. before the GNSS track is long enough), take the heading "
+        "from the GNSS fixes within this many seconds around the frame; 0 switches it off")
+    align_heading_sigma_deg: float = Field(15.0, gt=0)
     cull_radius_m: float = Field(250.0, gt=0)
     generalize_lod3_to_lod2: bool = Field(
         False, description="LoD2 = the LoD3 model with openings removed (same buildings)")

@@ -209,6 +209,33 @@ def _perturbed_prior(T: np.ndarray, rng: np.random.Generator, off_m: float, off_
     return Tp
 
 
+def _align_heading(T_world_body: np.ndarray, gnss: list[GnssFix], t: float, lever_arm: np.ndarray,
+                   window_s: float) -> np.ndarray:
+    """Initial alignment: the heading of the GNSS track around ``t`` (a line fit over +-window_s), the antenna
+    position kept.  Used only while the causal prior cannot know the heading yet (the first seconds)."""
+    near = [g for g in gnss if abs(g.t - t) <= window_s]
+    if len(near) < 2:
+        return T_world_body
+    ts = np.array([g.t for g in near])
+    xy = np.array([g.position[:2] for g in near])
+    A = np.column_stack([ts - t, np.ones(len(ts))])
+    vel = np.linalg.lstsq(A, xy, rcond=None)[0][0]  # m/s east, north
+    span = float(np.linalg.norm(vel) * (ts.max() - ts.min()))
+    sigma = float(np.median([np.linalg.norm(g.sigma[:2]) for g in near]))
+    if span < max(2.0, 2.0 * sigma):  # standing still or too noisy: no better heading than the prior's
+        return T_world_body
+    from scipy.spatial.transform import Rotation
+
+    yaw = float(np.arctan2(vel[1], vel[0]))
+    R_old = T_world_body[:3, :3]
+    antenna = T_world_body[:3, 3] + R_old @ lever_arm
+    R_new = Rotation.from_euler("z", yaw).as_matrix()
+    T = np.eye(4)
+    T[:3, :3] = R_new
+    T[:3, 3] = antenna - R_new @ lever_arm
+    return T
+
+
 def frame_loop(drive: Drive, frames, gnss: list[GnssFix], lod: int, cfg: FusionlocConfig, lod_dir: Path,
                logger=None, progress: bool = True) -> LodResult:
     """Causal loop over the frames: prior -> frontend -> map fix; cached per frame."""
@@ -238,7 +265,11 @@ def frame_loop(drive: Drive, frames, gnss: list[GnssFix], lod: int, cfg: Fusionl
         if cfg.run.prior == "reference_perturbed" and T_true_cam is not None:
             T_prior_cam = _perturbed_prior(T_true_cam, rng, cfg.run.prior_offset_m, cfg.run.prior_offset_deg)
         else:
-            T_prior_body, _ = predictor.predict(frame.t)
+            T_prior_body, cov_prior = predictor.predict(frame.t)
+            if cfg.run.align_heading_window_s > 0 and \
+                    np.sqrt(cov_prior[2, 2]) > np.deg2rad(cfg.run.align_heading_sigma_deg):
+                T_prior_body = _align_heading(T_prior_body, gnss_sorted, frame.t, drive.lever_arm,
+                                              cfg.run.align_heading_window_s)
             T_prior_cam = T_prior_body @ drive.T_body_cam
         cpath = cache / f"{frame.index:06d}.json"
         image = None
