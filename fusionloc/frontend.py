@@ -133,13 +133,16 @@ def localize_frame(image: np.ndarray, mask: np.ndarray | None, vc, camera: Camer
 
     fix = None
     T_render = T_prior_cam
+    # a matcher may work on a coarser virtual image than the real one (model_edges: ~640 px wide)
+    render_cam = matcher.render_camera(camera) if hasattr(matcher, "render_camera") else camera
     n_rounds = 1 + int(cfg.rerender_rounds)
     for rnd in range(n_rounds):
         # later rounds render at the previous fix; a failure there keeps the previous fix
         t0 = time.perf_counter()
         try:
             # the render at the prior is remembered; later rounds' renders are used once
-            render, cached = _render(vc, camera, T_render) if rnd == 0 else (vc.render(camera, T_render), False)
+            render, cached = _render(vc, render_cam, T_render) if rnd == 0 else \
+                (vc.render(render_cam, T_render), False)
             if cached:
                 rec["render_cached"] = True  # seconds.render then excludes the first ray cast
         except Exception as e:
