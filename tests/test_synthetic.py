@@ -335,3 +335,26 @@ def test_simulate_command_writes_a_drive_and_rejects_unknown_presets(tmp_path):
                           str(tmp_path / "bad")], capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2
     assert bad.stderr.strip().count("\n") == 0 and "unknown preset 'nowhere'" in bad.stderr
+
+
+def test_true_world_walls_deviate_from_the_model_by_decimetres(city):
+    """Rays from the street hit the true facades a few centimetres to decimetres off the LoD3 model's walls."""
+    from fusionloc.datasets.synthetic.world import build_true_world
+
+    world = build_true_world(city, seed=3, s_range=(0.0, 120.0))
+    walls_true = world.buildings_mesh.select(world.buildings_mesh.tri_class == SC.WALL)
+    m3 = buildings_to_mesh(lod3(city))
+    vt, vm = VirtualCamera(walls_true), VirtualCamera(m3.select(m3.tri_class == SC.WALL))
+    s = np.arange(10.0, 100.0, 0.7)
+    p, t, n = city.route.frame(s)
+    devs = []
+    for side in (1, -1):
+        o = np.column_stack([p, np.full(len(s), 2.0 + 1.3 * (np.arange(len(s)) % 7))])  # heights 2-10 m
+        d = np.column_stack([side * n, np.zeros(len(s))])
+        a, b = vt.cast(o, d)["t_hit"], vm.cast(o, d)["t_hit"]
+        ok = np.isfinite(a) & np.isfinite(b)
+        dev = np.abs(a[ok] - b[ok])
+        devs.append(dev[dev < 1.0])  # the same wall in both (not a gap seen in one only)
+    devs = np.concatenate(devs)
+    assert len(devs) > 100
+    assert 0.02 < np.median(devs) < 0.3 and np.percentile(devs, 95) < 0.45
