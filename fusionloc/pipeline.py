@@ -109,10 +109,28 @@ def _jsonable(x):
 
 
 # ------------------------------------------------------------------------------------------------- the drive
+def resolve_data_path(path: str | Path) -> Path:
+    """A data path as given, else relative to the repository root (configs say ``../shared/...``), else with
+    ``../shared`` replaced by $FUSIONLOC_SHARED."""
+    p = Path(path)
+    if p.exists() or p.is_absolute():
+        return p
+    from fusionloc.config import CONFIG_DIR
+
+    root = CONFIG_DIR.parent
+    if (root / p).exists():
+        return root / p
+    shared = os.environ.get("FUSIONLOC_SHARED")
+    parts = p.parts
+    if shared and len(parts) >= 2 and parts[:2] == ("..", "shared"):
+        return Path(shared).joinpath(*parts[2:])
+    return p
+
+
 def prepare_drive(cfg: FusionlocConfig, work_dir: Path | None = None, progress: bool = True) -> Drive:
     """The drive of a config: a folder, an adapter's output, or a synthetic drive (simulated once, cached)."""
     if cfg.drive.path:
-        path = Path(cfg.drive.path)
+        path = resolve_data_path(cfg.drive.path)
         if cfg.drive.adapter == "route3":
             from fusionloc.datasets.route3 import route3_drive
 
