@@ -17,8 +17,12 @@ def _truth(t: float) -> np.ndarray:
     return body_pose_from_heading(np.array([10.0 * t, 0.0, 0.0]), 0.0)  # 10 m/s east
 
 
-def _drive(reset_after: int) -> float:
-    cfg = FusionConfig.model_validate({"ekf": {"gate_reset_after": reset_after, "gate_map_fix": False}})
+def _drive(reset_after: int, gnss_check: bool = False) -> float:
+    # the reset alone: the map-fix check against GNSS and the robust update (which also stop the
+    # lock-out) are off here, see the last test
+    cfg = FusionConfig.model_validate({"ekf": {"gate_reset_after": reset_after, "gate_map_fix": False,
+                                               "robust": gnss_check},
+                                       "map_fix": {"gnss_check": {"enabled": gnss_check}}})
     p = CausalPredictor(T_BODY_CAM, LEVER, cfg)
     for t in np.arange(0.0, 10.0, 0.5):  # settle on GNSS (1 m sigma)
         p.add_gnss(GnssFix(float(t), _truth(t)[:3, 3], np.ones(3)))
@@ -40,3 +44,8 @@ def test_gnss_recovers_a_filter_misled_by_confident_map_fixes():
 def test_without_the_reset_the_filter_stays_locked_out():
     """The control: the same inputs with the reset effectively off leave the filter metres away."""
     assert _drive(reset_after=1000) > 5.0
+
+
+def test_map_fixes_checked_against_gnss_do_not_mislead_the_filter():
+    """15 m off while claiming 1 cm: the GNSS check inflates such fixes, so the filter is never misled."""
+    assert _drive(reset_after=1000, gnss_check=True) < 2.0

@@ -11,7 +11,7 @@ import numpy as np
 
 from fusionloc.errors import ConfigError, InputError
 from fusionloc.fusion.common import (CausalInitializer, Timeline, build_measurements, build_timeline,
-                                     gnss_only_states, initial_states)
+                                     check_map_fix_against_gnss, gnss_only_states, initial_states)
 from fusionloc.fusion.config import FusionConfig
 from fusionloc.fusion.ekf import CausalEkf, IteratedEKF, run_ekf
 from fusionloc.fusion.graph import GraphResult, solve_batch, solve_isam2
@@ -103,14 +103,21 @@ class CausalPredictor:
         self.T_body_cam = np.asarray(T_body_cam, float)
         self.lever_arm = np.asarray(lever_arm, float)
         self._f = CausalEkf(self.cfg)
+        self._gnss: list[GnssMeasurement] = []
 
     def add_gnss(self, fix: GnssFix) -> None:
         if np.all(np.isfinite(fix.position)):
-            self._f.process(fix.t, [GnssMeasurement(fix, self.lever_arm, self.cfg.gnss)])
+            m = GnssMeasurement(fix, self.lever_arm, self.cfg.gnss)
+            self._gnss.append(m)
+            if len(self._gnss) > 1 and self._gnss[-2].t > m.t:
+                self._gnss.sort(key=lambda g: g.t)
+            self._f.process(fix.t, [m])
 
     def add_map_fix(self, fix: MapFix) -> None:
         if fix.ok and np.all(np.isfinite(fix.T_world_cam)) and np.all(np.isfinite(fix.cov)):
-            self._f.process(fix.t, [MapFixMeasurement(fix, self.T_body_cam, self.cfg.map_fix)])
+            m = MapFixMeasurement(fix, self.T_body_cam, self.cfg.map_fix)
+            check_map_fix_against_gnss(m, self._gnss, self.cfg)  # as run_estimator does
+            self._f.process(fix.t, [m])
 
     def predict(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """(T_world_body (4,4), cov (6,6) [rot, trans]) at time t."""

@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial.transform import Rotation
+from scipy.stats import chi2
 
 from fusionloc.errors import InputError
 from fusionloc.fusion.config import FusionConfig
@@ -32,6 +33,68 @@ class Timeline:
     measurements: list[list[Measurement]] = field(default_factory=list)
 
 
+def gnss_track_at(t: float, gnss: list[GnssMeasurement], window_s: float, max_age_s: float
+                  ) -> tuple[np.ndarray, np.ndarray] | None:
+    """Causal GNSS antenna position at t: a line fitted to the fixes in [t - window_s, t] (one pass drops
+    a fix more than 3 sigma off), evaluated at t; with its per-axis sigma (the mean reported sigma: the
+    multipath bias does not average out over a second).  None when there is no recent fix.
+    ``gnss`` sorted by time."""
+    ts = np.array([g.t for g in gnss])
+    hi = int(np.searchsorted(ts, t + 1e-9, side="right"))
+    if hi == 0 or t - ts[hi - 1] > max_age_s:
+        return None
+    lo = int(np.searchsorted(ts, t - window_s, side="left"))
+    sel = list(range(lo, hi))
+    z = np.array([gnss[i].z for i in sel])
+    sig = np.array([np.sqrt(np.diag(gnss[i].R)) for i in sel])
+    tt = ts[sel] - t
+    for _ in range(2):
+        if len(sel) >= 3 and np.ptp(tt) > 1e-6:
+            A = np.column_stack([np.ones(len(tt)), tt])
+            coef, *_ = np.linalg.lstsq(A, z, rcond=None)
+            res = np.abs(z - A @ coef) / sig
+            bad = res.max(axis=1) > 3.0
+            if bad.any() and (~bad).sum() >= 2:
+                z, sig, tt = z[~bad], sig[~bad], tt[~bad]
+                continue
+            return coef[0], sig.mean(axis=0)
+        break
+    return z[-1], sig[-1]
+
+
+def check_map_fix_against_gnss(m: MapFixMeasurement, gnss: list[GnssMeasurement], cfg: FusionConfig) -> float:
+    """Inflate ``m``'s noise (in place) until its body position agrees with the causal GNSS track at the
+    configured chi-square probability (horizontal); returns the scale (1: consistent or no GNSS)."""
+    gc = cfg.map_fix.gnss_check
+    if not gc.enabled or not gnss:
+        return 1.0
+    at = gnss_track_at(m.t, gnss, gc.window_s, gc.max_age_s)
+    if at is None:
+        return 1.0
+    z, sig = at
+    T = m.body_pose()
+    d = (T[:3, 3] + T[:3, :3] @ gnss[0].lever_arm - z)[:2]
+    Sg = np.diag(sig[:2] ** 2 + gc.motion_sigma_m ** 2)
+    Sf = m.body_position_cov()[:2, :2]
+    q = float(chi2.ppf(gc.probability, 2))
+
+    def d2(s):
+        return float(d @ np.linalg.solve(Sg + s * Sf, d))
+
+    if d2(1.0) <= q:
+        return 1.0
+    lo, hi = 0.0, np.log(gc.max_scale)  # d2 falls with s: bisect log s
+    if d2(gc.max_scale) > q:
+        s = gc.max_scale
+    else:
+        for _ in range(40):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if d2(np.exp(mid)) > q else (lo, mid)
+        s = float(np.exp(hi))
+    m.inflate(s)
+    return s
+
+
 def build_measurements(gnss: list[GnssFix], map_fixes: list[MapFix], T_body_cam: np.ndarray,
                        lever_arm: np.ndarray, cfg: FusionConfig) -> list[Measurement]:
     """The plug-ins of the usable records; a record with non-finite values or a covariance that is not
@@ -45,11 +108,13 @@ def build_measurements(gnss: list[GnssFix], map_fixes: list[MapFix], T_body_cam:
                 out.append(m)
                 continue
         skipped += 1
+    g_sorted = sorted(out, key=lambda m: m.t)
     for f in map_fixes:
         if f.ok and np.all(np.isfinite(f.T_world_cam)) and np.all(np.isfinite(f.cov)):
             m = MapFixMeasurement(f, T_body_cam, cfg.map_fix)
             try:
                 np.linalg.cholesky(m.R)
+                check_map_fix_against_gnss(m, g_sorted, cfg)
                 out.append(m)
                 continue
             except np.linalg.LinAlgError:

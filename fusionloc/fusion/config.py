@@ -41,6 +41,21 @@ class LodModelError(_Strict):
     rotation_deg: float = Field(0.5, ge=0)
 
 
+class GnssCheckConfig(_Strict):
+    """Each map fix against the GNSS track just before it (causal): a fix whose body position disagrees
+    with the GNSS more than its covariance and the GNSS sigma allow gets its covariance inflated until it
+    agrees at ``probability`` (chi-square, horizontal).  The matcher's covariance is often metres too
+    small; GNSS is an independent witness, and this keeps a wrong fix from locking an estimator."""
+
+    enabled: bool = True
+    window_s: float = Field(1.5, gt=0, description="GNSS fixes in [t - window_s, t] fit a line evaluated at t")
+    max_age_s: float = Field(1.0, gt=0, description="no check when the latest GNSS fix is older")
+    probability: float = Field(0.9, gt=0, lt=1)
+    motion_sigma_m: float = Field(0.5, ge=0, description="added to the GNSS sigma for the line fit's "
+                                  "extrapolation over the window (turns, speed changes)")
+    max_scale: float = Field(1e4, ge=1, description="the largest covariance inflation")
+
+
 class MapFixModelConfig(_Strict):
     """How the map fixes (camera poses from resection) enter."""
 
@@ -53,6 +68,7 @@ class MapFixModelConfig(_Strict):
         description="per LoD ('1', '2', '3'); an unknown LoD uses the LoD2 entry")
     cov_scale: float = Field(1.0, gt=0, description="multiplies MapFix.cov before the model error is added")
     robust: RobustConfig = RobustConfig(kernel="cauchy", parameter=2.385)
+    gnss_check: GnssCheckConfig = GnssCheckConfig()
 
     def error_for(self, lod: int) -> LodModelError:
         return self.model_error.get(str(int(lod)), self.model_error.get("2", LodModelError()))
@@ -112,14 +128,18 @@ class EkfConfig(_Strict):
     tolerance: float = Field(1e-6, gt=0, description="stop when the state correction's norm falls below")
     gate_probability: float = Field(0.999, gt=0, lt=1, description="chi-square innovation gate; "
                                     "a measurement whose NIS exceeds the quantile is rejected")
+    robust: bool = Field(False, description="reweight each update with its measurement's robust kernel "
+                         "(fusion.gnss.robust, fusion.map_fix.robust: the graph's kernels) on the innovation "
+                         "whitened by its covariance S")
     gate_gnss: bool = True
     gate_map_fix: bool = True
     gate_warmup: int = Field(3, ge=0, description="the first N measurements are never gated (the state "
                              "is still uninformed)")
     gate_reset_after: int = Field(
-        4, ge=1, description="after this many consecutive rejected GNSS fixes the filter's position "
-        "uncertainty is inflated to the innovation and the fix is taken: an over-confident state (e.g. after "
-        "wrong map fixes) must not lock out the GNSS that would correct it")
+        4, ge=1, description="after this many consecutive rejected GNSS fixes (or map fixes) the filter's "
+        "uncertainty is inflated to the innovation and the measurement is taken: an over-confident state "
+        "(after wrong map fixes, or after GNSS whose correlated errors were taken as white) must not lock "
+        "out the sensor that would correct it")
 
 
 class FusionConfig(_Strict):

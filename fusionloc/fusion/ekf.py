@@ -21,6 +21,7 @@ from fusionloc.fusion.common import CausalInitializer, Timeline
 from fusionloc.fusion.config import FusionConfig
 from fusionloc.measurements import (STATE_DIM, ConstantVelocity, GnssMeasurement, MapFixMeasurement,
                                     Measurement, NonHolonomic, State)
+from fusionloc.measurements.base import robust_weight
 
 
 class IteratedEKF(ExtendedKalmanFilter):
@@ -34,7 +35,7 @@ class IteratedEKF(ExtendedKalmanFilter):
         self.t = float(t)
         self.n_updates = 0
         self.n_rejected = 0
-        self.gnss_rejected_in_row = 0
+        self.rejected_in_row = {"gnss": 0, "map_fix": 0}
         self.n_gate_resets = 0
         self.last_nis = float("nan")
 
@@ -61,37 +62,56 @@ class IteratedEKF(ExtendedKalmanFilter):
         return True
 
     def update_iterated(self, m: Measurement) -> bool:
-        """Iterated update with one plug-in; False when the innovation gate rejected it."""
+        """Iterated update with one plug-in; False when the innovation gate rejected it.
+
+        With ``ekf.robust`` the measurement's own M-estimator (the one its graph factor uses) reweights
+        it inside the iteration (IRLS): the innovation is whitened by S, so a fix that disagrees with a
+        well-informed state counts less instead of being taken at its claimed precision."""
         x_hat, P0 = self.nominal, self.P
         xi = x_hat
         K = H = R = None
+        rc = getattr(getattr(m, "cfg", None), "robust", None) if self.cfg.ekf.robust else None
+        if rc is not None and rc.kernel == "none":
+            rc = None
         for it in range(self.cfg.ekf.max_iterations):
             r, H, R = m.linearize(xi)
             e = x_hat.local(xi)
             PHt = P0 @ H.T
             S = H @ PHt + R
-            K = np.linalg.solve(S.T, PHt.T).T
+            nu = -r + H @ e  # the iterated innovation (= -r at the first iteration)
             if it == 0:
                 self.last_nis = float(r @ np.linalg.solve(S, r))
+                kind = "gnss" if isinstance(m, GnssMeasurement) else "map_fix" if isinstance(
+                    m, MapFixMeasurement) else None
                 if self._gated(m) and self.last_nis > chi2.ppf(self.cfg.ekf.gate_probability, len(r)):
-                    if not isinstance(m, GnssMeasurement):
+                    if kind is None:
                         self.n_rejected += 1
                         return False
-                    self.gnss_rejected_in_row += 1
-                    if self.gnss_rejected_in_row < self.cfg.ekf.gate_reset_after:
+                    self.rejected_in_row[kind] += 1
+                    if self.rejected_in_row[kind] < self.cfg.ekf.gate_reset_after:
                         self.n_rejected += 1
                         return False
-                    # lock-out: the state has drifted away from GNSS with too small a covariance
+                    # lock-out: the state has drifted away from this sensor with too small a covariance
+                    # (GNSS after wrong map fixes; map fixes after GNSS whose correlated errors were
+                    # taken as white noise): widen it to the innovation and take the measurement
                     P0 = P0.copy()
-                    P0[3:6, 3:6] += float(r @ r) * np.eye(3)
+                    if kind == "gnss":
+                        P0[3:6, 3:6] += float(r @ r) * np.eye(3)
+                    else:
+                        P0[:3, :3] += float(r[:3] @ r[:3]) * np.eye(3)
+                        P0[3:6, 3:6] += float(r[3:] @ r[3:]) * np.eye(3)
                     self.n_gate_resets += 1
                     PHt = P0 @ H.T
                     S = H @ PHt + R
-                    K = np.linalg.solve(S.T, PHt.T).T
-                if isinstance(m, GnssMeasurement):
-                    self.gnss_rejected_in_row = 0
+                if kind is not None:
+                    self.rejected_in_row[kind] = 0
                 self.y, self.S = -r, S
-            dx = K @ (-r + H @ e)
+            if rc is not None:
+                w = robust_weight(np.sqrt(max(float(nu @ np.linalg.solve(S, nu)), 0.0)), rc)
+                R = R / max(w, 1e-12)
+                S = H @ PHt + R
+            K = np.linalg.solve(S.T, PHt.T).T
+            dx = K @ nu
             x_new = x_hat.retract(dx)
             step = xi.local(x_new)
             xi = x_new

@@ -75,6 +75,16 @@ def noise_model(cov: np.ndarray, robust: RobustConfig | None = None) -> gtsam.no
     return gtsam.noiseModel.Robust.Create(est, base)
 
 
+def robust_weight(e_norm: float, robust: RobustConfig | None) -> float:
+    """The IRLS weight rho'(e)/e of GTSAM's M-estimator at a whitened residual norm (1 inside the kernel)."""
+    if robust is None or robust.kernel == "none":
+        return 1.0
+    k = robust.parameter
+    if robust.kernel == "huber":
+        return 1.0 if e_norm <= k else k / e_norm
+    return 1.0 / (1.0 + (e_norm / k) ** 2)
+
+
 class Measurement(ABC):
     """A measurement at one time ``t`` on that time's state (unary in time)."""
 

@@ -38,6 +38,19 @@ class MapFixMeasurement(Measurement):
         self.C = gtsam.Pose3(np.asarray(T_body_cam, float))
         self.R = mapfix_covariance(fix, self.cfg)
 
+    def inflate(self, scale: float) -> None:
+        """Scale the noise (a fix found inconsistent with an independent witness)."""
+        self.R = self.R * float(scale)
+        self.scale = getattr(self, "scale", 1.0) * float(scale)
+
+    def body_position_cov(self) -> np.ndarray:
+        """3x3 world covariance of the implied body position (camera translation part, first order)."""
+        T = self.body_pose()
+        Ad = self.C.AdjointMap()
+        cov_b = Ad @ self.R @ Ad.T  # the body pose's own tangent
+        Rw = T[:3, :3]
+        return Rw @ cov_b[3:, 3:] @ Rw.T
+
     def body_pose(self, T_body_cam: np.ndarray | None = None) -> np.ndarray:
         """T_world_body implied by the fix."""
         C = self.C if T_body_cam is None else gtsam.Pose3(T_body_cam)

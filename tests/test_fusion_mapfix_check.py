@@ -1,0 +1,81 @@
+"""Map fixes against GNSS and the robust filter update: the defences against over-confident map fixes."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.stats import chi2
+
+from fusionloc.fusion import FusionConfig
+from fusionloc.fusion.common import check_map_fix_against_gnss
+from fusionloc.fusion.ekf import IteratedEKF
+from fusionloc.geometry import R_BODY_CAM_FORWARD, body_pose_from_heading, make_T
+from fusionloc.measurements import GnssMeasurement, MapFixMeasurement, State
+from fusionloc.types import GnssFix, MapFix
+
+T_BODY_CAM = make_T(R_BODY_CAM_FORWARD, np.zeros(3))
+LEVER = np.zeros(3)
+CFG = FusionConfig()
+
+
+def _truth(t: float) -> np.ndarray:
+    return body_pose_from_heading(np.array([10.0 * t, 0.0, 0.0]), 0.0)  # 10 m/s east
+
+
+def _gnss(sigma=2.0, until=5.0):
+    return [GnssMeasurement(GnssFix(float(t), _truth(t)[:3, 3], np.full(3, sigma)), LEVER, CFG.gnss)
+            for t in np.arange(0.0, until + 1e-9, 0.2)]
+
+
+def _fix(t: float, north_m: float, sigma_m=0.05) -> MapFixMeasurement:
+    T = _truth(t).copy()
+    T[1, 3] += north_m
+    cov = np.diag([1e-6] * 3 + [sigma_m ** 2] * 3)
+    return MapFixMeasurement(MapFix(t, T @ T_BODY_CAM, cov, lod=3), T_BODY_CAM, CFG.map_fix)
+
+
+def test_inconsistent_fix_is_inflated_until_it_agrees_with_gnss():
+    g = _gnss()
+    good, bad = _fix(3.0, 0.5), _fix(3.0, 15.0)
+    R_good, R_bad = good.R.copy(), bad.R.copy()
+    assert check_map_fix_against_gnss(good, g, CFG) == 1.0 and np.allclose(good.R, R_good)
+    s = check_map_fix_against_gnss(bad, g, CFG)
+    assert s > 10 and np.allclose(bad.R, s * R_bad)
+    # after the inflation the 15 m disagreement sits at the configured quantile
+    gc = CFG.map_fix.gnss_check
+    Sg = np.eye(2) * (2.0 ** 2 + gc.motion_sigma_m ** 2)
+    d2 = 15.0 ** 2 / (Sg[1, 1] + bad.body_position_cov()[1, 1])
+    assert abs(d2 - chi2.ppf(gc.probability, 2)) < 0.05
+
+
+def test_check_is_causal_and_needs_recent_gnss():
+    g = _gnss(until=5.0)
+    future_only = [m for m in g if m.t > 3.0]
+    assert check_map_fix_against_gnss(_fix(3.0, 15.0), future_only, CFG) == 1.0  # GNSS after t is not used
+    assert check_map_fix_against_gnss(_fix(9.0, 15.0), g, CFG) == 1.0  # the latest GNSS is 4 s old
+    off = CFG.model_copy(update={"map_fix": CFG.map_fix.model_copy(
+        update={"gnss_check": CFG.map_fix.gnss_check.model_copy(update={"enabled": False})})})
+    assert check_map_fix_against_gnss(_fix(3.0, 15.0), g, off) == 1.0
+
+
+def test_check_survives_a_gnss_outlier_in_its_window():
+    g = _gnss()
+    k = next(i for i, m in enumerate(g) if abs(m.t - 2.8) < 1e-9)
+    g[k].z = g[k].z + np.array([0.0, 40.0, 0.0])  # one multipath outlier 40 m north
+    assert check_map_fix_against_gnss(_fix(3.0, 0.5), g, CFG) == 1.0
+
+
+def test_robust_update_takes_a_far_fix_with_less_weight():
+    """With ekf.robust the update uses the map fix's kernel: a small innovation moves the state as the
+    plain update does, a large one much less."""
+    def step(north, robust):
+        cfg = FusionConfig.model_validate({"ekf": {"robust": robust, "gate_map_fix": False}})
+        P = np.diag([1e-4] * 3 + [1.0] * 3 + [1.0] * 6)
+        f = IteratedEKF(State(_truth(1.0), np.array([10.0, 0, 0])), P, 1.0, cfg)
+        m = _fix(1.0, north, sigma_m=0.5)
+        m.cfg = cfg.map_fix
+        f.update_iterated(m)
+        return f.nominal.T[1, 3]
+
+    assert abs(step(0.3, True) - step(0.3, False)) < 0.02
+    plain, robust = step(8.0, False), step(8.0, True)
+    assert plain > 6.0 and robust < 0.5 * plain, (plain, robust)
