@@ -124,6 +124,18 @@ def test_gnss_only_heading_from_track():
     assert np.median(e["rot_deg"]) < 30.0  # heading from a 5 m noisy track over +-6 s
 
 
+def test_gnss_only_heading_covariance_is_honest():
+    """The GNSS-only yaw sigma follows from the track fit (window, scatter, turns): its NEES is near its
+    dof on a drive with turns, not hundreds (as a fixed +-window span claimed)."""
+    from fusionloc.geometry import se3_log
+
+    d = simulate_drive(frames=160, seed=0, lod=2, gnss_time_offset=0)
+    tr = run_estimator("gnss", d.frame_times, d.gnss, [], d.T_body_cam, d.lever_arm, FusionConfig())
+    xi = np.array([se3_log(np.linalg.inv(T) @ R) for T, R in zip(tr.poses, d.reference.poses)])
+    nees_yaw = xi[:, 2] ** 2 / tr.cov[:, 2, 2]
+    assert 0.2 < nees_yaw.mean() < 3.0, nees_yaw.mean()
+
+
 def test_bad_estimator_name_and_no_measurements():
     with pytest.raises(ConfigError, match="unknown estimator"):
         run_estimator("kalman", np.arange(3.0), [], [], np.eye(4), np.zeros(3), FusionConfig())

@@ -26,18 +26,56 @@ __all__ = ["ESTIMATORS", "FusionConfig", "run_estimator", "CausalPredictor", "ca
            "build_measurements", "initial_states", "CausalInitializer"]
 
 
+def _track_yaw_sigma(times: np.ndarray, g: list[GnssMeasurement], window_s: float) -> np.ndarray:
+    """Standard deviation (rad) of the track heading at ``times``: the slope of the line fitted over the
+    fixes within +-window_s has variance sigma^2 / sum (t - mean t)^2 per axis, over the speed squared.
+    sigma = the larger of the reported one and the fit's own scatter (receivers under-report in canyons);
+    an ends-of-drive window is shorter and so less certain, which the sum says by itself.  In a turn the
+    fitted line is off by up to half the heading change within the window (the two half-windows' lines
+    measure it)."""
+    gt = np.array([m.t for m in g])
+    gz = np.array([m.z[:2] for m in g])
+    gs = np.array([np.sqrt(np.diag(m.R)[:2].mean()) for m in g])
+    out = np.full(len(times), np.pi / 2)
+    for k, t in enumerate(times):
+        sel = np.flatnonzero(np.abs(gt - t) <= window_s)
+        if len(sel) < 3:
+            continue
+        tt = gt[sel] - gt[sel].mean()
+        stt = float(tt @ tt)
+        if stt < 1e-9:
+            continue
+        A = np.column_stack([np.ones(len(sel)), tt])
+        coef, *_ = np.linalg.lstsq(A, gz[sel], rcond=None)
+        resid = gz[sel] - A @ coef
+        scatter = np.sqrt(np.sum(resid ** 2) / max(2 * (len(sel) - 2), 1))
+        sig = max(float(gs[sel].mean()), float(scatter))
+        speed = float(np.hypot(*coef[1]))
+        var = np.arctan2(sig / np.sqrt(stt), speed) ** 2
+        # in a turn the line's heading is off by up to half the turn within the window
+        halves = [tt <= 0, tt >= 0]
+        if all(h.sum() >= 3 for h in halves):
+            yaws = []
+            for h in halves:
+                c, *_ = np.linalg.lstsq(A[h], gz[sel][h], rcond=None)
+                yaws.append(np.arctan2(c[1, 1], c[1, 0]))
+            turn = float(np.angle(np.exp(1j * (yaws[1] - yaws[0]))))
+            var += max(turn ** 2 - 16.0 * var, 0.0) / 4.0  # less the halves' own noise (each ~8x var)
+        out[k] = np.sqrt(var)
+    return np.maximum(out, np.deg2rad(0.5))
+
+
 def _gnss_only(frame_times, meas, window_s: float = 6.0) -> Trajectory:
-    g = [m for m in meas if isinstance(m, GnssMeasurement)]
+    g = sorted([m for m in meas if isinstance(m, GnssMeasurement)], key=lambda m: m.t)
     states, sig = gnss_only_states(frame_times, g, window_s)
+    yaw_sig = _track_yaw_sigma(np.asarray(frame_times, float), g, window_s)
     poses = np.array([s.T for s in states])
     cov = np.zeros((len(states), 6, 6))
+    lever = float(np.linalg.norm(g[0].lever_arm))
     for k, s in enumerate(states):
         R = s.T[:3, :3]
-        span = max(2 * window_s * abs(s.v[0]), 1.0)
-        sh = float(np.hypot(sig[k, 0], sig[k, 1]))
-        cov[k, :3, :3] = np.diag([np.deg2rad(5.0) ** 2, np.deg2rad(5.0) ** 2, np.arctan2(sh, span) ** 2])
-        lever = float(np.linalg.norm(g[0].lever_arm))
-        cov[k, 3:, 3:] = R.T @ np.diag(sig[k] ** 2 + lever ** 2 * 0.01) @ R
+        cov[k, :3, :3] = np.diag([np.deg2rad(5.0) ** 2, np.deg2rad(5.0) ** 2, yaw_sig[k] ** 2])
+        cov[k, 3:, 3:] = R.T @ np.diag(sig[k] ** 2 + lever ** 2 * yaw_sig[k] ** 2) @ R
     return Trajectory(np.asarray(frame_times, float), poses, cov, name="gnss")
 
 
