@@ -55,12 +55,24 @@ def test_run_folder_holds_everything(full_run, small_drive):
         assert all("ok" in json.loads(r) for r in records)
 
 
-def test_map_fixes_beat_gnss(full_run):
-    """The point of the tool: fusing map fixes must beat GNSS alone on a canyon drive."""
-    m = full_run.metrics
+@pytest.fixture(scope="module")
+def canyon_run(tmp_path_factory):
+    """A demo-like run: 20 frames of a canyon at the demo's resolution, LoD2 and LoD3, GNSS vs batch."""
+    from fusionloc.datasets.synthetic import simulate_drive
+
+    tmp = tmp_path_factory.mktemp("canyon")
+    drive = simulate_drive(tmp / "drive", preset="canyon", frames=20, seed=2, width=616, height=514)
+    cfg = load_config(_config(tmp, drive, tmp / "logs", estimators=["gnss", "batch"]),
+                      {"rerun": {"save": False}, "report": {"enabled": False}})
+    return run_pipeline(cfg, progress=False)
+
+
+def test_map_fixes_beat_gnss(canyon_run):
+    """The point of the tool: fusing map fixes must beat GNSS alone in a street canyon, with either LoD."""
+    m = canyon_run.metrics
     for lod in ("lod2", "lod3"):
-        assert m[lod]["batch"]["h_median"] < m[lod]["gnss"]["h_median"]
-        assert m[lod]["batch"]["availability"] > 0.5
+        assert m[lod]["batch"]["h_median"] < m[lod]["gnss"]["h_median"], lod
+        assert m[lod]["batch"]["availability"] > 0.5, lod
 
 
 def test_killed_run_resumes_to_the_same_metrics(full_run, small_drive, tmp_path):
