@@ -79,3 +79,27 @@ def test_robust_update_takes_a_far_fix_with_less_weight():
     assert abs(step(0.3, True) - step(0.3, False)) < 0.02
     plain, robust = step(8.0, False), step(8.0, True)
     assert plain > 6.0 and robust < 0.5 * plain, (plain, robust)
+
+
+def test_variance_components_make_understated_map_fix_covariances_honest():
+    """Map fixes whose covariance claims 5x too small a sigma: the batch re-solve with the estimated
+    noise scale brings its NEES within 2x the dof; without it the NEES is several times the dof."""
+    import dataclasses
+
+    from fusionloc.fusion import run_estimator
+    from fusionloc.fusion.simulate import errors, simulate_drive
+
+    d = simulate_drive(frames=100, seed=3, lod=3)
+    me = {"3": {"position_m": 0.0, "rotation_deg": 0.0}}  # the model error would hide the understatement
+    cfg_sim = FusionConfig.model_validate({"map_fix": {"model_error": me}})
+    # the simulator drew each fix from its stated covariance plus the LoD's default model error: state it
+    # whole, then claim 5x too small a sigma
+    fixes = [dataclasses.replace(f, cov=(f.cov + np.diag(np.r_[np.full(3, np.deg2rad(0.2) ** 2),
+                                                               np.full(3, 0.1 ** 2)])) / 25.0)
+             for f in d.map_fixes]
+    nees = {}
+    for vc in (0, 1):
+        cfg = cfg_sim.model_copy(update={"lm": cfg_sim.lm.model_copy(update={"variance_components": vc})})
+        tr = run_estimator("batch", d.frame_times, d.gnss, fixes, d.T_body_cam, d.lever_arm, cfg)
+        nees[vc] = float(errors(tr, d.reference)["nees6"].mean())
+    assert nees[0] > 4 * 6 and 0.5 * 6 < nees[1] < 2 * 6, nees

@@ -99,13 +99,22 @@ def run_estimator(name: str, frame_times: np.ndarray, gnss: list[GnssFix], map_f
         solver = cfg.lm.solver
         if solver == "auto":
             solver = "gtsam" if cfg.self_calibrate_mount or len(tl.times) <= cfg.lm.gtsam_max_states else "sparse"
-        if solver == "sparse":
-            if cfg.self_calibrate_mount:
-                raise ConfigError("fusion.lm.solver = 'sparse' cannot self-calibrate the mount; use 'gtsam'")
-            states, cov, _ = solve_batch_sparse(tl, cfg)
-        else:
+        if solver == "sparse" and cfg.self_calibrate_mount:
+            raise ConfigError("fusion.lm.solver = 'sparse' cannot self-calibrate the mount; use 'gtsam'")
+
+        def solve(tl):
+            if solver == "sparse":
+                states, cov, _ = solve_batch_sparse(tl, cfg)
+                return states, cov
             res = solve_batch(tl, T_body_cam, cfg, covariance_of=tl.frame_state)
-            states, cov = res.states, res.cov
+            return res.states, res.cov
+
+        states, cov = solve(tl)
+        for _ in range(cfg.lm.variance_components):
+            tl, scales = rescale_by_residuals(tl, states, cov)
+            if max(scales.values(), default=1.0) <= 1.05:
+                break
+            states, cov = solve(tl)
     elif name == "isam2":
         res = solve_isam2(tl, T_body_cam, cfg, CausalInitializer(cfg))
         states, cov = res.states, res.cov
@@ -114,6 +123,51 @@ def run_estimator(name: str, frame_times: np.ndarray, gnss: list[GnssFix], map_f
     idx = tl.frame_state
     poses = np.array([states[i].T for i in idx])
     return Trajectory(frame_times, poses, None if cov is None else np.asarray(cov)[idx], name=name)
+
+
+def _kind(m) -> str | None:
+    return "gnss" if isinstance(m, GnssMeasurement) else "map_fix" if isinstance(m, MapFixMeasurement) else None
+
+
+def rescale_by_residuals(tl: Timeline, states, cov: np.ndarray | None = None
+                         ) -> tuple[Timeline, dict[str, float]]:
+    """Variance components: per sensor (GNSS, map fixes) a noise scale (>= 1: never shrinking a sensor's
+    noise) from the residuals of a solve, and the timeline with scaled copies of the plug-ins.
+
+    Each measurement's whitened residual is compared with what it should be: its redundancy
+    dim - tr(R^-1 H P H'), with P the pose covariance of the solve (a smoother fits part of every
+    measurement), or dim where P is unknown.  The median ratio ignores the outliers the kernels handle.
+    Why: the matcher's covariances are too small by a factor that varies with the scene, so the factor
+    is estimated per drive rather than configured."""
+    from scipy.stats import chi2
+
+    ratios: dict[str, list[float]] = {"gnss": [], "map_fix": []}
+    for k, ms in enumerate(tl.measurements):
+        for m in ms:
+            kind = _kind(m)
+            if kind is None:
+                continue
+            r, H, R = m.linearize(states[k])
+            Ri = np.linalg.inv(R)
+            red = float(len(r))
+            if cov is not None and np.all(np.isfinite(cov[k])):
+                Hp = H[:, :6]
+                red = max(red - float(np.trace(Ri @ Hp @ cov[k][:6, :6] @ Hp.T)), 0.1 * len(r))
+            ratios[kind].append(float(r @ Ri @ r) / red * len(r) / chi2.median(len(r)))
+    scales = {kind: max(1.0, float(np.median(v))) for kind, v in ratios.items() if len(v) >= 5}
+    per = []
+    for ms in tl.measurements:
+        row = []
+        for m in ms:
+            kind = _kind(m)
+            if scales.get(kind, 1.0) > 1.0:
+                m2 = object.__new__(type(m))
+                m2.__dict__.update(m.__dict__)
+                m2.R = m.R * scales[kind]
+                m = m2
+            row.append(m)
+        per.append(row)
+    return Timeline(tl.times, tl.frame_state, per), scales
 
 
 def calibrate_mount(frame_times: np.ndarray, gnss: list[GnssFix], map_fixes: list[MapFix], T_body_cam: np.ndarray,

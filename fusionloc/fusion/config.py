@@ -118,6 +118,9 @@ class LmConfig(_Strict):
     relative_error_tol: float = Field(1e-5, gt=0)
     absolute_error_tol: float = Field(1e-6, gt=0)
     lambda_initial: float = Field(1e-3, gt=0)
+    variance_components: int = Field(1, ge=0, description="re-solves with each sensor's noise scaled by "
+                                     "its median whitened residual (>= 1) from the previous solve: honest "
+                                     "covariances when a matcher under-states its own; 0: off")
     huber_warm_start: bool = Field(True, description="with a Cauchy kernel anywhere, solve with Huber first "
                                    "(convex) and start the Cauchy solve from there")
     warm_start_iterations: int = Field(5, ge=1, description="LM iterations of the Huber warm start")
