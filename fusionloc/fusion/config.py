@@ -143,6 +143,7 @@ class EkfConfig(_Strict):
         "uncertainty is inflated to the innovation and the measurement is taken: an over-confident state "
         "(after wrong map fixes, or after GNSS whose correlated errors were taken as white) must not lock "
         "out the sensor that would correct it")
+    gate_reset_map_fix: bool = Field(True, description="the lock-out reset for map fixes too (else GNSS only)")
 
 
 class FusionConfig(_Strict):

@@ -84,7 +84,7 @@ class IteratedEKF(ExtendedKalmanFilter):
                 kind = "gnss" if isinstance(m, GnssMeasurement) else "map_fix" if isinstance(
                     m, MapFixMeasurement) else None
                 if self._gated(m) and self.last_nis > chi2.ppf(self.cfg.ekf.gate_probability, len(r)):
-                    if kind is None:
+                    if kind is None or (kind == "map_fix" and not self.cfg.ekf.gate_reset_map_fix):
                         self.n_rejected += 1
                         return False
                     self.rejected_in_row[kind] += 1
