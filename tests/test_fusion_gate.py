@@ -49,3 +49,28 @@ def test_without_the_reset_the_filter_stays_locked_out():
 def test_map_fixes_checked_against_gnss_do_not_mislead_the_filter():
     """15 m off while claiming 1 cm: the GNSS check inflates such fixes, so the filter is never misled."""
     assert _drive(reset_after=1000, gnss_check=True) < 2.0
+
+
+def _biased_gnss_then_fixes(reset_map_fix: bool) -> float:
+    """GNSS 10 m off (a multipath bias the filter takes as white noise), then exact map fixes as well:
+    the over-confident state must not reject every fix (which of two confident sensors is right the
+    filter cannot tell; the check against GNSS and the smoother's residuals deal with that)."""
+    cfg = FusionConfig.model_validate({"ekf": {"gate_reset_map_fix": reset_map_fix},
+                                       "map_fix": {"gnss_check": {"enabled": False}}})
+    p = CausalPredictor(T_BODY_CAM, LEVER, cfg)
+    bias = np.array([0.0, 10.0, 0.0])
+    for t in np.arange(0.0, 10.0, 0.2):
+        p.add_gnss(GnssFix(float(t), _truth(t)[:3, 3] + bias, np.full(3, 0.5)))
+    best = np.inf
+    for t in np.arange(10.0, 15.0, 0.5):  # the bias goes on
+        p.add_map_fix(MapFix(float(t), _truth(t) @ T_BODY_CAM, np.diag([1e-6] * 3 + [1e-2] * 3)))
+        T_pred, _ = p.predict(float(t))
+        best = min(best, float(np.linalg.norm(T_pred[:3, 3] - _truth(t)[:3, 3])))
+        for dt in (0.1, 0.3):
+            p.add_gnss(GnssFix(float(t + dt), _truth(t + dt)[:3, 3] + bias, np.full(3, 0.5)))
+    return best  # the closest the filter came to the truth right after a fix
+
+
+def test_map_fixes_recover_a_filter_misled_by_biased_gnss():
+    assert _biased_gnss_then_fixes(True) < 1.0
+    assert _biased_gnss_then_fixes(False) > 5.0  # the control: without the reset every fix is gated
