@@ -74,3 +74,26 @@ def _biased_gnss_then_fixes(reset_map_fix: bool) -> float:
 def test_map_fixes_recover_a_filter_misled_by_biased_gnss():
     assert _biased_gnss_then_fixes(True) < 1.0
     assert _biased_gnss_then_fixes(False) > 5.0  # the control: without the reset every fix is gated
+
+
+def test_predictor_yaw_sigma_is_large_until_the_track_gives_the_heading():
+    """Before the GNSS track is long enough the prior's yaw sigma says 'unknown' (the pipeline then aligns
+    the heading from the track); once it is, the sigma is small and the heading right within it."""
+    heading = np.deg2rad(60.0)
+    R = np.array([[np.cos(heading), -np.sin(heading)], [np.sin(heading), np.cos(heading)]])
+
+    def truth(t):
+        return body_pose_from_heading(np.r_[R @ np.array([8.0 * t, 0.0]), 0.0], heading)
+
+    p = CausalPredictor(T_BODY_CAM, LEVER, FusionConfig())
+    rng = np.random.default_rng(0)
+    sig = []
+    for t in np.arange(0.0, 8.0, 0.2):
+        p.add_gnss(GnssFix(float(t), truth(t)[:3, 3] + rng.normal(0, 1.0, 3), np.full(3, 1.5)))
+        T, cov = p.predict(float(t) + 0.1)
+        yaw = np.arctan2(T[1, 0], T[0, 0])
+        sig.append((t, np.sqrt(cov[2, 2]), abs(np.angle(np.exp(1j * (yaw - heading))))))
+    early = [s for t, s, _ in sig if t < 1.0]  # < 8 m of track
+    assert min(early) > np.deg2rad(15.0)
+    t, s, err = sig[-1]
+    assert s < np.deg2rad(15.0) and err < 3 * s, (np.rad2deg(s), np.rad2deg(err))
