@@ -103,6 +103,7 @@ def run(drive_dir: Path, lods, scales, off_m, off_deg, max_frames, overlay_dir, 
                     dp, dr = pose_error(res.T_world_cam, T)
                     xi = se3_log(inv_T(res.T_world_cam) @ T)
                     row.update(pos_error=dp, rot_error_deg=float(np.rad2deg(dr)),
+                               err_cam=((res.T_world_cam[:3, 3] - T[:3, 3]) @ T[:3, :3]).tolist(),
                                nees=float(xi @ np.linalg.solve(res.cov, xi)),
                                sigma_pos=np.sqrt(np.diag(res.cov)[3:]).tolist(),
                                residual_px=res.info.get("final_residual_px"))
@@ -181,6 +182,8 @@ def _summary(rows) -> dict:
         "frames": len(rows), "failures": len(rows) - len(ok),
         "pos_error_median": float(np.median(pe)), "pos_error_p90": float(np.percentile(pe, 90, method="nearest")),
         "rot_error_median_deg": float(np.median(re)), "frac_below_0.3m": float(np.mean(pe < 0.3)),
+        "err_cam_abs_median": (np.median(np.abs([r["err_cam"] for r in ok]), axis=0).tolist()
+                               if ok and "err_cam" in ok[0] else None),
         "nees_mean": float(np.mean([r["nees"] for r in ok])) if ok else float("nan"),
         "nees_median": float(np.median([r["nees"] for r in ok])) if ok else float("nan"),
         "seconds_median": {k: med(k) for k in ("render", "t_image_edges", "t_model_edges", "t_optimise",
@@ -195,6 +198,9 @@ def _print(key, summ):
           f"rot median {summ['rot_error_median_deg']:.3f} deg  <0.3 m {summ['frac_below_0.3m']:.0%}  "
           f"failed {summ['failures']}/{summ['frames']}  NEES mean {summ['nees_mean']:.1f} "
           f"median {summ['nees_median']:.1f}")
+    if summ.get("err_cam_abs_median"):
+        print("    |error| median in the camera frame x/y/z (right/down/forward) m: "
+              + " ".join(f"{e:.3f}" for e in summ["err_cam_abs_median"]))
     print(f"    seconds (median): render {s['render']:.3f}  image edges {s.get('t_image_edges', 0):.3f}  "
           f"model edges {s.get('t_model_edges', 0):.3f}  optimise {s.get('t_optimise', 0):.3f}  "
           f"re-render {s.get('t_rerender', 0):.3f}  total {s['total']:.3f}  (process CPU {s['cpu']:.3f})",

@@ -38,6 +38,16 @@ class ModelEdgesConfig(BaseModel):
     mask_edges: bool = Field(True, description="the building mask's outline counts as an image edge")
     mask_only_levels: int = Field(2, ge=0, description="the coarsest this many levels (never the finest) use "
                                   "only the mask's outline as image edges when a mask is given (clean, wide basin)")
+    occlusion_gate: bool = Field(True, description="model samples other than the silhouette that project "
+                                 "outside the (dilated) building mask are occluded in the photo: outliers")
+    occlusion_gate_silhouette: bool = Field(False, description="gate silhouette samples too (where the "
+                                            "photo shows a textured non-building, with sky_std_max > 0)")
+    occlusion_dilate_px: int = Field(2, ge=0, description="dilation of the mask for the occlusion gate (px of "
+                                     "each pyramid level)")
+    sky_std_max: float = Field(0.0, ge=0, description="non-building pixels whose 7x7 grey std is below this "
+                               "are open background (sky): only the mask's outline against them counts as an "
+                               "edge, and any model sample may project there; textured non-building pixels "
+                               "(trees, cars) are occluders (0 = off)")
     n_orientation_bins: int = Field(4, ge=1, le=16, description="oriented chamfer: edge-direction bins of the "
                                     "distance transforms (1 = plain chamfer)")
     dt_truncate_px: float = Field(20.0, gt=0, description="image edges farther than this from a projected sample "
@@ -76,6 +86,11 @@ class ModelEdgesConfig(BaseModel):
     search_keep: int = Field(2, ge=1, description="best coarse candidates carried through the finer levels")
     local_candidate: bool = Field(True, description="also refine the prior on the finest level alone and keep "
                                   "it if its cost is the lowest")
+    hop_m: float = Field(0.6, ge=0, description="basin hopping: the finest level restarts from the best pose "
+                         "shifted by this along each camera axis (6 restarts); a lower cost wins (0 = off)")
+    hop_pivot_m: float = Field(20.0, ge=0, description="... sideways/vertical hops rotate to keep the point "
+                               "this far ahead fixed (0 = pure translation)")
+    hop_rounds: int = Field(2, ge=0, le=5, description="... repeated while a restart improves the cost")
     iterations: int = Field(12, ge=1, description="Levenberg-Marquardt iterations on the finest level")
     coarse_iterations: int = Field(8, ge=1, description="... and on each coarser level (per start)")
     convergence_rad: float = Field(1e-5, gt=0, description="stop a level when the rotation step is below this ...")

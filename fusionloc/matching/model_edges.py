@@ -176,6 +176,8 @@ class EdgeLevel:
     edges: np.ndarray
     theta: np.ndarray
     edge_idx: np.ndarray
+    support: np.ndarray | None = None
+    gate_silhouette: bool = False
 
 
 def _image_edge_level(grey: np.ndarray, mask: np.ndarray | None, camera: CameraModel, cfg: ModelEdgesConfig,
@@ -196,6 +198,18 @@ def _image_edge_level(grey: np.ndarray, mask: np.ndarray | None, camera: CameraM
         mag = np.hypot(gx, gy) / 8.0
         edges = mag > cfg.gradient_threshold
     theta = np.arctan2(gy, gx)
+    sky = None
+    if mask is not None and cfg.sky_std_max > 0:
+        # smooth non-building pixels (sky, also plain road): where the mask's outline is a true building
+        # outline; trees, cars and poles in front of a facade are textured and make false outlines
+        # (statistics over the non-building pixels of each window only: the facade must not count)
+        nb = (~mask).astype(np.float32)
+        gf = grey.astype(np.float32) * nb
+        n = np.maximum(cv2.blur(nb, (7, 7)), 1e-3)
+        mu = cv2.blur(gf, (7, 7)) / n
+        sd = np.sqrt(np.maximum(cv2.blur(gf * gf, (7, 7)) / n - mu * mu, 0))
+        sky = (sd < cfg.sky_std_max) & ~mask
+        sky = cv2.dilate(sky.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
     if mask is not None:
         if cfg.use_building_mask and not mask_only:
             k = 2 * cfg.mask_dilate_px + 1
@@ -210,6 +224,8 @@ def _image_edge_level(grey: np.ndarray, mask: np.ndarray | None, camera: CameraM
             mgy = cv2.Sobel(mf, cv2.CV_32F, 0, 1, ksize=3)
             if not cfg.bottom_outlines:  # the mask's lower outline: building above, occluders or ground below
                 outline &= ~(mgy < -0.5 * np.abs(mgx))
+            if sky is not None:
+                outline &= sky
             theta = np.where(outline & ~edges, np.arctan2(mgy, mgx), theta)
             edges = edges | outline
     theta = np.mod(theta, np.pi)
@@ -237,9 +253,18 @@ def _image_edge_level(grey: np.ndarray, mask: np.ndarray | None, camera: CameraM
         dist[b] = dt
         nearest[b] = lut[lab]
     step = max(1, int(np.ceil(len(edge_idx) / max(1, cfg.max_reverse_points))))
+    support = None
+    if mask is not None and cfg.occlusion_gate:
+        # where the photo shows no building (trees, cars, poles in front of the facade), the model's inner
+        # edges are hidden: such samples must not snap to the occluder's texture
+        k = 2 * cfg.occlusion_dilate_px + 1
+        support = cv2.dilate(mask.astype(np.uint8), np.ones((k, k), np.uint8)) > 0
+        if sky is not None:
+            support |= sky
     return EdgeLevel(camera=camera, dist=dist, nearest=nearest, nx=np.cos(flat_theta).astype(np.float64),
                      ny=np.sin(flat_theta).astype(np.float64), n_edge_px=int(edges.sum()), edges=edges,
-                     theta=flat_theta, edge_idx=edge_idx[::step])
+                     theta=flat_theta, edge_idx=edge_idx[::step], support=support,
+                     gate_silhouette=sky is not None and cfg.occlusion_gate_silhouette)
 
 
 # ----------------------------------------------------------------------------------------------- projection
@@ -313,6 +338,8 @@ def _associate(T_world_cam: np.ndarray, me: ModelEdges, lvl: EdgeLevel, trunc: f
     d = lvl.dist[bins, vi, ui]
     nn = lvl.nearest[bins, vi, ui]
     valid = inside & (d <= trunc)
+    if lvl.support is not None:
+        valid &= lvl.support[vi, ui] | (lvl.gate_silhouette is False and me.kind == KIND_CODES["silhouette"])
     eu, ev = (nn % W).astype(np.float64), (nn // W).astype(np.float64)
     nx, ny = lvl.nx[nn], lvl.ny[nn]
     r = nx * (uv[:, 0] - eu) + ny * (uv[:, 1] - ev)
@@ -555,6 +582,34 @@ class ModelEdgesMatcher:
             T_l, c_l = run(T_prior.copy(), order[-1:], edges_prior, tr)
             cands = sorted(cands + [(c_l, T_l, tr)], key=lambda c: c[0])
         cost, T, self.trace = cands[0]
+        # basin hopping on the finest level: restarts shifted along the camera axes from the best pose; a
+        # lower cost wins (the cost tells the right pose from clutter minima better than the coarse levels)
+        n_hops = 0
+        for _ in range(cfg.hop_rounds if cfg.hop_m > 0 else 0):
+            improved = False
+            for ax in range(3):
+                for sgn in (-1.0, 1.0):
+                    # sideways and vertical hops turn to keep the point hop_pivot_m ahead in view (the
+                    # far structure stays aligned; a translation-rotation trade-off is what goes wrong)
+                    v = np.zeros(3)
+                    v[ax] = sgn * cfg.hop_m
+                    w = np.zeros(3)
+                    if cfg.hop_pivot_m > 0:
+                        w = np.array([v[1], -v[0], 0.0]) / cfg.hop_pivot_m
+                    Th = T @ se3_exp(np.r_[w, v])
+                    tr = list(self.trace)
+                    Tn, cn = run(Th, order[-1:], edges_prior, tr)
+                    n_hops += 1
+                    if cn < cost and np.linalg.norm(Tn[:3, 3] - T[:3, 3]) > 0.05:
+                        cands.append((cost, T, self.trace))
+                        cost, T, self.trace = cn, Tn, tr
+                        improved = True
+                    else:
+                        cands.append((cn, Tn, tr))
+            if not improved:
+                break
+        cands.sort(key=lambda c: c[0])
+        info["hops"] = n_hops
         # rival solutions: distinct candidates whose finest-level cost is close to the best one's (repetitive
         # facades, a street that looks alike along its length); their spread goes into the covariance
         rivals = [se3_log(inv_T(T) @ Tc) for c, Tc, _ in cands[1:]
