@@ -1,6 +1,11 @@
 """Batch smoother cost over drive length: solve time and peak memory at 1k, 5k, 10k frames.
 
     .venv/bin/python bench/fusion.py [--frames 1000 5000 10000] [--solver auto|gtsam|sparse]
+    .venv/bin/python bench/fusion.py --replay RUN_DIR... [--fusion JSON]
+
+``--replay``: the estimators again on the map fixes a pipeline run cached (``lodN/cache/*.json``), with its
+GNSS (gnss.csv) and reference (reference.tum), so a fusion change is measured on a real frontend's fixes in
+seconds; ``--fusion`` overrides FusionConfig fields (JSON, e.g. '{"lm": {"variance_components": 0}}').
 
 Simulated drive (fusionloc.fusion.simulate): 2 Hz frames, a map fix on 80 % of them, one GNSS fix per
 frame 0.1 s after it (so the graph has two states per frame; ``--gnss-offset 0``: one).  Peak memory:
@@ -10,9 +15,12 @@ C++ heap and the simulation)."""
 from __future__ import annotations
 
 import argparse
+import json
 import resource
 import time
 import tracemalloc
+
+from pathlib import Path
 
 import numpy as np
 
@@ -36,13 +44,50 @@ def bench(frames: int, solver: str, gnss_offset: float = 0.1) -> dict:
             "h_median_m": float(np.median(e["h"])), "nees6": float(np.mean(e["nees6"]))}
 
 
+def replay(run_dir: Path, cfg: FusionConfig) -> dict:
+    """{lod: {estimator: (h_median, nees_mean)}} on a pipeline run's cached fixes."""
+    from fusionloc.config import load_config
+    from fusionloc.datasets.tum import read_tum
+    from fusionloc.evaluation import evaluate
+    from fusionloc.pipeline import fix_from_json, prepare_drive
+    from fusionloc.types import GnssFix, Trajectory
+
+    run_cfg = load_config(run_dir / "config.toml")
+    drive = prepare_drive(run_cfg, Path(run_cfg.run.out) / "drives", progress=False)
+    g = np.loadtxt(run_dir / "gnss.csv", delimiter=",", skiprows=1, ndmin=2)
+    gnss = [GnssFix(t=r[0], position=r[1:4], sigma=r[4:7]) for r in g]
+    ref = read_tum(run_dir / "reference.tum")
+    out = {}
+    for lod_dir in sorted(run_dir.glob("lod*")):
+        files = sorted((lod_dir / "cache").glob("*.json"))
+        fixes = [fix_from_json(json.loads(f.read_text())["fix"]) for f in files]
+        ok = [f for f in fixes if f.ok]
+        row = {}
+        for name in ("gnss", "ekf", "isam2", "batch"):
+            tr = run_estimator(name, ref.t, gnss, ok, drive.T_body_cam, drive.lever_arm, cfg)
+            m = evaluate(tr, Trajectory(ref.t, ref.poses), availability=len(ok) / len(ref.t))
+            row[name] = (m["h_median"], m["nees_mean"])
+        out[lod_dir.name] = row
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, nargs="+", default=[1000, 5000, 10000])
     ap.add_argument("--solver", default="auto", choices=["auto", "gtsam", "sparse"])
     ap.add_argument("--gnss-offset", type=float, default=0.1,
                     help="GNSS fix time after each frame (s); 0 = GNSS on the frame times (one state per frame)")
+    ap.add_argument("--replay", type=Path, nargs="+", help="pipeline run folders (see above)")
+    ap.add_argument("--fusion", default="{}", help="FusionConfig overrides as JSON (with --replay)")
     a = ap.parse_args()
+    if a.replay:
+        cfg = FusionConfig.model_validate(json.loads(a.fusion))
+        print(f"{'run':<40} {'lod':<5}" + "".join(f"{n + ' h/NEES':>16}" for n in ("gnss", "ekf", "isam2", "batch")))
+        for run in a.replay:
+            for lod, row in replay(run, cfg).items():
+                print(f"{str(run)[-40:]:<40} {lod:<5}" + "".join(f"{h:9.2f} /{n:5.0f}" for h, n in row.values()),
+                      flush=True)
+        return
     print(f"{'frames':>7} {'states':>7} {'wall s':>8} {'cpu s':>8} {'traced MB':>10} {'maxRSS MB':>10} "
           f"{'h_med m':>8} {'NEES6':>6}")
     for n in a.frames:
