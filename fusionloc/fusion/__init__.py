@@ -21,9 +21,10 @@ from fusionloc.types import GnssFix, MapFix, Trajectory
 
 ESTIMATORS = ("gnss", "ekf", "isam2", "batch")
 
-__all__ = ["ESTIMATORS", "FusionConfig", "run_estimator", "CausalPredictor", "calibrate_mount", "IteratedEKF", "CausalEkf",
-           "solve_batch", "solve_batch_sparse", "solve_isam2", "run_ekf", "GraphResult", "Timeline", "build_timeline",
-           "build_measurements", "initial_states", "CausalInitializer"]
+__all__ = ["ESTIMATORS", "FusionConfig", "run_estimator", "CausalPredictor", "calibrate_mount", "IteratedEKF",
+           "CausalEkf", "solve_batch", "solve_batch_sparse", "solve_isam2", "run_ekf", "GraphResult", "Timeline",
+           "build_timeline", "build_measurements", "initial_states", "CausalInitializer",
+           "check_map_fix_against_gnss", "rescale_by_residuals"]
 
 
 def _track_yaw_sigma(times: np.ndarray, g: list[GnssMeasurement], window_s: float) -> np.ndarray:
