@@ -86,7 +86,7 @@ class ModelEdgesConfig(BaseModel):
     search_keep: int = Field(2, ge=1, description="best coarse candidates carried through the finer levels")
     local_candidate: bool = Field(True, description="also refine the prior on the finest level alone and keep "
                                   "it if its cost is the lowest")
-    hop_m: float = Field(0.6, ge=0, description="basin hopping: the finest level restarts from the best pose "
+    hop_m: float = Field(1.0, ge=0, description="basin hopping: the finest level restarts from the best pose "
                          "shifted by this along each camera axis (6 restarts); a lower cost wins (0 = off)")
     hop_pivot_m: float = Field(20.0, ge=0, description="... sideways/vertical hops rotate to keep the point "
                                "this far ahead fixed (0 = pure translation)")
