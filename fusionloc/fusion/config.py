@@ -31,7 +31,10 @@ class GnssModelConfig(_Strict):
     sigma_override_m: tuple[float, float, float] | None = None
     sigma_floor_m: float = Field(1.0, ge=0)
     sigma_scale: float = Field(1.0, gt=0, description="multiplies the (reported or overridden) sigma")
-    robust: RobustConfig = RobustConfig(kernel="huber", parameter=1.345)
+    robust: RobustConfig = Field(
+        RobustConfig(kernel="cauchy", parameter=2.385),
+        description="Cauchy: on the pipeline's drives a multipath-biased stretch then counts less than the map "
+        "fixes that disagree with it (Huber let the GNSS, taken as white noise, outvote good fixes)")
 
 
 class LodModelError(_Strict):
