@@ -112,7 +112,7 @@ def run_estimator(name: str, frame_times: np.ndarray, gnss: list[GnssFix], map_f
 
         states, cov = solve(tl)
         for _ in range(cfg.lm.variance_components):
-            tl, scales = rescale_by_residuals(tl, states, cov)
+            tl, scales = rescale_by_residuals(tl, states, cov, cfg.lm.gnss_correlation)
             if max(scales.values(), default=1.0) <= 1.05:
                 break
             states, cov = solve(tl)
@@ -130,7 +130,26 @@ def _kind(m) -> str | None:
     return "gnss" if isinstance(m, GnssMeasurement) else "map_fix" if isinstance(m, MapFixMeasurement) else None
 
 
-def rescale_by_residuals(tl: Timeline, states, cov: np.ndarray | None = None
+def _correlation_factor(res: np.ndarray, max_lag: int = 50) -> float:
+    """1 + 2 sum of the autocorrelation (per axis, up to its first drop below 0.05, mean over axes): how many
+    correlated fixes carry the information of one independent fix (the integrated autocorrelation)."""
+    res = res - res.mean(axis=0)
+    out = []
+    for x in res.T:
+        v = float(x @ x)
+        if v <= 0:
+            continue
+        f = 1.0
+        for lag in range(1, min(max_lag, len(x) // 2)):
+            rho = float(x[:-lag] @ x[lag:]) / v
+            if rho < 0.05:
+                break
+            f += 2.0 * rho
+        out.append(f)
+    return float(np.clip(np.mean(out), 1.0, 25.0)) if out else 1.0
+
+
+def rescale_by_residuals(tl: Timeline, states, cov: np.ndarray | None = None, correlated_gnss: bool = False
                          ) -> tuple[Timeline, dict[str, float]]:
     """Variance components: per sensor (GNSS, map fixes) a noise scale (>= 1: never shrinking a sensor's
     noise) from the residuals of a solve, and the timeline with scaled copies of the plug-ins.
@@ -143,6 +162,7 @@ def rescale_by_residuals(tl: Timeline, states, cov: np.ndarray | None = None
     from scipy.stats import chi2
 
     ratios: dict[str, list[float]] = {"gnss": [], "map_fix": []}
+    white: list[np.ndarray] = []  # whitened GNSS residuals in time order
     for k, ms in enumerate(tl.measurements):
         for m in ms:
             kind = _kind(m)
@@ -150,12 +170,16 @@ def rescale_by_residuals(tl: Timeline, states, cov: np.ndarray | None = None
                 continue
             r, H, R = m.linearize(states[k])
             Ri = np.linalg.inv(R)
+            if kind == "gnss":
+                white.append(np.linalg.cholesky(Ri).T @ r)
             red = float(len(r))
             if cov is not None and np.all(np.isfinite(cov[k])):
                 Hp = H[:, :6]
                 red = max(red - float(np.trace(Ri @ Hp @ cov[k][:6, :6] @ Hp.T)), 0.1 * len(r))
             ratios[kind].append(float(r @ Ri @ r) / red * len(r) / chi2.median(len(r)))
     scales = {kind: max(1.0, float(np.median(v))) for kind, v in ratios.items() if len(v) >= 5}
+    if correlated_gnss and len(white) >= 10:
+        scales["gnss"] = scales.get("gnss", 1.0) * _correlation_factor(np.array(white))
     per = []
     for ms in tl.measurements:
         row = []
