@@ -103,3 +103,17 @@ def test_variance_components_make_understated_map_fix_covariances_honest():
         tr = run_estimator("batch", d.frame_times, d.gnss, fixes, d.T_body_cam, d.lever_arm, cfg)
         nees[vc] = float(errors(tr, d.reference)["nees6"].mean())
     assert nees[0] > 4 * 6 and 0.5 * 6 < nees[1] < 2 * 6, nees
+
+
+def test_correlation_factor_of_white_and_correlated_residuals():
+    """White residuals carry one fix's information each (factor ~1); an AR(1) with rho = 0.9 about
+    (1 + rho) / (1 - rho) = 19 fixes per independent one."""
+    from fusionloc.fusion import _correlation_factor
+
+    rng = np.random.default_rng(0)
+    white = rng.normal(size=(2000, 3))
+    ar = np.zeros((2000, 3))
+    for k in range(1, 2000):
+        ar[k] = 0.9 * ar[k - 1] + rng.normal(size=3)
+    assert _correlation_factor(white) < 1.3
+    assert 12.0 < _correlation_factor(ar) < 25.0
