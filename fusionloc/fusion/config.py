@@ -124,7 +124,7 @@ class LmConfig(_Strict):
     variance_components: int = Field(1, ge=0, description="re-solves with each sensor's noise scaled by "
                                      "its median whitened residual (>= 1) from the previous solve: honest "
                                      "covariances when a matcher under-states its own; 0: off")
-    gnss_correlation: bool = Field(False, description="with variance_components: also scale the GNSS noise by "
+    gnss_correlation: bool = Field(True, description="with variance_components: also scale the GNSS noise by "
                                    "the integrated autocorrelation of its residuals (multipath bias taken as "
                                    "white noise makes GNSS outvote everything)")
     huber_warm_start: bool = Field(True, description="with a Cauchy kernel anywhere, solve with Huber first "
