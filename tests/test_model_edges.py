@@ -201,3 +201,42 @@ def test_small_drive_through_the_frontend(small_drive):
             errs.append(np.inf)
     print("small_drive LoD3 errors from 1 m / 1 deg priors:", np.round(errs, 2))
     assert np.median(errs) < 1.5, errs
+
+
+def test_occlusion_gate_drops_samples_hidden_by_a_non_building():
+    """A model edge inside a region the mask calls non-building (a tree in front of the facade) is an
+    outlier with the occlusion gate, even when the occluder's own texture edges lie right next to it."""
+    from fusionloc.matching.model_edges import EdgeLevel, ModelEdges, _associate, _bins_for, _image_edge_level
+
+    cam = CameraModel(200, 160, 150.0, 150.0, 99.5, 79.5)
+    img = np.full((160, 200), 90, np.uint8)
+    img[:, 100:] = 200  # a vertical facade edge at u = 100 ...
+    mask = np.ones((160, 200), bool)
+    mask[:, 100:] = False  # ... the right half is a tree (non-building)
+    T = np.eye(4)
+    # two vertical model edges at depth 10 m: one at u ~ 60 (facade), one at u ~ 101 (on the tree's edge)
+    u = np.array([60.0, 101.0])
+    xyz = np.column_stack([(u - cam.cx) / cam.fx * 10, np.zeros(2), np.full(2, 10.0)])
+    img[:, 59:61] = 30  # an image edge under the facade sample
+    me = ModelEdges(xyz=xyz, theta=np.zeros(2), kind=np.array([KIND_CODES["crease"]] * 2, np.int8),
+                    cls=np.zeros(2, np.uint8), uv=np.column_stack([u, [80, 80]]), spacing_px=1.0, n_edge_px=2)
+    cfg_on = ModelEdgesConfig(occlusion_gate=True, occlusion_dilate_px=0, use_building_mask=False)
+    cfg_off = ModelEdgesConfig(occlusion_gate=False, use_building_mask=False)
+    lv_on: EdgeLevel = _image_edge_level(img, mask, cam, cfg_on, False)
+    lv_off = _image_edge_level(img, mask, cam, cfg_off, False)
+    bins = _bins_for(me.theta, cfg_on.n_orientation_bins)
+    a_on = _associate(T, me, lv_on, 20.0, bins, False)
+    a_off = _associate(T, me, lv_off, 20.0, bins, False)
+    assert a_off.valid.tolist() == [True, True]
+    assert a_on.valid.tolist() == [True, False]
+
+
+def test_basin_hops_are_counted_and_can_be_switched_off(scene):
+    cam = camera(320, 267)
+    T, img, mask = _frame(scene, cam, 30.0, seed=1)
+    Tp = T @ se3_exp(np.r_[np.deg2rad([0.3, -0.3, 0.2]), 0.3, 0.1, -0.4])
+    on = ModelEdgesMatcher(ModelEdgesConfig(search_m=0)).match(img, mask, scene[3].render(cam, Tp), scene[3])
+    off = ModelEdgesMatcher(ModelEdgesConfig(search_m=0, hop_m=0)).match(img, mask, scene[3].render(cam, Tp),
+                                                                          scene[3])
+    assert on.info["hops"] >= 6 and off.info["hops"] == 0
+    assert on.T_world_cam is not None and pose_error(on.T_world_cam, T)[0] < 0.3
