@@ -458,7 +458,8 @@ class ModelEdgesMatcher:
         out.sort(key=lambda T: np.linalg.norm(T[:3, 3] - T_prior[:3, 3]))
         return out
 
-    def _lm(self, T: np.ndarray, me: ModelEdges, lvl: EdgeLevel, T_prior: np.ndarray, lv: int):
+    def _lm(self, T: np.ndarray, me: ModelEdges, lvl: EdgeLevel, T_prior: np.ndarray, lv: int,
+            max_it: int | None = None):
         """Levenberg-Marquardt on one pyramid level (re-associating every evaluation): (T, cost, iterations)."""
         cfg = self.cfg
         bins = _bins_for(me.theta, cfg.n_orientation_bins)
@@ -468,7 +469,8 @@ class ModelEdgesMatcher:
         cost = _level_cost(a, cfg, k, trunc) + _prior_terms(T, T_prior, cfg)[2]
         lam = 1e-3
         it = 0
-        for it in range(1, (cfg.iterations if lv == 0 else cfg.coarse_iterations) + 1):
+        n_max = max_it or (cfg.iterations if lv == 0 else cfg.coarse_iterations)
+        for it in range(1, n_max + 1):
             w = np.where(a.valid, a.w * _robust_weight(a.r, cfg.loss, k), 0.0)
             J = a.J[a.valid]
             wv = w[a.valid]
@@ -553,10 +555,10 @@ class ModelEdgesMatcher:
 
         n_it = [0]
 
-        def run(T, lvs, sets, trace=None):
+        def run(T, lvs, sets, trace=None, max_it=None):
             cost = np.inf
             for lv in lvs:
-                T, cost, it = self._lm(T, edges_for(lv, sets), levels[lv], T_prior, lv)
+                T, cost, it = self._lm(T, edges_for(lv, sets), levels[lv], T_prior, lv, max_it)
                 n_it[0] += it
                 if trace is not None:
                     trace.append((lv, T.copy()))
@@ -598,7 +600,7 @@ class ModelEdgesMatcher:
                         w = np.array([v[1], -v[0], 0.0]) / cfg.hop_pivot_m
                     Th = T @ se3_exp(np.r_[w, v])
                     tr = list(self.trace)
-                    Tn, cn = run(Th, order[-1:], edges_prior, tr)
+                    Tn, cn = run(Th, order[-1:], edges_prior, tr, cfg.hop_iterations)
                     n_hops += 1
                     if cn < cost and np.linalg.norm(Tn[:3, 3] - T[:3, 3]) > 0.05:
                         cands.append((cost, T, self.trace))
