@@ -90,7 +90,8 @@ class ModelEdgesConfig(BaseModel):
                          "shifted by this along each camera axis (6 restarts); a lower cost wins (0 = off)")
     hop_pivot_m: float = Field(20.0, ge=0, description="... sideways/vertical hops rotate to keep the point "
                                "this far ahead fixed (0 = pure translation)")
-    hop_iterations: int = Field(12, ge=1, description="LM iterations of each hop (6: ~25 % faster, canyon 1 m priors about as accurate)")
+    hop_iterations: int = Field(12, ge=1, description="LM iterations of each hop (6: ~25 % faster, canyon "
+                                "1 m priors about as accurate)")
     hop_rounds: int = Field(2, ge=0, le=5, description="... repeated while a restart improves the cost")
     iterations: int = Field(12, ge=1, description="Levenberg-Marquardt iterations on the finest level")
     coarse_iterations: int = Field(8, ge=1, description="... and on each coarser level (per start)")
