@@ -70,6 +70,12 @@ class RunConfig(_Strict):
         "sigma above align_heading_sigma_deg, i.e. before the GNSS track is long enough), take the heading "
         "from the GNSS fixes within this many seconds around the frame; 0 switches it off")
     align_heading_sigma_deg: float = Field(15.0, gt=0)
+    heading_guard_deg: float = Field(
+        10.0, ge=0, description="turn the causal prior to the heading of the past GNSS track (over "
+        "align_heading_window_s) when they disagree by more than this and 3 sigma of the track heading; 0: off")
+    adapt_search: bool = Field(
+        True, description="model_edges: limit the along-street multi-start to 2.5 sigma of the causal prior "
+        "(no multi-start below 1 m)")
     cull_radius_m: float = Field(250.0, gt=0)
     generalize_lod3_to_lod2: bool = Field(
         False, description="LoD2 = the LoD3 model with openings removed (same buildings)")

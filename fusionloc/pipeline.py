@@ -254,6 +254,69 @@ def _align_heading(T_world_body: np.ndarray, gnss: list[GnssFix], t: float, leve
     return T
 
 
+def _track_heading(gnss: list[GnssFix], t0: float, t1: float, t: float) -> tuple[float, float] | None:
+    """(yaw, sigma) of the GNSS track at t from a quadratic fit over the fixes in [t0, t1]; None when the
+    track is too short or too noisy.  The multipath bias is common to neighbouring fixes and cancels in the
+    direction; sigma comes from the fit's own scatter."""
+    near = [g for g in gnss if t0 <= g.t <= t1]
+    if len(near) < 4:
+        return None
+    ts = np.array([g.t for g in near]) - t
+    xy = np.array([g.position[:2] for g in near])
+    A = np.column_stack([ts ** 2, ts, np.ones(len(ts))])
+    coef, *_ = np.linalg.lstsq(A, xy, rcond=None)
+    vel = coef[1]
+    speed = float(np.linalg.norm(vel))
+    span = speed * float(ts.max() - ts.min())
+    resid = xy - A @ coef
+    scatter = float(np.sqrt(np.sum(resid ** 2) / max(2 * (len(ts) - 3), 1)))
+    if span < 5.0 or speed < 1.0:
+        return None
+    sigma = float(np.arctan2(2.0 * max(scatter, 0.05) * np.sqrt(12.0 / len(ts)), span))
+    return float(np.arctan2(vel[1], vel[0])), sigma
+
+
+def _guard_heading(T_world_body: np.ndarray, gnss: list[GnssFix], t: float, lever_arm: np.ndarray,
+                   window_s: float, guard_deg: float) -> np.ndarray:
+    """Heading guard: when the causal prior's heading disagrees with the heading of the past GNSS track by more
+    than ``guard_deg`` (and 3 sigma of that heading), turn the prior to the track's heading about the antenna.
+    Wrong map fixes can turn a filter that GNSS positions alone cannot turn back quickly."""
+    th = _track_heading(gnss, t - window_s, t, t)
+    if th is None:
+        return T_world_body
+    yaw_track, sigma = th
+    R = T_world_body[:3, :3]
+    yaw_prior = float(np.arctan2(R[1, 0], R[0, 0]))
+    d = (yaw_track - yaw_prior + np.pi) % (2 * np.pi) - np.pi
+    if abs(d) <= max(np.deg2rad(guard_deg), 3.0 * sigma):
+        return T_world_body
+    from scipy.spatial.transform import Rotation
+
+    Rz = Rotation.from_euler("z", d).as_matrix()
+    antenna = T_world_body[:3, 3] + R @ lever_arm
+    T = np.eye(4)
+    T[:3, :3] = Rz @ R
+    T[:3, 3] = antenna - T[:3, :3] @ lever_arm
+    return T
+
+
+def _search_for_prior(cfg: FusionlocConfig, T_world_body: np.ndarray, cov6: np.ndarray):
+    """model_edges searches along the street only as far as the prior is uncertain: with a good causal prior
+    the far starts only find window aliases (a wrong fix half a window spacing away)."""
+    if not cfg.run.adapt_search or cfg.run.method != "model_edges" or not np.all(np.isfinite(cov6)):
+        return cfg.matching
+    from fusionloc.geometry import position_cov_world
+
+    sigma_h = float(np.sqrt(max(np.trace(position_cov_world(T_world_body, cov6)[:2, :2]) / 2.0, 0.0)))
+    me = cfg.matching.model_edges
+    search = min(me.search_m, 2.5 * sigma_h)
+    if search < 1.0:
+        search = 0.0
+    if search == me.search_m:
+        return cfg.matching
+    return cfg.matching.model_copy(update={"model_edges": me.model_copy(update={"search_m": search})})
+
+
 def frame_loop(drive: Drive, frames, gnss: list[GnssFix], lod: int, cfg: FusionlocConfig, lod_dir: Path,
                logger=None, progress: bool = True) -> LodResult:
     """Causal loop over the frames: prior -> frontend -> map fix; cached per frame."""
@@ -280,6 +343,7 @@ def frame_loop(drive: Drive, frames, gnss: list[GnssFix], lod: int, cfg: Fusionl
             predictor.add_gnss(gnss_sorted[gi])
             gi += 1
         T_true_cam = None if T_ref_body is None else T_ref_body[k] @ drive.T_body_cam
+        matching_cfg = cfg.matching
         if cfg.run.prior == "reference_perturbed" and T_true_cam is not None:
             T_prior_cam = _perturbed_prior(T_true_cam, rng, cfg.run.prior_offset_m, cfg.run.prior_offset_deg)
         else:
@@ -288,7 +352,11 @@ def frame_loop(drive: Drive, frames, gnss: list[GnssFix], lod: int, cfg: Fusionl
                     np.sqrt(cov_prior[2, 2]) > np.deg2rad(cfg.run.align_heading_sigma_deg):
                 T_prior_body = _align_heading(T_prior_body, gnss_sorted, frame.t, drive.lever_arm,
                                               cfg.run.align_heading_window_s)
+            elif cfg.run.heading_guard_deg > 0:
+                T_prior_body = _guard_heading(T_prior_body, gnss_sorted, frame.t, drive.lever_arm,
+                                              cfg.run.align_heading_window_s, cfg.run.heading_guard_deg)
             T_prior_cam = T_prior_body @ drive.T_body_cam
+            matching_cfg = _search_for_prior(cfg, T_prior_body, cov_prior)
         cpath = cache / f"{frame.index:06d}.json"
         image = None
         if cpath.is_file():
@@ -302,7 +370,7 @@ def frame_loop(drive: Drive, frames, gnss: list[GnssFix], lod: int, cfg: Fusionl
                 image = _read_image(frame.image)
                 mask = _read_mask(frame.mask)
                 fix, record = localize_frame(image, mask, vc, drive.camera, T_prior_cam, t=frame.t, lod=lod,
-                                             method=cfg.run.method, matching_cfg=cfg.matching,
+                                             method=cfg.run.method, matching_cfg=matching_cfg,
                                              resection_cfg=cfg.resection, T_world_cam_true=T_true_cam)
             except FusionlocError as e:  # an unreadable frame is skipped with its reason
                 fix, record = MapFix.failed(frame.t, str(e), cfg.run.method, lod), {"ok": False, "reason": str(e)}
