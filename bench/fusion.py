@@ -31,10 +31,12 @@ from fusionloc.fusion.simulate import errors, simulate_drive
 def bench(frames: int, solver: str, gnss_offset: float = 0.1) -> dict:
     d = simulate_drive(frames=frames, seed=0, lod=2, gnss_time_offset=gnss_offset)
     cfg = FusionConfig(lm={"solver": solver})
-    tracemalloc.start()
     t0, c0 = time.perf_counter(), time.process_time()
     tr = run_estimator("batch", d.frame_times, d.gnss, d.map_fixes, d.T_body_cam, d.lever_arm, cfg)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    # memory in a second solve: tracemalloc slows Python down several times, so it must not be timed
+    tracemalloc.start()
+    run_estimator("batch", d.frame_times, d.gnss, d.map_fixes, d.T_body_cam, d.lever_arm, cfg)
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
     e = errors(tr, d.reference)
