@@ -30,17 +30,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from fusionloc.geometry import inv_T, interpolate_poses, pose_error, se3_exp, se3_log  # noqa: E402
-
-
-def perturbed(T: np.ndarray, rng: np.random.Generator, off_m: float, off_deg: float) -> np.ndarray:
-    def rand_dir(n):
-        v = rng.normal(size=n)
-        return v / np.linalg.norm(v)
-
-    Tp = T @ se3_exp(np.concatenate([rand_dir(3) * np.deg2rad(off_deg), np.zeros(3)]))
-    Tp[:3, 3] = T[:3, 3] + rand_dir(3) * off_m
-    return Tp
+from fusionloc.geometry import inv_T, interpolate_poses, perturb_pose, pose_error, se3_log  # noqa: E402
 
 
 def draw_overlay(path: Path, image, vc, camera, cfg, poses_colours):
@@ -88,7 +78,7 @@ def run(drive_dir: Path, lods, scales, off_m, off_deg, max_frames, overlay_dir, 
                         mask = cv2.resize(mask.astype(np.uint8), (cam.width, cam.height),
                                           interpolation=cv2.INTER_NEAREST) > 0
                 T = T_cam[i]
-                Tp = perturbed(T, rng, off_m, off_deg)
+                Tp = perturb_pose(T, rng, off_m, off_deg)
                 t0 = time.perf_counter()
                 c0 = time.process_time()
                 render = vc.render(M.render_camera(cam), Tp)
@@ -144,7 +134,7 @@ def run_street(lods, scales, n, off_m, off_deg, overlay_dir, seed, cfg_over) -> 
                 T = true_pose(20.0 + 7 * i, y=-1.5 + rng.uniform(-1, 1), yaw_deg=rng.uniform(-5, 5))
                 rw = vcw.render(cam, T)
                 img, mask = photo(rw, seed=i), rw.hit & (rw.building >= 0)
-                Tp = perturbed(T, rng, off_m, off_deg)
+                Tp = perturb_pose(T, rng, off_m, off_deg)
                 t0, c0 = time.perf_counter(), time.process_time()
                 render = vc.render(M.render_camera(cam), Tp)
                 t_render = time.perf_counter() - t0

@@ -109,9 +109,10 @@ def gnss_priors(drive, times: np.ndarray, gnss: list, fusion_cfg, T_body_cam=Non
 def _scaled_inputs(frame, cam):
     import cv2
 
-    from fusionloc.pipeline import _read_image, _read_mask
+    from fusionloc.datasets.drive import read_image
+    from fusionloc.pipeline import _read_mask
 
-    img = _read_image(frame.image)
+    img = read_image(frame.image)
     mask = _read_mask(frame.mask)
     if (img.shape[1], img.shape[0]) != (cam.width, cam.height):
         img = cv2.resize(img, (cam.width, cam.height), interpolation=cv2.INTER_AREA)

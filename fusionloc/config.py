@@ -161,6 +161,16 @@ def _error_line(e: ValidationError, source: str) -> str:
     return f"{source}: {key}: {err['msg']} (got {err.get('input')!r})"
 
 
+def target_config(target: Path) -> tuple[Path | None, dict]:
+    """A command's TARGET, a config file or a drive folder, as (config path or None, overrides)."""
+    target = Path(target)
+    if target.is_dir():
+        return None, {"drive": {"path": str(target)}}
+    if target.is_file():
+        return target, {}
+    raise ConfigError(f"{target}: neither a config file nor a drive folder")
+
+
 def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> FusionlocConfig:
     """Defaults <- preset chain <- file <- overrides (a nested dict, e.g. {"run": {"lods": [3]}})."""
     data: dict = {}

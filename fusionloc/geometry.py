@@ -95,6 +95,19 @@ def R_from_quat_xyzw(q: np.ndarray) -> np.ndarray:
     return Rotation.from_quat(q).as_matrix()
 
 
+def perturb_pose(T: np.ndarray, rng: np.random.Generator, off_m: float, off_deg: float) -> np.ndarray:
+    """T rotated by exactly off_deg about a random axis (right-multiplied) and moved by exactly off_m in a random
+    direction: the perturbed priors of the benchmarks and of ``run.prior = "reference_perturbed"``."""
+
+    def rand_dir(n):
+        v = rng.normal(size=n)
+        return v / np.linalg.norm(v)
+
+    Tp = T @ se3_exp(np.concatenate([rand_dir(3) * np.deg2rad(off_deg), np.zeros(3)]))
+    Tp[:3, 3] = T[:3, 3] + rand_dir(3) * off_m
+    return Tp
+
+
 def interpolate_poses(t_src: np.ndarray, poses: np.ndarray, t_query: np.ndarray) -> np.ndarray:
     """Poses at ``t_query``: linear in position, slerp in rotation; clamped at the ends.  (N,4,4)."""
     from scipy.spatial.transform import Slerp

@@ -21,10 +21,10 @@ from pathlib import Path
 import numpy as np
 
 from fusionloc.config import FusionlocConfig, dump_config
-from fusionloc.datasets.drive import Drive, load_drive
+from fusionloc.datasets.drive import Drive, load_drive, read_image
 from fusionloc.datasets.tum import write_tum
 from fusionloc.errors import FusionlocError, InputError
-from fusionloc.geometry import interpolate_poses, inv_T, se3_exp
+from fusionloc.geometry import interpolate_poses, perturb_pose
 from fusionloc.types import GnssFix, MapFix, Trajectory
 
 log = logging.getLogger("fusionloc.pipeline")
@@ -199,32 +199,12 @@ def _reference_at(drive: Drive, times: np.ndarray) -> np.ndarray | None:
     return interpolate_poses(drive.reference.t, drive.reference.poses, times)
 
 
-def _read_image(path: Path) -> np.ndarray:
-    import cv2
-
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise InputError(path, "cannot read image")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-
-
 def _read_mask(path: Path | None):
     if path is None or not path.is_file():
         return None
     from fusionloc.matching.masks import read_building_mask
 
     return read_building_mask(path)
-
-
-def _perturbed_prior(T: np.ndarray, rng: np.random.Generator, off_m: float, off_deg: float) -> np.ndarray:
-    def rand_dir(n):
-        v = rng.normal(size=n)
-        return v / np.linalg.norm(v)
-
-    xi = np.concatenate([rand_dir(3) * np.deg2rad(off_deg), np.zeros(3)])
-    Tp = T @ se3_exp(xi)
-    Tp[:3, 3] = T[:3, 3] + rand_dir(3) * off_m
-    return Tp
 
 
 def _align_heading(T_world_body: np.ndarray, gnss: list[GnssFix], t: float, lever_arm: np.ndarray,
@@ -345,7 +325,7 @@ def frame_loop(drive: Drive, frames, gnss: list[GnssFix], lod: int, cfg: Fusionl
         T_true_cam = None if T_ref_body is None else T_ref_body[k] @ drive.T_body_cam
         matching_cfg = cfg.matching
         if cfg.run.prior == "reference_perturbed" and T_true_cam is not None:
-            T_prior_cam = _perturbed_prior(T_true_cam, rng, cfg.run.prior_offset_m, cfg.run.prior_offset_deg)
+            T_prior_cam = perturb_pose(T_true_cam, rng, cfg.run.prior_offset_m, cfg.run.prior_offset_deg)
         else:
             T_prior_body, cov_prior = predictor.predict(frame.t)
             if cfg.run.align_heading_window_s > 0 and \
@@ -367,7 +347,7 @@ def frame_loop(drive: Drive, frames, gnss: list[GnssFix], lod: int, cfg: Fusionl
                 mesh = load_run_mesh(drive, lod, cfg)
                 vc = VirtualCamera(mesh)
             try:
-                image = _read_image(frame.image)
+                image = read_image(frame.image)
                 mask = _read_mask(frame.mask)
                 fix, record = localize_frame(image, mask, vc, drive.camera, T_prior_cam, t=frame.t, lod=lod,
                                              method=cfg.run.method, matching_cfg=matching_cfg,
@@ -401,7 +381,7 @@ def _log_frame(logger, drive, frame, lod, fix, T_prior_cam, image, vc, cfg) -> N
         from fusionloc.render.images import edge_image, normal_image
 
         if image is None:
-            image = _read_image(frame.image)
+            image = read_image(frame.image)
         cam = drive.camera.scaled(cfg.rerun.image_scale)
         small = _resize(image, cam)
         T = fix.T_world_cam if fix.ok else T_prior_cam

@@ -84,18 +84,11 @@ def register(app: typer.Typer) -> None:
           fusionloc run DRIVE --lod 3 --method model_edges --estimators ekf,batch --out logs
           fusionloc run configs/route3.toml
         """
-        from fusionloc.config import load_config
+        from fusionloc.config import load_config, target_config
         from fusionloc.errors import FusionlocError
         from fusionloc.pipeline import run_pipeline
 
-        over: dict = {}
-        if target.is_dir():
-            over["drive"] = {"path": str(target)}
-            cfg_path = None
-        elif target.is_file():
-            cfg_path = target
-        else:
-            raise FusionlocError(f"{target}: neither a config file nor a drive folder")
+        cfg_path, over = target_config(target)
         r = over.setdefault("run", {})
         if estimators:
             r["estimators"] = [e.strip() for e in estimators.split(",") if e.strip()]

@@ -178,12 +178,6 @@ def photo(render, seed: int = 0) -> np.ndarray:
 
 def perturb(T: np.ndarray, rng: np.random.Generator, off_m: float = 5.0, off_deg: float = 5.0) -> np.ndarray:
     """The pipeline's prior perturbation: a random rotation of off_deg and a random shift of off_m."""
-    from fusionloc.geometry import se3_exp
+    from fusionloc.geometry import perturb_pose
 
-    def rand_dir(n):
-        v = rng.normal(size=n)
-        return v / np.linalg.norm(v)
-
-    Tp = T @ se3_exp(np.concatenate([rand_dir(3) * np.deg2rad(off_deg), np.zeros(3)]))
-    Tp[:3, 3] = T[:3, 3] + rand_dir(3) * off_m
-    return Tp
+    return perturb_pose(T, rng, off_m, off_deg)

@@ -151,12 +151,12 @@ def test_report_without_reference_or_mesh_still_written(tmp_path):
     assert "no reference.tum" in text
 
 
-if __name__ == "__main__":  # write a sample report and its PNGs to look at: python tests/test_viz_report.py DIR
+if __name__ == "__main__":  # a sample report and its PNGs to look at: python tests/test_viz_report.py [DIR] (logs/)
     import sys
 
     from fusionloc.viz.report import write_report
 
-    d = Path(sys.argv[1] if len(sys.argv) > 1 else "/tmp/fusionloc_report")
+    d = Path(sys.argv[1] if len(sys.argv) > 1 else Path(__file__).resolve().parents[1] / "logs" / "sample_report")
     import shutil
 
     shutil.rmtree(d, ignore_errors=True)

@@ -86,6 +86,16 @@ def camera_from_json(d: dict, path: Path) -> tuple[CameraModel, np.ndarray, np.n
     return cam, T, lever
 
 
+def read_image(path: str | Path) -> np.ndarray:
+    """A frame's image as (H,W,3) uint8 RGB; InputError naming the file when it cannot be read."""
+    import cv2
+
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise InputError(path, "cannot read image")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
 def load_drive(root: str | Path) -> Drive:
     root = Path(root)
     mpath = root / "manifest.json"

@@ -64,18 +64,6 @@ def perturbed_prior(T: np.ndarray, rng: np.random.Generator, off_m: float, off_d
     return out
 
 
-def read_image(path: Path) -> np.ndarray:
-    """(H,W,3) uint8 RGB; InputError when unreadable."""
-    import cv2
-
-    from fusionloc.errors import InputError
-
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise InputError(path, "cannot read image")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-
-
 def compare_lod(drive, cfg, methods: list[str], lods=(2, 3), max_frames: int | None = None, seed: int = 0,
                 progress: bool = True, scale: float = 1.0) -> dict:
     """Run every method with every LoD on the drive's frames; returns the JSON document of ``compare-lod``.
@@ -86,6 +74,7 @@ def compare_lod(drive, cfg, methods: list[str], lods=(2, 3), max_frames: int | N
     from tqdm import tqdm
 
     from fusionloc.errors import FusionlocError, InputError
+    from fusionloc.datasets.drive import read_image
     from fusionloc.frontend import localize_frame
     from fusionloc.matching.masks import read_building_mask
     from fusionloc.geometry import interpolate_poses
@@ -227,18 +216,11 @@ def register(app: typer.Typer) -> None:
           fusionloc compare-lod DRIVE --max-frames 20 --json compare.json
           fusionloc compare-lod DRIVE --methods sobel,canny,model_edges --paper
         """
-        from fusionloc.config import load_config
-        from fusionloc.errors import ConfigError, FusionlocError
+        from fusionloc.config import load_config, target_config
+        from fusionloc.errors import ConfigError
         from fusionloc.pipeline import prepare_drive
 
-        over: dict = {}
-        if target.is_dir():
-            over["drive"] = {"path": str(target)}
-            cfg_path = None
-        elif target.is_file():
-            cfg_path = target
-        else:
-            raise FusionlocError(f"{target}: neither a drive folder nor a config file")
+        cfg_path, over = target_config(target)
         r = over.setdefault("run", {})
         if offset_m is not None:
             r["prior_offset_m"] = offset_m
