@@ -43,9 +43,9 @@ def _hmed(res, name):
 def test_order_batch_isam2_ekf_gnss(lod2):
     _, res = lod2
     b, i, e, g = (_hmed(res, n) for n in ("batch", "isam2", "ekf", "gnss"))
-    # iSAM2's causal estimate and the iterated EKF solve the same causal problem: equal within 5 %
-    assert b < 0.85 * i, (b, i)
-    assert i <= 1.05 * e, (i, e)
+    # the full smoother, the fixed-lag smoother (iSAM2, 5 s lag), the filter: each sees less of the future
+    assert b <= i, (b, i)
+    assert i < e, (i, e)
     assert e < 0.2 * g, (e, g)
     assert g > 3.0  # the urban GNSS is really bad
 
@@ -162,8 +162,9 @@ def test_sparse_batch_solver_equals_gtsam():
 
 @pytest.mark.parametrize("name", ["isam2", "ekf"])
 def test_causal_estimators_do_not_see_the_future(name):
-    """iSAM2 reports each frame's estimate right after its own measurements (unlike the batch smoother):
-    changing everything after frame k leaves frames 0..k untouched."""
+    """The EKF (and iSAM2 with report = 'causal') report each frame's estimate right after its own
+    measurements (unlike the batch smoother): changing everything after frame k leaves frames 0..k
+    untouched."""
     import dataclasses
 
     d = simulate_drive(frames=40, seed=6, lod=2, gnss_time_offset=0)
@@ -172,7 +173,7 @@ def test_causal_estimators_do_not_see_the_future(name):
     shifted = dataclasses.replace(
         d, gnss=[g if g.t <= t_cut else dataclasses.replace(g, position=g.position + 30.0) for g in d.gnss],
         map_fixes=[f for f in d.map_fixes if f.t <= t_cut])
-    cfg = FusionConfig()
+    cfg = FusionConfig(isam2={"report": "causal"})
     a = run_estimator(name, d.frame_times, d.gnss, d.map_fixes, d.T_body_cam, d.lever_arm, cfg)
     b = run_estimator(name, d.frame_times, shifted.gnss, shifted.map_fixes, d.T_body_cam, d.lever_arm, cfg)
     np.testing.assert_allclose(a.poses[:k + 1], b.poses[:k + 1], atol=1e-9)
@@ -209,3 +210,27 @@ def test_ekf_gate_rejects_outliers_and_bad_records_are_skipped():
     cfg0 = FusionConfig(map_fix={"model_error": {"2": {"position_m": 0.0, "rotation_deg": 0.0}}})
     bad.append(dataclasses.replace(d.map_fixes[1], cov=np.zeros((6, 6))))
     assert build_measurements([], bad, d.T_body_cam, d.lever_arm, cfg0) == []
+
+
+def test_isam2_lagged_estimate_sees_the_lag_and_no_further():
+    """The fixed-lag smoother's estimate of a frame uses the measurements up to lag_s after it: a change
+    after frame k moves frames within the lag before k, leaves older frames as they were, and the
+    lagged estimate is more accurate than the causal one."""
+    import dataclasses
+
+    d = simulate_drive(frames=40, seed=6, lod=2, gnss_time_offset=0)
+    k, lag = 30, 3.0
+    t_cut = d.frame_times[k] + 1e-6
+    shifted = dataclasses.replace(
+        d, gnss=[g if g.t <= t_cut else dataclasses.replace(g, position=g.position + 30.0) for g in d.gnss],
+        map_fixes=[f for f in d.map_fixes if f.t <= t_cut])
+    cfg = FusionConfig(isam2={"lag_s": lag})
+    a = run_estimator("isam2", d.frame_times, d.gnss, d.map_fixes, d.T_body_cam, d.lever_arm, cfg)
+    b = run_estimator("isam2", shifted.frame_times, shifted.gnss, shifted.map_fixes, d.T_body_cam, d.lever_arm,
+                      cfg)
+    old = d.frame_times < d.frame_times[k] - lag
+    np.testing.assert_allclose(a.poses[old], b.poses[old], atol=1e-9)
+    assert np.abs(a.poses[k - 1, :3, 3] - b.poses[k - 1, :3, 3]).max() > 1e-4  # within the lag: it looks ahead
+    causal = run_estimator("isam2", d.frame_times, d.gnss, d.map_fixes, d.T_body_cam, d.lever_arm,
+                           FusionConfig(isam2={"report": "causal"}))
+    assert np.median(errors(a, d.reference)["h"]) < np.median(errors(causal, d.reference)["h"])

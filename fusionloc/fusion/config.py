@@ -104,10 +104,15 @@ class Isam2Config(_Strict):
     relinearize_threshold: float = Field(0.01, gt=0)
     relinearize_skip: int = Field(1, ge=1)
     extra_updates: int = Field(1, ge=0, description="extra ISAM2.update() calls per frame (re-linearisation)")
-    lag_s: float | None = Field(30.0, gt=0, description="keep only the last lag_s seconds of states in iSAM2 "
-                                "(GTSAM's IncrementalFixedLagSmoother; older ones are marginalised, which does "
-                                "not change the causal estimate but keeps each update O(1)); None: keep all. "
-                                "With mount self-calibration all states are kept.")
+    lag_s: float | None = Field(5.0, gt=0, description="keep only the last lag_s seconds of states in iSAM2 "
+                                "(GTSAM's IncrementalFixedLagSmoother; older ones are marginalised, which keeps "
+                                "each update O(1)); None: keep all.  With mount self-calibration all states "
+                                "are kept.")
+    report: Literal["lagged", "causal", "final"] = Field(
+        "lagged", description="which estimate of each state is reported: 'lagged', as it leaves the lag window "
+        "(the fixed-lag smoother: measurements up to lag_s after it; without a lag, as 'final'); 'causal', "
+        "right after its own measurements (the filtering estimate, as the EKF's); 'final', at the end of the "
+        "drive")
 
 
 class LmConfig(_Strict):

@@ -1,8 +1,10 @@
 """GTSAM factor graph over (Pose3 T_world_body, Vector3 v_body, Vector3 w_body) per state: batch LM smoother and iSAM2.
 
-The batch smoother uses every measurement for every pose (offline).  iSAM2 is causal: the pose it reports
-for a frame is the estimate right after that frame's measurements were added (the filtering estimate of
-an incrementally re-linearised smoother), which is what a vehicle has at that moment.
+The batch smoother uses every measurement for every pose (offline).  iSAM2 is the incremental smoother:
+it adds the measurements in time order and, by default (``isam2.report = "lagged"``), reports each state's
+estimate as it leaves the fixed-lag window, i.e. using the measurements up to ``lag_s`` after it (what a
+vehicle has ``lag_s`` late).  ``report = "causal"`` gives the estimate right after the state's own
+measurements (the filtering estimate, as the EKF's); ``"final"`` the estimate at the end of the drive.
 """
 
 from __future__ import annotations
@@ -162,10 +164,10 @@ def solve_batch(tl: Timeline, T_body_cam: np.ndarray, cfg: FusionConfig,
 
 
 def solve_isam2(tl: Timeline, T_body_cam: np.ndarray, cfg: FusionConfig, causal_init) -> GraphResult:
-    """Incremental smoothing, one update per state in time order; reports the causal estimate of each
-    state (right after its own measurements).  ``causal_init`` (a CausalInitializer) decides when there
-    is enough information to start and what the first state is; before that the GNSS-only estimate is
-    reported."""
+    """Incremental smoothing, one update per state in time order.  Which estimate of a state is reported
+    follows ``cfg.isam2.report`` (see the module doc).  ``causal_init`` (a CausalInitializer) decides when
+    there is enough information to start and what the first state is; before that the GNSS-only estimate
+    is reported."""
     params = gtsam.ISAM2Params()
     params.setRelinearizeThreshold(cfg.isam2.relinearize_threshold)
     params.relinearizeSkip = cfg.isam2.relinearize_skip
@@ -174,13 +176,24 @@ def solve_isam2(tl: Timeline, T_body_cam: np.ndarray, cfg: FusionConfig, causal_
     cov = np.full((M, 6, 6), np.nan)
     calib = cfg.self_calibrate_mount and any(isinstance(m, MapFixMeasurement) for ms in tl.measurements
                                              for m in ms)
-    lagged = cfg.isam2.lag_s is not None and not calib
-    isam = gtsam.IncrementalFixedLagSmoother(cfg.isam2.lag_s, params) if lagged else gtsam.ISAM2(params)
+    report = cfg.isam2.report
+    lag = cfg.isam2.lag_s
+    lagged = lag is not None and not calib
+    if report == "lagged" and not lagged:
+        report = "final"  # the whole drive stays in the smoother: the lag is the drive
+    isam = gtsam.IncrementalFixedLagSmoother(lag, params) if lagged else gtsam.ISAM2(params)
     want_cov = np.zeros(M, bool)
     want_cov[tl.frame_state] = True
     started = False
     prev = None
-    k0 = None
+    pending: list[int] = []  # states in the smoother not reported yet (lagged / final)
+
+    def take(j: int) -> None:
+        states[j] = State(isam.calculateEstimatePose3(X(j)).matrix(), isam.calculateEstimateVector(V(j)),
+                          isam.calculateEstimateVector(W(j)))
+        if cfg.covariance and want_cov[j]:
+            cov[j] = isam.marginalCovariance(X(j))
+
     for k in range(M):
         ms = tl.measurements[k]
         if not started:
@@ -188,7 +201,7 @@ def solve_isam2(tl: Timeline, T_body_cam: np.ndarray, cfg: FusionConfig, causal_
             if s0 is None:
                 states[k], cov[k] = causal_init.fallback(tl.times[k])
                 continue
-            started, k0 = True, k
+            started = True
             graph = gtsam.NonlinearFactorGraph()
             values = gtsam.Values()
             for f in StatePrior(tl.times[k], s0, causal_init.prior_cov()).factors(_keys(k)):
@@ -220,8 +233,19 @@ def solve_isam2(tl: Timeline, T_body_cam: np.ndarray, cfg: FusionConfig, causal_
             isam.update()
         prev = State(isam.calculateEstimatePose3(X(k)).matrix(), isam.calculateEstimateVector(V(k)),
                      isam.calculateEstimateVector(W(k)))
-        states[k] = prev
-        if cfg.covariance and want_cov[k]:
-            cov[k] = isam.marginalCovariance(X(k))
+        if report == "causal":
+            states[k] = prev
+            if cfg.covariance and want_cov[k]:
+                cov[k] = isam.marginalCovariance(X(k))
+            continue
+        pending.append(k)
+        if report == "lagged":
+            # the next update marginalises the states older than its time - lag: report them now, with the
+            # measurements up to (almost) lag after them
+            t_next = tl.times[k + 1] if k + 1 < M else np.inf
+            while pending and tl.times[pending[0]] < t_next - lag:
+                take(pending.pop(0))
+    for j in pending:  # the end of the drive (or every state, for "final")
+        take(j)
     mount = isam.calculateEstimatePose3(MOUNT_KEY).matrix() if calib and started else None
     return GraphResult(states, cov if cfg.covariance else None, mount)
