@@ -4,6 +4,9 @@
     .venv/bin/python bench/simulate.py --frames 200 --width 1232 --height 1028 --workers 2
 
 Targets on 2 unloaded cores: 60 frames at 616x514 well under 30 s; 200 frames at 1232x1028 under 60 s.
+Prints wall and CPU seconds (CPU is the figure to compare when other jobs share the cores) and the per-frame
+stages of the rendering processes (cast = primary rays, shade = textures, shadow = sun occlusion rays,
+compose = lighting + camera, mask, encode = PNG/JPEG writing).
 """
 
 from __future__ import annotations
@@ -16,19 +19,31 @@ import time
 from pathlib import Path
 
 
+def _cpu_s() -> float:
+    """CPU seconds of this process and of its finished children (the frame-rendering processes)."""
+    import resource
+
+    own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
 def run(frames: int, width: int, height: int, preset: str, seed: int, workers: int, keep: Path | None,
         image_format: str = "png") -> dict:
     from fusionloc.datasets import synthetic
 
     out = keep or Path(tempfile.mkdtemp(prefix="fusionloc-bench-sim-"))
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), _cpu_s()
     synthetic.simulate_drive(out, preset=preset, frames=frames, seed=seed, width=width, height=height,
                              workers=workers, image_format=image_format)
-    total = time.perf_counter() - t0
-    res = {"frames": frames, "width": width, "height": height, "preset": preset, "workers": workers,
-           "image_format": image_format,
-           "total_s": round(total, 2), "per_frame_ms": round(1000 * synthetic.LAST_TIMING["images_s"] / frames, 1),
-           **{k: round(v, 2) for k, v in synthetic.LAST_TIMING.items()},
+    total, cpu = time.perf_counter() - t0, _cpu_s() - c0
+    timing = dict(synthetic.LAST_TIMING)
+    stages = timing.pop("stages")
+    n = stages.pop("frames", (frames, frames))[0]
+    res = {"frames": frames, "width": width, "height": height, "preset": preset, "image_format": image_format,
+           "total_s": round(total, 2), "cpu_s": round(cpu, 2),
+           **{k: round(v, 2) if isinstance(v, float) else v for k, v in timing.items()},
+           # per frame, in the rendering process: wall and CPU milliseconds of each stage
+           "per_frame_ms": {k: [round(1000 * w / n, 1), round(1000 * c / n, 1)] for k, (w, c) in stages.items()},
            "bytes": sum(p.stat().st_size for p in out.rglob("*") if p.is_file())}
     if keep is None:
         shutil.rmtree(out, ignore_errors=True)
@@ -55,9 +70,11 @@ def main() -> None:
     for f, w, h in cases:
         r = run(f, w, h, a.preset, a.seed, a.workers, a.keep, a.image_format)
         results.append(r)
-        print(f"{f:4d} frames {w}x{h} ({a.preset}, {a.image_format}, workers {r['workers']}): total {r['total_s']:.1f} s = models "
-              f"{r['models_s']:.1f} + world {r['world_s']:.1f} + images {r['images_s']:.1f} "
-              f"({r['per_frame_ms']:.0f} ms/frame) + gnss/tables; {r['bytes'] / 1e6:.0f} MB", flush=True)
+        stages = ", ".join(f"{k} {w:.0f}/{c:.0f}" for k, (w, c) in r["per_frame_ms"].items())
+        print(f"{f:4d} frames {w}x{h} ({a.preset}, {a.image_format}, workers {r['workers']}): total {r['total_s']:.1f} s "
+              f"wall, {r['cpu_s']:.1f} s CPU; world {r['world_s']:.1f} s, then frames {r['images_s']:.1f} s (models "
+              f"{r['models_s']:.1f} s and gnss {r['gnss_s']:.1f} s meanwhile); {r['bytes'] / 1e6:.0f} MB\n"
+              f"     per frame, ms wall/CPU: {stages}", flush=True)
     if a.json:
         a.json.write_text(json.dumps(results, indent=2))
 

@@ -57,8 +57,6 @@ def simulate_drive(out_dir, preset: str = "canyon", frames: int = 60, seed: int 
     image_format: "png" (lossless, default) or "jpg" (quality 92: 5x smaller, much faster to write); masks are
     always PNG.
     """
-    import cv2
-
     from fusionloc.citymodel.writers import write_cityjson as _write_cityjson
     from fusionloc.datasets.synthetic.city import PRESETS, generate_city, lod2, lod3
     from fusionloc.citymodel.writers import write_citygml
@@ -90,17 +88,8 @@ def simulate_drive(out_dir, preset: str = "canyon", frames: int = 60, seed: int 
     T_body_cam, lever = camera_mount(mount, rng=rng_drive)
     camera = default_camera(width, height, distortion)
 
-    # city models
-    (out / "models").mkdir(exist_ok=True)
-    b2, b3 = lod2(spec), lod3(spec)
-    write_citygml(out / "models" / "lod2.gml", b2, crs=spec.crs, origin=spec.origin)
-    write_citygml(out / "models" / "lod3.gml", b3, crs=spec.crs, origin=spec.origin)
-    if write_cityjson:
-        _write_cityjson(out / "models" / "lod2.city.json", b2, crs=spec.crs, origin=spec.origin)
-        _write_cityjson(out / "models" / "lod3.city.json", b3, crs=spec.crs, origin=spec.origin)
-    t_models = time.perf_counter()
-
-    # true world and images
+    # the true world first: the frame-rendering processes need it, and they render while this process writes
+    # the city models and simulates the GNSS
     world = build_true_world(spec, seed=seed, s_range=(0.0, min(spec.route.length, s_end + 80.0)))
     sun_az, sun_el = float(rng_drive.uniform(100, 250)), float(rng_drive.uniform(25, 55))
     t_frames = np.arange(frames) / rate_hz
@@ -115,13 +104,56 @@ def simulate_drive(out_dir, preset: str = "canyon", frames: int = 60, seed: int 
     rows = [(float(t_frames[i]), f"images/{i:06d}.{ext}", f"masks/{i:06d}.png") for i in range(frames)]
     jobs = [(i, body_frames[i] @ T_body_cam) for i in range(frames)]
     if workers <= 0:
-        import os
-
-        workers = min(os.cpu_count() or 1, 4) if frames * width * height > 30e6 else 1
+        workers = min(_n_cpus(), 4) if frames * width * height > 30e6 else 1
     rargs = dict(seed=seed, sun_azimuth_deg=sun_az, sun_elevation_deg=sun_el, image_ext=ext)
     t_world = time.perf_counter()
-    if workers == 1:
-        _worker_init(world.mesh, world.material, rargs, camera, str(out))
+    stages: dict[str, list[float]] = {}
+    pool = None
+    if workers > 1:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        # one ray-caster thread per process: the processes already fill the cores
+        pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_worker_init,
+                                   initargs=(world.mesh, world.material, rargs, camera, str(out), 1))
+        # small interleaved chunks: the processes finish together, whatever the frames cost
+        n_chunks = min(frames, workers * 12)
+        futures = [pool.submit(_worker_frames, jobs[k::n_chunks]) for k in range(n_chunks)]
+
+    try:  # what this process does while the frames render
+        # city models
+        (out / "models").mkdir(exist_ok=True)
+        b2, b3 = lod2(spec), lod3(spec)
+        write_citygml(out / "models" / "lod2.gml", b2, crs=spec.crs, origin=spec.origin)
+        write_citygml(out / "models" / "lod3.gml", b3, crs=spec.crs, origin=spec.origin)
+        if write_cityjson:
+            _write_cityjson(out / "models" / "lod2.city.json", b2, crs=spec.crs, origin=spec.origin)
+            _write_cityjson(out / "models" / "lod3.city.json", b3, crs=spec.crs, origin=spec.origin)
+        t_models = time.perf_counter()
+
+        # GNSS: the hidden sky through the LoD2 model
+        gm = gnss_model or GnssErrorModel(rate_hz=gnss_rate_hz)
+        tg = np.arange(0.0, duration + 1e-9, 1.0 / gm.rate_hz)
+        ant = antenna_positions(plan.trajectory(tg).poses, lever)
+        vc_model = VirtualCamera(buildings_to_mesh(b2))
+        hidden = hidden_sky_fraction(vc_model, ant, gm.elevation_mask_deg)
+        rng_gnss = np.random.default_rng(np.random.SeedSequence([seed, 3]))
+        fixes, truth = simulate_gnss(tg, ant, hidden, gm, rng_gnss)
+        with open(out / "gnss_truth.csv", "w") as f:
+            f.write("t,err_x,err_y,err_z,outlier,valid,hidden_sky\n")
+            for k in range(len(tg)):
+                e = truth["error"][k]
+                f.write(f"{tg[k]:.6f},{e[0]:.6f},{e[1]:.6f},{e[2]:.6f},{int(truth['outlier'][k])},"
+                        f"{int(truth['valid'][k])},{hidden[k]:.4f}\n")
+        t_gnss = time.perf_counter()
+    except BaseException:
+        if pool is not None:
+            pool.shutdown(wait=False, cancel_futures=True)
+        raise
+
+    # the frames
+    if pool is None:
+        _worker_init(world.mesh, world.material, rargs, camera, str(out), 0)
         it = jobs
         if progress:
             from tqdm import tqdm
@@ -129,34 +161,23 @@ def simulate_drive(out_dir, preset: str = "canyon", frames: int = 60, seed: int 
             it = tqdm(jobs, desc="simulate", unit="frame")
         for job in it:
             _worker_frame(job)
-        _worker_flush()
-        _W["writer"].shutdown()
-        _W.clear()
+        _add_stages(stages, _worker_done())
     else:
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor
+        try:
+            it = futures
+            if progress:
+                from concurrent.futures import as_completed
 
-        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_worker_init,
-                                 initargs=(world.mesh, world.material, rargs, camera, str(out))) as ex:
-            chunks = [jobs[k::workers * 4] for k in range(workers * 4)]
-            list(ex.map(_worker_frames, chunks))
+                from tqdm import tqdm
+
+                it = tqdm(as_completed(futures), total=len(futures), desc="simulate", unit="chunk")
+            for f in it:
+                _add_stages(stages, f.result())
+        finally:
+            pool.shutdown(cancel_futures=True)
     sun = _sun_vector(sun_az, sun_el)
     t_images = time.perf_counter()
 
-    # GNSS: the hidden sky through the LoD2 model
-    gm = gnss_model or GnssErrorModel(rate_hz=gnss_rate_hz)
-    tg = np.arange(0.0, duration + 1e-9, 1.0 / gm.rate_hz)
-    ant = antenna_positions(plan.trajectory(tg).poses, lever)
-    vc_model = VirtualCamera(buildings_to_mesh(b2))
-    hidden = hidden_sky_fraction(vc_model, ant, gm.elevation_mask_deg)
-    rng_gnss = np.random.default_rng(np.random.SeedSequence([seed, 3]))
-    fixes, truth = simulate_gnss(tg, ant, hidden, gm, rng_gnss)
-    with open(out / "gnss_truth.csv", "w") as f:
-        f.write("t,err_x,err_y,err_z,outlier,valid,hidden_sky\n")
-        for k in range(len(tg)):
-            e = truth["error"][k]
-            f.write(f"{tg[k]:.6f},{e[0]:.6f},{e[1]:.6f},{e[2]:.6f},{int(truth['outlier'][k])},"
-                    f"{int(truth['valid'][k])},{hidden[k]:.4f}\n")
     from fusionloc.datasets.tum import write_tum
     from fusionloc.types import Trajectory
 
@@ -175,12 +196,13 @@ def simulate_drive(out_dir, preset: str = "canyon", frames: int = 60, seed: int 
     write_drive_tables(out, name=f"synthetic-{preset}-seed{seed}", crs=spec.crs, origin=spec.origin, camera=camera,
                        T_body_cam=T_body_cam, lever_arm=lever, frames=rows, gnss=fixes, reference=reference,
                        models=models, seed=seed, meta=meta)
-    log.info("simulated %d frames (%s, seed %d) in %.1f s: models %.1f s, world %.1f s, images %.1f s",
-             frames, preset, seed, time.perf_counter() - t_start, t_models - t_start, t_world - t_models,
-             t_images - t_world)
+    log.info("simulated %d frames (%s, seed %d) in %.1f s: world %.1f s, models %.1f s, gnss %.1f s, frames done "
+             "%.1f s after the world", frames, preset, seed, time.perf_counter() - t_start, t_world - t_start,
+             t_models - t_world, t_gnss - t_models, t_images - t_world)
     LAST_TIMING.clear()
-    LAST_TIMING.update(models_s=t_models - t_start, world_s=t_world - t_models, images_s=t_images - t_world,
-                       total_s=time.perf_counter() - t_start)
+    LAST_TIMING.update(world_s=t_world - t_start, models_s=t_models - t_world, gnss_s=t_gnss - t_models,
+                       images_s=t_images - t_world, total_s=time.perf_counter() - t_start, workers=workers,
+                       stages={k: (v[0], v[1]) for k, v in stages.items()})
     return out
 
 
@@ -193,32 +215,65 @@ def _sun_vector(az_deg: float, el_deg: float) -> np.ndarray:
     return np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
 
 
-def _worker_init(mesh, material, rargs, camera, out):
-    from fusionloc.datasets.synthetic.images import PhotoRenderer
+def _n_cpus() -> int:
+    import os
 
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def _png_params() -> list[int]:
+    """Fast lossless PNG: zlib level 1 with the RLE strategy and the Sub filter on every row (libpng's
+    adaptive choice among the five filters costs as much as the compression; files grow ~5 %)."""
+    import cv2
+
+    p = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
+    if hasattr(cv2, "IMWRITE_PNG_FILTER"):  # OpenCV >= 4.11
+        p += [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB]
+    return p
+
+
+def _worker_init(mesh, material, rargs, camera, out, nthreads=0):
     from concurrent.futures import ThreadPoolExecutor
 
     import cv2
 
-    # PNG compression runs in threads (OpenCV releases the GIL) while the next frame renders
+    from fusionloc.datasets.synthetic.images import PhotoRenderer
+
     rargs = dict(rargs)
     ext = rargs.pop("image_ext", "png")
-    # RLE deflate: faster than level 1 and smaller, for noisy photos and flat masks alike
-    png = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
-    _W.update(renderer=PhotoRenderer(mesh, material, **rargs), camera=camera, out=Path(out), seed=rargs["seed"],
-              writer=ThreadPoolExecutor(2), pending=[], png=png, ext=ext,
-              img_params=png if ext == "png" else [cv2.IMWRITE_JPEG_QUALITY, 92])
+    png = _png_params()
+    if nthreads == 1:  # several processes share the cores: no thread pools of their own
+        cv2.setNumThreads(1)
+    _W.update(renderer=PhotoRenderer(mesh, material, nthreads=nthreads, **rargs), camera=camera, out=Path(out),
+              seed=rargs["seed"], png=png, ext=ext, img_params=png if ext == "png" else [cv2.IMWRITE_JPEG_QUALITY, 92],
+              # in-process rendering encodes in a thread (OpenCV releases the GIL) while the next frame renders
+              writer=ThreadPoolExecutor(1) if nthreads != 1 else None, pending=[], encode=[0.0, 0.0])
+
+
+def _encode(path: str, rgb: np.ndarray, params) -> tuple[float, float]:
+    """Write an RGB image; returns (wall, CPU seconds) of this thread."""
+    import cv2
+
+    t0, c0 = time.perf_counter(), time.thread_time()
+    if not cv2.imwrite(path, cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), params):
+        from fusionloc.errors import FusionlocError
+
+        raise FusionlocError(f"simulate: cannot write {path}")
+    return time.perf_counter() - t0, time.thread_time() - c0
 
 
 def _worker_flush() -> None:
     for f in _W.get("pending", []):
-        f.result()
+        w, c = f.result()
+        _W["encode"][0] += w
+        _W["encode"][1] += c
     _W["pending"] = []
 
 
 def _worker_frame(job) -> None:
-    import cv2
-
     i, T_world_cam = job
     img, mask, _ = _W["renderer"].render(_W["camera"], T_world_cam,
                                          np.random.default_rng(np.random.SeedSequence([_W["seed"], 2, i])))
@@ -226,11 +281,41 @@ def _worker_frame(job) -> None:
         _worker_flush()
     for path, arr, params in ((_W["out"] / "images" / f"{i:06d}.{_W['ext']}", img, _W["img_params"]),
                               (_W["out"] / "masks" / f"{i:06d}.png", mask, _W["png"])):
-        _W["pending"].append(_W["writer"].submit(cv2.imwrite, str(path), np.ascontiguousarray(arr[..., ::-1]),
-                                                 params))
+        if _W["writer"] is None:
+            w, c = _encode(str(path), arr, params)
+            _W["encode"][0] += w
+            _W["encode"][1] += c
+        else:
+            _W["pending"].append(_W["writer"].submit(_encode, str(path), arr, params))
 
 
-def _worker_frames(jobs) -> None:
+def _worker_stages() -> dict[str, list[float]]:
+    """The stage seconds (wall, CPU) since the last call, encoding included."""
+    _worker_flush()
+    st = _W["renderer"].stage_s
+    st["encode"] = _W["encode"]
+    st["frames"] = [float(_W["renderer"].frames_rendered)] * 2
+    _W["renderer"].stage_s, _W["encode"] = {}, [0.0, 0.0]
+    _W["renderer"].frames_rendered = 0
+    return st
+
+
+def _worker_done() -> dict[str, list[float]]:
+    st = _worker_stages()
+    if _W["writer"] is not None:
+        _W["writer"].shutdown()
+    _W.clear()
+    return st
+
+
+def _worker_frames(jobs) -> dict[str, list[float]]:
     for job in jobs:
         _worker_frame(job)
-    _worker_flush()
+    return _worker_stages()
+
+
+def _add_stages(acc: dict, st: dict) -> None:
+    for k, (w, c) in st.items():
+        a = acc.setdefault(k, [0.0, 0.0])
+        a[0] += w
+        a[1] += c

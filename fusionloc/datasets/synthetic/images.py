@@ -34,6 +34,7 @@ MASK_LUT = np.zeros((256, 3), np.uint8)
 for _c, _name in CLASS_LABEL.items():
     MASK_LUT[int(_c)] = CITYSCAPES[_name]
 MASK_LUT[NO_HIT_CLASS] = CITYSCAPES["sky"]
+_MASK_LUT3 = MASK_LUT.reshape(1, 256, 3)  # for cv2.LUT on a 3-channel class image
 
 _SKY_ZENITH = np.array([0.30, 0.50, 0.85], np.float32)
 _SKY_HORIZON = np.array([0.78, 0.84, 0.92], np.float32)
@@ -85,10 +86,21 @@ def _hash01(*ints) -> np.ndarray:
 
 
 class PhotoRenderer:
-    """Renders photo-like images of a true world (mesh + per-triangle material codes)."""
+    """Renders photo-like images of a true world (mesh + per-triangle material codes).
+
+    Speed (a 1232x1028 frame is 1.3 M pixels, the true world ~0.25 M triangles of which a frame sees a few
+    thousand): whatever depends on the triangle alone (base colour, pattern, noise strengths, normal, texture
+    axes) is a per-triangle table; each frame takes the rows of the triangles it sees, adds what depends on the
+    pose (the normal turned to the camera, sky and sun light times colour) and renumbers its pixels into that
+    small table, so that the per-pixel look-ups stay in cache.  Per pixel the shading runs on flat float32
+    planes.  Every table has one extra last row, the one a miss (triangle id -1) picks.  ``stage_s`` sums wall
+    and CPU seconds per stage over the frames rendered (for bench/).
+
+    nthreads: the ray caster's threads (0 = all cores; 1 where several processes render at once).
+    """
 
     def __init__(self, mesh, material: np.ndarray, *, seed: int = 0, sun_azimuth_deg: float = 140.0,
-                 sun_elevation_deg: float = 40.0, shadows: bool = True):
+                 sun_elevation_deg: float = 40.0, shadows: bool = True, nthreads: int = 0):
         self.vc = VirtualCamera(mesh)
         self.material = np.asarray(material, np.int32)
         rng = np.random.default_rng(np.random.SeedSequence([seed, 99]))
@@ -98,70 +110,69 @@ class PhotoRenderer:
         self.sun = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], np.float32)
         self.shadows = shadows
         self.seed = seed
+        self.nthreads = int(nthreads)
         self.shadow_full_res_max_width = 800
         self._prep: dict = {}
-        codes = np.arange(20 * 100)
-        self.lut = M.base_colour(codes).astype(np.float32)
+        self.stage_s: dict[str, list[float]] = {}
+        self.frames_rendered = 0
+        self._tables(mesh)
+
+    def _tables(self, mesh) -> None:
+        """The per-triangle tables (T+1 rows, the last one for misses)."""
+        v = np.asarray(mesh.vertices, np.float64)[mesh.triangles]
+        n = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+        add = lambda a, miss: np.concatenate([a, np.asarray(miss, a.dtype)[None]])  # noqa: E731
+        self._n64 = add(n, np.zeros(3))
+        self._plane = add(np.einsum("ij,ij->i", n, v[:, 0]), 0.0)  # n . x on the triangle's plane
+        pat = (self.material // 100).astype(np.uint8)
+        self._pat = add(pat, M.NONE)
+        self._col = add(M.base_colour(self.material).astype(np.float32), np.zeros(3, np.float32))
+        self._kf = add(_K_FINE[pat], 0.0)
+        self._kc = add(_K_COARSE[pat], 0.0)
+        self._cls = add(np.asarray(mesh.tri_class, np.uint8), NO_HIT_CLASS)
+        # texture coordinates are linear in the hit point: a = x*A0 + y*A1 (along a facade, or x on the
+        # ground), b = y*B0 + z*B1 (z up a facade, or y on the ground)
+        vertical = np.abs(n[:, 2]) < 0.7
+        hn = np.hypot(n[:, 0], n[:, 1]) + 1e-6
+        tex = np.column_stack([np.where(vertical, -n[:, 1] / hn, 1.0), np.where(vertical, n[:, 0] / hn, 0.0),
+                               np.where(vertical, 0.0, 1.0), np.where(vertical, 1.0, 0.0)]).astype(np.float32)
+        self._texab = add(tex, np.zeros(4, np.float32))
+        self._dirt = add(vertical & ((pat == M.PLASTER) | (pat == M.BRICK)), False)
+        self._glass_var = add(_hash01(np.arange(len(pat)) // 2), 0.0)  # one variation per window pane
+        self._seen = np.zeros(len(self._pat), bool)
+        self._local = np.zeros(len(self._pat), np.int32)
 
     # ---------------------------------------------------------------------------------------- textures
     def _tex(self, a: np.ndarray, b: np.ndarray, scale: float, fine: bool = False) -> np.ndarray:
-        n = self.noise_fine if fine else self.noise  # 256 x 256, tiling
-        return n[(b * scale).astype(np.int32) & 255, (a * scale).astype(np.int32) & 255]
+        """The 256 x 256 tiling noise at texel (b*scale, a*scale) (wrapping)."""
+        n = self.noise_fine if fine else self.noise
+        ia = (a * scale).astype(np.int32)
+        ia &= 255
+        ib = (b * scale).astype(np.int32)
+        ib &= 255
+        ib <<= 8
+        ib |= ia
+        return n.ravel().take(ib)
 
-    def albedo(self, mat: np.ndarray, xyz: np.ndarray, nrm: np.ndarray, view: np.ndarray, tri: np.ndarray,
-               footprint: np.ndarray | None = None) -> np.ndarray:
-        """(N,3) albedo of the hit points from their material code, position and normal.
-
-        footprint: (N,) metres one pixel covers on the surface; fine patterns (mortar, joints) fade to their
-        mean colour where they get thinner than a pixel, as a lens would blur them (no moire)."""
-        if footprint is None:
-            footprint = np.zeros(len(mat), np.float32)
-        pat = mat // 100
-        col = self.lut[mat]
-        vertical = np.abs(nrm[:, 2]) < 0.7
-        # texture coordinates: on facades (s along the wall, z up), elsewhere ground (x, y)
-        hn = np.hypot(nrm[:, 0], nrm[:, 1]) + 1e-6
-        a = np.where(vertical, (xyz[:, 1] * nrm[:, 0] - xyz[:, 0] * nrm[:, 1]) / hn, xyz[:, 0])
-        b = np.where(vertical, xyz[:, 2], xyz[:, 1])
-        shade = 1 + _K_FINE[pat] * self._tex(a, b, 35.0, fine=True) + _K_COARSE[pat] * self._tex(a, b, 1.5)
-
-        sel = np.flatnonzero(pat == M.BRICK)
-        if len(sel):
-            bs, as_ = b[sel] / 0.075, a[sel]
-            row = np.floor(bs)
-            sb = (as_ + (row % 2) * 0.12) / 0.25
-            col_i = np.floor(sb)
-            mortar = (bs - row < 0.16) | (sb - col_i < 0.06)
-            brick = col[sel] * (0.82 + 0.36 * _hash01(row, col_i))[:, None]
-            c = brick.copy()
-            c[mortar] = _MORTAR
-            fade = np.clip((footprint[sel] - 0.008) / 0.04, 0, 1)[:, None]  # mortar 1.2 cm, courses 7.5 cm
-            col[sel] = c * (1 - fade) + (0.8 * brick + 0.2 * _MORTAR) * fade
-        sel = np.flatnonzero((pat == M.GLASS) | (pat == M.CAR_GLASS))
-        if len(sel):
-            v, n = view[sel], nrm[sel]
-            r = v - 2 * np.einsum("ij,ij->i", v, n)[:, None] * n
-            var = _hash01(tri[sel] // 2)[:, None]
-            col[sel] = col[sel] * (0.7 + 0.6 * var) + 0.45 * sky_colour(r) * (0.5 + 0.5 * var)
-        sel = np.flatnonzero(pat == M.ROOF_TILE)
-        if len(sel):
-            zz = b[sel] / 0.16
-            line = (zz - np.floor(zz)) < 0.2
-            tile = _hash01(np.floor(zz), np.floor(a[sel] / 0.3))
-            fade = np.clip((footprint[sel] - 0.02) / 0.06, 0, 1)
-            shade[sel] *= (0.85 + 0.3 * tile) * (np.where(line, 0.7, 1.0) * (1 - fade) + 0.94 * fade)
-        sel = np.flatnonzero(pat == M.PAVING)
-        if len(sel):
-            ga, gb = a[sel] / 0.3, b[sel] / 0.3
-            joint = ((ga - np.floor(ga)) < 0.06) | ((gb - np.floor(gb)) < 0.06)
-            tile = _hash01(np.floor(ga), np.floor(gb))
-            fade = np.clip((footprint[sel] - 0.01) / 0.04, 0, 1)
-            shade[sel] *= (0.9 + 0.2 * tile) * (np.where(joint, 0.7, 1.0) * (1 - fade) + 0.965 * fade)
-        # dirt towards the ground on facades
-        low = np.flatnonzero(vertical & (xyz[:, 2] < 1.0) & ((pat == M.PLASTER) | (pat == M.BRICK)))
-        shade[low] *= 0.85 + 0.15 * np.clip(xyz[low, 2], 0, 1)
-        col *= np.clip(shade, 0.25, 2.0)[:, None]
-        return col
+    def _frame_tables(self, tri: np.ndarray, eye: np.ndarray) -> tuple[np.ndarray, dict]:
+        """(the pixels' rows in this frame's table, the table): the seen triangles' static rows plus the normal
+        facing the camera, sun (n.l, 0 if turned away), sky light and sun light per channel."""
+        seen = self._seen
+        seen[tri] = True  # a miss (-1) marks the last row
+        vis = np.flatnonzero(seen)
+        seen[vis] = False
+        self._local[vis] = np.arange(len(vis), dtype=np.int32)
+        loc = self._local.take(tri)
+        n = self._n64[vis]
+        away = self._plane[vis] - n @ eye > 0  # the camera sees the back: turn the normal around
+        nf = np.where(away[:, None], -n, n).astype(np.float32)
+        ndl = np.maximum(nf @ self.sun, 0.0)
+        ft = {"vis": vis, "nf": nf, "ndl": ndl, "l_amb": (0.42 + 0.18 * nf[:, 2])[:, None] * _AMBIENT,
+              "l_sun": (1.1 * ndl)[:, None] * _SUN, "col": self._col[vis]}
+        for k in ("pat", "kf", "kc", "texab", "dirt", "glass_var", "cls"):
+            ft[k] = getattr(self, "_" + k)[vis]
+        return loc, ft
 
     # ------------------------------------------------------------------------------------------ render
     def _prepare(self, camera: CameraModel) -> dict:
@@ -173,33 +184,48 @@ class PhotoRenderer:
             yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
             rr = ((xx - W / 2) ** 2 + (yy - H / 2) ** 2) / (0.25 * (W * W + H * H))
             rng = np.random.default_rng(np.random.SeedSequence([self.seed, W, H]))
-            prep = {"rays": pixel_rays_cam(camera).reshape(-1, 3).astype(np.float32),
+            noise = rng.standard_normal((H + 32, W + 32, 3), dtype=np.float32)
+            # sensor: 255 * v + noise * (1.5 + 3 v) = v * gain + offset
+            prep = {"rays": pixel_rays_cam(camera).reshape(-1, 1, 3).astype(np.float32),
                     "vignette": np.repeat((1 - 0.25 * rr)[..., None], 3, axis=2),
-                    "noise": rng.standard_normal((H + 32, W + 32, 3), dtype=np.float32)}
+                    "gain": 255.0 + 3.0 * noise, "offset": 1.5 * noise}
             self._prep = {camera: prep}
         return prep
 
-    def _shadowed(self, lit, idx, hit_all, xyz, nrm, ndl, H, W, res, d, eye) -> np.ndarray:
-        """(len(lit),) bool: the sun is hidden from these hit points (occlusion rays towards the sun).
+    def _lit(self, loc, xyz, ft, H, W) -> np.ndarray:
+        """(H*W,) uint8, 0 where a surface facing the sun is in a cast shadow (occlusion rays to the sun).
 
         Above ``shadow_full_res_max_width`` the rays go from every second pixel in both directions and the
         answer is shared by the 2x2 block (4x fewer rays; shadow edges 1 px coarser, hidden by the blur)."""
-        if W <= self.shadow_full_res_max_width:
-            o = xyz[lit] + nrm[lit] * 0.03
-            return self.vc.occluded(o, np.broadcast_to(self.sun, o.shape))
-        sub = (np.arange(0, H, 2)[:, None] * W + np.arange(0, W, 2)[None, :]).ravel()
-        sub = sub[hit_all[sub]]
-        n = res["normal"][sub]
-        dv = d[sub]
-        n *= np.where(np.einsum("ij,ij->i", n, dv) > 0, -1.0, 1.0).astype(np.float32)[:, None]
-        up = n @ self.sun > 0
-        sub, n, dv = sub[up], n[up], dv[up]
-        o = eye + res["t_hit"][sub, None] * dv + n * 0.03
-        occ_full = np.zeros(H * W, bool)
-        occ_full[sub] = self.vc.occluded(o, np.broadcast_to(self.sun, o.shape))
-        blocks = occ_full.reshape(H, W)[::2, ::2]
-        occ = np.repeat(np.repeat(blocks, 2, axis=0), 2, axis=1)[:H, :W].ravel()
-        return occ[idx[lit]]
+        import open3d as o3d
+
+        step = 1 if W <= self.shadow_full_res_max_width else 2
+        rows, cols = np.arange(0, H, step), np.arange(0, W, step)
+        pix = (rows[:, None] * W + cols[None, :]).ravel()
+        pix = pix[ft["ndl"].take(loc.take(pix)) > 0]  # hit, and turned to the sun (a miss has n.l = 0)
+        lit_sub = np.ones(len(rows) * len(cols), np.uint8)
+        if len(pix):
+            rays = np.empty((len(pix), 6), np.float32)
+            rays[:, :3] = xyz.take(pix, axis=0)
+            rays[:, :3] += 0.03 * ft["nf"].take(loc.take(pix), axis=0)
+            rays[:, 3:] = self.sun
+            occ = self.vc.scene.test_occlusions(o3d.core.Tensor.from_numpy(rays), nthreads=self.nthreads).numpy()
+            r, c = pix // W // step, pix % W // step
+            lit_sub[r * len(cols) + c] = 1 - occ.astype(np.uint8)
+        if step == 1:
+            return lit_sub
+        blocks = lit_sub.reshape(len(rows), 1, len(cols), 1)
+        full = np.broadcast_to(blocks, (len(rows), 2, len(cols), 2)).reshape(2 * len(rows), 2 * len(cols))
+        return np.ascontiguousarray(full[:H, :W]).ravel()
+
+    def _tick(self, name: str, t0: tuple[float, float]) -> tuple[float, float]:
+        import time
+
+        t1 = (time.perf_counter(), time.process_time())
+        acc = self.stage_s.setdefault(name, [0.0, 0.0])
+        acc[0] += t1[0] - t0[0]
+        acc[1] += t1[1] - t0[1]
+        return t1
 
     def exposure_for(self, mean_linear: float, jitter: float) -> float:
         """Auto exposure towards a mean of 0.42, with a per-frame jitter (log-normal factor)."""
@@ -210,54 +236,125 @@ class PhotoRenderer:
         """(image (H,W,3) uint8 RGB, mask (H,W,3) uint8 Cityscapes RGB, surface class (H,W) uint8).
 
         ``rng`` draws this frame's exposure jitter and noise offset (seed it per frame for determinism)."""
-        import cv2
+        import time
 
+        import cv2
+        import open3d as o3d
+
+        t0 = (time.perf_counter(), time.process_time())
         rng = rng or np.random.default_rng(0)
         prep = self._prepare(camera)
         H, W = camera.height, camera.width
-        R = T_world_cam[:3, :3].astype(np.float32)
-        d = cv2.transform(prep["rays"].reshape(-1, 1, 3), R).reshape(-1, 3)
-        eye = T_world_cam[:3, 3].astype(np.float32)
-        res = self.vc.cast(np.broadcast_to(eye, d.shape), d)
-        tri_all = res["triangle_id"]
-        hit_all = tri_all >= 0
-        idx = np.flatnonzero(hit_all)
-        cls = np.full(H * W, NO_HIT_CLASS, np.uint8)
-        img = np.empty((H * W, 3), np.float32)
-        if len(idx) < H * W:
-            miss = np.flatnonzero(~hit_all)
-            img[miss] = sky_colour(d[miss], self.noise)
-        if len(idx):
-            tri = tri_all[idx]
-            cls[idx] = self.vc.mesh.tri_class[tri]
-            v = d[idx]
-            xyz = eye + res["t_hit"][idx, None] * v
-            nrm = res["normal"][idx]
-            nv = np.einsum("ij,ij->i", nrm, v)
-            nrm *= np.where(nv > 0, -1.0, 1.0).astype(np.float32)[:, None]  # face the camera
-            fp = res["t_hit"][idx] / camera.fx / np.maximum(np.abs(nv), 0.15)
-            alb = self.albedo(self.material[tri], xyz, nrm, v, tri, fp)
-            ndl = nrm @ self.sun
-            lit = np.flatnonzero(ndl > 0.0)
-            if self.shadows and len(lit):
-                lit = lit[~self._shadowed(lit, idx, hit_all, xyz, nrm, ndl, H, W, res, d, eye)]
-            sun = np.zeros(len(tri), np.float32)
-            sun[lit] = ndl[lit]
-            amb = 0.42 + 0.18 * nrm[:, 2]
-            alb *= amb[:, None] * _AMBIENT + (1.1 * sun)[:, None] * _SUN
-            img[idx] = alb
-        img = img.reshape(H, W, 3)
+        T_world_cam = np.asarray(T_world_cam, np.float64)
+        eye64 = T_world_cam[:3, 3]
+        eye = eye64.astype(np.float32)
+        # the (N,6) ray buffer [eye, R ray] in one pass (numpy's matmul into a strided view is 10x slower)
+        m = np.zeros((6, 4), np.float32)
+        m[:3, 3] = eye
+        m[3:, :3] = T_world_cam[:3, :3]
+        buf = cv2.transform(prep["rays"], m)
+        res = self.vc.scene.cast_rays(o3d.core.Tensor.from_numpy(buf.reshape(-1, 6)), nthreads=self.nthreads)
+        tri = res["primitive_ids"].numpy().view(np.int32).reshape(-1)  # INVALID_ID reads as -1: the miss row
+        t = res["t_hit"].numpy().reshape(-1)
+        t0 = self._tick("cast", t0)
+
+        loc, ft = self._frame_tables(tri, eye64)
+        miss = np.flatnonzero(tri < 0)
+        t[miss] = 0.0
+        _, _, _, dx, dy, dz = cv2.split(buf)
+        d = buf.reshape(-1, 6)[:, 3:]
+        x, y, z = (np.multiply(dk.ravel(), t) for dk in (dx, dy, dz))
+        x += eye[0]
+        y += eye[1]
+        z += eye[2]
+        ab = ft["texab"].take(loc, axis=0)
+        a = x * ab[:, 0]
+        a += y * ab[:, 1]
+        b = y * ab[:, 2]
+        b += z * ab[:, 3]
+        shade = ft["kf"].take(loc) * self._tex(a, b, 35.0, fine=True)
+        shade += ft["kc"].take(loc) * self._tex(a, b, 1.5)
+        shade += 1.0
+        pat = ft["pat"].take(loc)
+
+        def footprint(sel):  # metres a pixel covers on the surface: fine patterns fade out below a pixel
+            nv = np.abs(np.einsum("ij,ij->i", ft["nf"].take(loc[sel], axis=0), d[sel]))
+            return t[sel] / camera.fx / np.maximum(nv, 0.15)
+
+        special = []  # (pixels, their colour before lighting): patterns that change the colour, not the shade
+        sel = np.flatnonzero(pat == M.BRICK)
+        if len(sel):
+            bs, as_ = b[sel] / 0.075, a[sel]
+            row = np.floor(bs)
+            sb = (as_ + (row % 2) * 0.12) / 0.25
+            col_i = np.floor(sb)
+            mortar = (bs - row < 0.16) | (sb - col_i < 0.06)
+            brick = ft["col"].take(loc[sel], axis=0) * (0.82 + 0.36 * _hash01(row, col_i))[:, None]
+            c = brick.copy()
+            c[mortar] = _MORTAR
+            fade = np.clip((footprint(sel) - 0.008) / 0.04, 0, 1)[:, None]  # mortar 1.2 cm, courses 7.5 cm
+            special.append((sel, c * (1 - fade) + (0.8 * brick + 0.2 * _MORTAR) * fade))
+        sel = np.flatnonzero((pat == M.GLASS) | (pat == M.CAR_GLASS))
+        if len(sel):
+            v, n = d[sel], ft["nf"].take(loc[sel], axis=0)
+            r = v - 2 * np.einsum("ij,ij->i", v, n)[:, None] * n
+            var = ft["glass_var"].take(loc[sel])[:, None]
+            special.append((sel, ft["col"].take(loc[sel], axis=0) * (0.7 + 0.6 * var)
+                            + 0.45 * sky_colour(r) * (0.5 + 0.5 * var)))
+        sel = np.flatnonzero(pat == M.ROOF_TILE)
+        if len(sel):
+            zz = b[sel] / 0.16
+            line = (zz - np.floor(zz)) < 0.2
+            tile = _hash01(np.floor(zz), np.floor(a[sel] / 0.3))
+            fade = np.clip((footprint(sel) - 0.02) / 0.06, 0, 1)
+            shade[sel] *= (0.85 + 0.3 * tile) * (np.where(line, 0.7, 1.0) * (1 - fade) + 0.94 * fade)
+        sel = np.flatnonzero(pat == M.PAVING)
+        if len(sel):
+            ga, gb = a[sel] / 0.3, b[sel] / 0.3
+            joint = ((ga - np.floor(ga)) < 0.06) | ((gb - np.floor(gb)) < 0.06)
+            tile = _hash01(np.floor(ga), np.floor(gb))
+            fade = np.clip((footprint(sel) - 0.01) / 0.04, 0, 1)
+            shade[sel] *= (0.9 + 0.2 * tile) * (np.where(joint, 0.7, 1.0) * (1 - fade) + 0.965 * fade)
+        # dirt towards the ground on facades
+        low = np.flatnonzero(z < 1.0)
+        low = low[ft["dirt"].take(loc.take(low))]
+        shade[low] *= 0.85 + 0.15 * np.clip(z[low], 0, 1)
+        np.clip(shade, 0.25, 2.0, out=shade)
+        t0 = self._tick("shade", t0)
+
+        lit = self._lit(loc, np.column_stack([x, y, z]), ft, H, W) if self.shadows else np.ones(H * W, np.uint8)
+        t0 = self._tick("shadow", t0)
+
+        # colour x (sky light + sun where lit) x shade, from one look-up in a (seen triangles, lit) table
+        nv = len(ft["vis"])
+        lin = np.zeros((nv, 2, 4), np.float32)
+        lin[:, 0, :3] = ft["col"] * ft["l_amb"]
+        lin[:, 1, :3] = lin[:, 0, :3] + ft["col"] * ft["l_sun"]
+        key = loc * 2
+        key += lit
+        img4 = lin.view(np.complex128).ravel().take(key).view(np.float32).reshape(-1, 4)
+        img4 *= shade[:, None]
+        for sel, c in special:
+            ls = loc[sel]
+            light = ft["l_amb"].take(ls, axis=0) + lit[sel, None] * ft["l_sun"].take(ls, axis=0)
+            img4[sel, :3] = c * light * shade[sel, None]
+        if len(miss):
+            img4[miss, :3] = sky_colour(d[miss], self.noise)
+        img = cv2.cvtColor(img4.reshape(H, W, 4), cv2.COLOR_RGBA2RGB)
         exposure = self.exposure_for(float(img[::8, ::8].mean()), rng.normal(0, exposure_jitter))
         img = cv2.multiply(img, prep["vignette"], scale=exposure)
-        np.clip(img, 0.0, 1.0, out=img)
+        cv2.threshold(img, 1.0, 1.0, cv2.THRESH_TRUNC, dst=img)  # all values are >= 0
         img = cv2.pow(img, 1 / 2.2)
         img = cv2.GaussianBlur(img, (0, 0), 0.6)
         dy, dx = rng.integers(0, 32, 2)
-        noise = prep["noise"][dy:dy + H, dx:dx + W]
-        sig = cv2.addWeighted(img, 255.0, noise, 1.5, 0.0)
-        out = cv2.convertScaleAbs(cv2.scaleAdd(cv2.multiply(noise, img), 3.0, sig))
-        cls = cls.reshape(H, W)
-        return out, MASK_LUT[cls], cls
+        out = cv2.add(cv2.multiply(img, prep["gain"][dy:dy + H, dx:dx + W]), prep["offset"][dy:dy + H, dx:dx + W],
+                      dtype=cv2.CV_8U)
+        t0 = self._tick("compose", t0)
+        cls = ft["cls"].take(loc).reshape(H, W)
+        mask = cv2.LUT(cv2.merge([cls, cls, cls]), _MASK_LUT3)
+        self._tick("mask", t0)
+        self.frames_rendered += 1
+        return out, mask, cls
 
 
 _AMBIENT = np.array([0.85, 0.9, 1.0], np.float32)
