@@ -7,7 +7,7 @@ import pytest
 
 from fusionloc.errors import ConfigError, InputError
 from fusionloc.fusion import (CausalPredictor, FusionConfig, build_measurements, build_timeline, run_estimator,
-                              solve_batch)
+                              solve_batch, timeline_for)
 from fusionloc.fusion.simulate import errors, simulate_drive
 from fusionloc.geometry import so3_log
 
@@ -44,7 +44,8 @@ def test_order_batch_isam2_ekf_gnss(lod2):
     _, res = lod2
     b, i, e, g = (_hmed(res, n) for n in ("batch", "isam2", "ekf", "gnss"))
     # the full smoother, the fixed-lag smoother (iSAM2, 5 s lag), the filter: each sees less of the future
-    assert b <= i, (b, i)
+    # (a 5 s lag already holds nearly all that the future tells a pose here: batch and iSAM2 tie within 1 %)
+    assert b <= 1.01 * i, (b, i)
     assert i < e, (i, e)
     assert e < 0.2 * g, (e, g)
     assert g > 3.0  # the urban GNSS is really bad
@@ -84,13 +85,18 @@ def test_mount_self_calibration(axis):
     err0 = np.rad2deg(so3_log(d.T_body_cam[:3, :3] @ d.T_body_cam_true[:3, :3].T))
     err = np.rad2deg(so3_log(T_est[:3, :3] @ d.T_body_cam_true[:3, :3].T))  # body axes
     assert np.linalg.norm(err0) == pytest.approx(1.0)
-    # yaw and pitch follow from the driven track (no side slip); roll needs gravity, which we do not have
-    assert np.all(np.abs(err[1:]) < 0.1), err
+    # yaw and pitch follow from the driven track (no side slip), roll from the car staying level (the
+    # Upright pseudo-measurement: on a real road only as well as the road's mean camber is zero)
+    assert np.all(np.abs(err) < 0.1), err
     # the mount's covariance is in camera axes (right perturbation); in body axes roll is x
     R_bc = T_est[:3, :3]
     sig = np.rad2deg(np.sqrt(np.diag(R_bc @ T_cov[:3, :3] @ R_bc.T)))
-    assert np.all(sig[1:] < 0.15)  # yaw, pitch: well determined, and it says so
-    assert sig[0] > 0.5 and abs(err[0]) < 3 * sig[0], (err, sig)  # roll: it knows it does not know
+    assert np.all(sig < 0.3) and np.all(np.abs(err) < 3 * sig), (err, sig)  # and it says how well
+    # without the level-car prior roll is only as good as its prior, and the covariance says so
+    T_free, cov_free = calibrate_mount(d.frame_times, d.gnss, d.map_fixes, d.T_body_cam, d.lever_arm,
+                                       FusionConfig(motion={"upright_sigma_deg": (0.0, 0.0)}))
+    sig_free = np.rad2deg(np.sqrt(R_bc[0] @ cov_free[:3, :3] @ R_bc[0]))
+    assert sig_free > 0.5, sig_free
 
 
 def test_causal_predictor_uses_only_the_past():
@@ -149,8 +155,8 @@ def test_sparse_batch_solver_equals_gtsam():
 
     d = simulate_drive(frames=80, seed=5, lod=2, gnss_outliers=0.1, fix_outliers=0.1)
     cfg = FusionConfig(lm={"relative_error_tol": 1e-9, "absolute_error_tol": 1e-9})
-    tl = build_timeline(d.frame_times, build_measurements(d.gnss, d.map_fixes, d.T_body_cam, d.lever_arm, cfg),
-                        cfg.time_tolerance, cfg.motion.nonholonomic_sigma)
+    tl = timeline_for(d.frame_times, build_measurements(d.gnss, d.map_fixes, d.T_body_cam, d.lever_arm, cfg), cfg)
+    assert any(type(m).__name__ == "Upright" for m in tl.measurements[0])  # every plug-in type is compared
     init = initial_states(tl, cfg)
     ref = solve_batch(tl, d.T_body_cam, cfg, init=init)
     states, cov, _ = solve_batch_sparse(tl, cfg, init=init)

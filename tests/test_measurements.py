@@ -198,6 +198,33 @@ def test_nonholonomic_jacobian_and_factor():
     np.testing.assert_allclose(2 * f.error(values), r @ np.linalg.solve(R, r), rtol=1e-6)
 
 
+@pytest.mark.parametrize("seed", [7, 8])
+def test_upright_jacobian_and_factor(seed):
+    """The level-car pseudo-measurement: its residual is about (roll, pitch) in size and largest upside
+    down (no false minimum there), and its Jacobian matches central differences and the factor's own."""
+    from scipy.spatial.transform import Rotation
+
+    from fusionloc.measurements import Upright
+
+    rng = np.random.default_rng(seed)
+    x = _random_state(rng)
+    m = Upright(0.0, np.deg2rad(3.0), np.deg2rad(10.0))
+    r, H, R = m.linearize(x)
+    np.testing.assert_allclose(H, _num_jac(lambda s: m.linearize(s).r, x), atol=1e-6)
+    (f,) = m.factors(StateKeys(X(0), V(0), W(0)))
+    values = _values(x)
+    np.testing.assert_allclose(f.unwhitenedError(values), r, atol=1e-9)
+    np.testing.assert_allclose(2 * f.error(values), r @ np.linalg.solve(R, r), rtol=1e-9)
+    (Hf,) = _factor_jacobians(f, values)
+    np.testing.assert_allclose(Hf, H[:, :6], atol=1e-6)
+    # a car rolled by 2 deg (any yaw): |r| = 2 sin 1 deg; level: 0; upside down: 2
+    yaw = rng.uniform(-np.pi, np.pi)
+    for roll, want in ((0.0, 0.0), (2.0, 2 * np.sin(np.deg2rad(1.0))), (180.0, 2.0)):
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_euler("ZYX", [yaw, 0.0, np.deg2rad(roll)]).as_matrix()
+        assert np.linalg.norm(m.linearize(State(T, np.zeros(3))).r) == pytest.approx(want, abs=1e-12)
+
+
 def test_batched_se3_of_the_sparse_solver_matches_gtsam():
     from fusionloc.fusion.sparse import adjoint, jr_inv, se3_exp, se3_log
 

@@ -11,7 +11,8 @@ import numpy as np
 
 from fusionloc.errors import ConfigError, InputError
 from fusionloc.fusion.common import (CausalInitializer, Timeline, build_measurements, build_timeline,
-                                     check_map_fix_against_gnss, gnss_only_states, initial_states)
+                                     check_map_fix_against_gnss, gnss_only_states, initial_states,
+                                     timeline_for)
 from fusionloc.fusion.config import FusionConfig
 from fusionloc.fusion.ekf import CausalEkf, IteratedEKF, run_ekf
 from fusionloc.fusion.graph import GraphResult, solve_batch, solve_isam2
@@ -24,7 +25,7 @@ ESTIMATORS = ("gnss", "ekf", "isam2", "batch")
 __all__ = ["ESTIMATORS", "FusionConfig", "run_estimator", "CausalPredictor", "calibrate_mount", "IteratedEKF",
            "CausalEkf", "solve_batch", "solve_batch_sparse", "solve_isam2", "run_ekf", "GraphResult", "Timeline",
            "build_timeline", "build_measurements", "initial_states", "CausalInitializer",
-           "check_map_fix_against_gnss", "rescale_by_residuals"]
+           "check_map_fix_against_gnss", "rescale_by_residuals", "timeline_for"]
 
 
 def _track_yaw_sigma(times: np.ndarray, g: list[GnssMeasurement], window_s: float) -> np.ndarray:
@@ -95,7 +96,7 @@ def run_estimator(name: str, frame_times: np.ndarray, gnss: list[GnssFix], map_f
         return _gnss_only(frame_times, meas)
     if not meas:
         raise InputError("measurements", f"estimator '{name}' has neither GNSS fixes nor map fixes")
-    tl = build_timeline(frame_times, meas, cfg.time_tolerance, cfg.motion.nonholonomic_sigma)
+    tl = timeline_for(frame_times, meas, cfg)
     if name == "batch":
         solver = cfg.lm.solver
         if solver == "auto":
@@ -207,7 +208,7 @@ def calibrate_mount(frame_times: np.ndarray, gnss: list[GnssFix], map_fixes: lis
     meas = build_measurements(gnss, [f for f in map_fixes if f.ok], T_body_cam, lever_arm, cfg)
     if not any(isinstance(m, MapFixMeasurement) for m in meas):
         raise InputError("map_fixes", "mount calibration needs map fixes")
-    tl = build_timeline(np.asarray(frame_times, float), meas, cfg.time_tolerance, cfg.motion.nonholonomic_sigma)
+    tl = timeline_for(np.asarray(frame_times, float), meas, cfg)
     res = solve_batch(tl, T_body_cam, cfg, covariance_of=tl.frame_state[:1])
     return res.T_body_cam, res.T_body_cam_cov
 

@@ -14,7 +14,7 @@ from fusionloc.errors import InputError
 from fusionloc.fusion.config import FusionConfig
 from fusionloc.geometry import make_T
 from fusionloc.measurements import (GnssMeasurement, MapFixMeasurement, Measurement, NonHolonomic, State,
-                                    StatePrior)
+                                    StatePrior, Upright)
 from fusionloc.types import GnssFix, MapFix
 
 log = logging.getLogger("fusionloc.fusion")
@@ -95,6 +95,12 @@ def check_map_fix_against_gnss(m: MapFixMeasurement, gnss: list[GnssMeasurement]
     return s
 
 
+def timeline_for(frame_times: np.ndarray, measurements: list[Measurement], cfg: FusionConfig) -> Timeline:
+    """build_timeline with the configured pseudo-measurements."""
+    return build_timeline(frame_times, measurements, cfg.time_tolerance, cfg.motion.nonholonomic_sigma,
+                          tuple(np.deg2rad(cfg.motion.upright_sigma_deg)))
+
+
 def build_measurements(gnss: list[GnssFix], map_fixes: list[MapFix], T_body_cam: np.ndarray,
                        lever_arm: np.ndarray, cfg: FusionConfig) -> list[Measurement]:
     """The plug-ins of the usable records; a record with non-finite values or a covariance that is not
@@ -126,9 +132,11 @@ def build_measurements(gnss: list[GnssFix], map_fixes: list[MapFix], T_body_cam:
 
 
 def build_timeline(frame_times: np.ndarray, measurements: list[Measurement], tol: float,
-                   nonholonomic_sigma: float = 0.0) -> Timeline:
-    """States at frame and measurement times; with ``nonholonomic_sigma`` > 0 every state also gets
-    the no-side-slip pseudo-measurement."""
+                   nonholonomic_sigma: float = 0.0, upright_sigma: tuple[float, float] | None = None
+                   ) -> Timeline:
+    """States at frame and measurement times; with ``nonholonomic_sigma`` > 0 (m/s) every state also gets
+    the no-side-slip pseudo-measurement, with ``upright_sigma`` (roll, pitch in rad; roll > 0) the
+    level-car one."""
     frame_times = np.asarray(frame_times, float)
     if frame_times.ndim != 1 or len(frame_times) == 0:
         raise InputError("frame_times", "need a non-empty 1-d array of frame times")
@@ -150,9 +158,11 @@ def build_timeline(frame_times: np.ndarray, measurements: list[Measurement], tol
     per = [[] for _ in times]
     for m in sorted(measurements, key=lambda m: m.t):
         per[nearest(m.t)].append(m)
-    if nonholonomic_sigma > 0:
-        for t, ms in zip(times, per):
+    for t, ms in zip(times, per):
+        if nonholonomic_sigma > 0:
             ms.append(NonHolonomic(t, nonholonomic_sigma))
+        if upright_sigma is not None and upright_sigma[0] > 0:
+            ms.append(Upright(t, *upright_sigma))
     return Timeline(times, frame_state, per)
 
 

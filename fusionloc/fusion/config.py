@@ -90,6 +90,10 @@ class MotionModelConfig(_Strict):
     angular_axis_scale: tuple[float, float, float] = (0.2, 0.2, 1.0)
     nonholonomic_sigma: float = Field(0.1, ge=0, description="pseudo-measurement v_body[y, z] = 0 at every "
                                       "state (m/s); 0 switches it off")
+    upright_sigma_deg: tuple[float, float] = Field(
+        (3.0, 10.0), description="pseudo-measurement body up = world up at every state, sigma (roll, pitch) in "
+        "degrees: a car stays level within a few degrees of roll (roads climb more), and without it a biased "
+        "GNSS fix is explained by a roll that swings the antenna sideways; roll 0 switches it off")
     max_dt: float = Field(5.0, gt=0, description="gaps longer than this get their noise inflated by "
                           "dt / max_dt on top (the model is weak over long gaps)")
     first_pose_sigma_m: float = Field(50.0, gt=0, description="weak prior on the first pose (position)")

@@ -20,7 +20,7 @@ from scipy.stats import chi2
 from fusionloc.fusion.common import CausalInitializer, Timeline
 from fusionloc.fusion.config import FusionConfig
 from fusionloc.measurements import (STATE_DIM, ConstantVelocity, GnssMeasurement, MapFixMeasurement,
-                                    Measurement, NonHolonomic, State)
+                                    Measurement, NonHolonomic, State, Upright)
 from fusionloc.measurements.base import robust_weight
 
 
@@ -140,6 +140,8 @@ class CausalEkf:
         ms = sorted(ms, key=lambda m: not isinstance(m, MapFixMeasurement))
         if self.cfg.motion.nonholonomic_sigma > 0 and not any(isinstance(m, NonHolonomic) for m in ms):
             ms.append(NonHolonomic(t, self.cfg.motion.nonholonomic_sigma))
+        if self.cfg.motion.upright_sigma_deg[0] > 0 and not any(isinstance(m, Upright) for m in ms):
+            ms.append(Upright(t, *np.deg2rad(self.cfg.motion.upright_sigma_deg)))
         if self.ekf is None:
             s0 = self.init.feed(t, ms)
             if s0 is None:

@@ -28,7 +28,11 @@ class SimDrive:
 
 
 def simulate_trajectory(frames: int, rate_hz: float = 2.0, speed: float = 8.0, seed: int = 0) -> Trajectory:
-    """A drive of straight streets and 90-degree turns (smooth yaw rate), slight hills."""
+    """A drive of straight streets and 90-degree turns (smooth yaw rate) over slight hills: attitude
+    Rz(yaw) Ry(pitch) with the road's pitch (up to 5.5 degrees) and no roll, as a car keeps level
+    (pitch and yaw integrated as body rates would roll the car by as much as it pitches after a turn)."""
+    from scipy.spatial.transform import Rotation
+
     rng = np.random.default_rng(seed)
     dt_f = 1.0 / rate_hz
     sub = 10
@@ -44,13 +48,13 @@ def simulate_trajectory(frames: int, rate_hz: float = 2.0, speed: float = 8.0, s
         yaw_rate[sel] = sign * (np.pi / 2) / dur * (1 - np.cos(2 * np.pi * (t[sel] - tc) / dur))
         tc += dur + rng.uniform(15.0, 35.0)
     v = speed * (1 + 0.15 * np.sin(2 * np.pi * t / 40.0))
-    pitch_rate = 0.01 * np.cos(2 * np.pi * t / 60.0)
-    T = make_T(np.eye(3), np.zeros(3))
-    poses = np.zeros((frames, 4, 4))
-    for i in range(n):
-        if i % sub == 0:
-            poses[i // sub] = T
-        T = T @ se3_exp(np.r_[0.0, pitch_rate[i] * h, yaw_rate[i] * h, v[i] * h, 0.0, 0.0])
+    yaw = np.concatenate([[0.0], np.cumsum(yaw_rate[:-1] * h)])
+    pitch = 0.01 * 60.0 / (2 * np.pi) * np.sin(2 * np.pi * t / 60.0)
+    R = Rotation.from_euler("ZY", np.column_stack([yaw, pitch])).as_matrix()
+    step = np.einsum("nij,j->ni", R, [1.0, 0.0, 0.0]) * (v * h)[:, None]
+    p = np.concatenate([np.zeros((1, 3)), np.cumsum(step[:-1], axis=0)])
+    idx = np.arange(frames) * sub
+    poses = np.array([make_T(R[i], p[i]) for i in idx])
     return Trajectory(np.arange(frames) * dt_f, poses, name="reference")
 
 

@@ -19,7 +19,7 @@ from scipy.spatial.transform import Rotation
 from fusionloc.fusion.common import Timeline, initial_states
 from fusionloc.fusion.config import FusionConfig, RobustConfig
 from fusionloc.measurements import (STATE_DIM, GnssMeasurement, MapFixMeasurement, NonHolonomic, State,
-                                    StatePrior, motion_covariance)
+                                    StatePrior, Upright, motion_covariance)
 
 D = STATE_DIM
 
@@ -129,6 +129,7 @@ class _Problem:
         g_idx, g_z, g_l, g_W = [], [], [], []
         f_idx, f_Zi, f_C, f_W = [], [], [], []
         n_idx, n_sig = [], []
+        u_idx, u_sig = [], []
         for k, ms in enumerate(tl.measurements):
             for m in ms:
                 if isinstance(m, GnssMeasurement):
@@ -139,6 +140,8 @@ class _Problem:
                     f_W.append(m.R)
                 elif isinstance(m, NonHolonomic):
                     n_idx.append(k), n_sig.append(m.sigma)
+                elif isinstance(m, Upright):
+                    u_idx.append(k), u_sig.append(m.sigma)
                 else:
                     raise TypeError(f"the sparse batch solver has no vectorised form of {type(m).__name__}")
         def whiten(covs, n):
@@ -150,6 +153,7 @@ class _Problem:
         self.f = (np.array(f_idx, int), np.array(f_Zi).reshape(-1, 4, 4), np.array(f_C).reshape(-1, 4, 4),
                   whiten(f_W, 6))
         self.n = (np.array(n_idx, int), np.array(n_sig, float))
+        self.u = (np.array(u_idx, int), np.array(u_sig, float).reshape(-1, 3))
 
     def evaluate(self, T, v, w, jacobians=True):
         """Total cost and (if asked) the normal equations: diag blocks (M,12,12), upper blocks (M-1,12,12),
@@ -200,6 +204,13 @@ class _Problem:
             H = np.zeros((len(idx), 2, D))
             H[:, 0, 7] = H[:, 1, 8] = 1.0 / sig
             add_unary(idx, v[idx, 1:3] / sig[:, None], H, None)
+        # level car: r = R' e_z - e_z, dr/dth = skew(R' e_z)
+        idx, sig = self.u
+        if len(idx):
+            u = T[idx, 2, :3]  # rows of R = columns of R': R' e_z
+            H = np.zeros((len(idx), 3, D))
+            H[:, :, :3] = _hat(u)
+            add_unary(idx, (u - [0.0, 0.0, 1.0]) / sig, H / sig[:, :, None], None)
         # constant body twist between neighbours
         if M > 1:
             d = inv_T(T[:-1]) @ T[1:]

@@ -4,9 +4,10 @@ from fusionloc.measurements.base import (STATE_DIM, Linearization, Measurement, 
                                          noise_model)
 from fusionloc.measurements.gnss import GnssMeasurement, gnss_sigma
 from fusionloc.measurements.mapfix import MapFixMeasurement, mapfix_covariance
-from fusionloc.measurements.motion import ConstantVelocity, NonHolonomic, StatePrior, motion_covariance
+from fusionloc.measurements.motion import (ConstantVelocity, NonHolonomic, StatePrior, Upright,
+                                           motion_covariance)
 from fusionloc.measurements.odometry import RelativePoseMeasurement
 
 __all__ = ["STATE_DIM", "Linearization", "Measurement", "State", "StateKeys", "noise_model",
            "GnssMeasurement", "gnss_sigma", "MapFixMeasurement", "mapfix_covariance", "ConstantVelocity",
-           "StatePrior", "NonHolonomic", "motion_covariance", "RelativePoseMeasurement"]
+           "StatePrior", "NonHolonomic", "Upright", "motion_covariance", "RelativePoseMeasurement"]

@@ -13,6 +13,7 @@ import gtsam
 import numpy as np
 
 from fusionloc.fusion.config import MotionModelConfig
+from fusionloc.geometry import skew
 from fusionloc.measurements.base import (STATE_DIM, Linearization, Measurement, State, StateKeys,
                                          custom_factor, noise_model)
 
@@ -136,3 +137,47 @@ class NonHolonomic(Measurement):
         H = np.zeros((2, STATE_DIM))
         H[0, 7] = H[1, 8] = 1.0
         return Linearization(np.asarray(state.v[1:3], float), H, self.R)
+
+
+_EZ = np.array([0.0, 0.0, 1.0])
+
+
+class Upright(Measurement):
+    """A car stays level within a few degrees: pseudo-measurement world up seen in the body = body up.
+
+    Why: without an IMU nothing else holds roll; the GNSS lever arm then lets a biased GNSS fix be
+    explained by a roll of tens of degrees (the antenna swings sideways), or, with a vertical bias, by a
+    car upside down, which happened on the canyon drives.  Residual r = R_world_body' e_z - e_z (body
+    axes: about (-pitch, roll, -tilt^2 / 2)), noise sigma (pitch, roll, roll): roads climb more than cars
+    roll, and the third axis makes upside down the worst attitude (|r| = 2), not a false minimum as in
+    GTSAM's AttitudeFactor (a Unit3 tangent error)."""
+
+    dim = 3
+    gate = False
+
+    def __init__(self, t: float, sigma_roll: float, sigma_pitch: float | None = None):
+        self.t = float(t)
+        self.sigma = np.array([sigma_roll if sigma_pitch is None else sigma_pitch, sigma_roll, sigma_roll],
+                              float)
+        self.R = np.diag(self.sigma ** 2)
+
+    @staticmethod
+    def error(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """r (3,) and dr/dtheta (3,3): u = R' e_z moves as u + skew(u) dtheta under T Exp(dtheta)."""
+        u = T[:3, :3].T @ _EZ
+        return u - _EZ, skew(u)
+
+    def factors(self, keys: StateKeys, calib_key: int | None = None, robust: bool = True):
+        def fn(values: gtsam.Values):
+            r, Hr = self.error(values.atPose3(keys.pose).matrix())
+            H = np.zeros((3, 6))
+            H[:, :3] = Hr
+            return r, [H]
+
+        return [custom_factor(gtsam.noiseModel.Diagonal.Sigmas(self.sigma), [keys.pose], fn)]
+
+    def linearize(self, state: State) -> Linearization:
+        r, Hr = self.error(state.T)
+        H = np.zeros((3, STATE_DIM))
+        H[:, :3] = Hr
+        return Linearization(r, H, self.R)
