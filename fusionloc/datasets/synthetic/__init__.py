@@ -235,6 +235,19 @@ def _png_params() -> list[int]:
     return p
 
 
+def _keep_freed_memory() -> None:
+    """glibc: serve the frame-sized temporaries (up to 32 MB) from the heap and keep freed memory, instead of
+    fresh zeroed pages from the kernel for each (a fifth of a frame's time went to page faults)."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:  # not glibc
+        return
+    libc.mallopt(-3, 32 << 20)  # M_MMAP_THRESHOLD
+    libc.mallopt(-1, 1 << 30)  # M_TRIM_THRESHOLD
+
+
 def _worker_init(mesh, material, rargs, camera, out, nthreads=0):
     from concurrent.futures import ThreadPoolExecutor
 
@@ -247,6 +260,7 @@ def _worker_init(mesh, material, rargs, camera, out, nthreads=0):
     png = _png_params()
     if nthreads == 1:  # several processes share the cores: no thread pools of their own
         cv2.setNumThreads(1)
+        _keep_freed_memory()
     _W.update(renderer=PhotoRenderer(mesh, material, nthreads=nthreads, **rargs), camera=camera, out=Path(out),
               seed=rargs["seed"], png=png, ext=ext, img_params=png if ext == "png" else [cv2.IMWRITE_JPEG_QUALITY, 92],
               # in-process rendering encodes in a thread (OpenCV releases the GIL) while the next frame renders

@@ -141,15 +141,15 @@ class PhotoRenderer:
         self._dirt = add(vertical & ((pat == M.PLASTER) | (pat == M.BRICK)), False)
         self._glass_var = add(_hash01(np.arange(len(pat)) // 2), 0.0)  # one variation per window pane
         self._seen = np.zeros(len(self._pat), bool)
-        self._local = np.zeros(len(self._pat), np.int32)
+        self._local = np.zeros(len(self._pat), np.intp)
 
     # ---------------------------------------------------------------------------------------- textures
     def _tex(self, a: np.ndarray, b: np.ndarray, scale: float, fine: bool = False) -> np.ndarray:
         """The 256 x 256 tiling noise at texel (b*scale, a*scale) (wrapping)."""
         n = self.noise_fine if fine else self.noise
-        ia = (a * scale).astype(np.int32)
+        ia = (a * scale).astype(np.intp)  # intp: numpy's take converts any other index type first
         ia &= 255
-        ib = (b * scale).astype(np.int32)
+        ib = (b * scale).astype(np.intp)
         ib &= 255
         ib <<= 8
         ib |= ia
@@ -162,7 +162,7 @@ class PhotoRenderer:
         seen[tri] = True  # a miss (-1) marks the last row
         vis = np.flatnonzero(seen)
         seen[vis] = False
-        self._local[vis] = np.arange(len(vis), dtype=np.int32)
+        self._local[vis] = np.arange(len(vis))
         loc = self._local.take(tri)
         n = self._n64[vis]
         away = self._plane[vis] - n @ eye > 0  # the camera sees the back: turn the normal around
@@ -187,12 +187,12 @@ class PhotoRenderer:
             noise = rng.standard_normal((H + 32, W + 32, 3), dtype=np.float32)
             # sensor: 255 * v + noise * (1.5 + 3 v) = v * gain + offset
             prep = {"rays": pixel_rays_cam(camera).reshape(-1, 1, 3).astype(np.float32),
-                    "vignette": np.repeat((1 - 0.25 * rr)[..., None], 3, axis=2),
+                    "vignette": (1 - 0.25 * rr).ravel(),
                     "gain": 255.0 + 3.0 * noise, "offset": 1.5 * noise}
             self._prep = {camera: prep}
         return prep
 
-    def _lit(self, loc, xyz, ft, H, W) -> np.ndarray:
+    def _lit(self, loc, xyz: tuple, ft, H, W) -> np.ndarray:
         """(H*W,) uint8, 0 where a surface facing the sun is in a cast shadow (occlusion rays to the sun).
 
         Above ``shadow_full_res_max_width`` the rays go from every second pixel in both directions and the
@@ -206,8 +206,10 @@ class PhotoRenderer:
         lit_sub = np.ones(len(rows) * len(cols), np.uint8)
         if len(pix):
             rays = np.empty((len(pix), 6), np.float32)
-            rays[:, :3] = xyz.take(pix, axis=0)
-            rays[:, :3] += 0.03 * ft["nf"].take(loc.take(pix), axis=0)
+            lp = loc.take(pix)
+            for k in range(3):
+                rays[:, k] = xyz[k].take(pix)
+                rays[:, k] += 0.03 * ft["nf"][:, k].take(lp)
             rays[:, 3:] = self.sun
             occ = self.vc.scene.test_occlusions(o3d.core.Tensor.from_numpy(rays), nthreads=self.nthreads).numpy()
             r, c = pix // W // step, pix % W // step
@@ -254,24 +256,26 @@ class PhotoRenderer:
         m[3:, :3] = T_world_cam[:3, :3]
         buf = cv2.transform(prep["rays"], m)
         res = self.vc.scene.cast_rays(o3d.core.Tensor.from_numpy(buf.reshape(-1, 6)), nthreads=self.nthreads)
-        tri = res["primitive_ids"].numpy().view(np.int32).reshape(-1)  # INVALID_ID reads as -1: the miss row
+        # INVALID_ID reads as -1, the miss row; intp, as numpy's take converts other index types on every call
+        tri = res["primitive_ids"].numpy().view(np.int32).reshape(-1).astype(np.intp)
         t = res["t_hit"].numpy().reshape(-1)
         t0 = self._tick("cast", t0)
 
         loc, ft = self._frame_tables(tri, eye64)
         miss = np.flatnonzero(tri < 0)
         t[miss] = 0.0
-        _, _, _, dx, dy, dz = cv2.split(buf)
         d = buf.reshape(-1, 6)[:, 3:]
-        x, y, z = (np.multiply(dk.ravel(), t) for dk in (dx, dy, dz))
+        x, y, z = (np.multiply(d[:, k], t) for k in range(3))
         x += eye[0]
         y += eye[1]
         z += eye[2]
-        ab = ft["texab"].take(loc, axis=0)
-        a = x * ab[:, 0]
-        a += y * ab[:, 1]
-        b = y * ab[:, 2]
-        b += z * ab[:, 3]
+        ab = ft["texab"]
+        a = ab[:, 0].take(loc)
+        a *= x
+        a += ab[:, 1].take(loc) * y
+        b = ab[:, 2].take(loc)
+        b *= y
+        b += ab[:, 3].take(loc) * z
         shade = ft["kf"].take(loc) * self._tex(a, b, 35.0, fine=True)
         shade += ft["kc"].take(loc) * self._tex(a, b, 1.5)
         shade += 1.0
@@ -315,14 +319,16 @@ class PhotoRenderer:
             tile = _hash01(np.floor(ga), np.floor(gb))
             fade = np.clip((footprint(sel) - 0.01) / 0.04, 0, 1)
             shade[sel] *= (0.9 + 0.2 * tile) * (np.where(joint, 0.7, 1.0) * (1 - fade) + 0.965 * fade)
+        t0 = self._tick("patterns", t0)
         # dirt towards the ground on facades
         low = np.flatnonzero(z < 1.0)
         low = low[ft["dirt"].take(loc.take(low))]
         shade[low] *= 0.85 + 0.15 * np.clip(z[low], 0, 1)
         np.clip(shade, 0.25, 2.0, out=shade)
+        shade *= prep["vignette"]  # the lens' vignetting, here where it is one value per pixel
         t0 = self._tick("shade", t0)
 
-        lit = self._lit(loc, np.column_stack([x, y, z]), ft, H, W) if self.shadows else np.ones(H * W, np.uint8)
+        lit = self._lit(loc, (x, y, z), ft, H, W) if self.shadows else np.ones(H * W, np.uint8)
         t0 = self._tick("shadow", t0)
 
         # colour x (sky light + sun where lit) x shade, from one look-up in a (seen triangles, lit) table
@@ -339,16 +345,19 @@ class PhotoRenderer:
             light = ft["l_amb"].take(ls, axis=0) + lit[sel, None] * ft["l_sun"].take(ls, axis=0)
             img4[sel, :3] = c * light * shade[sel, None]
         if len(miss):
-            img4[miss, :3] = sky_colour(d[miss], self.noise)
-        img = cv2.cvtColor(img4.reshape(H, W, 4), cv2.COLOR_RGBA2RGB)
-        exposure = self.exposure_for(float(img[::8, ::8].mean()), rng.normal(0, exposure_jitter))
-        img = cv2.multiply(img, prep["vignette"], scale=exposure)
-        cv2.threshold(img, 1.0, 1.0, cv2.THRESH_TRUNC, dst=img)  # all values are >= 0
+            img4[miss, :3] = sky_colour(d[miss], self.noise) * prep["vignette"][miss, None]
+        t0 = self._tick("special", t0)
+        img4 = img4.reshape(H, W, 4)
+        sample = img4[::8, ::8, :3] / prep["vignette"].reshape(H, W)[::8, ::8, None]  # metering ignores vignetting
+        exposure = self.exposure_for(float(sample.mean()), rng.normal(0, exposure_jitter))
+        # min(e v, 1) ^ (1/2.2) = e ^ (1/2.2) min(v, 1/e) ^ (1/2.2): the exposure e goes into the sensor gain
+        img = cv2.cvtColor(img4, cv2.COLOR_RGBA2RGB)
+        cv2.threshold(img, 1.0 / exposure, 1.0 / exposure, cv2.THRESH_TRUNC, dst=img)  # all values are >= 0
         img = cv2.pow(img, 1 / 2.2)
-        img = cv2.GaussianBlur(img, (0, 0), 0.6)
+        img = cv2.GaussianBlur(img, (5, 5), 0.6)  # the taps beyond 2 px weigh < 1e-5
         dy, dx = rng.integers(0, 32, 2)
-        out = cv2.add(cv2.multiply(img, prep["gain"][dy:dy + H, dx:dx + W]), prep["offset"][dy:dy + H, dx:dx + W],
-                      dtype=cv2.CV_8U)
+        out = cv2.add(cv2.multiply(img, prep["gain"][dy:dy + H, dx:dx + W], scale=exposure ** (1 / 2.2)),
+                      prep["offset"][dy:dy + H, dx:dx + W], dtype=cv2.CV_8U)
         t0 = self._tick("compose", t0)
         cls = ft["cls"].take(loc).reshape(H, W)
         mask = cv2.LUT(cv2.merge([cls, cls, cls]), _MASK_LUT3)
