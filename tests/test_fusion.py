@@ -240,3 +240,25 @@ def test_isam2_lagged_estimate_sees_the_lag_and_no_further():
     causal = run_estimator("isam2", d.frame_times, d.gnss, d.map_fixes, d.T_body_cam, d.lever_arm,
                            FusionConfig(isam2={"report": "causal"}))
     assert np.median(errors(a, d.reference)["h"]) < np.median(errors(causal, d.reference)["h"])
+
+
+def test_gnss_bias_state_carries_over_a_stretch_without_map_fixes():
+    """Map fixes in the first half only: with GNSS bias states the graph learns the multipath bias while
+    the fixes last and keeps correcting the GNSS after them (three seeds, mean of the medians over the
+    second half); its covariance there is also more honest than with GNSS taken as white noise."""
+    import dataclasses
+
+    h, nees = {False: [], True: []}, {False: [], True: []}
+    for seed in (0, 1, 2):
+        d = simulate_drive(frames=120, seed=seed, lod=3)
+        t_half = d.frame_times[-1] / 2
+        d = dataclasses.replace(d, map_fixes=[f for f in d.map_fixes if f.t < t_half])
+        late = d.frame_times >= t_half
+        for on in (False, True):
+            cfg = FusionConfig(gnss={"bias": {"enabled": on, "fraction": 0.6, "tau_s": 60.0}})
+            e = errors(run_estimator("isam2", d.frame_times, d.gnss, d.map_fixes, d.T_body_cam, d.lever_arm, cfg),
+                       d.reference)
+            h[on].append(np.median(e["h"][late]))
+            nees[on].append(np.mean(e["nees6"][late]))
+    assert np.mean(h[True]) < 0.9 * np.mean(h[False]), h
+    assert np.mean(nees[True]) < np.mean(nees[False]), nees

@@ -117,3 +117,36 @@ def test_correlation_factor_of_white_and_correlated_residuals():
         ar[k] = 0.9 * ar[k - 1] + rng.normal(size=3)
     assert _correlation_factor(white) < 1.3
     assert 12.0 < _correlation_factor(ar) < 25.0
+
+
+def test_map_fix_noise_scaled_by_the_correlation_of_their_errors():
+    """Map fixes whose along-track error persists over frames (a LoD2 fix behind in the street is behind
+    in the next frames too) carry less information than their count says: the variance components scale
+    their noise by the errors' integrated autocorrelation; fixes with white errors are left (nearly) as
+    they are."""
+    import dataclasses
+
+    from fusionloc.fusion import build_measurements, rescale_by_residuals, timeline_for
+    from fusionloc.fusion.simulate import simulate_drive
+    from fusionloc.geometry import se3_exp
+    from fusionloc.measurements import State
+
+    d = simulate_drive(frames=160, seed=1, lod=2, gnss_time_offset=0, availability=1.0)
+    rng = np.random.default_rng(3)
+    b, biased = 0.0, []
+    for f in d.map_fixes:
+        b = 0.9 * b + np.sqrt(1 - 0.9 ** 2) * rng.normal(0, 1.0)  # AR(1): ~19 fixes per independent one
+        cov = f.cov.copy()
+        cov[5, 5] += 1.0  # stated honestly frame by frame (camera z = forward)
+        biased.append(dataclasses.replace(f, T_world_cam=f.T_world_cam @ se3_exp(np.r_[0, 0, 0, 0, 0, b]), cov=cov))
+    cfg = FusionConfig()
+    scale = {}
+    for name, fixes in (("white", d.map_fixes), ("correlated", biased)):
+        tl = timeline_for(d.frame_times, build_measurements(d.gnss, fixes, d.T_body_cam, d.lever_arm, cfg), cfg)
+        assert len(tl.times) == len(d.frame_times)
+        truth = [State(T, np.zeros(3)) for T in d.reference.poses]  # residuals = the fixes' own errors
+        _, sc = rescale_by_residuals(tl, truth, correlated_fixes=True)
+        _, sc_off = rescale_by_residuals(tl, truth, correlated_fixes=False)
+        scale[name] = sc["map_fix"] / sc_off.get("map_fix", 1.0)
+    # one axis of three correlated (~19 fixes per independent one there, the factor is the mean over axes)
+    assert scale["white"] < 1.3 and scale["correlated"] > 2.5, scale

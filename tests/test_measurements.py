@@ -198,6 +198,39 @@ def test_nonholonomic_jacobian_and_factor():
     np.testing.assert_allclose(2 * f.error(values), r @ np.linalg.solve(R, r), rtol=1e-6)
 
 
+@pytest.mark.parametrize("seed", [0, 1])
+def test_gnss_bias_factor_jacobians(seed):
+    """GNSS on a bias variable: z = p + R l + b; its Jacobians (pose, bias) against central differences,
+    its noise the white share; the Gauss-Markov factor between two biases likewise."""
+    from gtsam.symbol_shorthand import B
+
+    from fusionloc.fusion.config import GnssModelConfig
+    from fusionloc.measurements import GaussMarkovBias
+
+    rng = np.random.default_rng(seed)
+    x = _random_state(rng)
+    cfg = GnssModelConfig(bias={"enabled": True, "fraction": 0.75, "tau_s": 20.0}, robust={"kernel": "none"})
+    m = GnssMeasurement(GnssFix(0.0, rng.normal(0, 10, 3), np.array([2.0, 2.0, 4.0])), rng.normal(0, 1, 3), cfg)
+    b = rng.normal(0, 2, 3)
+    values = _values(x)
+    values.insert(B(0), b)
+    f = m.biased_factor(StateKeys(X(0), V(0), W(0)), B(0))
+    np.testing.assert_allclose(f.unwhitenedError(values), m.linearize(x).r + b, atol=1e-9)
+    Hp, Hb = _factor_jacobians(f, values)
+    np.testing.assert_allclose(Hp, _num_jac_factor(f, values, X(0), 6), atol=1e-6)
+    np.testing.assert_allclose(Hb, _num_jac_factor(f, values, B(0), 3), atol=1e-6)
+    np.testing.assert_allclose(f.noiseModel().covariance(), 0.25 * m.R, atol=1e-12)
+    np.testing.assert_allclose(m.bias_sigma(), np.sqrt(0.75) * np.array([2.0, 2.0, 4.0]))
+    gm = GaussMarkovBias(5.0, 20.0, m.bias_sigma())
+    assert gm.phi == pytest.approx(np.exp(-0.25))
+    np.testing.assert_allclose(gm.q, m.bias_sigma() ** 2 * (1 - np.exp(-0.5)))  # stationary: same sigma
+    values.insert(B(1), rng.normal(0, 2, 3))
+    g = gm.factor(B(0), B(1))
+    np.testing.assert_allclose(g.unwhitenedError(values), values.atVector(B(1)) - gm.phi * b, atol=1e-12)
+    for key, H in zip((B(0), B(1)), _factor_jacobians(g, values)):
+        np.testing.assert_allclose(H, _num_jac_factor(g, values, key, 3), atol=1e-6)
+
+
 @pytest.mark.parametrize("seed", [7, 8])
 def test_upright_jacobian_and_factor(seed):
     """The level-car pseudo-measurement: its residual is about (roll, pitch) in size and largest upside

@@ -104,6 +104,8 @@ def run_estimator(name: str, frame_times: np.ndarray, gnss: list[GnssFix], map_f
         if solver == "sparse" and cfg.self_calibrate_mount:
             raise ConfigError("fusion.lm.solver = 'sparse' cannot self-calibrate the mount; use 'gtsam'")
 
+        white_gnss = solver == "sparse" or not cfg.gnss.bias.enabled  # the sparse path has no bias states
+
         def solve(tl):
             if solver == "sparse":
                 states, cov, _ = solve_batch_sparse(tl, cfg)
@@ -113,7 +115,8 @@ def run_estimator(name: str, frame_times: np.ndarray, gnss: list[GnssFix], map_f
 
         states, cov = solve(tl)
         for _ in range(cfg.lm.variance_components):
-            tl, scales = rescale_by_residuals(tl, states, cov, cfg.lm.gnss_correlation)
+            tl, scales = rescale_by_residuals(tl, states, cov, cfg.lm.gnss_correlation, gnss=white_gnss,
+                                              correlated_fixes=cfg.lm.map_fix_correlation)
             if max(scales.values(), default=1.0) <= 1.05:
                 break
             states, cov = solve(tl)
@@ -150,8 +153,8 @@ def _correlation_factor(res: np.ndarray, max_lag: int = 50) -> float:
     return float(np.clip(np.mean(out), 1.0, 25.0)) if out else 1.0
 
 
-def rescale_by_residuals(tl: Timeline, states, cov: np.ndarray | None = None, correlated_gnss: bool = False
-                         ) -> tuple[Timeline, dict[str, float]]:
+def rescale_by_residuals(tl: Timeline, states, cov: np.ndarray | None = None, correlated_gnss: bool = False,
+                         gnss: bool = True, correlated_fixes: bool = False) -> tuple[Timeline, dict[str, float]]:
     """Variance components: per sensor (GNSS, map fixes) a noise scale (>= 1: never shrinking a sensor's
     noise) from the residuals of a solve, and the timeline with scaled copies of the plug-ins.
 
@@ -159,28 +162,36 @@ def rescale_by_residuals(tl: Timeline, states, cov: np.ndarray | None = None, co
     dim - tr(R^-1 H P H'), with P the pose covariance of the solve (a smoother fits part of every
     measurement), or dim where P is unknown.  The median ratio ignores the outliers the kernels handle.
     Why: the matcher's covariances are too small by a factor that varies with the scene, so the factor
-    is estimated per drive rather than configured."""
+    is estimated per drive rather than configured.  ``gnss=False``: the GNSS noise is left as it is (with
+    bias states its residuals here, which lack the bias, say nothing about its white part)."""
     from scipy.stats import chi2
 
     ratios: dict[str, list[float]] = {"gnss": [], "map_fix": []}
     white: list[np.ndarray] = []  # whitened GNSS residuals in time order
+    fix_white: list[np.ndarray] = []  # map fixes: body-position residuals in body axes over their sigma
     for k, ms in enumerate(tl.measurements):
         for m in ms:
             kind = _kind(m)
-            if kind is None:
+            if kind is None or (kind == "gnss" and not gnss):
                 continue
             r, H, R = m.linearize(states[k])
             Ri = np.linalg.inv(R)
             if kind == "gnss":
                 white.append(np.linalg.cholesky(Ri).T @ r)
+            else:
+                Rb = states[k].T[:3, :3]
+                d = Rb.T @ (m.body_pose()[:3, 3] - states[k].T[:3, 3])
+                fix_white.append(np.clip(d / np.sqrt(np.diag(Rb.T @ m.body_position_cov() @ Rb)), -3.0, 3.0))
             red = float(len(r))
             if cov is not None and np.all(np.isfinite(cov[k])):
                 Hp = H[:, :6]
                 red = max(red - float(np.trace(Ri @ Hp @ cov[k][:6, :6] @ Hp.T)), 0.1 * len(r))
             ratios[kind].append(float(r @ Ri @ r) / red * len(r) / chi2.median(len(r)))
     scales = {kind: max(1.0, float(np.median(v))) for kind, v in ratios.items() if len(v) >= 5}
-    if correlated_gnss and len(white) >= 10:
+    if correlated_gnss and gnss and len(white) >= 10:
         scales["gnss"] = scales.get("gnss", 1.0) * _correlation_factor(np.array(white))
+    if correlated_fixes and len(fix_white) >= 10:
+        scales["map_fix"] = scales.get("map_fix", 1.0) * _correlation_factor(np.array(fix_white))
     per = []
     for ms in tl.measurements:
         row = []

@@ -22,6 +22,20 @@ class RobustConfig(_Strict):
     parameter: float = Field(1.345, gt=0)
 
 
+class GnssBiasConfig(_Strict):
+    """The slowly varying part of the GNSS error (multipath: a first-order Gauss-Markov process) as a
+    state of the factor graph (batch with GTSAM's solver, iSAM2): GNSS then tells the motion between
+    fixes well and the absolute position only as well as the bias allows, and a bias learnt where map
+    fixes are good carries over a stretch of bad ones.  Taken as white noise instead, a few seconds of
+    correlated fixes outvote every map fix.  The EKF and the sparse solver model GNSS as white noise."""
+
+    enabled: bool = Field(False, description="off by default: on the demo drives' fixes (seeds 0-2) the batch "
+                          "was worse with it (runs of wrong map fixes pull the bias along), iSAM2 mostly better")
+    fraction: float = Field(0.8, ge=0, lt=1, description="share of each fix's variance that is bias "
+                            "(the rest is white noise)")
+    tau_s: float = Field(30.0, gt=0, description="correlation time (urban multipath: 10-60 s)")
+
+
 class GnssModelConfig(_Strict):
     """How the GNSS fixes enter: the receiver's sigma, optionally replaced and floored.
 
@@ -31,6 +45,7 @@ class GnssModelConfig(_Strict):
     sigma_override_m: tuple[float, float, float] | None = None
     sigma_floor_m: float = Field(1.0, ge=0)
     sigma_scale: float = Field(1.0, gt=0, description="multiplies the (reported or overridden) sigma")
+    bias: GnssBiasConfig = GnssBiasConfig()
     robust: RobustConfig = Field(
         RobustConfig(kernel="cauchy", parameter=2.385),
         description="Cauchy: on the pipeline's drives a multipath-biased stretch then counts less than the map "
@@ -136,6 +151,9 @@ class LmConfig(_Strict):
     gnss_correlation: bool = Field(True, description="with variance_components: also scale the GNSS noise by "
                                    "the integrated autocorrelation of its residuals (multipath bias taken as "
                                    "white noise makes GNSS outvote everything)")
+    map_fix_correlation: bool = Field(True, description="with variance_components: also scale the map-fix "
+                                      "noise by the integrated autocorrelation of their body-position residuals "
+                                      "(a LoD2 fix behind along the street is behind in the next frames too)")
     huber_warm_start: bool = Field(True, description="with a Cauchy kernel anywhere, solve with Huber first "
                                    "(convex) and start the Cauchy solve from there")
     warm_start_iterations: int = Field(5, ge=1, description="LM iterations of the Huber warm start")

@@ -14,12 +14,12 @@ from dataclasses import dataclass
 
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import C, V, W, X
+from gtsam.symbol_shorthand import B, C, V, W, X
 
 from fusionloc.fusion.common import Timeline, initial_states
 from fusionloc.fusion.config import FusionConfig
-from fusionloc.measurements import (ConstantVelocity, GnssMeasurement, MapFixMeasurement, State, StateKeys,
-                                    StatePrior)
+from fusionloc.measurements import (ConstantVelocity, GaussMarkovBias, GnssMeasurement, MapFixMeasurement, State,
+                                    StateKeys, StatePrior)
 
 log = logging.getLogger("fusionloc.fusion")
 
@@ -47,9 +47,42 @@ def _mount_prior(T_body_cam: np.ndarray, cfg: FusionConfig) -> gtsam.NonlinearFa
     return gtsam.PriorFactorPose3(MOUNT_KEY, gtsam.Pose3(T_body_cam), gtsam.noiseModel.Diagonal.Sigmas(s))
 
 
-def _unary_factors(tl: Timeline, k: int, calib: bool, robust: bool) -> list:
+class _BiasChain:
+    """The GNSS bias variables B(j), one per fix in time order, chained by Gauss-Markov factors."""
+
+    def __init__(self, cfg: FusionConfig):
+        self.tau = cfg.gnss.bias.tau_s
+        self.j = 0
+        self.prev: GnssMeasurement | None = None
+        self.last = np.zeros(3)  # the latest bias estimate (iSAM2's guess for the next one)
+
+    def add(self, k: int, m: GnssMeasurement, robust: bool, values: gtsam.Values) -> list:
+        key = B(self.j)
+        if self.prev is None:
+            out = [GaussMarkovBias.prior(key, m.bias_sigma())]
+            guess = np.zeros(3)
+        else:
+            gm = GaussMarkovBias(m.t - self.prev.t, self.tau, m.bias_sigma())
+            out = [gm.factor(B(self.j - 1), key)]
+            guess = gm.phi * self.last
+        values.insert(key, guess)
+        out.append(m.biased_factor(_keys(k), key, robust))
+        self.prev, self.j = m, self.j + 1
+        return out
+
+    def keys_added(self, n: int) -> list[int]:
+        return [B(i) for i in range(self.j - n, self.j)]
+
+
+def _unary_factors(tl: Timeline, k: int, calib: bool, robust: bool, bias: _BiasChain | None = None,
+                   values: gtsam.Values | None = None) -> list:
+    """The factors of state k's measurements; with ``bias`` the GNSS fixes go onto bias variables
+    (inserted into ``values``)."""
     out = []
     for m in tl.measurements[k]:
+        if bias is not None and isinstance(m, GnssMeasurement):
+            out += bias.add(k, m, robust, values)
+            continue
         ck = MOUNT_KEY if calib and isinstance(m, MapFixMeasurement) else None
         out += m.factors(_keys(k), calib_key=ck, robust=robust)
     return out
@@ -66,6 +99,7 @@ def build_graph(tl: Timeline, init: list[State], T_body_cam: np.ndarray, cfg: Fu
                                              for m in ms)
     for f in StatePrior.weak(tl.times[0], prior_state or init[0], cfg.motion).factors(_keys(0)):
         graph.add(f)
+    bias = _BiasChain(cfg) if cfg.gnss.bias.enabled else None
     for k in range(len(tl.times)):
         values.insert(X(k), init[k].pose)
         values.insert(V(k), init[k].v)
@@ -73,7 +107,7 @@ def build_graph(tl: Timeline, init: list[State], T_body_cam: np.ndarray, cfg: Fu
         if k:
             for f in ConstantVelocity(tl.times[k] - tl.times[k - 1], cfg.motion).factors(_keys(k - 1), _keys(k)):
                 graph.add(f)
-        for f in _unary_factors(tl, k, calib, robust):
+        for f in _unary_factors(tl, k, calib, robust, bias, values):
             graph.add(f)
     if calib:
         values.insert(MOUNT_KEY, gtsam.Pose3(T_body_cam))
@@ -186,6 +220,7 @@ def solve_isam2(tl: Timeline, T_body_cam: np.ndarray, cfg: FusionConfig, causal_
     want_cov[tl.frame_state] = True
     started = False
     prev = None
+    bias = _BiasChain(cfg) if cfg.gnss.bias.enabled else None
     pending: list[int] = []  # states in the smoother not reported yet (lagged / final)
 
     def take(j: int) -> None:
@@ -220,17 +255,23 @@ def solve_isam2(tl: Timeline, T_body_cam: np.ndarray, cfg: FusionConfig, causal_
             fix = next((m for m in ms if isinstance(m, MapFixMeasurement)), None)
             if fix is not None:  # a map fix is a far better starting point than the prediction
                 guess = State(fix.body_pose(), guess.v, guess.w)
-        for f in _unary_factors(tl, k, calib, True):
+        j0 = bias.j if bias is not None else 0
+        for f in _unary_factors(tl, k, calib, True, bias, values):
             graph.add(f)
         values.insert(X(k), guess.pose)
         values.insert(V(k), guess.v)
         values.insert(W(k), guess.w)
+        new_bias = bias.keys_added(bias.j - j0) if bias is not None else []
         if lagged:
-            isam.update(graph, values, {X(k): tl.times[k], V(k): tl.times[k], W(k): tl.times[k]})
+            stamps = {X(k): tl.times[k], V(k): tl.times[k], W(k): tl.times[k]}
+            stamps.update({key: tl.times[k] for key in new_bias})
+            isam.update(graph, values, stamps)
         else:
             isam.update(graph, values)
         for _ in range(cfg.isam2.extra_updates):
             isam.update()
+        if new_bias:
+            bias.last = isam.calculateEstimateVector(new_bias[-1])
         prev = State(isam.calculateEstimatePose3(X(k)).matrix(), isam.calculateEstimateVector(V(k)),
                      isam.calculateEstimateVector(W(k)))
         if report == "causal":

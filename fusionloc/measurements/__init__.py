@@ -2,12 +2,12 @@
 
 from fusionloc.measurements.base import (STATE_DIM, Linearization, Measurement, State, StateKeys,
                                          noise_model)
-from fusionloc.measurements.gnss import GnssMeasurement, gnss_sigma
+from fusionloc.measurements.gnss import GaussMarkovBias, GnssMeasurement, gnss_sigma
 from fusionloc.measurements.mapfix import MapFixMeasurement, mapfix_covariance
 from fusionloc.measurements.motion import (ConstantVelocity, NonHolonomic, StatePrior, Upright,
                                            motion_covariance)
 from fusionloc.measurements.odometry import RelativePoseMeasurement
 
 __all__ = ["STATE_DIM", "Linearization", "Measurement", "State", "StateKeys", "noise_model",
-           "GnssMeasurement", "gnss_sigma", "MapFixMeasurement", "mapfix_covariance", "ConstantVelocity",
+           "GnssMeasurement", "GaussMarkovBias", "gnss_sigma", "MapFixMeasurement", "mapfix_covariance", "ConstantVelocity",
            "StatePrior", "NonHolonomic", "Upright", "motion_covariance", "RelativePoseMeasurement"]

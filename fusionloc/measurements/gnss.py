@@ -7,7 +7,8 @@ import numpy as np
 
 from fusionloc.fusion.config import GnssModelConfig
 from fusionloc.geometry import skew
-from fusionloc.measurements.base import Linearization, Measurement, State, StateKeys, noise_model
+from fusionloc.measurements.base import (Linearization, Measurement, State, StateKeys, custom_factor,
+                                         noise_model)
 from fusionloc.types import GnssFix
 
 
@@ -31,6 +32,21 @@ class GnssMeasurement(Measurement):
         noise = noise_model(self.R, self.cfg.robust if robust else None)
         return [gtsam.GPSFactorArm(keys.pose, self.z, self.lever_arm, noise)]
 
+    def bias_sigma(self) -> np.ndarray:
+        """(3,) stationary sigma of the bias part of this fix's error (GnssBiasConfig.fraction)."""
+        return np.sqrt(self.cfg.bias.fraction * np.diag(self.R))
+
+    def biased_factor(self, keys: StateKeys, bias_key: int, robust: bool = True) -> gtsam.NonlinearFactor:
+        """z = p + R l + b + white: the fix on the pose and the bias variable ``bias_key`` (Vector3), with
+        the white share of the noise."""
+        noise = noise_model(self.R * (1.0 - self.cfg.bias.fraction), self.cfg.robust if robust else None)
+
+        def fn(values: gtsam.Values):
+            r, H, _ = self.linearize(State(values.atPose3(keys.pose).matrix(), np.zeros(3)))
+            return r + values.atVector(bias_key), [H[:, :6], np.eye(3)]
+
+        return custom_factor(noise, [keys.pose, bias_key], fn)
+
     def linearize(self, state: State) -> Linearization:
         Rwb, p = state.T[:3, :3], state.T[:3, 3]
         r = p + Rwb @ self.lever_arm - self.z
@@ -42,3 +58,26 @@ class GnssMeasurement(Measurement):
     def body_position(self, R_world_body: np.ndarray) -> np.ndarray:
         """The body origin implied by this fix for a given attitude."""
         return self.z - R_world_body @ self.lever_arm
+
+
+class GaussMarkovBias:
+    """Between two GNSS biases dt apart: b_j = phi b_i + w, phi = exp(-dt / tau),
+    w ~ N(0, sigma_j^2 (1 - phi^2)) per axis (sigma_j: the later fix's bias sigma)."""
+
+    def __init__(self, dt: float, tau_s: float, sigma: np.ndarray):
+        self.phi = float(np.exp(-max(float(dt), 0.0) / tau_s))
+        self.q = np.maximum(np.asarray(sigma, float) ** 2 * (1.0 - self.phi ** 2), 1e-6)
+
+    def error(self, bi: np.ndarray, bj: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return bj - self.phi * bi, -self.phi * np.eye(3), np.eye(3)
+
+    def factor(self, ki: int, kj: int) -> gtsam.NonlinearFactor:
+        def fn(values: gtsam.Values):
+            e, Hi, Hj = self.error(values.atVector(ki), values.atVector(kj))
+            return e, [Hi, Hj]
+
+        return custom_factor(gtsam.noiseModel.Diagonal.Variances(self.q), [ki, kj], fn)
+
+    @staticmethod
+    def prior(key: int, sigma: np.ndarray) -> gtsam.NonlinearFactor:
+        return gtsam.PriorFactorVector(key, np.zeros(3), gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigma, float)))
