@@ -137,7 +137,7 @@ def test_presets_differ_as_documented():
 def test_same_seed_identical_files_different_seed_different_city(tmp_path):
     kw = dict(frames=3, width=96, height=80)
     a = simulate_drive(tmp_path / "a", seed=4, **kw)
-    b = simulate_drive(tmp_path / "b", seed=4, **kw)
+    b = simulate_drive(tmp_path / "b", seed=4, workers=2, **kw)  # two rendering processes: the same files
     c = simulate_drive(tmp_path / "c", seed=5, **kw)
 
     def digests(root):

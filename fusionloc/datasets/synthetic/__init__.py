@@ -224,14 +224,18 @@ def _n_cpus() -> int:
         return os.cpu_count() or 1
 
 
-def _png_params() -> list[int]:
-    """Fast lossless PNG: zlib level 1 with the RLE strategy and the Sub filter on every row (libpng's
-    adaptive choice among the five filters costs as much as the compression; files grow ~5 %)."""
+def _png_params(mask: bool = False) -> list[int]:
+    """Fast lossless PNG: zlib level 1 and one filter for every row (libpng's adaptive choice among the five
+    filters costs as much as the compression): Sub and Huffman coding only for the noisy photos (~5 % larger
+    than the adaptive filters, half the time), Up and run lengths for the flat masks."""
     import cv2
 
-    p = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
+    p = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY,
+         cv2.IMWRITE_PNG_STRATEGY_RLE if mask else cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY]
     if hasattr(cv2, "IMWRITE_PNG_FILTER"):  # OpenCV >= 4.11
-        p += [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB]
+        p += [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP if mask else cv2.IMWRITE_PNG_FILTER_SUB]
+    elif not mask:
+        p[3] = cv2.IMWRITE_PNG_STRATEGY_RLE  # with the adaptive filters RLE is faster and smaller
     return p
 
 
@@ -262,7 +266,7 @@ def _worker_init(mesh, material, rargs, camera, out, nthreads=0):
         cv2.setNumThreads(1)
         _keep_freed_memory()
     _W.update(renderer=PhotoRenderer(mesh, material, nthreads=nthreads, **rargs), camera=camera, out=Path(out),
-              seed=rargs["seed"], png=png, ext=ext, img_params=png if ext == "png" else [cv2.IMWRITE_JPEG_QUALITY, 92],
+              seed=rargs["seed"], png=_png_params(mask=True), ext=ext, img_params=png if ext == "png" else [cv2.IMWRITE_JPEG_QUALITY, 92],
               # in-process rendering encodes in a thread (OpenCV releases the GIL) while the next frame renders
               writer=ThreadPoolExecutor(1) if nthreads != 1 else None, pending=[], encode=[0.0, 0.0])
 

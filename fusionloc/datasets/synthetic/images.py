@@ -68,9 +68,11 @@ def sky_colour(d: np.ndarray, noise: np.ndarray | None = None) -> np.ndarray:
     if noise is not None:
         az = np.arctan2(d[:, 1], d[:, 0])
         n = noise.shape[0]
-        iu = ((az / (2 * np.pi) + 0.5) * n * 2).astype(np.int64) % n
-        iv = (np.clip(el, 0, 1) * n * 0.7).astype(np.int64) % n
-        cloud = np.clip(noise[iv, iu] * 0.5 - 0.2, 0, 1)[:, None] * (el[:, None] > 0.02)
+        iu = ((az / (2 * np.pi) + 0.5) * n * 2).astype(np.intp) % n
+        iv = (np.clip(el, 0, 1) * n * 0.7).astype(np.intp) % n
+        iv *= n
+        iv += iu
+        cloud = np.clip(noise.ravel().take(iv) * 0.5 - 0.2, 0, 1)[:, None] * (el[:, None] > 0.02)
         c = c * (1 - cloud) + np.array([0.92, 0.93, 0.95], np.float32) * cloud
     return c.astype(np.float32)
 
@@ -106,6 +108,7 @@ class PhotoRenderer:
         rng = np.random.default_rng(np.random.SeedSequence([seed, 99]))
         self.noise = _value_noise(rng, 256)
         self.noise_fine = rng.standard_normal((256, 256)).astype(np.float32)
+        self._cells = rng.random(256 * 256, dtype=np.float32)
         az, el = np.deg2rad(sun_azimuth_deg), np.deg2rad(sun_elevation_deg)
         self.sun = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], np.float32)
         self.shadows = shadows
@@ -144,6 +147,14 @@ class PhotoRenderer:
         self._local = np.zeros(len(self._pat), np.intp)
 
     # ---------------------------------------------------------------------------------------- textures
+    def _cell(self, i: np.ndarray, j: np.ndarray) -> np.ndarray:
+        """A uniform 0-1 value per cell (i, j) of a grid (bricks, tiles, slabs), repeating every 256 cells."""
+        k = i.astype(np.intp)
+        k &= 255
+        k <<= 8
+        k |= j.astype(np.intp) & 255
+        return self._cells.take(k)
+
     def _tex(self, a: np.ndarray, b: np.ndarray, scale: float, fine: bool = False) -> np.ndarray:
         """The 256 x 256 tiling noise at texel (b*scale, a*scale) (wrapping)."""
         n = self.noise_fine if fine else self.noise
@@ -285,7 +296,8 @@ class PhotoRenderer:
             nv = np.abs(np.einsum("ij,ij->i", ft["nf"].take(loc[sel], axis=0), d[sel]))
             return t[sel] / camera.fx / np.maximum(nv, 0.15)
 
-        special = []  # (pixels, their colour before lighting): patterns that change the colour, not the shade
+        # patterns that change the colour: colour = alpha * base colour + an added colour (mortar, reflection)
+        special = []  # (pixels, alpha, added colour (m,4))
         sel = np.flatnonzero(pat == M.BRICK)
         if len(sel):
             bs, as_ = b[sel] / 0.075, a[sel]
@@ -293,36 +305,38 @@ class PhotoRenderer:
             sb = (as_ + (row % 2) * 0.12) / 0.25
             col_i = np.floor(sb)
             mortar = (bs - row < 0.16) | (sb - col_i < 0.06)
-            brick = ft["col"].take(loc[sel], axis=0) * (0.82 + 0.36 * _hash01(row, col_i))[:, None]
-            c = brick.copy()
-            c[mortar] = _MORTAR
-            fade = np.clip((footprint(sel) - 0.008) / 0.04, 0, 1)[:, None]  # mortar 1.2 cm, courses 7.5 cm
-            special.append((sel, c * (1 - fade) + (0.8 * brick + 0.2 * _MORTAR) * fade))
+            h = 0.82 + 0.36 * self._cell(row, col_i)
+            fade = np.clip((footprint(sel) - 0.008) / 0.04, 0, 1)  # mortar 1.2 cm, courses 7.5 cm
+            # brick h*col and mortar, fading to 0.8 brick + 0.2 mortar where the joints get thinner than a pixel
+            alpha = np.where(mortar, 0.8 * fade, 1 - 0.2 * fade) * h
+            special.append((sel, alpha, np.where(mortar, 1 - 0.8 * fade, 0.2 * fade)[:, None] * _MORTAR4))
         sel = np.flatnonzero((pat == M.GLASS) | (pat == M.CAR_GLASS))
         if len(sel):
             v, n = d[sel], ft["nf"].take(loc[sel], axis=0)
             r = v - 2 * np.einsum("ij,ij->i", v, n)[:, None] * n
-            var = ft["glass_var"].take(loc[sel])[:, None]
-            special.append((sel, ft["col"].take(loc[sel], axis=0) * (0.7 + 0.6 * var)
-                            + 0.45 * sky_colour(r) * (0.5 + 0.5 * var)))
+            var = ft["glass_var"].take(loc[sel])
+            refl = np.zeros((len(sel), 4), np.float32)
+            refl[:, :3] = (0.45 * (0.5 + 0.5 * var))[:, None] * sky_colour(r)
+            special.append((sel, 0.7 + 0.6 * var, refl))
         sel = np.flatnonzero(pat == M.ROOF_TILE)
         if len(sel):
             zz = b[sel] / 0.16
             line = (zz - np.floor(zz)) < 0.2
-            tile = _hash01(np.floor(zz), np.floor(a[sel] / 0.3))
+            tile = self._cell(np.floor(zz), np.floor(a[sel] / 0.3))
             fade = np.clip((footprint(sel) - 0.02) / 0.06, 0, 1)
             shade[sel] *= (0.85 + 0.3 * tile) * (np.where(line, 0.7, 1.0) * (1 - fade) + 0.94 * fade)
         sel = np.flatnonzero(pat == M.PAVING)
         if len(sel):
             ga, gb = a[sel] / 0.3, b[sel] / 0.3
             joint = ((ga - np.floor(ga)) < 0.06) | ((gb - np.floor(gb)) < 0.06)
-            tile = _hash01(np.floor(ga), np.floor(gb))
+            tile = self._cell(np.floor(ga), np.floor(gb))
             fade = np.clip((footprint(sel) - 0.01) / 0.04, 0, 1)
             shade[sel] *= (0.9 + 0.2 * tile) * (np.where(joint, 0.7, 1.0) * (1 - fade) + 0.965 * fade)
         t0 = self._tick("patterns", t0)
         # dirt towards the ground on facades
-        low = np.flatnonzero(z < 1.0)
-        low = low[ft["dirt"].take(loc.take(low))]
+        low = ft["dirt"].take(loc)
+        low &= z < 1.0
+        low = np.flatnonzero(low)
         shade[low] *= 0.85 + 0.15 * np.clip(z[low], 0, 1)
         np.clip(shade, 0.25, 2.0, out=shade)
         shade *= prep["vignette"]  # the lens' vignetting, here where it is one value per pixel
@@ -331,19 +345,27 @@ class PhotoRenderer:
         lit = self._lit(loc, (x, y, z), ft, H, W) if self.shadows else np.ones(H * W, np.uint8)
         t0 = self._tick("shadow", t0)
 
-        # colour x (sky light + sun where lit) x shade, from one look-up in a (seen triangles, lit) table
+        # colour x light (sky + sun where lit) x shade, from one look-up in a (seen triangles, lit) table
         nv = len(ft["vis"])
-        lin = np.zeros((nv, 2, 4), np.float32)
-        lin[:, 0, :3] = ft["col"] * ft["l_amb"]
-        lin[:, 1, :3] = lin[:, 0, :3] + ft["col"] * ft["l_sun"]
+        light = np.zeros((nv, 2, 4), np.float32)
+        light[:, 0, :3] = ft["l_amb"]
+        light[:, 1, :3] = ft["l_amb"] + ft["l_sun"]
+        lin = light * np.concatenate([ft["col"], np.zeros((nv, 1), np.float32)], axis=1)[:, None, :]
         key = loc * 2
         key += lit
+        shade_added = []
+        for sel, alpha, _ in special:
+            sh = shade[sel]
+            shade_added.append(sh)
+            shade[sel] = sh * alpha
         img4 = lin.view(np.complex128).ravel().take(key).view(np.float32).reshape(-1, 4)
         img4 *= shade[:, None]
-        for sel, c in special:
-            ls = loc[sel]
-            light = ft["l_amb"].take(ls, axis=0) + lit[sel, None] * ft["l_sun"].take(ls, axis=0)
-            img4[sel, :3] = c * light * shade[sel, None]
+        light = light.view(np.complex128).ravel()
+        for (sel, _, added), sh in zip(special, shade_added):
+            lk = light.take(key[sel]).view(np.float32).reshape(-1, 4)
+            lk *= added
+            lk *= sh[:, None]
+            img4[sel] += lk
         if len(miss):
             img4[miss, :3] = sky_colour(d[miss], self.noise) * prep["vignette"][miss, None]
         t0 = self._tick("special", t0)
@@ -354,7 +376,7 @@ class PhotoRenderer:
         img = cv2.cvtColor(img4, cv2.COLOR_RGBA2RGB)
         cv2.threshold(img, 1.0 / exposure, 1.0 / exposure, cv2.THRESH_TRUNC, dst=img)  # all values are >= 0
         img = cv2.pow(img, 1 / 2.2)
-        img = cv2.GaussianBlur(img, (5, 5), 0.6)  # the taps beyond 2 px weigh < 1e-5
+        img = cv2.GaussianBlur(img, (3, 3), 0.6)  # the taps 2 px off would weigh 0.3 %
         dy, dx = rng.integers(0, 32, 2)
         out = cv2.add(cv2.multiply(img, prep["gain"][dy:dy + H, dx:dx + W], scale=exposure ** (1 / 2.2)),
                       prep["offset"][dy:dy + H, dx:dx + W], dtype=cv2.CV_8U)
@@ -368,6 +390,7 @@ class PhotoRenderer:
 
 _AMBIENT = np.array([0.85, 0.9, 1.0], np.float32)
 _MORTAR = np.array([0.62, 0.60, 0.56], np.float32)
+_MORTAR4 = np.append(_MORTAR, np.float32(0))
 #: fine and coarse noise strength per pattern
 _K_FINE = np.full(32, 0.05, np.float32)
 _K_COARSE = np.full(32, 0.04, np.float32)
