@@ -434,10 +434,11 @@ class _Facade:
         self.length = float(np.linalg.norm(d))
         self.e = d / self.length
         self.n = np.array([self.e[1], -self.e[0], 0.0])  # outward for a counter-clockwise footprint
+        self._m = np.array([self.e, Z_UP, self.n])
 
     def p(self, uvw) -> np.ndarray:
-        uvw = np.asarray(uvw, float).reshape(-1, 3)
-        return self.a + uvw[:, :1] * self.e + uvw[:, 1:2] * Z_UP + uvw[:, 2:3] * self.n
+        """a + u e + v z + w n (one small matrix product: called for every ring of every window)."""
+        return self.a + np.asarray(uvw, float).reshape(-1, 3) @ self._m
 
     def ring(self, uv, w=0.0) -> np.ndarray:
         uv = np.asarray(uv, float)

@@ -75,10 +75,25 @@ def quad(p0, p1, p2, p3, normal=None) -> np.ndarray:
     return r if normal is None else oriented(r, np.asarray(normal, float))
 
 
+_BOX_S1 = np.array([-1.0, 1.0, 1.0, -1.0])[:, None]
+_BOX_S2 = np.array([-1.0, -1.0, 1.0, 1.0])[:, None]
+
+
 def box_rings(centre, half, R=np.eye(3)) -> list[np.ndarray]:
     """The 6 outward-facing quads of an oriented box (half extents along R's columns)."""
     c = np.asarray(centre, float)
     h = np.asarray(half, float)
+    R = np.asarray(R, float)
+    if np.all(h > 0):  # the winding follows from the handedness of R (no per-face normal test)
+        flip = np.linalg.det(R) < 0
+        out = []
+        for ax in range(3):
+            a1, a2 = (ax + 1) % 3, (ax + 2) % 3
+            e1, e2 = R[:, a1] * h[a1], R[:, a2] * h[a2]
+            for sgn in (-1.0, 1.0):
+                r = (c + R[:, ax] * sgn * h[ax]) + _BOX_S1 * e1 + _BOX_S2 * e2
+                out.append(r if (sgn > 0) != flip else r[::-1].copy())
+        return out
     out = []
     for ax in range(3):
         for sgn in (-1.0, 1.0):
@@ -106,6 +121,10 @@ def cylinder_rings(base, radius, height, n=8, top=True, radius_top=None) -> list
     if top and rt > 0:
         out.append(oriented(ring_t, np.array([0, 0, 1.0])))
     return out
+
+
+_TRI3 = np.array([[0, 1, 2]], np.int32)
+_TRI4 = np.array([[0, 1, 2], [0, 2, 3]], np.int32)
 
 
 class MeshBuilder:
@@ -136,7 +155,7 @@ class MeshBuilder:
         outer = np.asarray(poly.outer, float)
         if not poly.holes and len(outer) in (3, 4):
             v = outer
-            t = np.array([[0, 1, 2]] if len(outer) == 3 else [[0, 1, 2], [0, 2, 3]], np.int32)
+            t = _TRI3 if len(outer) == 3 else _TRI4
         else:
             res = triangulate_polygon(outer, poly.holes)
             if res is None:
