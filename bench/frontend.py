@@ -50,7 +50,7 @@ def run(drive_dir: Path, lods, scales, off_m, off_deg, max_frames, overlay_dir, 
     from fusionloc.citymodel import load_city_model
     from fusionloc.datasets.drive import load_drive
     from fusionloc.matching.edges_config import ModelEdgesConfig
-    from fusionloc.matching.masks import read_building_mask
+    from fusionloc.matching.masks import read_building_mask, read_sky_mask
     from fusionloc.matching.model_edges import ModelEdgesMatcher
     from fusionloc.render import VirtualCamera, cull_near
 
@@ -72,18 +72,22 @@ def run(drive_dir: Path, lods, scales, off_m, off_deg, max_frames, overlay_dir, 
             for i, fr in enumerate(frames):
                 img = cv2.cvtColor(cv2.imread(str(fr.image)), cv2.COLOR_BGR2RGB)
                 mask = read_building_mask(fr.mask) if fr.mask else None
+                sky = read_sky_mask(fr.mask) if fr.mask else None
                 if scale != 1:
                     img = cv2.resize(img, (cam.width, cam.height), interpolation=cv2.INTER_LINEAR)
                     if mask is not None:
                         mask = cv2.resize(mask.astype(np.uint8), (cam.width, cam.height),
                                           interpolation=cv2.INTER_NEAREST) > 0
+                    if sky is not None:
+                        sky = cv2.resize(sky.astype(np.uint8), (cam.width, cam.height),
+                                         interpolation=cv2.INTER_NEAREST) > 0
                 T = T_cam[i]
                 Tp = perturb_pose(T, rng, off_m, off_deg)
                 t0 = time.perf_counter()
                 c0 = time.process_time()
                 render = vc.render(M.render_camera(cam), Tp)
                 t_render = time.perf_counter() - t0
-                res = M.match(img, mask, render, vc)
+                res = M.match(img, mask, render, vc, sky=sky)
                 t_total = time.perf_counter() - t0
                 cpu = time.process_time() - c0
                 sec = {k: round(float(v), 4) for k, v in res.info.get("seconds", {}).items()}
@@ -176,7 +180,7 @@ def _summary(rows) -> dict:
                                if ok and "err_cam" in ok[0] else None),
         "nees_mean": float(np.mean([r["nees"] for r in ok])) if ok else float("nan"),
         "nees_median": float(np.median([r["nees"] for r in ok])) if ok else float("nan"),
-        "seconds_median": {k: med(k) for k in ("render", "t_image_edges", "t_model_edges", "t_optimise",
+        "seconds_median": {k: med(k) for k in ("render", "t_image_edges", "t_region", "t_model_edges", "t_optimise",
                                                "t_rerender", "total", "cpu")},
         "reasons": sorted({r["reason"] for r in rows if not r["ok"]}),
     }
@@ -192,6 +196,7 @@ def _print(key, summ):
         print("    |error| median in the camera frame x/y/z (right/down/forward) m: "
               + " ".join(f"{e:.3f}" for e in summ["err_cam_abs_median"]))
     print(f"    seconds (median): render {s['render']:.3f}  image edges {s.get('t_image_edges', 0):.3f}  "
+          f"region {s.get('t_region', 0):.3f}  "
           f"model edges {s.get('t_model_edges', 0):.3f}  optimise {s.get('t_optimise', 0):.3f}  "
           f"re-render {s.get('t_rerender', 0):.3f}  total {s['total']:.3f}  (process CPU {s['cpu']:.3f})",
           flush=True)

@@ -8,6 +8,7 @@ segmentation model) raise, as ConfigError / InputError.
 
 from __future__ import annotations
 
+import inspect
 import logging
 import math
 import time
@@ -84,11 +85,13 @@ def _check_image(image, camera: CameraModel) -> tuple[np.ndarray | None, str]:
 
 def localize_frame(image: np.ndarray, mask: np.ndarray | None, vc, camera: CameraModel, T_prior_cam: np.ndarray, *,
                    t: float, lod: int, method: str, matching_cfg: MatchingConfig | None = None,
-                   resection_cfg=None, T_world_cam_true: np.ndarray | None = None) -> tuple[MapFix, dict]:
+                   resection_cfg=None, T_world_cam_true: np.ndarray | None = None,
+                   sky: np.ndarray | None = None) -> tuple[MapFix, dict]:
     """The map fix of one image.
 
     image: (H,W,3) uint8 RGB; mask: (H,W) bool building mask or None (then the ONNX model of
-    ``matching_cfg.segmentation_model`` makes one, if set); vc: VirtualCamera of the city model (local frame);
+    ``matching_cfg.segmentation_model`` makes one, if set); sky: (H,W) bool sky mask or None (from a
+    Cityscapes mask; model_edges' region search uses it); vc: VirtualCamera of the city model (local frame);
     T_prior_cam: (4,4) prior T_world_cam where the model is rendered and the resection starts;
     T_world_cam_true: the reference camera pose, for the error fields of the record.
     Returns (MapFix, record) with the record keys listed in the team brief (JSON-serialisable).
@@ -157,7 +160,10 @@ def localize_frame(image: np.ndarray, mask: np.ndarray | None, vc, camera: Camer
                 return fail("the model is not in view at the prior pose")
             break
         try:
-            res = matcher.match(img, mask, render, vc)
+            if sky is not None and sky.shape == img.shape[:2] and "sky" in inspect.signature(matcher.match).parameters:
+                res = matcher.match(img, mask, render, vc, sky=np.asarray(sky, bool))
+            else:
+                res = matcher.match(img, mask, render, vc)
         except Exception as e:
             sec["match"] += time.perf_counter() - t1
             log.debug("matcher %s raised", method, exc_info=True)

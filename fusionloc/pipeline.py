@@ -207,6 +207,15 @@ def _read_mask(path: Path | None):
     return read_building_mask(path)
 
 
+def _read_sky(path: Path | None):
+    """The sky of a Cityscapes-palette mask file (None for binary masks or none)."""
+    if path is None or not path.is_file():
+        return None
+    from fusionloc.matching.masks import read_sky_mask
+
+    return read_sky_mask(path)
+
+
 def _align_heading(T_world_body: np.ndarray, gnss: list[GnssFix], t: float, lever_arm: np.ndarray,
                    window_s: float) -> np.ndarray:
     """Initial alignment: the heading of the GNSS track around ``t`` (a line fit over +-window_s), the antenna
@@ -281,20 +290,26 @@ def _guard_heading(T_world_body: np.ndarray, gnss: list[GnssFix], t: float, leve
 
 
 def _search_for_prior(cfg: FusionlocConfig, T_world_body: np.ndarray, cov6: np.ndarray):
-    """model_edges searches along the street only as far as the prior is uncertain: with a good causal prior
-    the far starts only find window aliases (a wrong fix half a window spacing away)."""
+    """model_edges searches only as far as the prior is uncertain: with a good causal prior the far starts
+    only find window aliases (a wrong fix half a window spacing away), and the region search is not needed
+    (it is sized to twice the prior's sigma, at most its configured spread)."""
     if not cfg.run.adapt_search or cfg.run.method != "model_edges" or not np.all(np.isfinite(cov6)):
         return cfg.matching
     from fusionloc.geometry import position_cov_world
 
     sigma_h = float(np.sqrt(max(np.trace(position_cov_world(T_world_body, cov6)[:2, :2]) / 2.0, 0.0)))
+    sigma_deg = float(np.rad2deg(np.sqrt(max(np.max(np.linalg.eigvalsh(cov6[:3, :3])), 0.0))))
     me = cfg.matching.model_edges
     search = min(me.search_m, 2.5 * sigma_h)
     if search < 1.0:
         search = 0.0
-    if search == me.search_m:
+    region = me.region_search and (sigma_h > 0.75 or sigma_deg > 1.5)
+    update = {"search_m": search, "region_search": region,
+              "region_sigma_m": float(np.clip(2.0 * sigma_h, 0.5, me.region_sigma_m)),
+              "region_sigma_deg": float(np.clip(2.0 * sigma_deg, 0.5, me.region_sigma_deg))}
+    if all(getattr(me, k) == v for k, v in update.items()):
         return cfg.matching
-    return cfg.matching.model_copy(update={"model_edges": me.model_copy(update={"search_m": search})})
+    return cfg.matching.model_copy(update={"model_edges": me.model_copy(update=update)})
 
 
 def frame_loop(drive: Drive, frames, gnss: list[GnssFix], lod: int, cfg: FusionlocConfig, lod_dir: Path,
@@ -349,9 +364,10 @@ def frame_loop(drive: Drive, frames, gnss: list[GnssFix], lod: int, cfg: Fusionl
             try:
                 image = read_image(frame.image)
                 mask = _read_mask(frame.mask)
+                sky = _read_sky(frame.mask)
                 fix, record = localize_frame(image, mask, vc, drive.camera, T_prior_cam, t=frame.t, lod=lod,
                                              method=cfg.run.method, matching_cfg=matching_cfg,
-                                             resection_cfg=cfg.resection, T_world_cam_true=T_true_cam)
+                                             resection_cfg=cfg.resection, T_world_cam_true=T_true_cam, sky=sky)
             except FusionlocError as e:  # an unreadable frame is skipped with its reason
                 fix, record = MapFix.failed(frame.t, str(e), cfg.run.method, lod), {"ok": False, "reason": str(e)}
             record = _jsonable(dict(record, frame=frame.index, t=frame.t, lod=lod,

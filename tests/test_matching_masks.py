@@ -8,7 +8,7 @@ from PIL import Image
 
 from fusionloc.errors import ConfigError, InputError
 from fusionloc.matching.config import MatchingConfig
-from fusionloc.matching.masks import read_building_mask
+from fusionloc.matching.masks import read_building_mask, read_sky_mask
 from fusionloc.matching.segmentation import OnnxSegmenter, segment_buildings
 
 
@@ -116,3 +116,19 @@ def test_onnx_errors(tmp_path):
     (tmp_path / "bad.onnx").write_bytes(b"garbage")
     with pytest.raises(InputError, match="bad.onnx"):
         OnnxSegmenter(tmp_path / "bad.onnx")
+
+
+def test_sky_mask_from_cityscapes_palette_only(tmp_path):
+    a = np.zeros((6, 8, 3), np.uint8)
+    a[:2] = (70, 130, 180)  # sky
+    a[2:4] = (70, 70, 70)  # building
+    a[4:] = (107, 142, 35)  # vegetation
+    Image.fromarray(a).save(tmp_path / "seg.png")
+    sky = read_sky_mask(tmp_path / "seg.png")
+    assert sky.shape == (6, 8) and sky[:2].all() and not sky[2:].any()
+    # a binary building mask cannot tell the sky from trees: no sky mask
+    Image.fromarray(np.where(np.arange(8) < 4, 255, 0).astype(np.uint8)[None].repeat(6, 0)).save(tmp_path / "b.png")
+    assert read_sky_mask(tmp_path / "b.png") is None
+    assert read_sky_mask(None) is None
+    with pytest.raises(InputError, match="missing.png"):
+        read_sky_mask(tmp_path / "missing.png")

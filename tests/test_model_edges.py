@@ -240,3 +240,24 @@ def test_basin_hops_are_counted_and_can_be_switched_off(scene):
                                                                           scene[3])
     assert on.info["hops"] >= 6 and off.info["hops"] == 0
     assert on.T_world_cam is not None and pose_error(on.T_world_cam, T)[0] < 0.3
+
+
+def test_region_alignment_recovers_a_pose_from_the_segmentation(scene):
+    """The coarse region search alone brings a 5 m / 5 deg prior back to within a metre and a degree or so on
+    an exact building mask (it only has to put the edges' basin within reach)."""
+    from fusionloc.matching.region_align import region_align
+
+    cam = camera(480, 400)
+    rng = np.random.default_rng(7)
+    T = true_pose(33.0, y=-1.2)
+    rw = scene["world"].render(cam, T)
+    building = rw.hit & (rw.building >= 0)
+    sky = ~rw.hit  # the test world has road and buildings: what is not hit is sky
+    Tp = perturb(T, rng, 5.0, 5.0)
+    ra = region_align(scene[3], cam, building, sky, Tp, sigma_m=5.0, sigma_deg=5.0)
+    dp, dr = pose_error(ra.T_world_cam, T)
+    assert ra.cost < 0.5 * ra.cost_prior
+    assert dp < 1.5 and np.rad2deg(dr) < 1.5, (dp, np.rad2deg(dr))
+    # deterministic
+    again = region_align(scene[3], cam, building, sky, Tp, sigma_m=5.0, sigma_deg=5.0)
+    np.testing.assert_array_equal(again.T_world_cam, ra.T_world_cam)

@@ -25,6 +25,21 @@ class ModelEdgesConfig(BaseModel):
                               "this wide (the frontend asks ModelEdgesMatcher.render_camera; re-renders too)")
     pyramid_levels: int = Field(3, ge=1, le=6, description="coarse-to-fine levels (each halves the resolution)")
 
+    # --- coarse region alignment (needs a building mask; a Cityscapes mask also gives the sky)
+    region_search: bool = Field(True, description="first align the model's silhouette to the segmentation "
+                                "(building / sky regions: a wide basin) by a cross-entropy search around the "
+                                "prior, then align the edges from there (fusionloc.matching.region_align)")
+    region_sigma_m: float = Field(5.0, gt=0, description="spread of the region search in position (per axis)")
+    region_sigma_deg: float = Field(5.0, gt=0, description="... and in orientation (per axis)")
+    region_width: int = Field(64, ge=16, le=400, description="width of the small images the search casts")
+    region_samples: int = Field(96, ge=8, description="poses per search iteration")
+    region_iterations: int = Field(12, ge=1, description="search iterations")
+    region_occluder_weight: float = Field(0.1, ge=0, le=1, description="cost of the model covering a pixel "
+                                          "that is neither building nor sky (trees, cars: occluders), relative "
+                                          "to covering sky or missing a building pixel")
+    region_nonbuilding_weight: float = Field(0.5, ge=0, le=1, description="... without a sky mask (binary "
+                                             "building masks): cost of covering any non-building pixel")
+
     # --- image edges
     edge_detector: Literal["canny", "gradient"] = "canny"
     clahe_clip: float = Field(0.0, ge=0, description="contrast-limited histogram equalisation before edge "
@@ -83,6 +98,9 @@ class ModelEdgesConfig(BaseModel):
     search_steps: int = Field(2, ge=0, le=4, description="shifts per side (1: -s, 0, s; 2: -s, -s/2, 0, s/2, s)")
     search_lateral: bool = Field(False, description="shift sideways too (a grid of starts; sideways is usually "
                                  "well constrained by the facades and the mask)")
+    start_renders: bool = Field(True, description="render the model at every start (half width) and at "
+                                "every survivor before the finest level (full width): edge samples seen from "
+                                "the pose being tried, and finest costs that compare like with like")
     search_keep: int = Field(2, ge=1, description="best coarse candidates carried through the finer levels")
     local_candidate: bool = Field(True, description="also refine the prior on the finest level alone and keep "
                                   "it if its cost is the lowest")

@@ -12,8 +12,9 @@ import numpy as np
 
 from fusionloc.errors import InputError
 
-#: Cityscapes palette colour of the "building" class
+#: Cityscapes palette colours of the "building" and "sky" classes
 CITYSCAPES_BUILDING_RGB = (70, 70, 70)
+CITYSCAPES_SKY_RGB = (70, 130, 180)
 
 
 def _near_binary(a: np.ndarray, tol: int = 16, frac: float = 0.97) -> bool:
@@ -65,6 +66,27 @@ def read_building_mask(path: str | Path, shape: tuple[int, int] | None = None, *
     if shape is not None and m.shape != tuple(shape):
         raise InputError(path, f"mask is {m.shape[1]}x{m.shape[0]} but the image is {shape[1]}x{shape[0]}")
     return np.ascontiguousarray(m, bool)
+
+
+def read_sky_mask(path: str | Path | None, *, tol: int = 12) -> np.ndarray | None:
+    """(H,W) bool sky mask from a Cityscapes-palette mask file; None for a binary building mask (it does not
+    tell sky from trees and cars) or no file.  Unreadable files raise InputError (as read_building_mask)."""
+    from PIL import Image, UnidentifiedImageError
+
+    if path is None:
+        return None
+    path = Path(path)
+    try:
+        with Image.open(path) as im:
+            a = np.asarray(im.convert("RGB")) if im.mode in ("P", "RGB", "RGBA") else None
+    except FileNotFoundError:
+        raise InputError(path, "mask file not found") from None
+    except (UnidentifiedImageError, OSError) as e:
+        raise InputError(path, f"cannot read the mask image ({e})") from None
+    if a is None or np.array_equal(a[..., 0], a[..., 2]):  # grey: a binary mask
+        return None
+    d = np.abs(a[..., :3].astype(np.int16) - np.array(CITYSCAPES_SKY_RGB, np.int16))
+    return np.ascontiguousarray(np.all(d <= tol, axis=2))
 
 
 def _has_building_grey(grey: np.ndarray, tol: int) -> bool:

@@ -30,6 +30,7 @@ import numpy as np
 
 from fusionloc.geometry import inv_T, se3_exp, se3_log, skew
 from fusionloc.matching.edges_config import ModelEdgesConfig
+from fusionloc.matching.region_align import region_align
 from fusionloc.matching.registry import MatchResult, register_matcher
 from fusionloc.types import CameraModel, Correspondences, SurfaceClass
 
@@ -500,7 +501,10 @@ class ModelEdgesMatcher:
         return T, cost, it
 
     # -------------------------------------------------------------------------------------------- match
-    def match(self, image: np.ndarray, mask: np.ndarray | None, render, vc) -> MatchResult:
+    def match(self, image: np.ndarray, mask: np.ndarray | None, render, vc, sky: np.ndarray | None = None) -> MatchResult:
+        """Align the model edges of ``render`` (the model at the prior pose) to ``image``.  mask: (H,W) bool
+        building mask or None; sky: (H,W) bool sky mask or None (from a Cityscapes mask: the region search
+        then knows where the model must not be); vc: the VirtualCamera (re-renders; None = no re-render)."""
         cfg = self.cfg
         t0 = time.perf_counter()
         sec: dict[str, float] = {}
@@ -532,7 +536,23 @@ class ModelEdgesMatcher:
         if levels[0].n_edge_px < cfg.min_image_edge_px:
             return self._fail("too few image edges", info, t0)
 
-        # ---- model edges at the prior
+        # ---- coarse region alignment: a start inside the edges' basin
+        T_start = T_prior
+        if cfg.region_search and mask is not None and vc is not None:
+            t1 = time.perf_counter()
+            ra = region_align(vc, full_cam, mask, sky, T_prior, sigma_m=cfg.region_sigma_m,
+                              sigma_deg=cfg.region_sigma_deg, widths=(cfg.region_width,),
+                              samples=cfg.region_samples, iterations=(cfg.region_iterations,),
+                              occluder_weight=cfg.region_occluder_weight,
+                              nonbuilding_weight=cfg.region_nonbuilding_weight)
+            info.update(region_cost=ra.cost, region_cost_prior=ra.cost_prior, region_hypotheses=ra.hypotheses)
+            if ra.cost < ra.cost_prior:
+                r_start = vc.render(self.render_camera(full_cam), ra.T_world_cam)
+                if RenderEdges(r_start, cfg, Wf).n_edge_px >= cfg.min_points:  # else keep the prior's view
+                    T_start, render = ra.T_world_cam, r_start
+            sec["region"] = time.perf_counter() - t1
+
+        # ---- model edges at the start pose
         t1 = time.perf_counter()
         coarse_kinds = tuple(k for k in cfg.coarse_edge_kinds if k in cfg.edge_kinds) or tuple(cfg.edge_kinds)
         re_ = RenderEdges(render, cfg, Wf)
@@ -564,25 +584,48 @@ class ModelEdgesMatcher:
                     trace.append((lv, T.copy()))
             return T, cost
 
-        starts = self._starts(T_prior)
+        starts = self._starts(T_start)
+        # each start sees the model from its own pose: with start_renders its edge samples come from a render
+        # there (what is visible from 4 m further down the street differs), and the survivors are rendered
+        # afresh at full width before the finest level, so that their finest costs compare like with like
+        per_start = cfg.start_renders and vc is not None and len(starts) > 1
+        rcam = self.render_camera(full_cam)
+
+        def sets_at(T, factor):
+            re_s = RenderEdges(vc.render(rcam.scaled(factor) if factor < 1 else rcam, T), cfg, Wf)
+            return re_s.sample(), re_s.sample(coarse_kinds), re_s.sample(("silhouette",))
+
+        n_renders = [0]
+
+        def own_sets(T, factor):
+            if not per_start or np.array_equal(T, T_start):
+                return edges_prior
+            n_renders[0] += 1
+            return sets_at(T, factor)
+
         # every start through the coarsest two levels; then the best search_keep through the rest.  Starts
         # that end at the same pose are merged (they would cost the same time again).
-        cands = [(np.inf, Ts, [(-1, Ts.copy())]) for Ts in starts]
+        cands = [(np.inf, Ts, [(-1, Ts.copy())], own_sets(Ts, 0.5)) for Ts in starts]
         for j, lv in enumerate(order):
+            if lv == 0 and j > 0 and per_start:
+                cands = [(c, Tc, tr, own_sets(Tc, 1.0)) for c, Tc, tr, _ in cands]
             nxt = []
-            for _, Tc, tr in cands:
-                Tn, cn = run(Tc, [lv], edges_prior, tr)
-                if not any(np.linalg.norm(Tn[:3, 3] - Tq[:3, 3]) < 0.05 * 2**lv for _, Tq, _ in nxt):
-                    nxt.append((cn, Tn, tr))
+            for _, Tc, tr, sets in cands:
+                Tn, cn = run(Tc, [lv], sets, tr)
+                if not any(np.linalg.norm(Tn[:3, 3] - Tq[:3, 3]) < 0.05 * 2**lv for _, Tq, _, _ in nxt):
+                    nxt.append((cn, Tn, tr, sets))
             cands = sorted(nxt, key=lambda c: c[0])
             if j >= 1:
                 cands = cands[:max(1, cfg.search_keep)]
         if cfg.local_candidate and len(order) > 1:
-            # the prior refined on the finest level only: wins when the prior is already good (the coarse
-            # levels can be pulled away by occluders that a photo has and the model lacks)
-            tr = [(-1, T_prior.copy())]
-            T_l, c_l = run(T_prior.copy(), order[-1:], edges_prior, tr)
-            cands = sorted(cands + [(c_l, T_l, tr)], key=lambda c: c[0])
+            # the start refined on the finest level only: wins when it is already good (the coarse levels can
+            # be pulled away by occluders that a photo has and the model lacks)
+            tr = [(-1, T_start.copy())]
+            T_l, c_l = run(T_start.copy(), order[-1:], edges_prior, tr)
+            cands = sorted(cands + [(c_l, T_l, tr, edges_prior)], key=lambda c: c[0])
+        info["start_renders"] = n_renders[0]
+        best_sets = cands[0][3]
+        cands = [(c, Tc, tr) for c, Tc, tr, _ in cands]
         cost, T, self.trace = cands[0]
         # basin hopping on the finest level: restarts shifted along the camera axes from the best pose; a
         # lower cost wins (the cost tells the right pose from clutter minima better than the coarse levels)
@@ -600,7 +643,7 @@ class ModelEdgesMatcher:
                         w = np.array([v[1], -v[0], 0.0]) / cfg.hop_pivot_m
                     Th = T @ se3_exp(np.r_[w, v])
                     tr = list(self.trace)
-                    Tn, cn = run(Th, order[-1:], edges_prior, tr, cfg.hop_iterations)
+                    Tn, cn = run(Th, order[-1:], best_sets, tr, cfg.hop_iterations)
                     n_hops += 1
                     if cn < cost and np.linalg.norm(Tn[:3, 3] - T[:3, 3]) > 0.05:
                         cands.append((cost, T, self.trace))

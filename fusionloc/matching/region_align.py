@@ -1,0 +1,120 @@
+"""Coarse 6-DoF alignment of the city model's silhouette to the image's segmentation (building / sky).
+
+Why: edge alignment has a narrow basin (a few pixels at each pyramid level) and many false minima on
+repetitive facades; a prior 5 m and 5 degrees off is outside it.  The *regions* of a segmented photo give a
+wide, clean basin: the model must cover the building pixels and must not cover the sky.  Pixels that are
+neither (trees, cars, poles, road) are weak evidence: an occluder in front of a facade is not a missing
+building, so covering them costs only ``occluder_weight``.
+
+The cost of a pose is evaluated by ray casting the model in a tiny image (``width`` pixels wide, a few
+thousand rays); a cross-entropy search (sample poses around the prior, keep the best, refit, repeat) casts
+all hypotheses of an iteration in one batch.  The result is only a starting pose for the edge alignment.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import open3d as o3d
+
+from fusionloc.types import CameraModel
+
+
+@dataclass
+class RegionAlignment:
+    """T_world_cam: the best pose found; cost: its cost (pixels of the small image); cost_prior: the prior's;
+    hypotheses: poses evaluated."""
+
+    T_world_cam: np.ndarray
+    cost: float
+    cost_prior: float
+    hypotheses: int
+
+
+def _rotations(w: np.ndarray) -> np.ndarray:
+    """(K,3,3) rotation matrices of rotation vectors w (K,3) (Rodrigues, vectorised)."""
+    th = np.linalg.norm(w, axis=1)
+    k = w / np.maximum(th, 1e-12)[:, None]
+    Kx = np.zeros((len(w), 3, 3))
+    Kx[:, 0, 1], Kx[:, 0, 2], Kx[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+    Kx = Kx - Kx.transpose(0, 2, 1)
+    s, c = np.sin(th)[:, None, None], np.cos(th)[:, None, None]
+    return np.eye(3)[None] + s * Kx + (1 - c) * (Kx @ Kx)
+
+
+def region_costs(scene, rays_cam: np.ndarray, R_world_cam: np.ndarray, t_world_cam: np.ndarray,
+                 building: np.ndarray, sky: np.ndarray | None, occluder_weight: float,
+                 nonbuilding_weight: float = 0.5) -> np.ndarray:
+    """(K,) cost of K poses: building pixels the model misses + sky pixels it covers + occluder_weight x the
+    other pixels it covers (fractions of each small-image pixel; building/sky are (P,) float32).  Without a
+    sky mask every non-building pixel the model covers costs nonbuilding_weight (sky or occluder: unknown)."""
+    K, P = len(R_world_cam), len(rays_cam)
+    buf = np.empty((K, P, 6), np.float32)
+    buf[..., 3:] = np.matmul(rays_cam[None], R_world_cam.transpose(0, 2, 1).astype(np.float32))
+    buf[..., :3] = t_world_cam[:, None, :].astype(np.float32)
+    out = scene.cast_rays(o3d.core.Tensor.from_numpy(buf.reshape(-1, 6)))
+    hit = (out["primitive_ids"].numpy().view(np.int32).reshape(K, P) >= 0).astype(np.float32)
+    missed = (1.0 - hit) @ building
+    if sky is None:
+        return missed + nonbuilding_weight * (hit @ (1.0 - building))
+    other = np.clip(1.0 - building - sky, 0.0, 1.0)
+    return missed + hit @ sky + occluder_weight * (hit @ other)
+
+
+def region_align(vc, camera: CameraModel, building: np.ndarray, sky: np.ndarray | None, T_prior: np.ndarray, *,
+                 sigma_m: float, sigma_deg: float, widths: tuple[int, ...] = (64,), samples: int = 96,
+                 elites: int = 10, iterations: tuple[int, ...] = (12,), occluder_weight: float = 0.1,
+                 nonbuilding_weight: float = 0.5, polish_rounds: int = 10, seed: int = 0) -> RegionAlignment:
+    """Cross-entropy search of the pose around ``T_prior`` (rotation: right perturbation in the camera frame,
+    spread sigma_deg; position: world axes, spread sigma_m) minimising ``region_costs``, coarse to fine: a
+    wide search in a tiny image, then a narrower one at the next width (one pixel of the tiny image is about
+    a degree).  Deterministic."""
+    rng = np.random.default_rng(seed)
+    R0, t0 = T_prior[:3, :3], T_prior[:3, 3]
+    mu = np.zeros(6)
+    sd = np.r_[np.full(3, np.deg2rad(sigma_deg)), np.full(3, sigma_m)]
+    floor = np.r_[np.full(3, np.deg2rad(0.05)), np.full(3, 0.02)]
+    best_x, c_prior, n = np.zeros(6), np.nan, 0
+    best_c = np.inf
+    for level, (width, n_it) in enumerate(zip(widths, iterations)):
+        small = camera.scaled(min(1.0, width / camera.width))
+        rays = vc.camera_rays(small)
+        size = (small.width, small.height)
+        b = cv2.resize(building.astype(np.float32), size, interpolation=cv2.INTER_AREA).ravel()
+        s = None if sky is None else cv2.resize(sky.astype(np.float32), size, interpolation=cv2.INTER_AREA).ravel()
+        best_c = np.inf  # costs of different widths are not comparable
+        if level:  # restart around the best pose with the spread the coarser width can resolve
+            mu = best_x.copy()
+            sd = np.maximum(sd, np.r_[np.full(3, np.deg2rad(1.0)), np.full(3, 0.5)])
+        for it in range(n_it):
+            X = mu + sd * rng.standard_normal((samples, 6))
+            X[0] = best_x  # the best so far (at first: the prior itself) stays in the race
+            R = R0[None] @ _rotations(X[:, :3])
+            c = region_costs(vc.scene, rays, R, t0[None] + X[:, 3:], b, s, occluder_weight, nonbuilding_weight)
+            n += samples
+            if level == 0 and it == 0:
+                c_prior = float(c[0])
+            order = np.argsort(c, kind="stable")
+            if c[order[0]] < best_c:
+                best_c, best_x = float(c[order[0]]), X[order[0]].copy()
+            E = X[order[:elites]]
+            mu, sd = E.mean(axis=0), np.maximum(E.std(axis=0), floor)
+        # polish: a pattern search (each coordinate +-step, all in one batch; halve the step when nothing
+        # improves); the cross-entropy samples stop short of the minimum along the coupled directions
+        step = np.r_[np.full(3, np.deg2rad(1.0)), np.full(3, 0.4)]
+        for _ in range(polish_rounds):
+            X = best_x + np.vstack([np.diag(step), -np.diag(step)])
+            R = R0[None] @ _rotations(X[:, :3])
+            c = region_costs(vc.scene, rays, R, t0[None] + X[:, 3:], b, s, occluder_weight, nonbuilding_weight)
+            n += len(X)
+            k = int(np.argmin(c))
+            if c[k] < best_c:
+                best_c, best_x = float(c[k]), X[k].copy()
+            else:
+                step = step / 2
+    T = np.eye(4)
+    T[:3, :3] = R0 @ _rotations(best_x[None, :3])[0]
+    T[:3, 3] = t0 + best_x[3:]
+    return RegionAlignment(T_world_cam=T, cost=best_c, cost_prior=c_prior, hypotheses=n)
