@@ -255,7 +255,8 @@ def test_gnss_bias_state_carries_over_a_stretch_without_map_fixes():
         d = dataclasses.replace(d, map_fixes=[f for f in d.map_fixes if f.t < t_half])
         late = d.frame_times >= t_half
         for on in (False, True):
-            cfg = FusionConfig(gnss={"bias": {"enabled": on, "fraction": 0.6, "tau_s": 60.0}})
+            cfg = FusionConfig(gnss={"bias": {"estimators": ["isam2"] if on else [], "fraction": 0.6,
+                                              "tau_s": 60.0}})
             e = errors(run_estimator("isam2", d.frame_times, d.gnss, d.map_fixes, d.T_body_cam, d.lever_arm, cfg),
                        d.reference)
             h[on].append(np.median(e["h"][late]))

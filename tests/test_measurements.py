@@ -209,7 +209,7 @@ def test_gnss_bias_factor_jacobians(seed):
 
     rng = np.random.default_rng(seed)
     x = _random_state(rng)
-    cfg = GnssModelConfig(bias={"enabled": True, "fraction": 0.75, "tau_s": 20.0}, robust={"kernel": "none"})
+    cfg = GnssModelConfig(bias={"fraction": 0.75, "tau_s": 20.0}, robust={"kernel": "none"})
     m = GnssMeasurement(GnssFix(0.0, rng.normal(0, 10, 3), np.array([2.0, 2.0, 4.0])), rng.normal(0, 1, 3), cfg)
     b = rng.normal(0, 2, 3)
     values = _values(x)

@@ -104,7 +104,7 @@ def run_estimator(name: str, frame_times: np.ndarray, gnss: list[GnssFix], map_f
         if solver == "sparse" and cfg.self_calibrate_mount:
             raise ConfigError("fusion.lm.solver = 'sparse' cannot self-calibrate the mount; use 'gtsam'")
 
-        white_gnss = solver == "sparse" or not cfg.gnss.bias.enabled  # the sparse path has no bias states
+        white_gnss = solver == "sparse" or "batch" not in cfg.gnss.bias.estimators  # sparse: no bias states
 
         def solve(tl):
             if solver == "sparse":

@@ -23,14 +23,18 @@ class RobustConfig(_Strict):
 
 
 class GnssBiasConfig(_Strict):
-    """The slowly varying part of the GNSS error (multipath: a first-order Gauss-Markov process) as a
-    state of the factor graph (batch with GTSAM's solver, iSAM2): GNSS then tells the motion between
-    fixes well and the absolute position only as well as the bias allows, and a bias learnt where map
-    fixes are good carries over a stretch of bad ones.  Taken as white noise instead, a few seconds of
-    correlated fixes outvote every map fix.  The EKF and the sparse solver model GNSS as white noise."""
+    """The slowly varying part of the GNSS error (multipath: a first-order Gauss-Markov process) as
+    states of the factor graph: GNSS then tells the motion between fixes well and the absolute position
+    only as well as the bias allows, and a bias learnt where map fixes are good carries over a stretch
+    of bad ones.  Taken as white noise instead, a few seconds of correlated fixes outvote every map fix.
 
-    enabled: bool = Field(False, description="off by default: on the demo drives' fixes (seeds 0-2) the batch "
-                          "was worse with it (runs of wrong map fixes pull the bias along), iSAM2 mostly better")
+    ``estimators``: where the bias states are used.  Default iSAM2 only: the batch smoother handles the
+    correlation by its variance components (GNSS noise scaled by the residuals' autocorrelation over the
+    whole drive), which an incremental smoother cannot compute, and on the demo drives' fixes (seeds 0-2)
+    that beat bias states in the batch while bias states beat white GNSS in iSAM2.  The EKF (the Vogel
+    baseline) and the sparse batch solver model GNSS as white noise."""
+
+    estimators: list[Literal["isam2", "batch"]] = ["isam2"]
     fraction: float = Field(0.8, ge=0, lt=1, description="share of each fix's variance that is bias "
                             "(the rest is white noise)")
     tau_s: float = Field(30.0, gt=0, description="correlation time (urban multipath: 10-60 s)")

@@ -91,15 +91,16 @@ def _unary_factors(tl: Timeline, k: int, calib: bool, robust: bool, bias: _BiasC
 def build_graph(tl: Timeline, init: list[State], T_body_cam: np.ndarray, cfg: FusionConfig,
                 robust: bool = True, prior_state: State | None = None
                 ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
-    """The graph and initial values; the weak anchor of the first state sits at ``prior_state``
-    (default: the initial guess of the first state)."""
+    """The graph and initial values (the batch's: GNSS bias states where gnss.bias.estimators has
+    'batch'); the weak anchor of the first state sits at ``prior_state`` (default: the initial guess of
+    the first state)."""
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
     calib = cfg.self_calibrate_mount and any(isinstance(m, MapFixMeasurement) for ms in tl.measurements
                                              for m in ms)
     for f in StatePrior.weak(tl.times[0], prior_state or init[0], cfg.motion).factors(_keys(0)):
         graph.add(f)
-    bias = _BiasChain(cfg) if cfg.gnss.bias.enabled else None
+    bias = _BiasChain(cfg) if "batch" in cfg.gnss.bias.estimators else None
     for k in range(len(tl.times)):
         values.insert(X(k), init[k].pose)
         values.insert(V(k), init[k].v)
@@ -220,7 +221,7 @@ def solve_isam2(tl: Timeline, T_body_cam: np.ndarray, cfg: FusionConfig, causal_
     want_cov[tl.frame_state] = True
     started = False
     prev = None
-    bias = _BiasChain(cfg) if cfg.gnss.bias.enabled else None
+    bias = _BiasChain(cfg) if "isam2" in cfg.gnss.bias.estimators else None
     pending: list[int] = []  # states in the smoother not reported yet (lagged / final)
 
     def take(j: int) -> None:
