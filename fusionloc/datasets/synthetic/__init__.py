@@ -54,8 +54,10 @@ def simulate_drive(out_dir, preset: str = "canyon", frames: int = 60, seed: int 
     (whatever ``workers``: each frame's noise and exposure jitter are seeded by the frame index).
 
     workers: processes rendering the frames (0 = as many as CPUs, up to 4, for big drives; 1 = in process).
-    image_format: "png" (lossless, default) or "jpg" (quality 92: 5x smaller, much faster to write); masks are
-    always PNG.
+      With several, each casts on one thread and encodes its own images; they start while this process builds
+      the true world, and render while it writes the city models and the GNSS.
+    image_format: "png" (lossless, default; fast zlib settings, see _png_params) or "jpg" (quality 92: 7x
+    smaller, ~35 ms a frame less to write); masks are always PNG.
     """
     from fusionloc.citymodel.writers import write_cityjson as _write_cityjson
     from fusionloc.datasets.synthetic.city import PRESETS, generate_city, lod2, lod3
@@ -88,37 +90,51 @@ def simulate_drive(out_dir, preset: str = "canyon", frames: int = 60, seed: int 
     T_body_cam, lever = camera_mount(mount, rng=rng_drive)
     camera = default_camera(width, height, distortion)
 
-    # the true world first: the frame-rendering processes need it, and they render while this process writes
-    # the city models and simulates the GNSS
-    world = build_true_world(spec, seed=seed, s_range=(0.0, min(spec.route.length, s_end + 80.0)))
-    sun_az, sun_el = float(rng_drive.uniform(100, 250)), float(rng_drive.uniform(25, 55))
-    t_frames = np.arange(frames) / rate_hz
-    ref_t = np.union1d(t_frames, np.arange(0.0, duration + 1e-9, 0.1))
-    reference = plan.trajectory(ref_t)
-    body_frames = plan.trajectory(t_frames).poses
-    (out / "images").mkdir(exist_ok=True)
-    (out / "masks").mkdir(exist_ok=True)
     ext = {"png": "png", "jpg": "jpg", "jpeg": "jpg"}.get(image_format.lower())
     if ext is None:
         raise ConfigError(f"simulate: image_format must be 'png' or 'jpg', not '{image_format}'")
-    rows = [(float(t_frames[i]), f"images/{i:06d}.{ext}", f"masks/{i:06d}.png") for i in range(frames)]
-    jobs = [(i, body_frames[i] @ T_body_cam) for i in range(frames)]
     if workers <= 0:
         workers = min(_n_cpus(), 4) if frames * width * height > 30e6 else 1
-    rargs = dict(seed=seed, sun_azimuth_deg=sun_az, sun_elevation_deg=sun_el, image_ext=ext)
-    t_world = time.perf_counter()
-    stages: dict[str, list[float]] = {}
     pool = None
     if workers > 1:
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor
 
-        # one ray-caster thread per process: the processes already fill the cores
-        pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_worker_init,
-                                   initargs=(world.mesh, world.material, rargs, camera, str(out), 1))
-        # small interleaved chunks: the processes finish together, whatever the frames cost
-        n_chunks = min(frames, workers * 12)
-        futures = [pool.submit(_worker_frames, jobs[k::n_chunks]) for k in range(n_chunks)]
+        # the rendering processes start (imports) while this one builds the true world
+        pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_worker_warm)
+        for _ in range(workers):
+            pool.submit(_noop)
+    world_file = None
+    stages: dict[str, list[float]] = {}
+    try:
+        # the true world first: the rendering processes need it, and they render while this process writes
+        # the city models and simulates the GNSS
+        world = build_true_world(spec, seed=seed, s_range=(0.0, min(spec.route.length, s_end + 80.0)))
+        sun_az, sun_el = float(rng_drive.uniform(100, 250)), float(rng_drive.uniform(25, 55))
+        t_frames = np.arange(frames) / rate_hz
+        ref_t = np.union1d(t_frames, np.arange(0.0, duration + 1e-9, 0.1))
+        reference = plan.trajectory(ref_t)
+        body_frames = plan.trajectory(t_frames).poses
+        (out / "images").mkdir(exist_ok=True)
+        (out / "masks").mkdir(exist_ok=True)
+        rows = [(float(t_frames[i]), f"images/{i:06d}.{ext}", f"masks/{i:06d}.png") for i in range(frames)]
+        jobs = [(i, body_frames[i] @ T_body_cam) for i in range(frames)]
+        rargs = dict(seed=seed, sun_azimuth_deg=sun_az, sun_elevation_deg=sun_el, image_ext=ext)
+        t_world = time.perf_counter()
+        if pool is not None:
+            import pickle
+            import tempfile
+
+            # the world goes to the processes once, through a file that each loads with its first chunk
+            with tempfile.NamedTemporaryFile("wb", prefix="fusionloc-world-", suffix=".pkl", delete=False) as f:
+                pickle.dump((world.mesh, world.material, rargs, camera, str(out)), f, protocol=5)
+                world_file = f.name
+            # small interleaved chunks (2-3 frames): the processes finish within a frame of each other
+            n_chunks = min(frames, workers * 40)
+            futures = [pool.submit(_worker_frames, jobs[k::n_chunks], world_file) for k in range(n_chunks)]
+    except BaseException:
+        _abort(pool, world_file)
+        raise
 
     try:  # what this process does while the frames render
         # city models
@@ -147,8 +163,7 @@ def simulate_drive(out_dir, preset: str = "canyon", frames: int = 60, seed: int 
                         f"{int(truth['valid'][k])},{hidden[k]:.4f}\n")
         t_gnss = time.perf_counter()
     except BaseException:
-        if pool is not None:
-            pool.shutdown(wait=False, cancel_futures=True)
+        _abort(pool, world_file)
         raise
 
     # the frames
@@ -175,6 +190,7 @@ def simulate_drive(out_dir, preset: str = "canyon", frames: int = 60, seed: int 
                 _add_stages(stages, f.result())
         finally:
             pool.shutdown(cancel_futures=True)
+            Path(world_file).unlink(missing_ok=True)
     sun = _sun_vector(sun_az, sun_el)
     t_images = time.perf_counter()
 
@@ -252,6 +268,28 @@ def _keep_freed_memory() -> None:
     libc.mallopt(-1, 1 << 30)  # M_TRIM_THRESHOLD
 
 
+def _noop() -> None:
+    pass
+
+
+def _abort(pool, world_file) -> None:
+    if pool is not None:
+        pool.shutdown(wait=False, cancel_futures=True)
+    if world_file is not None:
+        Path(world_file).unlink(missing_ok=True)
+
+
+def _worker_warm() -> None:
+    """Initializer of a rendering process: the heavy imports, one thread for OpenCV, glibc keeps freed memory."""
+    import importlib
+
+    import cv2
+
+    importlib.import_module("fusionloc.datasets.synthetic.images")  # open3d and the renderer
+    cv2.setNumThreads(1)
+    _keep_freed_memory()
+
+
 def _worker_init(mesh, material, rargs, camera, out, nthreads=0):
     from concurrent.futures import ThreadPoolExecutor
 
@@ -262,9 +300,6 @@ def _worker_init(mesh, material, rargs, camera, out, nthreads=0):
     rargs = dict(rargs)
     ext = rargs.pop("image_ext", "png")
     png = _png_params()
-    if nthreads == 1:  # several processes share the cores: no thread pools of their own
-        cv2.setNumThreads(1)
-        _keep_freed_memory()
     _W.update(renderer=PhotoRenderer(mesh, material, nthreads=nthreads, **rargs), camera=camera, out=Path(out),
               seed=rargs["seed"], png=_png_params(mask=True), ext=ext, img_params=png if ext == "png" else [cv2.IMWRITE_JPEG_QUALITY, 92],
               # in-process rendering encodes in a thread (OpenCV releases the GIL) while the next frame renders
@@ -326,7 +361,16 @@ def _worker_done() -> dict[str, list[float]]:
     return st
 
 
-def _worker_frames(jobs) -> dict[str, list[float]]:
+def _worker_frames(jobs, world_file: str) -> dict[str, list[float]]:
+    if _W.get("world_file") != world_file:  # the first chunk of this process: load the world
+        import pickle
+
+        with open(world_file, "rb") as f:
+            mesh, material, rargs, camera, out = pickle.load(f)
+        _W.clear()
+        # one ray-caster thread per process: the processes already fill the cores
+        _worker_init(mesh, material, rargs, camera, out, nthreads=1)
+        _W["world_file"] = world_file
     for job in jobs:
         _worker_frame(job)
     return _worker_stages()
