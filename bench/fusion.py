@@ -84,11 +84,16 @@ def main() -> None:
     a = ap.parse_args()
     if a.replay:
         cfg = FusionConfig.model_validate(json.loads(a.fusion))
-        print(f"{'run':<40} {'lod':<5}" + "".join(f"{n + ' h/NEES':>16}" for n in ("gnss", "ekf", "isam2", "batch")))
+        print(f"{'run':<40} {'lod':<5}" + "".join(f"{n + ' h/NEES':>16}" for n in ("gnss", "ekf", "isam2", "batch"))
+              + "  order")
+        c0 = time.process_time()
         for run in a.replay:
             for lod, row in replay(run, cfg).items():
-                print(f"{str(run)[-40:]:<40} {lod:<5}" + "".join(f"{h:9.2f} /{n:5.0f}" for h, n in row.values()),
-                      flush=True)
+                h = {k: v[0] for k, v in row.items()}
+                order = h["batch"] <= h["isam2"] <= h["ekf"] < h["gnss"]  # the target order
+                print(f"{str(run)[-40:]:<40} {lod:<5}" + "".join(f"{hh:9.2f} /{n:5.0f}" for hh, n in row.values())
+                      + f"  {'ok' if order else 'no'}", flush=True)
+        print(f"({time.process_time() - c0:.1f} s CPU)")
         return
     print(f"{'frames':>7} {'states':>7} {'wall s':>8} {'cpu s':>8} {'traced MB':>10} {'maxRSS MB':>10} "
           f"{'h_med m':>8} {'NEES6':>6}")
