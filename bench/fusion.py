@@ -54,7 +54,16 @@ def replay(run_dir: Path, cfg: FusionConfig) -> dict:
     from fusionloc.pipeline import fix_from_json, prepare_drive
     from fusionloc.types import GnssFix, Trajectory
 
-    run_cfg = load_config(run_dir / "config.toml")
+    import tomllib
+
+    from fusionloc.config import FusionlocConfig
+
+    try:
+        run_cfg = load_config(run_dir / "config.toml")
+    except Exception:  # a run written by another version: the drive is what is needed here, not its fusion keys
+        data = tomllib.loads((run_dir / "config.toml").read_text())
+        data.pop("fusion", None)
+        run_cfg = FusionlocConfig.model_validate(data)
     drive = prepare_drive(run_cfg, Path(run_cfg.run.out) / "drives", progress=False)
     g = np.loadtxt(run_dir / "gnss.csv", delimiter=",", skiprows=1, ndmin=2)
     gnss = [GnssFix(t=r[0], position=r[1:4], sigma=r[4:7]) for r in g]
