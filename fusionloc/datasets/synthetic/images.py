@@ -95,8 +95,9 @@ class PhotoRenderer:
     axes) is a per-triangle table; each frame takes the rows of the triangles it sees, adds what depends on the
     pose (the normal turned to the camera, sky and sun light times colour) and renumbers its pixels into that
     small table, so that the per-pixel look-ups stay in cache.  Per pixel the shading runs on flat float32
-    planes.  Every table has one extra last row, the one a miss (triangle id -1) picks.  ``stage_s`` sums wall
-    and CPU seconds per stage over the frames rendered (for bench/).
+    planes, a tile of rows at a time (``tile_px`` pixels) so that its temporaries stay in the cache: the shading
+    is bound by memory traffic, not arithmetic.  Every table has one extra last row, the one a miss (triangle
+    id -1) picks.  ``stage_s`` sums wall and CPU seconds per stage over the frames rendered (for bench/).
 
     nthreads: the ray caster's threads (0 = all cores; 1 where several processes render at once).
     """
@@ -115,6 +116,7 @@ class PhotoRenderer:
         self.seed = seed
         self.nthreads = int(nthreads)
         self.shadow_full_res_max_width = 800
+        self.tile_px = 1 << 15  # pixels shaded at a time: their temporaries stay in the cache
         self._prep: dict = {}
         self.stage_s: dict[str, list[float]] = {}
         self.frames_rendered = 0
@@ -203,7 +205,7 @@ class PhotoRenderer:
             self._prep = {camera: prep}
         return prep
 
-    def _lit(self, loc, xyz: tuple, ft, H, W) -> np.ndarray:
+    def _lit(self, loc, t, d, eye, ft, H, W) -> np.ndarray:
         """(H*W,) uint8, 0 where a surface facing the sun is in a cast shadow (occlusion rays to the sun).
 
         Above ``shadow_full_res_max_width`` the rays go from every second pixel in both directions and the
@@ -217,9 +219,10 @@ class PhotoRenderer:
         lit_sub = np.ones(len(rows) * len(cols), np.uint8)
         if len(pix):
             rays = np.empty((len(pix), 6), np.float32)
-            lp = loc.take(pix)
-            for k in range(3):
-                rays[:, k] = xyz[k].take(pix)
+            lp, tp = loc.take(pix), t.take(pix)
+            for k in range(3):  # the hit point, 3 cm off the surface
+                rays[:, k] = d[:, k].take(pix) * tp
+                rays[:, k] += eye[k]
                 rays[:, k] += 0.03 * ft["nf"][:, k].take(lp)
             rays[:, 3:] = self.sun
             occ = self.vc.scene.test_occlusions(o3d.core.Tensor.from_numpy(rays), nthreads=self.nthreads).numpy()
@@ -230,6 +233,91 @@ class PhotoRenderer:
         blocks = lit_sub.reshape(len(rows), 1, len(cols), 1)
         full = np.broadcast_to(blocks, (len(rows), 2, len(cols), 2)).reshape(2 * len(rows), 2 * len(cols))
         return np.ascontiguousarray(full[:H, :W]).ravel()
+
+    def _shade(self, loc, t, d, lit, vignette, eye, ft, fx) -> np.ndarray:
+        """(m,4) linear RGB(+pad) of m hit pixels (any slice of the frame; misses come out black): base colour
+        and patterns x (sky + sun where lit) x texture shade x vignetting."""
+        x, y, z = (np.multiply(d[:, k], t) for k in range(3))
+        x += eye[0]
+        y += eye[1]
+        z += eye[2]
+        ab = ft["texab"]
+        a = ab[:, 0].take(loc)
+        a *= x
+        a += ab[:, 1].take(loc) * y
+        b = ab[:, 2].take(loc)
+        b *= y
+        b += ab[:, 3].take(loc) * z
+        shade = ft["kf"].take(loc) * self._tex(a, b, 35.0, fine=True)
+        shade += ft["kc"].take(loc) * self._tex(a, b, 1.5)
+        shade += 1.0
+        pat = ft["pat"].take(loc)
+
+        def footprint(sel):  # metres a pixel covers on the surface: fine patterns fade out below a pixel
+            nv = np.abs(np.einsum("ij,ij->i", ft["nf"].take(loc[sel], axis=0), d[sel]))
+            return t[sel] / fx / np.maximum(nv, 0.15)
+
+        # patterns that change the colour: colour = alpha * base colour + an added colour (mortar, reflection)
+        special = []  # (pixels, alpha, added colour (m,4))
+        sel = np.flatnonzero(pat == M.BRICK)
+        if len(sel):
+            bs, as_ = b[sel] / 0.075, a[sel]
+            row = np.floor(bs)
+            sb = (as_ + (row % 2) * 0.12) / 0.25
+            col_i = np.floor(sb)
+            mortar = (bs - row < 0.16) | (sb - col_i < 0.06)
+            h = 0.82 + 0.36 * self._cell(row, col_i)
+            fade = np.clip((footprint(sel) - 0.008) / 0.04, 0, 1)  # mortar 1.2 cm, courses 7.5 cm
+            # brick h*col and mortar, fading to 0.8 brick + 0.2 mortar where the joints get thinner than a pixel
+            alpha = np.where(mortar, 0.8 * fade, 1 - 0.2 * fade) * h
+            special.append((sel, alpha, np.where(mortar, 1 - 0.8 * fade, 0.2 * fade)[:, None] * _MORTAR4))
+        sel = np.flatnonzero((pat == M.GLASS) | (pat == M.CAR_GLASS))
+        if len(sel):
+            v, n = d[sel], ft["nf"].take(loc[sel], axis=0)
+            r = v - 2 * np.einsum("ij,ij->i", v, n)[:, None] * n
+            var = ft["glass_var"].take(loc[sel])
+            refl = np.zeros((len(sel), 4), np.float32)
+            refl[:, :3] = (0.45 * (0.5 + 0.5 * var))[:, None] * sky_colour(r)
+            special.append((sel, 0.7 + 0.6 * var, refl))
+        sel = np.flatnonzero(pat == M.ROOF_TILE)
+        if len(sel):
+            zz = b[sel] / 0.16
+            line = (zz - np.floor(zz)) < 0.2
+            tile = self._cell(np.floor(zz), np.floor(a[sel] / 0.3))
+            fade = np.clip((footprint(sel) - 0.02) / 0.06, 0, 1)
+            shade[sel] *= (0.85 + 0.3 * tile) * (np.where(line, 0.7, 1.0) * (1 - fade) + 0.94 * fade)
+        sel = np.flatnonzero(pat == M.PAVING)
+        if len(sel):
+            ga, gb = a[sel] / 0.3, b[sel] / 0.3
+            joint = ((ga - np.floor(ga)) < 0.06) | ((gb - np.floor(gb)) < 0.06)
+            tile = self._cell(np.floor(ga), np.floor(gb))
+            fade = np.clip((footprint(sel) - 0.01) / 0.04, 0, 1)
+            shade[sel] *= (0.9 + 0.2 * tile) * (np.where(joint, 0.7, 1.0) * (1 - fade) + 0.965 * fade)
+        # dirt towards the ground on facades
+        low = ft["dirt"].take(loc)
+        low &= z < 1.0
+        low = np.flatnonzero(low)
+        shade[low] *= 0.85 + 0.15 * np.clip(z[low], 0, 1)
+        np.clip(shade, 0.25, 2.0, out=shade)
+        shade *= vignette  # the lens' vignetting, here where it is one value per pixel
+
+        # colour x light x shade from one look-up in the (seen triangles, lit) table
+        key = loc * 2
+        key += lit
+        shade_added = []
+        for sel, alpha, _ in special:
+            sh = shade[sel]
+            shade_added.append(sh)
+            shade[sel] = sh * alpha
+        img4 = ft["lin"].view(np.complex128).ravel().take(key).view(np.float32).reshape(-1, 4)
+        img4 *= shade[:, None]
+        light = ft["light"].view(np.complex128).ravel()
+        for (sel, _, added), sh in zip(special, shade_added):
+            lk = light.take(key[sel]).view(np.float32).reshape(-1, 4)
+            lk *= added
+            lk *= sh[:, None]
+            img4[sel] += lk
+        return img4
 
     def _tick(self, name: str, t0: tuple[float, float]) -> tuple[float, float]:
         import time
@@ -276,99 +364,25 @@ class PhotoRenderer:
         miss = np.flatnonzero(tri < 0)
         t[miss] = 0.0
         d = buf.reshape(-1, 6)[:, 3:]
-        x, y, z = (np.multiply(d[:, k], t) for k in range(3))
-        x += eye[0]
-        y += eye[1]
-        z += eye[2]
-        ab = ft["texab"]
-        a = ab[:, 0].take(loc)
-        a *= x
-        a += ab[:, 1].take(loc) * y
-        b = ab[:, 2].take(loc)
-        b *= y
-        b += ab[:, 3].take(loc) * z
-        shade = ft["kf"].take(loc) * self._tex(a, b, 35.0, fine=True)
-        shade += ft["kc"].take(loc) * self._tex(a, b, 1.5)
-        shade += 1.0
-        pat = ft["pat"].take(loc)
-
-        def footprint(sel):  # metres a pixel covers on the surface: fine patterns fade out below a pixel
-            nv = np.abs(np.einsum("ij,ij->i", ft["nf"].take(loc[sel], axis=0), d[sel]))
-            return t[sel] / camera.fx / np.maximum(nv, 0.15)
-
-        # patterns that change the colour: colour = alpha * base colour + an added colour (mortar, reflection)
-        special = []  # (pixels, alpha, added colour (m,4))
-        sel = np.flatnonzero(pat == M.BRICK)
-        if len(sel):
-            bs, as_ = b[sel] / 0.075, a[sel]
-            row = np.floor(bs)
-            sb = (as_ + (row % 2) * 0.12) / 0.25
-            col_i = np.floor(sb)
-            mortar = (bs - row < 0.16) | (sb - col_i < 0.06)
-            h = 0.82 + 0.36 * self._cell(row, col_i)
-            fade = np.clip((footprint(sel) - 0.008) / 0.04, 0, 1)  # mortar 1.2 cm, courses 7.5 cm
-            # brick h*col and mortar, fading to 0.8 brick + 0.2 mortar where the joints get thinner than a pixel
-            alpha = np.where(mortar, 0.8 * fade, 1 - 0.2 * fade) * h
-            special.append((sel, alpha, np.where(mortar, 1 - 0.8 * fade, 0.2 * fade)[:, None] * _MORTAR4))
-        sel = np.flatnonzero((pat == M.GLASS) | (pat == M.CAR_GLASS))
-        if len(sel):
-            v, n = d[sel], ft["nf"].take(loc[sel], axis=0)
-            r = v - 2 * np.einsum("ij,ij->i", v, n)[:, None] * n
-            var = ft["glass_var"].take(loc[sel])
-            refl = np.zeros((len(sel), 4), np.float32)
-            refl[:, :3] = (0.45 * (0.5 + 0.5 * var))[:, None] * sky_colour(r)
-            special.append((sel, 0.7 + 0.6 * var, refl))
-        sel = np.flatnonzero(pat == M.ROOF_TILE)
-        if len(sel):
-            zz = b[sel] / 0.16
-            line = (zz - np.floor(zz)) < 0.2
-            tile = self._cell(np.floor(zz), np.floor(a[sel] / 0.3))
-            fade = np.clip((footprint(sel) - 0.02) / 0.06, 0, 1)
-            shade[sel] *= (0.85 + 0.3 * tile) * (np.where(line, 0.7, 1.0) * (1 - fade) + 0.94 * fade)
-        sel = np.flatnonzero(pat == M.PAVING)
-        if len(sel):
-            ga, gb = a[sel] / 0.3, b[sel] / 0.3
-            joint = ((ga - np.floor(ga)) < 0.06) | ((gb - np.floor(gb)) < 0.06)
-            tile = self._cell(np.floor(ga), np.floor(gb))
-            fade = np.clip((footprint(sel) - 0.01) / 0.04, 0, 1)
-            shade[sel] *= (0.9 + 0.2 * tile) * (np.where(joint, 0.7, 1.0) * (1 - fade) + 0.965 * fade)
-        t0 = self._tick("patterns", t0)
-        # dirt towards the ground on facades
-        low = ft["dirt"].take(loc)
-        low &= z < 1.0
-        low = np.flatnonzero(low)
-        shade[low] *= 0.85 + 0.15 * np.clip(z[low], 0, 1)
-        np.clip(shade, 0.25, 2.0, out=shade)
-        shade *= prep["vignette"]  # the lens' vignetting, here where it is one value per pixel
-        t0 = self._tick("shade", t0)
-
-        lit = self._lit(loc, (x, y, z), ft, H, W) if self.shadows else np.ones(H * W, np.uint8)
+        lit = self._lit(loc, t, d, eye, ft, H, W) if self.shadows else np.ones(H * W, np.uint8)
         t0 = self._tick("shadow", t0)
 
-        # colour x light (sky + sun where lit) x shade, from one look-up in a (seen triangles, lit) table
+        # the shading, in tiles of rows whose temporaries stay in the cache (it is bound by memory traffic)
         nv = len(ft["vis"])
-        light = np.zeros((nv, 2, 4), np.float32)
+        light = np.zeros((nv, 2, 4), np.float32)  # per (seen triangle, lit): sky + sun light
         light[:, 0, :3] = ft["l_amb"]
         light[:, 1, :3] = ft["l_amb"] + ft["l_sun"]
-        lin = light * np.concatenate([ft["col"], np.zeros((nv, 1), np.float32)], axis=1)[:, None, :]
-        key = loc * 2
-        key += lit
-        shade_added = []
-        for sel, alpha, _ in special:
-            sh = shade[sel]
-            shade_added.append(sh)
-            shade[sel] = sh * alpha
-        img4 = lin.view(np.complex128).ravel().take(key).view(np.float32).reshape(-1, 4)
-        img4 *= shade[:, None]
-        light = light.view(np.complex128).ravel()
-        for (sel, _, added), sh in zip(special, shade_added):
-            lk = light.take(key[sel]).view(np.float32).reshape(-1, 4)
-            lk *= added
-            lk *= sh[:, None]
-            img4[sel] += lk
+        ft["light"] = light
+        ft["lin"] = light * np.concatenate([ft["col"], np.zeros((nv, 1), np.float32)], axis=1)[:, None, :]
+        img4 = np.empty((H * W, 4), np.float32)
+        step = max(2, self.tile_px // W) * W
+        for p0 in range(0, H * W, step):
+            sl = slice(p0, min(p0 + step, H * W))
+            img4[sl] = self._shade(loc[sl], t[sl], d[sl], lit[sl], prep["vignette"][sl], eye, ft, camera.fx)
+        t0 = self._tick("shade", t0)
         if len(miss):
             img4[miss, :3] = sky_colour(d[miss], self.noise) * prep["vignette"][miss, None]
-        t0 = self._tick("special", t0)
+        t0 = self._tick("sky", t0)
         img4 = img4.reshape(H, W, 4)
         sample = img4[::8, ::8, :3] / prep["vignette"].reshape(H, W)[::8, ::8, None]  # metering ignores vignetting
         exposure = self.exposure_for(float(sample.mean()), rng.normal(0, exposure_jitter))
