@@ -374,22 +374,32 @@ class PhotoRenderer:
         light[:, 1, :3] = ft["l_amb"] + ft["l_sun"]
         ft["light"] = light
         ft["lin"] = light * np.concatenate([ft["col"], np.zeros((nv, 1), np.float32)], axis=1)[:, None, :]
-        img4 = np.empty((H * W, 4), np.float32)
+        vig = prep["vignette"]
+        # metering first, on the pixels of every 8th row and column: the exposure clips the tiles
+        samp = (np.arange(0, H, 8)[:, None] * W + np.arange(0, W, 8)[None, :]).ravel()
+        s4 = self._shade(loc[samp], t[samp], d[samp], lit[samp], np.ones(len(samp), np.float32), eye, ft,
+                         camera.fx)
+        sm = np.flatnonzero(tri.take(samp) < 0)
+        if len(sm):
+            s4[sm, :3] = sky_colour(d[samp[sm]], self.noise)
+        exposure = self.exposure_for(float(s4[:, :3].mean()), rng.normal(0, exposure_jitter))
+        # min(e v, 1) ^ (1/2.2) = e ^ (1/2.2) min(v, 1/e) ^ (1/2.2): the exposure e goes into the sensor gain
+        clip = 1.0 / exposure
+        img = np.empty((H * W, 3), np.float32)
         step = max(2, self.tile_px // W) * W
         for p0 in range(0, H * W, step):
-            sl = slice(p0, min(p0 + step, H * W))
-            img4[sl] = self._shade(loc[sl], t[sl], d[sl], lit[sl], prep["vignette"][sl], eye, ft, camera.fx)
+            p1 = min(p0 + step, H * W)
+            sl = slice(p0, p1)
+            t4 = self._shade(loc[sl], t[sl], d[sl], lit[sl], vig[sl], eye, ft, camera.fx)
+            m0, m1 = np.searchsorted(miss, (p0, p1))
+            if m1 > m0:
+                mi = miss[m0:m1]
+                t4[mi - p0, :3] = sky_colour(d[mi], self.noise) * vig[mi, None]
+            rgb = cv2.cvtColor(t4.reshape(-1, 1, 4), cv2.COLOR_RGBA2RGB)
+            cv2.threshold(rgb, clip, clip, cv2.THRESH_TRUNC, dst=rgb)  # all values are >= 0
+            img[sl] = cv2.pow(rgb, 1 / 2.2).reshape(-1, 3)
         t0 = self._tick("shade", t0)
-        if len(miss):
-            img4[miss, :3] = sky_colour(d[miss], self.noise) * prep["vignette"][miss, None]
-        t0 = self._tick("sky", t0)
-        img4 = img4.reshape(H, W, 4)
-        sample = img4[::8, ::8, :3] / prep["vignette"].reshape(H, W)[::8, ::8, None]  # metering ignores vignetting
-        exposure = self.exposure_for(float(sample.mean()), rng.normal(0, exposure_jitter))
-        # min(e v, 1) ^ (1/2.2) = e ^ (1/2.2) min(v, 1/e) ^ (1/2.2): the exposure e goes into the sensor gain
-        img = cv2.cvtColor(img4, cv2.COLOR_RGBA2RGB)
-        cv2.threshold(img, 1.0 / exposure, 1.0 / exposure, cv2.THRESH_TRUNC, dst=img)  # all values are >= 0
-        img = cv2.pow(img, 1 / 2.2)
+        img = img.reshape(H, W, 3)
         img = cv2.GaussianBlur(img, (3, 3), 0.6)  # the taps 2 px off would weigh 0.3 %
         dy, dx = rng.integers(0, 32, 2)
         out = cv2.add(cv2.multiply(img, prep["gain"][dy:dy + H, dx:dx + W], scale=exposure ** (1 / 2.2)),
