@@ -97,42 +97,52 @@ def gnss_for(drive, prior: str, sigma_m: float, seed: int, vc) -> list:
     return degrade_reference_gnss(drive.reference, drive.lever_arm, sigma_m=sigma_m, seed=seed, vc=vc)
 
 
-def gnss_priors(drive, times: np.ndarray, gnss: list, fusion_cfg, T_body_cam=None) -> np.ndarray:
-    """(N,4,4) prior T_world_cam per frame from the GNSS alone (the 'gnss' estimator: position + track heading)."""
+def gnss_priors(drive, times: np.ndarray, gnss: list, fusion_cfg, T_body_cam=None):
+    """(N,4,4) prior T_world_cam per frame from the GNSS alone (the 'gnss' estimator: position + track heading)
+    and the (N,4,4) body poses with their (N,6,6) covariances (None where the estimator gives none)."""
     from fusionloc.fusion import run_estimator
 
     T_bc = drive.T_body_cam if T_body_cam is None else T_body_cam
     traj = run_estimator("gnss", times, gnss, [], T_bc, drive.lever_arm, fusion_cfg)
-    return traj.poses @ T_bc
+    return traj.poses @ T_bc, traj.poses, traj.cov
 
 
 def _scaled_inputs(frame, cam):
     import cv2
 
     from fusionloc.datasets.drive import read_image
-    from fusionloc.pipeline import _read_mask
+    from fusionloc.pipeline import _read_mask, _read_sky
 
     img = read_image(frame.image)
-    mask = _read_mask(frame.mask)
+    mask, sky = _read_mask(frame.mask), _read_sky(frame.mask)
     if (img.shape[1], img.shape[0]) != (cam.width, cam.height):
         img = cv2.resize(img, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
-        if mask is not None:
-            mask = cv2.resize(mask.astype(np.uint8), (cam.width, cam.height), interpolation=cv2.INTER_NEAREST) > 0
-    return img, mask
+        size = (cam.width, cam.height)
+        mask, sky = (None if m is None else cv2.resize(m.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
+                     for m in (mask, sky))
+    return img, mask, sky
 
 
 # ----------------------------------------------------------------------------------------------- runs
-def run_frames(drive, vc, frames, priors, T_true, method: str, scale: float, cfg, T_body_cam=None) -> list[dict]:
-    """Frontend records of one method over the frames (errors against the reference camera pose)."""
+def run_frames(drive, vc, frames, priors, T_true, method: str, scale: float, cfg, T_body_cam=None,
+               prior_body=None, prior_cov=None) -> list[dict]:
+    """Frontend records of one method over the frames (errors against the reference camera pose).  With the
+    priors' body poses and covariances, model_edges searches as far as the prior is uncertain (as in a run)."""
     from fusionloc.frontend import localize_frame
+    from fusionloc.pipeline import _search_for_prior
 
     T_bc = drive.T_body_cam if T_body_cam is None else T_body_cam
     cam = drive.camera.scaled(scale) if scale != 1.0 else drive.camera
     recs = []
-    for frame, Tp, Tt in zip(frames, priors, T_true):
-        img, mask = _scaled_inputs(frame, cam)
+    for k, (frame, Tp, Tt) in enumerate(zip(frames, priors, T_true)):
+        img, mask, sky = _scaled_inputs(frame, cam)
+        matching = cfg.matching
+        if method == "model_edges" and prior_cov is not None:
+            matching = _search_for_prior(cfg.model_copy(update={"run": cfg.run.model_copy(update={"method": method})}),
+                                         prior_body[k], prior_cov[k])
         fix, rec = localize_frame(img, mask, vc, cam, Tp, t=frame.t, lod=2, method=method,
-                                  matching_cfg=cfg.matching, resection_cfg=cfg.resection, T_world_cam_true=Tt)
+                                  matching_cfg=matching, resection_cfg=cfg.resection, T_world_cam_true=Tt,
+                                  sky=sky)
         rec = dict(rec, frame=frame.index, t=frame.t)
         if fix.ok:
             rec["T_world_cam"] = fix.T_world_cam.tolist()
@@ -450,8 +460,11 @@ def main(argv=None) -> dict:
             T_bc = drive.T_body_cam @ C
             T_ref_cam = T_true @ C
             gnss = gnss_for(drive, "given" if prior == "reference" else prior, a.sigma, a.seed, sky_vc)
-            priors = (T_ref_cam.copy() if prior == "reference"
-                      else gnss_priors(drive, times, gnss, cfg.fusion, T_body_cam=T_bc))
+            prior_body = prior_cov = None
+            if prior == "reference":
+                priors = T_ref_cam.copy()
+            else:
+                priors, prior_body, prior_cov = gnss_priors(drive, times, gnss, cfg.fusion, T_body_cam=T_bc)
             if a.prior_shift:  # start the matcher this far along the track (body x) from the prior
                 T_ref_body = T_ref_cam @ np.linalg.inv(T_bc)
                 priors[:, :3, 3] += a.prior_shift * T_ref_body[:, :3, 0]
@@ -461,7 +474,8 @@ def main(argv=None) -> dict:
                 t0 = time.perf_counter()
                 recs = old.get(key, {}).get(m)
                 if recs is None:
-                    recs = run_frames(drive, vc, frames, priors, T_ref_cam, m, a.scale, cfg, T_body_cam=T_bc)
+                    recs = run_frames(drive, vc, frames, priors, T_ref_cam, m, a.scale, cfg, T_body_cam=T_bc,
+                                      prior_body=prior_body, prior_cov=prior_cov)
                 s = summarise(recs)
                 res["single"][key][m], res["records"][key][m] = s, recs
                 print(f"# {key} {m}: median {_f(s['pos_error_median'])} m, failed {s['failed']}/{s['frames']} "

@@ -47,10 +47,11 @@ def fixes(setup):
     frames = [drive.frames[k] for k in FRAMES]
     times = np.array([f.t for f in frames])
     all_t = np.array([f.t for f in drive.frames])
-    priors_all = bench.gnss_priors(drive, all_t, list(drive.gnss), cfg.fusion)
+    priors_all, body_all, cov_all = bench.gnss_priors(drive, all_t, list(drive.gnss), cfg.fusion)
     priors = priors_all[FRAMES]
     T_true = bench._ref_at(drive, times) @ drive.T_body_cam
-    recs = bench.run_frames(drive, vc, frames, priors, T_true, "model_edges", SCALE, cfg)
+    recs = bench.run_frames(drive, vc, frames, priors, T_true, "model_edges", SCALE, cfg,
+                            prior_body=body_all[FRAMES], prior_cov=cov_all[FRAMES])
     return recs, bench.fixes_from(recs, "model_edges"), T_true, priors
 
 

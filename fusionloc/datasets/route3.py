@@ -124,8 +124,10 @@ def read_route3(route3_dir: str | Path) -> dict:
         raise InputError(img_dir, "two images have the same time tag")
     masks = []
     for p in images:
-        m = root / "masks-buildings" / (p.stem + "_seg.png")
-        masks.append(m if m.is_file() else None)
+        # the Cityscapes masks carry the sky too (model_edges' region search uses it); the binary ones do not
+        m = next((q for q in (root / d / (p.stem + "_seg.png") for d in ("masks-cityscapes", "masks-buildings"))
+                  if q.is_file()), None)
+        masks.append(m)
     return {"images": [images[i] for i in order], "masks": [masks[i] for i in order], "t": times[order],
             "enh": enh[order], "mesh": root / "mesh" / "TUM_LoD2.obj"}
 

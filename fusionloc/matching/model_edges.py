@@ -537,7 +537,7 @@ class ModelEdgesMatcher:
             return self._fail("too few image edges", info, t0)
 
         # ---- coarse region alignment: a start inside the edges' basin
-        T_start = T_prior
+        T_start, render_prior = T_prior, render
         if cfg.region_search and mask is not None and vc is not None:
             t1 = time.perf_counter()
             ra = region_align(vc, full_cam, mask, sky, T_prior, sigma_m=cfg.region_sigma_m,
@@ -618,11 +618,18 @@ class ModelEdgesMatcher:
             if j >= 1:
                 cands = cands[:max(1, cfg.search_keep)]
         if cfg.local_candidate and len(order) > 1:
-            # the start refined on the finest level only: wins when it is already good (the coarse levels can
-            # be pulled away by occluders that a photo has and the model lacks)
-            tr = [(-1, T_start.copy())]
-            T_l, c_l = run(T_start.copy(), order[-1:], edges_prior, tr)
-            cands = sorted(cands + [(c_l, T_l, tr, edges_prior)], key=lambda c: c[0])
+            # the start (and the prior itself, where the region search moved away from it) refined on the
+            # finest level only: wins when it is already good (the coarse levels can be pulled away by
+            # occluders that a photo has and the model lacks, the region search by buildings the model lacks)
+            local = [(T_start, edges_prior)]
+            if T_start is not T_prior:
+                re_p = RenderEdges(render_prior, cfg, Wf)
+                local.append((T_prior, (re_p.sample(), re_p.sample(coarse_kinds), re_p.sample(("silhouette",)))))
+            for T0, sets in local:
+                tr = [(-1, T0.copy())]
+                T_l, c_l = run(T0.copy(), order[-1:], sets, tr)
+                cands.append((c_l, T_l, tr, sets))
+            cands.sort(key=lambda c: c[0])
         info["start_renders"] = n_renders[0]
         best_sets = cands[0][3]
         cands = [(c, Tc, tr) for c, Tc, tr, _ in cands]
