@@ -118,6 +118,7 @@ class PhotoRenderer:
         self.shadow_full_res_max_width = 800
         self.tile_px = 1 << 15  # pixels shaded at a time: their temporaries stay in the cache
         self._prep: dict = {}
+        self._grid: dict = {}  # the pixels that cast shadow rays, per image size
         self.stage_s: dict[str, list[float]] = {}
         self.frames_rendered = 0
         self._tables(mesh)
@@ -214,9 +215,13 @@ class PhotoRenderer:
 
         step = 1 if W <= self.shadow_full_res_max_width else 2
         rows, cols = np.arange(0, H, step), np.arange(0, W, step)
-        pix = (rows[:, None] * W + cols[None, :]).ravel()
-        pix = pix[ft["ndl"].take(loc.take(pix)) > 0]  # hit, and turned to the sun (a miss has n.l = 0)
-        lit_sub = np.ones(len(rows) * len(cols), np.uint8)
+        grid = self._grid.get((H, W, step))
+        if grid is None:
+            grid = (rows[:, None] * W + cols[None, :]).ravel()
+            self._grid = {(H, W, step): grid}
+        sub = np.flatnonzero(ft["ndl"].take(loc.take(grid)) > 0)  # hit, and turned to the sun (a miss: n.l = 0)
+        pix = grid.take(sub)
+        lit_sub = np.ones(len(grid), np.uint8)
         if len(pix):
             rays = np.empty((len(pix), 6), np.float32)
             lp, tp = loc.take(pix), t.take(pix)
@@ -226,8 +231,7 @@ class PhotoRenderer:
                 rays[:, k] += 0.03 * ft["nf"][:, k].take(lp)
             rays[:, 3:] = self.sun
             occ = self.vc.scene.test_occlusions(o3d.core.Tensor.from_numpy(rays), nthreads=self.nthreads).numpy()
-            r, c = pix // W // step, pix % W // step
-            lit_sub[r * len(cols) + c] = 1 - occ.astype(np.uint8)
+            lit_sub[sub] = 1 - occ.astype(np.uint8)
         if step == 1:
             return lit_sub
         blocks = lit_sub.reshape(len(rows), 1, len(cols), 1)
