@@ -4,9 +4,11 @@
     .venv/bin/python bench/simulate.py --frames 200 --width 1232 --height 1028 --workers 2
 
 Targets on 2 unloaded cores: 60 frames at 616x514 well under 30 s; 200 frames at 1232x1028 under 60 s.
-Prints wall and CPU seconds (CPU is the figure to compare when other jobs share the cores) and the per-frame
-stages of the rendering processes (cast = primary rays, shade = textures, shadow = sun occlusion rays,
-compose = lighting + camera, mask, encode = PNG/JPEG writing).
+Prints wall and CPU seconds (CPU, of this process and its rendering processes, is the figure to compare when
+other jobs share the cores) and the per-frame stages of the rendering processes, wall/CPU ms: cast = ray
+buffer + primary rays, shadow = the frame's triangle tables + sun occlusion rays, shade = textures, patterns,
+light, sky, exposure clip and gamma, compose = blur + sensor noise, mask = classes to the Cityscapes palette,
+encode = writing the image and the mask.
 """
 
 from __future__ import annotations
