@@ -1,4 +1,5 @@
-"""Estimators that fuse GNSS and map fixes: GNSS only, iterated EKF, iSAM2 (causal), batch smoother.
+"""Estimators that fuse GNSS and map fixes: GNSS only, iterated EKF (causal), iSAM2 (fixed-lag smoother),
+batch smoother.
 
 ``run_estimator`` gives body poses T_world_body at the frame times with covariances (N,6,6)
 [rot, trans] (right perturbation); ``CausalPredictor`` gives the pipeline each frame's prior from what

@@ -9,5 +9,6 @@ from fusionloc.measurements.motion import (ConstantVelocity, NonHolonomic, State
 from fusionloc.measurements.odometry import RelativePoseMeasurement
 
 __all__ = ["STATE_DIM", "Linearization", "Measurement", "State", "StateKeys", "noise_model",
-           "GnssMeasurement", "GaussMarkovBias", "gnss_sigma", "MapFixMeasurement", "mapfix_covariance", "ConstantVelocity",
+           "GnssMeasurement", "GaussMarkovBias", "gnss_sigma", "MapFixMeasurement", "mapfix_covariance",
+           "ConstantVelocity",
            "StatePrior", "NonHolonomic", "Upright", "motion_covariance", "RelativePoseMeasurement"]
