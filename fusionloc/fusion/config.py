@@ -155,9 +155,12 @@ class LmConfig(_Strict):
     gnss_correlation: bool = Field(True, description="with variance_components: also scale the GNSS noise by "
                                    "the integrated autocorrelation of its residuals (multipath bias taken as "
                                    "white noise makes GNSS outvote everything)")
-    map_fix_correlation: bool = Field(True, description="with variance_components: also scale the map-fix "
+    map_fix_correlation: bool = Field(False, description="with variance_components: also scale the map-fix "
                                       "noise by the integrated autocorrelation of their body-position residuals "
-                                      "(a LoD2 fix behind along the street is behind in the next frames too)")
+                                      "(a LoD2 fix behind along the street is behind in the next frames too); "
+                                      "off: it helped on the session-2 matcher's fixes (demo seed 0 LoD2 batch "
+                                      "0.69 -> 0.54 m), hurt on the region-search matcher's (seed 2 LoD2 "
+                                      "0.94 -> 1.35 m)")
     huber_warm_start: bool = Field(True, description="with a Cauchy kernel anywhere, solve with Huber first "
                                    "(convex) and start the Cauchy solve from there")
     warm_start_iterations: int = Field(5, ge=1, description="LM iterations of the Huber warm start")
