@@ -71,8 +71,10 @@ class RunConfig(_Strict):
         "from the GNSS fixes within this many seconds around the frame; 0 switches it off")
     align_heading_sigma_deg: float = Field(15.0, gt=0)
     heading_guard_deg: float = Field(
-        10.0, ge=0, description="turn the causal prior to the heading of the past GNSS track (over "
-        "align_heading_window_s) when they disagree by more than this and 3 sigma of the track heading; 0: off")
+        0.0, ge=0, description="turn the causal prior to the heading of the past GNSS track (over "
+        "align_heading_window_s) when they disagree by more than this and 3 sigma of the difference; 0: off "
+        "(the default: the past track lags in turns, and on the demo seeds 0-2 its first trigger made a right "
+        "prior wrong every time)")
     adapt_search: bool = Field(
         True, description="model_edges: limit the along-street multi-start to 2.5 sigma of the causal prior "
         "(no multi-start below 1 m)")

@@ -266,14 +266,16 @@ def _track_heading(gnss: list[GnssFix], t0: float, t1: float, t: float) -> tuple
 
 
 def _guard_heading(T_world_body: np.ndarray, gnss: list[GnssFix], t: float, lever_arm: np.ndarray,
-                   window_s: float, guard_deg: float) -> np.ndarray:
+                   window_s: float, guard_deg: float, sigma_prior_yaw: float = 0.0) -> np.ndarray:
     """Heading guard: when the causal prior's heading disagrees with the heading of the past GNSS track by more
-    than ``guard_deg`` (and 3 sigma of that heading), turn the prior to the track's heading about the antenna.
-    Wrong map fixes can turn a filter that GNSS positions alone cannot turn back quickly."""
+    than ``guard_deg`` (and 3 sigma of the difference: the track's and the prior's yaw sigma), turn the prior
+    to the track's heading about the antenna.  Wrong map fixes can turn a filter that GNSS positions alone
+    cannot turn back quickly; but the past track lags in turns, hence off by default."""
     th = _track_heading(gnss, t - window_s, t, t)
     if th is None:
         return T_world_body
-    yaw_track, sigma = th
+    yaw_track, sigma_track = th
+    sigma = float(np.hypot(sigma_track, sigma_prior_yaw))
     R = T_world_body[:3, :3]
     yaw_prior = float(np.arctan2(R[1, 0], R[0, 0]))
     d = (yaw_track - yaw_prior + np.pi) % (2 * np.pi) - np.pi
@@ -349,7 +351,8 @@ def frame_loop(drive: Drive, frames, gnss: list[GnssFix], lod: int, cfg: Fusionl
                                               cfg.run.align_heading_window_s)
             elif cfg.run.heading_guard_deg > 0:
                 T_prior_body = _guard_heading(T_prior_body, gnss_sorted, frame.t, drive.lever_arm,
-                                              cfg.run.align_heading_window_s, cfg.run.heading_guard_deg)
+                                              cfg.run.align_heading_window_s, cfg.run.heading_guard_deg,
+                                              float(np.sqrt(max(cov_prior[2, 2], 0.0))))
             T_prior_cam = T_prior_body @ drive.T_body_cam
             matching_cfg = _search_for_prior(cfg, T_prior_body, cov_prior)
         cpath = cache / f"{frame.index:06d}.json"
