@@ -138,10 +138,11 @@ class ModelEdgesConfig(BaseModel):
         "off along its whole length): the covariance is inflated by max(1, this / sample spacing), both in px of "
         "the finest working level; calibrated on synthetic streets for NEES ~ 6")
 
-    rival_cost_ratio: float = Field(1.3, ge=1.0, description="a distinct final candidate whose cost is within "
+    rival_cost_ratio: float = Field(1.1, ge=1.0, description="a distinct final candidate whose cost is within "
                                     "this factor of the best one is a rival: the pose difference is added to "
                                     "the covariance (ambiguity made visible instead of a confident wrong fix); "
-                                    "1.3: canyon NEES mean 6.5 (LoD3) from 5 m / 5 deg priors, 1.1: 82")
+                                    "1.3: canyon NEES mean 6.5 (LoD3) from 5 m / 5 deg priors, 1.1: 82; but on the "
+                                    "causal priors of a run 1.1 fuses better (demo LoD2 batch 0.39 m vs 0.66 m)")
 
     @field_validator("edge_kinds", "coarse_edge_kinds")
     @classmethod
