@@ -135,11 +135,13 @@ def test_mapfix_model_error_per_lod():
     rng = np.random.default_rng(0)
     cfg = FusionConfig().map_fix
     fix = _mapfix(rng, lod=3)
+    e3, e2 = cfg.error_for(3), cfg.error_for(2)
+    assert e3.position_m < e2.position_m  # LoD3 is the finer model
     d = np.diag(mapfix_covariance(fix, cfg)) - np.diag(fix.cov)
-    np.testing.assert_allclose(d, np.r_[np.full(3, np.deg2rad(0.2) ** 2), np.full(3, 0.1 ** 2)])
+    np.testing.assert_allclose(d, np.r_[np.full(3, np.deg2rad(e3.rotation_deg) ** 2), np.full(3, e3.position_m ** 2)])
     fix2 = _mapfix(rng, lod=2)
     d2 = np.diag(mapfix_covariance(fix2, cfg)) - np.diag(fix2.cov)
-    np.testing.assert_allclose(d2[3:], 0.3 ** 2)
+    np.testing.assert_allclose(d2[3:], e2.position_m ** 2)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])

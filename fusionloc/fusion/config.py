@@ -85,7 +85,7 @@ class MapFixModelConfig(_Strict):
         default_factory=lambda: {
             "1": LodModelError(position_m=1.0, rotation_deg=1.0),
             "2": LodModelError(position_m=0.3, rotation_deg=0.5),
-            "3": LodModelError(position_m=0.1, rotation_deg=0.2),
+            "3": LodModelError(position_m=0.05, rotation_deg=0.1),  # demo seeds 0/1: batch NEES 2 -> 3-4
         },
         description="per LoD ('1', '2', '3'); an unknown LoD uses the LoD2 entry")
     cov_scale: float = Field(1.0, gt=0, description="multiplies MapFix.cov before the model error is added")
