@@ -22,6 +22,19 @@ def _near_binary(a: np.ndarray, tol: int = 16, frac: float = 0.97) -> bool:
     return bool(np.mean((a <= tol) | (a >= 255 - tol)) >= frac)
 
 
+def _read_pixels(path: Path) -> np.ndarray:
+    """The pixels of a mask file (a palette image as RGB); InputError naming the file if it cannot be read."""
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as im:
+            return np.asarray(im.convert("RGB") if im.mode == "P" else im)
+    except FileNotFoundError:
+        raise InputError(path, "mask file not found") from None
+    except (UnidentifiedImageError, OSError) as e:
+        raise InputError(path, f"cannot read the mask image ({e})") from None
+
+
 def read_building_mask(path: str | Path, shape: tuple[int, int] | None = None, *, tol: int = 12) -> np.ndarray:
     """(H,W) bool building mask from an image file.
 
@@ -29,18 +42,8 @@ def read_building_mask(path: str | Path, shape: tuple[int, int] | None = None, *
     - colour: the Cityscapes palette, building where every channel is within ``tol`` of (70, 70, 70);
     ``shape`` (H, W), when given, must match.  Unreadable or ambiguous files raise InputError.
     """
-    from PIL import Image, UnidentifiedImageError
-
     path = Path(path)
-    try:
-        with Image.open(path) as im:
-            if im.mode == "P":
-                im = im.convert("RGB")
-            a = np.asarray(im)
-    except FileNotFoundError:
-        raise InputError(path, "mask file not found") from None
-    except (UnidentifiedImageError, OSError) as e:
-        raise InputError(path, f"cannot read the mask image ({e})") from None
+    a = _read_pixels(path)
     if a.dtype == bool:
         m = a if a.ndim == 2 else a[..., 0]
     else:
@@ -71,19 +74,10 @@ def read_building_mask(path: str | Path, shape: tuple[int, int] | None = None, *
 def read_sky_mask(path: str | Path | None, *, tol: int = 12) -> np.ndarray | None:
     """(H,W) bool sky mask from a Cityscapes-palette mask file; None for a binary building mask (it does not
     tell sky from trees and cars) or no file.  Unreadable files raise InputError (as read_building_mask)."""
-    from PIL import Image, UnidentifiedImageError
-
     if path is None:
         return None
-    path = Path(path)
-    try:
-        with Image.open(path) as im:
-            a = np.asarray(im.convert("RGB")) if im.mode in ("P", "RGB", "RGBA") else None
-    except FileNotFoundError:
-        raise InputError(path, "mask file not found") from None
-    except (UnidentifiedImageError, OSError) as e:
-        raise InputError(path, f"cannot read the mask image ({e})") from None
-    if a is None or np.array_equal(a[..., 0], a[..., 2]):  # grey: a binary mask
+    a = _read_pixels(Path(path))
+    if a.ndim != 3 or a.shape[2] < 3 or np.array_equal(a[..., 0], a[..., 2]):  # grey: a binary mask
         return None
     d = np.abs(a[..., :3].astype(np.int16) - np.array(CITYSCAPES_SKY_RGB, np.int16))
     return np.ascontiguousarray(np.all(d <= tol, axis=2))

@@ -132,6 +132,11 @@ class RenderEdges:
         self.scale = full_width / render.hit.shape[1]
         self.n_edge_px = int((self.kind >= 0).sum())
 
+    def sets(self, coarse_kinds: tuple[str, ...]) -> tuple[ModelEdges, ModelEdges, ModelEdges]:
+        """The samples the levels use: (all kinds: the finest level, coarse_kinds: coarser levels, silhouette:
+        mask-only levels)."""
+        return self.sample(), self.sample(coarse_kinds), self.sample(("silhouette",))
+
     def sample(self, kinds: tuple[str, ...] | None = None, max_points: int | None = None) -> ModelEdges:
         """Edge samples of the given kinds (None: all), one per grid cell, at most ~max_points."""
         kind = self.kind
@@ -537,7 +542,7 @@ class ModelEdgesMatcher:
             return self._fail("too few image edges", info, t0)
 
         # ---- coarse region alignment: a start inside the edges' basin
-        T_start, render_prior = T_prior, render
+        T_start, render_prior, re_ = T_prior, render, None
         if cfg.region_search and mask is not None and vc is not None:
             t1 = time.perf_counter()
             ra = region_align(vc, full_cam, mask, sky, T_prior, sigma_m=cfg.region_sigma_m,
@@ -547,16 +552,17 @@ class ModelEdgesMatcher:
                               nonbuilding_weight=cfg.region_nonbuilding_weight)
             info.update(region_cost=ra.cost, region_cost_prior=ra.cost_prior, region_hypotheses=ra.hypotheses)
             if ra.cost < ra.cost_prior:
-                r_start = vc.render(self.render_camera(full_cam), ra.T_world_cam)
-                if RenderEdges(r_start, cfg, Wf).n_edge_px >= cfg.min_points:  # else keep the prior's view
-                    T_start, render = ra.T_world_cam, r_start
+                re_start = RenderEdges(vc.render(self.render_camera(full_cam), ra.T_world_cam), cfg, Wf)
+                if re_start.n_edge_px >= cfg.min_points:  # else keep the prior's view
+                    T_start, render, re_ = ra.T_world_cam, re_start.render, re_start
             sec["region"] = time.perf_counter() - t1
 
         # ---- model edges at the start pose
         t1 = time.perf_counter()
         coarse_kinds = tuple(k for k in cfg.coarse_edge_kinds if k in cfg.edge_kinds) or tuple(cfg.edge_kinds)
-        re_ = RenderEdges(render, cfg, Wf)
-        me_fine, me_coarse, me_sil = re_.sample(), re_.sample(coarse_kinds), re_.sample(("silhouette",))
+        if re_ is None:
+            re_ = RenderEdges(render, cfg, Wf)
+        me_fine, me_coarse, me_sil = re_.sets(coarse_kinds)
         sec["model_edges"] = time.perf_counter() - t1
         info["n_model_edge_px"] = re_.n_edge_px
         if len(me_fine.xyz) < cfg.min_points:
@@ -592,8 +598,7 @@ class ModelEdgesMatcher:
         rcam = self.render_camera(full_cam)
 
         def sets_at(T, factor):
-            re_s = RenderEdges(vc.render(rcam.scaled(factor) if factor < 1 else rcam, T), cfg, Wf)
-            return re_s.sample(), re_s.sample(coarse_kinds), re_s.sample(("silhouette",))
+            return RenderEdges(vc.render(rcam.scaled(factor) if factor < 1 else rcam, T), cfg, Wf).sets(coarse_kinds)
 
         n_renders = [0]
 
@@ -623,8 +628,7 @@ class ModelEdgesMatcher:
             # occluders that a photo has and the model lacks, the region search by buildings the model lacks)
             local = [(T_start, edges_prior)]
             if T_start is not T_prior:
-                re_p = RenderEdges(render_prior, cfg, Wf)
-                local.append((T_prior, (re_p.sample(), re_p.sample(coarse_kinds), re_p.sample(("silhouette",)))))
+                local.append((T_prior, RenderEdges(render_prior, cfg, Wf).sets(coarse_kinds)))
             for T0, sets in local:
                 tr = [(-1, T0.copy())]
                 T_l, c_l = run(T0.copy(), order[-1:], sets, tr)
@@ -674,7 +678,7 @@ class ModelEdgesMatcher:
             rr = vc.render(self.render_camera(full_cam), T)
             renders += 1
             re_ = RenderEdges(rr, cfg, Wf)
-            sets = (re_.sample(), re_.sample(coarse_kinds), re_.sample(("silhouette",)))
+            sets = re_.sets(coarse_kinds)
             me_fine = sets[0]
             sec["rerender"] = sec.get("rerender", 0.0) + time.perf_counter() - tr0
             T, cost = run(T, final_lvs, sets, self.trace)
