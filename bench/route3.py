@@ -301,6 +301,85 @@ def model_agreement(meshes: dict) -> dict | None:
             "median_offset_enu_m": np.median(delta, axis=0).tolist() if near.any() else None}
 
 
+def _image_edge_dts(frame, cam, trunc: float):
+    """Distance transforms (truncated, px) to the image's near-vertical and other Canny edges inside the
+    dilated building mask (trees, cars and the road carry edges that no LoD2 model has)."""
+    import cv2
+
+    from fusionloc.datasets.drive import read_image
+    from fusionloc.pipeline import _read_mask
+
+    g = read_image(frame.image)
+    g = cv2.cvtColor(g, cv2.COLOR_RGB2GRAY) if g.ndim == 3 else g
+    g = cv2.resize(g, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
+    m = _read_mask(frame.mask)
+    m = (np.ones(g.shape, bool) if m is None else
+         cv2.resize(m.astype(np.uint8), (cam.width, cam.height), interpolation=cv2.INTER_NEAREST) > 0)
+    m = cv2.dilate(m.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
+    e = (cv2.Canny(cv2.GaussianBlur(g, (3, 3), 0), 40, 120) > 0) & m
+    gx = cv2.Sobel(g.astype(np.float32), cv2.CV_32F, 1, 0)
+    gy = cv2.Sobel(g.astype(np.float32), cv2.CV_32F, 0, 1)
+    vert = np.abs(gx) > 2.5 * np.abs(gy)
+    return [np.minimum(cv2.distanceTransform((~sel).astype(np.uint8), cv2.DIST_L2, 5), trunc)
+            for sel in (e & vert, e & ~vert)]
+
+
+def edge_offset_scan(drive, vc, T_body_cam, axis: int, shifts: np.ndarray, scale: float = 0.25,
+                     frames=None, trunc: float = 8.0, max_du: int = 40, max_dv: int = 24) -> dict:
+    """Where along one body axis (0 along the track, 1 left, 2 up) do the model's edges fit the image's best?
+
+    An independent check of the matcher's along-track offset: the camera is moved from the reference camera
+    ``shift`` metres along the body axis (orientation as mounted), the model rendered there, and its edge
+    pixels scored by the mean truncated distance to the image's edges of the same orientation class, minimised
+    over an image shift (du, dv) that absorbs a small yaw/pitch error.  Along the track only the near-vertical
+    edges (building corners, junctions, roof steps) count: they move apart from the vanishing point as the
+    camera advances, while the long horizontal facade lines barely change.  The per-frame profiles are
+    normalised to their minimum and averaged; a constant offset of every frame (lever arm, time offset) shows as
+    the minimum of the mean profile (sub-step by a parabola), the matcher's random drift does not."""
+    from fusionloc.matching.model_edges import _edge_normal_angle
+    from fusionloc.render.images import edge_image
+
+    cam = drive.camera.scaled(scale)
+    frames = range(len(drive.frames)) if frames is None else frames
+    dus = np.arange(-max_du, max_du + 1)
+    dvs = np.array([0]) if axis == 0 else np.arange(-max_dv, max_dv + 1, 2)
+    pad = max(max_du, max_dv) + 1
+    prof, per = [], []
+    for k in frames:
+        dts = [np.pad(d, pad, constant_values=trunc) for d in _image_edge_dts(drive.frames[k], cam, trunc)]
+        Tb = drive.reference.poses[k]
+        c = np.full(len(shifts), np.nan)
+        for i, s in enumerate(shifts):
+            T = Tb.copy()
+            T[:3, 3] += s * Tb[:3, axis]
+            e = edge_image(vc.render(cam, T @ T_body_cam))
+            th = _edge_normal_angle(e)
+            vert = e & ((th < np.radians(15)) | (th > np.radians(165)))
+            sets = [np.nonzero(vert)] if axis == 0 else [np.nonzero(vert), np.nonzero(e & ~vert)]
+            n = sum(len(v) for v, _ in sets)
+            if n < 20:
+                continue
+            best = np.inf
+            for dv in dvs:
+                for du in dus:
+                    tot = sum(dt[v + dv + pad, u + du + pad].sum() for dt, (v, u) in zip(dts, sets))
+                    best = min(best, tot / n)
+            c[i] = best
+        prof.append(c - np.nanmin(c))
+        per.append(float(shifts[np.nanargmin(c)]))
+    mean = np.nanmean(np.array(prof), axis=0)
+    i = int(np.nanargmin(mean))
+    s_min = float(shifts[i])
+    if 0 < i < len(shifts) - 1 and np.all(np.isfinite(mean[i - 1:i + 2])):
+        a, b, cc = mean[i - 1:i + 2]
+        den = a - 2 * b + cc
+        if den > 0:
+            s_min += 0.5 * (a - cc) / den * float(shifts[1] - shifts[0])
+    return {"axis": ["along", "left", "up"][axis], "shifts_m": shifts.tolist(), "scale": scale,
+            "frames": list(frames), "best_per_frame_m": per, "mean_profile": mean.tolist(), "best_m": s_min,
+            "best_per_frame_median_m": float(np.median(per))}
+
+
 # ----------------------------------------------------------------------------------------------- tables
 def _f(x, fmt="{:.2f}"):
     return "—" if x is None else fmt.format(x)
@@ -414,6 +493,10 @@ def main(argv=None) -> dict:
     ap.add_argument("--reuse", type=Path, default=None, help="a JSON of an earlier run: take its per-frame records "
                     "(same model/prior/method) instead of running the frontend again (fusion settings only)")
     ap.add_argument("--diagnose", action="store_true", help="OBJ quantisation and OBJ vs CityGML offsets")
+    ap.add_argument("--scan", default="", help="edge-offset scans (edge_offset_scan) along these body axes of the "
+                    "reference camera, e.g. 'along,left': where the model's edges fit the image's best, "
+                    "independent of the matcher; with --methods '' only the scans run")
+    ap.add_argument("--scan-range", default="-7,3,0.25", help="scan shifts 'FROM,TO,STEP' (m)")
     ap.add_argument("--json", type=Path, default=None)
     a = ap.parse_args(argv)
 
@@ -446,6 +529,29 @@ def main(argv=None) -> dict:
     if a.diagnose:
         res["obj_quantisation"] = obj_quantisation(drive.model_path(2))
         res["model_agreement"] = model_agreement(meshes)
+    if a.scan:
+        lo, hi, st = (float(x) for x in a.scan_range.split(","))
+        shifts = np.round(np.arange(lo, hi + st / 2, st), 6)
+        res["offset_scan"] = {}
+        for model, mesh in meshes.items():
+            vc = VirtualCamera(mesh)
+            res["offset_scan"][model] = {}
+            for ax in [x for x in a.scan.split(",") if x]:
+                t0 = time.process_time()
+                sc = edge_offset_scan(drive, vc, drive.T_body_cam, ["along", "left", "up"].index(ax), shifts,
+                                      frames=range(len(frames)))
+                sc["cpu_s"] = time.process_time() - t0
+                res["offset_scan"][model][ax] = sc
+                print(f"# scan {model} {ax}: mean-profile minimum {sc['best_m']:+.2f} m, per-frame median "
+                      f"{sc['best_per_frame_median_m']:+.2f} m, per frame {sc['best_per_frame_m']} "
+                      f"({sc['cpu_s']:.0f} CPU s)", file=sys.stderr)
+        if not methods:
+            if a.json:
+                from fusionloc.pipeline import _jsonable
+
+                a.json.parent.mkdir(parents=True, exist_ok=True)
+                a.json.write_text(json.dumps(_jsonable(res), indent=1))
+            return res
     old = json.loads(a.reuse.read_text())["records"] if a.reuse else {}
     prior_modes = [p for p in a.priors.split(",") if p]
     if a.calibrate and prior_modes[0] != "given":
