@@ -263,3 +263,30 @@ def test_gnss_bias_state_carries_over_a_stretch_without_map_fixes():
             nees[on].append(np.mean(e["nees6"][late]))
     assert np.mean(h[True]) < 0.9 * np.mean(h[False]), h
     assert np.mean(nees[True]) < np.mean(nees[False]), nees
+
+
+def test_isam2_final_is_the_batch_smoother():
+    """iSAM2 reporting every state at the end of the drive solves the batch smoother's graph (same GNSS
+    bias states in both): the same trajectory to within millimetres, also when a lag is configured (it
+    must not marginalise what 'final' reports).  iSAM2 starts a few frames in, from its causal
+    initialiser's prior rather than the batch's weak anchor, so the first frames are left out."""
+    d = simulate_drive(frames=40, seed=3, lod=2)
+    cfg = FusionConfig(gnss={"bias": {"estimators": ["isam2", "batch"]}}, lm={"variance_components": 0},
+                       isam2={"report": "final", "lag_s": 2.0})
+    b = run_estimator("batch", d.frame_times, d.gnss, d.map_fixes, d.T_body_cam, d.lever_arm, cfg)
+    i = run_estimator("isam2", d.frame_times, d.gnss, d.map_fixes, d.T_body_cam, d.lever_arm, cfg)
+    late = slice(10, None)
+    assert np.abs(b.poses[late, :3, 3] - i.poses[late, :3, 3]).max() < 0.005
+    np.testing.assert_allclose(np.sqrt(i.cov[late, 3, 3]), np.sqrt(b.cov[late, 3, 3]), rtol=0.05)
+
+
+def test_batch_preset_uses_the_default_kernels():
+    """configs/estimators/batch.toml spells out the kernels: they must be the defaults (a kernel given
+    without its parameter would silently fall back to Huber's 1.345)."""
+    from pathlib import Path
+
+    from fusionloc.config import load_config
+
+    preset = load_config(Path(__file__).parents[1] / "configs" / "estimators" / "batch.toml").fusion
+    default = FusionConfig()
+    assert preset.gnss.robust == default.gnss.robust and preset.map_fix.robust == default.map_fix.robust

@@ -135,7 +135,7 @@ class Isam2Config(_Strict):
         "lagged", description="which estimate of each state is reported: 'lagged', as it leaves the lag window "
         "(the fixed-lag smoother: measurements up to lag_s after it; without a lag, as 'final'); 'causal', "
         "right after its own measurements (the filtering estimate, as the EKF's); 'final', at the end of the "
-        "drive")
+        "drive (every state is kept: lag_s is not applied, and iSAM2 then solves the batch smoother's graph)")
 
 
 class LmConfig(_Strict):

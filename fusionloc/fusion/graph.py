@@ -213,7 +213,8 @@ def solve_isam2(tl: Timeline, T_body_cam: np.ndarray, cfg: FusionConfig, causal_
                                              for m in ms)
     report = cfg.isam2.report
     lag = cfg.isam2.lag_s
-    lagged = lag is not None and not calib
+    # 'final' needs every state at the end of the drive, so nothing may be marginalised on the way
+    lagged = lag is not None and not calib and report != "final"
     if report == "lagged" and not lagged:
         report = "final"  # the whole drive stays in the smoother: the lag is the drive
     isam = gtsam.IncrementalFixedLagSmoother(lag, params) if lagged else gtsam.ISAM2(params)
