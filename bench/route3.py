@@ -271,6 +271,36 @@ def cross_validated_errors(records: list[dict], T_true: np.ndarray) -> dict:
             "pos_error": [None if not np.isfinite(x) else float(x) for x in pos]}
 
 
+def graph_mount_calibration(drive, times, gnss, fixes, fusion_cfg, sigma_m: float, sigma_deg: float) -> dict:
+    """The graph's mount self-calibration (``fusionloc.fusion.calibrate_mount``: one T_body_cam shared by every
+    map-fix factor, batch smoother) over all frames, with a loose prior (sigma_m, sigma_deg) on the README mount
+    so that the data, not the prior, decide.  Returns the estimate as a change of the README mount: camera
+    position in the body frame (x fwd, y left, z up) and the rotation (camera-frame rotation vector, and the
+    optical axis' elevation / azimuth change), with 1-sigma from the marginal covariance."""
+    from fusionloc.fusion import calibrate_mount
+
+    cfg = fusion_cfg.model_copy(update={"mount_prior_sigma_m": sigma_m, "mount_prior_sigma_deg": sigma_deg})
+    T0 = drive.T_body_cam
+    T, cov = calibrate_mount(times, gnss, fixes, T0, drive.lever_arm, cfg)
+    dR = T0[:3, :3].T @ T[:3, :3]
+    sig = np.sqrt(np.clip(np.diag(cov), 0, None)) if cov is not None else np.full(6, np.nan)
+
+    def elev_az(R):
+        z = R[:, 2]
+        return np.degrees(np.arcsin(z[2])), np.degrees(np.arctan2(z[1], z[0]))
+
+    e0, a0 = elev_az(T0[:3, :3])
+    e1, a1 = elev_az(T[:3, :3])
+    return {"prior_sigma_m": sigma_m, "prior_sigma_deg": sigma_deg, "n_fixes": len(fixes),
+            "T_body_cam": T, "translation_body_m": T[:3, 3], "readme_translation_body_m": T0[:3, 3],
+            "translation_change_body_m": T[:3, 3] - T0[:3, 3],
+            # the covariance's translation block is in camera axes (right perturbation): rotate its sigmas
+            "translation_sigma_body_m": np.sqrt(np.diag(T[:3, :3] @ np.diag(sig[3:] ** 2) @ T[:3, :3].T)),
+            "rotation_change_cam_deg": np.degrees(Rotation.from_matrix(dR).as_rotvec()),
+            "rotation_sigma_cam_deg": np.degrees(sig[:3]),
+            "optical_axis_elevation_deg": [e0, e1], "optical_axis_azimuth_deg": [a0, a1]}
+
+
 # ----------------------------------------------------------------------------------------------- diagnostics
 def obj_quantisation(path: Path) -> dict:
     """Spacing of the OBJ's absolute vertex coordinates (float32 at UTM magnitudes: 0.5 m in northing)."""
@@ -365,9 +395,10 @@ def edge_offset_scan(drive, vc, T_body_cam, axis: int, shifts: np.ndarray, scale
                     tot = sum(dt[v + dv + pad, u + du + pad].sum() for dt, (v, u) in zip(dts, sets))
                     best = min(best, tot / n)
             c[i] = best
-        prof.append(c - np.nanmin(c))
+        prof.append(c)
         per.append(float(shifts[np.nanargmin(c)]))
-    mean = np.nanmean(np.array(prof), axis=0)
+    raw = np.array(prof)
+    mean = np.nanmean(raw - np.nanmin(raw, axis=1, keepdims=True), axis=0)
     i = int(np.nanargmin(mean))
     s_min = float(shifts[i])
     if 0 < i < len(shifts) - 1 and np.all(np.isfinite(mean[i - 1:i + 2])):
@@ -377,7 +408,9 @@ def edge_offset_scan(drive, vc, T_body_cam, axis: int, shifts: np.ndarray, scale
             s_min += 0.5 * (a - cc) / den * float(shifts[1] - shifts[0])
     return {"axis": ["along", "left", "up"][axis], "shifts_m": shifts.tolist(), "scale": scale,
             "frames": list(frames), "best_per_frame_m": per, "mean_profile": mean.tolist(), "best_m": s_min,
-            "best_per_frame_median_m": float(np.median(per))}
+            "best_per_frame_median_m": float(np.median(per)),
+            # absolute fit (mean edge distance, px at the scan's scale) at the best shift, for comparing cameras
+            "raw_mean_profile": np.nanmean(raw, axis=0).tolist(), "raw_min_mean_px": float(np.nanmin(raw, axis=1).mean())}
 
 
 # ----------------------------------------------------------------------------------------------- tables
@@ -496,6 +529,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--scan", default="", help="edge-offset scans (edge_offset_scan) along these body axes of the "
                     "reference camera, e.g. 'along,left': where the model's edges fit the image's best, "
                     "independent of the matcher; with --methods '' only the scans run")
+    ap.add_argument("--self-calibrate", default=None, metavar="M,DEG", help="the graph's mount self-calibration "
+                    "(one T_body_cam for all frames) from the best matcher's fixes with the GNSS as given, prior "
+                    "sigmas M metres and DEG degrees on the README mount (e.g. 5,5)")
     ap.add_argument("--scan-range", default="-7,3,0.25", help="scan shifts 'FROM,TO,STEP' (m)")
     ap.add_argument("--json", type=Path, default=None)
     a = ap.parse_args(argv)
@@ -600,6 +636,17 @@ def main(argv=None) -> dict:
                     "T_body_cam": T_bc}
                 res["single_cv"][key] = {m: cross_validated_errors(res["records"][key][m], T_true)
                                          for m in methods}
+            if a.self_calibrate and prior == "given":
+                sm, sd = (float(x) for x in a.self_calibrate.split(","))
+                sc = graph_mount_calibration(drive, times, gnss, fixes_from(res["records"][key][best], best),
+                                             cfg_given.fusion, sm, sd)
+                res.setdefault("self_calibration", {})[model] = sc
+                print(f"# graph mount self-calibration {model} ({best}, prior {sm} m / {sd} deg): camera in body "
+                      f"{np.round(sc['translation_body_m'], 2).tolist()} m (README "
+                      f"{np.round(sc['readme_translation_body_m'], 2).tolist()}, +-"
+                      f"{np.round(sc['translation_sigma_body_m'], 2).tolist()}), rotation change (camera) "
+                      f"{np.round(sc['rotation_change_cam_deg'], 2).tolist()} deg, optical axis elevation "
+                      f"{np.round(sc['optical_axis_elevation_deg'], 2).tolist()} deg", file=sys.stderr)
             res["fused"][key] = fuse(drive, times, gnss, fixes_from(res["records"][key][best], best, a.forward_sigma),
                                      cfg.run.estimators, cfg_given if prior != "degraded" else cfg,
                                      T_body_cam=T_bc)
