@@ -235,11 +235,15 @@ def test_basin_hops_are_counted_and_can_be_switched_off(scene):
     cam = camera(320, 267)
     T, img, mask = _frame(scene, cam, 30.0, seed=1)
     Tp = T @ se3_exp(np.r_[np.deg2rad([0.3, -0.3, 0.2]), 0.3, 0.1, -0.4])
-    on = ModelEdgesMatcher(ModelEdgesConfig(search_m=0)).match(img, mask, scene[3].render(cam, Tp), scene[3])
-    off = ModelEdgesMatcher(ModelEdgesConfig(search_m=0, hop_m=0)).match(img, mask, scene[3].render(cam, Tp),
-                                                                          scene[3])
+    # hops and the along-street multi-start are the search without a region search (which the mask enables)
+    on = ModelEdgesMatcher(ModelEdgesConfig(search_m=0, region_search=False)).match(
+        img, mask, scene[3].render(cam, Tp), scene[3])
+    off = ModelEdgesMatcher(ModelEdgesConfig(search_m=0, hop_m=0, region_search=False)).match(
+        img, mask, scene[3].render(cam, Tp), scene[3])
     assert on.info["hops"] >= 6 and off.info["hops"] == 0
     assert on.T_world_cam is not None and pose_error(on.T_world_cam, T)[0] < 0.3
+    regional = ModelEdgesMatcher(ModelEdgesConfig()).match(img, mask, scene[3].render(cam, Tp), scene[3])
+    assert regional.info["hops"] == 0 and regional.info["starts"] == 1
 
 
 def test_region_alignment_recovers_a_pose_from_the_segmentation(scene):

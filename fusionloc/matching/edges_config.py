@@ -32,8 +32,12 @@ class ModelEdgesConfig(BaseModel):
     region_sigma_m: float = Field(5.0, gt=0, description="spread of the region search in position (per axis)")
     region_sigma_deg: float = Field(5.0, gt=0, description="... and in orientation (per axis)")
     region_width: int = Field(64, ge=16, le=400, description="width of the small images the search casts")
-    region_samples: int = Field(96, ge=8, description="poses per search iteration")
-    region_iterations: int = Field(12, ge=1, description="search iterations")
+    region_samples: int = Field(64, ge=8, description="poses per search iteration")
+    region_elites: int = Field(12, ge=7, description="best poses of an iteration the next one is fitted to "
+                               "(mean and full covariance)")
+    region_smoothing: float = Field(0.7, gt=0, le=1, description="weight of the new fit against the previous "
+                                    "one (1 = none; lower keeps the spread from collapsing too early)")
+    region_iterations: int = Field(16, ge=1, description="search iterations")
     region_occluder_weight: float = Field(0.1, ge=0, le=1, description="cost of the model covering a pixel "
                                           "that is neither building nor sky (trees, cars: occluders), relative "
                                           "to covering sky or missing a building pixel")
@@ -55,10 +59,14 @@ class ModelEdgesConfig(BaseModel):
                                   "only the mask's outline as image edges when a mask is given (clean, wide basin)")
     occlusion_gate: bool = Field(True, description="model samples other than the silhouette that project "
                                  "outside the (dilated) building mask are occluded in the photo: outliers")
-    occlusion_gate_silhouette: bool = Field(False, description="gate silhouette samples too (where the "
-                                            "photo shows a textured non-building, with sky_std_max > 0)")
+    occlusion_gate_silhouette: bool = Field(True, description="gate silhouette samples too (where the "
+                                            "photo shows neither building nor sky: a car hiding the facade's "
+                                            "foot; needs a sky mask or sky_std_max > 0)")
     occlusion_dilate_px: int = Field(2, ge=0, description="dilation of the mask for the occlusion gate (px of "
                                      "each pyramid level)")
+    use_sky_mask: bool = Field(True, description="with a sky mask (Cityscapes), the building mask's outline "
+                               "counts as an edge only against the sky, and model samples may project onto "
+                               "building or sky only (cars, trees, poles hide the model's edges behind them)")
     sky_std_max: float = Field(0.0, ge=0, description="non-building pixels whose 7x7 grey std is below this "
                                "are open background (sky): only the mask's outline against them counts as an "
                                "edge, and any model sample may project there; textured non-building pixels "
@@ -98,6 +106,10 @@ class ModelEdgesConfig(BaseModel):
     search_steps: int = Field(2, ge=0, le=4, description="shifts per side (1: -s, 0, s; 2: -s, -s/2, 0, s/2, s)")
     search_lateral: bool = Field(False, description="shift sideways too (a grid of starts; sideways is usually "
                                  "well constrained by the facades and the mask)")
+    search_after_region: bool = Field(False, description="run the multi-start and the basin hopping after "
+                                      "the region search too (canyon LoD3 from 5 m / 5 deg priors: 0.36 m "
+                                      "median with them, 0.26 m without: the region search's pose is inside "
+                                      "the basin, the extra starts only add wrong minima)")
     start_renders: bool = Field(True, description="render the model at every start (half width) and at "
                                 "every survivor before the finest level (full width): edge samples seen from "
                                 "the pose being tried, and finest costs that compare like with like")

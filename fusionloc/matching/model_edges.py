@@ -187,7 +187,10 @@ class EdgeLevel:
 
 
 def _image_edge_level(grey: np.ndarray, mask: np.ndarray | None, camera: CameraModel, cfg: ModelEdgesConfig,
-                      mask_only: bool) -> EdgeLevel:
+                      mask_only: bool, sky_mask: np.ndarray | None = None) -> EdgeLevel:
+    """The edges and distance transforms of one pyramid level.  sky_mask: the segmentation's sky (a
+    Cityscapes mask), which says where the building mask's outline is a true building outline; without it
+    the sky is guessed from smooth non-building pixels (sky_std_max > 0) or not used."""
     g = grey
     if cfg.clahe_clip > 0:  # local contrast: windows in a shaded facade are as visible as in a sunlit one
         tiles = max(2, int(round(g.shape[1] / 80)))
@@ -205,7 +208,9 @@ def _image_edge_level(grey: np.ndarray, mask: np.ndarray | None, camera: CameraM
         edges = mag > cfg.gradient_threshold
     theta = np.arctan2(gy, gx)
     sky = None
-    if mask is not None and cfg.sky_std_max > 0:
+    if mask is not None and sky_mask is not None:
+        sky = cv2.dilate(sky_mask.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    elif mask is not None and cfg.sky_std_max > 0:
         # smooth non-building pixels (sky, also plain road): where the mask's outline is a true building
         # outline; trees, cars and poles in front of a facade are textured and make false outlines
         # (statistics over the non-building pixels of each window only: the facade must not count)
@@ -531,11 +536,13 @@ class ModelEdgesMatcher:
             if cam_l.width < 32:
                 break
             g = cv2.resize(grey_full, (cam_l.width, cam_l.height), interpolation=cv2.INTER_AREA)
-            m = None
+            m = s_l = None
             if mask is not None:
                 m = cv2.resize(mask.astype(np.uint8), (cam_l.width, cam_l.height), interpolation=cv2.INTER_NEAREST) > 0
+            if sky is not None and cfg.use_sky_mask:
+                s_l = cv2.resize(sky.astype(np.uint8), (cam_l.width, cam_l.height), interpolation=cv2.INTER_NEAREST) > 0
             mask_only = mask is not None and lv >= L - cfg.mask_only_levels and lv > 0
-            levels.append(_image_edge_level(g, m, cam_l, cfg, mask_only))
+            levels.append(_image_edge_level(g, m, cam_l, cfg, mask_only, s_l))
         sec["image_edges"] = time.perf_counter() - t0
         info["n_image_edge_px"] = int(levels[0].n_edge_px)
         if levels[0].n_edge_px < cfg.min_image_edge_px:
@@ -543,11 +550,13 @@ class ModelEdgesMatcher:
 
         # ---- coarse region alignment: a start inside the edges' basin
         T_start, render_prior, re_ = T_prior, render, None
-        if cfg.region_search and mask is not None and vc is not None:
+        region_ran = cfg.region_search and mask is not None and vc is not None
+        if region_ran:
             t1 = time.perf_counter()
             ra = region_align(vc, full_cam, mask, sky, T_prior, sigma_m=cfg.region_sigma_m,
                               sigma_deg=cfg.region_sigma_deg, widths=(cfg.region_width,),
                               samples=cfg.region_samples, iterations=(cfg.region_iterations,),
+                              elites=min(cfg.region_elites, cfg.region_samples), smoothing=cfg.region_smoothing,
                               occluder_weight=cfg.region_occluder_weight,
                               nonbuilding_weight=cfg.region_nonbuilding_weight)
             info.update(region_cost=ra.cost, region_cost_prior=ra.cost_prior, region_hypotheses=ra.hypotheses)
@@ -590,7 +599,10 @@ class ModelEdgesMatcher:
                     trace.append((lv, T.copy()))
             return T, cost
 
-        starts = self._starts(T_start)
+        # the region search's pose is inside the edges' basin: the along-street multi-start and the basin
+        # hopping are the search without it (no segmentation), unless asked for
+        wide = not region_ran or cfg.search_after_region
+        starts = self._starts(T_start) if wide else [T_start]
         # each start sees the model from its own pose: with start_renders its edge samples come from a render
         # there (what is visible from 4 m further down the street differs), and the survivors are rendered
         # afresh at full width before the finest level, so that their finest costs compare like with like
@@ -641,7 +653,7 @@ class ModelEdgesMatcher:
         # basin hopping on the finest level: restarts shifted along the camera axes from the best pose; a
         # lower cost wins (the cost tells the right pose from clutter minima better than the coarse levels)
         n_hops = 0
-        for _ in range(cfg.hop_rounds if cfg.hop_m > 0 else 0):
+        for _ in range(cfg.hop_rounds if cfg.hop_m > 0 and wide else 0):
             improved = False
             for ax in range(3):
                 for sgn in (-1.0, 1.0):

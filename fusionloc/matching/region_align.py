@@ -64,9 +64,10 @@ def region_costs(scene, rays_cam: np.ndarray, R_world_cam: np.ndarray, t_world_c
 
 
 def region_align(vc, camera: CameraModel, building: np.ndarray, sky: np.ndarray | None, T_prior: np.ndarray, *,
-                 sigma_m: float, sigma_deg: float, widths: tuple[int, ...] = (64,), samples: int = 96,
-                 elites: int = 10, iterations: tuple[int, ...] = (12,), occluder_weight: float = 0.1,
-                 nonbuilding_weight: float = 0.5, polish_rounds: int = 10, seed: int = 0) -> RegionAlignment:
+                 sigma_m: float, sigma_deg: float, widths: tuple[int, ...] = (64,), samples: int = 64,
+                 elites: int = 12, iterations: tuple[int, ...] = (16,), occluder_weight: float = 0.1,
+                 nonbuilding_weight: float = 0.5, polish_rounds: int = 10, seed: int = 0,
+                 smoothing: float = 0.7) -> RegionAlignment:
     """Cross-entropy search of the pose around ``T_prior`` (rotation: right perturbation in the camera frame,
     spread sigma_deg; position: world axes, spread sigma_m) minimising ``region_costs``, coarse to fine: a
     wide search in a tiny image, then a narrower one at the next width (one pixel of the tiny image is about
@@ -74,7 +75,7 @@ def region_align(vc, camera: CameraModel, building: np.ndarray, sky: np.ndarray 
     rng = np.random.default_rng(seed)
     R0, t0 = T_prior[:3, :3], T_prior[:3, 3]
     mu = np.zeros(6)
-    sd = np.r_[np.full(3, np.deg2rad(sigma_deg)), np.full(3, sigma_m)]
+    C = np.diag(np.r_[np.full(3, np.deg2rad(sigma_deg)), np.full(3, sigma_m)] ** 2)
     floor = np.r_[np.full(3, np.deg2rad(0.05)), np.full(3, 0.02)]
     best_x, c_prior, n = np.zeros(6), np.nan, 0
     best_c = np.inf
@@ -87,9 +88,9 @@ def region_align(vc, camera: CameraModel, building: np.ndarray, sky: np.ndarray 
         best_c = np.inf  # costs of different widths are not comparable
         if level:  # restart around the best pose with the spread the coarser width can resolve
             mu = best_x.copy()
-            sd = np.maximum(sd, np.r_[np.full(3, np.deg2rad(1.0)), np.full(3, 0.5)])
+            C = C + np.diag(np.r_[np.full(3, np.deg2rad(1.0)), np.full(3, 0.5)] ** 2)
         for it in range(n_it):
-            X = mu + sd * rng.standard_normal((samples, 6))
+            X = mu + rng.standard_normal((samples, 6)) @ np.linalg.cholesky(C).T
             X[0] = best_x  # the best so far (at first: the prior itself) stays in the race
             R = R0[None] @ _rotations(X[:, :3])
             c = region_costs(vc.scene, rays, R, t0[None] + X[:, 3:], b, s, occluder_weight, nonbuilding_weight)
@@ -99,8 +100,11 @@ def region_align(vc, camera: CameraModel, building: np.ndarray, sky: np.ndarray 
             order = np.argsort(c, kind="stable")
             if c[order[0]] < best_c:
                 best_c, best_x = float(c[order[0]]), X[order[0]].copy()
+            # refit a full covariance to the elites (a sideways shift and a turn trade off against each other:
+            # independent axes stall along such coupled directions), smoothed against premature collapse
             E = X[order[:elites]]
-            mu, sd = E.mean(axis=0), np.maximum(E.std(axis=0), floor)
+            mu = smoothing * E.mean(axis=0) + (1 - smoothing) * mu
+            C = smoothing * (np.cov(E, rowvar=False) + np.diag(floor**2)) + (1 - smoothing) * C
         # polish: a pattern search (each coordinate +-step, all in one batch; halve the step when nothing
         # improves); the cross-entropy samples stop short of the minimum along the coupled directions
         step = np.r_[np.full(3, np.deg2rad(1.0)), np.full(3, 0.4)]
