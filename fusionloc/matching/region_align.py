@@ -54,8 +54,9 @@ def region_costs(scene, rays_cam: np.ndarray, R_world_cam: np.ndarray, t_world_c
     buf = np.empty((K, P, 6), np.float32)
     buf[..., 3:] = np.matmul(rays_cam[None], R_world_cam.transpose(0, 2, 1).astype(np.float32))
     buf[..., :3] = t_world_cam[:, None, :].astype(np.float32)
-    out = scene.cast_rays(o3d.core.Tensor.from_numpy(buf.reshape(-1, 6)))
-    hit = (out["primitive_ids"].numpy().view(np.int32).reshape(K, P) >= 0).astype(np.float32)
+    # any-hit queries: only whether the model covers a pixel matters (about twice as fast as cast_rays)
+    hit = scene.test_occlusions(o3d.core.Tensor.from_numpy(buf.reshape(-1, 6))).numpy().reshape(K, P)
+    hit = hit.astype(np.float32)
     missed = (1.0 - hit) @ building
     if sky is None:
         return missed + nonbuilding_weight * (hit @ (1.0 - building))
@@ -73,6 +74,7 @@ def region_align(vc, camera: CameraModel, building: np.ndarray, sky: np.ndarray 
     wide search in a tiny image, then a narrower one at the next width (one pixel of the tiny image is about
     a degree).  Deterministic."""
     rng = np.random.default_rng(seed)
+    elites = max(2, min(elites, samples))  # a covariance needs two
     R0, t0 = T_prior[:3, :3], T_prior[:3, 3]
     mu = np.zeros(6)
     C = np.diag(np.r_[np.full(3, np.deg2rad(sigma_deg)), np.full(3, sigma_m)] ** 2)
