@@ -532,6 +532,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--self-calibrate", default=None, metavar="M,DEG", help="the graph's mount self-calibration "
                     "(one T_body_cam for all frames) from the best matcher's fixes with the GNSS as given, prior "
                     "sigmas M metres and DEG degrees on the README mount (e.g. 5,5)")
+    ap.add_argument("--pitch-correction", type=float, default=None, help="the adapter's optical-axis pitch "
+                    "correction in degrees (default: the measured PITCH_CORRECTION_DEG; 0 = the mount angles alone)")
     ap.add_argument("--scan-range", default="-7,3,0.25", help="scan shifts 'FROM,TO,STEP' (m)")
     ap.add_argument("--json", type=Path, default=None)
     a = ap.parse_args(argv)
@@ -548,7 +550,8 @@ def main(argv=None) -> dict:
     if a.gnss_floor_given is not None:
         cfg_given = cfg.model_copy(deep=True)
         cfg_given.fusion.gnss.sigma_floor_m = a.gnss_floor_given
-    drive = route3_drive(a.route3, a.work)
+    drive = (route3_drive(a.route3, a.work) if a.pitch_correction is None else
+             route3_drive(a.route3, a.work, pitch_correction_deg=a.pitch_correction))
     frames = drive.frames[: a.frames] if a.frames else drive.frames
     times = np.array([f.t for f in frames])
     T_true = _ref_at(drive, times) @ drive.T_body_cam

@@ -65,12 +65,15 @@ def test_adapter_writes_a_loadable_drive_in_time_order(drive, route3):
     assert np.all(np.abs(heading + 20.5) < 3.5)
     step = np.linalg.norm(np.diff(enh[:, :2], axis=0), axis=1)
     assert 3.4 < step.min() and step.max() < 5.0
-    # camera: c = 0.0082198514 m / 3.45 um, looking forward and about 11 degrees down
+    # camera: c = 0.0082198514 m / 3.45 um, looking forward and about 10 degrees down (the mount angles say
+    # 11.2 deg, the street's vanishing point 1.05 deg less)
     assert d.camera.fx == pytest.approx(2382.57, abs=0.01) and (d.camera.width, d.camera.height) == (2464, 2056)
     R = d.T_body_cam[:3, :3]
     assert np.allclose(R @ R.T, np.eye(3), atol=1e-9) and np.linalg.det(R) == pytest.approx(1.0)
     axis = R[:, 2]
-    assert axis[0] > 0.95 and np.degrees(np.arcsin(-axis[2])) == pytest.approx(11.2, abs=0.3)
+    assert axis[0] > 0.95 and np.degrees(np.arcsin(-axis[2])) == pytest.approx(11.2 - 1.05, abs=0.3)
+    axis0 = mount_rotation("x_back", pitch_correction_deg=0.0)[:, 2]
+    assert np.degrees(np.arcsin(-axis0[2])) == pytest.approx(11.2, abs=0.3)
     assert -R[2, 1] > 0.95  # image up is world up
     assert np.allclose(d.T_body_cam[:3, 3], [2.3104, -0.7484, 0.1080])
 
@@ -125,6 +128,55 @@ def test_mount_convention_matches_the_building_masks(drive, vc):
     assert best.min() > 0.6 and best.mean() > 0.72, ious
     for other in ("literal", "frd_photogrammetric"):
         assert best.mean() > np.mean(ious[other]) + 0.05, ious
+
+
+def test_gnss_rows_are_the_trajectory_at_the_file_name_times(route3):
+    """Row k is the GNSS/INS position at image k's time tag, to the millisecond: the tags alternate 0.501 / 0.499 s
+    apart, and the speed from the rows' steps is smoothest with exactly these intervals (an offset or misread
+    fraction of the time tags would show here; a constant offset of all tags cannot)."""
+    from fusionloc.datasets.route3 import read_route3
+
+    src = read_route3(route3)
+    t, p = src["t"], src["enh"]
+    dt = np.diff(t)
+    assert np.allclose(dt[0::2], 0.501, atol=1e-6) and np.allclose(dt[1::2], 0.499, atol=1e-6)
+    step = np.linalg.norm(np.diff(p, axis=0), axis=1)
+
+    def roughness(intervals):
+        return float(np.sqrt(np.mean(np.diff(step / intervals, 2) ** 2)))
+
+    tags, uniform, reversed_ = roughness(dt), roughness(np.full_like(dt, 0.5)), roughness(1.0 - dt)
+    # measured: 0.039, 0.082, 0.148 m/s
+    assert tags < 0.6 * uniform and uniform < reversed_, (tags, uniform, reversed_)
+    # GPS seconds of week: day 3 (Wednesday), 10:23 GPS, as the name's date 031121 (Wed 3 Nov 2021) says
+    assert int(t[0] // 86400) == 3 and 10 * 3600 < t[0] % 86400 < 11 * 3600
+
+
+def test_street_vanishing_point_sits_where_the_mount_puts_it(drive):
+    """The street's vanishing point (image lines only: no model, no matcher) is where the adapter's mount puts
+    the driving direction; the mount angles alone put it ~44 px (1.05 deg) too high (measured on 16 frames)."""
+    import cv2
+
+    from fusionloc.datasets.route3 import street_vanishing_point
+
+    cam = drive.camera
+    off, off0 = [], []
+    R0 = mount_rotation("x_back", pitch_correction_deg=0.0)
+    for k in (1, 5, 9, 12):  # the road curves after frame 13
+        g = cv2.cvtColor(cv2.imread(str(drive.frames[k].image)), cv2.COLOR_BGR2GRAY)
+        Tb = drive.reference.poses[k]
+        pred = []
+        for R in (drive.T_body_cam[:3, :3], R0):
+            x = cam.K @ (R.T @ np.array([1.0, 0.0, 0.0]))  # the body's forward axis (the track) in the image
+            pred.append(x[:2] / x[2])
+        vp, n = street_vanishing_point(g, pred[0])
+        assert n >= 8, n
+        off.append(vp - pred[0])
+        off0.append(vp - pred[1])
+    off, off0 = np.median(off, axis=0), np.median(off0, axis=0)
+    assert abs(off[1]) < 15 and abs(off[0]) < 40, off
+    assert 30 < off0[1] < 60, off0  # the angles alone: the vanishing point is found lower than they predict
+    assert np.allclose(Tb[:3, 0] @ drive.reference.poses[0][:3, 0], 1.0, atol=1e-3)  # a straight track
 
 
 def _fake_route3(root, names, rows):

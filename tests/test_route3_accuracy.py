@@ -66,8 +66,11 @@ def test_model_edges_fixes_every_frame_metre_level(fixes):
     assert all(r["ok"] for r in recs), [r["reason"] for r in recs]
     pos = np.array([r["pos_error"] for r in recs])
     rot = np.array([r["rot_error_deg"] for r in recs])
-    # measured (2 cores, 616x514, 15:35 UTC code): median 2.6 m, max 2.9 m, rotation median 1.4 deg (max 3.3);
-    # the paper's code: 42-104 m median
+    # measured (2 cores, 616x514, 20:40 UTC tree with the vanishing-point pitch): median 0.29 m, max 1.62 m,
+    # rotation median 0.87 deg (max 1.2); 15:35 UTC code: median 2.6 m; the paper's code: 42-104 m median.  From
+    # the GNSS as given the prior is the reference camera, and the matcher keeps its along-track position
+    # (bench/route3.py --priors reference --prior-shift 2.31: the fixes stay 1.7 m ahead), so this checks that
+    # the matcher does not spoil a good prior, not that it finds the position
     assert np.median(pos) < 4.0 and pos.max() < 6.0, pos
     assert np.median(rot) < 3.5 and rot.max() < 5.0, rot
     # the stated sigma is far below the error (0.05-0.26 m vs 2-5 m): see the README, fusion must not trust it
@@ -79,12 +82,38 @@ def test_model_edges_fixes_every_frame_metre_level(fixes):
 
 
 def test_fix_offset_is_along_the_track(fixes):
-    """The error is mostly along the street (the LoD2 canyon's weak direction): |along| > |across|, |up|."""
+    """The error is mostly along the street (the LoD2 canyon's weak direction): across and up stay small."""
     recs, _, _, _ = fixes
-    off = np.array([r["offset_body"] for r in recs])
+    off = np.abs(np.array([r["offset_body"] for r in recs]))
     med = np.median(off, axis=0)
-    assert med[0] < -1.0, off  # the fixes sit behind the reference camera (see the README's Route 3 section)
-    assert abs(med[2]) < 0.6 and abs(med[1]) < 1.5, off
+    assert med[0] >= med[1] - 0.05 and med[0] >= med[2] - 0.05, off
+    assert med[2] < 0.6 and med[1] < 1.0, off
+    assert off[:, 1].max() < 2.0 and off[:, 2].max() < 1.5, off
+
+
+def test_graph_self_calibration_puts_the_camera_ahead_and_right_of_the_reference_point(setup, fixes):
+    """The graph's mount self-calibration (one T_body_cam shared by the fixes, GNSS as given, loose prior) reads
+    the lever arm from the images: the camera is ahead of and right of the GNSS/INS point, as the adapter reads
+    the README's lever arm (x forward), not behind and left (the x-back frame of the mount angles: -2.31, +0.75).
+    All 16 frames (bench/route3.py --self-calibrate 5,10): 1.12 m ahead, 0.79 m right; it is shorter than the
+    README's 2.31 m (see fusionloc/datasets/route3.py), so only the sign is asserted here."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location(
+        "bench_route3", Path(__file__).resolve().parents[1] / "bench" / "route3.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    drive, _, cfg = setup
+    _, mfixes, _, _ = fixes
+    times = np.array([f.t for f in drive.frames])
+    cfg_f = cfg.fusion.model_copy(deep=True)
+    cfg_f.gnss.sigma_floor_m = 0.05
+    sc = bench.graph_mount_calibration(drive, times, list(drive.gnss), mfixes, cfg_f, 5.0, 10.0)
+    t = sc["translation_body_m"]
+    assert t[0] > 0.0 and t[1] < 0.2, sc  # ahead, not left (x-back: -2.31 m, +0.75 m)
+    assert abs(t[2]) < 1.0, sc
+    assert np.linalg.norm(sc["rotation_change_cam_deg"]) < 3.0, sc  # the (pitch-corrected) mount angles hold
 
 
 def test_fused_with_given_gnss_stays_on_the_reference(setup, fixes):

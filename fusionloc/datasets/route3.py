@@ -7,9 +7,9 @@ high-grade GNSS/INS), building masks and the LoD2 mesh ``mesh/TUM_LoD2.obj`` (ab
 Frames (body = the GNSS/INS reference point, x forward along the track, y left, z up):
 - reference T_world_body: the GNSS/INS position, yaw and pitch from the track (central differences), roll 0
   (the file has positions only);
-- T_body_cam: rotation from the mount angles (``mount_rotation``), translation = the lever arm read as an
-  x-forward body vector, i.e. the camera 2.31 m ahead of and 0.75 m right of the reference point (the mask
-  overlap cannot tell this from the x-back reading: mean IoU 0.78 either way; ahead is where a forward camera sits);
+- T_body_cam: rotation from the mount angles (``mount_rotation``) and the street's vanishing point
+  (``PITCH_CORRECTION_DEG``), translation = the lever arm read as an x-forward body vector, i.e. the camera
+  2.31 m ahead of and 0.75 m right of the reference point (measured: see "Lever arm and time base" below);
 - the GNSS table is the reference positions themselves with a stated sigma, so lever_arm (antenna in body) = 0.
 
 Mount convention, measured (``tests/test_route3.py`` checks it): reading the angles as
@@ -20,10 +20,43 @@ with x pointing backwards (x back, y right, z up).  In our x-forward body frame
 masks (all 16 frames at 308x257 and 616x514, reference pose, GNSS height as given): IoU mean 0.771 (min 0.64,
 max 0.89) for this reading; 0.675 (min 0.56) for the literal x-forward reading, which looks backwards (a
 symmetric street looks alike both ways); 0.576 (min 0.41) for x forward / y right / z down with a
-photogrammetric camera (z backwards).  This reading puts the road's vanishing point 198 px left of and 473 px
-above the image centre, as the images show (about 150 px left, 450 px up).  A grid over +-2° of yaw, pitch and
-roll and 0-1 m of height raises the mean IoU only to 0.796 (1° more nose-up), so the angles as read are right
-to about a degree; what the IoU misses is trees, cars and the LoD2 generalisation.
+photogrammetric camera (z backwards).
+
+Pitch, measured (``street_vanishing_point``, 16 frames at full resolution): the street's vanishing point (LSD
+segments of lane markings, kerbs and facade lines, RANSAC) sits 430 px above the image centre (frame-to-frame
+std 25 px), the mount angles on a level body put it at 473 px: the camera looks 1.05° (+-0.15° standard error)
+higher than the angles say; across, the median is 4 px (0.1°) off, nothing.  The same nose-up offset shows in
+every independent measurement: the IoU grid (+1°), the model_edges fixes (+1.8° OBJ / +1.2° CityGML median about
+the camera x axis, 15 of 16 frames positive) and the graph's mount self-calibration (+1.6° / +0.8°).  Whether it
+is the vehicle's pitch (the file has no attitude) or the mount, it is one constant rotation about the camera x
+axis: ``R_body_cam = Rz(180°) R_ZYX Rx(PITCH_CORRECTION_DEG)`` (Rx > 0 turns the OpenCV optical axis up), optical
+axis 10.2° below the horizon.  The principal point is not given (centre assumed); a principal point 44 px lower
+would look the same to first order.
+
+Lever arm and time base, measured (the fixes sit 1-2 m *behind* the modelled camera; which of these explains it):
+- time tags: ``SSSSSS.mmm`` is GPS seconds of week (day 3 = Wednesday 10:23:02 GPS; the name's ``031121`` read
+  as dd mm yy is Wednesday 3 November 2021).  The rows were sampled at exactly these tags: the tags' intervals
+  alternate 0.501 / 0.499 s, and the speed from the rows' steps divided by the tag intervals is twice as smooth
+  (second-difference RMS 0.039 m/s) as with uniform 0.5 s steps (0.082) and four times as smooth as with the
+  alternation reversed (0.148).  So the milliseconds are parsed right and row k is the trajectory at image k's
+  tag; an 18 s leap-second or hour time-zone error would put the fixes 150 m+ off, not 1-2 m.  A constant
+  camera-trigger latency of 0.15-0.17 s would explain 1.5 m at 9 m/s, but the speed changes only 9.7 -> 7.8 m/s
+  over the 16 frames, so it predicts 0.3 m more offset at the start than at the end, below the fixes' scatter
+  (about 1 m): the data cannot tell it from a lever-arm change, and 0.15 s is implausible for a survey system.
+- lever arm read in the x-back frame of the mount angles (camera 2.31 m behind, 0.75 m left of the reference
+  point): predicts fixes 4.62 m behind and 1.50 m left of the modelled camera.  Measured (model_edges, GNSS as
+  given, OBJ): median 1.48 m behind, 0.10 m right; the matcher-free edge scan (``bench/route3.py --scan along``,
+  vertical model edges vs image edges, 16 frames) 1.6 m behind; the graph's self-calibration (one T_body_cam over
+  all 16 frames, prior 5 m / 10°) puts the camera 1.12 m (+-0.55) ahead and 0.79 m (+-0.51) right of the
+  reference point (CityGML: 1.58 +-1.0 ahead, 0.64 right).  Ahead and right, as read here: the x-back reading is
+  rejected (4 sigma along, 1.5 m across).
+- reference positions at the camera itself (lever arm already applied): predicts 2.31 m behind and 0.75 m left;
+  measured 1.1-1.6 m behind but not left (0.1 m right; self-calibration 0.79 m right): rejected across.
+- what remains: the camera sits about 1.2 m further back than the README lever arm says (e.g. the trajectory
+  refers to the IMU, not to the "GNSS point" the lever arm is measured from), or the principal distance is
+  ~4 % long (the along-track edge fit is degenerate with the image scale: c x 0.975 moves the scan's minimum
+  from 1.6 to 1.0 m behind, c x 0.95 to 0.45 m, the fit itself changes by < 1 %).  Neither is proven, so the
+  adapter keeps the README lever arm; ``bench/route3.py --calibrate`` / ``--self-calibrate`` estimate it.
 
 Distortion: the reference's terms (A1 = -0.0648 p, A2 = 0.0720 p, B1, B2, p = pixel size) have no stated
 model or units and were unused there; they are not applied (dist = 0).  The principal point is the image centre.
@@ -49,12 +82,16 @@ PIXEL_SIZE_M = 3.45e-6
 LEVER_ARM_M = np.array([2.3104, -0.7484, 0.1080])  # camera vs GNSS/INS point, vehicle frame
 MOUNT_DEG = {"roll": -101.2307, "pitch": -0.0849, "yaw": 85.3330}
 GNSS_SIGMA_M = np.array([0.05, 0.05, 0.10])  # stated for the high-grade GNSS/INS (E, N, U)
+#: the camera looks this much higher than the mount angles on a level body say (street vanishing point, measured
+#: on all 16 frames by ``street_vanishing_point``: 43.7 px lower than predicted at c = 2382.6 px)
+PITCH_CORRECTION_DEG = 1.05
 
 _NAME = re.compile(r"_(\d{6})_(\d{3})_\d+\.(?:jpe?g|png)$", re.IGNORECASE)
 
 
-def mount_rotation(convention: str = "x_back") -> np.ndarray:
-    """R_body_cam (body x forward, y left, z up; OpenCV camera) from the mount angles.
+def mount_rotation(convention: str = "x_back", pitch_correction_deg: float = PITCH_CORRECTION_DEG) -> np.ndarray:
+    """R_body_cam (body x forward, y left, z up; OpenCV camera) from the mount angles, the optical axis turned up
+    by ``pitch_correction_deg`` (the measured vanishing point; 0 = the angles alone).
 
     convention "x_back" (what the data supports): the ZYX angles live in a vehicle frame with x backwards,
     i.e. Rz(180°) · R_ZYX.  "literal": R_ZYX in the x-forward body frame (looks backwards).  "frd_photogrammetric":
@@ -63,17 +100,60 @@ def mount_rotation(convention: str = "x_back") -> np.ndarray:
     m = MOUNT_DEG
     R = Rotation.from_euler("ZYX", [m["yaw"], m["pitch"], m["roll"]], degrees=True).as_matrix()
     if convention == "x_back":
-        return np.diag([-1.0, -1.0, 1.0]) @ R
-    if convention == "literal":
-        return R
-    if convention == "frd_photogrammetric":
+        R = np.diag([-1.0, -1.0, 1.0]) @ R
+    elif convention == "frd_photogrammetric":
         F = np.diag([1.0, -1.0, -1.0])
-        return F @ R @ F
-    raise ValueError(f"unknown mount convention {convention!r}")
+        R = F @ R @ F
+    elif convention != "literal":
+        raise ValueError(f"unknown mount convention {convention!r}")
+    return R @ Rotation.from_euler("x", pitch_correction_deg, degrees=True).as_matrix()
 
 
-def T_body_cam(convention: str = "x_back") -> np.ndarray:
-    return make_T(mount_rotation(convention), LEVER_ARM_M)
+def T_body_cam(convention: str = "x_back", pitch_correction_deg: float = PITCH_CORRECTION_DEG) -> np.ndarray:
+    return make_T(mount_rotation(convention, pitch_correction_deg), LEVER_ARM_M)
+
+
+def street_vanishing_point(grey: np.ndarray, guess_uv: np.ndarray, *, min_length_px: float = 80.0,
+                           radius_px: float = 400.0, tol_px: float = 3.0, seed: int = 0) -> tuple[np.ndarray, int]:
+    """(u, v) of the vanishing point the most line length runs through near ``guess_uv``, and its inlier count.
+
+    Why: the street's vanishing point is the camera's orientation relative to the driving direction, without
+    the city model, the matcher or the lever arm.  LSD segments longer than ``min_length_px`` (neither near
+    vertical nor near horizontal: lane markings, kerbs, facade lines), RANSAC over pairs within ``radius_px`` of
+    the guess, scored by the length of the segments whose lines pass within ``tol_px``, then least squares."""
+    import cv2
+
+    seg = cv2.createLineSegmentDetector().detect(grey)[0]
+    if seg is None or len(seg) < 2:
+        return np.full(2, np.nan), 0
+    seg = seg.reshape(-1, 4).astype(np.float64)
+    length = np.hypot(seg[:, 2] - seg[:, 0], seg[:, 3] - seg[:, 1])
+    ang = np.degrees(np.arctan2(seg[:, 3] - seg[:, 1], seg[:, 2] - seg[:, 0])) % 180.0
+    keep = (length > min_length_px) & (np.abs(ang - 90.0) > 12.0) & (np.minimum(ang, 180.0 - ang) > 4.0)
+    seg, length = seg[keep], length[keep]
+    if len(seg) < 2:
+        return np.full(2, np.nan), 0
+    lines = np.cross(np.c_[seg[:, :2], np.ones(len(seg))], np.c_[seg[:, 2:], np.ones(len(seg))])
+    lines /= np.linalg.norm(lines[:, :2], axis=1, keepdims=True)
+    rng = np.random.default_rng(seed)
+    best, best_score = None, -1.0
+    for _ in range(2000):
+        i, j = rng.choice(len(lines), 2, replace=False)
+        x = np.cross(lines[i], lines[j])
+        if abs(x[2]) < 1e-12:
+            continue
+        x = x[:2] / x[2]
+        if np.linalg.norm(x - guess_uv) > radius_px:
+            continue
+        score = float(length[np.abs(lines[:, :2] @ x + lines[:, 2]) < tol_px].sum())
+        if score > best_score:
+            best, best_score = x, score
+    if best is None:
+        return np.full(2, np.nan), 0
+    for _ in range(3):
+        w = length * (np.abs(lines[:, :2] @ best + lines[:, 2]) < tol_px)
+        best = np.linalg.lstsq(lines[:, :2] * w[:, None], -lines[:, 2] * w, rcond=None)[0]
+    return best, int((np.abs(lines[:, :2] @ best + lines[:, 2]) < tol_px).sum())
 
 
 def camera_model() -> CameraModel:
@@ -133,7 +213,7 @@ def read_route3(route3_dir: str | Path) -> dict:
 
 
 def route3_drive(route3_dir: str | Path, work_dir: str | Path, *, mount: str = "x_back",
-                 gnss_sigma_m: np.ndarray = GNSS_SIGMA_M) -> Drive:
+                 pitch_correction_deg: float = PITCH_CORRECTION_DEG, gnss_sigma_m: np.ndarray = GNSS_SIGMA_M) -> Drive:
     """Write the Route 3 drive folder under ``work_dir/route3-munich`` and load it.
 
     Images, masks and the OBJ are referenced by absolute path (not copied).  The local origin is the first
@@ -152,11 +232,13 @@ def route3_drive(route3_dir: str | Path, work_dir: str | Path, *, mount: str = "
               for ti, img, m in zip(t, src["images"], src["masks"])]
     out = Path(work_dir) / "route3-munich"
     meta = {"source": str(Path(route3_dir).resolve()), "mount_convention": mount,
+            "pitch_correction_deg": float(pitch_correction_deg),
             "mount_deg": MOUNT_DEG, "lever_arm_vehicle_m": LEVER_ARM_M.tolist(),
             "body": "GNSS/INS reference point; x forward along the track, y left, z up; roll 0 (positions only)",
             "gnss": f"the reference positions with sigma {list(map(float, gnss_sigma_m))} m (E, N, U)",
             "distortion": "reference terms A1, A2, B1, B2 not applied (no stated model)"}
     write_drive_tables(out, name="route3-munich", crs=CRS, origin=origin, camera=camera_model(),
-                       T_body_cam=T_body_cam(mount), lever_arm=np.zeros(3), frames=frames, gnss=gnss,
+                       T_body_cam=T_body_cam(mount, pitch_correction_deg), lever_arm=np.zeros(3), frames=frames,
+                       gnss=gnss,
                        reference=reference, models={2: str(src["mesh"].resolve())}, seed=None, meta=meta)
     return load_drive(out)
