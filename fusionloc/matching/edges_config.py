@@ -73,7 +73,7 @@ class ModelEdgesConfig(BaseModel):
                                "(trees, cars) are occluders (0 = off)")
     n_orientation_bins: int = Field(4, ge=1, le=16, description="oriented chamfer: edge-direction bins of the "
                                     "distance transforms (1 = plain chamfer)")
-    dt_truncate_px: float = Field(20.0, gt=0, description="image edges farther than this from a projected sample "
+    dt_truncate_px: float = Field(10.0, gt=0, description="image edges farther than this from a projected sample "
                                   "(px of each pyramid level) do not attract it")
 
     # --- model edges
@@ -92,7 +92,10 @@ class ModelEdgesConfig(BaseModel):
     min_image_edge_px: int = Field(200, ge=1, description="fewer image edge pixels than this: fail")
 
     # --- robust optimisation
-    loss: Literal["huber", "cauchy", "l2"] = "huber"
+    loss: Literal["huber", "cauchy", "l2"] = Field("cauchy", description="robust loss of the edge distances: "
+                                                   "Cauchy lets clutter (window edges LoD2 lacks, trees) pull "
+                                                   "less than Huber (canyon LoD2 from 5 m priors: 0.64 / 0.80 m "
+                                                   "on two drives against 0.91 / 1.67 m)")
     loss_scale_px: float = Field(2.0, gt=0, description="robust loss scale (px of each pyramid level)")
     reverse_weight: float = Field(1.0, ge=0, description="weight of the image-to-model chamfer term (each image "
                                   "edge to its nearest projected model edge) relative to the model-to-image term; "
@@ -146,7 +149,7 @@ class ModelEdgesConfig(BaseModel):
     covariance_scale: Literal["aposteriori", "apriori", "max"] = Field(
         "max", description="cov = s*Qxx with s = sigma0^2 (aposteriori), 1 (apriori) or the larger of both")
     correlation_length_px: float = Field(
-        250.0, gt=0, description="errors of neighbouring edge samples are correlated (a model edge that is off is "
+        500.0, gt=0, description="errors of neighbouring edge samples are correlated (a model edge that is off is "
         "off along its whole length): the covariance is inflated by max(1, this / sample spacing), both in px of "
         "the finest working level; calibrated on synthetic streets for NEES ~ 6")
 
