@@ -44,19 +44,20 @@ Lever arm and time base, measured (the fixes sit 1-2 m *behind* the modelled cam
   over the 16 frames, so it predicts 0.3 m more offset at the start than at the end, below the fixes' scatter
   (about 1 m): the data cannot tell it from a lever-arm change, and 0.15 s is implausible for a survey system.
 - lever arm read in the x-back frame of the mount angles (camera 2.31 m behind, 0.75 m left of the reference
-  point): predicts fixes 4.62 m behind and 1.50 m left of the modelled camera.  Measured (model_edges, GNSS as
-  given, OBJ): median 1.48 m behind, 0.10 m right; the matcher-free edge scan (``bench/route3.py --scan along``,
-  vertical model edges vs image edges, 16 frames) 1.6 m behind; the graph's self-calibration (one T_body_cam over
-  all 16 frames, prior 5 m / 10°) puts the camera 1.12 m (+-0.55) ahead and 0.79 m (+-0.51) right of the
-  reference point (CityGML: 1.58 +-1.0 ahead, 0.64 right).  Ahead and right, as read here: the x-back reading is
-  rejected (4 sigma along, 1.5 m across).
+  point): predicts fixes 4.62 m behind and 1.50 m left of the modelled camera.  Across, the fixes are well
+  observed (both facades): median 0.1 m right (OBJ, GNSS as given, 15:00 UTC matcher) and 0.0-0.1 m on the
+  20:40 UTC tree: the x-back reading is rejected across; along, see below.
 - reference positions at the camera itself (lever arm already applied): predicts 2.31 m behind and 0.75 m left;
-  measured 1.1-1.6 m behind but not left (0.1 m right; self-calibration 0.79 m right): rejected across.
-- what remains: the camera sits about 1.2 m further back than the README lever arm says (e.g. the trajectory
-  refers to the IMU, not to the "GNSS point" the lever arm is measured from), or the principal distance is
-  ~4 % long (the along-track edge fit is degenerate with the image scale: c x 0.975 moves the scan's minimum
-  from 1.6 to 1.0 m behind, c x 0.95 to 0.45 m, the fit itself changes by < 1 %).  Neither is proven, so the
-  adapter keeps the README lever arm; ``bench/route3.py --calibrate`` / ``--self-calibrate`` estimate it.
+  rejected across the same way.
+- along the track the fixes cannot decide: model_edges keeps the along-track position it starts from
+  (``bench/route3.py --priors reference --prior-shift -2.31``: fixes median 2.21 m behind; ``--prior-shift
+  2.31``: 1.67 m ahead; 20:40 UTC tree), so the 1-2 m "behind" of the earlier fixes (15:00 UTC matcher, median
+  1.48 m) was where that matcher drifted, and the graph's self-calibration over all 16 frames returns the lever
+  arm it is started from (old fixes: camera 1.12 m ahead; 20:40 UTC fixes: 2.11 +-0.14 m ahead, README 2.31 m).
+  A matcher-free check (``bench/route3.py --scan along``: vertical model edges vs image edges, 16 frames) puts
+  the camera 1.5 m (OBJ) or 2.7 m (CityGML) behind the modelled one: model-dependent, and degenerate with the
+  image scale (c x 0.975 moves the OBJ minimum from 1.6 to 1.0 m behind, c x 0.95 to 0.45 m, the fit changes
+  by < 1 %).  No along-track correction is proven, so the adapter keeps the README lever arm, read x forward.
 
 Distortion: the reference's terms (A1 = -0.0648 p, A2 = 0.0720 p, B1, B2, p = pixel size) have no stated
 model or units and were unused there; they are not applied (dist = 0).  The principal point is the image centre.
