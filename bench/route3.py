@@ -19,12 +19,19 @@ coordinates), the OBJ vs CityGML vertex offsets, and the mean fix-minus-referenc
 Runs on the CPU; the frontend works at ``--scale`` of the full 2464 x 2056 images (0.25 = 616 x 514, the
 matchers' working resolution).  Example::
 
-    # the README's Route 3 tables (about 6 min on 2 busy cores)
-    .venv/bin/python bench/route3.py --diagnose --calibrate --gnss-floor-given 0.05 --json logs/bench/route3.json
+    # the README's Route 3 tables (about 8 min, 320 CPU s on 2 busy cores)
+    .venv/bin/python bench/route3.py --diagnose --calibrate --self-calibrate 5,10 --gnss-floor-given 0.05 \
+        --json logs/bench/route3.json
     # the same tables again from the stored frames (fusion settings only), e.g. another map-fix model error
     .venv/bin/python bench/route3.py --calibrate --reuse logs/bench/route3.json --gnss-floor-given 0.05
-    # along-track start dependence: start every fix 4.62 m behind the reference camera
-    .venv/bin/python bench/route3.py --methods model_edges --models obj --priors reference --prior-shift -4.62
+    # along-track start dependence: start every fix 2.31 m behind the reference camera (fixes stay ~2.2 m behind)
+    .venv/bin/python bench/route3.py --methods model_edges --models obj --priors reference --prior-shift=-2.31
+    # the graph's mount self-calibration over all frames (GNSS as given, prior 5 m / 10 deg on the README mount)
+    .venv/bin/python bench/route3.py --methods model_edges --priors given --self-calibrate 5,10
+    # matcher-free: where along the track the model's vertical edges fit the image's (about 70 CPU s per model)
+    .venv/bin/python bench/route3.py --methods '' --scan along --scan-range=-4,2,0.25
+    # the mount angles without the adapter's vanishing-point pitch correction
+    .venv/bin/python bench/route3.py --methods model_edges --calibrate --pitch-correction 0
 
 The mount calibration (``--calibrate``) takes the median offset of the fixes from the reference camera as a
 constant correction.  On Route 3 that offset is mostly the matcher's along-street drift (it depends on where the
