@@ -150,11 +150,13 @@ def test_bad_estimator_name_and_no_measurements():
 
 
 def test_sparse_batch_solver_equals_gtsam():
-    """The O(N) path used for long drives solves the same problem as GTSAM's LM (robust kernels on)."""
+    """The O(N) path used for long drives solves the same problem as GTSAM's LM (robust kernels on);
+    it has no GNSS bias states, so the graph is built without them here."""
     from fusionloc.fusion import initial_states, solve_batch_sparse
 
     d = simulate_drive(frames=80, seed=5, lod=2, gnss_outliers=0.1, fix_outliers=0.1)
-    cfg = FusionConfig(lm={"relative_error_tol": 1e-9, "absolute_error_tol": 1e-9})
+    cfg = FusionConfig(lm={"relative_error_tol": 1e-9, "absolute_error_tol": 1e-9},
+                       gnss={"bias": {"estimators": ["isam2"]}})
     tl = timeline_for(d.frame_times, build_measurements(d.gnss, d.map_fixes, d.T_body_cam, d.lever_arm, cfg), cfg)
     assert any(type(m).__name__ == "Upright" for m in tl.measurements[0])  # every plug-in type is compared
     init = initial_states(tl, cfg)
@@ -290,3 +292,37 @@ def test_batch_preset_uses_the_default_kernels():
     preset = load_config(Path(__file__).parents[1] / "configs" / "estimators" / "batch.toml").fusion
     default = FusionConfig()
     assert preset.gnss.robust == default.gnss.robust and preset.map_fix.robust == default.map_fix.robust
+
+
+def _constant_multipath(d, bias=(4.0, -3.0, -6.0), seed=0):
+    """The drive's GNSS replaced by truth + one constant multipath bias + 0.3 m white noise, reported
+    as 3 m (a receiver's sigma covers the bias but cannot say it is the same in every fix)."""
+    import dataclasses
+
+    from fusionloc.geometry import interpolate_poses
+
+    rng = np.random.default_rng(seed)
+    P = interpolate_poses(d.reference.t, d.reference.poses, np.array([g.t for g in d.gnss]))
+    ant = P[:, :3, :3] @ d.lever_arm + P[:, :3, 3]
+    gnss = [dataclasses.replace(g, position=a + np.asarray(bias) + rng.normal(0.0, 0.3, 3), sigma=np.full(3, 3.0))
+            for g, a in zip(d.gnss, ant)]
+    return dataclasses.replace(d, gnss=gnss)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_batch_is_not_outvoted_by_a_multipath_bias(seed):
+    """Weak map fixes (LoD1, every 4th frame) and GNSS 5 m off horizontally for the whole drive: the batch
+    with GNSS bias states (the default, iSAM2's model) stays with the fixes; taking the GNSS as white
+    noise (variance components on) follows the GNSS most of the way."""
+    import dataclasses
+
+    d = simulate_drive(frames=60, seed=seed, lod=1)
+    d = _constant_multipath(dataclasses.replace(d, map_fixes=d.map_fixes[::4]), seed=seed)
+
+    def h(cfg):
+        tr = run_estimator("batch", d.frame_times, d.gnss, d.map_fixes, d.T_body_cam, d.lever_arm, cfg)
+        return float(np.median(errors(tr, d.reference)["h"]))
+
+    with_bias, white = h(FusionConfig()), h(FusionConfig(gnss={"bias": {"estimators": ["isam2"]}}))
+    assert with_bias < 1.0, with_bias
+    assert white > 2.5, white  # the control: the failure the bias states remove

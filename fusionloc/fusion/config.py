@@ -28,13 +28,15 @@ class GnssBiasConfig(_Strict):
     only as well as the bias allows, and a bias learnt where map fixes are good carries over a stretch
     of bad ones.  Taken as white noise instead, a few seconds of correlated fixes outvote every map fix.
 
-    ``estimators``: where the bias states are used.  Default iSAM2 only: the batch smoother handles the
-    correlation by its variance components (GNSS noise scaled by the residuals' autocorrelation over the
-    whole drive), which an incremental smoother cannot compute, and on the demo drives' fixes (seeds 0-2)
-    that beat bias states in the batch while bias states beat white GNSS in iSAM2.  The EKF (the Vogel
-    baseline) and the sparse batch solver model GNSS as white noise."""
+    ``estimators``: where the bias states are used.  Default both graph estimators, so the batch smoother
+    is the full-information smoother of iSAM2's model (iSAM2 with ``report = "final"`` gives the batch
+    solution).  Taken as white noise in the batch (even with the GNSS noise scaled by its residuals'
+    autocorrelation), a multipath bias of metres outvoted weak map fixes: on the demo drives' LoD2 fixes
+    seed 1 gave 0.57 m (bias states 0.39 m), and with every 2nd or 3rd fix 2.6-2.9 m where bias states
+    gave 0.47-0.65 m (bench/fusion.py --replay).  The EKF (the Vogel baseline) and the sparse batch solver
+    (long drives) model GNSS as white noise."""
 
-    estimators: list[Literal["isam2", "batch"]] = ["isam2"]
+    estimators: list[Literal["isam2", "batch"]] = ["isam2", "batch"]
     fraction: float = Field(0.8, ge=0, lt=1, description="share of each fix's variance that is bias "
                             "(the rest is white noise)")
     tau_s: float = Field(30.0, gt=0, description="correlation time (urban multipath: 10-60 s)")
@@ -152,9 +154,10 @@ class LmConfig(_Strict):
     variance_components: int = Field(1, ge=0, description="re-solves with each sensor's noise scaled by "
                                      "its median whitened residual (>= 1) from the previous solve: honest "
                                      "covariances when a matcher under-states its own; 0: off")
-    gnss_correlation: bool = Field(True, description="with variance_components: also scale the GNSS noise by "
-                                   "the integrated autocorrelation of its residuals (multipath bias taken as "
-                                   "white noise makes GNSS outvote everything)")
+    gnss_correlation: bool = Field(True, description="with variance_components, where the batch takes GNSS as "
+                                   "white noise (the sparse solver, or gnss.bias.estimators without 'batch'): "
+                                   "also scale the GNSS noise by the integrated autocorrelation of its residuals "
+                                   "(multipath bias taken as white noise makes GNSS outvote everything)")
     map_fix_correlation: bool = Field(False, description="with variance_components: also scale the map-fix "
                                       "noise by the integrated autocorrelation of their body-position residuals "
                                       "(a LoD2 fix behind along the street is behind in the next frames too); "
