@@ -38,6 +38,10 @@ class ModelEdgesConfig(BaseModel):
     region_smoothing: float = Field(0.7, gt=0, le=1, description="weight of the new fit against the previous "
                                     "one (1 = none; lower keeps the spread from collapsing too early)")
     region_iterations: int = Field(16, ge=1, description="search iterations")
+    region_anchor_sigma_m: float = Field(0.0, ge=0, description="after a region search, the edge alignment's "
+                                         "prior is centred on its pose with this sigma (0: the weak prior "
+                                         "around the input prior, prior_sigma_m)")
+    region_anchor_sigma_deg: float = Field(1.0, gt=0, description="... and this in orientation")
     region_occluder_weight: float = Field(0.1, ge=0, le=1, description="cost of the model covering a pixel "
                                           "that is neither building nor sky (trees, cars: occluders), relative "
                                           "to covering sky or missing a building pixel")
@@ -117,8 +121,11 @@ class ModelEdgesConfig(BaseModel):
                                 "every survivor before the finest level (full width): edge samples seen from "
                                 "the pose being tried, and finest costs that compare like with like")
     search_keep: int = Field(2, ge=1, description="best coarse candidates carried through the finer levels")
-    local_candidate: bool = Field(True, description="also refine the prior on the finest level alone and keep "
-                                  "it if its cost is the lowest")
+    local_candidate: bool = Field(True, description="also refine the start on the finest level alone (and the "
+                                  "prior, where a region search moved away) and keep it if its cost is the "
+                                  "lowest; part of the wide search (no region search, or search_after_region): "
+                                  "after a region search the coarse levels keep the basin better (canyon LoD2 "
+                                  "from 5 m / 5 deg: 0.55 / 0.57 m on two drives without, 0.64 / 0.73 m with it)")
     hop_m: float = Field(1.0, ge=0, description="basin hopping: the finest level restarts from the best pose "
                          "shifted by this along each camera axis (6 restarts); a lower cost wins (0 = off)")
     hop_pivot_m: float = Field(20.0, ge=0, description="... sideways/vertical hops rotate to keep the point "
