@@ -38,10 +38,6 @@ class ModelEdgesConfig(BaseModel):
     region_smoothing: float = Field(0.7, gt=0, le=1, description="weight of the new fit against the previous "
                                     "one (1 = none; lower keeps the spread from collapsing too early)")
     region_iterations: int = Field(16, ge=1, description="search iterations")
-    region_anchor_sigma_m: float = Field(0.0, ge=0, description="after a region search, the edge alignment's "
-                                         "prior is centred on its pose with this sigma (0: the weak prior "
-                                         "around the input prior, prior_sigma_m)")
-    region_anchor_sigma_deg: float = Field(1.0, gt=0, description="... and this in orientation")
     region_occluder_weight: float = Field(0.1, ge=0, le=1, description="cost of the model covering a pixel "
                                           "that is neither building nor sky (trees, cars: occluders), relative "
                                           "to covering sky or missing a building pixel")

@@ -567,11 +567,9 @@ class ModelEdgesMatcher:
                     T_start, render, re_ = ra.T_world_cam, re_start.render, re_start
             sec["region"] = time.perf_counter() - t1
 
-        # the weak prior regularises unobservable directions; after a region search it is centred there, and
-        # with region_anchor_sigma_m > 0 it holds the edges where their cost is flat (LoD2 along the street)
+        # the weak prior regularises unobservable directions (a tight one around the region search's pose was
+        # no better: canyon LoD2 0.52 / 0.88 m on two drives with 0.25 m / 0.3 deg, against 0.64 / 0.80 m)
         anchor = (T_prior, cfg.prior_sigma_m, cfg.prior_sigma_deg)
-        if T_start is not T_prior and cfg.region_anchor_sigma_m > 0:
-            anchor = (T_start, cfg.region_anchor_sigma_m, cfg.region_anchor_sigma_deg)
 
         # ---- model edges at the start pose
         t1 = time.perf_counter()
