@@ -44,9 +44,10 @@ Lever arm and time base, measured (the fixes sit 1-2 m *behind* the modelled cam
   over the 16 frames, so it predicts 0.3 m more offset at the start than at the end, below the fixes' scatter
   (about 1 m): the data cannot tell it from a lever-arm change, and 0.15 s is implausible for a survey system.
 - lever arm read in the x-back frame of the mount angles (camera 2.31 m behind, 0.75 m left of the reference
-  point): predicts fixes 4.62 m behind and 1.50 m left of the modelled camera.  Across, the fixes are well
-  observed (both facades): median 0.1 m right (OBJ, GNSS as given, 15:00 UTC matcher) and 0.0-0.1 m on the
-  20:40 UTC tree: the x-back reading is rejected across; along, see below.
+  point): predicts fixes 4.62 m behind and 1.50 m left of the modelled camera.  Across, the position is well
+  observed (both facades): the 15:00 UTC matcher's fixes, which drifted 1.5 m along, stayed 0.1 m right (median,
+  OBJ, GNSS as given), and the matcher-free edge scan (``bench/route3.py --scan left``, all edges, 16 frames) puts
+  the camera 0.58 m (OBJ) / 0.90 m (CityGML) further *right*: the x-back reading is rejected across by 2 m.
 - reference positions at the camera itself (lever arm already applied): predicts 2.31 m behind and 0.75 m left;
   rejected across the same way.
 - along the track the fixes cannot decide: model_edges keeps the along-track position it starts from
