@@ -52,7 +52,8 @@ def region_costs(scene, rays_cam: np.ndarray, R_world_cam: np.ndarray, t_world_c
     sky mask every non-building pixel the model covers costs nonbuilding_weight (sky or occluder: unknown)."""
     K, P = len(R_world_cam), len(rays_cam)
     buf = np.empty((K, P, 6), np.float32)
-    buf[..., 3:] = np.matmul(rays_cam[None], R_world_cam.transpose(0, 2, 1).astype(np.float32))
+    # R_k @ ray_p for all k, p: one batched (3,3)x(3,P) product, then into the strided half of the buffer
+    buf[..., 3:] = np.matmul(R_world_cam.astype(np.float32), np.ascontiguousarray(rays_cam.T)).transpose(0, 2, 1)
     buf[..., :3] = t_world_cam[:, None, :].astype(np.float32)
     # any-hit queries: only whether the model covers a pixel matters (about twice as fast as cast_rays)
     hit = scene.test_occlusions(o3d.core.Tensor.from_numpy(buf.reshape(-1, 6))).numpy().reshape(K, P)
