@@ -436,6 +436,13 @@ def frames_table(res: dict) -> str:
         mount = "calibrated mount" if res.get("calibrate") and prior != "given" else "mount as given"
         lines.append(f"\n### Single-image map fixes — model {model}, GNSS prior {prior}, {mount} "
                      f"(median prior error {_f(next(iter(per.values()))['prior_pos_error_median'])} m)\n")
+        adapter = {m: st.get("pos_error_median_adapter_mount") for m, st in per.items()
+                   if st.get("pos_error_median_adapter_mount") is not None}
+        if adapter:
+            lines.append("Errors below are against the reference camera moved by the calibration (in-sample: the "
+                         "calibration came from this drive's fixes); against the adapter's reference camera the "
+                         "median is " + "; ".join(f"{METHOD_LABEL.get(m, m)}: {_f(v)} m" for m, v in adapter.items())
+                         + "\n")
         cv = res.get("single_cv", {}).get(key)
         if cv:
             lines.append("Calibrated mount, 2-fold cross-validated (even frames calibrate the odd ones and back): "
@@ -629,6 +636,12 @@ def main(argv=None) -> dict:
                     recs = run_frames(drive, vc, frames, priors, T_ref_cam, m, a.scale, cfg, T_body_cam=T_bc,
                                       prior_body=prior_body, prior_cov=prior_cov)
                 s = summarise(recs)
+                if not np.allclose(C, np.eye(4)):
+                    # the same fixes against the adapter's reference camera: the calibration came from this
+                    # drive's fixes (in-sample) and moves the reference camera it is judged against
+                    pe = [float(np.linalg.norm(np.asarray(r["T_world_cam"])[:3, 3] - T_true[k][:3, 3]))
+                          for k, r in enumerate(recs) if r.get("ok") and r.get("T_world_cam") is not None]
+                    s["pos_error_median_adapter_mount"] = float(np.median(pe)) if pe else None
                 res["single"][key][m], res["records"][key][m] = s, recs
                 print(f"# {key} {m}: median {_f(s['pos_error_median'])} m, failed {s['failed']}/{s['frames']} "
                       f"({time.perf_counter() - t0:.0f} s)", file=sys.stderr)

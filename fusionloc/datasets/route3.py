@@ -54,7 +54,8 @@ Lever arm and time base, measured (the fixes sit 1-2 m *behind* the modelled cam
   (``bench/route3.py --priors reference --prior-shift -2.31``: fixes median 2.21 m behind; ``--prior-shift
   2.31``: 1.67 m ahead; 20:40 UTC tree), so the 1-2 m "behind" of the earlier fixes (15:00 UTC matcher, median
   1.48 m) was where that matcher drifted, and the graph's self-calibration over all 16 frames returns the lever
-  arm it is started from (old fixes: camera 1.12 m ahead; 20:40 UTC fixes: 2.11 +-0.14 m ahead, README 2.31 m).
+  arm the matcher's behaviour gives it (camera ahead by: 1.12 m from the 15:00 UTC fixes, 2.11 +-0.14 m from
+  0e085af's, -0.31 +-0.40 m (OBJ) / 3.81 +-0.49 m (CityGML) from a65999e's; README 2.31 m).
   A matcher-free check (``bench/route3.py --scan along``: vertical model edges vs image edges, 16 frames) puts
   the camera 1.5 m (OBJ) or 2.7 m (CityGML) behind the modelled one: model-dependent, and degenerate with the
   image scale (c x 0.975 moves the OBJ minimum from 1.6 to 1.0 m behind, c x 0.95 to 0.45 m, the fit changes
