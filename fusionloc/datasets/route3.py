@@ -26,12 +26,13 @@ Pitch, measured (``street_vanishing_point``, 16 frames at full resolution): the 
 segments of lane markings, kerbs and facade lines, RANSAC) sits 430 px above the image centre (frame-to-frame
 std 25 px), the mount angles on a level body put it at 473 px: the camera looks 1.05° (+-0.15° standard error)
 higher than the angles say; across, the median is 4 px (0.1°) off, nothing.  The same nose-up offset shows in
-every independent measurement: the IoU grid (+1°), the model_edges fixes (+1.8° OBJ / +1.2° CityGML median about
-the camera x axis, 15 of 16 frames positive) and the graph's mount self-calibration (+1.6° / +0.8°).  Whether it
-is the vehicle's pitch (the file has no attitude) or the mount, it is one constant rotation about the camera x
-axis: ``R_body_cam = Rz(180°) R_ZYX Rx(PITCH_CORRECTION_DEG)`` (Rx > 0 turns the OpenCV optical axis up), optical
-axis 10.2° below the horizon.  The principal point is not given (centre assumed); a principal point 44 px lower
-would look the same to first order.
+every independent measurement: the IoU grid (+1°), the 15:00 UTC model_edges fixes (+1.8° OBJ / +1.2° CityGML
+median about the camera x axis, positive on 15 and 14 of 16 frames) and the graph's mount self-calibration from
+them (+1.6° / +0.8°; from 0e085af's fixes +0.76° / +0.27° without this correction, +0.14° / +0.03° with it).
+Whether it is the vehicle's pitch (the file has no attitude) or the mount, it is one constant rotation about the
+camera x axis: ``R_body_cam = Rz(180°) R_ZYX Rx(PITCH_CORRECTION_DEG)`` (Rx > 0 turns the OpenCV optical axis
+up), optical axis 10.2° below the horizon.  The principal point is not given (centre assumed); a principal point
+44 px lower would look the same to first order.
 
 Lever arm and time base, measured (the fixes sit 1-2 m *behind* the modelled camera; which of these explains it):
 - time tags: ``SSSSSS.mmm`` is GPS seconds of week (day 3 = Wednesday 10:23:02 GPS; the name's ``031121`` read
