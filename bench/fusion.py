@@ -93,15 +93,20 @@ def main() -> None:
     a = ap.parse_args()
     if a.replay:
         cfg = FusionConfig.model_validate(json.loads(a.fusion))
-        print(f"{'run':<40} {'lod':<5}" + "".join(f"{n + ' h/NEES':>16}" for n in ("gnss", "ekf", "isam2", "batch"))
-              + "  order")
+        print(f"{'run':<40} {'lod':<5}" + "".join(f"{n + ' h/NEES':>17}" for n in ("gnss", "ekf", "isam2", "batch"))
+              + "  order  batch-h  NEES")
         c0 = time.process_time()
         for run in a.replay:
             for lod, row in replay(run, cfg).items():
                 h = {k: v[0] for k, v in row.items()}
                 order = h["batch"] <= h["isam2"] <= h["ekf"] < h["gnss"]  # the issue's target order
-                print(f"{str(run)[-40:]:<40} {lod:<5}" + "".join(f"{hh:9.2f} /{n:5.0f}" for hh, n in row.values())
-                      + f"  {'ok' if order else 'no'}", flush=True)
+                # issue #5: batch under 0.2 m (LoD3) / 0.4 m (LoD2); NEES (6-dof mean) within 0.5-2 x 6
+                limit = 0.2 if lod == "lod3" else 0.4
+                nees = row["batch"][1]
+                band = nees is not None and 3.0 <= nees <= 12.0
+                print(f"{str(run)[-40:]:<40} {lod:<5}" + "".join(f"{hh:9.3f} /{n:6.1f}" for hh, n in row.values())
+                      + f"  {'ok' if order else 'no':<5}  {'ok' if h['batch'] < limit else 'no':<7}  "
+                      f"{'ok' if band else 'no'}", flush=True)
         print(f"({time.process_time() - c0:.1f} s CPU)")
         return
     print(f"{'frames':>7} {'states':>7} {'wall s':>8} {'cpu s':>8} {'traced MB':>10} {'maxRSS MB':>10} "

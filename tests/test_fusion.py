@@ -326,3 +326,44 @@ def test_batch_is_not_outvoted_by_a_multipath_bias(seed):
     with_bias, white = h(FusionConfig()), h(FusionConfig(gnss={"bias": {"estimators": ["isam2"]}}))
     assert with_bias < 1.0, with_bias
     assert white > 2.5, white  # the control: the failure the bias states remove
+
+
+def test_gnss_floor_is_white_noise():
+    """The bias share (gnss.bias.fraction) applies to the sigma as stated; what the floor adds is white: a
+    receiver stating 5 cm gets a 1 m white floor and a 4.5 cm bias, one stating 3 m the 80/20 split."""
+    from fusionloc.measurements import GnssMeasurement
+    from fusionloc.types import GnssFix
+
+    cfg = FusionConfig().gnss  # floor 1 m, fraction 0.8
+    good = GnssMeasurement(GnssFix(0.0, np.zeros(3), np.full(3, 0.05)), np.zeros(3), cfg)
+    np.testing.assert_allclose(np.diag(good.R), 1.0)
+    np.testing.assert_allclose(good.bias_sigma(), np.sqrt(0.8) * 0.05)
+    urban = GnssMeasurement(GnssFix(0.0, np.zeros(3), np.full(3, 3.0)), np.zeros(3), cfg)
+    np.testing.assert_allclose(urban.bias_sigma() ** 2, 0.8 * 9.0)
+    np.testing.assert_allclose(np.diag(urban.R) - urban.bias_sigma() ** 2, 0.2 * 9.0)
+
+
+def test_good_gnss_holds_the_batch_against_biased_fixes():
+    """GNSS as good as it says (5 cm, floored to 1 m) and map fixes 3 m ahead along the track with a
+    decimetre covariance (Route 3's fixes), one frame in four: the floored GNSS is white, so its 150 fixes
+    hold the batch within a metre (measured 0.22 m); stated as 1 m by the receiver (80 % bias: about one
+    fix's worth of absolute position) the over-confident map fixes pull the track most of the 3 m."""
+    import dataclasses
+
+    from fusionloc.geometry import se3_exp
+
+    d = simulate_drive(frames=60, seed=0, lod=2)
+    d = _constant_multipath(d, bias=(0.0, 0.0, 0.0))
+    d = dataclasses.replace(
+        d, gnss=[dataclasses.replace(g, sigma=np.full(3, 0.05)) for g in d.gnss],
+        map_fixes=[dataclasses.replace(f, T_world_cam=f.T_world_cam @ se3_exp(np.r_[0, 0, 0, 0, 0, 3.0]),
+                                       cov=np.diag(np.r_[np.full(3, 1e-4), np.full(3, 0.01)]))
+                   for f in d.map_fixes[::4]])  # camera z = forward; one fix in four, as Route 3 has them
+
+    def h(cfg):
+        tr = run_estimator("batch", d.frame_times, d.gnss, d.map_fixes, d.T_body_cam, d.lever_arm, cfg)
+        return float(np.median(errors(tr, d.reference)["h"]))
+
+    floored, stated = h(FusionConfig()), h(FusionConfig(gnss={"sigma_override_m": (1.0, 1.0, 1.0)}))
+    assert floored < 1.0, floored
+    assert stated > 1.5, stated

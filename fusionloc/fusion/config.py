@@ -37,8 +37,10 @@ class GnssBiasConfig(_Strict):
     (long drives) model GNSS as white noise."""
 
     estimators: list[Literal["isam2", "batch"]] = ["isam2", "batch"]
-    fraction: float = Field(0.8, ge=0, lt=1, description="share of each fix's variance that is bias "
-                            "(the rest is white noise)")
+    fraction: float = Field(0.8, ge=0, lt=1, description="share of each fix's stated variance (reported or "
+                            "overridden, scaled) that is bias; the rest, and whatever sigma_floor_m adds, is white "
+                            "noise (a receiver stating 5 cm states no multipath: floored to 1 m it stays 16 fixes' "
+                            "worth of absolute position, not one)")
     tau_s: float = Field(30.0, gt=0, description="correlation time (urban multipath: 10-60 s)")
 
 

@@ -27,19 +27,25 @@ class GnssMeasurement(Measurement):
         self.z = np.asarray(fix.position, float)
         self.lever_arm = np.asarray(lever_arm, float)
         self.R = np.diag(gnss_sigma(fix, self.cfg) ** 2)
+        stated = np.asarray(self.cfg.sigma_override_m if self.cfg.sigma_override_m is not None else fix.sigma,
+                            float) * self.cfg.sigma_scale
+        # the bias share comes from the sigma as stated; what the floor adds on top is white: a receiver that
+        # states centimetres states no multipath to correlate
+        self._bias_var = self.cfg.bias.fraction * np.minimum(stated, np.sqrt(np.diag(self.R))) ** 2
 
     def factors(self, keys: StateKeys, calib_key: int | None = None, robust: bool = True):
         noise = noise_model(self.R, self.cfg.robust if robust else None)
         return [gtsam.GPSFactorArm(keys.pose, self.z, self.lever_arm, noise)]
 
     def bias_sigma(self) -> np.ndarray:
-        """(3,) stationary sigma of the bias part of this fix's error (GnssBiasConfig.fraction)."""
-        return np.sqrt(self.cfg.bias.fraction * np.diag(self.R))
+        """(3,) stationary sigma of the bias part of this fix's error: GnssBiasConfig.fraction of the stated
+        variance (the floor's share is white)."""
+        return np.sqrt(self._bias_var)
 
     def biased_factor(self, keys: StateKeys, bias_key: int, robust: bool = True) -> gtsam.NonlinearFactor:
         """z = p + R l + b + white: the fix on the pose and the bias variable ``bias_key`` (Vector3), with
         the white share of the noise."""
-        noise = noise_model(self.R * (1.0 - self.cfg.bias.fraction), self.cfg.robust if robust else None)
+        noise = noise_model(self.R - np.diag(self._bias_var), self.cfg.robust if robust else None)
 
         def fn(values: gtsam.Values):
             r, H, _ = self.linearize(State(values.atPose3(keys.pose).matrix(), np.zeros(3)))
