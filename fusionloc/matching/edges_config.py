@@ -117,11 +117,15 @@ class ModelEdgesConfig(BaseModel):
                                 "every survivor before the finest level (full width): edge samples seen from "
                                 "the pose being tried, and finest costs that compare like with like")
     search_keep: int = Field(2, ge=1, description="best coarse candidates carried through the finer levels")
-    local_candidate: bool = Field(True, description="also refine the start on the finest level alone (and the "
-                                  "prior, where a region search moved away) and keep it if its cost is the "
-                                  "lowest; part of the wide search (no region search, or search_after_region): "
-                                  "after a region search the coarse levels keep the basin better (canyon LoD2 "
-                                  "from 5 m / 5 deg: 0.55 / 0.57 m on two drives without, 0.64 / 0.73 m with it)")
+    local_candidate: bool = Field(True, description="also refine the start (and the prior, where a region "
+                                  "search moved away: a model that lacks buildings the photo shows pulls it "
+                                  "off) on the finest level alone and keep it if its cost is the lowest; part "
+                                  "of the wide search (see region_local_candidates)")
+    region_local_candidates: bool = Field(False, description="after a region search too, the local "
+                                          "candidates (its pose and the prior, each refined on the finest level "
+                                          "alone) compete by cost.  Off: their costs come from other edge "
+                                          "samples and won wrongly (canyon LoD2 from 5 m / 5 deg priors on two "
+                                          "drives: 0.55 / 0.57 m off, 0.64 / 0.73 m on)")
     hop_m: float = Field(1.0, ge=0, description="basin hopping: the finest level restarts from the best pose "
                          "shifted by this along each camera axis (6 restarts); a lower cost wins (0 = off)")
     hop_pivot_m: float = Field(20.0, ge=0, description="... sideways/vertical hops rotate to keep the point "

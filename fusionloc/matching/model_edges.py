@@ -639,7 +639,7 @@ class ModelEdgesMatcher:
             cands = sorted(nxt, key=lambda c: c[0])
             if j >= 1:
                 cands = cands[:max(1, cfg.search_keep)]
-        if cfg.local_candidate and len(order) > 1 and wide:
+        if cfg.local_candidate and len(order) > 1 and (wide or cfg.region_local_candidates):
             # the start (and the prior itself, where the region search moved away from it) refined on the
             # finest level only: wins when it is already good (the coarse levels can be pulled away by
             # occluders that a photo has and the model lacks, the region search by buildings the model lacks)

@@ -69,7 +69,7 @@ def region_align(vc, camera: CameraModel, building: np.ndarray, sky: np.ndarray 
                  sigma_m: float, sigma_deg: float, widths: tuple[int, ...] = (64,), samples: int = 64,
                  elites: int = 12, iterations: tuple[int, ...] = (16,), occluder_weight: float = 0.1,
                  nonbuilding_weight: float = 0.5, polish_rounds: int = 10, seed: int = 0,
-                 smoothing: float = 0.7) -> RegionAlignment:
+                 smoothing: float = 0.7, bound_sigmas: float = 3.0) -> RegionAlignment:
     """Cross-entropy search of the pose around ``T_prior`` (rotation: right perturbation in the camera frame,
     spread sigma_deg; position: world axes, spread sigma_m) minimising ``region_costs``, coarse to fine: a
     wide search in a tiny image, then a narrower one at the next width (one pixel of the tiny image is about
@@ -78,7 +78,11 @@ def region_align(vc, camera: CameraModel, building: np.ndarray, sky: np.ndarray 
     elites = max(2, min(elites, samples))  # a covariance needs two
     R0, t0 = T_prior[:3, :3], T_prior[:3, 3]
     mu = np.zeros(6)
-    C = np.diag(np.r_[np.full(3, np.deg2rad(sigma_deg)), np.full(3, sigma_m)] ** 2)
+    sd0 = np.r_[np.full(3, np.deg2rad(sigma_deg)), np.full(3, sigma_m)]
+    C = np.diag(sd0**2)
+    # the search stays within bound_sigmas of the prior: the refitted distribution would otherwise drift
+    # along a flat direction far beyond what the prior allows (a model that lacks buildings the photo shows)
+    bound = bound_sigmas * sd0
     floor = np.r_[np.full(3, np.deg2rad(0.05)), np.full(3, 0.02)]
     best_x, c_prior, n = np.zeros(6), np.nan, 0
     best_c = np.inf
@@ -93,7 +97,7 @@ def region_align(vc, camera: CameraModel, building: np.ndarray, sky: np.ndarray 
             mu = best_x.copy()
             C = C + np.diag(np.r_[np.full(3, np.deg2rad(1.0)), np.full(3, 0.5)] ** 2)
         for it in range(n_it):
-            X = mu + rng.standard_normal((samples, 6)) @ np.linalg.cholesky(C).T
+            X = np.clip(mu + rng.standard_normal((samples, 6)) @ np.linalg.cholesky(C).T, -bound, bound)
             X[0] = best_x  # the best so far (at first: the prior itself) stays in the race
             R = R0[None] @ _rotations(X[:, :3])
             c = region_costs(vc.scene, rays, R, t0[None] + X[:, 3:], b, s, occluder_weight, nonbuilding_weight)
@@ -112,7 +116,7 @@ def region_align(vc, camera: CameraModel, building: np.ndarray, sky: np.ndarray 
         # improves); the cross-entropy samples stop short of the minimum along the coupled directions
         step = np.r_[np.full(3, np.deg2rad(1.0)), np.full(3, 0.4)]
         for _ in range(polish_rounds):
-            X = best_x + np.vstack([np.diag(step), -np.diag(step)])
+            X = np.clip(best_x + np.vstack([np.diag(step), -np.diag(step)]), -bound, bound)
             R = R0[None] @ _rotations(X[:, :3])
             c = region_costs(vc.scene, rays, R, t0[None] + X[:, 3:], b, s, occluder_weight, nonbuilding_weight)
             n += len(X)
