@@ -8,7 +8,6 @@ segmentation model) raise, as ConfigError / InputError.
 
 from __future__ import annotations
 
-import inspect
 import logging
 import math
 import time
@@ -160,10 +159,8 @@ def localize_frame(image: np.ndarray, mask: np.ndarray | None, vc, camera: Camer
                 return fail("the model is not in view at the prior pose")
             break
         try:
-            if sky is not None and sky.shape == img.shape[:2] and "sky" in inspect.signature(matcher.match).parameters:
-                res = matcher.match(img, mask, render, vc, sky=np.asarray(sky, bool))
-            else:
-                res = matcher.match(img, mask, render, vc)
+            sky_ok = sky is not None and sky.shape == img.shape[:2]
+            res = matcher.match(img, mask, render, vc, sky=np.asarray(sky, bool) if sky_ok else None)
         except Exception as e:
             sec["match"] += time.perf_counter() - t1
             log.debug("matcher %s raised", method, exc_info=True)

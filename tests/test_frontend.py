@@ -89,7 +89,7 @@ class _PoseMatcher:
     def __init__(self, cfg):
         self.cfg = cfg
 
-    def match(self, image, mask, render, vc):
+    def match(self, image, mask, render, vc, sky=None):
         if image.mean() < 1:
             raise RuntimeError("boom")
         T = render.T_world_cam @ se3_exp(np.array([0, 0, 0, 0.1, 0, 0]))

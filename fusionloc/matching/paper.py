@@ -71,7 +71,9 @@ class PaperMatcher:
         return img
 
     # -- the common part
-    def match(self, image: np.ndarray, mask: np.ndarray | None, render, vc=None) -> MatchResult:
+    def match(self, image: np.ndarray, mask: np.ndarray | None, render, vc=None,
+              sky: np.ndarray | None = None) -> MatchResult:
+        """The paper's method on one image (the sky mask is not used: the paper's methods know buildings only)."""
         from fusionloc.render.images import building_mask
 
         t0 = time.perf_counter()

@@ -53,10 +53,10 @@ class Matcher(Protocol):
     name: str
 
     def match(self, image: np.ndarray, mask: np.ndarray | None, render: "Render",
-              vc: "VirtualCamera") -> MatchResult:
+              vc: "VirtualCamera", sky: np.ndarray | None = None) -> MatchResult:
         """image: (H,W,3) uint8 RGB real image; mask: (H,W) bool building mask of the real image or None;
         render: the virtual render at the prior pose (same camera as the image); vc: the virtual camera
-        (for matchers that re-render)."""
+        (for matchers that re-render); sky: (H,W) bool sky mask (from a Cityscapes mask) or None."""
         ...
 
 
