@@ -10,6 +10,8 @@ Runs at 616 x 514 (the matcher's working resolution) on 5 of the 16 frames; skip
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -28,7 +30,9 @@ def setup(route3, tmp_path_factory):
     mesh = load_city_model(drive.model_path(2), lod=2, source_crs=drive.crs, project_crs=drive.crs,
                            origin=drive.origin)
     vc = VirtualCamera(cull_near(mesh, drive.reference.positions, 250.0))
+    # the matcher as configs/route3.toml sets it up for these photos; the rest (fusion) at the defaults
     cfg = load_config()
+    cfg = cfg.model_copy(update={"matching": load_config(Path(__file__).parents[1] / "configs" / "route3.toml").matching})
     return drive, vc, cfg
 
 
@@ -81,9 +85,6 @@ def test_model_edges_fixes_every_frame_metre_level(fixes):
         assert np.all(np.isfinite(f.cov)) and np.all(np.linalg.eigvalsh(f.cov) > 0)
 
 
-@pytest.mark.xfail(strict=False, reason="since b4f6b9b (model_edges: after a region search the coarse-to-fine "
-                   "result stands alone) the fixes from the reference-grade prior end 2.3-3.5 m along and 0.6-2.0 m "
-                   "up off on these frames (at 346f588: 0.0-1.6 m along, < 0.4 m up); reported to the lead")
 def test_fix_offset_is_along_the_track(fixes):
     """The error is mostly along the street (the LoD2 canyon's weak direction): across and up stay small."""
     recs, _, _, _ = fixes

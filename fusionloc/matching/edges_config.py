@@ -124,8 +124,9 @@ class ModelEdgesConfig(BaseModel):
     region_local_candidates: bool = Field(False, description="after a region search too, the local "
                                           "candidates (its pose and the prior, each refined on the finest level "
                                           "alone) compete by cost.  Off: their costs come from other edge "
-                                          "samples and won wrongly (canyon LoD2 from 5 m / 5 deg priors on two "
-                                          "drives: 0.55 / 0.57 m off, 0.64 / 0.73 m on)")
+                                          "samples and won wrongly on the synthetic canyon (LoD2 from 5 m / 5 deg "
+                                          "priors on two drives: 0.55 / 0.57 m off, 0.64 / 0.73 m on); on for "
+                                          "Route 3 (configs/route3.toml), whose photos pull the coarse levels off")
     hop_m: float = Field(1.0, ge=0, description="basin hopping: the finest level restarts from the best pose "
                          "shifted by this along each camera axis (6 restarts); a lower cost wins (0 = off)")
     hop_pivot_m: float = Field(20.0, ge=0, description="... sideways/vertical hops rotate to keep the point "
