@@ -157,9 +157,11 @@ class ModelEdgesConfig(BaseModel):
     covariance_scale: Literal["aposteriori", "apriori", "max"] = Field(
         "max", description="cov = s*Qxx with s = sigma0^2 (aposteriori), 1 (apriori) or the larger of both")
     correlation_length_px: float = Field(
-        500.0, gt=0, description="errors of neighbouring edge samples are correlated (a model edge that is off is "
-        "off along its whole length): the covariance is inflated by max(1, this / sample spacing), both in px of "
-        "the finest working level; calibrated on synthetic streets for NEES ~ 6")
+        1000.0, gt=0, description="errors of neighbouring edge samples are correlated (a model edge that is off "
+        "is off along its whole length): the covariance is inflated by max(1, this / sample spacing), both in px "
+        "of the finest working level; calibrated on three synthetic canyon drives from 5 m / 5 deg priors for a "
+        "median NEES near the chi-square median of 6 dof, 5.3 (500 px gave 11 / 2.6 / 12.6 for LoD3, 10 / 6 / 11 "
+        "for LoD2); the mean stays higher: frames in a wrong basin are overconfident")
 
     rival_cost_ratio: float = Field(1.1, ge=1.0, description="a distinct final candidate whose cost is within "
                                     "this factor of the best one is a rival: the pose difference is added to "
