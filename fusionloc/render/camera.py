@@ -143,8 +143,15 @@ class VirtualCamera:
         n = H * W
         t = T_world_cam[:3, 3]
         # world directions written straight into the ray buffer, then the origin
-        # (einsum: numpy's matmul into the strided half of the buffer took 50-75 ms of CPU here, einsum 5)
-        np.einsum("nj,kj->nk", rays_cam, T_world_cam[:3, :3].astype(np.float32), out=buf[:, 3:])
+        # column by column, not np.matmul: BLAS threads for a (n,3)x(3,3) product keep spinning after it and
+        # slow the ray cast that follows (model_edges per frame: 1.0-1.2 s CPU with matmul, 0.7-0.9 without)
+        R = T_world_cam[:3, :3].astype(np.float32)
+        x, y, z = rays_cam[:, 0], rays_cam[:, 1], rays_cam[:, 2]
+        for k in range(3):
+            d = buf[:, 3 + k]
+            np.multiply(x, R[k, 0], out=d)
+            d += y * R[k, 1]
+            d += z * R[k, 2]
         for k in range(3):  # column by column: twice as fast as a broadcast fill of (n,3)
             buf[:, k] = t[k]
         out = self.scene.cast_rays(o3d.core.Tensor.from_numpy(buf))
