@@ -690,6 +690,7 @@ class ModelEdgesMatcher:
         info["rivals"] = len(rivals)
         renders = 0
         final_lvs = order[-1:]
+        me_fine = best_sets[0]  # the samples the winner was refined with (the final residuals use them)
         for _ in range(cfg.rerenders if vc is not None else 0):
             tr0 = time.perf_counter()
             rr = vc.render(self.render_camera(full_cam), T)
