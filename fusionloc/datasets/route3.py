@@ -26,9 +26,10 @@ Pitch, measured (``street_vanishing_point``, 16 frames at full resolution): the 
 segments of lane markings, kerbs and facade lines, RANSAC) sits 430 px above the image centre (frame-to-frame
 std 25 px), the mount angles on a level body put it at 473 px: the camera looks 1.05° (+-0.15° standard error)
 higher than the angles say; across, the median is 4 px (0.1°) off, nothing.  The same nose-up offset shows in
-every independent measurement: the IoU grid (+1°), the 15:00 UTC model_edges fixes (+1.8° OBJ / +1.2° CityGML
+every independent measurement: the IoU grid (+1°), an earlier model_edges' fixes (+1.8° OBJ / +1.2° CityGML
 median about the camera x axis, positive on 15 and 14 of 16 frames) and the graph's mount self-calibration from
-them (+1.6° / +0.8°; from 0e085af's fixes +0.76° / +0.27° without this correction, +0.14° / +0.03° with it).
+them (+1.6° / +0.8°; from a later matcher's fixes +0.76° / +0.27° without this correction, +0.14° / +0.03°
+with it).
 Whether it is the vehicle's pitch (the file has no attitude) or the mount, it is one constant rotation about the
 camera x axis: ``R_body_cam = Rz(180°) R_ZYX Rx(PITCH_CORRECTION_DEG)`` (Rx > 0 turns the OpenCV optical axis
 up), optical axis 10.2° below the horizon.  The principal point is not given (centre assumed); a principal point
@@ -46,17 +47,20 @@ Lever arm and time base, measured (the fixes sit 1-2 m *behind* the modelled cam
   (about 1 m): the data cannot tell it from a lever-arm change, and 0.15 s is implausible for a survey system.
 - lever arm read in the x-back frame of the mount angles (camera 2.31 m behind, 0.75 m left of the reference
   point): predicts fixes 4.62 m behind and 1.50 m left of the modelled camera.  Across, the position is well
-  observed (both facades): the 15:00 UTC matcher's fixes, which drifted 1.5 m along, stayed 0.1 m right (median,
+  observed (both facades): an earlier matcher's fixes, which drifted 1.5 m along, stayed 0.1 m right (median,
   OBJ, GNSS as given), and the matcher-free edge scan (``bench/route3.py --scan left``, all edges, 16 frames) puts
   the camera 0.58 m (OBJ) / 0.90 m (CityGML) further *right*: the x-back reading is rejected across by 2 m.
 - reference positions at the camera itself (lever arm already applied): predicts 2.31 m behind and 0.75 m left;
   rejected across the same way.
 - along the track the fixes cannot decide: model_edges keeps the along-track position it starts from
   (``bench/route3.py --priors reference --prior-shift -2.31``: fixes median 2.21 m behind; ``--prior-shift
-  2.31``: 1.67 m ahead; 20:40 UTC tree), so the 1-2 m "behind" of the earlier fixes (15:00 UTC matcher, median
+  2.31``: 1.67 m ahead), so the 1-2 m "behind" of the earlier fixes (median
   1.48 m) was where that matcher drifted, and the graph's self-calibration over all 16 frames returns the lever
-  arm the matcher's behaviour gives it (camera ahead by: 1.12 m from the 15:00 UTC fixes, 2.11 +-0.14 m from
-  0e085af's, -0.31 +-0.40 m (OBJ) / 3.81 +-0.49 m (CityGML) from a65999e's; README 2.31 m).
+  arm the matcher's behaviour gives it (camera ahead by 1.12 m, 2.11 +-0.14 m or
+  -0.31 +-0.40 m (OBJ) / 3.81 +-0.49 m (CityGML) from three matcher versions; README 2.31 m).  With the
+  matcher set up as configs/route3.toml does it (``bench/route3.py --self-calibrate 5,10``) the camera comes out
+  at 2.11 / -0.67 / 0.08 m (OBJ, +-0.16 / 0.12 / 0.14) and 2.12 / -0.80 / 0.13 m (CityGML), the README's
+  2.31 / -0.75 / 0.11 m within 1.3 sigma.
   A matcher-free check (``bench/route3.py --scan along``: vertical model edges vs image edges, 16 frames) puts
   the camera 1.5 m (OBJ) or 2.7 m (CityGML) behind the modelled one: model-dependent, and degenerate with the
   image scale (c x 0.975 moves the OBJ minimum from 1.6 to 1.0 m behind, c x 0.95 to 0.45 m, the fit changes
