@@ -265,3 +265,23 @@ def test_region_alignment_recovers_a_pose_from_the_segmentation(scene):
     # deterministic
     again = region_align(scene[3], cam, building, sky, Tp, sigma_m=5.0, sigma_deg=5.0)
     np.testing.assert_array_equal(again.T_world_cam, ra.T_world_cam)
+
+
+def test_region_search_stays_within_its_bound_of_the_prior(scene):
+    """A prior that claims 0.2 m / 0.2 deg keeps the search within 3 spreads of it, even where the
+    segmentation pulls 3 m along the street (the search must not drift beyond what the prior allows)."""
+    from fusionloc.geometry import inv_T, se3_log
+    from fusionloc.matching.region_align import region_align
+
+    cam = camera(480, 400)
+    T = true_pose(33.0, y=-1.2)
+    rw = scene["world"].render(cam, T)
+    building, sky = rw.hit & (rw.building >= 0), ~rw.hit
+    Tp = T @ se3_exp(np.r_[0, 0, 0, 0, 0, 3.0])  # 3 m along the optical axis
+    ra = region_align(scene[3], cam, building, sky, Tp, sigma_m=0.2, sigma_deg=0.2)
+    step = ra.T_world_cam[:3, 3] - Tp[:3, 3]
+    assert np.all(np.abs(step) <= 3 * 0.2 + 1e-9), step  # per world axis
+    assert np.all(np.abs(np.rad2deg(se3_log(inv_T(Tp) @ ra.T_world_cam)[:3])) <= 3 * 0.2 + 1e-6)
+    # with room to move it does go towards the truth
+    wide = region_align(scene[3], cam, building, sky, Tp, sigma_m=2.0, sigma_deg=1.0)
+    assert pose_error(wide.T_world_cam, T)[0] < pose_error(Tp, T)[0] - 1.0
