@@ -412,11 +412,10 @@ def _level_cost(assoc: _Assoc, cfg: ModelEdgesConfig, k: float, trunc: float) ->
     return float(np.sum(assoc.w * np.where(assoc.valid, np.minimum(c, c_out), c_out)))
 
 
-def _prior_terms(T: np.ndarray, anchor: tuple[np.ndarray, float, float]) -> tuple[np.ndarray, np.ndarray, float]:
-    """Gaussian prior on the pose relative to an anchor pose (T_anchor, sigma_m, sigma_deg): (H_p, g_p, cost)."""
-    T_anchor, sigma_m, sigma_deg = anchor
-    xi = se3_log(inv_T(T_anchor) @ T)
-    s = np.r_[np.full(3, np.deg2rad(sigma_deg)), np.full(3, sigma_m)]
+def _prior_terms(T: np.ndarray, T_prior: np.ndarray, cfg: ModelEdgesConfig) -> tuple[np.ndarray, np.ndarray, float]:
+    """Weak Gaussian prior on the pose relative to the prior pose: (H_p, g_p, cost)."""
+    xi = se3_log(inv_T(T_prior) @ T)
+    s = np.r_[np.full(3, np.deg2rad(cfg.prior_sigma_deg)), np.full(3, cfg.prior_sigma_m)]
     Hp = np.diag(1.0 / s**2)
     return Hp, Hp @ xi, 0.5 * float(xi @ Hp @ xi)
 
@@ -470,7 +469,7 @@ class ModelEdgesMatcher:
         out.sort(key=lambda T: np.linalg.norm(T[:3, 3] - T_prior[:3, 3]))
         return out
 
-    def _lm(self, T: np.ndarray, me: ModelEdges, lvl: EdgeLevel, anchor: tuple, lv: int,
+    def _lm(self, T: np.ndarray, me: ModelEdges, lvl: EdgeLevel, T_prior: np.ndarray, lv: int,
             max_it: int | None = None):
         """Levenberg-Marquardt on one pyramid level (re-associating every evaluation): (T, cost, iterations)."""
         cfg = self.cfg
@@ -478,7 +477,7 @@ class ModelEdgesMatcher:
         k, trunc = cfg.loss_scale_px, cfg.dt_truncate_px
         rw = cfg.reverse_weight if (lv > 0 or cfg.reverse_on_finest) else 0.0
         a = _associate(T, me, lvl, trunc, bins, True, rw)
-        cost = _level_cost(a, cfg, k, trunc) + _prior_terms(T, anchor)[2]
+        cost = _level_cost(a, cfg, k, trunc) + _prior_terms(T, T_prior, cfg)[2]
         lam = 1e-3
         it = 0
         n_max = max_it or (cfg.iterations if lv == 0 else cfg.coarse_iterations)
@@ -486,7 +485,7 @@ class ModelEdgesMatcher:
             w = np.where(a.valid, a.w * _robust_weight(a.r, cfg.loss, k), 0.0)
             J = a.J[a.valid]
             wv = w[a.valid]
-            Hp, gp, _ = _prior_terms(T, anchor)
+            Hp, gp, _ = _prior_terms(T, T_prior, cfg)
             Hn = J.T @ (wv[:, None] * J) + Hp
             gn = J.T @ (wv * a.r[a.valid]) + gp
             accepted = False
@@ -499,7 +498,7 @@ class ModelEdgesMatcher:
                     continue
                 Tn = T @ se3_exp(delta)
                 an = _associate(Tn, me, lvl, trunc, bins, True, rw)
-                cn = _level_cost(an, cfg, k, trunc) + _prior_terms(Tn, anchor)[2]
+                cn = _level_cost(an, cfg, k, trunc) + _prior_terms(Tn, T_prior, cfg)[2]
                 if cn <= cost:
                     T, a, cost = Tn, an, cn
                     lam = max(lam / 3, 1e-7)
@@ -555,8 +554,8 @@ class ModelEdgesMatcher:
         if region_ran:
             t1 = time.perf_counter()
             ra = region_align(vc, full_cam, mask, sky, T_prior, sigma_m=cfg.region_sigma_m,
-                              sigma_deg=cfg.region_sigma_deg, widths=(cfg.region_width,),
-                              samples=cfg.region_samples, iterations=(cfg.region_iterations,),
+                              sigma_deg=cfg.region_sigma_deg, width=cfg.region_width,
+                              samples=cfg.region_samples, iterations=cfg.region_iterations,
                               elites=min(cfg.region_elites, cfg.region_samples), smoothing=cfg.region_smoothing,
                               occluder_weight=cfg.region_occluder_weight,
                               nonbuilding_weight=cfg.region_nonbuilding_weight)
@@ -566,10 +565,6 @@ class ModelEdgesMatcher:
                 if re_start.n_edge_px >= cfg.min_points:  # else keep the prior's view
                     T_start, render, re_ = ra.T_world_cam, re_start.render, re_start
             sec["region"] = time.perf_counter() - t1
-
-        # the weak prior regularises unobservable directions (a tight one around the region search's pose was
-        # no better: canyon LoD2 0.52 / 0.88 m on two drives with 0.25 m / 0.3 deg, against 0.64 / 0.80 m)
-        anchor = (T_prior, cfg.prior_sigma_m, cfg.prior_sigma_deg)
 
         # ---- model edges at the start pose
         t1 = time.perf_counter()
@@ -598,7 +593,7 @@ class ModelEdgesMatcher:
         def run(T, lvs, sets, trace=None, max_it=None):
             cost = np.inf
             for lv in lvs:
-                T, cost, it = self._lm(T, edges_for(lv, sets), levels[lv], anchor, lv, max_it)
+                T, cost, it = self._lm(T, edges_for(lv, sets), levels[lv], T_prior, lv, max_it)
                 n_it[0] += it
                 if trace is not None:
                     trace.append((lv, T.copy()))

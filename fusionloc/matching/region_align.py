@@ -66,65 +66,60 @@ def region_costs(scene, rays_cam: np.ndarray, R_world_cam: np.ndarray, t_world_c
 
 
 def region_align(vc, camera: CameraModel, building: np.ndarray, sky: np.ndarray | None, T_prior: np.ndarray, *,
-                 sigma_m: float, sigma_deg: float, widths: tuple[int, ...] = (64,), samples: int = 64,
-                 elites: int = 12, iterations: tuple[int, ...] = (16,), occluder_weight: float = 0.1,
-                 nonbuilding_weight: float = 0.5, polish_rounds: int = 10, seed: int = 0,
-                 smoothing: float = 0.7, bound_sigmas: float = 3.0) -> RegionAlignment:
+                 sigma_m: float, sigma_deg: float, width: int = 64, samples: int = 64, elites: int = 12,
+                 iterations: int = 16, occluder_weight: float = 0.1, nonbuilding_weight: float = 0.5,
+                 polish_rounds: int = 10, seed: int = 0, smoothing: float = 0.7,
+                 bound_sigmas: float = 3.0) -> RegionAlignment:
     """Cross-entropy search of the pose around ``T_prior`` (rotation: right perturbation in the camera frame,
-    spread sigma_deg; position: world axes, spread sigma_m) minimising ``region_costs``, coarse to fine: a
-    wide search in a tiny image, then a narrower one at the next width (one pixel of the tiny image is about
-    a degree).  Deterministic."""
+    spread sigma_deg; position: world axes, spread sigma_m) minimising ``region_costs`` in an image ``width``
+    pixels wide (one pixel is about a degree), then a pattern-search polish.  Deterministic."""
     rng = np.random.default_rng(seed)
     elites = max(2, min(elites, samples))  # a covariance needs two
     R0, t0 = T_prior[:3, :3], T_prior[:3, 3]
-    mu = np.zeros(6)
+    small = camera.scaled(min(1.0, width / camera.width))
+    rays = vc.camera_rays(small)
+    size = (small.width, small.height)
+    b = cv2.resize(building.astype(np.float32), size, interpolation=cv2.INTER_AREA).ravel()
+    s = None if sky is None else cv2.resize(sky.astype(np.float32), size, interpolation=cv2.INTER_AREA).ravel()
     sd0 = np.r_[np.full(3, np.deg2rad(sigma_deg)), np.full(3, sigma_m)]
-    C = np.diag(sd0**2)
     # the search stays within bound_sigmas of the prior: the refitted distribution would otherwise drift
     # along a flat direction far beyond what the prior allows (a model that lacks buildings the photo shows)
     bound = bound_sigmas * sd0
     floor = np.r_[np.full(3, np.deg2rad(0.05)), np.full(3, 0.02)]
-    best_x, c_prior, n = np.zeros(6), np.nan, 0
-    best_c = np.inf
-    for level, (width, n_it) in enumerate(zip(widths, iterations)):
-        small = camera.scaled(min(1.0, width / camera.width))
-        rays = vc.camera_rays(small)
-        size = (small.width, small.height)
-        b = cv2.resize(building.astype(np.float32), size, interpolation=cv2.INTER_AREA).ravel()
-        s = None if sky is None else cv2.resize(sky.astype(np.float32), size, interpolation=cv2.INTER_AREA).ravel()
-        best_c = np.inf  # costs of different widths are not comparable
-        if level:  # restart around the best pose with the spread the coarser width can resolve
-            mu = best_x.copy()
-            C = C + np.diag(np.r_[np.full(3, np.deg2rad(1.0)), np.full(3, 0.5)] ** 2)
-        for it in range(n_it):
-            X = np.clip(mu + rng.standard_normal((samples, 6)) @ np.linalg.cholesky(C).T, -bound, bound)
-            X[0] = best_x  # the best so far (at first: the prior itself) stays in the race
-            R = R0[None] @ _rotations(X[:, :3])
-            c = region_costs(vc.scene, rays, R, t0[None] + X[:, 3:], b, s, occluder_weight, nonbuilding_weight)
-            n += samples
-            if level == 0 and it == 0:
-                c_prior = float(c[0])
-            order = np.argsort(c, kind="stable")
-            if c[order[0]] < best_c:
-                best_c, best_x = float(c[order[0]]), X[order[0]].copy()
-            # refit a full covariance to the elites (a sideways shift and a turn trade off against each other:
-            # independent axes stall along such coupled directions), smoothed against premature collapse
-            E = X[order[:elites]]
-            mu = smoothing * E.mean(axis=0) + (1 - smoothing) * mu
-            C = smoothing * (np.cov(E, rowvar=False) + np.diag(floor**2)) + (1 - smoothing) * C
-        # polish: a pattern search (each coordinate +-step, all in one batch; halve the step when nothing
-        # improves); the cross-entropy samples stop short of the minimum along the coupled directions
-        step = np.r_[np.full(3, np.deg2rad(1.0)), np.full(3, 0.4)]
-        for _ in range(polish_rounds):
-            X = np.clip(best_x + np.vstack([np.diag(step), -np.diag(step)]), -bound, bound)
-            R = R0[None] @ _rotations(X[:, :3])
-            c = region_costs(vc.scene, rays, R, t0[None] + X[:, 3:], b, s, occluder_weight, nonbuilding_weight)
-            n += len(X)
-            k = int(np.argmin(c))
-            if c[k] < best_c:
-                best_c, best_x = float(c[k]), X[k].copy()
-            else:
-                step = step / 2
+
+    def costs(X):  # X (K,6) = [rotation vector, translation] offsets from the prior, clipped to the bound
+        X = np.clip(X, -bound, bound)
+        R = R0[None] @ _rotations(X[:, :3])
+        return X, region_costs(vc.scene, rays, R, t0[None] + X[:, 3:], b, s, occluder_weight, nonbuilding_weight)
+
+    mu, C = np.zeros(6), np.diag(sd0**2)
+    best_x, best_c, c_prior, n = np.zeros(6), np.inf, np.nan, 0
+    for it in range(iterations):
+        X = mu + rng.standard_normal((samples, 6)) @ np.linalg.cholesky(C).T
+        X[0] = best_x  # the best so far (at first: the prior itself) stays in the race
+        X, c = costs(X)
+        n += samples
+        if it == 0:
+            c_prior = float(c[0])
+        order = np.argsort(c, kind="stable")
+        if c[order[0]] < best_c:
+            best_c, best_x = float(c[order[0]]), X[order[0]].copy()
+        # refit a full covariance to the elites (a sideways shift and a turn trade off against each other:
+        # independent axes stall along such coupled directions), smoothed against premature collapse
+        E = X[order[:elites]]
+        mu = smoothing * E.mean(axis=0) + (1 - smoothing) * mu
+        C = smoothing * (np.cov(E, rowvar=False) + np.diag(floor**2)) + (1 - smoothing) * C
+    # polish: a pattern search (each coordinate +-step, all in one batch; halve the step when nothing
+    # improves); the cross-entropy samples stop short of the minimum along the coupled directions
+    step = np.r_[np.full(3, np.deg2rad(1.0)), np.full(3, 0.4)]
+    for _ in range(polish_rounds):
+        X, c = costs(best_x + np.vstack([np.diag(step), -np.diag(step)]))
+        n += len(X)
+        k = int(np.argmin(c))
+        if c[k] < best_c:
+            best_c, best_x = float(c[k]), X[k].copy()
+        else:
+            step = step / 2
     T = np.eye(4)
     T[:3, :3] = R0 @ _rotations(best_x[None, :3])[0]
     T[:3, 3] = t0 + best_x[3:]
