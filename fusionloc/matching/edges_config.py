@@ -110,9 +110,9 @@ class ModelEdgesConfig(BaseModel):
     search_lateral: bool = Field(False, description="shift sideways too (a grid of starts; sideways is usually "
                                  "well constrained by the facades and the mask)")
     search_after_region: bool = Field(False, description="run the multi-start and the basin hopping after "
-                                      "the region search too (canyon LoD3 from 5 m / 5 deg priors: 0.36 m "
-                                      "median with them, 0.26 m without: the region search's pose is inside "
-                                      "the basin, the extra starts only add wrong minima)")
+                                      "the region search too (canyon seed 3, LoD3 from 5 m / 5 deg priors: "
+                                      "0.28 m median with them, 0.27 m without, at twice the time: the region "
+                                      "search's pose is inside the basin)")
     start_renders: bool = Field(True, description="render the model at every start (half width) and at "
                                 "every survivor before the finest level (full width): edge samples seen from "
                                 "the pose being tried, and finest costs that compare like with like")
