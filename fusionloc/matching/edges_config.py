@@ -111,7 +111,7 @@ class ModelEdgesConfig(BaseModel):
                                  "well constrained by the facades and the mask)")
     search_after_region: bool = Field(False, description="run the multi-start and the basin hopping after "
                                       "the region search too (canyon seed 3, LoD3 from 5 m / 5 deg priors: "
-                                      "0.28 m median with them, 0.27 m without, at twice the time: the region "
+                                      "0.28 m median with them, 0.27 m without, 1.45 s per frame against 0.66 s: the region "
                                       "search's pose is inside the basin)")
     start_renders: bool = Field(True, description="render the model at every start (half width) and at "
                                 "every survivor before the finest level (full width): edge samples seen from "
