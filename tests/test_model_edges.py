@@ -265,6 +265,32 @@ def test_region_alignment_recovers_a_pose_from_the_segmentation(scene):
     # deterministic
     again = region_align(scene[3], cam, building, sky, Tp, sigma_m=5.0, sigma_deg=5.0)
     np.testing.assert_array_equal(again.T_world_cam, ra.T_world_cam)
+    # casting only the unsettled pixels finds the pose that casting every pixel finds, with fewer rays; the
+    # returned costs are full ones
+    every = region_align(scene[3], cam, building, sky, Tp, sigma_m=5.0, sigma_deg=5.0, settled_margin_px=None)
+    assert ra.rays < 0.8 * every.rays, (ra.rays, every.rays)
+    assert pose_error(ra.T_world_cam, every.T_world_cam)[0] < 0.05
+    assert ra.cost_prior == every.cost_prior and abs(ra.cost - every.cost) <= 0.02 * every.cost_prior
+
+
+def test_region_costs_count_missed_building_and_covered_sky(scene):
+    """region_costs against a hand count: at the true pose rendered masks cost nothing; moved, the cost is the
+    building pixels no longer covered plus the sky pixels now covered (occluders weigh occluder_weight)."""
+    from fusionloc.matching.region_align import region_costs
+
+    cam = camera(64, 53)
+    T = true_pose(33.0, y=-1.2)
+    rays = scene[3].camera_rays(cam)
+    rw = scene[3].render(cam, T)
+    building = rw.hit.ravel().astype(np.float32)
+    sky = 1.0 - building
+    Tm = T @ se3_exp(np.r_[0, np.deg2rad(4.0), 0, 0, 0, 0])
+    hit_m = scene[3].render(cam, Tm).hit.ravel()
+    R = np.stack([T[:3, :3], Tm[:3, :3]])
+    t = np.stack([T[:3, 3], Tm[:3, 3]])
+    c = region_costs(scene[3].scene, rays, R, t, building, sky, occluder_weight=0.1)
+    assert c[0] == 0.0
+    assert c[1] == np.sum(~hit_m & rw.hit.ravel()) + np.sum(hit_m & ~rw.hit.ravel()) > 0
 
 
 def test_region_search_stays_within_its_bound_of_the_prior(scene):

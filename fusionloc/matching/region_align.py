@@ -25,12 +25,13 @@ from fusionloc.types import CameraModel
 @dataclass
 class RegionAlignment:
     """T_world_cam: the best pose found; cost: its cost (pixels of the small image); cost_prior: the prior's;
-    hypotheses: poses evaluated."""
+    hypotheses: poses evaluated; rays: rays cast."""
 
     T_world_cam: np.ndarray
     cost: float
     cost_prior: float
     hypotheses: int
+    rays: int = 0
 
 
 def _rotations(w: np.ndarray) -> np.ndarray:
@@ -44,19 +45,23 @@ def _rotations(w: np.ndarray) -> np.ndarray:
     return np.eye(3)[None] + s * Kx + (1 - c) * (Kx @ Kx)
 
 
-def region_costs(scene, rays_cam: np.ndarray, R_world_cam: np.ndarray, t_world_cam: np.ndarray,
-                 building: np.ndarray, sky: np.ndarray | None, occluder_weight: float,
-                 nonbuilding_weight: float = 0.5) -> np.ndarray:
-    """(K,) cost of K poses: building pixels the model misses + sky pixels it covers + occluder_weight x the
-    other pixels it covers (fractions of each small-image pixel; building/sky are (P,) float32).  Without a
-    sky mask every non-building pixel the model covers costs nonbuilding_weight (sky or occluder: unknown)."""
+def region_hits(scene, rays_cam: np.ndarray, R_world_cam: np.ndarray, t_world_cam: np.ndarray) -> np.ndarray:
+    """(K,P) bool: does the model cover each of the P rays (camera frame) from each of the K poses?"""
     K, P = len(R_world_cam), len(rays_cam)
     buf = np.empty((K, P, 6), np.float32)
     # R_k @ ray_p for all k, p: one batched (3,3)x(3,P) product, then into the strided half of the buffer
     buf[..., 3:] = np.matmul(R_world_cam.astype(np.float32), np.ascontiguousarray(rays_cam.T)).transpose(0, 2, 1)
     buf[..., :3] = t_world_cam[:, None, :].astype(np.float32)
     # any-hit queries: only whether the model covers a pixel matters (about twice as fast as cast_rays)
-    hit = scene.test_occlusions(o3d.core.Tensor.from_numpy(buf.reshape(-1, 6))).numpy().reshape(K, P)
+    return scene.test_occlusions(o3d.core.Tensor.from_numpy(buf.reshape(-1, 6))).numpy().reshape(K, P)
+
+
+def hit_costs(hit: np.ndarray, building: np.ndarray, sky: np.ndarray | None, occluder_weight: float,
+              nonbuilding_weight: float = 0.5) -> np.ndarray:
+    """(K,) cost of K poses from their (K,P) hits: building pixels the model misses + sky pixels it covers +
+    occluder_weight x the other pixels it covers (fractions of each small-image pixel; building/sky are (P,)
+    float32).  Without a sky mask every non-building pixel the model covers costs nonbuilding_weight (sky or
+    occluder: unknown)."""
     hit = hit.astype(np.float32)
     missed = (1.0 - hit) @ building
     if sky is None:
@@ -65,14 +70,29 @@ def region_costs(scene, rays_cam: np.ndarray, R_world_cam: np.ndarray, t_world_c
     return missed + hit @ sky + occluder_weight * (hit @ other)
 
 
+def region_costs(scene, rays_cam: np.ndarray, R_world_cam: np.ndarray, t_world_cam: np.ndarray,
+                 building: np.ndarray, sky: np.ndarray | None, occluder_weight: float,
+                 nonbuilding_weight: float = 0.5) -> np.ndarray:
+    """(K,) cost of K poses (``hit_costs`` of ``region_hits``)."""
+    return hit_costs(region_hits(scene, rays_cam, R_world_cam, t_world_cam), building, sky, occluder_weight,
+                     nonbuilding_weight)
+
+
 def region_align(vc, camera: CameraModel, building: np.ndarray, sky: np.ndarray | None, T_prior: np.ndarray, *,
                  sigma_m: float, sigma_deg: float, width: int = 64, samples: int = 64, elites: int = 12,
                  iterations: int = 16, occluder_weight: float = 0.1, nonbuilding_weight: float = 0.5,
                  polish_rounds: int = 10, seed: int = 0, smoothing: float = 0.7,
-                 bound_sigmas: float = 3.0) -> RegionAlignment:
+                 bound_sigmas: float = 3.0, settled_margin_px: int | None = 2,
+                 full_every: int = 4) -> RegionAlignment:
     """Cross-entropy search of the pose around ``T_prior`` (rotation: right perturbation in the camera frame,
     spread sigma_deg; position: world axes, spread sigma_m) minimising ``region_costs`` in an image ``width``
-    pixels wide (one pixel is about a degree), then a pattern-search polish.  Deterministic."""
+    pixels wide (one pixel is about a degree), then a pattern-search polish.  Deterministic.
+
+    Settled pixels: where every pose of a batch agreed (all cover the pixel, or none does), the pixel adds the
+    same cost to every pose near them, so the next batch casts only the other pixels and those within
+    ``settled_margin_px`` of them (the distribution moves).  Costs are compared only within one batch, which
+    always holds the best pose so far; every ``full_every``-th batch casts all pixels, and the returned costs
+    are full ones.  ``settled_margin_px=None`` casts every pixel every time."""
     rng = np.random.default_rng(seed)
     elites = max(2, min(elites, samples))  # a covariance needs two
     R0, t0 = T_prior[:3, :3], T_prior[:3, 3]
@@ -86,41 +106,60 @@ def region_align(vc, camera: CameraModel, building: np.ndarray, sky: np.ndarray 
     # along a flat direction far beyond what the prior allows (a model that lacks buildings the photo shows)
     bound = bound_sigmas * sd0
     floor = np.r_[np.full(3, np.deg2rad(0.05)), np.full(3, 0.02)]
+    every = np.ones(len(rays), bool)
+    n_rays = [0]
 
-    def costs(X):  # X (K,6) = [rotation vector, translation] offsets from the prior, clipped to the bound
+    def costs(X, cast=every):  # X (K,6) = [rotation vector, translation] offsets from the prior, clipped
         X = np.clip(X, -bound, bound)
         R = R0[None] @ _rotations(X[:, :3])
-        return X, region_costs(vc.scene, rays, R, t0[None] + X[:, 3:], b, s, occluder_weight, nonbuilding_weight)
+        hit = region_hits(vc.scene, rays[cast], R, t0[None] + X[:, 3:])
+        n_rays[0] += hit.size
+        c = hit_costs(hit, b[cast], None if s is None else s[cast], occluder_weight, nonbuilding_weight)
+        return X, c, hit
+
+    def unsettled(cast, hit):  # the pixels the next batch casts
+        if settled_margin_px is None:
+            return every
+        open_ = np.zeros(len(rays), np.uint8)
+        open_[np.flatnonzero(cast)[hit.any(axis=0) & ~hit.all(axis=0)]] = 1
+        k = np.ones((2 * settled_margin_px + 1,) * 2, np.uint8)
+        nxt = cv2.dilate(open_.reshape(small.height, small.width), k).ravel() > 0
+        return nxt if nxt.any() else every
 
     mu, C = np.zeros(6), np.diag(sd0**2)
-    best_x, best_c, c_prior, n = np.zeros(6), np.inf, np.nan, 0
+    best_x, c_prior, n, cast = np.zeros(6), np.nan, 0, every
     for it in range(iterations):
         X = mu + rng.standard_normal((samples, 6)) @ np.linalg.cholesky(C).T
         X[0] = best_x  # the best so far (at first: the prior itself) stays in the race
-        X, c = costs(X)
+        cast = every if it % full_every == 0 else cast
+        X, c, hit = costs(X, cast)
         n += samples
         if it == 0:
             c_prior = float(c[0])
         order = np.argsort(c, kind="stable")
-        if c[order[0]] < best_c:
-            best_c, best_x = float(c[order[0]]), X[order[0]].copy()
+        best_x = X[order[0]].copy()  # X[0] unless a pose beats it (the stable sort keeps it first on ties)
+        cast = unsettled(cast, hit)
         # refit a full covariance to the elites (a sideways shift and a turn trade off against each other:
         # independent axes stall along such coupled directions), smoothed against premature collapse
         E = X[order[:elites]]
         mu = smoothing * E.mean(axis=0) + (1 - smoothing) * mu
         C = smoothing * (np.cov(E, rowvar=False) + np.diag(floor**2)) + (1 - smoothing) * C
-    # polish: a pattern search (each coordinate +-step, all in one batch; halve the step when nothing
-    # improves); the cross-entropy samples stop short of the minimum along the coupled directions
+    # polish: a pattern search (each coordinate +-step around the best, all in one batch with the best
+    # itself; halve the step when nothing improves); the cross-entropy samples stop short of the minimum
+    # along the coupled directions
     step = np.r_[np.full(3, np.deg2rad(1.0)), np.full(3, 0.4)]
+    cast = every
     for _ in range(polish_rounds):
-        X, c = costs(best_x + np.vstack([np.diag(step), -np.diag(step)]))
-        n += len(X)
+        X, c, hit = costs(best_x + np.vstack([np.zeros(6), np.diag(step), -np.diag(step)]), cast)
+        n += len(X) - 1
+        cast = unsettled(cast, hit)
         k = int(np.argmin(c))
-        if c[k] < best_c:
-            best_c, best_x = float(c[k]), X[k].copy()
+        if k > 0 and c[k] < c[0]:
+            best_x = X[k].copy()
         else:
             step = step / 2
+    best_c = float(costs(best_x[None])[1][0])
     T = np.eye(4)
     T[:3, :3] = R0 @ _rotations(best_x[None, :3])[0]
     T[:3, 3] = t0 + best_x[3:]
-    return RegionAlignment(T_world_cam=T, cost=best_c, cost_prior=c_prior, hypotheses=n)
+    return RegionAlignment(T_world_cam=T, cost=best_c, cost_prior=c_prior, hypotheses=n, rays=n_rays[0])
