@@ -5,9 +5,10 @@
 
 Without --drive a canyon drive (616x514) is simulated into a temporary folder (fusionloc.datasets.synthetic).
 For every frame the prior is the true camera pose moved by --offset-m in a random direction and rotated by
---offset-deg about a random axis (seeded; the pipeline's ``reference_perturbed`` prior).  The model is
-rendered at the prior (at ``ModelEdgesMatcher.render_camera``, i.e. at most render_width wide) and
-``model_edges`` aligns it.  Per LoD and image size it prints the median / 90 % position and rotation error,
+--offset-deg about a random axis (seeded; the pipeline's ``reference_perturbed`` prior).  As in a run, the
+render at the prior (at ``ModelEdgesMatcher.render_camera``, i.e. at most render_width wide) is handed over
+deferred: it is cast only where ``model_edges`` reads it (its region search did not move; its time is then
+part of the match), and ``model_edges`` aligns the model.  Per LoD and image size it prints the median / 90 % position and rotation error,
 the fraction under 0.3 m, failures, the mean NEES of the 6-DoF covariance (6 if honest) and per-stage
 seconds (render, image edges, model edges, optimisation, re-render, total).  --scales 2 upsamples the
 drive's images, masks and camera to 1232x1028, which measures the time at that size (the accuracy is that
@@ -52,7 +53,7 @@ def run(drive_dir: Path, lods, scales, off_m, off_deg, max_frames, overlay_dir, 
     from fusionloc.matching.edges_config import ModelEdgesConfig
     from fusionloc.matching.masks import read_building_mask, read_sky_mask
     from fusionloc.matching.model_edges import ModelEdgesMatcher
-    from fusionloc.render import VirtualCamera, cull_near
+    from fusionloc.render import DeferredRender, VirtualCamera, cull_near
 
     drive = load_drive(drive_dir)
     frames = drive.frames[:max_frames] if max_frames else drive.frames
@@ -85,13 +86,13 @@ def run(drive_dir: Path, lods, scales, off_m, off_deg, max_frames, overlay_dir, 
                 Tp = perturb_pose(T, rng, off_m, off_deg)
                 t0 = time.perf_counter()
                 c0 = time.process_time()
-                render = vc.render(M.render_camera(cam), Tp)
+                render = DeferredRender(vc, M.render_camera(cam), Tp)
                 t_render = time.perf_counter() - t0
                 res = M.match(img, mask, render, vc, sky=sky)
                 t_total = time.perf_counter() - t0
                 cpu = time.process_time() - c0
                 sec = {k: round(float(v), 4) for k, v in res.info.get("seconds", {}).items()}
-                row = {"frame": i, "render": t_render, "total": t_total, "cpu": cpu, **{f"t_{k}": v for k, v in sec.items()},
+                row = {"frame": i, "render": t_render, "total": t_total, "cpu": cpu, "prior_render_cast": render.was_cast, **{f"t_{k}": v for k, v in sec.items()},
                        "ok": res.T_world_cam is not None, "reason": res.info.get("reason", "")}
                 if res.T_world_cam is not None:
                     dp, dr = pose_error(res.T_world_cam, T)
@@ -121,7 +122,7 @@ def run_street(lods, scales, n, off_m, off_deg, overlay_dir, seed, cfg_over) -> 
 
     from fusionloc.matching.edges_config import ModelEdgesConfig
     from fusionloc.matching.model_edges import ModelEdgesMatcher
-    from fusionloc.render import VirtualCamera
+    from fusionloc.render import DeferredRender, VirtualCamera
 
     lod3 = street(True, seed=0)
     vcw = VirtualCamera(with_road(lod3))
@@ -140,7 +141,7 @@ def run_street(lods, scales, n, off_m, off_deg, overlay_dir, seed, cfg_over) -> 
                 img, mask = photo(rw, seed=i), rw.hit & (rw.building >= 0)
                 Tp = perturb_pose(T, rng, off_m, off_deg)
                 t0, c0 = time.perf_counter(), time.process_time()
-                render = vc.render(M.render_camera(cam), Tp)
+                render = DeferredRender(vc, M.render_camera(cam), Tp)
                 t_render = time.perf_counter() - t0
                 res = M.match(img, mask, render, vc)
                 row = {"frame": i, "render": t_render, "total": time.perf_counter() - t0,

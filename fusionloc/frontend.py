@@ -142,9 +142,16 @@ def localize_frame(image: np.ndarray, mask: np.ndarray | None, vc, camera: Camer
         # later rounds render at the previous fix; a failure there keeps the previous fix
         t0 = time.perf_counter()
         try:
-            # the render at the prior is remembered; later rounds' renders are used once
-            render, cached = _render(vc, render_cam, T_render) if rnd == 0 else \
-                (vc.render(render_cam, T_render), False)
+            # the render at the prior is remembered; later rounds' renders are used once.  A matcher that
+            # renders its own views (defers_render) gets one cast only if it looks at it.
+            deferred = rnd == 0 and getattr(matcher, "defers_render", False)
+            if deferred:
+                from fusionloc.render.camera import DeferredRender  # (open3d: imported only where a model is)
+
+                render, cached = DeferredRender(vc, render_cam, T_render), False
+            else:
+                render, cached = _render(vc, render_cam, T_render) if rnd == 0 else \
+                    (vc.render(render_cam, T_render), False)
             if cached:
                 rec["render_cached"] = True  # seconds.render then excludes the first ray cast
         except Exception as e:
@@ -154,7 +161,7 @@ def localize_frame(image: np.ndarray, mask: np.ndarray | None, vc, camera: Camer
             break
         t1 = time.perf_counter()
         sec["render"] += t1 - t0
-        if not render.hit.any():
+        if not deferred and not render.hit.any():
             if fix is None:
                 return fail("the model is not in view at the prior pose")
             break
@@ -169,6 +176,8 @@ def localize_frame(image: np.ndarray, mask: np.ndarray | None, vc, camera: Camer
             break
         t2 = time.perf_counter()
         sec["match"] += t2 - t1
+        if deferred:
+            rec["prior_render_cast"] = render.was_cast  # its time is then part of seconds.match
         corr = res.correspondences
         counts = dict(n_features=int(corr.n_features), n_matched=int(corr.n_matched),
                       n_off_model=int(corr.n_off_model), n_correspondences=len(corr))

@@ -142,3 +142,29 @@ def test_repeat_is_identical(scene):
     f2, r2 = localize_frame(*args, t=0.0, lod=3, method="canny")
     assert r2.get("render_cached") and f1.ok == f2.ok
     assert np.array_equal(f1.T_world_cam, f2.T_world_cam)
+
+
+def test_deferred_render_casts_once_when_read(scene):
+    """DeferredRender knows its camera and pose without a cast, casts on the first read of an image, and then
+    holds what vc.render gives."""
+    from fusionloc.render import DeferredRender
+
+    s = scene
+    d = DeferredRender(s["vc"], s["cam"], s["T_prior"])
+    assert d.camera == s["cam"] and np.array_equal(d.T_world_cam, s["T_prior"]) and not d.was_cast
+    direct = s["vc"].render(s["cam"], s["T_prior"])
+    np.testing.assert_array_equal(d.hit, direct.hit)
+    assert d.was_cast
+    np.testing.assert_array_equal(d.depth, direct.depth)
+
+
+def test_model_edges_frame_defers_the_prior_render(scene):
+    """model_edges renders its own views: the frontend hands it the prior's render uncast, records whether it
+    was read, and the fix is as good as ever."""
+    s = scene
+    fix, rec = localize_frame(s["img"], s["mask"], s["vc"], s["cam"], s["T_prior"], t=0.0, lod=3,
+                              method="model_edges", T_world_cam_true=s["T"])
+    assert fix.ok and rec["pos_error"] < 0.3 and rec["rot_error_deg"] < 0.3
+    assert isinstance(rec["prior_render_cast"], bool)
+    assert "prior_render_cast" not in localize_frame(s["img"], s["mask"], s["vc"], s["cam"], s["T_prior"], t=0.0,
+                                                     lod=3, method="sobel")[1]

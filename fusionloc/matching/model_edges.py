@@ -375,9 +375,9 @@ def _add_reverse(out: "_Assoc", uv, inside, ui, vi, Ju, Jv, theta_pts, lvl: Edge
     image edges (moving the camera back along the street); the reverse term penalises image edges that the
     model leaves unexplained, which makes the along-track minimum sharp."""
     H, W = lvl.dist.shape[1:]
-    # the nearest model sample is looked up on a grid of at most ~320 px width (speed); the residual itself
-    # is exact (point-to-line from the chosen sample)
-    f = max(1, W // 320)
+    # the nearest model sample is looked up on a grid at most 320 px wide (speed: the distance transform
+    # runs at every evaluation); the residual itself is exact (point-to-line from the chosen sample)
+    f = -(-W // 320)
     Hs, Ws = (H + f - 1) // f, (W + f - 1) // f
     pts = np.flatnonzero(inside)
     pix = (vi[pts] // f) * Ws + ui[pts] // f
@@ -425,6 +425,8 @@ class ModelEdgesMatcher:
     """Model-edge alignment matcher (estimates the pose itself; see the module docstring)."""
 
     name = "model_edges"
+    # the frontend hands over the prior's render uncast: after a region search that moved, it is not needed
+    defers_render = True
 
     def __init__(self, cfg=None):
         if cfg is None:

@@ -44,6 +44,31 @@ class Render:
     T_world_cam: np.ndarray
 
 
+class DeferredRender:
+    """The render of ``vc`` at (camera, T_world_cam), cast when one of its images is first read.
+
+    Why: a matcher that searches the pose itself (model_edges with a region search) mostly works from views
+    it renders at its own poses, and the view from the prior is then never looked at.  ``camera`` and
+    ``T_world_cam`` are there without a cast; every other Render field casts once and is read from the result."""
+
+    def __init__(self, vc, camera: CameraModel, T_world_cam: np.ndarray):
+        self.camera = camera
+        self.T_world_cam = np.asarray(T_world_cam, float)
+        self._vc = vc
+        self._render: Render | None = None
+
+    @property
+    def was_cast(self) -> bool:
+        return self._render is not None
+
+    def __getattr__(self, name: str):  # only for names not set above: the Render's images
+        if name.startswith("_"):
+            raise AttributeError(name)
+        if self._render is None:
+            self._render = self._vc.render(self.camera, self.T_world_cam)
+        return getattr(self._render, name)
+
+
 def pixel_rays_cam(camera: CameraModel) -> np.ndarray:
     """(H,W,3) unit ray directions in the camera frame through every pixel centre, distortion removed."""
     u, v = np.meshgrid(np.arange(camera.width, dtype=np.float64), np.arange(camera.height, dtype=np.float64))
