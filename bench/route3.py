@@ -420,6 +420,101 @@ def edge_offset_scan(drive, vc, T_body_cam, axis: int, shifts: np.ndarray, scale
             "raw_mean_profile": np.nanmean(raw, axis=0).tolist(), "raw_min_mean_px": float(np.nanmin(raw, axis=1).mean())}
 
 
+def outline_offset_scan(drive, vc, T_body_cam, shifts: np.ndarray, scale: float = 0.25, frames=None,
+                        kinds=("silhouette", "depth"), max_du: int = 40) -> dict:
+    """``along_track_costs`` at the reference camera (``fusionloc.matching.along_track``): the model's vertical
+    outlines (silhouette and depth discontinuities only, no creases or party walls) against the image's vertical
+    edges, moved along the reference body's x.  Per frame: argmin, curvature (px/m^2, parabola over +-0.75 m)
+    and contrast (median cost minus the minimum, px)."""
+    from fusionloc.datasets.drive import read_image
+    from fusionloc.matching.along_track import _minimum, along_track_costs, image_vertical_edges
+    from fusionloc.pipeline import _read_mask
+
+    cam = drive.camera.scaled(scale)
+    frames = range(len(drive.frames)) if frames is None else frames
+    per, curv, contrast, prof = [], [], [], []
+    for k in frames:
+        fr = drive.frames[k]
+        edges = image_vertical_edges(read_image(fr.image), cam, _read_mask(fr.mask), pad=max_du + 2)
+        Tb = drive.reference.poses[k]
+        c, _, _ = along_track_costs(vc, cam, Tb @ T_body_cam, edges, Tb[:3, 0], shifts, max_du_px=max_du,
+                                    kinds=tuple(kinds))
+        i, s, cu = _minimum(shifts, c, 0.75)
+        per.append(float(shifts[i]))
+        curv.append(cu)
+        contrast.append(float(np.nanmedian(c) - c[i]))
+        prof.append(c)
+    raw = np.array(prof)
+    mean = np.nanmean(raw - np.nanmin(raw, axis=1, keepdims=True), axis=0)
+    i, s_min, _ = _minimum(shifts, mean, 0.75)
+    per_a = np.array(per)
+    return {"axis": "along", "cue": "outlines " + "+".join(kinds), "shifts_m": shifts.tolist(), "scale": scale,
+            "frames": list(frames), "best_per_frame_m": per, "curvature_px_per_m2": curv,
+            "contrast_px": contrast, "profiles": raw.tolist(), "mean_profile": mean.tolist(), "best_m": s_min,
+            "best_per_frame_median_m": float(np.median(per_a)),
+            "within_1m_of_reference": int((np.abs(per_a) <= 1.0).sum()),
+            "within_0.5m_of_reference": int((np.abs(per_a) <= 0.5).sum())}
+
+
+def apply_along_track(drive, vc, frames, records: list[dict], T_true, T_bc, scale: float, cfg, range_m: float,
+                      mode: str, sigma_m: float) -> list[dict]:
+    """The opt-in along-track step after model_edges (``fusionloc.matching.along_track.along_track_search``):
+    each ok fix is slid along its body's horizontal x (the track) to where the model's vertical outlines fit the
+    image's vertical edges best.  mode 'shift': that pose is the fix, its along-track variance set to sigma_m^2;
+    'rerun': model_edges runs again from it with a tight prior (no region search, no along-street starts);
+    'cov' (the control): every fix stays where it is, only its along-track variance is set to sigma_m^2.
+    Returns new records (errors against the reference camera); frames whose search is not ok keep the fix."""
+    from fusionloc.datasets.drive import read_image
+    from fusionloc.frontend import localize_frame
+    from fusionloc.geometry import pose_error
+    from fusionloc.matching.along_track import along_track_search, image_vertical_edges
+    from fusionloc.pipeline import _read_mask
+
+    cam = drive.camera.scaled(scale)
+    me = cfg.matching.model_edges.model_copy(update={"search_m": 0.0, "region_search": False})
+    tight = cfg.matching.model_copy(update={"model_edges": me})
+    out = []
+    for k, (frame, r) in enumerate(zip(frames, records)):
+        r = dict(r)
+        if not r.get("ok") or r.get("T_world_cam") is None:
+            out.append(r)
+            continue
+        t0 = time.process_time()
+        Tf = np.asarray(r["T_world_cam"], float)
+        d = (Tf @ np.linalg.inv(T_bc))[:3, 0].copy()
+        d[2] = 0.0
+        d /= np.linalg.norm(d)
+        edges = image_vertical_edges(read_image(frame.image), cam, _read_mask(frame.mask))
+        at = along_track_search(vc, cam, Tf, edges, direction=d, range_m=range_m)
+        r["along_track"] = {"shift_m": at.shift_m, "ok": at.ok, "reason": at.reason, "curvature": at.curvature,
+                            "contrast_px": at.contrast, "du_px": at.du_px, "cost": at.cost.tolist()}
+        if at.ok or mode == "cov":
+            T_new, cov = (at.T_world_cam if mode != "cov" else Tf), np.array(r["cov"], float)
+            if mode == "rerun":
+                img, mask, sky = _scaled_inputs(frame, cam)
+                fix, rec2 = localize_frame(img, mask, vc, cam, T_new, t=frame.t, lod=2, method="model_edges",
+                                           matching_cfg=tight, resection_cfg=cfg.resection,
+                                           T_world_cam_true=T_true[k], sky=sky)
+                if fix.ok:
+                    T_new, cov = fix.T_world_cam, np.asarray(fix.cov, float)
+            # the along-track variance: the cue's scatter, not the edge fit's (camera axes, right perturbation)
+            dc = T_new[:3, :3].T @ d
+            P = np.eye(3) - np.outer(dc, dc)
+            ct = cov[3:, 3:]
+            cov[3:, 3:] = P @ ct @ P + sigma_m ** 2 * np.outer(dc, dc)
+            cov[3:, :3] = P @ cov[3:, :3]
+            cov[:3, 3:] = cov[3:, :3].T
+            pe, re = pose_error(T_new, T_true[k])
+            T_body_ref = T_true[k] @ np.linalg.inv(T_bc)
+            r.update(T_world_cam=T_new.tolist(), cov=cov.tolist(), pos_error=float(pe), rot_error_deg=float(np.degrees(re)),
+                     offset_body=(T_body_ref[:3, :3].T @ (T_new[:3, 3] - T_true[k][:3, 3])).tolist(),
+                     rot_offset_cam_deg=np.degrees(Rotation.from_matrix(T_true[k][:3, :3].T @ T_new[:3, :3])
+                                                   .as_rotvec()).tolist())
+        r["along_track"]["cpu_s"] = time.process_time() - t0
+        out.append(r)
+    return out
+
+
 # ----------------------------------------------------------------------------------------------- tables
 def _f(x, fmt="{:.2f}"):
     return "—" if x is None else fmt.format(x)
@@ -464,26 +559,36 @@ def frames_table(res: dict) -> str:
 
 
 def per_frame_table(res: dict) -> str:
-    """The best matcher's fixes frame by frame: prior error, fix error and its offset in the body frame."""
-    m = res["best_method"]
+    """The best matcher's fixes frame by frame (and those after the along-track step, where it ran): prior error,
+    fix error and its offset in the body frame."""
     lines = []
     for key, per in res["records"].items():
-        recs = per.get(m)
-        if not recs:
-            continue
-        cv = (res.get("single_cv", {}).get(key) or {}).get(m)
-        lines.append(f"\n### {METHOD_LABEL.get(m, m)} frame by frame — {key}\n")
-        lines.append("| frame | prior error | fix 3D error | along | across (left) | up | rot. error |"
-                     + (" calibrated (2-fold) |" if cv else "") + " reason |")
-        lines.append("| --- | --- | --- | --- | --- | --- | --- |" + (" --- |" if cv else "") + " --- |")
-        for k, r in enumerate(recs):
-            off = r.get("offset_body") or [None] * 3
-            row = (f"| {r.get('frame')} | {_f(r.get('prior_pos_error'))} m | {_f(r.get('pos_error'))} m | "
-                   f"{_f(off[0])} | {_f(off[1])} | {_f(off[2])} | {_f(r.get('rot_error_deg'))}° |")
-            if cv:
-                row += f" {_f(cv['pos_error'][k])} m |"
-            lines.append(row + f" {r.get('reason') or ''} |")
+        for m in [res["best_method"]] + (["model_edges+along"] if "model_edges+along" in per else []):
+            if per.get(m):
+                lines += _per_frame_rows(res, key, m, per[m])
     return "\n".join(lines)
+
+
+def _per_frame_rows(res: dict, key: str, m: str, recs: list[dict]) -> list[str]:
+    cv = (res.get("single_cv", {}).get(key) or {}).get(m)
+    at = any(r.get("along_track") for r in recs)
+    lines = [f"\n### {METHOD_LABEL.get(m, m)} frame by frame — {key}\n",
+             "| frame | prior error | fix 3D error | along | across (left) | up | rot. error |"
+             + (" calibrated (2-fold) |" if cv else "") + (" along-track shift |" if at else "") + " reason |",
+             "| --- | --- | --- | --- | --- | --- | --- |" + (" --- |" if cv else "") + (" --- |" if at else "")
+             + " --- |"]
+    for k, r in enumerate(recs):
+        off = r.get("offset_body") or [None] * 3
+        row = (f"| {r.get('frame')} | {_f(r.get('prior_pos_error'))} m | {_f(r.get('pos_error'))} m | "
+               f"{_f(off[0])} | {_f(off[1])} | {_f(off[2])} | {_f(r.get('rot_error_deg'))}° |")
+        if cv:
+            row += f" {_f(cv['pos_error'][k])} m |"
+        if at:
+            a = r.get("along_track") or {}
+            row += (f" {_f(a.get('shift_m'))} m{'' if a.get('ok') else ' (not used: ' + a.get('reason', '') + ')'} |"
+                    if a else " — |")
+        lines.append(row + f" {r.get('reason') or ''} |")
+    return lines
 
 
 def fused_table(res: dict) -> str:
@@ -549,6 +654,18 @@ def main(argv=None) -> dict:
     ap.add_argument("--pitch-correction", type=float, default=None, help="the adapter's optical-axis pitch "
                     "correction in degrees (default: the measured PITCH_CORRECTION_DEG; 0 = the mount angles alone)")
     ap.add_argument("--scan-range", default="-7,3,0.25", help="scan shifts 'FROM,TO,STEP' (m)")
+    ap.add_argument("--scan-cue", default="vertical", choices=("vertical", "outlines", "outlines-crease"),
+                    help="the edge-offset scan's cue: 'vertical' (edge_offset_scan: every vertical model edge, "
+                    "creases and party walls included), 'outlines' (along_track: vertical silhouette and depth "
+                    "outlines only), 'outlines-crease' (the same with creases)")
+    ap.add_argument("--along-track", type=float, default=0.0, metavar="RANGE_M", help="after model_edges, slide "
+                    "each fix along the track within +-RANGE_M to where the model's vertical outlines fit best "
+                    "(fusionloc.matching.along_track); adds the method 'model_edges+along' and its fusion")
+    ap.add_argument("--along-track-mode", default="shift", choices=("shift", "rerun", "cov"), help="'shift': "
+                    "the shifted pose is the fix; 'rerun': model_edges again from it with a tight prior; 'cov' (the "
+                    "control): the fix unmoved, only its along-track variance set to --along-track-sigma^2")
+    ap.add_argument("--along-track-sigma", type=float, default=1.0, help="the along-track std (m) given to the "
+                    "shifted fixes in the fusion")
     ap.add_argument("--json", type=Path, default=None)
     a = ap.parse_args(argv)
 
@@ -591,8 +708,15 @@ def main(argv=None) -> dict:
             res["offset_scan"][model] = {}
             for ax in [x for x in a.scan.split(",") if x]:
                 t0 = time.process_time()
-                sc = edge_offset_scan(drive, vc, drive.T_body_cam, ["along", "left", "up"].index(ax), shifts,
-                                      frames=range(len(frames)))
+                if a.scan_cue == "vertical":
+                    sc = edge_offset_scan(drive, vc, drive.T_body_cam, ["along", "left", "up"].index(ax), shifts,
+                                          frames=range(len(frames)))
+                elif ax != "along":
+                    raise SystemExit("--scan-cue outlines scans along the track only (--scan along)")
+                else:
+                    kinds = ("silhouette", "depth") + (("crease",) if a.scan_cue == "outlines-crease" else ())
+                    sc = outline_offset_scan(drive, vc, drive.T_body_cam, shifts, scale=a.scale,
+                                             frames=range(len(frames)), kinds=kinds)
                 sc["cpu_s"] = time.process_time() - t0
                 res["offset_scan"][model][ax] = sc
                 print(f"# scan {model} {ax}: mean-profile minimum {sc['best_m']:+.2f} m, per-frame median "
@@ -645,6 +769,17 @@ def main(argv=None) -> dict:
                 res["single"][key][m], res["records"][key][m] = s, recs
                 print(f"# {key} {m}: median {_f(s['pos_error_median'])} m, failed {s['failed']}/{s['frames']} "
                       f"({time.perf_counter() - t0:.0f} s)", file=sys.stderr)
+                if m == "model_edges" and a.along_track > 0:
+                    t0 = time.process_time()
+                    at = apply_along_track(drive, vc, frames, recs, T_ref_cam, T_bc, a.scale, cfg, a.along_track,
+                                           a.along_track_mode, a.along_track_sigma)
+                    sa = summarise(at)
+                    sa["along_track_cpu_s_per_frame"] = (time.process_time() - t0) / max(1, len(at))
+                    sa["along_track_ok"] = sum(1 for r in at if (r.get("along_track") or {}).get("ok"))
+                    res["single"][key]["model_edges+along"], res["records"][key]["model_edges+along"] = sa, at
+                    print(f"# {key} model_edges+along ({a.along_track_mode}): median {_f(sa['pos_error_median'])} m,"
+                          f" along-track ok {sa['along_track_ok']}/{len(at)} "
+                          f"({sa['along_track_cpu_s_per_frame']:.1f} CPU s per frame)", file=sys.stderr)
             # the best matcher: fewest failures, then the smallest median error
             best = min(methods, key=lambda m: (res["single"][key][m]["failed"] > 1,
                                                res["single"][key][m]["pos_error_median"] or 1e9))
@@ -673,6 +808,11 @@ def main(argv=None) -> dict:
             res["fused"][key] = fuse(drive, times, gnss, fixes_from(res["records"][key][best], best, a.forward_sigma),
                                      cfg.run.estimators, cfg_given if prior != "degraded" else cfg,
                                      T_body_cam=T_bc)
+            if "model_edges+along" in res["records"][key]:
+                res["fused"][key + "+along"] = fuse(
+                    drive, times, gnss, fixes_from(res["records"][key]["model_edges+along"], "model_edges",
+                                                   a.forward_sigma),
+                    cfg.run.estimators, cfg_given if prior != "degraded" else cfg, T_body_cam=T_bc)
     print(frames_table(res))
     print(per_frame_table(res))
     print(fused_table(res))
