@@ -97,3 +97,30 @@ def test_predictor_yaw_sigma_is_large_until_the_track_gives_the_heading():
     assert min(early) > np.deg2rad(15.0)
     t, s, err = sig[-1]
     assert s < np.deg2rad(15.0) and err < 3 * s, (np.rad2deg(s), np.rad2deg(err))
+
+
+def _nlos_episode(confirms: bool) -> float:
+    """GNSS at 5 Hz and good map fixes at 2 Hz; then 1.2 s of GNSS 30 m off claiming 1 m (an NLOS episode):
+    the worst distance of the filter from the truth during and after it."""
+    cfg = FusionConfig.model_validate({"ekf": {"map_fix_confirms": confirms},
+                                       "map_fix": {"gnss_check": {"enabled": False}}})
+    p = CausalPredictor(T_BODY_CAM, LEVER, cfg)
+    rng = np.random.default_rng(1)
+    worst = 0.0
+    for k in range(100):  # 20 s
+        t = 0.2 * k
+        if k % 5 in (0, 3) and t >= 4.0:  # about 2 Hz
+            p.add_map_fix(MapFix(t, _truth(t) @ T_BODY_CAM, np.diag([1e-6] * 3 + [1e-2] * 3)))
+        offset = np.array([-20.0, -22.0, -13.0]) if 12.0 <= t < 13.2 else rng.normal(0, 1.0, 3)
+        p.add_gnss(GnssFix(t + 0.01, _truth(t + 0.01)[:3, 3] + offset, np.ones(3)))
+        if t >= 12.0:
+            T_pred, _ = p.predict(t + 0.1)
+            worst = max(worst, float(np.linalg.norm(T_pred[:3, 3] - _truth(t + 0.1)[:3, 3])))
+    return worst
+
+
+def test_an_nlos_episode_between_map_fixes_is_not_taken_for_a_lock_out():
+    """Map fixes accepted during the episode confirm the state, so the GNSS rejections are outliers; the
+    control (map_fix_confirms off) takes the episode after four rejections and is pulled metres away."""
+    assert _nlos_episode(True) < 1.5  # the normal GNSS noise between map fixes alone reaches 0.7 m here
+    assert _nlos_episode(False) > 5.0

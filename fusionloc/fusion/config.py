@@ -189,6 +189,10 @@ class EkfConfig(_Strict):
         "(after wrong map fixes, or after GNSS whose correlated errors were taken as white) must not lock "
         "out the sensor that would correct it")
     gate_reset_map_fix: bool = Field(True, description="the lock-out reset for map fixes too (else GNSS only)")
+    map_fix_confirms: bool = Field(True, description="an accepted map fix ends a run of rejected GNSS fixes: "
+                                   "the state was just confirmed, so GNSS rejected meanwhile is an NLOS episode "
+                                   "(they last seconds: 4 fixes at 5 Hz), not a lock-out (demo seed 2: without "
+                                   "it the EKF took a 30 m NLOS episode after 0.8 s)")
 
 
 class FusionConfig(_Strict):

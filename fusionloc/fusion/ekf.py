@@ -105,6 +105,11 @@ class IteratedEKF(ExtendedKalmanFilter):
                     S = H @ PHt + R
                 if kind is not None:
                     self.rejected_in_row[kind] = 0
+                if kind == "map_fix" and self.cfg.ekf.map_fix_confirms:
+                    # the state agrees with a map fix, decimetres precise: GNSS rejected meanwhile is an
+                    # outlier run (NLOS), not a lock-out to be reset (not the other way round: a GNSS fix of
+                    # metres that agrees says nothing about a state decimetres off)
+                    self.rejected_in_row["gnss"] = 0
                 self.y, self.S = -r, S
             if rc is not None:
                 w = robust_weight(np.sqrt(max(float(nu @ np.linalg.solve(S, nu)), 0.0)), rc)
