@@ -417,7 +417,8 @@ def edge_offset_scan(drive, vc, T_body_cam, axis: int, shifts: np.ndarray, scale
             "frames": list(frames), "best_per_frame_m": per, "mean_profile": mean.tolist(), "best_m": s_min,
             "best_per_frame_median_m": float(np.median(per)),
             # absolute fit (mean edge distance, px at the scan's scale) at the best shift, for comparing cameras
-            "raw_mean_profile": np.nanmean(raw, axis=0).tolist(), "raw_min_mean_px": float(np.nanmin(raw, axis=1).mean())}
+            "raw_mean_profile": np.nanmean(raw, axis=0).tolist(), "raw_min_mean_px": float(np.nanmin(raw, axis=1).mean()),
+            "profiles": raw.tolist()}
 
 
 def outline_offset_scan(drive, vc, T_body_cam, shifts: np.ndarray, scale: float = 0.25, frames=None,
@@ -454,6 +455,76 @@ def outline_offset_scan(drive, vc, T_body_cam, shifts: np.ndarray, scale: float 
             "best_per_frame_median_m": float(np.median(per_a)),
             "within_1m_of_reference": int((np.abs(per_a) <= 1.0).sum()),
             "within_0.5m_of_reference": int((np.abs(per_a) <= 0.5).sum())}
+
+
+def sky_offset_scan(drive, vc, T_body_cam, shifts: np.ndarray, scale: float = 0.25, frames=None,
+                    cue: str = "skyline", max_du: int = 40, trunc: float = 15.0) -> dict:
+    """Along-track scans against the segmentation's sky alone (no image edges, so no facade clutter), at the
+    reference camera moved along the body x.  cue 'skyline': per image column, the first non-sky row (image)
+    against the first model row (render), mean truncated |difference| (px), minimised over an image shift du
+    and a row offset dv (+-6 px); 'skyvert': the near-vertical parts of the sky outline (roof steps, facade ends
+    against the sky) of image and model, symmetric mean truncated distance (8 px), minimised over du."""
+    import cv2
+
+    from fusionloc.matching.model_edges import _edge_normal_angle
+    from fusionloc.pipeline import _read_sky
+
+    cam = drive.camera.scaled(scale)
+    H, W = cam.height, cam.width
+    frames = range(len(drive.frames)) if frames is None else frames
+    dus = np.arange(-max_du, max_du + 1)
+    pad = max_du + 2
+    k3 = np.ones((3, 3), np.uint8)
+
+    def skyline(cover):
+        return np.where(cover.any(axis=0), np.argmax(cover, axis=0), H).astype(float)
+
+    def vertical_outline(sky):
+        out = (cv2.dilate(sky.astype(np.uint8), k3) > 0) & ~sky  # non-sky pixels touching the sky
+        th = _edge_normal_angle(out)
+        return out & ((th < np.radians(20)) | (th > np.radians(160)))
+
+    def dt_of(e):
+        return np.pad(np.minimum(cv2.distanceTransform((~e).astype(np.uint8), cv2.DIST_L2, 5), 8.0), pad,
+                      constant_values=8.0)
+
+    per, prof = [], []
+    for k in frames:
+        sky = cv2.resize(_read_sky(drive.frames[k].mask).astype(np.uint8), (W, H),
+                         interpolation=cv2.INTER_NEAREST) > 0
+        s_img, v_img = skyline(~sky), np.nonzero(vertical_outline(sky))
+        dt_img = dt_of(vertical_outline(sky))
+        Tb = drive.reference.poses[k]
+        c = np.full(len(shifts), np.nan)
+        for i, sh in enumerate(shifts):
+            T = Tb.copy()
+            T[:3, 3] += sh * Tb[:3, 0]
+            hit = vc.render(cam, T @ T_body_cam).hit
+            if cue == "skyline":
+                s_mod = skyline(hit)
+                best = np.inf
+                for du in dus:
+                    uu = np.arange(max(0, -du), min(W, W - du))
+                    d = s_img[uu] - s_mod[uu + du]
+                    best = min(best, min(np.minimum(np.abs(d - dv), trunc).mean() for dv in range(-6, 7, 2)))
+            else:
+                mv = vertical_outline(~hit)
+                v_mod, dt_mod = np.nonzero(mv), dt_of(mv)
+                if len(v_mod[0]) < 10 or len(v_img[0]) < 10:
+                    continue
+                best = min(0.5 * (dt_img[v_mod[0] + pad, v_mod[1] + du + pad].mean()
+                                  + dt_mod[v_img[0] + pad, v_img[1] - du + pad].mean()) for du in dus)
+            c[i] = best
+        prof.append(c)
+        per.append(float(shifts[np.nanargmin(c)]) if np.isfinite(c).any() else float("nan"))
+    raw = np.array(prof)
+    mean = np.nanmean(raw - np.nanmin(raw, axis=1, keepdims=True), axis=0)
+    per_a = np.array(per)
+    return {"axis": "along", "cue": cue, "shifts_m": shifts.tolist(), "scale": scale, "frames": list(frames),
+            "best_per_frame_m": per, "profiles": raw.tolist(), "mean_profile": mean.tolist(),
+            "best_m": float(shifts[int(np.nanargmin(mean))]), "best_per_frame_median_m": float(np.nanmedian(per_a)),
+            "within_1m_of_reference": int((np.abs(per_a) <= 1.0).sum()),
+            "at_range_end": int(np.isin(per_a, [shifts[0], shifts[-1]]).sum())}
 
 
 def apply_along_track(drive, vc, frames, records: list[dict], T_true, T_bc, scale: float, cfg, range_m: float,
@@ -654,10 +725,12 @@ def main(argv=None) -> dict:
     ap.add_argument("--pitch-correction", type=float, default=None, help="the adapter's optical-axis pitch "
                     "correction in degrees (default: the measured PITCH_CORRECTION_DEG; 0 = the mount angles alone)")
     ap.add_argument("--scan-range", default="-7,3,0.25", help="scan shifts 'FROM,TO,STEP' (m)")
-    ap.add_argument("--scan-cue", default="vertical", choices=("vertical", "outlines", "outlines-crease"),
+    ap.add_argument("--scan-cue", default="vertical", choices=("vertical", "outlines", "outlines-crease",
+                                                                "skyline", "skyvert"),
                     help="the edge-offset scan's cue: 'vertical' (edge_offset_scan: every vertical model edge, "
                     "creases and party walls included), 'outlines' (along_track: vertical silhouette and depth "
-                    "outlines only), 'outlines-crease' (the same with creases)")
+                    "outlines only), 'outlines-crease' (the same with creases), 'skyline' / 'skyvert' (sky_offset_scan: "
+                    "the segmentation's sky outline alone)")
     ap.add_argument("--along-track", type=float, default=0.0, metavar="RANGE_M", help="after model_edges, slide "
                     "each fix along the track within +-RANGE_M to where the model's vertical outlines fit best "
                     "(fusionloc.matching.along_track); adds the method 'model_edges+along' and its fusion")
@@ -713,6 +786,9 @@ def main(argv=None) -> dict:
                                           frames=range(len(frames)))
                 elif ax != "along":
                     raise SystemExit("--scan-cue outlines scans along the track only (--scan along)")
+                elif a.scan_cue in ("skyline", "skyvert"):
+                    sc = sky_offset_scan(drive, vc, drive.T_body_cam, shifts, scale=a.scale,
+                                         frames=range(len(frames)), cue=a.scan_cue)
                 else:
                     kinds = ("silhouette", "depth") + (("crease",) if a.scan_cue == "outlines-crease" else ())
                     sc = outline_offset_scan(drive, vc, drive.T_body_cam, shifts, scale=a.scale,
