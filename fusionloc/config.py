@@ -77,7 +77,13 @@ class RunConfig(_Strict):
         "prior wrong every time)")
     adapt_search: bool = Field(
         True, description="model_edges: limit the along-street multi-start to 2.5 sigma of the causal prior "
-        "(no multi-start below 1 m)")
+        "(no multi-start below 1 m) and size the region search's spread to twice its sigma")
+    region_sigma_floor_m: float = Field(
+        1.0, gt=0, description="with adapt_search: the region search's spread is at least this (it stays "
+        "within 3 spreads of the prior).  The causal prior's sigma takes consecutive map fixes as independent; "
+        "a LoD2 fix's error persists over frames, so the prior is further off than it says.  Demo seeds 0 / 1 / 2, "
+        "LoD2 batch: 0.41 / 0.32 / 0.35 m with a 0.1 m floor, 0.38 / 0.28 / 0.34 with 1 m (LoD3 0.18 / 0.14 / 0.12 "
+        "and 0.16 / 0.15 / 0.10 m); 2 m: LoD2 0.40 / 0.27 m on seeds 0 / 1")
     cull_radius_m: float = Field(250.0, gt=0)
     generalize_lod3_to_lod2: bool = Field(
         False, description="LoD2 = the LoD3 model with openings removed (same buildings)")

@@ -307,7 +307,8 @@ def _search_for_prior(cfg: FusionlocConfig, T_world_body: np.ndarray, cov6: np.n
         search = 0.0
     region = me.region_search and (sigma_h > 0.75 or sigma_deg > 1.5)
     update = {"search_m": search, "region_search": region,
-              "region_sigma_m": float(np.clip(2.0 * sigma_h, 0.1, me.region_sigma_m)),
+              "region_sigma_m": float(np.clip(2.0 * sigma_h, min(cfg.run.region_sigma_floor_m, me.region_sigma_m),
+                                              me.region_sigma_m)),
               "region_sigma_deg": float(np.clip(2.0 * sigma_deg, 0.5, me.region_sigma_deg))}
     if all(getattr(me, k) == v for k, v in update.items()):
         return cfg.matching
