@@ -30,6 +30,13 @@ matchers' working resolution).  Example::
     .venv/bin/python bench/route3.py --methods model_edges --priors given --self-calibrate 5,10
     # matcher-free: where along the track the model's vertical edges fit the image's (about 70 CPU s per model)
     .venv/bin/python bench/route3.py --methods '' --scan along --scan-range=-4,2,0.25
+    # ... with the along_track cue (vertical silhouette/depth outlines only) or the sky outline alone
+    .venv/bin/python bench/route3.py --methods '' --scan along --scan-cue outlines --scan-range=-8,6,0.25
+    .venv/bin/python bench/route3.py --methods '' --scan along --scan-cue skyline --scan-range=-4,2,0.25
+    # the opt-in along-track step after model_edges (fusionloc.matching.along_track), before/after and fused
+    # (logs/bench/route3_along_track.md has the figures; --along-track-mode cov is the sigma-only control)
+    .venv/bin/python bench/route3.py --methods model_edges --models obj --priors degraded --along-track 4 \
+        --along-track-sigma 3
     # the mount angles without the adapter's vanishing-point pitch correction
     .venv/bin/python bench/route3.py --methods model_edges --calibrate --pitch-correction 0
 
@@ -538,7 +545,7 @@ def apply_along_track(drive, vc, frames, records: list[dict], T_true, T_bc, scal
     from fusionloc.datasets.drive import read_image
     from fusionloc.frontend import localize_frame
     from fusionloc.geometry import pose_error
-    from fusionloc.matching.along_track import along_track_search, image_vertical_edges
+    from fusionloc.matching.along_track import along_track_search, image_vertical_edges, set_along_track_variance
     from fusionloc.pipeline import _read_mask
 
     cam = drive.camera.scaled(scale)
@@ -568,16 +575,12 @@ def apply_along_track(drive, vc, frames, records: list[dict], T_true, T_bc, scal
                                            T_world_cam_true=T_true[k], sky=sky)
                 if fix.ok:
                     T_new, cov = fix.T_world_cam, np.asarray(fix.cov, float)
-            # the along-track variance: the cue's scatter, not the edge fit's (camera axes, right perturbation)
-            dc = T_new[:3, :3].T @ d
-            P = np.eye(3) - np.outer(dc, dc)
-            ct = cov[3:, 3:]
-            cov[3:, 3:] = P @ ct @ P + sigma_m ** 2 * np.outer(dc, dc)
-            cov[3:, :3] = P @ cov[3:, :3]
-            cov[:3, 3:] = cov[3:, :3].T
+            # the along-track variance: the cue's scatter, not the edge fit's
+            cov = set_along_track_variance(T_new, cov, d, sigma_m)
             pe, re = pose_error(T_new, T_true[k])
             T_body_ref = T_true[k] @ np.linalg.inv(T_bc)
-            r.update(T_world_cam=T_new.tolist(), cov=cov.tolist(), pos_error=float(pe), rot_error_deg=float(np.degrees(re)),
+            r.update(T_world_cam=T_new.tolist(), cov=cov.tolist(), pos_error=float(pe),
+                     rot_error_deg=float(np.degrees(re)),
                      offset_body=(T_body_ref[:3, :3].T @ (T_new[:3, 3] - T_true[k][:3, 3])).tolist(),
                      rot_offset_cam_deg=np.degrees(Rotation.from_matrix(T_true[k][:3, :3].T @ T_new[:3, :3])
                                                    .as_rotvec()).tolist())
@@ -729,8 +732,8 @@ def main(argv=None) -> dict:
                                                                 "skyline", "skyvert"),
                     help="the edge-offset scan's cue: 'vertical' (edge_offset_scan: every vertical model edge, "
                     "creases and party walls included), 'outlines' (along_track: vertical silhouette and depth "
-                    "outlines only), 'outlines-crease' (the same with creases), 'skyline' / 'skyvert' (sky_offset_scan: "
-                    "the segmentation's sky outline alone)")
+                    "outlines only), 'outlines-crease' (the same with creases), 'skyline' / 'skyvert' "
+                    "(sky_offset_scan: the segmentation's sky outline alone)")
     ap.add_argument("--along-track", type=float, default=0.0, metavar="RANGE_M", help="after model_edges, slide "
                     "each fix along the track within +-RANGE_M to where the model's vertical outlines fit best "
                     "(fusionloc.matching.along_track); adds the method 'model_edges+along' and its fusion")

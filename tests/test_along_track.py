@@ -9,7 +9,8 @@ import pytest
 sys.path.insert(0, str(Path(__file__).parent))
 from _matching_scene import box, camera, real_image, street_mesh, true_pose  # noqa: E402
 
-from fusionloc.matching.along_track import along_track_direction, along_track_search, image_vertical_edges  # noqa: E402
+from fusionloc.matching.along_track import (  # noqa: E402
+    along_track_direction, along_track_search, image_vertical_edges, set_along_track_variance)
 from fusionloc.render.camera import VirtualCamera  # noqa: E402
 from fusionloc.types import SemanticMesh, SurfaceClass  # noqa: E402
 
@@ -68,3 +69,20 @@ def test_camera_looking_straight_down_has_no_along_track_direction():
     T[:3, :3] = np.diag([1.0, -1.0, -1.0])  # optical axis (camera z) along world -z
     with pytest.raises(ValueError):
         along_track_direction(T)
+
+
+def test_along_track_variance_replaces_only_the_along_track_part():
+    rng = np.random.default_rng(0)
+    A = rng.normal(size=(6, 6))
+    cov = A @ A.T * 1e-3
+    T = true_pose(5.0)
+    d = np.array([1.0, 0.0, 0.0])  # the street
+    out = set_along_track_variance(T, cov, d, 3.0)
+    R = T[:3, :3]
+    dc = R.T @ d
+    P = np.eye(3) - np.outer(dc, dc)
+    assert dc @ out[3:, 3:] @ dc == pytest.approx(9.0)
+    assert np.allclose(P @ out[3:, 3:] @ P, P @ cov[3:, 3:] @ P)  # across the street: unchanged
+    assert np.allclose(out[:3, :3], cov[:3, :3])  # rotation: unchanged
+    assert np.allclose(dc @ out[3:, :3], 0.0)  # along-track uncorrelated with the rotation
+    assert np.all(np.linalg.eigvalsh(out) > 0)

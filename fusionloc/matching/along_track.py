@@ -181,3 +181,23 @@ def along_track_search(vc, camera: CameraModel, T_world_cam: np.ndarray, edges: 
     if not reason:
         T[:3, 3] += s * d
     return AlongTrackResult(s, shifts, cost, int(du[i]), curv, contrast, T, not reason, reason, n_px)
+
+
+def set_along_track_variance(T_world_cam: np.ndarray, cov: np.ndarray, direction: np.ndarray,
+                             sigma_m: float) -> np.ndarray:
+    """A copy of the 6x6 fix covariance ([rotation, translation], right perturbation in camera axes) whose
+    translation variance along the world ``direction`` is sigma_m^2, uncorrelated with everything else; the
+    components across it are kept.
+
+    Why: on a straight LoD2 street an edge fit's covariance claims decimetres along the track where the fix is
+    metres off (it keeps the along-track position it started from); stating that lets the fusion take the
+    along-track position from the GNSS and the motion instead."""
+    R = np.asarray(T_world_cam, float)[:3, :3]
+    d = np.asarray(direction, float)
+    dc = R.T @ (d / np.linalg.norm(d))
+    P = np.eye(3) - np.outer(dc, dc)
+    out = np.array(cov, float, copy=True)
+    out[3:, 3:] = P @ out[3:, 3:] @ P + sigma_m ** 2 * np.outer(dc, dc)
+    out[3:, :3] = P @ out[3:, :3]
+    out[:3, 3:] = out[3:, :3].T
+    return 0.5 * (out + out.T)
