@@ -562,12 +562,16 @@ def apply_along_track(drive, vc, frames, records: list[dict], T_true, T_bc, scal
         d = (Tf @ np.linalg.inv(T_bc))[:3, 0].copy()
         d[2] = 0.0
         d /= np.linalg.norm(d)
-        edges = image_vertical_edges(read_image(frame.image), cam, _read_mask(frame.mask))
-        at = along_track_search(vc, cam, Tf, edges, direction=d, range_m=range_m)
-        r["along_track"] = {"shift_m": at.shift_m, "ok": at.ok, "reason": at.reason, "curvature": at.curvature,
-                            "contrast_px": at.contrast, "du_px": at.du_px, "cost": at.cost.tolist()}
-        if at.ok or mode == "cov":
-            T_new, cov = (at.T_world_cam if mode != "cov" else Tf), np.array(r["cov"], float)
+        at = None
+        if mode != "cov":  # the control needs no search
+            edges = image_vertical_edges(read_image(frame.image), cam, _read_mask(frame.mask))
+            at = along_track_search(vc, cam, Tf, edges, direction=d, range_m=range_m)
+            r["along_track"] = {"shift_m": at.shift_m, "ok": at.ok, "reason": at.reason, "curvature": at.curvature,
+                                "contrast_px": at.contrast, "du_px": at.du_px, "cost": at.cost.tolist()}
+        else:
+            r["along_track"] = {"shift_m": 0.0, "ok": True, "reason": "control: not searched"}
+        if at is None or at.ok:
+            T_new, cov = (Tf if at is None else at.T_world_cam), np.array(r["cov"], float)
             if mode == "rerun":
                 img, mask, sky = _scaled_inputs(frame, cam)
                 fix, rec2 = localize_frame(img, mask, vc, cam, T_new, t=frame.t, lod=2, method="model_edges",
