@@ -227,10 +227,24 @@ def fuse(drive, times, gnss, fixes, estimators, cfg, T_body_cam=None) -> dict:
             traj = run_estimator(name, times, gnss, fixes if name != "gnss" else [], T_bc,
                                  drive.lever_arm, cfg.fusion)
             m = evaluate(traj, ref, availability=len(fixes) / len(times) if name != "gnss" else 0.0)
+            # the horizontal error split along the track and across it (reference body x / y)
+            P = traj.poses if len(traj.t) == len(times) and np.allclose(traj.t, times) else \
+                _interp(traj.t, traj.poses, times)
+            e = P[:, :3, 3] - ref.poses[:, :3, 3]
+            al = np.einsum("ki,ki->k", e, ref.poses[:, :3, 0])
+            ac = np.einsum("ki,ki->k", e, ref.poses[:, :3, 1])
+            m.update(along_mean=float(al.mean()), along_median_abs=float(np.median(np.abs(al))),
+                     across_mean=float(ac.mean()), across_median_abs=float(np.median(np.abs(ac))))
         except Exception as e:  # one estimator failing must not lose the others
             m = {"error": f"{type(e).__name__}: {e}"}
         out[name] = m
     return out
+
+
+def _interp(t, poses, times):
+    from fusionloc.geometry import interpolate_poses
+
+    return interpolate_poses(t, poses, times)
 
 
 def _ref_at(drive, times):
@@ -676,16 +690,19 @@ def fused_table(res: dict) -> str:
         mount = "calibrated mount" if res.get("calibrate") else "mount as given"
         lines.append(f"\n### Fused trajectories — model {model}, GNSS {prior}, map fixes of {res['best_method']}, "
                      f"{mount}\n")
-        lines.append("| estimator | h median | h RMSE | v median | rot. median | recall 0.5 m/1° | NEES | availability |")
-        lines.append("| --- | --- | --- | --- | --- | --- | --- | --- |")
+        lines.append("| estimator | h median | h RMSE | v median | rot. median | recall 0.5 m/1° | NEES | availability "
+                     "| along: mean / median abs | across (left): mean / median abs |")
+        lines.append("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
         for name, m in per.items():
             if "error" in m:
-                lines.append(f"| {name} | {m['error']} | | | | | | |")
+                lines.append(f"| {name} | {m['error']} | | | | | | | | |")
                 continue
             rec = (m.get("recall") or {}).get("0.5m_1deg")
             lines.append(f"| {name} | {_f(m.get('h_median'))} m | {_f(m.get('h_rmse'))} m | {_f(m.get('v_median'))} m"
                          f" | {_f(m.get('rot_median_deg'))}° | {_f(None if rec is None else 100 * rec, '{:.0f}')}% | "
-                         f"{_f(m.get('nees_mean'))} | {_f(100 * (m.get('availability') or 0), '{:.0f}')}% |")
+                         f"{_f(m.get('nees_mean'))} | {_f(100 * (m.get('availability') or 0), '{:.0f}')}% | "
+                         f"{_f(m.get('along_mean'), '{:+.2f}')} / {_f(m.get('along_median_abs'))} m | "
+                         f"{_f(m.get('across_mean'), '{:+.2f}')} / {_f(m.get('across_median_abs'))} m |")
     return "\n".join(lines)
 
 
