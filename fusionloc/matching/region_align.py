@@ -83,7 +83,7 @@ def region_align(vc, camera: CameraModel, building: np.ndarray, sky: np.ndarray 
                  iterations: int = 16, occluder_weight: float = 0.1, nonbuilding_weight: float = 0.5,
                  polish_rounds: int = 10, seed: int = 0, smoothing: float = 0.7,
                  bound_sigmas: float = 3.0, settled_margin_px: int | None = 2,
-                 full_every: int = 4) -> RegionAlignment:
+                 full_every: int = 8) -> RegionAlignment:
     """Cross-entropy search of the pose around ``T_prior`` (rotation: right perturbation in the camera frame,
     spread sigma_deg; position: world axes, spread sigma_m) minimising ``region_costs`` in an image ``width``
     pixels wide (one pixel is about a degree), then a pattern-search polish.  Deterministic.
