@@ -394,6 +394,7 @@ def edge_offset_scan(drive, vc, T_body_cam, axis: int, shifts: np.ndarray, scale
     camera advances, while the long horizontal facade lines barely change.  The per-frame profiles are
     normalised to their minimum and averaged; a constant offset of every frame (lever arm, time offset) shows as
     the minimum of the mean profile (sub-step by a parabola), the matcher's random drift does not."""
+    from fusionloc.matching.along_track import parabolic_minimum
     from fusionloc.matching.model_edges import _edge_normal_angle
     from fusionloc.render.images import edge_image
 
@@ -427,13 +428,7 @@ def edge_offset_scan(drive, vc, T_body_cam, axis: int, shifts: np.ndarray, scale
         per.append(float(shifts[np.nanargmin(c)]))
     raw = np.array(prof)
     mean = np.nanmean(raw - np.nanmin(raw, axis=1, keepdims=True), axis=0)
-    i = int(np.nanargmin(mean))
-    s_min = float(shifts[i])
-    if 0 < i < len(shifts) - 1 and np.all(np.isfinite(mean[i - 1:i + 2])):
-        a, b, cc = mean[i - 1:i + 2]
-        den = a - 2 * b + cc
-        if den > 0:
-            s_min += 0.5 * (a - cc) / den * float(shifts[1] - shifts[0])
+    _, s_min, _ = parabolic_minimum(shifts, mean, fit_m=0.75)
     return {"axis": ["along", "left", "up"][axis], "shifts_m": shifts.tolist(), "scale": scale,
             "frames": list(frames), "best_per_frame_m": per, "mean_profile": mean.tolist(), "best_m": s_min,
             "best_per_frame_median_m": float(np.median(per)),
@@ -449,7 +444,7 @@ def outline_offset_scan(drive, vc, T_body_cam, shifts: np.ndarray, scale: float 
     edges, moved along the reference body's x.  Per frame: argmin, curvature (px/m^2, parabola over +-0.75 m)
     and contrast (median cost minus the minimum, px)."""
     from fusionloc.datasets.drive import read_image
-    from fusionloc.matching.along_track import _minimum, along_track_costs, image_vertical_edges
+    from fusionloc.matching.along_track import along_track_costs, image_vertical_edges, parabolic_minimum
     from fusionloc.pipeline import _read_mask
 
     cam = drive.camera.scaled(scale)
@@ -461,14 +456,14 @@ def outline_offset_scan(drive, vc, T_body_cam, shifts: np.ndarray, scale: float 
         Tb = drive.reference.poses[k]
         c, _, _ = along_track_costs(vc, cam, Tb @ T_body_cam, edges, Tb[:3, 0], shifts, max_du_px=max_du,
                                     kinds=tuple(kinds))
-        i, s, cu = _minimum(shifts, c, 0.75)
+        i, s, cu = parabolic_minimum(shifts, c, 0.75)
         per.append(float(shifts[i]))
         curv.append(cu)
         contrast.append(float(np.nanmedian(c) - c[i]))
         prof.append(c)
     raw = np.array(prof)
     mean = np.nanmean(raw - np.nanmin(raw, axis=1, keepdims=True), axis=0)
-    i, s_min, _ = _minimum(shifts, mean, 0.75)
+    i, s_min, _ = parabolic_minimum(shifts, mean, 0.75)
     per_a = np.array(per)
     return {"axis": "along", "cue": "outlines " + "+".join(kinds), "shifts_m": shifts.tolist(), "scale": scale,
             "frames": list(frames), "best_per_frame_m": per, "curvature_px_per_m2": curv,

@@ -137,7 +137,7 @@ def along_track_costs(vc, camera: CameraModel, T_world_cam: np.ndarray, edges: I
     return cost, du_best, n_px
 
 
-def _minimum(shifts: np.ndarray, cost: np.ndarray, fit_m: float) -> tuple[int, float, float]:
+def parabolic_minimum(shifts: np.ndarray, cost: np.ndarray, fit_m: float) -> tuple[int, float, float]:
     """(index of the minimum, sub-step shift, curvature of a parabola over +-fit_m)."""
     i = int(np.nanargmin(cost))
     s = float(shifts[i])
@@ -168,7 +168,7 @@ def along_track_search(vc, camera: CameraModel, T_world_cam: np.ndarray, edges: 
     if not np.isfinite(cost).any():
         return AlongTrackResult(0.0, shifts, cost, 0, float("nan"), 0.0, T0.copy(), False,
                                 "too few model outlines", n_px)
-    i, s, curv = _minimum(shifts, cost, fit_m)
+    i, s, curv = parabolic_minimum(shifts, cost, fit_m)
     contrast = float(np.nanmedian(cost) - cost[i])
     reason = ""
     if i in (0, len(shifts) - 1):
