@@ -55,8 +55,9 @@ class Matcher(Protocol):
     def match(self, image: np.ndarray, mask: np.ndarray | None, render: "Render",
               vc: "VirtualCamera", sky: np.ndarray | None = None) -> MatchResult:
         """image: (H,W,3) uint8 RGB real image; mask: (H,W) bool building mask of the real image or None;
-        render: the virtual render at the prior pose (same camera as the image); vc: the virtual camera
-        (for matchers that re-render); sky: (H,W) bool sky mask (from a Cityscapes mask) or None."""
+        render: the virtual render at the prior pose (same camera as the image; a matcher whose class sets
+        ``defers_render = True`` gets a DeferredRender, cast when first read); vc: the virtual camera (for
+        matchers that re-render); sky: (H,W) bool sky mask (from a Cityscapes mask) or None."""
         ...
 
 
