@@ -215,7 +215,7 @@ def summarise(records: list[dict]) -> dict:
 
 
 def fuse(drive, times, gnss, fixes, estimators, cfg, T_body_cam=None) -> dict:
-    from fusionloc.evaluation import evaluate
+    from fusionloc.evaluation import evaluate, per_frame_errors
     from fusionloc.fusion import run_estimator
     from fusionloc.types import Trajectory
 
@@ -227,24 +227,14 @@ def fuse(drive, times, gnss, fixes, estimators, cfg, T_body_cam=None) -> dict:
             traj = run_estimator(name, times, gnss, fixes if name != "gnss" else [], T_bc,
                                  drive.lever_arm, cfg.fusion)
             m = evaluate(traj, ref, availability=len(fixes) / len(times) if name != "gnss" else 0.0)
-            # the horizontal error split along the track and across it (reference body x / y)
-            P = traj.poses if len(traj.t) == len(times) and np.allclose(traj.t, times) else \
-                _interp(traj.t, traj.poses, times)
-            e = P[:, :3, 3] - ref.poses[:, :3, 3]
-            al = np.einsum("ki,ki->k", e, ref.poses[:, :3, 0])
-            ac = np.einsum("ki,ki->k", e, ref.poses[:, :3, 1])
-            m.update(along_mean=float(al.mean()), along_median_abs=float(np.median(np.abs(al))),
-                     across_mean=float(ac.mean()), across_median_abs=float(np.median(np.abs(ac))))
+            # the horizontal error split along the track and across it (signed means: which way it is off)
+            err = per_frame_errors(traj, ref)
+            m.update(along_mean=float(np.nanmean(err["along"])), along_median_abs=m["along_median"],
+                     across_mean=float(np.nanmean(err["cross"])), across_median_abs=m["cross_median"])
         except Exception as e:  # one estimator failing must not lose the others
             m = {"error": f"{type(e).__name__}: {e}"}
         out[name] = m
     return out
-
-
-def _interp(t, poses, times):
-    from fusionloc.geometry import interpolate_poses
-
-    return interpolate_poses(t, poses, times)
 
 
 def _ref_at(drive, times):

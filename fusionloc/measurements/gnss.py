@@ -12,10 +12,15 @@ from fusionloc.measurements.base import (Linearization, Measurement, State, Stat
 from fusionloc.types import GnssFix
 
 
-def gnss_sigma(fix: GnssFix, cfg: GnssModelConfig) -> np.ndarray:
-    """The sigma (E, N, U) used for a fix: reported or overridden, scaled, floored."""
+def stated_gnss_sigma(fix: GnssFix, cfg: GnssModelConfig) -> np.ndarray:
+    """The sigma (E, N, U) a fix states: reported or overridden, scaled."""
     s = np.asarray(cfg.sigma_override_m if cfg.sigma_override_m is not None else fix.sigma, float)
-    return np.maximum(s * cfg.sigma_scale, cfg.sigma_floor_m)
+    return s * cfg.sigma_scale
+
+
+def gnss_sigma(fix: GnssFix, cfg: GnssModelConfig) -> np.ndarray:
+    """The sigma (E, N, U) used for a fix: the stated one, floored."""
+    return np.maximum(stated_gnss_sigma(fix, cfg), cfg.sigma_floor_m)
 
 
 class GnssMeasurement(Measurement):
@@ -27,11 +32,9 @@ class GnssMeasurement(Measurement):
         self.z = np.asarray(fix.position, float)
         self.lever_arm = np.asarray(lever_arm, float)
         self.R = np.diag(gnss_sigma(fix, self.cfg) ** 2)
-        stated = np.asarray(self.cfg.sigma_override_m if self.cfg.sigma_override_m is not None else fix.sigma,
-                            float) * self.cfg.sigma_scale
         # the bias share comes from the sigma as stated; what the floor adds on top is white: a receiver that
         # states centimetres states no multipath to correlate
-        self._bias_var = self.cfg.bias.fraction * np.minimum(stated, np.sqrt(np.diag(self.R))) ** 2
+        self._bias_var = self.cfg.bias.fraction * stated_gnss_sigma(fix, self.cfg) ** 2
 
     def factors(self, keys: StateKeys, calib_key: int | None = None, robust: bool = True):
         noise = noise_model(self.R, self.cfg.robust if robust else None)
