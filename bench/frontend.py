@@ -31,7 +31,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from fusionloc.geometry import inv_T, interpolate_poses, perturb_pose, pose_error, se3_log  # noqa: E402
+from fusionloc.geometry import interpolate_poses, inv_T, perturb_pose, pose_error, se3_log  # noqa: E402
 
 
 def draw_overlay(path: Path, image, vc, camera, cfg, poses_colours):

@@ -19,7 +19,6 @@ import json
 import resource
 import time
 import tracemalloc
-
 from pathlib import Path
 
 import numpy as np
@@ -48,15 +47,13 @@ def bench(frames: int, solver: str, gnss_offset: float = 0.1) -> dict:
 
 def replay(run_dir: Path, cfg: FusionConfig) -> dict:
     """{lod: {estimator: (h_median, nees_mean)}} on a pipeline run's cached fixes."""
-    from fusionloc.config import load_config
+    import tomllib
+
+    from fusionloc.config import FusionlocConfig, load_config
     from fusionloc.datasets.tum import read_tum
     from fusionloc.evaluation import evaluate
     from fusionloc.pipeline import fix_from_json, prepare_drive
     from fusionloc.types import GnssFix, Trajectory
-
-    import tomllib
-
-    from fusionloc.config import FusionlocConfig
 
     try:
         run_cfg = load_config(run_dir / "config.toml")

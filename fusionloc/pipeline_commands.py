@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -41,7 +40,7 @@ def register(app: typer.Typer) -> None:
         seed: int = typer.Option(None, help="Seed of the synthetic city, drive and GNSS."),
         out: Path = typer.Option(None, help="Where run folders go (default logs/)."),
         no_progress: bool = typer.Option(False, "--no-progress", help="No progress bars."),
-        rerun_save: Optional[Path] = rs, rerun_spawn: bool = rspawn, rerun_connect: Optional[str] = rconn,
+        rerun_save: Path | None = rs, rerun_spawn: bool = rspawn, rerun_connect: str | None = rconn,
     ):
         """Simulate a street canyon, localise against LoD2 and LoD3, fuse with every estimator, print the table.
 
@@ -75,7 +74,7 @@ def register(app: typer.Typer) -> None:
         fresh: bool = typer.Option(False, "--fresh", help="Do not resume an unfinished identical run."),
         max_frames: int = typer.Option(None, help="Use only the first N frames."),
         no_progress: bool = typer.Option(False, "--no-progress"),
-        rerun_save: Optional[Path] = rs, rerun_spawn: bool = rspawn, rerun_connect: Optional[str] = rconn,
+        rerun_save: Path | None = rs, rerun_spawn: bool = rspawn, rerun_connect: str | None = rconn,
     ):
         """Run the pipeline on a drive folder or a config file and write a run folder.
 

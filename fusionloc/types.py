@@ -47,7 +47,7 @@ class SurfaceClass(IntEnum):
         return _CITYGML_NAMES.get(self, "Other")
 
     @classmethod
-    def from_citygml(cls, name: str) -> "SurfaceClass":
+    def from_citygml(cls, name: str) -> SurfaceClass:
         """Map a CityGML element local name (e.g. 'WallSurface', 'Window') to a class."""
         return _FROM_CITYGML.get(name, cls.OTHER)
 
@@ -110,7 +110,7 @@ class SemanticMesh:
         tv = self.triangle_vertices()
         return 0.5 * np.linalg.norm(np.cross(tv[:, 1] - tv[:, 0], tv[:, 2] - tv[:, 0]), axis=1)
 
-    def select(self, tri_mask: np.ndarray) -> "SemanticMesh":
+    def select(self, tri_mask: np.ndarray) -> SemanticMesh:
         """A mesh with only the triangles where ``tri_mask`` is true (vertices compacted)."""
         tri_mask = np.asarray(tri_mask, bool)
         tris = self.triangles[tri_mask]
@@ -129,7 +129,7 @@ class SemanticMesh:
         )
 
     @staticmethod
-    def concatenate(meshes: "list[SemanticMesh]") -> "SemanticMesh":
+    def concatenate(meshes: list[SemanticMesh]) -> SemanticMesh:
         """Join meshes that share one crs and origin; ids are re-indexed."""
         meshes = [m for m in meshes if m.n_triangles]
         if not meshes:
@@ -165,7 +165,7 @@ class SemanticMesh:
         )
 
     @staticmethod
-    def empty(crs: str | None = None, origin: np.ndarray | None = None) -> "SemanticMesh":
+    def empty(crs: str | None = None, origin: np.ndarray | None = None) -> SemanticMesh:
         return SemanticMesh(
             vertices=np.zeros((0, 3)),
             triangles=np.zeros((0, 3), np.int32),
@@ -202,7 +202,7 @@ class CameraModel:
     def dist_array(self) -> np.ndarray:
         return np.asarray(self.dist, dtype=float)
 
-    def scaled(self, factor: float) -> "CameraModel":
+    def scaled(self, factor: float) -> CameraModel:
         """The same camera at ``factor`` times the resolution (pixel-centre convention kept)."""
         w, h = int(round(self.width * factor)), int(round(self.height * factor))
         sx, sy = w / self.width, h / self.height
@@ -259,7 +259,7 @@ class MapFix:
     iterations: int = 0
 
     @staticmethod
-    def failed(t: float, reason: str, method: str = "", lod: int = 0, n_correspondences: int = 0) -> "MapFix":
+    def failed(t: float, reason: str, method: str = "", lod: int = 0, n_correspondences: int = 0) -> MapFix:
         return MapFix(t=t, T_world_cam=np.full((4, 4), np.nan), cov=np.full((6, 6), np.nan), ok=False,
                       reason=reason, method=method, lod=lod, n_correspondences=n_correspondences)
 

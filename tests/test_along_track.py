@@ -10,7 +10,11 @@ sys.path.insert(0, str(Path(__file__).parent))
 from _matching_scene import box, camera, real_image, street_mesh, true_pose  # noqa: E402
 
 from fusionloc.matching.along_track import (  # noqa: E402
-    along_track_direction, along_track_search, image_vertical_edges, set_along_track_variance)
+    along_track_direction,
+    along_track_search,
+    image_vertical_edges,
+    set_along_track_variance,
+)
 from fusionloc.render.camera import VirtualCamera  # noqa: E402
 from fusionloc.types import SemanticMesh, SurfaceClass  # noqa: E402
 

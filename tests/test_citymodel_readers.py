@@ -356,9 +356,9 @@ def test_binary_ply_and_summary(tmp_path):
     from fusionloc.citymodel import summarize_mesh
 
     V = np.array([[0, 0, 0], [4, 0, 0], [4, 0, 3], [0, 0, 3]], "<f8")
-    header = ("ply\nformat binary_little_endian 1.0\nelement vertex 4\nproperty double x\nproperty double y\n"
-              "property double z\nelement face 1\nproperty list uchar int vertex_indices\nproperty uchar label\n"
-              "end_header\n").encode()
+    header = (b"ply\nformat binary_little_endian 1.0\nelement vertex 4\nproperty double x\nproperty double y\n"
+              b"property double z\nelement face 1\nproperty list uchar int vertex_indices\nproperty uchar label\n"
+              b"end_header\n")
     face = np.array([4], "u1").tobytes() + np.array([0, 1, 2, 3], "<i4").tobytes() + np.array([1], "u1").tobytes()
     p = tmp_path / "quad.ply"
     p.write_bytes(header + V.tobytes() + face)

@@ -6,8 +6,15 @@ import numpy as np
 import pytest
 
 from fusionloc.errors import ConfigError, InputError
-from fusionloc.fusion import (CausalPredictor, FusionConfig, build_measurements, build_timeline, run_estimator,
-                              solve_batch, timeline_for)
+from fusionloc.fusion import (
+    CausalPredictor,
+    FusionConfig,
+    build_measurements,
+    build_timeline,
+    run_estimator,
+    solve_batch,
+    timeline_for,
+)
 from fusionloc.fusion.simulate import errors, simulate_drive
 from fusionloc.geometry import so3_log
 

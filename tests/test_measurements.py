@@ -9,8 +9,15 @@ from gtsam.symbol_shorthand import C, V, W, X
 
 from fusionloc.fusion.config import FusionConfig
 from fusionloc.geometry import se3_exp
-from fusionloc.measurements import (ConstantVelocity, GnssMeasurement, MapFixMeasurement, State, StateKeys,
-                                    StatePrior, mapfix_covariance)
+from fusionloc.measurements import (
+    ConstantVelocity,
+    GnssMeasurement,
+    MapFixMeasurement,
+    State,
+    StateKeys,
+    StatePrior,
+    mapfix_covariance,
+)
 from fusionloc.types import GnssFix, MapFix
 
 EPS = 1e-6

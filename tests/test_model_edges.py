@@ -5,15 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from pydantic import ValidationError
+from test_model_edges_scene import camera, perturb, photo, street, true_pose, with_road
 
 from fusionloc.geometry import inv_T, pose_error, se3_exp, se3_log
 from fusionloc.matching.edges_config import ModelEdgesConfig
-from fusionloc.matching.model_edges import (KIND_CODES, ModelEdgesMatcher, _jacobian_uv, model_edge_maps,
-                                            project)
+from fusionloc.matching.model_edges import KIND_CODES, ModelEdgesMatcher, _jacobian_uv, model_edge_maps, project
 from fusionloc.render.camera import VirtualCamera
 from fusionloc.types import CameraModel
-
-from test_model_edges_scene import camera, perturb, photo, street, true_pose, with_road
 
 
 @pytest.fixture(scope="module")

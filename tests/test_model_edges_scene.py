@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from fusionloc.geometry import body_pose_from_heading, R_BODY_CAM_FORWARD, make_T
+from fusionloc.geometry import R_BODY_CAM_FORWARD, body_pose_from_heading, make_T
 from fusionloc.types import CameraModel, SemanticMesh, SurfaceClass
 
 C = SurfaceClass

@@ -7,8 +7,15 @@ import numpy as np
 import pytest
 
 from fusionloc.geometry import look_at
-from fusionloc.render import (VirtualCamera, building_mask, cull_near, edge_image, normal_image, pixel_rays_cam,
-                              semantic_image)
+from fusionloc.render import (
+    VirtualCamera,
+    building_mask,
+    cull_near,
+    edge_image,
+    normal_image,
+    pixel_rays_cam,
+    semantic_image,
+)
 from fusionloc.types import NO_HIT_CLASS, CameraModel, SemanticMesh, SurfaceClass
 from fusionloc.viz.plots import CLASS_COLORS
 

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from fusionloc.geometry import pose_error, se3_exp, se3_log, inv_T
+from fusionloc.geometry import inv_T, pose_error, se3_exp, se3_log
 from fusionloc.resection.adjustment import adjust_with_snooping, gauss_markov, project
 from fusionloc.resection.config import ResectionConfig
 from fusionloc.resection.simulate import make_problem

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from fusionloc.datasets.drive import load_drive
-from fusionloc.datasets.route3 import camera_model, mount_rotation, route3_drive, T_body_cam
+from fusionloc.datasets.route3 import T_body_cam, camera_model, mount_rotation, route3_drive
 from fusionloc.geometry import make_T
 from fusionloc.render import VirtualCamera, building_mask, cull_near, normal_image
 

@@ -17,8 +17,12 @@ from fusionloc.datasets.drive import load_drive
 from fusionloc.datasets.synthetic import default_camera, simulate_drive
 from fusionloc.datasets.synthetic.city import PRESETS, generate_city, lod2, lod3
 from fusionloc.datasets.synthetic.geom import buildings_to_mesh
-from fusionloc.datasets.synthetic.gnss import GnssErrorModel, degrade_reference_gnss, hidden_sky_fraction, \
-    simulate_errors
+from fusionloc.datasets.synthetic.gnss import (
+    GnssErrorModel,
+    degrade_reference_gnss,
+    hidden_sky_fraction,
+    simulate_errors,
+)
 from fusionloc.render import VirtualCamera
 from fusionloc.types import SurfaceClass as SC
 

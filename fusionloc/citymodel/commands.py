@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -37,12 +36,12 @@ def format_stats(s) -> str:
 @model_app.command("info")
 def info(
     file: Path = typer.Argument(..., help="A CityGML (.gml/.xml), CityJSON (.json/.jsonl), OBJ or PLY file."),
-    lod: Optional[int] = typer.Option(None, "--lod", min=0, max=3,
+    lod: int | None = typer.Option(None, "--lod", min=0, max=3,
                                       help="LoD to select (a building lacking it falls back to its best lower LoD)."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object instead of text."),
-    source_crs: Optional[str] = typer.Option(None, "--source-crs",
+    source_crs: str | None = typer.Option(None, "--source-crs",
                                              help="CRS for files that name none (e.g. EPSG:25832)."),
-    project_crs: Optional[str] = typer.Option(None, "--crs", help="Report in this CRS (default: the file's)."),
+    project_crs: str | None = typer.Option(None, "--crs", help="Report in this CRS (default: the file's)."),
     generalize: bool = typer.Option(False, "--generalize-to-lod2",
                                     help="Drop LoD3 openings/installations and close their holes."),
 ) -> None:

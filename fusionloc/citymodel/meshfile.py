@@ -53,7 +53,7 @@ def _read_obj(path: Path, raw: RawModel, lod: int) -> None:
     obj_name = group = material = None
     bindex: dict[str, int] = {}
     try:
-        with open(path, "r", encoding="utf-8", errors="replace") as f:
+        with open(path, encoding="utf-8", errors="replace") as f:
             for lineno, line in enumerate(f, 1):
                 if not line or line[0] == "#":
                     continue

@@ -25,7 +25,7 @@ class TriangulationStats:
     degenerate: int = 0
     triangles: int = 0
 
-    def add(self, other: "TriangulationStats") -> None:
+    def add(self, other: TriangulationStats) -> None:
         self.polygons += other.polygons
         self.degenerate += other.degenerate
         self.triangles += other.triangles

@@ -11,9 +11,16 @@ from __future__ import annotations
 import numpy as np
 
 from fusionloc.errors import ConfigError, InputError
-from fusionloc.fusion.common import (CausalInitializer, Timeline, build_measurements, build_timeline,
-                                     check_map_fix_against_gnss, gnss_only_states, initial_states,
-                                     timeline_for)
+from fusionloc.fusion.common import (
+    CausalInitializer,
+    Timeline,
+    build_measurements,
+    build_timeline,
+    check_map_fix_against_gnss,
+    gnss_only_states,
+    initial_states,
+    timeline_for,
+)
 from fusionloc.fusion.config import FusionConfig
 from fusionloc.fusion.ekf import CausalEkf, IteratedEKF, run_ekf
 from fusionloc.fusion.graph import GraphResult, solve_batch, solve_isam2

@@ -13,8 +13,15 @@ from scipy.stats import chi2
 from fusionloc.errors import InputError
 from fusionloc.fusion.config import FusionConfig
 from fusionloc.geometry import make_T
-from fusionloc.measurements import (GnssMeasurement, MapFixMeasurement, Measurement, NonHolonomic, State,
-                                    StatePrior, Upright)
+from fusionloc.measurements import (
+    GnssMeasurement,
+    MapFixMeasurement,
+    Measurement,
+    NonHolonomic,
+    State,
+    StatePrior,
+    Upright,
+)
 from fusionloc.types import GnssFix, MapFix
 
 log = logging.getLogger("fusionloc.fusion")

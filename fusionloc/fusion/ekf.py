@@ -19,8 +19,16 @@ from scipy.stats import chi2
 
 from fusionloc.fusion.common import CausalInitializer, Timeline
 from fusionloc.fusion.config import FusionConfig
-from fusionloc.measurements import (STATE_DIM, ConstantVelocity, GnssMeasurement, MapFixMeasurement,
-                                    Measurement, NonHolonomic, State, Upright)
+from fusionloc.measurements import (
+    STATE_DIM,
+    ConstantVelocity,
+    GnssMeasurement,
+    MapFixMeasurement,
+    Measurement,
+    NonHolonomic,
+    State,
+    Upright,
+)
 from fusionloc.measurements.base import robust_weight
 
 

@@ -18,8 +18,15 @@ from gtsam.symbol_shorthand import B, C, V, W, X
 
 from fusionloc.fusion.common import Timeline, initial_states
 from fusionloc.fusion.config import FusionConfig
-from fusionloc.measurements import (ConstantVelocity, GaussMarkovBias, GnssMeasurement, MapFixMeasurement, State,
-                                    StateKeys, StatePrior)
+from fusionloc.measurements import (
+    ConstantVelocity,
+    GaussMarkovBias,
+    GnssMeasurement,
+    MapFixMeasurement,
+    State,
+    StateKeys,
+    StatePrior,
+)
 
 log = logging.getLogger("fusionloc.fusion")
 

@@ -18,8 +18,16 @@ from scipy.spatial.transform import Rotation
 
 from fusionloc.fusion.common import Timeline, initial_states
 from fusionloc.fusion.config import FusionConfig, RobustConfig
-from fusionloc.measurements import (STATE_DIM, GnssMeasurement, MapFixMeasurement, NonHolonomic, State,
-                                    StatePrior, Upright, motion_covariance)
+from fusionloc.measurements import (
+    STATE_DIM,
+    GnssMeasurement,
+    MapFixMeasurement,
+    NonHolonomic,
+    State,
+    StatePrior,
+    Upright,
+    motion_covariance,
+)
 
 D = STATE_DIM
 

@@ -4,8 +4,14 @@
 matcher modules are imported on first use so that ``import fusionloc.matching`` stays light.
 """
 
-from fusionloc.matching.registry import (MatchResult, Matcher, get_matcher, load_builtin_matchers, matcher_names,
-                                         register_matcher)
+from fusionloc.matching.registry import (
+    Matcher,
+    MatchResult,
+    get_matcher,
+    load_builtin_matchers,
+    matcher_names,
+    register_matcher,
+)
 
 #: the paper's seven methods, in its table order
 PAPER_METHODS = ("corresponding", "feature_images", "sobel", "canny", "mask", "mask_sobel", "mask_canny")

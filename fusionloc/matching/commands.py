@@ -70,14 +70,13 @@ def compare_lod(drive, cfg, methods: list[str], lods=(2, 3), max_frames: int | N
 
     scale < 1 works on downscaled images (and masks, and the camera) for speed."""
     import cv2
-
     from tqdm import tqdm
 
-    from fusionloc.errors import FusionlocError, InputError
     from fusionloc.datasets.drive import read_image
+    from fusionloc.errors import FusionlocError, InputError
     from fusionloc.frontend import localize_frame
-    from fusionloc.matching.masks import read_building_mask
     from fusionloc.geometry import interpolate_poses
+    from fusionloc.matching.masks import read_building_mask
     from fusionloc.pipeline import load_run_mesh
     from fusionloc.render import VirtualCamera
 

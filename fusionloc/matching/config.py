@@ -114,7 +114,7 @@ class MatchingConfig(_Strict):
     model_edges: ModelEdgesConfig = ModelEdgesConfig()
 
     @classmethod
-    def preset(cls, name: str) -> "MatchingConfig":
+    def preset(cls, name: str) -> MatchingConfig:
         """Named presets: 'default' (RANSAC verification, one re-render, shaded openings) and 'paper' (plain
         methods: no verification, one render at the prior, the |normal| image)."""
         from fusionloc.errors import ConfigError

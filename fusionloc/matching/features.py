@@ -12,8 +12,13 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from fusionloc.matching.config import (DescriptorMatchConfig, EdgeFilterConfig, FeatureImageConfig,
-                                       GeometricVerificationConfig, OrbConfig)
+from fusionloc.matching.config import (
+    DescriptorMatchConfig,
+    EdgeFilterConfig,
+    FeatureImageConfig,
+    GeometricVerificationConfig,
+    OrbConfig,
+)
 from fusionloc.types import NO_HIT_CLASS, CameraModel, Correspondences
 
 

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from fusionloc.geometry import inv_T, se3_exp, se3_log, skew
+from fusionloc.geometry import inv_T, se3_exp, se3_log
 from fusionloc.matching.edges_config import ModelEdgesConfig
 from fusionloc.matching.region_align import region_align
 from fusionloc.matching.registry import MatchResult, register_matcher
@@ -367,7 +367,7 @@ def _associate(T_world_cam: np.ndarray, me: ModelEdges, lvl: EdgeLevel, trunc: f
     return out
 
 
-def _add_reverse(out: "_Assoc", uv, inside, ui, vi, Ju, Jv, theta_pts, lvl: EdgeLevel, trunc: float,
+def _add_reverse(out: _Assoc, uv, inside, ui, vi, Ju, Jv, theta_pts, lvl: EdgeLevel, trunc: float,
                  weight: float) -> None:
     """Append image-to-model terms: each image edge pixel to its nearest projected model sample.
 

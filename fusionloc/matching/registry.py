@@ -10,8 +10,9 @@ from __future__ import annotations
 
 import importlib
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Callable, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -28,7 +29,7 @@ log = logging.getLogger("fusionloc.matching")
 BUILTIN_MODULES = ("fusionloc.matching.paper", "fusionloc.matching.model_edges")
 
 #: name -> factory(cfg) of every registered matcher (iterate it for the names)
-MATCHERS: dict[str, Callable[..., "Matcher"]] = {}
+MATCHERS: dict[str, Callable[..., Matcher]] = {}
 _loaded = False
 
 
@@ -52,8 +53,8 @@ class MatchResult:
 class Matcher(Protocol):
     name: str
 
-    def match(self, image: np.ndarray, mask: np.ndarray | None, render: "Render",
-              vc: "VirtualCamera", sky: np.ndarray | None = None) -> MatchResult:
+    def match(self, image: np.ndarray, mask: np.ndarray | None, render: Render,
+              vc: VirtualCamera, sky: np.ndarray | None = None) -> MatchResult:
         """image: (H,W,3) uint8 RGB real image; mask: (H,W) bool building mask of the real image or None;
         render: the virtual render at the prior pose (same camera as the image; a matcher whose class sets
         ``defers_render = True`` gets a DeferredRender, cast when first read); vc: the virtual camera (for
@@ -77,7 +78,7 @@ def register_matcher(name: str):
     return deco
 
 
-def load_builtin_matchers() -> dict[str, Callable[..., "Matcher"]]:
+def load_builtin_matchers() -> dict[str, Callable[..., Matcher]]:
     """Import the built-in matcher modules once (each registers itself); returns MATCHERS."""
     global _loaded
     if not _loaded:
@@ -96,7 +97,7 @@ def matcher_names() -> list[str]:
     return list(load_builtin_matchers())
 
 
-def get_matcher(name: str, cfg: "MatchingConfig | None" = None) -> Matcher:
+def get_matcher(name: str, cfg: MatchingConfig | None = None) -> Matcher:
     """A ready matcher by name; ``cfg`` None means the defaults.  Unknown names raise ConfigError."""
     from fusionloc.matching.config import MatchingConfig
 

@@ -49,7 +49,7 @@ class OnnxSegmenter:
         self.normalize = normalize
 
     @classmethod
-    def from_config(cls, cfg) -> "OnnxSegmenter":
+    def from_config(cls, cfg) -> OnnxSegmenter:
         return cls(cfg.segmentation_model, cfg.segmentation_building_class, cfg.segmentation_input_size,
                    cfg.segmentation_normalize)
 

@@ -1,11 +1,9 @@
 """Plug-in measurements: each gives GTSAM factors for the graph and a linearisation for the filter."""
 
-from fusionloc.measurements.base import (STATE_DIM, Linearization, Measurement, State, StateKeys,
-                                         noise_model)
+from fusionloc.measurements.base import STATE_DIM, Linearization, Measurement, State, StateKeys, noise_model
 from fusionloc.measurements.gnss import GaussMarkovBias, GnssMeasurement, gnss_sigma
 from fusionloc.measurements.mapfix import MapFixMeasurement, mapfix_covariance
-from fusionloc.measurements.motion import (ConstantVelocity, NonHolonomic, StatePrior, Upright,
-                                           motion_covariance)
+from fusionloc.measurements.motion import ConstantVelocity, NonHolonomic, StatePrior, Upright, motion_covariance
 from fusionloc.measurements.odometry import RelativePoseMeasurement
 
 __all__ = ["STATE_DIM", "Linearization", "Measurement", "State", "StateKeys", "noise_model",

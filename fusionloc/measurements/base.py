@@ -40,11 +40,11 @@ class State:
     def pose(self) -> gtsam.Pose3:
         return gtsam.Pose3(self.T)
 
-    def retract(self, delta: np.ndarray) -> "State":
+    def retract(self, delta: np.ndarray) -> State:
         delta = np.asarray(delta, float)
         return State(self.pose.retract(delta[:6]).matrix(), self.v + delta[6:9], self.w + delta[9:12])
 
-    def local(self, other: "State") -> np.ndarray:
+    def local(self, other: State) -> np.ndarray:
         """The error state d with other = self.retract(d)."""
         return np.concatenate([self.pose.localCoordinates(other.pose), other.v - self.v, other.w - self.w])
 

@@ -7,8 +7,7 @@ import numpy as np
 
 from fusionloc.fusion.config import GnssModelConfig
 from fusionloc.geometry import skew
-from fusionloc.measurements.base import (Linearization, Measurement, State, StateKeys, custom_factor,
-                                         noise_model)
+from fusionloc.measurements.base import Linearization, Measurement, State, StateKeys, custom_factor, noise_model
 from fusionloc.types import GnssFix
 
 

@@ -12,8 +12,7 @@ import gtsam
 import numpy as np
 
 from fusionloc.fusion.config import MapFixModelConfig
-from fusionloc.measurements.base import (Linearization, Measurement, State, StateKeys, custom_factor,
-                                         noise_model)
+from fusionloc.measurements.base import Linearization, Measurement, State, StateKeys, custom_factor, noise_model
 from fusionloc.types import MapFix
 
 

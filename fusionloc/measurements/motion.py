@@ -14,8 +14,15 @@ import numpy as np
 
 from fusionloc.fusion.config import MotionModelConfig
 from fusionloc.geometry import skew
-from fusionloc.measurements.base import (STATE_DIM, Linearization, Measurement, State, StateKeys,
-                                         custom_factor, noise_model)
+from fusionloc.measurements.base import (
+    STATE_DIM,
+    Linearization,
+    Measurement,
+    State,
+    StateKeys,
+    custom_factor,
+    noise_model,
+)
 
 _MIN_DT = 1e-3
 
@@ -92,7 +99,7 @@ class StatePrior(Measurement):
         self.R = np.asarray(cov, float)
 
     @staticmethod
-    def weak(t: float, state: State, cfg: MotionModelConfig) -> "StatePrior":
+    def weak(t: float, state: State, cfg: MotionModelConfig) -> StatePrior:
         s = np.r_[np.full(3, np.deg2rad(cfg.first_pose_sigma_deg)), np.full(3, cfg.first_pose_sigma_m),
                   cfg.first_velocity_sigma * np.asarray(cfg.accel_axis_scale),
                   np.deg2rad(cfg.first_rate_sigma_deg) * np.asarray(cfg.angular_axis_scale)]

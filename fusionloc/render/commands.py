@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Optional
 
 import numpy as np
 import typer
@@ -84,11 +83,11 @@ def render_command(
     camera: Path = typer.Option(..., "--camera", help="camera.json (width, height, fx, fy, cx, cy, dist)."),
     pose: str = typer.Option(..., "--pose", help="'x y z yaw pitch roll' (project CRS, degrees) or a 4x4 file."),
     out: Path = typer.Option(Path("render"), "--out", help="Output folder."),
-    lod: Optional[int] = typer.Option(None, "--lod", min=0, max=3, help="LoD to render (default: highest)."),
+    lod: int | None = typer.Option(None, "--lod", min=0, max=3, help="LoD to render (default: highest)."),
     scale: float = typer.Option(1.0, "--scale", min=0.01, max=4.0, help="Render at this times the resolution."),
-    source_crs: Optional[str] = typer.Option(None, "--source-crs", help="CRS for files that name none."),
-    project_crs: Optional[str] = typer.Option(None, "--crs", help="Project CRS of the pose (default: the file's)."),
-    overlay: Optional[Path] = typer.Option(None, "--overlay", help="A real image to draw the model edges on "
+    source_crs: str | None = typer.Option(None, "--source-crs", help="CRS for files that name none."),
+    project_crs: str | None = typer.Option(None, "--crs", help="Project CRS of the pose (default: the file's)."),
+    overlay: Path | None = typer.Option(None, "--overlay", help="A real image to draw the model edges on "
                                            "(overlay.png; resized to the camera)."),
 ) -> None:
     """Ray-cast one virtual image: normal, semantic and edge PNGs and the per-pixel arrays (render.npz)."""

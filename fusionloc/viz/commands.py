@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import logging
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -45,7 +44,7 @@ def register(app: typer.Typer) -> None:
     @app.command()
     def evaluate(estimate: Path = typer.Argument(..., help="Estimated trajectory, TUM file."),
                  reference: Path = typer.Argument(..., help="Reference trajectory, TUM file (same timestamps)."),
-                 cov: Optional[Path] = typer.Option(None, help="(N,6,6) covariances (.npy) for the NEES."),
+                 cov: Path | None = typer.Option(None, help="(N,6,6) covariances (.npy) for the NEES."),
                  availability: float = typer.Option(float("nan"), help="Share of frames with a map fix, "
                                                     "passed through to the output."),
                  as_json: bool = typer.Option(False, "--json", help="Print the metrics as JSON.")):

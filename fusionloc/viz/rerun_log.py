@@ -251,7 +251,7 @@ class RerunLogger:
         self.rec = None
         self.enabled = False
 
-    def __enter__(self) -> "RerunLogger":
+    def __enter__(self) -> RerunLogger:
         return self
 
     def __exit__(self, *exc) -> None:

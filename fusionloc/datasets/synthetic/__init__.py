@@ -59,13 +59,12 @@ def simulate_drive(out_dir, preset: str = "canyon", frames: int = 60, seed: int 
     image_format: "png" (lossless, default; fast zlib settings, see _png_params) or "jpg" (quality 92: 7x
     smaller, ~35 ms a frame less to write); masks are always PNG.
     """
-    from fusionloc.citymodel.writers import write_cityjson as _write_cityjson
-    from fusionloc.datasets.synthetic.city import PRESETS, generate_city, lod2, lod3
     from fusionloc.citymodel.writers import write_citygml
+    from fusionloc.citymodel.writers import write_cityjson as _write_cityjson
     from fusionloc.datasets.drive import write_drive_tables
+    from fusionloc.datasets.synthetic.city import PRESETS, generate_city, lod2, lod3
     from fusionloc.datasets.synthetic.geom import buildings_to_mesh
-    from fusionloc.datasets.synthetic.gnss import GnssErrorModel, antenna_positions, hidden_sky_fraction, \
-        simulate_gnss
+    from fusionloc.datasets.synthetic.gnss import GnssErrorModel, antenna_positions, hidden_sky_fraction, simulate_gnss
     from fusionloc.datasets.synthetic.trajectory import camera_mount, plan_drive
     from fusionloc.datasets.synthetic.world import build_true_world
     from fusionloc.errors import ConfigError
@@ -206,7 +205,7 @@ def simulate_drive(out_dir, preset: str = "canyon", frames: int = 60, seed: int 
         "cityjson": {"2": "models/lod2.city.json", "3": "models/lod3.city.json"} if write_cityjson else {},
         "n_buildings": len(spec.buildings), "route_length_m": round(s_end - float(plan.s.min()), 3),
         "stops": [[round(a, 3), round(b, 3)] for a, b in plan.stops],
-        "sun": np.round(sun, 6).tolist(), 
+        "sun": np.round(sun, 6).tolist(),
         "true_world_triangles": int(world.mesh.n_triangles),
     }
     write_drive_tables(out, name=f"synthetic-{preset}-seed{seed}", crs=spec.crs, origin=spec.origin, camera=camera,

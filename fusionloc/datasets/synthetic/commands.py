@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -14,7 +13,7 @@ def register(app: typer.Typer) -> None:
         preset: str = typer.Option("canyon", help="City preset (see --list)."),
         frames: int = typer.Option(60, help="Number of camera frames."),
         seed: int = typer.Option(0, help="Seed of city, drive, images and GNSS."),
-        out: Optional[Path] = typer.Option(None, help="Drive folder to write (default drives/<preset>-seed<S>)."),
+        out: Path | None = typer.Option(None, help="Drive folder to write (default drives/<preset>-seed<S>)."),
         width: int = typer.Option(616, help="Image width in pixels."),
         height: int = typer.Option(514, help="Image height in pixels."),
         rate: float = typer.Option(2.0, help="Camera rate in Hz."),

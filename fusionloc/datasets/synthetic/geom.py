@@ -29,7 +29,7 @@ class Surface:
     cls: SurfaceClass
     polygons: list[Polygon]
     id: str = ""
-    openings: list["Surface"] = field(default_factory=list)
+    openings: list[Surface] = field(default_factory=list)
 
 
 @dataclass
