@@ -7,7 +7,8 @@ local frame (never absolute CRS coordinates: 0.5 m steps in UTM northing at floa
 from __future__ import annotations
 
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from functools import cached_property
 
 import cv2
 import numpy as np
@@ -22,26 +23,58 @@ class Render:
 
     hit:           (H,W) bool, the ray hit a triangle
     t_hit:         (H,W) float32 distance along the unit ray (inf where no hit)
+    normal:        (H,W,3) float32 unit triangle normal in world axes (0 where no hit)
+    triangle_id:   (H,W) int32 triangle index into the mesh (-1 where no hit)
+    camera, T_world_cam: what was rendered
+    rays_cam:      (H*W,3) float32 unit rays in the camera frame (the virtual camera's cached rays)
+    lut_building, lut_class: per-triangle lookup tables with a sentinel at the end for a miss
+
+    Derived on first read (most consumers read a few of them, and the ray cast should not wait for the rest):
     depth:         (H,W) float32 z in the camera frame (inf where no hit)
     xyz:           (H,W,3) float64 world point (local frame), origin + t_hit * ray (NaN where no hit); within
                    1 mm of the exact ray/triangle intersection and of ``VirtualCamera.lift`` (away from grazing rays)
-    normal:        (H,W,3) float32 unit triangle normal in world axes (0 where no hit)
-    triangle_id:   (H,W) int32 triangle index into the mesh (-1 where no hit)
     building:      (H,W) int32 index into mesh.building_ids (-1 where no hit)
     surface_class: (H,W) uint8 SurfaceClass (NO_HIT_CLASS = 255 where no hit)
-    camera, T_world_cam: what was rendered
     """
 
     hit: np.ndarray
     t_hit: np.ndarray
-    depth: np.ndarray
-    xyz: np.ndarray
     normal: np.ndarray
     triangle_id: np.ndarray
-    building: np.ndarray
-    surface_class: np.ndarray
     camera: CameraModel
     T_world_cam: np.ndarray
+    rays_cam: np.ndarray = field(repr=False)
+    lut_building: np.ndarray = field(repr=False)
+    lut_class: np.ndarray = field(repr=False)
+
+    @cached_property
+    def depth(self) -> np.ndarray:
+        return self.t_hit * self.rays_cam[:, 2].reshape(self.t_hit.shape)
+
+    @cached_property
+    def xyz(self) -> np.ndarray:
+        n = self.t_hit.size
+        t = self.T_world_cam[:3, 3]
+        R = self.T_world_cam[:3, :3].astype(np.float32)
+        t_nan = np.where(self.hit, self.t_hit, np.float32(np.nan)).reshape(n)  # NaN on a miss: every component NaN
+        x, y, z = self.rays_cam[:, 0], self.rays_cam[:, 1], self.rays_cam[:, 2]
+        xyz = np.empty((n, 3), np.float64)
+        d = np.empty(n, np.float32)
+        for k in range(3):  # column by column: several times faster than broadcasting over (n,3)
+            np.multiply(x, R[k, 0], out=d)
+            d += y * R[k, 1]
+            d += z * R[k, 2]
+            np.multiply(d, t_nan, out=xyz[:, k])
+            xyz[:, k] += t[k]
+        return xyz.reshape(*self.t_hit.shape, 3)
+
+    @cached_property
+    def building(self) -> np.ndarray:
+        return self.lut_building[self.triangle_id]  # a miss (-1) picks the sentinel at the end
+
+    @cached_property
+    def surface_class(self) -> np.ndarray:
+        return self.lut_class[self.triangle_id]
 
 
 class DeferredRender:
@@ -165,7 +198,6 @@ class VirtualCamera:
 
     def _render(self, camera: CameraModel, T_world_cam: np.ndarray, rays_cam: np.ndarray, buf: np.ndarray) -> Render:
         H, W = camera.height, camera.width
-        n = H * W
         t = T_world_cam[:3, 3]
         # world directions written straight into the ray buffer, then the origin
         # column by column, not np.matmul: BLAS threads for a (n,3)x(3,3) product keep spinning after it and
@@ -180,18 +212,8 @@ class VirtualCamera:
         for k in range(3):  # column by column: twice as fast as a broadcast fill of (n,3)
             buf[:, k] = t[k]
         out = self.scene.cast_rays(o3d.core.Tensor.from_numpy(buf))
-        tri = out["primitive_ids"].numpy().view(np.int32).reshape(n)  # INVALID_ID (2**32-1) reads as -1
-        t_hit = out["t_hit"].numpy().reshape(n)  # inf where nothing was hit
-        hit = tri >= 0
-        depth = t_hit * rays_cam[:, 2]
-        # xyz = origin + t * direction in float64; a NaN t on a miss makes every component NaN
-        t_nan = np.where(hit, t_hit, np.float32(np.nan))
-        xyz = np.empty((n, 3), np.float64)
-        for k in range(3):  # column by column: 3-4x faster than one broadcast multiply over (n,3)
-            np.multiply(buf[:, 3 + k], t_nan, out=xyz[:, k])
-            xyz[:, k] += t[k]
-        normal = out["primitive_normals"].numpy().reshape(H, W, 3)  # open3d gives 0 on a miss
-        return Render(hit=hit.reshape(H, W), t_hit=t_hit.reshape(H, W), depth=depth.reshape(H, W),
-                      xyz=xyz.reshape(H, W, 3), normal=normal, triangle_id=tri.reshape(H, W),
-                      building=self._lut_building[tri].reshape(H, W),  # a miss (-1) picks the sentinel at the end
-                      surface_class=self._lut_class[tri].reshape(H, W), camera=camera, T_world_cam=T_world_cam)
+        tri = out["primitive_ids"].numpy().view(np.int32).reshape(H, W)  # INVALID_ID (2**32-1) reads as -1
+        return Render(hit=tri >= 0, t_hit=out["t_hit"].numpy().reshape(H, W),  # t_hit is inf where nothing was hit
+                      normal=out["primitive_normals"].numpy().reshape(H, W, 3),  # open3d gives 0 on a miss
+                      triangle_id=tri, camera=camera, T_world_cam=T_world_cam, rays_cam=rays_cam,
+                      lut_building=self._lut_building, lut_class=self._lut_class)
