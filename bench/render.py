@@ -3,8 +3,9 @@
     .venv/bin/python bench/render.py [--shared ../shared] [--repeats 7] [--json]
 
 Renders from Route 3's first GNSS/INS pose (adapter camera and mount) at 2464x2056 and 616x514 and prints
-rays per second for VirtualCamera.render (every per-pixel output) next to open3d's bare cast_rays on the same
-rays (the ceiling).  Then loads TUM_Munich.gml (Gauss-Krüger zone 4 -> EPSG:25832) in a fresh process and
+rays per second for VirtualCamera.render next to open3d's bare cast_rays on the same rays (the ceiling),
+their ratio, and the time of a render whose derived images (depth, xyz, building, class) are all read.
+Then loads TUM_Munich.gml (Gauss-Krüger zone 4 -> EPSG:25832) in a fresh process and
 prints the load time and the process's peak resident memory above a bare `import fusionloc.citymodel`.
 Wall-clock medians on this machine: inflated when the cores are shared.
 """
@@ -52,6 +53,12 @@ def _times(fn, repeats: int) -> tuple[float, float]:
     return float(np.min(ts)), float(np.median(ts))
 
 
+def _read_all(r) -> None:
+    """Read every derived per-pixel image of a Render (they are computed on first read)."""
+    for name in ("depth", "xyz", "building", "surface_class"):
+        getattr(r, name)
+
+
 def bench_render(route3: Path, repeats: int) -> dict:
     import open3d as o3d
 
@@ -75,17 +82,19 @@ def bench_render(route3: Path, repeats: int) -> dict:
         rays[:, 3:] = vc.camera_rays(cam) @ T[:3, :3].T.astype(np.float32)
         tensor = o3d.core.Tensor.from_numpy(rays)
         # interleaved, so that both see the same load
-        best, med, best_raw, med_raw = [], [], [], []
+        best, med, best_raw, med_raw, best_all = [], [], [], [], []
         for _ in range(3):
-            b, m = _times(lambda: vc.render(cam, T), max(repeats // 3, 1))
-            br, mr = _times(lambda: vc.scene.cast_rays(tensor), max(repeats // 3, 1))
-            best.append(b), med.append(m), best_raw.append(br), med_raw.append(mr)
+            b, m = _times(lambda cam=cam: vc.render(cam, T), max(repeats // 3, 1))
+            br, mr = _times(lambda tensor=tensor: vc.scene.cast_rays(tensor), max(repeats // 3, 1))
+            ba, _ = _times(lambda cam=cam: _read_all(vc.render(cam, T)), max(repeats // 3, 1))
+            best.append(b), med.append(m), best_raw.append(br), med_raw.append(mr), best_all.append(ba)
         dt, dt_med, dt_raw, dt_raw_med = min(best), float(np.median(med)), min(best_raw), float(np.median(med_raw))
         hit = float(vc.render(cam, T).hit.mean())
         out["render"].append({"width": cam.width, "height": cam.height, "render_s": dt, "render_median_s": dt_med,
                               "rays_per_s": n / dt, "rays_per_s_median": n / dt_med, "open3d_cast_s": dt_raw,
                               "open3d_rays_per_s": n / dt_raw, "open3d_rays_per_s_median": n / dt_raw_med,
-                              "hit_fraction": hit})
+                              "hit_fraction": hit, "render_all_fields_s": min(best_all),
+                              "render_ratio_to_open3d": dt_raw / dt})
     return out
 
 
@@ -115,12 +124,13 @@ def main() -> None:
     r3 = res["route3_obj"]
     print(f"Route 3 TUM_LoD2.obj: {r3['triangles']} triangles, loaded in {r3['load_s']:.2f} s; {res['cpus']} CPUs")
     print("M rays/s, best (median) of the repeats; open3d = bare cast_rays on the same rays")
-    print(f"{'resolution':>12} {'render ms':>10} {'render M rays/s':>16} {'open3d M rays/s':>16} {'hit':>5}")
+    print(f"{'resolution':>12} {'render ms':>10} {'render M rays/s':>16} {'open3d M rays/s':>16} {'ratio':>6} "
+          f"{'all fields ms':>14} {'hit':>5}")
     for r in res["render"]:
         print(f"{r['width']:>5}x{r['height']:<6} {1000 * r['render_s']:10.1f} "
               f"{r['rays_per_s'] / 1e6:7.2f} ({r['rays_per_s_median'] / 1e6:5.2f}) "
               f"{r['open3d_rays_per_s'] / 1e6:7.2f} ({r['open3d_rays_per_s_median'] / 1e6:5.2f}) "
-              f"{r['hit_fraction']:5.2f}")
+              f"{r['render_ratio_to_open3d']:6.2f} {1000 * r['render_all_fields_s']:14.1f} {r['hit_fraction']:5.2f}")
     g = res["tum_munich_gml"]
     print(f"TUM_Munich.gml ({g['size_mb']:.1f} MB, {g['buildings']} buildings, {g['triangles']} triangles): "
           f"loaded in {g['load_s']:.2f} s, peak RSS {g['peak_rss_mb']:.0f} MB "
