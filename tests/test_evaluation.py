@@ -9,8 +9,8 @@ import pytest
 
 from fusionloc.datasets.tum import read_tum, write_tum
 from fusionloc.errors import InputError
-from fusionloc.evaluation import evaluate, per_frame_errors, relative_errors
-from fusionloc.geometry import body_pose_from_heading, make_T, se3_exp, so3_exp
+from fusionloc.evaluation import evaluate, evaluate_fixes, per_frame_errors, recall_label, relative_errors
+from fusionloc.geometry import body_pose_from_heading, inv_T, make_T, se3_exp, so3_exp
 from fusionloc.types import Trajectory
 
 
@@ -50,7 +50,8 @@ def test_known_offsets_split_into_along_cross_vertical_and_rotation():
     assert m["cross_median"] == pytest.approx(0.4)
     assert m["rot_median_deg"] == pytest.approx(0.75)
     # 3D error 0.539 m, 0.75 deg: fails (0.25, 0.5) and (0.5, 1), passes (1, 2) and (5, 5)
-    assert m["recall"] == {"0.25m_0.5deg": 0.0, "0.5m_1deg": 0.0, "1m_2deg": 1.0, "5m_5deg": 1.0}
+    assert m["recall"] == {"0.25m_0.5deg": 0.0, "0.5m_1deg": 0.0, "1m_2deg": 1.0, "5m_5deg": 1.0,
+                           "0.5m_2deg": 0.0, "2m_5deg": 1.0, "5m_10deg": 1.0}
     # a constant offset has no relative error; the heading error turns a 10 m segment by 0.75 deg
     assert m["rel_error_per_10m"] == pytest.approx(2 * 10.0 * np.sin(np.radians(0.75) / 2))
     m_offset = evaluate(shifted(ref, d_world=(3.0, 1.0, 0.0)), ref, 1.0)
@@ -103,6 +104,29 @@ def test_nees_is_about_the_dof_when_errors_follow_the_covariance_and_grows_when_
     assert m4["nees_mean"] == pytest.approx(4 * m["nees_mean"], rel=0.05)
     covs[::2] = np.nan  # frames without covariance are left out
     assert evaluate(Trajectory(ref.t, est, cov=covs), ref, 1.0)["nees_frames"] == len(ref) // 2
+
+
+def test_fixes_are_scored_as_body_poses_with_their_camera_frame_covariance():
+    """A fix's NEES must not depend on the mount: the camera-frame covariance travels with the pose."""
+    rng = np.random.default_rng(5)
+    ref = curved_reference(300)
+    T_body_cam = make_T(so3_exp(np.array([-np.pi / 2 + 0.05, 0.02, -np.pi / 2])), np.array([1.2, -0.4, 1.6]))
+    cov = np.diag([1e-5, 2e-5, 1e-5, 0.01, 0.04, 0.09])
+    L = np.linalg.cholesky(cov)
+    keep = np.arange(0, len(ref), 2)  # a fix on every second frame
+    # T_true_cam = T_fix_cam Exp(xi)  =>  T_fix_cam = T_true_cam Exp(-xi)
+    T_cam = np.stack([ref.poses[k] @ T_body_cam @ se3_exp(-(L @ rng.normal(size=6))) for k in keep])
+    m = evaluate_fixes(ref.t[keep], T_cam, np.repeat(cov[None], len(keep), axis=0), ref, T_body_cam, len(ref))
+    assert 5.0 < m["nees_mean"] < 7.0 and 4.0 < m["nees_median"] < 6.5
+    assert m["availability"] == pytest.approx(0.5)
+    # recall counts the frames without a fix as misses: at most half the frames
+    assert m["recall"]["5m_10deg"] == pytest.approx(0.5)
+    # the position error is the body's: a fix exactly on the camera reference scores zero
+    exact = np.stack([ref.poses[k] @ T_body_cam for k in keep])
+    assert evaluate_fixes(ref.t[keep], exact, None, ref, T_body_cam, len(ref))["h_median"] == pytest.approx(0, abs=1e-9)
+    assert np.allclose(exact @ inv_T(T_body_cam), ref.poses[keep])
+    assert evaluate_fixes(np.zeros(0), np.zeros((0, 4, 4)), None, ref, T_body_cam, len(ref))["h_median"] is None
+    assert recall_label("5m_10deg") == "5 m / 10°"
 
 
 def test_relative_error_over_10m_measures_drift():

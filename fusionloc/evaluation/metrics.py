@@ -17,13 +17,23 @@ from fusionloc.errors import InputError
 from fusionloc.geometry import inv_T
 from fusionloc.types import Trajectory
 
-#: (position threshold m, rotation threshold deg) -> key in ``evaluate()["recall"]``
+#: (position threshold m, rotation threshold deg) -> key in ``evaluate()["recall"]``; the last three are the bins
+#: of geospatial localisation benchmarks (egenioussBench), so that figures compare with theirs
 RECALL_THRESHOLDS: dict[str, tuple[float, float]] = {
     "0.25m_0.5deg": (0.25, 0.5),
     "0.5m_1deg": (0.5, 1.0),
     "1m_2deg": (1.0, 2.0),
     "5m_5deg": (5.0, 5.0),
+    "0.5m_2deg": (0.5, 2.0),
+    "2m_5deg": (2.0, 5.0),
+    "5m_10deg": (5.0, 10.0),
 }
+
+
+def recall_label(key: str) -> str:
+    """'0.5m_2deg' -> '0.5 m / 2°' for tables."""
+    d, a = RECALL_THRESHOLDS[key]
+    return f"{d:g} m / {a:g}°"
 
 #: timestamps of the estimate and the reference must agree to this (s)
 TIME_TOLERANCE_S = 1e-3
@@ -182,13 +192,44 @@ def evaluate(est: Trajectory, ref: Trajectory, availability: float) -> dict:
     ``availability`` (share of frames with a map fix) is passed through.
     """
     e = per_frame_errors(est, ref)
-    n = len(est)
+    rel = relative_errors(est, ref)
+    return _summary(e, len(est), rel, availability)
+
+
+def evaluate_fixes(t: np.ndarray, T_world_cam: np.ndarray, cov: np.ndarray | None, ref: Trajectory,
+                   T_body_cam: np.ndarray, n_frames: int) -> dict:
+    """Metrics of the single map fixes, with the keys of ``evaluate``.
+
+    The fixes are camera poses (N,4,4) at times t (N,) with (N,6,6) covariances in the camera frame.  They are
+    scored as body poses (T_world_cam @ T_cam_body, the covariance carried by the adjoint of T_body_cam, so
+    the NEES is the camera frame's) against the body reference.  Recall counts over all ``n_frames`` frames
+    of the drive (a frame without a fix is a miss); ``availability`` is the share of frames with a fix.
+    """
+    import gtsam  # the adjoint of a pose, in the same [rotation, translation] order as ours
+
+    t = np.asarray(t, float)
+    n = len(t)
+    if n == 0:
+        return _summary(None, 0, np.zeros(0), 0.0)
+    T_body_cam = np.asarray(T_body_cam, float)
+    poses = np.asarray(T_world_cam, float) @ inv_T(T_body_cam)
+    cov_body = None
+    if cov is not None:
+        Ad = gtsam.Pose3(T_body_cam).AdjointMap()
+        cov_body = Ad @ np.asarray(cov, float) @ Ad.T
+    m = evaluate(Trajectory(t, poses, cov=cov_body), ref, availability=n / max(n_frames, 1))
+    m["recall"] = {k: v * n / max(n_frames, n) for k, v in m["recall"].items()}
+    return m
+
+
+def _summary(e: dict[str, np.ndarray] | None, n: int, rel: np.ndarray, availability: float) -> dict:
+    if e is None:  # nothing to score: every figure undefined
+        e = {k: np.zeros(0) for k in ("h", "v", "e3d", "along", "cross", "rot_deg", "nees")}
     ok = np.isfinite(e["e3d"]) & np.isfinite(e["rot_deg"])
     recall = {}
     for key, (dm, da) in RECALL_THRESHOLDS.items():
         hit = ok & (np.nan_to_num(e["e3d"], nan=np.inf) < dm) & (np.nan_to_num(e["rot_deg"], nan=np.inf) < da)
         recall[key] = float(hit.sum() / n) if n else 0.0
-    rel = relative_errors(est, ref)
     nees = e["nees"][np.isfinite(e["nees"])]
     return {
         "h_median": _median(e["h"]),
@@ -203,6 +244,7 @@ def evaluate(est: Trajectory, ref: Trajectory, availability: float) -> dict:
         "recall": recall,
         "rel_error_per_10m": _f(np.mean(rel)) if len(rel) else None,
         "nees_mean": _f(np.mean(nees)) if len(nees) else None,
+        "nees_median": _f(np.median(nees)) if len(nees) else None,
         "nees_frames": int(len(nees)),
         "availability": float(availability),
         "frames": int(n),

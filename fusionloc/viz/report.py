@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from fusionloc.datasets.tum import read_tum
+from fusionloc.evaluation import RECALL_THRESHOLDS, recall_label
 from fusionloc.types import SemanticMesh, SurfaceClass, Trajectory
 from fusionloc.viz.plots import CLASS_COLORS, estimator_color
 
@@ -408,8 +409,7 @@ _COLUMNS = [("h_median", "h median [m]", ".3f", 1), ("h_rmse", "h RMSE [m]", ".3
             ("rot_median_deg", "rot median [°]", ".3f", 1), ("rel_error_per_10m", "rel. per 10 m [m]", ".3f", 1),
             ("nees_mean", "NEES mean", ".2f", 1), ("availability", "map fixes", ".0f", 100),
             ("frames", "frames", "d", 1)]
-_RECALL = [("0.25m_0.5deg", "0.25 m / 0.5°"), ("0.5m_1deg", "0.5 m / 1°"), ("1m_2deg", "1 m / 2°"),
-           ("5m_5deg", "5 m / 5°")]
+_RECALL = [(k, recall_label(k)) for k in RECALL_THRESHOLDS]
 
 
 def metrics_table_html(metrics: dict) -> str:
