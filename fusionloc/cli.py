@@ -41,7 +41,8 @@ def _register_all() -> None:
     import importlib
 
     for mod in ("fusionloc.citymodel.commands", "fusionloc.render.commands", "fusionloc.datasets.commands",
-                "fusionloc.matching.commands", "fusionloc.viz.commands", "fusionloc.pipeline_commands"):
+                "fusionloc.matching.commands", "fusionloc.viz.commands", "fusionloc.pipeline_commands",
+                "fusionloc.datasets.importers.commands"):
         try:
             m = importlib.import_module(mod)
         except ModuleNotFoundError as e:

@@ -1,0 +1,226 @@
+"""`fusionloc import photos`: drive folders from JPEGs whose EXIF the tests write with Pillow."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from fractions import Fraction
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pyproj import Transformer
+
+from fusionloc.datasets.drive import load_drive
+from fusionloc.datasets.importers.photos import import_photos
+from fusionloc.errors import InputError
+
+ROOT = Path(__file__).resolve().parents[1]
+CRS = "EPSG:25832"
+BUILDING_LO = np.array([691010.0, 5335010.0, 520.0])  # one 10 m cube, its ground at 520 m
+TO_LATLON = Transformer.from_crs(CRS, "EPSG:4326", always_xy=True)
+TO_UTM = Transformer.from_crs("EPSG:4326", CRS, always_xy=True)
+
+
+def write_cube_model(path: Path, lo=BUILDING_LO, size: float = 10.0) -> Path:
+    """A CityJSON 2.0 file with one cubic building (walls, roof, ground) in EPSG:25832."""
+    corners = [[dx, dy, dz] for dz in (0, 1) for dy in (0, 1) for dx in (0, 1)]
+    verts = [[int(round(c * size * 1000)) for c in v] for v in corners]
+    faces = [[0, 2, 3, 1], [4, 5, 7, 6], [0, 1, 5, 4], [1, 3, 7, 5], [3, 2, 6, 7], [2, 0, 4, 6]]
+    kinds = ["GroundSurface", "RoofSurface"] + ["WallSurface"] * 4
+    cj = {"type": "CityJSON", "version": "2.0",
+          "transform": {"scale": [0.001, 0.001, 0.001], "translate": list(map(float, lo))},
+          "metadata": {"referenceSystem": "https://www.opengis.net/def/crs/EPSG/0/25832"},
+          "CityObjects": {"cube": {"type": "Building", "geometry": [{
+              "type": "MultiSurface", "lod": "2", "boundaries": [[f] for f in faces],
+              "semantics": {"surfaces": [{"type": k} for k in kinds], "values": list(range(6))}}]}},
+          "vertices": verts}
+    path.write_text(json.dumps(cj))
+    return path
+
+
+def _rat(x: float, den: int = 1_000_000):
+    from PIL import TiffImagePlugin
+
+    return TiffImagePlugin.IFDRational(Fraction(round(x * den), den))
+
+
+def _dms(deg: float):
+    d = int(abs(deg))
+    m = int((abs(deg) - d) * 60)
+    s = (abs(deg) - d - m / 60) * 3600
+    return (_rat(d, 1), _rat(m, 1), _rat(s, 100_000))
+
+
+def write_photo(path: Path, rgb: np.ndarray, *, lat=None, lon=None, alt=None, when="2024:05:01 14:00:00",
+                subsec=None, offset="+02:00", orientation=1, f35=26, focal_mm=None, plane_px_per_mm=None,
+                h_error=None) -> Path:
+    """A JPEG with the EXIF a phone writes (GPS IFD, DateTimeOriginal, SubSec, Offset, Orientation, focal)."""
+    from PIL import ExifTags, Image
+
+    exif = Image.Exif()
+    exif[ExifTags.Base.Orientation] = orientation
+    e = exif.get_ifd(ExifTags.IFD.Exif)
+    if when:
+        e[ExifTags.Base.DateTimeOriginal] = when
+    if subsec:
+        e[ExifTags.Base.SubsecTimeOriginal] = subsec
+    if offset:
+        e[ExifTags.Base.OffsetTimeOriginal] = offset
+    if f35:
+        e[ExifTags.Base.FocalLengthIn35mmFilm] = int(f35)
+    if focal_mm:
+        e[ExifTags.Base.FocalLength] = _rat(focal_mm, 1000)
+    if plane_px_per_mm:
+        e[ExifTags.Base.FocalPlaneXResolution] = _rat(plane_px_per_mm, 1000)
+        e[ExifTags.Base.FocalPlaneResolutionUnit] = 4  # millimetres
+    if lat is not None:
+        g = exif.get_ifd(ExifTags.IFD.GPSInfo)
+        g[ExifTags.GPS.GPSLatitudeRef] = "N" if lat >= 0 else "S"
+        g[ExifTags.GPS.GPSLatitude] = _dms(lat)
+        g[ExifTags.GPS.GPSLongitudeRef] = "E" if lon >= 0 else "W"
+        g[ExifTags.GPS.GPSLongitude] = _dms(lon)
+        if alt is not None:
+            g[ExifTags.GPS.GPSAltitudeRef] = b"\x00" if alt >= 0 else b"\x01"
+            g[ExifTags.GPS.GPSAltitude] = _rat(abs(alt), 1000)
+        if h_error is not None:
+            g[ExifTags.GPS.GPSHPositioningError] = _rat(h_error, 100)
+    Image.fromarray(rgb).save(path, exif=exif, quality=95)
+    return path
+
+
+def _image(w=600, h=400, seed=0):
+    rng = np.random.default_rng(seed)
+    return rng.integers(0, 255, (h, w, 3), dtype=np.uint8)
+
+
+def _photos_at(folder: Path, xyz, **kw) -> list[Path]:
+    folder.mkdir(parents=True, exist_ok=True)
+    out = []
+    for i, (x, y, z) in enumerate(xyz):
+        lon, lat = TO_LATLON.transform(x, y)
+        out.append(write_photo(folder / f"IMG_{i:04d}.jpg", _image(seed=i), lat=lat, lon=lon, alt=z,
+                               when=f"2024:05:01 14:00:{10 * i:02d}", subsec=f"{25 * i:03d}", **kw))
+    return out
+
+
+POINTS = np.array([[691000.0, 5335000.0, 521.6], [691004.25, 5335001.5, 521.4], [691008.5, 5335003.0, 521.7]])
+
+
+def test_gnss_positions_are_the_pyproj_transform_of_the_exif(tmp_path):
+    model = write_cube_model(tmp_path / "cube.city.json")
+    files = _photos_at(tmp_path / "photos", POINTS, h_error=2.5)
+    res = import_photos(tmp_path / "photos", model, tmp_path / "drive")
+    drive = load_drive(tmp_path / "drive")
+    assert res.frames == 3 and len(drive.frames) == 3 and drive.crs == CRS and drive.reference is None
+    got = np.array([g.position for g in drive.gnss]) + drive.origin
+    from PIL import Image
+
+    for f, p in zip(files, got):
+        gps = Image.open(f).getexif().get_ifd(0x8825)
+        lat = sum(float(v) / 60 ** k for k, v in enumerate(gps[2]))
+        lon = sum(float(v) / 60 ** k for k, v in enumerate(gps[4]))
+        x, y = TO_UTM.transform(lon, lat)
+        assert np.hypot(p[0] - x, p[1] - y) < 0.01
+    assert np.abs(got[:, :2] - POINTS[:, :2]).max() < 0.01
+    assert np.abs(got[:, 2] - POINTS[:, 2]).max() < 0.01  # EXIF heights agree with ground + eye height: kept
+    assert np.allclose([g.sigma[0] for g in drive.gnss], 2.5)
+    # time: DateTimeOriginal + SubSecTimeOriginal, OffsetTimeOriginal +02:00 -> UTC
+    assert np.allclose([f.t for f in drive.frames], [0.0, 10.025, 20.05], atol=1e-6)
+    assert np.allclose([g.t for g in drive.gnss], [f.t for f in drive.frames])
+    assert drive.meta["t0_utc"] == "2024-05-01T12:00:00+00:00"
+    assert drive.meta["platform"] == "handheld" and drive.meta["focal"]["uncertain"] is True
+    assert np.allclose(drive.lever_arm, 0) and np.allclose(drive.T_body_cam[:3, 2], [1, 0, 0])
+
+
+def test_orientation_and_working_size(tmp_path):
+    from PIL import Image
+
+    model = write_cube_model(tmp_path / "cube.city.json")
+    (tmp_path / "photos").mkdir()
+    rgb = np.zeros((400, 600, 3), np.uint8)
+    rgb[:40, :40] = (255, 0, 0)  # red stored top-left corner
+    lon, lat = TO_LATLON.transform(*POINTS[0, :2])
+    write_photo(tmp_path / "photos" / "a.jpg", rgb, lat=lat, lon=lon, alt=521.5, orientation=6, f35=26)
+    import_photos(tmp_path / "photos", model, tmp_path / "drive", max_side=300)
+    drive = load_drive(tmp_path / "drive")
+    img = np.asarray(Image.open(drive.frames[0].image))
+    cam = drive.camera
+    assert img.shape[:2] == (300, 200) and (cam.width, cam.height) == (200, 300)
+    # orientation 6 turns the stored image 90 degrees clockwise: its top-left corner goes to the top right
+    assert img[5, -5, 0] > 200 and img[5, -5, 1] < 60 and img[5, 5, 0] < 60
+    f_full = 26 * np.hypot(600, 400) / np.hypot(36, 24)  # the 35 mm equivalent is defined on the diagonal
+    assert cam.fx == pytest.approx(f_full * 0.5, rel=1e-6) and cam.fy == pytest.approx(f_full * 0.5, rel=1e-6)
+    assert cam.cx == pytest.approx(99.5) and cam.cy == pytest.approx(149.5)
+
+
+def test_focal_from_sensor_resolution_and_calibration(tmp_path):
+    import cv2
+
+    model = write_cube_model(tmp_path / "cube.city.json")
+    _photos_at(tmp_path / "p", POINTS[:2], f35=None, focal_mm=4.25, plane_px_per_mm=150.0)
+    import_photos(tmp_path / "p", model, tmp_path / "d1", max_side=0)
+    assert load_drive(tmp_path / "d1").camera.fx == pytest.approx(4.25 * 150.0)
+
+    fs = cv2.FileStorage(str(tmp_path / "calib.yaml"), cv2.FILE_STORAGE_WRITE)
+    fs.write("image_width", 1200)
+    fs.write("image_height", 800)
+    fs.write("camera_matrix", np.array([[1000.0, 0, 601.0], [0, 1002.0, 398.0], [0, 0, 1]]))
+    fs.write("distortion_coefficients", np.array([[0.05, -0.01, 0.001, -0.002, 0.0]]))
+    fs.release()
+    import_photos(tmp_path / "p", model, tmp_path / "d2", calibration=tmp_path / "calib.yaml", max_side=0)
+    d2 = load_drive(tmp_path / "d2")
+    c = d2.camera  # a calibration at twice the photos' size is scaled to them
+    assert (c.width, c.height) == (600, 400) and c.fx == pytest.approx(500.0) and c.fy == pytest.approx(501.0)
+    assert c.cx == pytest.approx((601.0 + 0.5) / 2 - 0.5) and c.dist[0] == pytest.approx(0.05)
+    assert d2.meta["focal"]["uncertain"] is False
+
+
+def test_height_from_the_model_ground_where_exif_is_missing_or_wrong(tmp_path):
+    model = write_cube_model(tmp_path / "cube.city.json")
+    pts = POINTS.copy()
+    pts[1, 2] = 568.0  # an ellipsoidal height written as if above sea level: 46 m high
+    files = _photos_at(tmp_path / "p", pts)
+    lon, lat = TO_LATLON.transform(*pts[0, :2])
+    write_photo(files[0], _image(), lat=lat, lon=lon, alt=None, when="2024:05:01 14:00:00")
+    import_photos(tmp_path / "p", model, tmp_path / "auto")
+    z = np.array([g.position[2] for g in load_drive(tmp_path / "auto").gnss]) + 0.0
+    drive = load_drive(tmp_path / "auto")
+    z = z + drive.origin[2]
+    assert z[0] == pytest.approx(521.5) and z[1] == pytest.approx(521.5) and z[2] == pytest.approx(521.7, abs=0.01)
+    assert drive.gnss[0].sigma[2] == pytest.approx(1.0)
+    import_photos(tmp_path / "p", model, tmp_path / "exif", height="exif", force=True)
+    z = np.array([g.position[2] for g in load_drive(tmp_path / "exif").gnss]) + drive.origin[2]
+    assert z[0] == pytest.approx(521.5) and z[1] == pytest.approx(568.0, abs=0.01)  # no altitude: ground still
+
+
+def test_photos_without_gps_are_counted_and_skipped(tmp_path, caplog):
+    model = write_cube_model(tmp_path / "cube.city.json")
+    _photos_at(tmp_path / "p", POINTS[:2])
+    write_photo(tmp_path / "p" / "nogps.jpg", _image(), when="2024:05:01 14:00:05")
+    (tmp_path / "p" / "broken.jpg").write_bytes(b"not a jpeg")
+    res = import_photos(tmp_path / "p", model, tmp_path / "d")
+    assert res.frames == 2 and res.skipped == 2
+    assert "1 no GPS" in res.warnings and "1 unreadable" in res.warnings
+    assert any("nogps.jpg: no EXIF GPSLatitude" in r.message for r in caplog.records)
+
+
+def _cli(*args):
+    env = {"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"}
+    return subprocess.run([sys.executable, "-m", "fusionloc.cli", *map(str, args)], capture_output=True,
+                          text=True, env=env, timeout=120)
+
+
+def test_bad_photo_folders_end_in_one_line(tmp_path):
+    model = write_cube_model(tmp_path / "cube.city.json")
+    (tmp_path / "p").mkdir()
+    write_photo(tmp_path / "p" / "nogps.jpg", _image())
+    r = _cli("import", "photos", tmp_path / "p", "--model", model, "--out", tmp_path / "d")
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    lines = [ln for ln in r.stderr.splitlines() if ln.startswith("fusionloc: error")]
+    assert len(lines) == 1 and str(tmp_path / "p") in lines[0] and "no usable photo" in lines[0]
+    assert "1 no GPS" in lines[0]
+    far = _photos_at(tmp_path / "far", [[700000.0, 5335000.0, 520.0]])
+    with pytest.raises(InputError, match="km outside the city model"):
+        import_photos(far[0].parent, model, tmp_path / "d")
