@@ -2,97 +2,21 @@
 
 from __future__ import annotations
 
-import json
 import subprocess
 import sys
-from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
 import pytest
-from pyproj import Transformer
+
+sys.path.insert(0, str(Path(__file__).parent))
+from _import_data import CRS, POINTS, TO_LATLON, TO_UTM, noise_image, write_cube_model, write_photo  # noqa: E402
 
 from fusionloc.datasets.drive import load_drive
 from fusionloc.datasets.importers.photos import import_photos
 from fusionloc.errors import InputError
 
 ROOT = Path(__file__).resolve().parents[1]
-CRS = "EPSG:25832"
-BUILDING_LO = np.array([691010.0, 5335010.0, 520.0])  # one 10 m cube, its ground at 520 m
-TO_LATLON = Transformer.from_crs(CRS, "EPSG:4326", always_xy=True)
-TO_UTM = Transformer.from_crs("EPSG:4326", CRS, always_xy=True)
-
-
-def write_cube_model(path: Path, lo=BUILDING_LO, size: float = 10.0) -> Path:
-    """A CityJSON 2.0 file with one cubic building (walls, roof, ground) in EPSG:25832."""
-    corners = [[dx, dy, dz] for dz in (0, 1) for dy in (0, 1) for dx in (0, 1)]
-    verts = [[int(round(c * size * 1000)) for c in v] for v in corners]
-    faces = [[0, 2, 3, 1], [4, 5, 7, 6], [0, 1, 5, 4], [1, 3, 7, 5], [3, 2, 6, 7], [2, 0, 4, 6]]
-    kinds = ["GroundSurface", "RoofSurface"] + ["WallSurface"] * 4
-    cj = {"type": "CityJSON", "version": "2.0",
-          "transform": {"scale": [0.001, 0.001, 0.001], "translate": list(map(float, lo))},
-          "metadata": {"referenceSystem": "https://www.opengis.net/def/crs/EPSG/0/25832"},
-          "CityObjects": {"cube": {"type": "Building", "geometry": [{
-              "type": "MultiSurface", "lod": "2", "boundaries": [[f] for f in faces],
-              "semantics": {"surfaces": [{"type": k} for k in kinds], "values": list(range(6))}}]}},
-          "vertices": verts}
-    path.write_text(json.dumps(cj))
-    return path
-
-
-def _rat(x: float, den: int = 1_000_000):
-    from PIL import TiffImagePlugin
-
-    return TiffImagePlugin.IFDRational(Fraction(round(x * den), den))
-
-
-def _dms(deg: float):
-    d = int(abs(deg))
-    m = int((abs(deg) - d) * 60)
-    s = (abs(deg) - d - m / 60) * 3600
-    return (_rat(d, 1), _rat(m, 1), _rat(s, 100_000))
-
-
-def write_photo(path: Path, rgb: np.ndarray, *, lat=None, lon=None, alt=None, when="2024:05:01 14:00:00",
-                subsec=None, offset="+02:00", orientation=1, f35=26, focal_mm=None, plane_px_per_mm=None,
-                h_error=None) -> Path:
-    """A JPEG with the EXIF a phone writes (GPS IFD, DateTimeOriginal, SubSec, Offset, Orientation, focal)."""
-    from PIL import ExifTags, Image
-
-    exif = Image.Exif()
-    exif[ExifTags.Base.Orientation] = orientation
-    e = exif.get_ifd(ExifTags.IFD.Exif)
-    if when:
-        e[ExifTags.Base.DateTimeOriginal] = when
-    if subsec:
-        e[ExifTags.Base.SubsecTimeOriginal] = subsec
-    if offset:
-        e[ExifTags.Base.OffsetTimeOriginal] = offset
-    if f35:
-        e[ExifTags.Base.FocalLengthIn35mmFilm] = int(f35)
-    if focal_mm:
-        e[ExifTags.Base.FocalLength] = _rat(focal_mm, 1000)
-    if plane_px_per_mm:
-        e[ExifTags.Base.FocalPlaneXResolution] = _rat(plane_px_per_mm, 1000)
-        e[ExifTags.Base.FocalPlaneResolutionUnit] = 4  # millimetres
-    if lat is not None:
-        g = exif.get_ifd(ExifTags.IFD.GPSInfo)
-        g[ExifTags.GPS.GPSLatitudeRef] = "N" if lat >= 0 else "S"
-        g[ExifTags.GPS.GPSLatitude] = _dms(lat)
-        g[ExifTags.GPS.GPSLongitudeRef] = "E" if lon >= 0 else "W"
-        g[ExifTags.GPS.GPSLongitude] = _dms(lon)
-        if alt is not None:
-            g[ExifTags.GPS.GPSAltitudeRef] = b"\x00" if alt >= 0 else b"\x01"
-            g[ExifTags.GPS.GPSAltitude] = _rat(abs(alt), 1000)
-        if h_error is not None:
-            g[ExifTags.GPS.GPSHPositioningError] = _rat(h_error, 100)
-    Image.fromarray(rgb).save(path, exif=exif, quality=95)
-    return path
-
-
-def _image(w=600, h=400, seed=0):
-    rng = np.random.default_rng(seed)
-    return rng.integers(0, 255, (h, w, 3), dtype=np.uint8)
 
 
 def _photos_at(folder: Path, xyz, **kw) -> list[Path]:
@@ -100,12 +24,11 @@ def _photos_at(folder: Path, xyz, **kw) -> list[Path]:
     out = []
     for i, (x, y, z) in enumerate(xyz):
         lon, lat = TO_LATLON.transform(x, y)
-        out.append(write_photo(folder / f"IMG_{i:04d}.jpg", _image(seed=i), lat=lat, lon=lon, alt=z,
+        out.append(write_photo(folder / f"IMG_{i:04d}.jpg", noise_image(seed=i), lat=lat, lon=lon, alt=z,
                                when=f"2024:05:01 14:00:{10 * i:02d}", subsec=f"{25 * i:03d}", **kw))
     return out
 
 
-POINTS = np.array([[691000.0, 5335000.0, 521.6], [691004.25, 5335001.5, 521.4], [691008.5, 5335003.0, 521.7]])
 
 
 def test_gnss_positions_are_the_pyproj_transform_of_the_exif(tmp_path):
@@ -183,7 +106,7 @@ def test_height_from_the_model_ground_where_exif_is_missing_or_wrong(tmp_path):
     pts[1, 2] = 568.0  # an ellipsoidal height written as if above sea level: 46 m high
     files = _photos_at(tmp_path / "p", pts)
     lon, lat = TO_LATLON.transform(*pts[0, :2])
-    write_photo(files[0], _image(), lat=lat, lon=lon, alt=None, when="2024:05:01 14:00:00")
+    write_photo(files[0], noise_image(), lat=lat, lon=lon, alt=None, when="2024:05:01 14:00:00")
     import_photos(tmp_path / "p", model, tmp_path / "auto")
     z = np.array([g.position[2] for g in load_drive(tmp_path / "auto").gnss]) + 0.0
     drive = load_drive(tmp_path / "auto")
@@ -198,7 +121,7 @@ def test_height_from_the_model_ground_where_exif_is_missing_or_wrong(tmp_path):
 def test_photos_without_gps_are_counted_and_skipped(tmp_path, caplog):
     model = write_cube_model(tmp_path / "cube.city.json")
     _photos_at(tmp_path / "p", POINTS[:2])
-    write_photo(tmp_path / "p" / "nogps.jpg", _image(), when="2024:05:01 14:00:05")
+    write_photo(tmp_path / "p" / "nogps.jpg", noise_image(), when="2024:05:01 14:00:05")
     (tmp_path / "p" / "broken.jpg").write_bytes(b"not a jpeg")
     res = import_photos(tmp_path / "p", model, tmp_path / "d")
     assert res.frames == 2 and res.skipped == 2
@@ -215,7 +138,7 @@ def _cli(*args):
 def test_bad_photo_folders_end_in_one_line(tmp_path):
     model = write_cube_model(tmp_path / "cube.city.json")
     (tmp_path / "p").mkdir()
-    write_photo(tmp_path / "p" / "nogps.jpg", _image())
+    write_photo(tmp_path / "p" / "nogps.jpg", noise_image())
     r = _cli("import", "photos", tmp_path / "p", "--model", model, "--out", tmp_path / "d")
     assert r.returncode == 2 and "Traceback" not in r.stderr
     lines = [ln for ln in r.stderr.splitlines() if ln.startswith("fusionloc: error")]
