@@ -71,14 +71,17 @@ def main() -> None:
     except KeyboardInterrupt:
         print("fusionloc: interrupted", file=sys.stderr)
         sys.exit(130)
-    except Exception as e:  # click usage errors and the like
-        import click
-
-        if isinstance(e, click.exceptions.ClickException):
-            e.show()
-            sys.exit(e.exit_code)
-        if isinstance(e, click.exceptions.Abort):
+    except Exception as e:  # usage errors (typer vendors click, so match by behaviour, not by class)
+        if _STATE["debug"]:
+            raise
+        if isinstance(e, typer.Abort):
             sys.exit(1)
+        if callable(getattr(e, "format_message", None)) and isinstance(getattr(e, "exit_code", None), int):
+            ctx = getattr(e, "ctx", None)
+            where = ctx.command_path if ctx is not None else "fusionloc"
+            if e.format_message():  # empty where the help was shown (a group called without a command)
+                print(f"fusionloc: error: {e.format_message()} (see '{where} --help')", file=sys.stderr)
+            sys.exit(e.exit_code)
         raise
 
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import subprocess
 import sys
 from pathlib import Path
 
@@ -129,19 +128,19 @@ def test_photos_without_gps_are_counted_and_skipped(tmp_path, caplog):
     assert any("nogps.jpg: no EXIF GPSLatitude" in r.message for r in caplog.records)
 
 
-def _cli(*args):
-    env = {"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"}
-    return subprocess.run([sys.executable, "-m", "fusionloc.cli", *map(str, args)], capture_output=True,
-                          text=True, env=env, timeout=120)
+def test_bad_photo_folders_end_in_one_line(tmp_path, capsys, monkeypatch):
+    from fusionloc import cli
 
-
-def test_bad_photo_folders_end_in_one_line(tmp_path):
     model = write_cube_model(tmp_path / "cube.city.json")
     (tmp_path / "p").mkdir()
     write_photo(tmp_path / "p" / "nogps.jpg", noise_image())
-    r = _cli("import", "photos", tmp_path / "p", "--model", model, "--out", tmp_path / "d")
-    assert r.returncode == 2 and "Traceback" not in r.stderr
-    lines = [ln for ln in r.stderr.splitlines() if ln.startswith("fusionloc: error")]
+    argv = ["fusionloc", "import", "photos", str(tmp_path / "p"), "--model", str(model), "--out", str(tmp_path / "d")]
+    monkeypatch.setattr(sys, "argv", argv)
+    with pytest.raises(SystemExit) as ex:
+        cli.main()
+    err = capsys.readouterr().err
+    assert ex.value.code == 2 and "Traceback" not in err
+    lines = [ln for ln in err.splitlines() if ln.startswith("fusionloc: error")]
     assert len(lines) == 1 and str(tmp_path / "p") in lines[0] and "no usable photo" in lines[0]
     assert "1 no GPS" in lines[0]
     far = _photos_at(tmp_path / "far", [[700000.0, 5335000.0, 520.0]])
