@@ -108,10 +108,13 @@ def read_photo_exif(path: str | Path) -> PhotoExif:
         with Image.open(path) as im:
             width, height = im.size
             exif = im.getexif()
-    except (UnidentifiedImageError, OSError, ValueError) as e:
+    except (UnidentifiedImageError, OSError, ValueError, Image.DecompressionBombError) as e:
         raise InputError(path, f"cannot read image ({e})") from None
-    exif_ifd = dict(exif.get_ifd(_EXIF_IFD))
-    gps = dict(exif.get_ifd(_GPS_IFD))
+    try:
+        exif_ifd = dict(exif.get_ifd(_EXIF_IFD))
+        gps = dict(exif.get_ifd(_GPS_IFD))
+    except Exception as e:  # Pillow raises struct, type and value errors on broken IFDs
+        raise InputError(path, f"broken EXIF ({type(e).__name__}: {e})") from None
     orientation = int(exif.get(_ORIENTATION, 1) or 1)
     if orientation not in range(1, 9):
         orientation = 1

@@ -125,7 +125,9 @@ def import_photos(src_dir: str | Path, model: str | Path, out: str | Path, *, ca
         raise InputError(out, "a drive folder is already there (give --force to overwrite it)")
     files = sorted(p for p in src_dir.iterdir() if p.suffix.lower() in PHOTO_SUFFIXES and p.is_file())
     if not files:
-        raise InputError(src_dir, f"no photos ({', '.join(PHOTO_SUFFIXES)})")
+        heic = any(p.suffix.lower() in (".heic", ".heif") for p in src_dir.iterdir())
+        raise InputError(src_dir, f"no photos ({', '.join(PHOTO_SUFFIXES)})"
+                                  + ("; HEIC photos: convert them to JPEG first" if heic else ""))
     calib = read_calibration(calibration) if calibration else None
     ctx = load_model_context(model)
     to_model = transformer(parse_srs(EXIF_CRS), parse_srs(ctx.crs, model))
@@ -210,10 +212,14 @@ def import_photos(src_dir: str | Path, model: str | Path, out: str | Path, *, ca
     t0 = kept[0][0].t_unix
     frames, gnss, per_photo, camera = [], [], [], camera_full
     for i, (e, _, _) in enumerate(kept):
-        with Image.open(e.path) as im:
-            rgb = np.asarray(ImageOps.exif_transpose(im).convert("RGB"))
+        try:
+            with Image.open(e.path) as im:
+                rgb = np.asarray(ImageOps.exif_transpose(im).convert("RGB"))
+        except (OSError, ValueError, SyntaxError) as err:  # a truncated file fails only when its pixels are read
+            warn.warn("unreadable", f"skipped: {e.path}: cannot read its pixels ({err})")
+            continue
         rgb, camera = resize_rgb(rgb, camera_full, factor)
-        name = f"images/{i:06d}.jpg"
+        name = f"images/{len(frames):06d}.jpg"
         write_rgb(out / name, rgb)
         t = e.t_unix - t0
         frames.append((t, name, ""))
@@ -221,6 +227,8 @@ def import_photos(src_dir: str | Path, model: str | Path, out: str | Path, *, ca
         per_photo.append({"image": name, "source": e.path.name, "time_source": e.time_source,
                           "lat_deg": e.lat_deg, "lon_deg": e.lon_deg, "alt_m": e.alt_m,
                           "h_error_m": e.h_error_m, "heading_deg": e.heading_deg, "heading_ref": e.heading_ref})
+    if not frames:
+        raise InputError(src_dir, f"no photo whose pixels can be read (skipped: {warn.summary()})")
     meta = {"generator": "fusionloc import photos", "platform": "handheld", "source": str(src_dir.resolve()),
             "t0_utc": dt.datetime.fromtimestamp(t0, dt.timezone.utc).isoformat(),
             "exif_crs": EXIF_CRS, "working_max_side_px": max_side, "scale": factor,
@@ -231,5 +239,4 @@ def import_photos(src_dir: str | Path, model: str | Path, out: str | Path, *, ca
     write_drive_tables(out, name=src_dir.name, crs=ctx.crs, origin=ctx.origin, camera=camera,
                        T_body_cam=T_BODY_CAM_VIEW, lever_arm=np.zeros(3), frames=frames, gnss=gnss, reference=None,
                        models=ctx.drive_models(), meta=meta)
-    skipped = len(files) - len(kept)
-    return ImportSummary(out, len(kept), skipped, warn.summary(), camera, focal_source, ctx.crs)
+    return ImportSummary(out, len(frames), len(files) - len(frames), warn.summary(), camera, focal_source, ctx.crs)

@@ -170,14 +170,69 @@ def _open_reader(bag: Path):
     return reader
 
 
+def _first_pass(reader, conns, t_gnss: str, t_info: str | None, warn: WarningCounter):
+    """GNSS fixes (t, lon, lat, h, sigma) and the first CameraInfo's camera of the bag (None without one)."""
+    camera, kind, D, fixes = None, "none", None, []
+    for conn, bag_ns, raw in reader.messages(connections=[c for c in conns if c.topic in (t_gnss, t_info)]):
+        msg = reader.deserialize(raw, conn.msgtype)
+        if conn.topic == t_info:
+            if camera is None:
+                camera, kind, D = _camera_from_info(msg, t_info)
+            continue
+        t = _stamp(msg, bag_ns)
+        if int(msg.status.status) < 0 or not np.isfinite([msg.latitude, msg.longitude, msg.altitude]).all():
+            warn.warn("GNSS without fix", f"{t_gnss}: fix at {t:.3f} s has no position (status NO_FIX or NaN); "
+                                          "skipped")
+            continue
+        cov = np.asarray(msg.position_covariance, float).reshape(3, 3)
+        ok = int(msg.position_covariance_type) > 0 and np.all(np.diag(cov) > 0)
+        if not ok:
+            warn.warn("GNSS covariance unknown", f"{t_gnss}: no covariance; sigma {DEFAULT_SIGMA_H_M} m "
+                                                 f"horizontal, {DEFAULT_SIGMA_V_M} m vertical assumed")
+        sig = np.sqrt(np.diag(cov)) if ok else np.array([DEFAULT_SIGMA_H_M, DEFAULT_SIGMA_H_M, DEFAULT_SIGMA_V_M])
+        fixes.append((t, msg.longitude, msg.latitude, msg.altitude, sig))
+    fixes.sort(key=lambda r: r[0])
+    return fixes, camera, kind, D
+
+
+def _fixes_in_crs(fixes, model, bag: Path):
+    """(N,3) local-frame fix positions, the CRS name, origin, model context (or None) and manifest models."""
+    from fusionloc.geo import crs_name, parse_srs, transformer, utm_crs_for
+
+    ll = np.array([f[1:4] for f in fixes], float)
+    if model is not None:
+        ctx = load_model_context(model)
+        dst, origin, models = parse_srs(ctx.crs, model), ctx.origin, ctx.drive_models()
+    else:
+        ctx, dst, models = None, utm_crs_for(ll[0, 0], ll[0, 1]), {}
+        log.warning("no --model: the drive's CRS is %s (ellipsoidal heights) and it lists no city model",
+                    crs_name(dst))
+    x, y, z = transformer(parse_srs(NAVSAT_CRS), dst).transform(ll[:, 0], ll[:, 1], ll[:, 2])
+    xyz = np.column_stack([x, y, z])
+    if not np.all(np.isfinite(xyz)):
+        raise InputError(bag, f"GNSS fixes cannot be transformed into {crs_name(dst)}")
+    if dst.is_compound and np.allclose(xyz[:, 2], ll[:, 2], atol=1e-6):
+        log.warning("no geoid grid for ellipsoidal to %s heights: GNSS heights stay ellipsoidal (tens of metres "
+                    "from the model's); install the PROJ grid or check the heights", crs_name(dst))
+    if ctx is None:
+        origin = np.floor(xyz.min(axis=0))
+    xyz = xyz - origin
+    if ctx is not None:
+        check_inside_model(ctx, xyz, str(bag))
+    return xyz, (ctx.crs if ctx is not None else crs_name(dst)), origin, models
+
+
 def import_rosbag(bag: str | Path, out: str | Path, *, model: str | Path | None = None, image_topic: str | None = None,
                   gnss_topic: str | None = None, camera_info_topic: str | None = None,
                   calibration: str | Path | None = None, max_side: int | None = DEFAULT_MAX_SIDE_PX, every: int = 1,
                   platform: str = "vehicle", force: bool = False) -> RosbagSummary:
-    """Write a drive folder at ``out`` from a ROS bag; the camera from CameraInfo or ``calibration``."""
+    """Write a drive folder at ``out`` from a ROS bag; the camera from CameraInfo or ``calibration``.
+
+    Two passes over the bag (GNSS and camera first, then the images, written as they are read), so that a bag of
+    any length needs memory for one image.
+    """
     from fusionloc.datasets.drive import write_drive_tables
     from fusionloc.datasets.importers.calibration import read_calibration
-    from fusionloc.geo import crs_name, parse_srs, transformer, utm_crs_for
 
     bag, out = Path(bag), Path(out)
     if platform not in ("vehicle", "handheld"):
@@ -195,78 +250,45 @@ def import_rosbag(bag: str | Path, out: str | Path, *, model: str | Path | None 
         if calibration is None and t_info is None:
             raise InputError(bag, "no CameraInfo topic: give --calibration (the bag has: "
                                   + ", ".join(sorted({c.topic for c in conns})) + ")")
-        camera, kind, D = (read_calibration(calibration), "none", None) if calibration else (None, "none", None)
-        fixes, images = [], []
-        for conn, bag_ns, raw in reader.messages(connections=[c for c in conns if c.topic in (t_img, t_gnss, t_info)]):
+        fixes, camera, kind, D = _first_pass(reader, conns, t_gnss, t_info, warn)
+        if calibration:
+            camera, kind, D = read_calibration(calibration), "none", None
+        if not fixes:
+            raise InputError(bag, f"topic {t_gnss} holds no GNSS fix with a position")
+        if camera is None:
+            raise InputError(bag, f"topic {t_info} holds no CameraInfo message")
+        xyz, crs, origin, models = _fixes_in_crs(fixes, model, bag)
+
+        undistort = _undistorter(camera, kind, D)
+        factor = scaled_size(camera.width, camera.height, max_side)
+        out.mkdir(parents=True, exist_ok=True)
+        frames, cam_out, n_seen = [], camera, 0
+        for conn, bag_ns, raw in reader.messages(connections=[c for c in conns if c.topic == t_img]):
+            n_seen += 1
+            if (n_seen - 1) % every:
+                continue
             msg = reader.deserialize(raw, conn.msgtype)
-            if conn.topic == t_info:
-                if camera is None:
-                    camera, kind, D = _camera_from_info(msg, t_info)
-            elif conn.topic == t_gnss:
-                if int(msg.status.status) < 0 or not np.isfinite([msg.latitude, msg.longitude, msg.altitude]).all():
-                    warn.warn("GNSS without fix", f"{t_gnss}: fix at {_stamp(msg, bag_ns):.3f} s has no position "
-                                                  "(status NO_FIX or NaN); skipped")
-                    continue
-                cov = np.asarray(msg.position_covariance, float).reshape(3, 3)
-                ok = int(msg.position_covariance_type) > 0 and np.all(np.diag(cov) > 0)
-                sig = np.sqrt(np.diag(cov)) if ok else np.array([DEFAULT_SIGMA_H_M, DEFAULT_SIGMA_H_M,
-                                                                 DEFAULT_SIGMA_V_M])
-                if not ok:
-                    warn.warn("GNSS covariance unknown", f"{t_gnss}: no covariance; sigma {DEFAULT_SIGMA_H_M} m "
-                                                         f"horizontal, {DEFAULT_SIGMA_V_M} m vertical assumed")
-                fixes.append((_stamp(msg, bag_ns), msg.longitude, msg.latitude, msg.altitude, sig))
-            else:
-                images.append((_stamp(msg, bag_ns), conn.msgtype, msg))
+            t = _stamp(msg, bag_ns)
+            rgb = decode_image(msg, conn.msgtype, t_img)
+            if rgb.shape[:2] != (camera.height, camera.width):
+                warn.warn("image size", f"{t_img}: image at {t:.3f} s is {rgb.shape[1]}x{rgb.shape[0]}, the "
+                                        f"camera {camera.width}x{camera.height}; skipped")
+                continue
+            if undistort is not None:
+                rgb = undistort(rgb)
+            rgb, cam_out = resize_rgb(rgb, camera, factor)
+            name = f"images/{len(frames):06d}.jpg"
+            write_rgb(out / name, rgb)
+            frames.append((t, name, ""))
     finally:
         reader.close()
-    if not images:
+    if not n_seen:
         raise InputError(bag, f"topic {t_img} holds no image")
-    if not fixes:
-        raise InputError(bag, f"topic {t_gnss} holds no GNSS fix with a position")
-    if camera is None:
-        raise InputError(bag, f"topic {t_info} holds no CameraInfo message")
-    images.sort(key=lambda r: r[0])
-    images = images[::every]
-    fixes.sort(key=lambda r: r[0])
-
-    ll = np.array([f[1:4] for f in fixes], float)
-    if model is not None:
-        ctx = load_model_context(model)
-        dst, origin, models = parse_srs(ctx.crs, model), ctx.origin, ctx.drive_models()
-    else:
-        ctx, dst, models = None, utm_crs_for(ll[0, 0], ll[0, 1]), {}
-        log.warning("no --model: the drive's CRS is %s (ellipsoidal heights) and it lists no city model",
-                    crs_name(dst))
-    x, y, z = transformer(parse_srs(NAVSAT_CRS), dst).transform(ll[:, 0], ll[:, 1], ll[:, 2])
-    xyz = np.column_stack([x, y, z])
-    if dst.is_compound and np.allclose(xyz[:, 2], ll[:, 2], atol=1e-6):
-        log.warning("no geoid grid for ellipsoidal to %s heights: GNSS heights stay ellipsoidal (tens of metres "
-                    "from the model's); install the PROJ grid or check the heights", crs_name(dst))
-    if ctx is None:
-        origin = np.floor(xyz.min(axis=0))
-    xyz = xyz - origin
-    if ctx is not None:
-        check_inside_model(ctx, xyz, str(bag))
-
-    undistort = _undistorter(camera, kind, D)
-    factor = scaled_size(camera.width, camera.height, max_side)
-    t0 = images[0][0]
-    out.mkdir(parents=True, exist_ok=True)
-    frames, cam_out = [], camera
-    for i, (t, msgtype, msg) in enumerate(images):
-        rgb = decode_image(msg, msgtype, t_img)
-        if rgb.shape[:2] != (camera.height, camera.width):
-            warn.warn("image size", f"{t_img}: image at {t:.3f} s is {rgb.shape[1]}x{rgb.shape[0]}, the camera "
-                                    f"{camera.width}x{camera.height}; skipped")
-            continue
-        if undistort is not None:
-            rgb = undistort(rgb)
-        rgb, cam_out = resize_rgb(rgb, camera, factor)
-        name = f"images/{i:06d}.jpg"
-        write_rgb(out / name, rgb)
-        frames.append((t - t0, name, ""))
     if not frames:
         raise InputError(bag, f"no image on {t_img} matches the camera's size {camera.width}x{camera.height}")
+    frames.sort(key=lambda r: r[0])
+    t0 = min(frames[0][0], fixes[0][0])  # every time of the drive from 0
+    frames = [(t - t0, name, mask) for t, name, mask in frames]
     gnss, last = [], None
     for (t, *_rest, sig), p in zip(fixes, xyz):
         if last is not None and t <= last:
@@ -279,7 +301,6 @@ def import_rosbag(bag: str | Path, out: str | Path, *, model: str | Path | None 
             "t0_utc": dt.datetime.fromtimestamp(t0, dt.timezone.utc).isoformat(), "gnss_crs": NAVSAT_CRS,
             "undistorted": kind != "none", "working_max_side_px": max_side, "scale": factor,
             "warnings": dict(warn.counts)}
-    crs = ctx.crs if ctx is not None else crs_name(dst)
     write_drive_tables(out, name=bag.stem, crs=crs, origin=origin, camera=cam_out, T_body_cam=T_BODY_CAM_VIEW,
                        lever_arm=np.zeros(3), frames=frames, gnss=gnss, reference=None, models=models, meta=meta)
     return RosbagSummary(out, len(frames), len(gnss), meta["topics"], warn.summary(), cam_out, crs)
