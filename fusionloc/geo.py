@@ -2,14 +2,22 @@
 
 City models name their CRS in many spellings: ``EPSG:25832``, OGC URNs (``urn:ogc:def:crs:EPSG::25832``, with or
 without a version, ``urn:ogc:def:crs,crs:EPSG::25832,crs:EPSG::7837`` for compound CRS), OGC http URIs and the
-German AdV names (``urn:adv:crs:ETRS89_UTM32*DE_DHHN92_NH``).  :func:`parse_srs` maps all of them to a
-``pyproj.CRS``; :func:`crs_name` gives the short "EPSG:a+b" string stored in ``SemanticMesh.crs``.
+German AdV names (``urn:adv:crs:ETRS89_UTM32*DE_DHHN92_NH``, or the same without the ``urn:adv:crs:``
+prefix).  :func:`parse_srs` maps all of them to a ``pyproj.CRS``; :func:`crs_name` gives the short "EPSG:a+b"
+string stored in ``SemanticMesh.crs``.
+
+DHDN (Gauss-Krüger) to ETRS89 goes through the AdV's NTv2 grid BETA2007 where PROJ can find it (pyproj's data
+directory, ``$FUSIONLOC_PROJ_GRIDS``, ``$PROJ_DATA`` or Debian's ``/usr/share/proj`` from the proj-data package),
+else through the EPSG's Helmert parameters; :func:`datum_shift_note` says which (docs/crs.md: the accuracies).
 """
 
 from __future__ import annotations
 
+import os
 import re
+import warnings
 from functools import lru_cache
+from pathlib import Path
 
 import numpy as np
 from pyproj import CRS, Transformer
@@ -20,8 +28,13 @@ from fusionloc.errors import InputError
 # AdV (German surveying authorities) CRS names -> EPSG codes.  Horizontal and vertical parts are joined by '*'.
 _ADV_VERTICAL = {
     "DE_DHHN92_NH": 5783,
+    "DE_DHN92_NH": 5783,     # the spelling of the Bavarian LoD2 and the OGC's CityGML 3.0 Munich example
     "DE_DHHN2016_NH": 7837,
-    "DE_DHHN85_NOH": 5784,  # DHHN85 normal-orthometric heights (old West German network)
+    "DE_DHN2016_NH": 7837,
+    "DE_DHHN85_NOH": 5784,   # DHHN85 normal-orthometric heights (old West German network)
+    "DE_DHHN12_NOH": 7699,   # heights above NN in the DHHN12
+    "DE_NN_NOH": 7699,
+    "DE_NN": 7699,
 }
 _ADV_HORIZONTAL_FIXED = {
     "ETRS89_LAT-LON": 4258,
@@ -31,6 +44,7 @@ _ADV_HORIZONTAL_FIXED = {
 }
 # state realisations (DE_DHDN_3GK4_BY120, ..._BW100) are read as plain DHDN: the datum shift then costs ~1 m
 _ADV_GK = re.compile(r"^(?:DE_)?DHDN_3GK([2-5])(?:_[A-Z]{2}\d*)?$")
+_ADV_NAME = re.compile(r"^(?:DE_)?(?:ETRS89|DHDN|DHHN|DHN|NN)[\w-]*(?:\*DE_[\w-]+)?$", re.IGNORECASE)
 _ADV_UTM = re.compile(r"^(?:DE_)?ETRS89_UTM(3[1-3])$")
 
 _EPSG_CODE = re.compile(r"EPSG(?::[\d.]*)?:+(\d+)$", re.IGNORECASE)
@@ -57,8 +71,8 @@ def _codes_from_srs(srs: str) -> list[int] | None:
     """EPSG codes named by ``srs`` (one, or two for a compound CRS), or None if the spelling is not known."""
     s = srs.strip()
     low = s.lower()
-    if low.startswith("urn:adv:crs:"):
-        parts = s[len("urn:adv:crs:"):].split("*")
+    if low.startswith("urn:adv:crs:") or _ADV_NAME.match(s):
+        parts = s[len("urn:adv:crs:"):].split("*") if low.startswith("urn:adv:crs:") else s.split("*")
         codes = [_adv_part(p) for p in parts]
         return None if any(c is None for c in codes) else codes  # type: ignore[return-value]
     if low.startswith("urn:ogc:def:crs,") or low.startswith("urn:x-ogc:def:crs,"):
@@ -107,8 +121,8 @@ def parse_srs(srs, path="<input>") -> CRS:
             raise CRSError("unknown AdV name")
         return CRS.from_user_input(srs)
     except CRSError:
-        raise InputError(path, f"unknown CRS (srsName) {srs!r}; give the CRS in the configuration "
-                               f"(e.g. source_crs = \"EPSG:25832\")") from None
+        raise InputError(path, f"unknown CRS (srsName) {srs!r}; give the CRS with --source-crs or source_crs "
+                               f"in the configuration (e.g. EPSG:25832)") from None
 
 
 def crs_name(crs: CRS) -> str:
@@ -146,9 +160,66 @@ def lat_first(crs: CRS) -> bool:
     return bool(axes) and axes[0].direction.lower() == "north"
 
 
+#: file names PROJ knows the AdV's DHDN -> ETRS89 grid by (the NTv2 original and the PROJ-data GeoTIFF)
+DHDN_GRID_FILES = ("BETA2007.gsb", "de_adv_BETA2007.tif")
+
+
+def _grid_search_dirs() -> list[Path]:
+    dirs = [Path(p) for p in os.environ.get("FUSIONLOC_PROJ_GRIDS", "").split(os.pathsep) if p]
+    for var in ("PROJ_DATA", "PROJ_LIB"):
+        dirs += [Path(p) for p in os.environ.get(var, "").split(os.pathsep) if p]
+    from pyproj.datadir import get_data_dir, get_user_data_dir
+
+    dirs += [Path(get_data_dir()), Path(get_user_data_dir()), Path("/usr/share/proj"), Path("/usr/local/share/proj")]
+    return dirs
+
+
+@lru_cache(maxsize=1)
+def dhdn_grid() -> Path | None:
+    """The BETA2007 grid file, its folder added to PROJ's search path; None where no folder holds it."""
+    from pyproj.datadir import append_data_dir, get_data_dir
+
+    for d in _grid_search_dirs():
+        for name in DHDN_GRID_FILES:
+            if (d / name).is_file():
+                if str(d) not in get_data_dir().split(os.pathsep):
+                    append_data_dir(str(d))
+                return d / name
+    return None
+
+
+def _is_dhdn(crs: CRS) -> bool:
+    horizontal = crs.sub_crs_list[0] if crs.is_compound else crs
+    datum = horizontal.datum
+    return datum is not None and "Deutsches Hauptdreiecksnetz" in datum.name
+
+
+@lru_cache(maxsize=64)
+def _missing_grids(src_wkt: str, dst_wkt: str) -> tuple[str, ...]:
+    from pyproj.transformer import TransformerGroup
+
+    dhdn_grid()
+    group = TransformerGroup(CRS.from_wkt(src_wkt), CRS.from_wkt(dst_wkt), always_xy=True)
+    return tuple(g.short_name for op in group.unavailable_operations for g in op.grids if not g.available)
+
+
+def datum_shift_note(src: CRS, dst: CRS) -> str | None:
+    """A warning where PROJ shifts the DHDN datum without the AdV grid (None where nothing is lost)."""
+    if _is_dhdn(src) == _is_dhdn(dst):
+        return None
+    if not any("BETA2007" in g for g in _missing_grids(src.to_wkt(), dst.to_wkt())):
+        return None
+    return ("DHDN -> ETRS89 by the EPSG's Helmert parameters (1 m per the EPSG, 3 m outside the regional fits; "
+            "docs/crs.md): the AdV's grid BETA2007 was not found; apt-get install proj-data, or name a folder "
+            "holding BETA2007.gsb in FUSIONLOC_PROJ_GRIDS")
+
+
 @lru_cache(maxsize=64)
 def _transformer(src_wkt: str, dst_wkt: str) -> Transformer:
-    return Transformer.from_crs(CRS.from_wkt(src_wkt), CRS.from_wkt(dst_wkt), always_xy=True)
+    dhdn_grid()  # before the first transformer, so that PROJ sees the grid folder
+    with warnings.catch_warnings():  # a missing grid is counted by datum_shift_note, not printed by pyproj
+        warnings.filterwarnings("ignore", message="Best transformation is not available")
+        return Transformer.from_crs(CRS.from_wkt(src_wkt), CRS.from_wkt(dst_wkt), always_xy=True)
 
 
 def transformer(src: CRS, dst: CRS) -> Transformer:

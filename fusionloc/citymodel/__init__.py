@@ -63,11 +63,14 @@ def read_raw(path, lod_hint: int | None = None) -> RawModel:
 
 
 def model_stats(path, lod: int | None = None, *, generalize_to_lod2: bool = False, source_crs=None,
-                project_crs=None, origin=None) -> tuple[SemanticMesh, ModelStats]:
-    """The mesh and its summary (buildings, triangles per class, openings, LoDs, CRS, bbox)."""
+                project_crs=None, origin=None, describe_without_crs: bool = False) -> tuple[SemanticMesh, ModelStats]:
+    """The mesh and its summary (buildings, triangles per class, openings, LoDs, CRS, bbox).
+
+    describe_without_crs: a file that names no CRS (and no source_crs given) is described in its own
+    coordinates with crs None instead of refused."""
     raw = read_raw(path, lod_hint=lod)
     return build_mesh(raw, lod, generalize_to_lod2=generalize_to_lod2, source_crs=source_crs,
-                      project_crs=project_crs, origin=origin)
+                      project_crs=project_crs, origin=origin, describe_without_crs=describe_without_crs)
 
 
 def load_city_model(path, lod: int | None = None, *, generalize_to_lod2: bool = False, source_crs=None,
@@ -79,7 +82,8 @@ def load_city_model(path, lod: int | None = None, *, generalize_to_lod2: bool = 
     generalize_to_lod2: LoD3 buildings lose windows, doors and installations and their wall holes are closed
         (those triangles get tri_lod 2), so LoD2 and LoD3 can be compared on the same buildings; with lod=2 the
         LoD3 geometry is taken where a building has it.
-    source_crs: the CRS for coordinates whose file names none (a srsName in the file wins).
+    source_crs: the CRS for coordinates whose file names none, or names one that is unknown (a known srsName in
+        the file wins).
     project_crs: the output CRS (default: the file's, or its UTM zone if the file is geographic).
     origin: (3,) float64 local-frame origin in project_crs (default: bounding-box minimum rounded to 1 m).
     Raises InputError (one line naming the file) on malformed/unsafe files, unknown CRS, or an empty model.

@@ -14,7 +14,7 @@ def format_stats(s) -> str:
     lines = [
         f"file       {s.file}",
         f"format     {s.format}",
-        f"crs        {s.crs}",
+        f"crs        {s.crs or 'none named (coordinates as written; give --source-crs)'}",
         f"buildings  {s.buildings}",
         f"triangles  {s.triangles}",
         f"lods       {', '.join(map(str, s.lods))} (in file: {', '.join(map(str, s.lods_available))})",
@@ -40,7 +40,7 @@ def info(
                                       help="LoD to select (a building lacking it falls back to its best lower LoD)."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object instead of text."),
     source_crs: str | None = typer.Option(None, "--source-crs",
-                                             help="CRS for files that name none (e.g. EPSG:25832)."),
+                                             help="CRS for files that name none or an unknown one (e.g. EPSG:25832)."),
     project_crs: str | None = typer.Option(None, "--crs", help="Report in this CRS (default: the file's)."),
     generalize: bool = typer.Option(False, "--generalize-to-lod2",
                                     help="Drop LoD3 openings/installations and close their holes."),
@@ -48,7 +48,8 @@ def info(
     """Buildings, triangles, surfaces by class, windows and doors, LoDs, CRS and bounding box."""
     from fusionloc.citymodel import model_stats
 
-    _, s = model_stats(file, lod, generalize_to_lod2=generalize, source_crs=source_crs, project_crs=project_crs)
+    _, s = model_stats(file, lod, generalize_to_lod2=generalize, source_crs=source_crs, project_crs=project_crs,
+                       describe_without_crs=True)
     if as_json:
         typer.echo(json.dumps(s.to_json()))
     else:

@@ -152,8 +152,34 @@ def _generalise(polys: list[RawPolygon]) -> list[RawPolygon]:
     return out
 
 
+def _source_crs(raw: RawModel, groups: dict, source_crs, describe_without_crs: bool) -> dict | None:
+    """Each polygon group's CRS: its srsName, else the file's, else ``source_crs``; None for a CRS-less model
+    that is only described.  ``source_crs`` also stands in for a srsName that is named but unknown."""
+    from fusionloc import geo
+
+    crs_of: dict = {}
+    for srs in groups:
+        name = srs if srs is not None else raw.default_srs
+        if name is None:
+            name = source_crs
+        if name is None:
+            if describe_without_crs:
+                raw.warnings["the file names no CRS: coordinates as written"] += 1
+                return None
+            raise InputError(raw.path, "the file names no CRS (srsName / referenceSystem); give one: source_crs "
+                                       "in the configuration or --source-crs (e.g. EPSG:25832)")
+        try:
+            crs_of[srs] = geo.parse_srs(name, raw.path)
+        except InputError:
+            if source_crs is None or name == source_crs:
+                raise
+            raw.warnings[f"unknown CRS {name!r} read as the given source CRS {source_crs}"] += 1
+            crs_of[srs] = geo.parse_srs(source_crs, raw.path)
+    return crs_of
+
+
 def build_mesh(raw: RawModel, lod: int | None = None, *, generalize_to_lod2: bool = False, source_crs=None,
-               project_crs=None, origin=None) -> tuple[SemanticMesh, ModelStats]:
+               project_crs=None, origin=None, describe_without_crs: bool = False) -> tuple[SemanticMesh, ModelStats]:
     from fusionloc import geo
 
     path = raw.path
@@ -231,17 +257,11 @@ def build_mesh(raw: RawModel, lod: int | None = None, *, generalize_to_lod2: boo
         raise InputError(path, f"the city model has no surfaces{what} ({why})")
 
     # ---- CRS: each group's source CRS, the project CRS, the local origin
-    crs_of: dict = {}
-    for srs in groups:
-        name = srs if srs is not None else raw.default_srs
-        if name is None:
-            name = source_crs
-        if name is None:
-            raise InputError(path, "the file names no CRS (srsName / referenceSystem); give one: source_crs "
-                                   "in the configuration or --source-crs (e.g. EPSG:25832)")
-        crs_of[srs] = geo.parse_srs(name, path)
+    crs_of = _source_crs(raw, groups, source_crs, describe_without_crs and project_crs is None)
     first = next(iter(groups))
-    if project_crs is not None:
+    if crs_of is None:
+        dst = None
+    elif project_crs is not None:
         dst = geo.parse_srs(project_crs, path)
     else:
         v0 = np.concatenate(groups[first]["v"])
@@ -252,9 +272,13 @@ def build_mesh(raw: RawModel, lod: int | None = None, *, generalize_to_lod2: boo
     voff = 0
     for srs, g in groups.items():
         v = np.concatenate(g["v"])
-        if raw.axis_order_of_crs and geo.lat_first(crs_of[srs]) and np.all(np.abs(v[:, 0]) <= 90.0):
-            v = v[:, [1, 0, 2]]  # GML lat/lon -> lon/lat (pyproj runs always_xy)
-        v = geo.transform_points(v, crs_of[srs], dst, path)
+        if dst is not None:
+            if raw.axis_order_of_crs and geo.lat_first(crs_of[srs]) and np.all(np.abs(v[:, 0]) <= 90.0):
+                v = v[:, [1, 0, 2]]  # GML lat/lon -> lon/lat (pyproj runs always_xy)
+            note = geo.datum_shift_note(crs_of[srs], dst)
+            if note:
+                raw.warnings[note] += 1
+            v = geo.transform_points(v, crs_of[srs], dst, path)
         verts.append(v)
         tris.append(np.concatenate(g["t"]) + voff)
         voff += len(v)
@@ -279,7 +303,7 @@ def build_mesh(raw: RawModel, lod: int | None = None, *, generalize_to_lod2: boo
         tri_lod=np.concatenate(tlod).astype(np.uint8),
         building_ids=tuple(raw.building_ids),
         surface_ids=tuple(surface_ids),
-        crs=geo.crs_name(dst),
+        crs=None if dst is None else geo.crs_name(dst),
         origin=org,
     )
     S = mesh.tri_surface
