@@ -167,17 +167,18 @@ def degrade_gnss(drive: Drive, cfg: FusionlocConfig) -> list[GnssFix]:
 
 def load_run_mesh(drive: Drive, lod: int, cfg: FusionlocConfig):
     """The drive's city model at ``lod`` in the drive's local frame, culled to the buildings near the track."""
-    from fusionloc.citymodel import load_city_model
+    from fusionloc.citymodel.tiles import load_model_near
     from fusionloc.render import cull_near
 
     generalize = cfg.run.generalize_lod3_to_lod2 and lod == 2 and 3 in drive.models
     path = drive.model_path(3 if generalize else lod)
-    mesh = load_city_model(path, lod=3 if generalize else lod, generalize_to_lod2=generalize,
-                           source_crs=drive.crs, project_crs=drive.crs, origin=drive.origin)
+    track = drive.reference.positions if drive.reference is not None and len(drive.reference) else \
+        np.array([g.position for g in drive.gnss]).reshape(-1, 3)
+    mesh = load_model_near(path, track, cfg.run.cull_radius_m, lod=3 if generalize else lod,
+                           generalize_to_lod2=generalize, source_crs=drive.crs, project_crs=drive.crs,
+                           origin=drive.origin)
     if mesh.n_triangles == 0:
         raise InputError(path, f"the city model has no triangles at LoD {lod}")
-    track = drive.reference.positions if drive.reference is not None and len(drive.reference) else \
-        np.array([g.position for g in drive.gnss])
     if len(track):
         mesh = cull_near(mesh, track, cfg.run.cull_radius_m)
     return mesh

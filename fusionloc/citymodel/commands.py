@@ -1,4 +1,5 @@
-"""``fusionloc model info FILE [--lod N] [--json]``: what a city model holds, as the pipeline will see it."""
+"""``fusionloc model info FILE [--lod N] [--json]``: what a city model holds, as the pipeline will see it;
+``fusionloc model index DIR``: the tile index of a folder of tiles."""
 
 from __future__ import annotations
 
@@ -7,7 +8,8 @@ from pathlib import Path
 
 import typer
 
-model_app = typer.Typer(help="Inspect city models (CityGML, CityJSON, OBJ, PLY).", no_args_is_help=True)
+model_app = typer.Typer(help="Inspect city models (CityGML, CityJSON, OBJ, PLY) and index tile folders.",
+                        no_args_is_help=True)
 
 
 def format_stats(s) -> str:
@@ -54,6 +56,24 @@ def info(
         typer.echo(json.dumps(s.to_json()))
     else:
         typer.echo(format_stats(s))
+
+
+@model_app.command("index")
+def index(
+    folder: Path = typer.Argument(..., help="A folder of CityGML / CityJSON tiles (.gml, .xml, .json, .jsonl, "
+                                            "optionally .gz), searched recursively."),
+    crs: str | None = typer.Option(None, "--crs", help="The index's common CRS (default: the first tile's)."),
+    source_crs: str | None = typer.Option(None, "--source-crs", help="CRS of tiles that name none."),
+    out: Path | None = typer.Option(None, "--out", help="Index file to write (default FOLDER/tiles.json)."),
+) -> None:
+    """Write a tile index (per tile: bbox in the common CRS, CRS, LoDs, counts); a run whose model is the folder
+    or the index loads only the tiles near the drive."""
+    from fusionloc.citymodel.tiles import INDEX_NAME, index_tiles
+
+    idx = index_tiles(folder, crs=crs, source_crs=source_crs, out=out, progress=True)
+    lods = sorted({x for t in idx["tiles"] for x in t["lods"]})
+    typer.echo(f"{len(idx['tiles'])} tiles, {idx['buildings']} buildings, LoD {', '.join(map(str, lods))}, "
+               f"CRS {idx['crs']} -> {out or folder / INDEX_NAME}")
 
 
 def register(app: typer.Typer) -> None:

@@ -165,18 +165,24 @@ def _read_ply(path: Path, raw: RawModel, lod: int) -> None:
                 for p, t in props:
                     if isinstance(t, tuple):
                         if tokens is not None:
-                            n = int(tokens[pos]); pos += 1
-                            cols[p].append([float(x) for x in tokens[pos:pos + n]]); pos += n
+                            n = int(tokens[pos])
+                            pos += 1
+                            cols[p].append([float(x) for x in tokens[pos:pos + n]])
+                            pos += n
                         else:
                             cdt, idt = np.dtype(end + t[0]), np.dtype(end + t[1])
-                            n = int(np.frombuffer(body, cdt, 1, pos)[0]); pos += cdt.itemsize
-                            cols[p].append(np.frombuffer(body, idt, n, pos).tolist()); pos += idt.itemsize * n
+                            n = int(np.frombuffer(body, cdt, 1, pos)[0])
+                            pos += cdt.itemsize
+                            cols[p].append(np.frombuffer(body, idt, n, pos).tolist())
+                            pos += idt.itemsize * n
                     else:
                         if tokens is not None:
-                            cols[p].append(float(tokens[pos])); pos += 1
+                            cols[p].append(float(tokens[pos]))
+                            pos += 1
                         else:
                             dt = np.dtype(end + t)
-                            cols[p].append(np.frombuffer(body, dt, 1, pos)[0]); pos += dt.itemsize
+                            cols[p].append(np.frombuffer(body, dt, 1, pos)[0])
+                            pos += dt.itemsize
             data[name] = cols
     except (IndexError, ValueError):
         raise InputError(path, "the PLY body is shorter than its header says (truncated?)") from None

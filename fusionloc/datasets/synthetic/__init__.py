@@ -49,7 +49,8 @@ def default_camera(width: int = 616, height: int = 514, dist=(0.0, 0.0, 0.0, 0.0
 def simulate_drive(out_dir, preset: str = "canyon", frames: int = 60, seed: int = 0, width: int = 616,
                    height: int = 514, rate_hz: float = 2.0, *, mount: str = "forward", gnss_rate_hz: float = 5.0,
                    distortion=(0.0, 0.0, 0.0, 0.0, 0.0), gnss_model=None, write_cityjson: bool = True,
-                   progress: bool = False, workers: int = 0, image_format: str = "png") -> Path:
+                   progress: bool = False, workers: int = 0, image_format: str = "png",
+                   tile_size_m: float | None = None) -> Path:
     """Simulate a drive and write it as a drive folder; returns the folder.  Deterministic for a seed
     (whatever ``workers``: each frame's noise and exposure jitter are seeded by the frame index).
 
@@ -58,6 +59,8 @@ def simulate_drive(out_dir, preset: str = "canyon", frames: int = 60, seed: int 
       the true world, and render while it writes the city models and the GNSS.
     image_format: "png" (lossless, default; fast zlib settings, see _png_params) or "jpg" (quality 92: 7x
     smaller, ~35 ms a frame less to write); masks are always PNG.
+    tile_size_m: also write the city as tiles of this size (models/tiles/lod{2,3}: CityGML;
+      models/tiles/lod{2,3}_json: gzipped CityJSON), listed under meta["tiles"].
     """
     from fusionloc.citymodel.writers import write_citygml
     from fusionloc.citymodel.writers import write_cityjson as _write_cityjson
@@ -144,6 +147,14 @@ def simulate_drive(out_dir, preset: str = "canyon", frames: int = 60, seed: int 
         if write_cityjson:
             _write_cityjson(out / "models" / "lod2.city.json", b2, crs=spec.crs, origin=spec.origin)
             _write_cityjson(out / "models" / "lod3.city.json", b3, crs=spec.crs, origin=spec.origin)
+        if tile_size_m:
+            from fusionloc.datasets.synthetic.tiles import write_tiles
+
+            for lod, bs in ((2, b2), (3, b3)):
+                write_tiles(out / "models" / "tiles" / f"lod{lod}", bs, crs=spec.crs, origin=spec.origin,
+                            tile_size_m=tile_size_m)
+                write_tiles(out / "models" / "tiles" / f"lod{lod}_json", bs, crs=spec.crs, origin=spec.origin,
+                            tile_size_m=tile_size_m, fmt="cityjson", compress=True)
         t_models = time.perf_counter()
 
         # GNSS: the hidden sky through the LoD2 model
@@ -208,6 +219,9 @@ def simulate_drive(out_dir, preset: str = "canyon", frames: int = 60, seed: int 
         "sun": np.round(sun, 6).tolist(),
         "true_world_triangles": int(world.mesh.n_triangles),
     }
+    if tile_size_m:
+        meta["tiles"] = {"size_m": tile_size_m, **{f"{lod}{kind}": f"models/tiles/lod{lod}{kind}"
+                                                    for lod in (2, 3) for kind in ("", "_json")}}
     write_drive_tables(out, name=f"synthetic-{preset}-seed{seed}", crs=spec.crs, origin=spec.origin, camera=camera,
                        T_body_cam=T_body_cam, lever_arm=lever, frames=rows, gnss=fixes, reference=reference,
                        models=models, seed=seed, meta=meta)
@@ -300,7 +314,8 @@ def _worker_init(mesh, material, rargs, camera, out, nthreads=0):
     ext = rargs.pop("image_ext", "png")
     png = _png_params()
     _W.update(renderer=PhotoRenderer(mesh, material, nthreads=nthreads, **rargs), camera=camera, out=Path(out),
-              seed=rargs["seed"], png=_png_params(mask=True), ext=ext, img_params=png if ext == "png" else [cv2.IMWRITE_JPEG_QUALITY, 92],
+              seed=rargs["seed"], png=_png_params(mask=True), ext=ext,
+              img_params=png if ext == "png" else [cv2.IMWRITE_JPEG_QUALITY, 92],
               # in-process rendering encodes in a thread (OpenCV releases the GIL) while the next frame renders
               writer=ThreadPoolExecutor(1) if nthreads != 1 else None, pending=[], encode=[0.0, 0.0])
 

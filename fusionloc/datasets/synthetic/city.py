@@ -493,7 +493,7 @@ def building_geometry(b: BuildingSpec, lod: int, *, materials: bool = False) -> 
         r = b.reveal
         for o in ops:
             # reveal faces (part of the wall) and the opening surface set back by the reveal
-            corner = lambda u, v, w: f.p([u, v, w])[0]  # noqa: E731
+            corner = lambda u, v, w, f=f: f.p([u, v, w])[0]  # noqa: E731
             for (ua, va), (ub, vb), nrm in (((o.u0, o.v0), (o.u1, o.v0), Z_UP), ((o.u1, o.v1), (o.u0, o.v1), -Z_UP),
                                             ((o.u0, o.v1), (o.u0, o.v0), f.e), ((o.u1, o.v0), (o.u1, o.v1), -f.e)):
                 ring = quad(corner(ua, va, 0), corner(ub, vb, 0), corner(ub, vb, -r), corner(ua, va, -r), nrm)
