@@ -1,4 +1,5 @@
-"""``fusionloc model info FILE [--lod N] [--json]``: what a city model holds, as the pipeline will see it."""
+"""``fusionloc model info FILE [--lod N] [--json]``: what a city model holds, as the pipeline will see it;
+``fusionloc model index DIR``: the tile index of a folder of tiles."""
 
 from __future__ import annotations
 
@@ -7,14 +8,15 @@ from pathlib import Path
 
 import typer
 
-model_app = typer.Typer(help="Inspect city models (CityGML, CityJSON, OBJ, PLY).", no_args_is_help=True)
+model_app = typer.Typer(help="Inspect city models (CityGML, CityJSON, OBJ, PLY) and index tile folders.",
+                        no_args_is_help=True)
 
 
 def format_stats(s) -> str:
     lines = [
         f"file       {s.file}",
         f"format     {s.format}",
-        f"crs        {s.crs}",
+        f"crs        {s.crs or 'none named (coordinates as written; give --source-crs)'}",
         f"buildings  {s.buildings}",
         f"triangles  {s.triangles}",
         f"lods       {', '.join(map(str, s.lods))} (in file: {', '.join(map(str, s.lods_available))})",
@@ -40,7 +42,7 @@ def info(
                                       help="LoD to select (a building lacking it falls back to its best lower LoD)."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object instead of text."),
     source_crs: str | None = typer.Option(None, "--source-crs",
-                                             help="CRS for files that name none (e.g. EPSG:25832)."),
+                                             help="CRS for files that name none or an unknown one (e.g. EPSG:25832)."),
     project_crs: str | None = typer.Option(None, "--crs", help="Report in this CRS (default: the file's)."),
     generalize: bool = typer.Option(False, "--generalize-to-lod2",
                                     help="Drop LoD3 openings/installations and close their holes."),
@@ -48,11 +50,30 @@ def info(
     """Buildings, triangles, surfaces by class, windows and doors, LoDs, CRS and bounding box."""
     from fusionloc.citymodel import model_stats
 
-    _, s = model_stats(file, lod, generalize_to_lod2=generalize, source_crs=source_crs, project_crs=project_crs)
+    _, s = model_stats(file, lod, generalize_to_lod2=generalize, source_crs=source_crs, project_crs=project_crs,
+                       describe_without_crs=True)
     if as_json:
         typer.echo(json.dumps(s.to_json()))
     else:
         typer.echo(format_stats(s))
+
+
+@model_app.command("index")
+def index(
+    folder: Path = typer.Argument(..., help="A folder of CityGML / CityJSON tiles (.gml, .xml, .json, .jsonl, "
+                                            "optionally .gz), searched recursively."),
+    crs: str | None = typer.Option(None, "--crs", help="The index's common CRS (default: the first tile's)."),
+    source_crs: str | None = typer.Option(None, "--source-crs", help="CRS of tiles that name none."),
+    out: Path | None = typer.Option(None, "--out", help="Index file to write (default FOLDER/tiles.json)."),
+) -> None:
+    """Write a tile index (per tile: bbox in the common CRS, CRS, LoDs, counts); a run whose model is the folder
+    or the index loads only the tiles near the drive."""
+    from fusionloc.citymodel.tiles import INDEX_NAME, index_tiles
+
+    idx = index_tiles(folder, crs=crs, source_crs=source_crs, out=out, progress=True)
+    lods = sorted({x for t in idx["tiles"] for x in t["lods"]})
+    typer.echo(f"{len(idx['tiles'])} tiles, {idx['buildings']} buildings, LoD {', '.join(map(str, lods))}, "
+               f"CRS {idx['crs']} -> {out or folder / INDEX_NAME}")
 
 
 def register(app: typer.Typer) -> None:
