@@ -19,34 +19,52 @@ def inv_T(T: np.ndarray) -> np.ndarray:
 
 
 def skew(w: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    """(...,3) -> (...,3,3) cross-product matrices."""
+    w = np.asarray(w, float)
+    W = np.zeros(w.shape[:-1] + (3, 3))
+    W[..., 0, 1], W[..., 0, 2], W[..., 1, 2] = -w[..., 2], w[..., 1], -w[..., 0]
+    W[..., 1, 0], W[..., 2, 0], W[..., 2, 1] = w[..., 2], -w[..., 1], w[..., 0]
+    return W
 
 
 def so3_exp(w: np.ndarray) -> np.ndarray:
-    return Rotation.from_rotvec(np.asarray(w, float)).as_matrix()
+    """Rotation vectors (...,3) -> rotation matrices (...,3,3)."""
+    w = np.asarray(w, float)
+    return Rotation.from_rotvec(w.reshape(-1, 3)).as_matrix().reshape(w.shape[:-1] + (3, 3))
 
 
 def so3_log(R: np.ndarray) -> np.ndarray:
-    return Rotation.from_matrix(R).as_rotvec()
+    """Rotation matrices (...,3,3) -> rotation vectors (...,3)."""
+    R = np.asarray(R, float)
+    return Rotation.from_matrix(R.reshape(-1, 3, 3)).as_rotvec().reshape(R.shape[:-2] + (3,))
 
 
 def _V(w: np.ndarray) -> np.ndarray:
-    th = np.linalg.norm(w)
+    """The left Jacobian of SO(3) for rotation vectors (...,3): (...,3,3) (the translation part of Exp)."""
+    th = np.linalg.norm(w, axis=-1)[..., None, None]
     W = skew(w)
-    if th < 1e-8:
-        return np.eye(3) + 0.5 * W + W @ W / 6.0
-    return (np.eye(3) + (1 - np.cos(th)) / th**2 * W + (th - np.sin(th)) / th**3 * W @ W)
+    small = th < 1e-8
+    ths = np.where(small, 1.0, th)
+    a = np.where(small, 0.5, (1 - np.cos(ths)) / ths**2)
+    b = np.where(small, 1.0 / 6.0, (ths - np.sin(ths)) / ths**3)
+    return np.eye(3) + a * W + (b * W) @ W
 
 
 def se3_exp(xi: np.ndarray) -> np.ndarray:
-    """xi = [omega (3), v (3)] (GTSAM order) -> 4x4."""
+    """xi = [omega (3), v (3)] (GTSAM order), (...,6) -> (...,4,4)."""
     xi = np.asarray(xi, float)
-    return make_T(so3_exp(xi[:3]), _V(xi[:3]) @ xi[3:])
+    T = np.zeros(xi.shape[:-1] + (4, 4))
+    T[..., :3, :3] = so3_exp(xi[..., :3])
+    T[..., :3, 3] = (_V(xi[..., :3]) @ xi[..., 3:, None])[..., 0]
+    T[..., 3, 3] = 1.0
+    return T
 
 
 def se3_log(T: np.ndarray) -> np.ndarray:
-    w = so3_log(T[:3, :3])
-    return np.concatenate([w, np.linalg.solve(_V(w), T[:3, 3])])
+    """(...,4,4) -> (...,6) [omega, v], the inverse of se3_exp."""
+    T = np.asarray(T, float)
+    w = so3_log(T[..., :3, :3])
+    return np.concatenate([w, np.linalg.solve(_V(w), T[..., :3, 3, None])[..., 0]], axis=-1)
 
 
 def pose_error(T_est: np.ndarray, T_ref: np.ndarray) -> tuple[float, float]:

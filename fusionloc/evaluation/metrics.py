@@ -14,7 +14,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from fusionloc.errors import InputError
-from fusionloc.geometry import inv_T
+from fusionloc.geometry import inv_T, se3_log
 from fusionloc.types import Trajectory
 
 #: (position threshold m, rotation threshold deg) -> key in ``evaluate()["recall"]``; the last three are the bins
@@ -81,22 +81,6 @@ def _travel_directions(ref_poses: np.ndarray) -> np.ndarray:
     return d / n[:, None]
 
 
-def _se3_log_batch(T: np.ndarray) -> np.ndarray:
-    """(N,4,4) -> (N,6) [omega, v], the batched form of fusionloc.geometry.se3_log."""
-    w = Rotation.from_matrix(T[:, :3, :3]).as_rotvec()
-    th = np.linalg.norm(w, axis=1)
-    W = np.zeros((len(w), 3, 3))
-    W[:, 0, 1], W[:, 0, 2], W[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
-    W[:, 1, 0], W[:, 2, 0], W[:, 2, 1] = w[:, 2], -w[:, 1], w[:, 0]
-    small = th < 1e-8
-    ths = np.where(small, 1.0, th)
-    a = np.where(small, 0.5, (1 - np.cos(ths)) / ths**2)
-    b = np.where(small, 1.0 / 6.0, (ths - np.sin(ths)) / ths**3)
-    V = np.eye(3)[None] + a[:, None, None] * W + b[:, None, None] * (W @ W)
-    v = np.linalg.solve(V, T[:, :3, 3][:, :, None])[:, :, 0]
-    return np.concatenate([w, v], axis=1)
-
-
 def per_frame_errors(est: Trajectory, ref: Trajectory) -> dict[str, np.ndarray]:
     """Per-frame errors (arrays of length len(est)) for plots; NaN where the estimate is not finite.
 
@@ -124,7 +108,7 @@ def per_frame_errors(est: Trajectory, ref: Trajectory) -> dict[str, np.ndarray]:
     if cov is not None:
         use = finite & np.isfinite(cov).all(axis=(1, 2))
         if use.any():
-            xi = _se3_log_batch(np.linalg.inv(P[use]) @ R[use])
+            xi = se3_log(np.linalg.inv(P[use]) @ R[use])
             try:
                 sol = np.linalg.solve(cov[use], xi[:, :, None])[:, :, 0]
                 nees[use] = np.einsum("ni,ni->n", xi, sol)

@@ -19,6 +19,7 @@ import cv2
 import numpy as np
 import open3d as o3d
 
+from fusionloc.geometry import so3_exp
 from fusionloc.types import CameraModel
 
 
@@ -32,17 +33,6 @@ class RegionAlignment:
     cost_prior: float
     hypotheses: int
     rays: int = 0
-
-
-def _rotations(w: np.ndarray) -> np.ndarray:
-    """(K,3,3) rotation matrices of rotation vectors w (K,3) (Rodrigues, vectorised)."""
-    th = np.linalg.norm(w, axis=1)
-    k = w / np.maximum(th, 1e-12)[:, None]
-    Kx = np.zeros((len(w), 3, 3))
-    Kx[:, 0, 1], Kx[:, 0, 2], Kx[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
-    Kx = Kx - Kx.transpose(0, 2, 1)
-    s, c = np.sin(th)[:, None, None], np.cos(th)[:, None, None]
-    return np.eye(3)[None] + s * Kx + (1 - c) * (Kx @ Kx)
 
 
 def region_hits(scene, rays_cam: np.ndarray, R_world_cam: np.ndarray, t_world_cam: np.ndarray) -> np.ndarray:
@@ -111,7 +101,7 @@ def region_align(vc, camera: CameraModel, building: np.ndarray, sky: np.ndarray 
 
     def costs(X, cast=every):  # X (K,6) = [rotation vector, translation] offsets from the prior, clipped
         X = np.clip(X, -bound, bound)
-        R = R0[None] @ _rotations(X[:, :3])
+        R = R0[None] @ so3_exp(X[:, :3])
         hit = region_hits(vc.scene, rays[cast], R, t0[None] + X[:, 3:])
         n_rays[0] += hit.size
         c = hit_costs(hit, b[cast], None if s is None else s[cast], occluder_weight, nonbuilding_weight)
@@ -160,6 +150,6 @@ def region_align(vc, camera: CameraModel, building: np.ndarray, sky: np.ndarray 
             step = step / 2
     best_c = float(costs(best_x[None])[1][0])
     T = np.eye(4)
-    T[:3, :3] = R0 @ _rotations(best_x[None, :3])[0]
+    T[:3, :3] = R0 @ so3_exp(best_x[:3])
     T[:3, 3] = t0 + best_x[3:]
     return RegionAlignment(T_world_cam=T, cost=best_c, cost_prior=c_prior, hypotheses=n, rays=n_rays[0])
