@@ -50,9 +50,8 @@ def draw_overlay(path: Path, image, vc, camera, cfg, poses_colours):
 def run(drive_dir: Path, lods, scales, off_m, off_deg, max_frames, overlay_dir, seed, cfg_over) -> dict:
     from fusionloc.citymodel import load_city_model
     from fusionloc.datasets.drive import load_drive
-    from fusionloc.matching.edges_config import ModelEdgesConfig
     from fusionloc.matching.masks import read_building_mask, read_sky_mask
-    from fusionloc.matching.model_edges import ModelEdgesMatcher
+    from fusionloc.matching.model_edges import ModelEdgesConfig, ModelEdgesMatcher
     from fusionloc.render import DeferredRender, VirtualCamera, cull_near
 
     drive = load_drive(drive_dir)
@@ -93,7 +92,7 @@ def run(drive_dir: Path, lods, scales, off_m, off_deg, max_frames, overlay_dir, 
                 cpu = time.process_time() - c0
                 sec = {k: round(float(v), 4) for k, v in res.info.get("seconds", {}).items()}
                 row = {"frame": i, "render": t_render, "total": t_total, "cpu": cpu, "prior_render_cast": render.was_cast, **{f"t_{k}": v for k, v in sec.items()},
-                       "ok": res.T_world_cam is not None, "reason": res.info.get("reason", "")}
+                       "ok": res.T_world_cam is not None, "reason": res.reason}
                 if res.T_world_cam is not None:
                     dp, dr = pose_error(res.T_world_cam, T)
                     xi = se3_log(inv_T(res.T_world_cam) @ T)
@@ -120,8 +119,7 @@ def run_street(lods, scales, n, off_m, off_deg, overlay_dir, seed, cfg_over) -> 
     sys.path.insert(0, str(ROOT / "tests"))
     from test_model_edges_scene import camera, photo, street, true_pose, with_road
 
-    from fusionloc.matching.edges_config import ModelEdgesConfig
-    from fusionloc.matching.model_edges import ModelEdgesMatcher
+    from fusionloc.matching.model_edges import ModelEdgesConfig, ModelEdgesMatcher
     from fusionloc.render import DeferredRender, VirtualCamera
 
     lod3 = street(True, seed=0)
@@ -146,7 +144,7 @@ def run_street(lods, scales, n, off_m, off_deg, overlay_dir, seed, cfg_over) -> 
                 res = M.match(img, mask, render, vc)
                 row = {"frame": i, "render": t_render, "total": time.perf_counter() - t0,
                        "cpu": time.process_time() - c0, "ok": res.T_world_cam is not None,
-                       "reason": res.info.get("reason", ""),
+                       "reason": res.reason,
                        **{f"t_{k}": float(v) for k, v in res.info.get("seconds", {}).items()}}
                 if res.T_world_cam is not None:
                     dp, dr = pose_error(res.T_world_cam, T)

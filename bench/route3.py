@@ -385,7 +385,7 @@ def edge_offset_scan(drive, vc, T_body_cam, axis: int, shifts: np.ndarray, scale
     normalised to their minimum and averaged; a constant offset of every frame (lever arm, time offset) shows as
     the minimum of the mean profile (sub-step by a parabola), the matcher's random drift does not."""
     from fusionloc.matching.along_track import parabolic_minimum
-    from fusionloc.matching.model_edges import _edge_normal_angle
+    from fusionloc.matching.model_edges import edge_normal_angle
     from fusionloc.render.images import edge_image
 
     cam = drive.camera.scaled(scale)
@@ -402,7 +402,7 @@ def edge_offset_scan(drive, vc, T_body_cam, axis: int, shifts: np.ndarray, scale
             T = Tb.copy()
             T[:3, 3] += s * Tb[:3, axis]
             e = edge_image(vc.render(cam, T @ T_body_cam))
-            th = _edge_normal_angle(e)
+            th = edge_normal_angle(e)
             vert = e & ((th < np.radians(15)) | (th > np.radians(165)))
             sets = [np.nonzero(vert)] if axis == 0 else [np.nonzero(vert), np.nonzero(e & ~vert)]
             n = sum(len(v) for v, _ in sets)
@@ -472,7 +472,7 @@ def sky_offset_scan(drive, vc, T_body_cam, shifts: np.ndarray, scale: float = 0.
     against the sky) of image and model, symmetric mean truncated distance (8 px), minimised over du."""
     import cv2
 
-    from fusionloc.matching.model_edges import _edge_normal_angle
+    from fusionloc.matching.model_edges import edge_normal_angle
     from fusionloc.pipeline import _read_sky
 
     cam = drive.camera.scaled(scale)
@@ -487,7 +487,7 @@ def sky_offset_scan(drive, vc, T_body_cam, shifts: np.ndarray, scale: float = 0.
 
     def vertical_outline(sky):
         out = (cv2.dilate(sky.astype(np.uint8), k3) > 0) & ~sky  # non-sky pixels touching the sky
-        th = _edge_normal_angle(out)
+        th = edge_normal_angle(out)
         return out & ((th < np.radians(20)) | (th > np.radians(160)))
 
     def dt_of(e):

@@ -136,7 +136,7 @@ def localize_frame(image: np.ndarray, mask: np.ndarray | None, vc, camera: Camer
     fix = None
     T_render = T_prior_cam
     # a matcher may work on a coarser virtual image than the real one (model_edges: ~640 px wide)
-    render_cam = matcher.render_camera(camera) if hasattr(matcher, "render_camera") else camera
+    render_cam = matcher.render_camera(camera)
     n_rounds = 1 + int(cfg.rerender_rounds)
     for rnd in range(n_rounds):
         # later rounds render at the previous fix; a failure there keeps the previous fix
@@ -144,7 +144,7 @@ def localize_frame(image: np.ndarray, mask: np.ndarray | None, vc, camera: Camer
         try:
             # the render at the prior is remembered; later rounds' renders are used once.  A matcher that
             # renders its own views (defers_render) gets one cast only if it looks at it.
-            deferred = rnd == 0 and getattr(matcher, "defers_render", False)
+            deferred = rnd == 0 and matcher.defers_render
             if deferred:
                 from fusionloc.render.camera import DeferredRender  # (open3d: imported only where a model is)
 
@@ -187,23 +187,19 @@ def localize_frame(image: np.ndarray, mask: np.ndarray | None, vc, camera: Camer
             if info:
                 rec["match_info"] = info
 
-        if res.T_world_cam is not None:  # the matcher estimated the pose itself (model_edges): no re-render
-            T = np.asarray(res.T_world_cam, float)
-            cov = np.asarray(res.cov, float) if res.cov is not None else np.full((6, 6), np.nan)
+        if res.fix is not None:  # the matcher estimated the pose itself (model_edges): no re-render
+            T = np.asarray(res.fix.T_world_cam, float)
             if not np.all(np.isfinite(T)):
-                return fail(res.info.get("reason") or "matcher returned no pose", len(corr))
-            if res.info.get("ok") is False:
-                return fail(res.info.get("reason") or "matcher reported failure", len(corr))
-            fix = MapFix(t=t, T_world_cam=T, cov=cov, ok=True, method=method, lod=int(lod),
-                         n_correspondences=len(corr), n_inliers=int(res.info.get("n_inliers", len(corr))),
-                         residual_rms_px=float(res.info.get("residual_rms_px", float("nan"))),
-                         sigma0=float(res.info.get("sigma0", float("nan"))),
-                         iterations=int(res.info.get("iterations", 0)))
+                return fail("matcher returned no pose", len(corr))
+            fix = MapFix(t=t, T_world_cam=T, cov=np.asarray(res.fix.cov, float), ok=True, method=method,
+                         lod=int(lod), n_correspondences=len(corr), n_inliers=int(res.fix.n_inliers),
+                         residual_rms_px=float(res.fix.residual_rms_px), sigma0=float(res.fix.sigma0),
+                         iterations=int(res.fix.iterations))
             rec["rounds"] = 1
             break
-        if len(corr) == 0:
+        if not res.ok or len(corr) == 0:
             if fix is None:
-                return fail(res.info.get("reason") or "no correspondences")
+                return fail(res.reason or "no correspondences", len(corr))
             break
         try:
             from fusionloc.resection import resect

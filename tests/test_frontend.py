@@ -17,6 +17,7 @@ from fusionloc.frontend import localize_frame
 from fusionloc.geometry import make_T, se3_exp, so3_exp
 from fusionloc.matching import MatchResult, register_matcher
 from fusionloc.matching.features import empty_correspondences
+from fusionloc.matching.registry import MatcherBase, MatcherFix
 from fusionloc.render.camera import VirtualCamera
 from fusionloc.render.images import building_mask
 
@@ -83,7 +84,7 @@ def test_unknown_method_is_a_config_error(scene):
         localize_frame(s["img"], None, s["vc"], s["cam"], s["T_prior"], t=0.0, lod=2, method="nope")
 
 
-class _PoseMatcher:
+class _PoseMatcher(MatcherBase):
     """A matcher that returns a pose itself (like model_edges), or raises when told to."""
 
     def __init__(self, cfg):
@@ -93,7 +94,7 @@ class _PoseMatcher:
         if image.mean() < 1:
             raise RuntimeError("boom")
         T = render.T_world_cam @ se3_exp(np.array([0, 0, 0, 0.1, 0, 0]))
-        return MatchResult(empty_correspondences("_test_pose"), T, np.eye(6) * 1e-4, {"n_inliers": 42})
+        return MatchResult(empty_correspondences("_test_pose"), MatcherFix(T, np.eye(6) * 1e-4, n_inliers=42))
 
 
 @pytest.fixture

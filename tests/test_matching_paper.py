@@ -80,7 +80,7 @@ def test_roles_not_swapped(scene):
 
 def test_mask_methods_need_a_mask(scene):
     res = get_matcher("mask_canny").match(scene["img"], None, scene["render"], scene["vc"])
-    assert len(res.correspondences) == 0 and "mask" in res.info["reason"]
+    assert len(res.correspondences) == 0 and "mask" in res.reason
 
 
 def test_verification_removes_wrong_matches(scene):
@@ -100,7 +100,7 @@ def test_drop_classes_and_black_image(scene):
     assert len(c) > 0 and not np.any(c.surface_class == 7)
     black = np.zeros_like(scene["img"])
     res = get_matcher("corresponding").match(black, None, scene["render"], scene["vc"])
-    assert len(res.correspondences) == 0 and res.info["reason"]
+    assert len(res.correspondences) == 0 and res.reason
 
 
 def test_lift_without_vc_uses_render_pixels(scene):

@@ -8,8 +8,14 @@ from pydantic import ValidationError
 from test_model_edges_scene import camera, perturb, photo, street, true_pose, with_road
 
 from fusionloc.geometry import inv_T, pose_error, se3_exp, se3_log
-from fusionloc.matching.edges_config import ModelEdgesConfig
-from fusionloc.matching.model_edges import KIND_CODES, ModelEdgesMatcher, _jacobian_uv, model_edge_maps, project
+from fusionloc.matching.model_edges import (
+    KIND_CODES,
+    ModelEdgesConfig,
+    ModelEdgesMatcher,
+    jacobian_uv,
+    model_edge_maps,
+    project,
+)
 from fusionloc.render.camera import VirtualCamera
 from fusionloc.types import CameraModel
 
@@ -41,7 +47,7 @@ def test_projection_jacobian_matches_numerical_derivative():
     T = se3_exp(rng.normal(size=6) * 0.3)
     X = (T[:3, :3] @ (rng.normal(size=(20, 3)) + [0, 0, 8]).T).T + T[:3, 3]
     Xc = (X - T[:3, 3]) @ T[:3, :3]
-    Ju, Jv = _jacobian_uv(Xc, cam)
+    Ju, Jv = jacobian_uv(Xc, cam)
     num = np.zeros((20, 2, 6))
     for k in range(6):
         d = np.zeros(6)
@@ -118,7 +124,7 @@ def test_blank_image_fails_with_a_reason(scene):
     img = np.full((cam.height, cam.width, 3), 128, np.uint8)
     res = M.match(img, None, scene[3].render(cam, T), scene[3])
     assert res.T_world_cam is None and res.cov is None and len(res.correspondences) == 0
-    assert res.info["reason"] == "too few image edges"
+    assert res.reason == "too few image edges" and not res.ok
 
 
 def test_image_of_another_place_is_not_a_fix(scene):
@@ -130,7 +136,7 @@ def test_image_of_another_place_is_not_a_fix(scene):
     img = photo(scene["world"].render(cam, far))
     res = M.match(img, None, scene[3].render(cam, T), scene[3])
     assert res.T_world_cam is None, res.info
-    assert res.info["reason"]
+    assert res.reason
 
 
 def test_registered_and_config_from_matching_config():
@@ -204,7 +210,7 @@ def test_small_drive_through_the_frontend(small_drive):
 def test_occlusion_gate_drops_samples_hidden_by_a_non_building():
     """A model edge inside a region the mask calls non-building (a tree in front of the facade) is an
     outlier with the occlusion gate, even when the occluder's own texture edges lie right next to it."""
-    from fusionloc.matching.model_edges import EdgeLevel, ModelEdges, _associate, _bins_for, _image_edge_level
+    from fusionloc.matching.model_edges import EdgeLevel, ModelEdges, associate, bins_for, image_edge_level
 
     cam = CameraModel(200, 160, 150.0, 150.0, 99.5, 79.5)
     img = np.full((160, 200), 90, np.uint8)
@@ -220,11 +226,11 @@ def test_occlusion_gate_drops_samples_hidden_by_a_non_building():
                     cls=np.zeros(2, np.uint8), uv=np.column_stack([u, [80, 80]]), spacing_px=1.0, n_edge_px=2)
     cfg_on = ModelEdgesConfig(occlusion_gate=True, occlusion_dilate_px=0, use_building_mask=False)
     cfg_off = ModelEdgesConfig(occlusion_gate=False, use_building_mask=False)
-    lv_on: EdgeLevel = _image_edge_level(img, mask, cam, cfg_on, False)
-    lv_off = _image_edge_level(img, mask, cam, cfg_off, False)
-    bins = _bins_for(me.theta, cfg_on.n_orientation_bins)
-    a_on = _associate(T, me, lv_on, 20.0, bins, False)
-    a_off = _associate(T, me, lv_off, 20.0, bins, False)
+    lv_on: EdgeLevel = image_edge_level(img, mask, cam, cfg_on, False)
+    lv_off = image_edge_level(img, mask, cam, cfg_off, False)
+    bins = bins_for(me.theta, cfg_on.n_orientation_bins)
+    a_on = associate(T, me, lv_on, 20.0, bins, False)
+    a_off = associate(T, me, lv_off, 20.0, bins, False)
     assert a_off.valid.tolist() == [True, True]
     assert a_on.valid.tolist() == [True, False]
 

@@ -20,8 +20,8 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from fusionloc.matching.edges_config import ModelEdgesConfig
-from fusionloc.matching.model_edges import KIND_CODES, _edge_normal_angle, model_edge_maps
+from fusionloc.matching.model_edges.config import ModelEdgesConfig
+from fusionloc.matching.model_edges.edges import KIND_CODES, edge_normal_angle, model_edge_maps
 from fusionloc.types import CameraModel
 
 
@@ -91,7 +91,7 @@ def model_vertical_outlines(render, cfg: ModelEdgesConfig | None = None, kinds=(
     strong edge."""
     cfg = cfg or ModelEdgesConfig()
     kind = model_edge_maps(render, cfg)
-    th = _edge_normal_angle(kind >= 0)
+    th = edge_normal_angle(kind >= 0)
     sel = np.isin(kind, [KIND_CODES[k] for k in kinds])
     tol = np.radians(tol_deg)
     sel &= (th < tol) | (th > np.pi - tol)

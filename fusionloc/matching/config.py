@@ -10,7 +10,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from fusionloc.matching.edges_config import ModelEdgesConfig
+from fusionloc.matching.model_edges.config import ModelEdgesConfig
 
 
 class _Strict(BaseModel):

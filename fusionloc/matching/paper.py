@@ -29,14 +29,14 @@ import numpy as np
 
 from fusionloc.matching import features as F
 from fusionloc.matching.config import MatchingConfig
-from fusionloc.matching.registry import MatchResult, register_matcher
+from fusionloc.matching.registry import MatcherBase, MatchResult, register_matcher
 from fusionloc.types import Correspondences, SurfaceClass
 
 #: classes darkened in the virtual image (``MatchingConfig.openings_shade``)
 OPENING_CLASSES = (int(SurfaceClass.WINDOW), int(SurfaceClass.DOOR))
 
 
-class PaperMatcher:
+class PaperMatcher(MatcherBase):
     """Shared pipeline; subclasses only say which pair of images is matched (``feature_pair``)."""
 
     name = "paper"
@@ -79,11 +79,11 @@ class PaperMatcher:
         t0 = time.perf_counter()
         info: dict = {"method": self.name}
         if self.needs_mask and (mask is None or not self.cfg.mask.use):
-            info["reason"] = "no building mask for a mask method"
-            return MatchResult(F.empty_correspondences(self.name), None, None, info)
+            return MatchResult(F.empty_correspondences(self.name), reason="no building mask for a mask method",
+                               info=info)
         if mask is not None and np.asarray(mask).shape != image.shape[:2]:
-            info["reason"] = f"mask shape {np.asarray(mask).shape} differs from image {image.shape[:2]}"
-            return MatchResult(F.empty_correspondences(self.name), None, None, info)
+            return MatchResult(F.empty_correspondences(self.name), info=info,
+                               reason=f"mask shape {np.asarray(mask).shape} differs from image {image.shape[:2]}")
         virtual = self.virtual_image(render)
         vmask = building_mask(render)
         img_r, img_v = self.feature_pair(image, mask, virtual, vmask)
@@ -110,9 +110,8 @@ class PaperMatcher:
                                uv_virtual=uvv[keep])
         t3 = time.perf_counter()
         info["seconds"] = {"images": t1 - t0, "orb_match": t2 - t1, "lift": t3 - t2}
-        if len(corr) == 0:
-            info["reason"] = "no matches" if n_matched == 0 else "no match on the model"
-        return MatchResult(corr, None, None, info)
+        reason = "" if len(corr) else ("no matches" if n_matched == 0 else "no match on the model")
+        return MatchResult(corr, reason=reason, info=info)
 
 
 @register_matcher("corresponding")

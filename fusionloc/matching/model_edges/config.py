@@ -83,7 +83,7 @@ class ModelEdgesConfig(BaseModel):
     coarse_edge_kinds: list[str] = Field(["silhouette", "depth", "crease"], description="model edges used on "
                                          "the coarser levels (the finest uses edge_kinds)")
     bottom_outlines: bool = Field(True, description="use the model's and the mask's lower outlines (facade "
-                                  "on the ground): in photos they are mostly hidden by cars, kerbs and people")
+                                  "on the ground; in photos often hidden by cars, kerbs and people)")
     depth_jump_rel: float = Field(0.05, gt=0, description="relative depth jump that makes a depth edge")
     crease_angle_deg: float = Field(20.0, gt=0, lt=180, description="normal change that makes a crease")
     max_depth_m: float = Field(150.0, gt=0, description="model edges farther than this are not used")
@@ -94,8 +94,7 @@ class ModelEdgesConfig(BaseModel):
     # --- robust optimisation
     loss: Literal["huber", "cauchy", "l2"] = Field("cauchy", description="robust loss of the edge distances: "
                                                    "Cauchy lets clutter (window edges LoD2 lacks, trees) pull "
-                                                   "less than Huber (canyon LoD2 from 5 m priors: 0.64 / 0.80 m "
-                                                   "on two drives against 0.91 / 1.67 m)")
+                                                   "less than Huber")
     loss_scale_px: float = Field(2.0, gt=0, description="robust loss scale (px of each pyramid level)")
     reverse_weight: float = Field(1.0, ge=0, description="weight of the image-to-model chamfer term (each image "
                                   "edge to its nearest projected model edge) relative to the model-to-image term; "
@@ -110,9 +109,8 @@ class ModelEdgesConfig(BaseModel):
     search_lateral: bool = Field(False, description="shift sideways too (a grid of starts; sideways is usually "
                                  "well constrained by the facades and the mask)")
     search_after_region: bool = Field(False, description="run the multi-start and the basin hopping after "
-                                      "the region search too (canyon seed 3, LoD3 from 5 m / 5 deg priors: "
-                                      "0.28 m median with them, 0.27 m without, 1.45 s per frame against 0.66 s: the region "
-                                      "search's pose is inside the basin)")
+                                      "the region search too (off: its pose is inside the basin already, and "
+                                      "they double the time)")
     start_renders: bool = Field(True, description="render the model at every start (half width) and at "
                                 "every survivor before the finest level (full width): edge samples seen from "
                                 "the pose being tried, and finest costs that compare like with like")
@@ -123,16 +121,14 @@ class ModelEdgesConfig(BaseModel):
                                   "of the wide search (see region_local_candidates)")
     region_local_candidates: bool = Field(False, description="after a region search too, the local "
                                           "candidates (its pose and the prior, each refined on the finest level "
-                                          "alone) compete by cost.  Off: their costs come from other edge "
-                                          "samples and won wrongly on the synthetic canyon (LoD2 from 5 m / 5 deg "
-                                          "priors on two drives: 0.55 / 0.57 m off, 0.64 / 0.73 m on); on for "
-                                          "Route 3 (configs/route3.toml), whose photos pull the coarse levels off")
+                                          "alone) compete by cost (off: their costs come from other edge samples "
+                                          "and do not compare like with like)")
     hop_m: float = Field(1.0, ge=0, description="basin hopping: the finest level restarts from the best pose "
                          "shifted by this along each camera axis (6 restarts); a lower cost wins (0 = off)")
     hop_pivot_m: float = Field(20.0, ge=0, description="... sideways/vertical hops rotate to keep the point "
                                "this far ahead fixed (0 = pure translation)")
-    hop_iterations: int = Field(12, ge=1, description="LM iterations of each hop (6: ~25 % faster, canyon "
-                                "1 m priors about as accurate)")
+    hop_iterations: int = Field(12, ge=1, description="LM iterations of each hop (a hop only has to show "
+                                "whether it finds a lower basin)")
     hop_rounds: int = Field(2, ge=0, le=5, description="... repeated while a restart improves the cost")
     iterations: int = Field(12, ge=1, description="Levenberg-Marquardt iterations on the finest level")
     coarse_iterations: int = Field(8, ge=1, description="... and on each coarser level (per start)")
@@ -159,15 +155,11 @@ class ModelEdgesConfig(BaseModel):
     correlation_length_px: float = Field(
         1000.0, gt=0, description="errors of neighbouring edge samples are correlated (a model edge that is off "
         "is off along its whole length): the covariance is inflated by max(1, this / sample spacing), both in px "
-        "of the finest working level; calibrated on three synthetic canyon drives from 5 m / 5 deg priors for a "
-        "median NEES near the chi-square median of 6 dof, 5.3 (500 px gave 11 / 2.6 / 12.6 for LoD3, 10 / 6 / 11 "
-        "for LoD2); the mean stays higher: frames in a wrong basin are overconfident")
+        "of the finest working level")
 
     rival_cost_ratio: float = Field(1.1, ge=1.0, description="a distinct final candidate whose cost is within "
                                     "this factor of the best one is a rival: the pose difference is added to "
-                                    "the covariance (ambiguity made visible instead of a confident wrong fix); "
-                                    "1.3: canyon NEES mean 6.5 (LoD3) from 5 m / 5 deg priors, 1.1: 82; but on the "
-                                    "causal priors of a run 1.1 fuses better (demo LoD2 batch 0.39 m vs 0.66 m)")
+                                    "the covariance (ambiguity made visible instead of a confident wrong fix)")
 
     @field_validator("edge_kinds", "coarse_edge_kinds")
     @classmethod

@@ -1,0 +1,224 @@
+"""The ``model_edges`` matcher: the steps of one frame (see the package docstring)."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from fusionloc.geometry import inv_T, se3_log
+from fusionloc.matching.model_edges.config import ModelEdgesConfig
+from fusionloc.matching.model_edges.cost import associate, bins_for, robust_weight
+from fusionloc.matching.model_edges.edges import ModelEdges, RenderEdges
+from fusionloc.matching.model_edges.pyramid import EdgeLevel, image_pyramid
+from fusionloc.matching.model_edges.search import Candidate, EdgeSearch, EdgeSets, along_street_starts
+from fusionloc.matching.region_align import region_align
+from fusionloc.matching.registry import MatcherBase, MatcherFix, MatchResult, register_matcher
+from fusionloc.types import CameraModel, Correspondences
+
+
+class _Failed(Exception):
+    """A frame the matcher gives up on, with the reason."""
+
+
+@register_matcher("model_edges")
+class ModelEdgesMatcher(MatcherBase):
+    """Model-edge alignment matcher (estimates the pose itself)."""
+
+    name = "model_edges"
+    # the frontend hands over the prior's render uncast: after a region search that moved, it is not needed
+    defers_render = True
+
+    def __init__(self, cfg=None):
+        if cfg is None:
+            cfg = ModelEdgesConfig()
+        elif not isinstance(cfg, ModelEdgesConfig):
+            cfg = getattr(cfg, "model_edges", None) or ModelEdgesConfig()
+        self.cfg: ModelEdgesConfig = cfg
+        self.trace: list = []
+
+    def render_camera(self, camera: CameraModel) -> CameraModel:
+        """The camera the frontend should render this matcher's virtual image with (render_width)."""
+        f = min(1.0, self.cfg.render_width / camera.width)
+        return camera if f >= 1.0 else camera.scaled(f)
+
+    def _coarse_kinds(self) -> tuple[str, ...]:
+        cfg = self.cfg
+        return tuple(k for k in cfg.coarse_edge_kinds if k in cfg.edge_kinds) or tuple(cfg.edge_kinds)
+
+    # -------------------------------------------------------------------------------------------- match
+    def match(self, image: np.ndarray, mask: np.ndarray | None, render, vc,
+              sky: np.ndarray | None = None) -> MatchResult:
+        """Align the model edges of ``render`` (the model at the prior pose) to ``image``.  mask: (H,W) bool
+        building mask or None; sky: (H,W) bool sky mask or None (from a Cityscapes mask: the region search
+        then knows where the model must not be); vc: the VirtualCamera (re-renders; None = no re-render)."""
+        t0 = time.perf_counter()
+        sec: dict[str, float] = {}
+        info: dict = {"seconds": sec}
+        full_cam = _image_camera(render.camera, image.shape[1], image.shape[0])
+        T_prior = np.asarray(render.T_world_cam, float)
+        try:
+            levels = self._image_edges(image, mask, sky, full_cam, info)
+            T_start, start_edges, region_moved = self._region_start(vc, full_cam, mask, sky, render, info)
+            sets_start = self._model_edges(start_edges, render, full_cam.width, info)
+            search = EdgeSearch(self.cfg, levels, T_prior, vc, self.render_camera(full_cam), full_cam.width,
+                                mask is not None, self._coarse_kinds())
+            best, me_fine, rivals = self._search(search, T_start, sets_start, render, region_moved,
+                                                 wide=not info.get("region_ran") or self.cfg.search_after_region,
+                                                 info=info)
+            fix, corr = self._fix(best, me_fine, rivals, levels[0], full_cam, T_prior, info)
+        except _Failed as e:
+            return self._fail(str(e), info, t0)
+        sec["total"] = time.perf_counter() - t0
+        return MatchResult(correspondences=corr, fix=fix, info=info)
+
+    # -------------------------------------------------------------------------------------------- steps
+    def _image_edges(self, image, mask, sky, full_cam: CameraModel, info: dict) -> list[EdgeLevel]:
+        """Step 1: the image's edge pyramid."""
+        t0 = time.perf_counter()
+        levels = image_pyramid(image, mask, sky, full_cam, self.cfg)
+        info["seconds"]["image_edges"] = time.perf_counter() - t0
+        info["n_image_edge_px"] = int(levels[0].n_edge_px)
+        if levels[0].n_edge_px < self.cfg.min_image_edge_px:
+            raise _Failed("too few image edges")
+        return levels
+
+    def _region_start(self, vc, full_cam: CameraModel, mask, sky, render,
+                      info: dict) -> tuple[np.ndarray, RenderEdges | None, bool]:
+        """Step 2: the start pose, inside the edges' basin: the region search's pose where it beats the
+        prior's cost (and its render has enough edges), else the prior.  Returns (T_start, its render's
+        edges or None for the prior's render, whether the start moved)."""
+        cfg = self.cfg
+        T_prior = np.asarray(render.T_world_cam, float)
+        info["region_ran"] = region_ran = cfg.region_search and mask is not None and vc is not None
+        if not region_ran:
+            return T_prior, None, False
+        t1 = time.perf_counter()
+        ra = region_align(vc, full_cam, mask, sky, T_prior, sigma_m=cfg.region_sigma_m,
+                          sigma_deg=cfg.region_sigma_deg, width=cfg.region_width,
+                          samples=cfg.region_samples, iterations=cfg.region_iterations,
+                          elites=min(cfg.region_elites, cfg.region_samples), smoothing=cfg.region_smoothing,
+                          occluder_weight=cfg.region_occluder_weight,
+                          nonbuilding_weight=cfg.region_nonbuilding_weight)
+        info.update(region_cost=ra.cost, region_cost_prior=ra.cost_prior, region_hypotheses=ra.hypotheses)
+        out: tuple[np.ndarray, RenderEdges | None, bool] = (T_prior, None, False)
+        if ra.cost < ra.cost_prior:
+            re_start = RenderEdges(vc.render(self.render_camera(full_cam), ra.T_world_cam), cfg, full_cam.width)
+            if re_start.n_edge_px >= cfg.min_points:  # else keep the prior's view
+                out = (ra.T_world_cam, re_start, True)
+        info["seconds"]["region"] = time.perf_counter() - t1
+        return out
+
+    def _model_edges(self, start_edges: RenderEdges | None, render, full_width: int, info: dict) -> EdgeSets:
+        """Step 3: the model's edge samples at the start pose (start_edges None: the prior's render)."""
+        t1 = time.perf_counter()
+        re_ = start_edges if start_edges is not None else RenderEdges(render, self.cfg, full_width)
+        sets = re_.sets(self._coarse_kinds())
+        info["seconds"]["model_edges"] = time.perf_counter() - t1
+        info["n_model_edge_px"] = re_.n_edge_px
+        if len(sets[0].xyz) < self.cfg.min_points:
+            raise _Failed("too few model edges")
+        return sets
+
+    def _search(self, search: EdgeSearch, T_start: np.ndarray, sets_start: EdgeSets, render, region_moved: bool,
+                wide: bool, info: dict) -> tuple[Candidate, ModelEdges, list[np.ndarray]]:
+        """Step 4: coarse to fine from the start (the along-street multi-start and basin hops where no
+        region search ran: they are the search without it), local candidates, rivals, the refinement at a
+        fresh render.  Returns the best candidate, its finest samples and the rivals' tangent offsets."""
+        cfg = self.cfg
+        t2 = time.perf_counter()
+        starts = along_street_starts(T_start, cfg) if wide else [T_start]
+        cands = search.coarse_to_fine(starts, T_start, sets_start)
+        if cfg.local_candidate and len(search.order) > 1 and (wide or cfg.region_local_candidates):
+            # the start (and the prior, where the region search moved away from it) refined on the finest
+            # level only: wins when it is already good (the coarse levels can be pulled away by occluders
+            # that a photo has and the model lacks, the region search by buildings the model lacks)
+            local = [(T_start, sets_start)]
+            if region_moved:
+                local.append((search.T_prior, RenderEdges(render, cfg, search.full_width).sets(self._coarse_kinds())))
+            cands = search.add_local(cands, local)
+        info["start_renders"] = search.n_start_renders
+        best, cands = search.hop(cands[0], cands, enabled=wide)
+        info["hops"] = search.n_hops
+        rivals = search.rivals(best, cands)
+        info["rivals"] = len(rivals)
+        best, me_fine = search.refine_at_fresh_render(best)
+        self.trace = best.trace
+        if search.n_rerenders:
+            info["seconds"]["rerender"] = search.rerender_seconds
+        info["seconds"]["optimise"] = time.perf_counter() - t2 - search.rerender_seconds
+        info.update(iterations=search.n_iterations, rerenders=search.n_rerenders, starts=len(starts),
+                    final_cost=float(best.cost))
+        return best, me_fine, rivals
+
+    def _fix(self, best: Candidate, me: ModelEdges, rivals: list[np.ndarray], lvl: EdgeLevel,
+             full_cam: CameraModel, T_prior: np.ndarray, info: dict) -> tuple[MatcherFix, Correspondences]:
+        """Step 5: the final residuals on the finest level (full-image pixels), the gates and the
+        covariance (normal matrix scaled by sigma0^2, inflated for correlated neighbouring samples, plus the
+        rivals' second moment)."""
+        cfg, T = self.cfg, best.T
+        Wf, Hf = full_cam.width, full_cam.height
+        a = associate(T, me, lvl, cfg.dt_truncate_px, bins_for(me.theta, cfg.n_orientation_bins), True)
+        sx = lvl.camera.width / Wf
+        k = cfg.loss_scale_px
+        inl = a.valid & (np.abs(a.r) <= 3 * k)
+        n_in = int(inl.sum())
+        r_full = a.r[inl] / sx
+        J_full = a.J[inl] / sx
+        w = robust_weight(a.r[inl], cfg.loss, k)
+        info["n_points"] = int(len(me.xyz))
+        info["n_inliers"] = n_in
+        info["inlier_fraction"] = inlier_fraction = n_in / max(1, int(a.valid.sum() + (~a.valid).sum()))
+        rms = float(np.sqrt(np.sum(w * r_full**2) / max(np.sum(w), 1e-9))) if n_in else float("inf")
+        info["final_residual_px"] = rms
+        jump_m = float(np.linalg.norm(T[:3, 3] - T_prior[:3, 3]))
+        jump_deg = float(np.rad2deg(np.linalg.norm(se3_log(inv_T(T_prior) @ T)[:3])))
+        info["jump_m"], info["jump_deg"] = jump_m, jump_deg
+        if n_in < cfg.min_points:
+            raise _Failed("too few edge inliers")
+        if jump_m > cfg.max_jump_m or jump_deg > cfg.max_jump_deg:
+            raise _Failed("jump beyond the gates")
+        if inlier_fraction < cfg.min_inlier_fraction:
+            raise _Failed("too few edge inliers")
+        if rms * sx > cfg.max_final_residual_px:
+            raise _Failed("no alignment (residual too large)")
+
+        p = w / cfg.sigma_px**2
+        N = J_full.T @ (p[:, None] * J_full)
+        try:
+            if np.linalg.cond(N) > 1e12:
+                raise np.linalg.LinAlgError
+            Qxx = np.linalg.inv(N)
+        except np.linalg.LinAlgError:
+            raise _Failed("degenerate edge geometry") from None
+        sigma0_sq = float(np.sum(p * r_full**2) / max(n_in - 6, 1))
+        s = {"aposteriori": sigma0_sq, "apriori": 1.0, "max": max(1.0, sigma0_sq)}[cfg.covariance_scale]
+        inflation = max(1.0, cfg.correlation_length_px / max(me.spacing_px * sx, 1e-9))
+        cov = s * inflation * Qxx
+        for xi in rivals:  # a two-point mixture around the solution: its second moment
+            cov = cov + np.outer(xi, xi)
+        cov = 0.5 * (cov + cov.T)
+        info.update(sigma0=float(np.sqrt(sigma0_sq)), cov_inflation=inflation, spacing_px=me.spacing_px)
+
+        uv_full = np.column_stack([(a.foot[inl, 0] + 0.5) / sx - 0.5,
+                                   (a.foot[inl, 1] + 0.5) / (lvl.camera.height / Hf) - 0.5])
+        corr = Correspondences(uv=uv_full, xyz=me.xyz[inl], surface_class=me.cls[inl], method=self.name,
+                               n_features=int(len(me.xyz)), n_matched=n_in, n_off_model=0, uv_virtual=me.uv[inl])
+        fix = MatcherFix(T_world_cam=T, cov=cov, n_inliers=n_in, residual_rms_px=rms,
+                         sigma0=float(np.sqrt(sigma0_sq)), iterations=int(info.get("iterations", 0)))
+        return fix, corr
+
+    def _fail(self, reason: str, info: dict, t0: float) -> MatchResult:
+        info = dict(info, seconds=dict(info.get("seconds", {}), total=time.perf_counter() - t0))
+        empty = Correspondences(uv=np.zeros((0, 2)), xyz=np.zeros((0, 3)), surface_class=np.zeros(0, np.uint8),
+                                method=self.name, n_features=int(info.get("n_model_edge_px", 0)))
+        return MatchResult(correspondences=empty, reason=reason, info=info)
+
+
+def _image_camera(render_cam: CameraModel, width: int, height: int) -> CameraModel:
+    """The camera of the full image, from the render's (which may be a scaled copy of it)."""
+    cam = render_cam if (render_cam.width, render_cam.height) == (width, height) else \
+        render_cam.scaled(width / render_cam.width)
+    if (cam.width, cam.height) != (width, height):
+        cam = CameraModel(width, height, cam.fx, cam.fy, cam.cx, cam.cy, cam.dist)
+    return cam
