@@ -39,6 +39,7 @@ def test_inconsistent_fix_is_inflated_until_it_agrees_with_gnss():
     R_good, R_bad = good.R.copy(), bad.R.copy()
     assert check_map_fix_against_gnss(good, g, CFG) == 1.0 and np.allclose(good.R, R_good)
     s = check_map_fix_against_gnss(bad, g, CFG)
+    bad = bad.with_noise(s)  # how build_measurements applies the check
     assert s > 10 and np.allclose(bad.R, s * R_bad)
     # after the inflation the 15 m disagreement sits at the configured quantile
     gc = CFG.map_fix.gnss_check
@@ -71,8 +72,7 @@ def test_robust_update_takes_a_far_fix_with_less_weight():
         cfg = FusionConfig.model_validate({"ekf": {"robust": robust, "gate_map_fix": False}})
         P = np.diag([1e-4] * 3 + [1.0] * 3 + [1.0] * 6)
         f = IteratedEKF(State(_truth(1.0), np.array([10.0, 0, 0])), P, 1.0, cfg)
-        m = _fix(1.0, north, sigma_m=0.5)
-        m.cfg = cfg.map_fix
+        m = _fix(1.0, north, sigma_m=0.5).with_noise(robust=cfg.map_fix.robust)
         f.update_iterated(m)
         return f.nominal.T[1, 3]
 

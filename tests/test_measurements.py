@@ -279,3 +279,60 @@ def test_batched_se3_of_the_sparse_solver_matches_gtsam():
         np.testing.assert_allclose(jr_inv(xi[k:k + 1])[0], gtsam.Pose3.LogmapDerivative(xi[k]), atol=1e-6)
         np.testing.assert_allclose(adjoint(T[k:k + 1])[0], gtsam.Pose3(T[k]).AdjointMap(), atol=1e-12)
     np.testing.assert_allclose(se3_log(T), xi, atol=1e-9)
+
+
+class _Altimeter:
+    """A sensor the estimators have never heard of, defined here as a user would in one new file: the
+    body height z = p_z (a barometer referenced to the map)."""
+
+    @staticmethod
+    def make(t: float, height: float, sigma: float):
+        from fusionloc.measurements import Linearization, Measurement, noise_model
+        from fusionloc.measurements.base import custom_factor
+
+        class Altimeter(Measurement):
+            dim = 1
+            kind = "altimeter"
+
+            def __init__(self):
+                self.t, self.z, self.R = float(t), float(height), np.array([[sigma ** 2]])
+
+            def linearize(self, state):
+                H = np.zeros((1, 12))
+                H[0, 3:6] = state.T[:3, :3][2]  # dp_world = R dp_body
+                return Linearization(np.array([state.T[2, 3] - self.z]), H, self.R)
+
+            def factors(self, keys, calib_key=None, robust=True):
+                def fn(values):
+                    r, H, _ = self.linearize(State(values.atPose3(keys.pose).matrix(), np.zeros(3)))
+                    return r, [H[:, :6]]
+
+                return [custom_factor(noise_model(self.R), [keys.pose], fn)]
+
+        return Altimeter()
+
+
+def test_a_new_sensor_plugs_into_every_estimator():
+    """A measurement kind defined outside the package enters the EKF, the batch and iSAM2 through the
+    interface alone, and its information shows: the height error falls well below the GNSS-only one."""
+    from fusionloc.fusion import CausalInitializer, build_measurements, run_ekf, solve_batch, solve_isam2, timeline_for
+    from fusionloc.fusion.simulate import simulate_drive
+
+    d = simulate_drive(frames=40, seed=4, lod=2, availability=0.0)
+    cfg = FusionConfig()
+    base = build_measurements(d.gnss, [], d.T_body_cam, d.lever_arm, cfg)
+    rng = np.random.default_rng(0)
+    alt = [_Altimeter.make(t, T[2, 3] + rng.normal(0, 0.02), 0.02) for t, T in zip(d.frame_times, d.reference.poses)]
+    truth = d.reference.poses[:, 2, 3]
+    for extra, limit in (([], None), (alt, 0.1)):
+        tl = timeline_for(d.frame_times, base + extra, cfg)
+        idx = tl.frame_state
+        runs = {"ekf": run_ekf(tl, cfg)[0],
+                "batch": solve_batch(tl, d.T_body_cam, cfg).states,
+                "isam2": solve_isam2(tl, d.T_body_cam, cfg, CausalInitializer(cfg)).states}
+        for name, states in runs.items():
+            err = np.median(np.abs(np.array([states[i].T[2, 3] for i in idx]) - truth)[10:])
+            if limit is None:
+                assert err > 0.2, (name, err)  # GNSS alone: its vertical error is metres
+            else:
+                assert err < limit, (name, err)

@@ -17,15 +17,17 @@ from fusionloc.fusion.common import (
     build_measurements,
     build_timeline,
     check_map_fix_against_gnss,
+    gnss_of,
     gnss_only_states,
     initial_states,
+    map_fixes_of,
     timeline_for,
 )
 from fusionloc.fusion.config import FusionConfig
 from fusionloc.fusion.ekf import CausalEkf, IteratedEKF, run_ekf
 from fusionloc.fusion.graph import GraphResult, solve_batch, solve_isam2
 from fusionloc.fusion.sparse import solve_batch_sparse
-from fusionloc.measurements import GnssMeasurement, MapFixMeasurement
+from fusionloc.measurements import GNSS, MAP_FIX, GnssMeasurement, MapFixMeasurement, Measurement
 from fusionloc.types import GnssFix, MapFix, Trajectory
 
 ESTIMATORS = ("gnss", "ekf", "isam2", "batch")
@@ -76,7 +78,7 @@ def _track_yaw_sigma(times: np.ndarray, g: list[GnssMeasurement], window_s: floa
 
 
 def _gnss_only(frame_times, meas, window_s: float = 6.0) -> Trajectory:
-    g = sorted([m for m in meas if isinstance(m, GnssMeasurement)], key=lambda m: m.t)
+    g = sorted(gnss_of(meas), key=lambda m: m.t)
     states, sig = gnss_only_states(frame_times, g, window_s)
     yaw_sig = _track_yaw_sigma(np.asarray(frame_times, float), g, window_s)
     poses = np.array([s.T for s in states])
@@ -99,7 +101,7 @@ def run_estimator(name: str, frame_times: np.ndarray, gnss: list[GnssFix], map_f
     frame_times = np.asarray(frame_times, float)
     meas = build_measurements(gnss, [f for f in map_fixes if f.ok], T_body_cam, lever_arm, cfg)
     if name == "gnss":
-        if not any(isinstance(m, GnssMeasurement) for m in meas):
+        if not gnss_of(meas):
             raise InputError("gnss", "the 'gnss' estimator needs GNSS fixes")
         return _gnss_only(frame_times, meas)
     if not meas:
@@ -138,10 +140,6 @@ def run_estimator(name: str, frame_times: np.ndarray, gnss: list[GnssFix], map_f
     return Trajectory(frame_times, poses, None if cov is None else np.asarray(cov)[idx], name=name)
 
 
-def _kind(m) -> str | None:
-    return "gnss" if isinstance(m, GnssMeasurement) else "map_fix" if isinstance(m, MapFixMeasurement) else None
-
-
 def _correlation_factor(res: np.ndarray, max_lag: int = 50) -> float:
     """1 + 2 sum of the autocorrelation (per axis, up to its first drop below 0.05, mean over axes): how many
     correlated fixes carry the information of one independent fix (the integrated autocorrelation)."""
@@ -174,22 +172,23 @@ def rescale_by_residuals(tl: Timeline, states, cov: np.ndarray | None = None, co
     bias states its residuals here, which lack the bias, say nothing about its white part)."""
     from scipy.stats import chi2
 
-    ratios: dict[str, list[float]] = {"gnss": [], "map_fix": []}
+    ratios: dict[str, list[float]] = {GNSS: [], MAP_FIX: []}
     white: list[np.ndarray] = []  # whitened GNSS residuals in time order
     fix_white: list[np.ndarray] = []  # map fixes: body-position residuals in body axes over their sigma
     for k, ms in enumerate(tl.measurements):
         for m in ms:
-            kind = _kind(m)
-            if kind is None or (kind == "gnss" and not gnss):
+            kind = m.kind
+            if kind not in ratios or (kind == GNSS and not gnss):
                 continue
             r, H, R = m.linearize(states[k])
             Ri = np.linalg.inv(R)
-            if kind == "gnss":
+            if kind == GNSS:
                 white.append(np.linalg.cholesky(Ri).T @ r)
             else:
+                (fx,) = map_fixes_of([m])
                 Rb = states[k].T[:3, :3]
-                d = Rb.T @ (m.body_pose()[:3, 3] - states[k].T[:3, 3])
-                fix_white.append(np.clip(d / np.sqrt(np.diag(Rb.T @ m.body_position_cov() @ Rb)), -3.0, 3.0))
+                d = Rb.T @ (fx.body_pose()[:3, 3] - states[k].T[:3, 3])
+                fix_white.append(np.clip(d / np.sqrt(np.diag(Rb.T @ fx.body_position_cov() @ Rb)), -3.0, 3.0))
             red = float(len(r))
             if cov is not None and np.all(np.isfinite(cov[k])):
                 Hp = H[:, :6]
@@ -197,21 +196,11 @@ def rescale_by_residuals(tl: Timeline, states, cov: np.ndarray | None = None, co
             ratios[kind].append(float(r @ Ri @ r) / red * len(r) / chi2.median(len(r)))
     scales = {kind: max(1.0, float(np.median(v))) for kind, v in ratios.items() if len(v) >= 5}
     if correlated_gnss and gnss and len(white) >= 10:
-        scales["gnss"] = scales.get("gnss", 1.0) * _correlation_factor(np.array(white))
+        scales[GNSS] = scales.get(GNSS, 1.0) * _correlation_factor(np.array(white))
     if correlated_fixes and len(fix_white) >= 10:
-        scales["map_fix"] = scales.get("map_fix", 1.0) * _correlation_factor(np.array(fix_white))
-    per = []
-    for ms in tl.measurements:
-        row = []
-        for m in ms:
-            kind = _kind(m)
-            if scales.get(kind, 1.0) > 1.0:
-                m2 = object.__new__(type(m))
-                m2.__dict__.update(m.__dict__)
-                m2.R = m.R * scales[kind]
-                m = m2
-            row.append(m)
-        per.append(row)
+        scales[MAP_FIX] = scales.get(MAP_FIX, 1.0) * _correlation_factor(np.array(fix_white))
+    per: list[list[Measurement]] = [[m.with_noise(scales[m.kind]) if scales.get(m.kind, 1.0) > 1.0 else m
+                                     for m in ms] for ms in tl.measurements]
     return Timeline(tl.times, tl.frame_state, per), scales
 
 
@@ -225,7 +214,7 @@ def calibrate_mount(frame_times: np.ndarray, gnss: list[GnssFix], map_fixes: lis
     the covariance says which."""
     cfg = (cfg or FusionConfig()).model_copy(update={"self_calibrate_mount": True})
     meas = build_measurements(gnss, [f for f in map_fixes if f.ok], T_body_cam, lever_arm, cfg)
-    if not any(isinstance(m, MapFixMeasurement) for m in meas):
+    if not map_fixes_of(meas):
         raise InputError("map_fixes", "mount calibration needs map fixes")
     tl = timeline_for(np.asarray(frame_times, float), meas, cfg)
     res = solve_batch(tl, T_body_cam, cfg, covariance_of=tl.frame_state[:1])
@@ -253,7 +242,7 @@ class CausalPredictor:
     def add_map_fix(self, fix: MapFix) -> None:
         if fix.ok and np.all(np.isfinite(fix.T_world_cam)) and np.all(np.isfinite(fix.cov)):
             m = MapFixMeasurement(fix, self.T_body_cam, self.cfg.map_fix)
-            check_map_fix_against_gnss(m, self._gnss, self.cfg)  # as run_estimator does
+            m = m.with_noise(check_map_fix_against_gnss(m, self._gnss, self.cfg))  # as run_estimator does
             self._f.process(fix.t, [m])
 
     def predict(self, t: float) -> tuple[np.ndarray, np.ndarray]:

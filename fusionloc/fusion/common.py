@@ -4,16 +4,20 @@ GNSS-only track and the initial guess."""
 from __future__ import annotations
 
 import logging
+from collections.abc import Iterable
 from dataclasses import dataclass, field
+from typing import cast
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 from scipy.stats import chi2
 
 from fusionloc.errors import InputError
-from fusionloc.fusion.config import FusionConfig
+from fusionloc.fusion.config import FusionConfig, RobustConfig
 from fusionloc.geometry import make_T
 from fusionloc.measurements import (
+    GNSS,
+    MAP_FIX,
     GnssMeasurement,
     MapFixMeasurement,
     Measurement,
@@ -27,6 +31,16 @@ from fusionloc.types import GnssFix, MapFix
 log = logging.getLogger("fusionloc.fusion")
 
 
+def gnss_of(ms: Iterable[Measurement]) -> list[GnssMeasurement]:
+    """The measurements of kind GNSS (they carry a position z and the lever arm)."""
+    return [cast(GnssMeasurement, m) for m in ms if m.kind == GNSS]
+
+
+def map_fixes_of(ms: Iterable[Measurement]) -> list[MapFixMeasurement]:
+    """The measurements of kind MAP_FIX (they carry a body pose)."""
+    return [cast(MapFixMeasurement, m) for m in ms if m.kind == MAP_FIX]
+
+
 @dataclass
 class Timeline:
     """States at the union of frame and measurement times (merged within ``tol``).
@@ -38,6 +52,21 @@ class Timeline:
     times: np.ndarray
     frame_state: np.ndarray
     measurements: list[list[Measurement]] = field(default_factory=list)
+
+
+_HUBER = RobustConfig(kernel="huber", parameter=1.345)
+
+
+def has_cauchy(tl: Timeline) -> bool:
+    """Whether any measurement has the redescending Cauchy kernel (its solve wants a convex warm start)."""
+    return any(m.robust is not None and m.robust.kernel == "cauchy" for ms in tl.measurements for m in ms)
+
+
+def convex_kernels(tl: Timeline) -> Timeline:
+    """The same timeline with every Cauchy kernel replaced by Huber (the convex warm start)."""
+    per = [[m.with_noise(robust=_HUBER) if m.robust is not None and m.robust.kernel == "cauchy" else m
+            for m in ms] for ms in tl.measurements]
+    return Timeline(tl.times, tl.frame_state, per)
 
 
 def gnss_track_at(t: float, gnss: list[GnssMeasurement], window_s: float, max_age_s: float
@@ -70,8 +99,9 @@ def gnss_track_at(t: float, gnss: list[GnssMeasurement], window_s: float, max_ag
 
 
 def check_map_fix_against_gnss(m: MapFixMeasurement, gnss: list[GnssMeasurement], cfg: FusionConfig) -> float:
-    """Inflate ``m``'s noise (in place) until its body position agrees with the causal GNSS track at the
-    configured chi-square probability (horizontal); returns the scale (1: consistent or no GNSS)."""
+    """The noise scale (>= 1) that makes ``m``'s body position agree with the causal GNSS track at the
+    configured chi-square probability (horizontal); 1: consistent or no recent GNSS.  Apply it with
+    ``m.with_noise(scale)``."""
     gc = cfg.map_fix.gnss_check
     if not gc.enabled or not gnss:
         return 1.0
@@ -98,7 +128,6 @@ def check_map_fix_against_gnss(m: MapFixMeasurement, gnss: list[GnssMeasurement]
             mid = 0.5 * (lo + hi)
             lo, hi = (mid, hi) if d2(np.exp(mid)) > q else (lo, mid)
         s = float(np.exp(hi))
-    m.inflate(s)
     return s
 
 
@@ -127,8 +156,7 @@ def build_measurements(gnss: list[GnssFix], map_fixes: list[MapFix], T_body_cam:
             m = MapFixMeasurement(f, T_body_cam, cfg.map_fix)
             try:
                 np.linalg.cholesky(m.R)
-                check_map_fix_against_gnss(m, g_sorted, cfg)
-                out.append(m)
+                out.append(m.with_noise(check_map_fix_against_gnss(m, g_sorted, cfg)))
                 continue
             except np.linalg.LinAlgError:
                 pass
@@ -232,8 +260,8 @@ def initial_states(tl: Timeline, cfg: FusionConfig, outlier_gate_m: float = 3.0)
     interpolated between fixes, GNSS where there are none; body velocity from the positions."""
     from fusionloc.geometry import interpolate_poses
 
-    gnss = [m for ms in tl.measurements for m in ms if isinstance(m, GnssMeasurement)]
-    fixes = [(i, m) for i, ms in enumerate(tl.measurements) for m in ms if isinstance(m, MapFixMeasurement)]
+    gnss = gnss_of(m for ms in tl.measurements for m in ms)
+    fixes = [(i, m) for i, ms in enumerate(tl.measurements) for m in map_fixes_of(ms)]
     M = len(tl.times)
     if gnss:
         states, _ = gnss_only_states(tl.times, gnss)
@@ -280,12 +308,12 @@ class CausalInitializer:
         self._last_yaw = 0.0
 
     def feed(self, t: float, ms: list[Measurement]) -> State | None:
-        self.gnss += [m for m in ms if isinstance(m, GnssMeasurement)]
+        self.gnss += gnss_of(ms)
         v_body = np.zeros(3)
         yaw, span, dt = self._track()
         if dt > 0:
             v_body[0] = span / dt
-        mf = next((m for m in ms if isinstance(m, MapFixMeasurement)), None)
+        mf = next(iter(map_fixes_of(ms)), None)
         if mf is not None:
             s = StatePrior.weak(t, State(np.eye(4), np.zeros(3)), self.cfg.motion).R
             self._prior_cov = s

@@ -20,10 +20,10 @@ from scipy.stats import chi2
 from fusionloc.fusion.common import CausalInitializer, Timeline
 from fusionloc.fusion.config import FusionConfig
 from fusionloc.measurements import (
+    GNSS,
+    MAP_FIX,
     STATE_DIM,
     ConstantVelocity,
-    GnssMeasurement,
-    MapFixMeasurement,
     Measurement,
     NonHolonomic,
     State,
@@ -43,7 +43,7 @@ class IteratedEKF(ExtendedKalmanFilter):
         self.t = float(t)
         self.n_updates = 0
         self.n_rejected = 0
-        self.rejected_in_row = {"gnss": 0, "map_fix": 0}
+        self.rejected_in_row = {GNSS: 0, MAP_FIX: 0}  # the kinds with a lock-out reset
         self.n_gate_resets = 0
         self.last_nis = float("nan")
 
@@ -63,11 +63,7 @@ class IteratedEKF(ExtendedKalmanFilter):
         e = self.cfg.ekf
         if self.n_updates < e.gate_warmup or not m.gate:
             return False
-        if isinstance(m, GnssMeasurement):
-            return e.gate_gnss
-        if isinstance(m, MapFixMeasurement):
-            return e.gate_map_fix
-        return True
+        return {GNSS: e.gate_gnss, MAP_FIX: e.gate_map_fix}.get(m.kind, True)
 
     def update_iterated(self, m: Measurement) -> bool:
         """Iterated update with one plug-in; False when the innovation gate rejected it.
@@ -78,7 +74,7 @@ class IteratedEKF(ExtendedKalmanFilter):
         x_hat, P0 = self.nominal, self.P
         xi = x_hat
         K = H = R = None
-        rc = getattr(getattr(m, "cfg", None), "robust", None) if self.cfg.ekf.robust else None
+        rc = m.robust if self.cfg.ekf.robust else None
         if rc is not None and rc.kernel == "none":
             rc = None
         for it in range(self.cfg.ekf.max_iterations):
@@ -89,10 +85,9 @@ class IteratedEKF(ExtendedKalmanFilter):
             nu = -r + H @ e  # the iterated innovation (= -r at the first iteration)
             if it == 0:
                 self.last_nis = float(r @ np.linalg.solve(S, r))
-                kind = "gnss" if isinstance(m, GnssMeasurement) else "map_fix" if isinstance(
-                    m, MapFixMeasurement) else None
+                kind = m.kind if m.kind in self.rejected_in_row else None
                 if self._gated(m) and self.last_nis > chi2.ppf(self.cfg.ekf.gate_probability, len(r)):
-                    if kind is None or (kind == "map_fix" and not self.cfg.ekf.gate_reset_map_fix):
+                    if kind is None or (kind == MAP_FIX and not self.cfg.ekf.gate_reset_map_fix):
                         self.n_rejected += 1
                         return False
                     self.rejected_in_row[kind] += 1
@@ -103,7 +98,7 @@ class IteratedEKF(ExtendedKalmanFilter):
                     # (GNSS after wrong map fixes; map fixes after GNSS whose correlated errors were
                     # taken as white noise): widen it to the innovation and take the measurement
                     P0 = P0.copy()
-                    if kind == "gnss":
+                    if kind == GNSS:
                         P0[3:6, 3:6] += float(r @ r) * np.eye(3)
                     else:
                         P0[:3, :3] += float(r[:3] @ r[:3]) * np.eye(3)
@@ -113,11 +108,11 @@ class IteratedEKF(ExtendedKalmanFilter):
                     S = H @ PHt + R
                 if kind is not None:
                     self.rejected_in_row[kind] = 0
-                if kind == "map_fix" and self.cfg.ekf.map_fix_confirms:
+                if kind == MAP_FIX and self.cfg.ekf.map_fix_confirms:
                     # the state agrees with a map fix, decimetres precise: GNSS rejected meanwhile is an
                     # outlier run (NLOS), not a lock-out to be reset (not the other way round: a GNSS fix of
                     # metres that agrees says nothing about a state decimetres off)
-                    self.rejected_in_row["gnss"] = 0
+                    self.rejected_in_row[GNSS] = 0
                 self.y, self.S = -r, S
             if rc is not None:
                 w = robust_weight(np.sqrt(max(float(nu @ np.linalg.solve(S, nu)), 0.0)), rc)
@@ -150,10 +145,10 @@ class CausalEkf:
 
     def process(self, t: float, ms: list[Measurement]) -> None:
         # map fixes first: they fix the attitude the GNSS lever arm needs
-        ms = sorted(ms, key=lambda m: not isinstance(m, MapFixMeasurement))
-        if self.cfg.motion.nonholonomic_sigma > 0 and not any(isinstance(m, NonHolonomic) for m in ms):
+        ms = sorted(ms, key=lambda m: m.kind != MAP_FIX)
+        if self.cfg.motion.nonholonomic_sigma > 0 and not any(m.kind == NonHolonomic.kind for m in ms):
             ms.append(NonHolonomic(t, self.cfg.motion.nonholonomic_sigma))
-        if self.cfg.motion.upright_sigma_deg[0] > 0 and not any(isinstance(m, Upright) for m in ms):
+        if self.cfg.motion.upright_sigma_deg[0] > 0 and not any(m.kind == Upright.kind for m in ms):
             ms.append(Upright(t, *np.deg2rad(self.cfg.motion.upright_sigma_deg)))
         if self.ekf is None:
             s0 = self.init.feed(t, ms)

@@ -16,13 +16,13 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, C, V, W, X
 
-from fusionloc.fusion.common import Timeline, initial_states
+from fusionloc.fusion.common import Timeline, convex_kernels, gnss_of, has_cauchy, initial_states, map_fixes_of
 from fusionloc.fusion.config import FusionConfig
 from fusionloc.measurements import (
+    GNSS,
     ConstantVelocity,
     GaussMarkovBias,
     GnssMeasurement,
-    MapFixMeasurement,
     State,
     StateKeys,
     StatePrior,
@@ -87,12 +87,16 @@ def _unary_factors(tl: Timeline, k: int, calib: bool, robust: bool, bias: _BiasC
     (inserted into ``values``)."""
     out = []
     for m in tl.measurements[k]:
-        if bias is not None and isinstance(m, GnssMeasurement):
-            out += bias.add(k, m, robust, values)
+        if bias is not None and m.kind == GNSS:
+            out += bias.add(k, gnss_of([m])[0], robust, values)
             continue
-        ck = MOUNT_KEY if calib and isinstance(m, MapFixMeasurement) else None
-        out += m.factors(_keys(k), calib_key=ck, robust=robust)
+        out += m.factors(_keys(k), calib_key=MOUNT_KEY if calib and m.uses_mount else None, robust=robust)
     return out
+
+
+def _calibrates_mount(tl: Timeline, cfg: FusionConfig) -> bool:
+    """Whether the graph carries the mount variable: asked for, and some measurement uses it."""
+    return cfg.self_calibrate_mount and any(m.uses_mount for ms in tl.measurements for m in ms)
 
 
 def build_graph(tl: Timeline, init: list[State], T_body_cam: np.ndarray, cfg: FusionConfig,
@@ -103,8 +107,7 @@ def build_graph(tl: Timeline, init: list[State], T_body_cam: np.ndarray, cfg: Fu
     the first state)."""
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
-    calib = cfg.self_calibrate_mount and any(isinstance(m, MapFixMeasurement) for ms in tl.measurements
-                                             for m in ms)
+    calib = _calibrates_mount(tl, cfg)
     for f in StatePrior.weak(tl.times[0], prior_state or init[0], cfg.motion).factors(_keys(0)):
         graph.add(f)
     bias = _BiasChain(cfg) if "batch" in cfg.gnss.bias.estimators else None
@@ -134,34 +137,6 @@ def _lm(graph, values, cfg: FusionConfig, max_iterations: int | None = None) -> 
     return result, int(opt.iterations()), float(graph.error(result))
 
 
-def _with_kernel(cfg: FusionConfig, kernel: str) -> FusionConfig:
-    """The config with every robust kernel replaced by ``kernel`` (Huber warm start before Cauchy)."""
-    g = cfg.gnss.model_copy(update={"robust": cfg.gnss.robust.model_copy(update={"kernel": kernel,
-                                                                                  "parameter": 1.345})})
-    m = cfg.map_fix.model_copy(update={"robust": cfg.map_fix.robust.model_copy(update={"kernel": kernel,
-                                                                                        "parameter": 1.345})})
-    return cfg.model_copy(update={"gnss": g, "map_fix": m})
-
-
-def _rebuild_measurements(tl: Timeline, cfg: FusionConfig) -> Timeline:
-    """The same timeline with each plug-in's config swapped (plug-ins carry their own noise settings)."""
-    per = []
-    for ms in tl.measurements:
-        row = []
-        for m in ms:
-            if isinstance(m, GnssMeasurement):
-                m2 = object.__new__(GnssMeasurement)
-                m2.__dict__.update(m.__dict__, cfg=cfg.gnss)
-            elif isinstance(m, MapFixMeasurement):
-                m2 = object.__new__(MapFixMeasurement)
-                m2.__dict__.update(m.__dict__, cfg=cfg.map_fix)
-            else:
-                m2 = m
-            row.append(m2)
-        per.append(row)
-    return Timeline(tl.times, tl.frame_state, per)
-
-
 def _states(values: gtsam.Values, M: int) -> list[State]:
     return [State(values.atPose3(X(k)).matrix(), values.atVector(V(k)), values.atVector(W(k))) for k in range(M)]
 
@@ -172,10 +147,9 @@ def solve_batch(tl: Timeline, T_body_cam: np.ndarray, cfg: FusionConfig,
     solve with Huber (convex) brings the estimate into the basin where Cauchy rejects outliers safely."""
     init = init or initial_states(tl, cfg)
     anchor = init[0]
-    kernels = {cfg.gnss.robust.kernel, cfg.map_fix.robust.kernel}
     iters = 0
-    if "cauchy" in kernels and cfg.lm.huber_warm_start:
-        warm_tl = _rebuild_measurements(tl, _with_kernel(cfg, "huber"))
+    if has_cauchy(tl) and cfg.lm.huber_warm_start:
+        warm_tl = convex_kernels(tl)
         graph, values = build_graph(warm_tl, init, T_body_cam, cfg)
         values, iters, _ = _lm(graph, values, cfg, cfg.lm.warm_start_iterations)
         init = _states(values, len(tl.times))
@@ -216,8 +190,7 @@ def solve_isam2(tl: Timeline, T_body_cam: np.ndarray, cfg: FusionConfig, causal_
     M = len(tl.times)
     states: list[State] = [None] * M
     cov = np.full((M, 6, 6), np.nan)
-    calib = cfg.self_calibrate_mount and any(isinstance(m, MapFixMeasurement) for ms in tl.measurements
-                                             for m in ms)
+    calib = _calibrates_mount(tl, cfg)
     report = cfg.isam2.report
     lag = cfg.isam2.lag_s
     # 'final' needs every state at the end of the drive, so nothing may be marginalised on the way
@@ -261,7 +234,7 @@ def solve_isam2(tl: Timeline, T_body_cam: np.ndarray, cfg: FusionConfig, causal_
             for f in mm.factors(_keys(k - 1), _keys(k)):
                 graph.add(f)
             guess, _, _ = mm.predict(prev)
-            fix = next((m for m in ms if isinstance(m, MapFixMeasurement)), None)
+            fix = next(iter(map_fixes_of(ms)), None)
             if fix is not None:  # a map fix is a far better starting point than the prediction
                 guess = State(fix.body_pose(), guess.v, guess.w)
         j0 = bias.j if bias is not None else 0

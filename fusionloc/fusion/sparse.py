@@ -16,12 +16,12 @@ import scipy.sparse as sp
 from scipy.linalg.lapack import dposv
 from scipy.spatial.transform import Rotation
 
-from fusionloc.fusion.common import Timeline, initial_states
+from fusionloc.fusion.common import Timeline, convex_kernels, gnss_of, has_cauchy, initial_states, map_fixes_of
 from fusionloc.fusion.config import FusionConfig, RobustConfig
 from fusionloc.measurements import (
+    GNSS,
+    MAP_FIX,
     STATE_DIM,
-    GnssMeasurement,
-    MapFixMeasurement,
     NonHolonomic,
     State,
     StatePrior,
@@ -121,11 +121,31 @@ def _robust(e_norm, rc: RobustConfig | None):
     return 1.0 / (1.0 + (e_norm / k) ** 2), 0.5 * k * k * np.log1p((e_norm / k) ** 2)
 
 
+_Kernels = list[tuple[np.ndarray, RobustConfig | None]]
+
+
+def _kernel_groups(rcs: list[RobustConfig | None]) -> _Kernels:
+    """The measurements (index arrays) that share each M-estimator."""
+    keys = [None if rc is None or rc.kernel == "none" else (rc.kernel, rc.parameter) for rc in rcs]
+    out: _Kernels = []
+    for key in dict.fromkeys(keys):
+        sel = np.array([k == key for k in keys], bool)
+        out.append((np.flatnonzero(sel), None if key is None else RobustConfig(kernel=key[0], parameter=key[1])))
+    return out
+
+
+def _robust_each(e_norm, groups: _Kernels):
+    """(weight, cost) per residual, each with its own measurement's M-estimator."""
+    w, c = np.ones_like(e_norm), 0.5 * e_norm ** 2
+    for sel, rc in groups:
+        w[sel], c[sel] = _robust(e_norm[sel], rc)
+    return w, c
+
+
 class _Problem:
     """Arrays of every factor of a timeline, grouped by type."""
 
     def __init__(self, tl: Timeline, cfg: FusionConfig, first: State):
-        self.cfg = cfg
         self.M = len(tl.times)
         self.dt = np.diff(tl.times)
         # the motion noise depends on dt only: whiten each distinct dt once
@@ -134,24 +154,26 @@ class _Problem:
         Q = Q[inv_idx] if self.M > 1 else np.zeros((0, D, D))
         self.Lq = np.linalg.inv(np.linalg.cholesky(Q)) if self.M > 1 else Q  # whitening: Lq e
         self.prior = StatePrior.weak(tl.times[0], first, cfg.motion)
-        g_idx, g_z, g_l, g_W = [], [], [], []
-        f_idx, f_Zi, f_C, f_W = [], [], [], []
+        g_idx, g_z, g_l, g_W, g_rc = [], [], [], [], []
+        f_idx, f_Zi, f_C, f_W, f_rc = [], [], [], [], []
         n_idx, n_sig = [], []
         u_idx, u_sig = [], []
         for k, ms in enumerate(tl.measurements):
             for m in ms:
-                if isinstance(m, GnssMeasurement):
+                if m.kind == GNSS:
+                    m = gnss_of([m])[0]
                     g_idx.append(k), g_z.append(m.z), g_l.append(m.lever_arm)
-                    g_W.append(m.R)
-                elif isinstance(m, MapFixMeasurement):
+                    g_W.append(m.R), g_rc.append(m.robust)
+                elif m.kind == MAP_FIX:
+                    m = map_fixes_of([m])[0]
                     f_idx.append(k), f_Zi.append(m.Z.inverse().matrix()), f_C.append(m.C.matrix())
-                    f_W.append(m.R)
-                elif isinstance(m, NonHolonomic):
+                    f_W.append(m.R), f_rc.append(m.robust)
+                elif m.kind == NonHolonomic.kind:
                     n_idx.append(k), n_sig.append(m.sigma)
-                elif isinstance(m, Upright):
+                elif m.kind == Upright.kind:
                     u_idx.append(k), u_sig.append(m.sigma)
                 else:
-                    raise TypeError(f"the sparse batch solver has no vectorised form of {type(m).__name__}")
+                    raise TypeError(f"the sparse batch solver has no vectorised form of kind '{m.kind}'")
         def whiten(covs, n):
             c = np.array(covs).reshape(-1, n, n)
             return np.linalg.inv(np.linalg.cholesky(c)) if len(c) else c
@@ -160,21 +182,22 @@ class _Problem:
                   whiten(g_W, 3))
         self.f = (np.array(f_idx, int), np.array(f_Zi).reshape(-1, 4, 4), np.array(f_C).reshape(-1, 4, 4),
                   whiten(f_W, 6))
+        self.g_kernels, self.f_kernels = _kernel_groups(g_rc), _kernel_groups(f_rc)
         self.n = (np.array(n_idx, int), np.array(n_sig, float))
         self.u = (np.array(u_idx, int), np.array(u_sig, float).reshape(-1, 3))
 
     def evaluate(self, T, v, w, jacobians=True):
         """Total cost and (if asked) the normal equations: diag blocks (M,12,12), upper blocks (M-1,12,12),
         gradient (M,12), with robust weights at the current state (IRLS)."""
-        M, cfg = self.M, self.cfg
+        M = self.M
         Dg = np.zeros((M, D, D))
         Eu = np.zeros((max(M - 1, 0), D, D))
         gr = np.zeros((M, D))
         cost = 0.0
 
-        def add_unary(idx, rw, Hw, rc):
+        def add_unary(idx, rw, Hw, kernels: _Kernels):
             nonlocal cost
-            wgt, c = _robust(np.linalg.norm(rw, axis=1), rc)
+            wgt, c = _robust_each(np.linalg.norm(rw, axis=1), kernels)
             cost += float(c.sum())
             if jacobians and len(idx):
                 Hs = Hw * np.sqrt(wgt)[:, None, None]
@@ -188,7 +211,7 @@ class _Problem:
         st0 = State(T[0], v[0], w[0])
         r, H, R = self.prior.linearize(st0)
         L = np.linalg.inv(np.linalg.cholesky(R))
-        add_unary(np.array([0]), (L @ r)[None], (L @ H)[None], None)
+        add_unary(np.array([0]), (L @ r)[None], (L @ H)[None], [])
         # GNSS: r = p + R l - z
         idx, z, lev, W = self.g
         if len(idx):
@@ -197,7 +220,7 @@ class _Problem:
             H = np.zeros((len(idx), 3, D))
             H[:, :, :3] = -Rw @ _hat(lev)
             H[:, :, 3:6] = Rw
-            add_unary(idx, np.einsum("nij,nj->ni", W, r), W @ H, cfg.gnss.robust)
+            add_unary(idx, np.einsum("nij,nj->ni", W, r), W @ H, self.g_kernels)
         # map fixes: e = Log(Z^-1 T C), de/dT = Jr^-1(e) Ad(C^-1)
         idx, Zi, C, W = self.f
         if len(idx):
@@ -205,20 +228,20 @@ class _Problem:
             e = se3_log(E)
             H = np.zeros((len(idx), 6, D))
             H[:, :, :6] = jr_inv(e) @ adjoint(inv_T(C))
-            add_unary(idx, np.einsum("nij,nj->ni", W, e), W @ H, cfg.map_fix.robust)
+            add_unary(idx, np.einsum("nij,nj->ni", W, e), W @ H, self.f_kernels)
         # no side slip
         idx, sig = self.n
         if len(idx):
             H = np.zeros((len(idx), 2, D))
             H[:, 0, 7] = H[:, 1, 8] = 1.0 / sig
-            add_unary(idx, v[idx, 1:3] / sig[:, None], H, None)
+            add_unary(idx, v[idx, 1:3] / sig[:, None], H, [])
         # level car: r = R' e_z - e_z, dr/dth = skew(R' e_z)
         idx, sig = self.u
         if len(idx):
             u = T[idx, 2, :3]  # rows of R = columns of R': R' e_z
             H = np.zeros((len(idx), 3, D))
             H[:, :, :3] = _hat(u)
-            add_unary(idx, (u - [0.0, 0.0, 1.0]) / sig, H / sig[:, :, None], None)
+            add_unary(idx, (u - [0.0, 0.0, 1.0]) / sig, H / sig[:, :, None], [])
         # constant body twist between neighbours
         if M > 1:
             d = inv_T(T[:-1]) @ T[1:]
@@ -301,18 +324,16 @@ def _marginals(Dg, Eu) -> np.ndarray:
 
 def solve_batch_sparse(tl: Timeline, cfg: FusionConfig, init: list[State] | None = None):
     """Levenberg-Marquardt on the chain; returns (states, pose covariances (M,6,6) or None, iterations)."""
-    from fusionloc.fusion.graph import _with_kernel
-
     init = init or initial_states(tl, cfg)
     T = np.array([s.T for s in init])
     v = np.array([s.v for s in init])
     w = np.array([s.w for s in init])
-    stages = [cfg]
-    if "cauchy" in {cfg.gnss.robust.kernel, cfg.map_fix.robust.kernel} and cfg.lm.huber_warm_start:
-        stages = [_with_kernel(cfg, "huber"), cfg]
+    stages = [tl]
+    if has_cauchy(tl) and cfg.lm.huber_warm_start:
+        stages = [convex_kernels(tl), tl]
     iters = 0
-    for si, stage_cfg in enumerate(stages):
-        prob = _Problem(tl, stage_cfg, init[0])
+    for si, stage_tl in enumerate(stages):
+        prob = _Problem(stage_tl, cfg, init[0])
         lam = cfg.lm.lambda_initial
         cost, Dg, Eu, gr = prob.evaluate(T, v, w)
         n_it = cfg.lm.warm_start_iterations if si < len(stages) - 1 else cfg.lm.max_iterations

@@ -4,7 +4,12 @@ One object per measurement serves both estimators, so that their comparison is f
 
 - ``factors(keys, calib_key=None)`` gives GTSAM factors on the state variables of its time;
 - ``linearize(state)`` gives ``Linearization(r, H, R)`` for the filter: the residual r = h(x) (-) z in the
-  measurement's own tangent space, its Jacobian H with respect to the 12-dim error state and the noise R.
+  measurement's own tangent space, its Jacobian H with respect to the 12-dim error state and the noise R;
+- ``kind`` names which estimator settings apply (gates, variance components, GNSS bias states),
+  ``robust`` is its M-estimator (None: none), ``uses_mount`` says whether ``factors`` takes the shared
+  camera mount variable, and ``with_noise`` is the one way to rescale its noise or swap its kernel.
+
+A new sensor is one new file with a subclass of ``Measurement``; the estimators never ask for its type.
 
 The common state at one time is ``State(T_world_body, v_body, w_body)`` (position, attitude, body velocity
 and body angular rate: a constant body twist predicts a turning car, a random-walk attitude does not);
@@ -15,16 +20,22 @@ its error state is ``[dtheta (3), dp (3), dv (3), dw (3)]`` with right perturbat
 
 from __future__ import annotations
 
+import copy
 from abc import ABC, abstractmethod
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from typing import ClassVar, Final, NamedTuple, Self
 
 import gtsam
 import numpy as np
 
-from fusionloc.fusion.config import RobustConfig
+from fusionloc.measurements.config import RobustConfig
 
 STATE_DIM = 12
+
+#: the kinds the estimators have settings for (an other kind is gated and weighted as it states)
+GNSS: Final = "gnss"
+MAP_FIX: Final = "map_fix"
 
 
 @dataclass(frozen=True)
@@ -70,8 +81,8 @@ def noise_model(cov: np.ndarray, robust: RobustConfig | None = None) -> gtsam.no
     base = gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov, float))
     if robust is None or robust.kernel == "none":
         return base
-    est = {"huber": gtsam.noiseModel.mEstimator.Huber,
-           "cauchy": gtsam.noiseModel.mEstimator.Cauchy}[robust.kernel].Create(robust.parameter)
+    mest = gtsam.noiseModel.mEstimator
+    est = (mest.Huber if robust.kernel == "huber" else mest.Cauchy).Create(robust.parameter)
     return gtsam.noiseModel.Robust.Create(est, base)
 
 
@@ -90,18 +101,40 @@ class Measurement(ABC):
 
     t: float
     #: residual dimension
-    dim: int
+    dim: ClassVar[int]
+    #: which estimator settings apply: GNSS, MAP_FIX, or the model's own name
+    kind: ClassVar[str]
     #: whether the filter may reject it by the innovation gate (pseudo-measurements: no)
-    gate: bool = True
+    gate: ClassVar[bool] = True
+    #: whether ``factors`` uses the shared camera mount variable when it is given
+    uses_mount: ClassVar[bool] = False
+    #: noise covariance (dim, dim)
+    R: np.ndarray
+    #: the M-estimator of its factor (and of the filter's robust update); None: plain least squares
+    robust: RobustConfig | None = None
 
     @abstractmethod
     def factors(self, keys: StateKeys, calib_key: int | None = None, robust: bool = True
                 ) -> list[gtsam.NonlinearFactor]:
-        """GTSAM factors on ``keys`` (and the shared mount variable ``calib_key`` where it applies)."""
+        """GTSAM factors on ``keys`` (and the shared mount variable ``calib_key`` where it applies); with
+        ``robust`` False without the M-estimator."""
 
     @abstractmethod
     def linearize(self, state: State) -> Linearization:
         """Residual, Jacobian with respect to the 12-dim error state, and noise at ``state``."""
+
+    def with_noise(self, scale: float = 1.0, robust: RobustConfig | None = None) -> Self:
+        """A copy with the noise covariance multiplied by ``scale`` and, when given, the M-estimator
+        ``robust`` instead of its own."""
+        out = copy.copy(self)
+        out.R = self.R * float(scale)
+        if robust is not None:
+            out.robust = robust
+        return out
+
+    def noise(self, robust: bool = True) -> gtsam.noiseModel.Base:
+        """GTSAM's noise model of R, with the M-estimator unless ``robust`` is False."""
+        return noise_model(self.R, self.robust if robust else None)
 
     def nis(self, state: State, P: np.ndarray) -> float:
         """Normalised innovation squared of this measurement against a state with covariance P (12x12)."""
@@ -110,10 +143,13 @@ class Measurement(ABC):
         return float(r @ np.linalg.solve(S, r))
 
 
-def custom_factor(noise: gtsam.noiseModel.Base, keys: list[int], error_fn) -> gtsam.CustomFactor:
+ErrorFn = Callable[[gtsam.Values], tuple[np.ndarray, Sequence[np.ndarray]]]
+
+
+def custom_factor(noise: gtsam.noiseModel.Base, keys: list[int], error_fn: ErrorFn) -> gtsam.CustomFactor:
     """A CustomFactor from ``error_fn(values) -> (e, [H per key])``; Jacobians filled only when asked."""
 
-    def _err(this: gtsam.CustomFactor, values: gtsam.Values, jacobians):
+    def _err(this: gtsam.CustomFactor, values: gtsam.Values, jacobians: list[np.ndarray] | None) -> np.ndarray:
         e, Hs = error_fn(values)
         if jacobians is not None:
             for i, H in enumerate(Hs):

@@ -5,9 +5,9 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 
-from fusionloc.fusion.config import GnssModelConfig
 from fusionloc.geometry import skew
-from fusionloc.measurements.base import Linearization, Measurement, State, StateKeys, custom_factor, noise_model
+from fusionloc.measurements.base import GNSS, Linearization, Measurement, State, StateKeys, custom_factor, noise_model
+from fusionloc.measurements.config import GnssModelConfig
 from fusionloc.types import GnssFix
 
 
@@ -23,21 +23,25 @@ def gnss_sigma(fix: GnssFix, cfg: GnssModelConfig) -> np.ndarray:
 
 
 class GnssMeasurement(Measurement):
+    """One GNSS fix; ``with_noise`` scales its white share (the bias share stays as stated)."""
+
     dim = 3
+    kind = GNSS
 
     def __init__(self, fix: GnssFix, lever_arm: np.ndarray, cfg: GnssModelConfig | None = None):
-        self.cfg = cfg or GnssModelConfig()
+        cfg = cfg or GnssModelConfig()
         self.t = float(fix.t)
         self.z = np.asarray(fix.position, float)
         self.lever_arm = np.asarray(lever_arm, float)
-        self.R = np.diag(gnss_sigma(fix, self.cfg) ** 2)
+        self.R = np.diag(gnss_sigma(fix, cfg) ** 2)
+        self.robust = cfg.robust
         # the bias share comes from the sigma as stated; what the floor adds on top is white: a receiver that
         # states centimetres states no multipath to correlate
-        self._bias_var = self.cfg.bias.fraction * stated_gnss_sigma(fix, self.cfg) ** 2
+        self._bias_var = cfg.bias.fraction * stated_gnss_sigma(fix, cfg) ** 2
 
-    def factors(self, keys: StateKeys, calib_key: int | None = None, robust: bool = True):
-        noise = noise_model(self.R, self.cfg.robust if robust else None)
-        return [gtsam.GPSFactorArm(keys.pose, self.z, self.lever_arm, noise)]
+    def factors(self, keys: StateKeys, calib_key: int | None = None, robust: bool = True
+                ) -> list[gtsam.NonlinearFactor]:
+        return [gtsam.GPSFactorArm(keys.pose, self.z, self.lever_arm, self.noise(robust))]
 
     def bias_sigma(self) -> np.ndarray:
         """(3,) stationary sigma of the bias part of this fix's error: GnssBiasConfig.fraction of the stated
@@ -47,9 +51,9 @@ class GnssMeasurement(Measurement):
     def biased_factor(self, keys: StateKeys, bias_key: int, robust: bool = True) -> gtsam.NonlinearFactor:
         """z = p + R l + b + white: the fix on the pose and the bias variable ``bias_key`` (Vector3), with
         the white share of the noise."""
-        noise = noise_model(self.R - np.diag(self._bias_var), self.cfg.robust if robust else None)
+        noise = noise_model(self.R - np.diag(self._bias_var), self.robust if robust else None)
 
-        def fn(values: gtsam.Values):
+        def fn(values: gtsam.Values) -> tuple[np.ndarray, list[np.ndarray]]:
             r, H, _ = self.linearize(State(values.atPose3(keys.pose).matrix(), np.zeros(3)))
             return r + values.atVector(bias_key), [H[:, :6], np.eye(3)]
 
@@ -80,7 +84,7 @@ class GaussMarkovBias:
         return bj - self.phi * bi, -self.phi * np.eye(3), np.eye(3)
 
     def factor(self, ki: int, kj: int) -> gtsam.NonlinearFactor:
-        def fn(values: gtsam.Values):
+        def fn(values: gtsam.Values) -> tuple[np.ndarray, list[np.ndarray]]:
             e, Hi, Hj = self.error(values.atVector(ki), values.atVector(kj))
             return e, [Hi, Hj]
 

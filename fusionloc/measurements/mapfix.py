@@ -11,8 +11,16 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 
-from fusionloc.fusion.config import MapFixModelConfig
-from fusionloc.measurements.base import Linearization, Measurement, State, StateKeys, custom_factor, noise_model
+from fusionloc.measurements.base import (
+    MAP_FIX,
+    Linearization,
+    Measurement,
+    State,
+    StateKeys,
+    custom_factor,
+    noise_model,
+)
+from fusionloc.measurements.config import MapFixModelConfig
 from fusionloc.types import MapFix
 
 
@@ -26,21 +34,18 @@ def mapfix_covariance(fix: MapFix, cfg: MapFixModelConfig) -> np.ndarray:
 
 class MapFixMeasurement(Measurement):
     dim = 6
+    kind = MAP_FIX
+    uses_mount = True
 
     def __init__(self, fix: MapFix, T_body_cam: np.ndarray, cfg: MapFixModelConfig | None = None):
         if not fix.ok:
             raise ValueError("MapFixMeasurement needs an ok MapFix")
-        self.cfg = cfg or MapFixModelConfig()
+        cfg = cfg or MapFixModelConfig()
         self.t = float(fix.t)
-        self.lod = int(fix.lod)
         self.Z = gtsam.Pose3(np.asarray(fix.T_world_cam, float))
         self.C = gtsam.Pose3(np.asarray(T_body_cam, float))
-        self.R = mapfix_covariance(fix, self.cfg)
-
-    def inflate(self, scale: float) -> None:
-        """Scale the noise (a fix found inconsistent with an independent witness)."""
-        self.R = self.R * float(scale)
-        self.scale = getattr(self, "scale", 1.0) * float(scale)
+        self.R = mapfix_covariance(fix, cfg)
+        self.robust = cfg.robust
 
     def body_position_cov(self) -> np.ndarray:
         """3x3 world covariance of the implied body position (camera translation part, first order)."""
@@ -55,7 +60,7 @@ class MapFixMeasurement(Measurement):
         C = self.C if T_body_cam is None else gtsam.Pose3(T_body_cam)
         return self.Z.compose(C.inverse()).matrix()
 
-    def error(self, T: gtsam.Pose3, C: gtsam.Pose3):
+    def error(self, T: gtsam.Pose3, C: gtsam.Pose3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """e and its Jacobians with respect to T_world_body and T_body_cam (each 6x6)."""
         HT, HC, HZ, HL = (np.zeros((6, 6), order="F") for _ in range(4))
         TC = T.compose(C, HT, HC)
@@ -65,19 +70,20 @@ class MapFixMeasurement(Measurement):
         J = Hlog @ HL
         return e, J @ HT, J @ HC
 
-    def factors(self, keys: StateKeys, calib_key: int | None = None, robust: bool = True):
-        rob = self.cfg.robust if robust else None
+    def factors(self, keys: StateKeys, calib_key: int | None = None, robust: bool = True
+                ) -> list[gtsam.NonlinearFactor]:
         if calib_key is None:
             # exact re-expression as a prior on the body pose: e_prior = Ad(C) e_cam
             Ad = self.C.AdjointMap()
-            noise = noise_model(Ad @ self.R @ Ad.T, rob)
+            noise = noise_model(Ad @ self.R @ Ad.T, self.robust if robust else None)
             return [gtsam.PriorFactorPose3(keys.pose, gtsam.Pose3(self.body_pose()), noise)]
+        mount = calib_key
 
-        def fn(values: gtsam.Values):
-            e, HT, HC = self.error(values.atPose3(keys.pose), values.atPose3(calib_key))
+        def fn(values: gtsam.Values) -> tuple[np.ndarray, list[np.ndarray]]:
+            e, HT, HC = self.error(values.atPose3(keys.pose), values.atPose3(mount))
             return e, [HT, HC]
 
-        return [custom_factor(noise_model(self.R, rob), [keys.pose, calib_key], fn)]
+        return [custom_factor(self.noise(robust), [keys.pose, mount], fn)]
 
     def linearize(self, state: State) -> Linearization:
         e, HT, _ = self.error(state.pose, self.C)

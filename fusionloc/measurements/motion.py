@@ -12,7 +12,6 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 
-from fusionloc.fusion.config import MotionModelConfig
 from fusionloc.geometry import skew
 from fusionloc.measurements.base import (
     STATE_DIM,
@@ -23,6 +22,7 @@ from fusionloc.measurements.base import (
     custom_factor,
     noise_model,
 )
+from fusionloc.measurements.config import MotionModelConfig
 
 _MIN_DT = 1e-3
 
@@ -49,12 +49,11 @@ class ConstantVelocity:
     dim = 12
 
     def __init__(self, dt: float, cfg: MotionModelConfig | None = None):
-        self.cfg = cfg or MotionModelConfig()
         self.dt = float(dt)
-        self.Q = motion_covariance(self.dt, self.cfg)
+        self.Q = motion_covariance(self.dt, cfg or MotionModelConfig())
 
     def error(self, Ti: gtsam.Pose3, vi: np.ndarray, wi: np.ndarray, Tj: gtsam.Pose3, vj: np.ndarray,
-              wj: np.ndarray):
+              wj: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """e (12,) and Jacobians A = de/d(x_i), B = de/d(x_j) (each 12x12, error-state order)."""
         Hi, Hj, Hl = (np.zeros((6, 6), order="F") for _ in range(3))
         d = Ti.between(Tj, Hi, Hj)
@@ -71,7 +70,7 @@ class ConstantVelocity:
         return e, A, B
 
     def factors(self, ki: StateKeys, kj: StateKeys, robust: bool = True) -> list[gtsam.NonlinearFactor]:
-        def fn(values: gtsam.Values):
+        def fn(values: gtsam.Values) -> tuple[np.ndarray, list[np.ndarray]]:
             e, A, B = self.error(values.atPose3(ki.pose), values.atVector(ki.vel), values.atVector(ki.rate),
                                  values.atPose3(kj.pose), values.atVector(kj.vel), values.atVector(kj.rate))
             return e, [A[:, :6], A[:, 6:9], A[:, 9:], B[:, :6], B[:, 6:9], B[:, 9:]]
@@ -92,6 +91,8 @@ class StatePrior(Measurement):
     """A Gaussian prior on one state (pose, body velocity and rate), e.g. the anchor of the first state."""
 
     dim = 12
+    kind = "state_prior"
+    gate = False
 
     def __init__(self, t: float, state: State, cov: np.ndarray):
         self.t = float(t)
@@ -105,7 +106,8 @@ class StatePrior(Measurement):
                   np.deg2rad(cfg.first_rate_sigma_deg) * np.asarray(cfg.angular_axis_scale)]
         return StatePrior(t, state, np.diag(s ** 2))
 
-    def factors(self, keys: StateKeys, calib_key: int | None = None, robust: bool = True):
+    def factors(self, keys: StateKeys, calib_key: int | None = None, robust: bool = True
+                ) -> list[gtsam.NonlinearFactor]:
         return [gtsam.PriorFactorPose3(keys.pose, self.state.pose, noise_model(self.R[:6, :6])),
                 gtsam.PriorFactorVector(keys.vel, self.state.v, noise_model(self.R[6:9, 6:9])),
                 gtsam.PriorFactorVector(keys.rate, self.state.w, noise_model(self.R[9:, 9:]))]
@@ -128,6 +130,7 @@ class NonHolonomic(Measurement):
     and pitch observable); without it a constant lateral velocity would cost nothing."""
 
     dim = 2
+    kind = "nonholonomic"
     gate = False
 
     def __init__(self, t: float, sigma: float):
@@ -135,7 +138,8 @@ class NonHolonomic(Measurement):
         self.sigma = float(sigma)
         self.R = np.eye(2) * self.sigma ** 2
 
-    def factors(self, keys: StateKeys, calib_key: int | None = None, robust: bool = True):
+    def factors(self, keys: StateKeys, calib_key: int | None = None, robust: bool = True
+                ) -> list[gtsam.NonlinearFactor]:
         # a built-in factor (fast); the forward axis is left free by a huge sigma
         noise = gtsam.noiseModel.Diagonal.Sigmas(np.r_[1e4, self.sigma, self.sigma])
         return [gtsam.PriorFactorVector(keys.vel, np.zeros(3), noise)]
@@ -160,6 +164,7 @@ class Upright(Measurement):
     GTSAM's AttitudeFactor (a Unit3 tangent error)."""
 
     dim = 3
+    kind = "upright"
     gate = False
 
     def __init__(self, t: float, sigma_roll: float, sigma_pitch: float | None = None):
@@ -174,8 +179,9 @@ class Upright(Measurement):
         u = T[:3, :3].T @ _EZ
         return u - _EZ, skew(u)
 
-    def factors(self, keys: StateKeys, calib_key: int | None = None, robust: bool = True):
-        def fn(values: gtsam.Values):
+    def factors(self, keys: StateKeys, calib_key: int | None = None, robust: bool = True
+                ) -> list[gtsam.NonlinearFactor]:
+        def fn(values: gtsam.Values) -> tuple[np.ndarray, list[np.ndarray]]:
             r, Hr = self.error(values.atPose3(keys.pose).matrix())
             H = np.zeros((3, 6))
             H[:, :3] = Hr
