@@ -115,10 +115,11 @@ def run(drive_dir: Path, lods, scales, off_m, off_deg, max_frames, overlay_dir, 
 
 
 def run_street(lods, scales, n, off_m, off_deg, overlay_dir, seed, cfg_over) -> dict:
-    """The same on the tests' synthetic street (tests/test_model_edges_scene.py): exact LoD3 geometry, a
+    """The same on the tests' synthetic street (tests/_scene.py): exact LoD3 geometry, a
     shaded photo with road, texture and noise, the building mask from the true render."""
     sys.path.insert(0, str(ROOT / "tests"))
-    from test_model_edges_scene import camera, photo, street, true_pose, with_road
+    from _scene import camera, photo, street, with_road
+    from _scene import car_pose as true_pose
 
     from fusionloc.matching.edges_config import ModelEdgesConfig
     from fusionloc.matching.model_edges import ModelEdgesMatcher

@@ -73,7 +73,8 @@ def main() -> None:
         r = run(f, w, h, a.preset, a.seed, a.workers, a.keep, a.image_format)
         results.append(r)
         stages = ", ".join(f"{k} {w:.0f}/{c:.0f}" for k, (w, c) in r["per_frame_ms"].items())
-        print(f"{f:4d} frames {w}x{h} ({a.preset}, {a.image_format}, workers {r['workers']}): total {r['total_s']:.1f} s "
+        print(f"{f:4d} frames {w}x{h} ({a.preset}, {a.image_format}, workers {r['workers']}): "
+              f"total {r['total_s']:.1f} s "
               f"wall, {r['cpu_s']:.1f} s CPU; world {r['world_s']:.1f} s, then frames {r['images_s']:.1f} s (models "
               f"{r['models_s']:.1f} s and gnss {r['gnss_s']:.1f} s meanwhile); {r['bytes'] / 1e6:.0f} MB\n"
               f"     per frame, ms wall/CPU: {stages}", flush=True)

@@ -20,6 +20,3 @@ class InputError(FusionlocError):
 class ConfigError(FusionlocError):
     """A wrong configuration key or value; the message names the key and what is allowed."""
 
-
-class FrameError(FusionlocError):
-    """One frame cannot be processed; the run skips it and logs the reason."""

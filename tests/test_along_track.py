@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _matching_scene import box, camera, real_image, street_mesh, true_pose  # noqa: E402
+from _scene import box, camera, real_image, street_mesh, true_pose  # noqa: E402
 
 from fusionloc.matching.along_track import (  # noqa: E402
     along_track_direction,

@@ -20,7 +20,8 @@ NS1 = NS2.replace("citygml/2.0", "citygml/1.0").replace("building/2.0", "buildin
 
 
 def _poly(pid, pts, holes=()):
-    pl = lambda r: " ".join(f"{x} {y} {z}" for x, y, z in list(r) + [r[0]])
+    def pl(r):
+        return " ".join(f"{x} {y} {z}" for x, y, z in list(r) + [r[0]])
     ints = "".join(f"<gml:interior><gml:LinearRing><gml:posList>{pl(h)}</gml:posList></gml:LinearRing>"
                    f"</gml:interior>" for h in holes)
     idattr = f' gml:id="{pid}"' if pid else ""
@@ -126,7 +127,8 @@ def test_lod_choice_and_fallback_per_building(two_buildings):
 def test_generalisation_closes_the_window_hole(two_buildings):
     m, s = model_stats(two_buildings, lod=3)
     g, sg = model_stats(two_buildings, lod=3, generalize_to_lod2=True)
-    wall_a = lambda mesh: mesh.triangle_areas()[(mesh.tri_building == 0) & (mesh.tri_class == 1)].sum()
+    def wall_a(mesh):
+        return mesh.triangle_areas()[(mesh.tri_building == 0) & (mesh.tri_class == 1)].sum()
     assert wall_a(m) == pytest.approx(60.0 - 1.8)
     assert wall_a(g) == pytest.approx(60.0)
     assert sg.openings == {"Window": 0, "Door": 0} and "Window" not in sg.classes
@@ -475,8 +477,9 @@ def test_building_parts_choose_their_lod_independently(tmp_path):
     lod1 = "<bldg:lod1Solid><gml:Solid><gml:exterior><gml:CompositeSurface>" + "".join(
         f"<gml:surfaceMember>{_poly(None, r)}</gml:surfaceMember>" for r in walls + [roof, ground]) + \
         "</gml:CompositeSurface></gml:exterior></gml:Solid></bldg:lod1Solid>"
-    part = lambda pid, inner: (f'<bldg:consistsOfBuildingPart><bldg:BuildingPart gml:id="{pid}">{inner}'
-                               f'</bldg:BuildingPart></bldg:consistsOfBuildingPart>')
+    def part(pid, inner):
+        return (f'<bldg:consistsOfBuildingPart><bldg:BuildingPart gml:id="{pid}">{inner}'
+                f'</bldg:BuildingPart></bldg:consistsOfBuildingPart>')
     body = lod1 + part("P1", _lod2_with_solid_links("p1") + _lod3_wall_with_window("p1")) + \
         part("P2", _lod2_with_solid_links("p2", x0=20.0))
     p = tmp_path / "parts.gml"

@@ -60,7 +60,8 @@ def _newell(r: np.ndarray) -> np.ndarray:
 def _rings_cross(rings2d) -> bool:
     """True if two non-adjacent edges of the rings cross properly (an invalid, self-intersecting polygon)."""
     segs = [(k, i, len(r), r[i], r[(i + 1) % len(r)]) for k, r in enumerate(rings2d) for i in range(len(r))]
-    o = lambda a, b, c: (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
+    def o(a, b, c):
+        return (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
     for a in range(len(segs)):
         ka, ia, na, p, q = segs[a]
         for b in range(a + 1, len(segs)):
@@ -114,7 +115,8 @@ def test_ingolstadt_generalised_to_lod2_has_no_openings_and_closed_walls(ingolst
     w3 = m3.triangle_areas()[m3.tri_class == SurfaceClass.WALL].sum()
     w2 = m2.triangle_areas()[m2.tri_class == SurfaceClass.WALL].sum()
     assert w2 > w3 + 1.0
-    roofs = lambda m: m.triangle_areas()[m.tri_class == SurfaceClass.ROOF].sum()
+    def roofs(m):
+        return m.triangle_areas()[m.tri_class == SurfaceClass.ROOF].sum()
     assert roofs(m2) == pytest.approx(roofs(m3), rel=1e-9) or roofs(m2) > roofs(m3)
 
 

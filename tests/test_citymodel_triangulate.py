@@ -17,7 +17,8 @@ def _wall_with_windows():
     w2 = np.array([[6, 1], [6, 2.5], [7.2, 2.5], [7.2, 1]], float)
     R = _rot([0.3, -1.1, 0.4])
     off = np.array([690000.0, 5336000.0, 520.0])
-    lift = lambda r: np.column_stack([r, np.zeros(len(r))]) @ R.T + off
+    def lift(r):
+        return np.column_stack([r, np.zeros(len(r))]) @ R.T + off
     return lift(ext), [lift(w1), lift(w2)], R
 
 

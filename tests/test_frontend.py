@@ -10,15 +10,13 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _matching_scene import camera, real_image, street_mesh, true_pose  # noqa: E402
+from _scene import frame_scene  # noqa: E402
 
 from fusionloc.errors import ConfigError
 from fusionloc.frontend import localize_frame
-from fusionloc.geometry import make_T, se3_exp, so3_exp
+from fusionloc.geometry import make_T, se3_exp
 from fusionloc.matching import MatchResult, register_matcher
 from fusionloc.matching.features import empty_correspondences
-from fusionloc.render.camera import VirtualCamera
-from fusionloc.render.images import building_mask
 
 KEYS = {"ok", "reason", "method", "lod", "n_features", "n_matched", "n_off_model", "n_correspondences", "n_inliers",
         "residual_rms_px", "sigma_pos", "sigma_rot_deg", "pos_error", "rot_error_deg", "seconds"}
@@ -26,13 +24,7 @@ KEYS = {"ok", "reason", "method", "lod", "n_features", "n_matched", "n_off_model
 
 @pytest.fixture(scope="module")
 def scene():
-    vc = VirtualCamera(street_mesh())
-    cam = camera()
-    T = true_pose()
-    r = vc.render(cam, T)
-    T_prior = make_T(so3_exp(np.radians(1.0) * np.array([0.6, 0.0, 0.8])) @ T[:3, :3],
-                     T[:3, 3] + np.array([0.6, -0.5, 0.3]))
-    return dict(vc=vc, cam=cam, T=T, img=real_image(r), mask=building_mask(r), T_prior=T_prior)
+    return frame_scene()
 
 
 @pytest.mark.parametrize("method", ["sobel", "mask_canny"])

@@ -10,7 +10,7 @@ import pytest
 from typer.testing import CliRunner
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _matching_scene import write_box_drive  # noqa: E402
+from _scene import write_box_drive  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -32,9 +32,9 @@ def test_compare_lod_json(box_drive, tmp_path):
     assert "sobel" in r.output and "mask_canny" in r.output and "gain" in r.output
     doc = json.loads(out.read_text())
     assert set(doc["methods"]) == {"sobel", "mask_canny"}
-    for m, d in doc["methods"].items():
+    for _m, d in doc["methods"].items():
         assert set(d) == {"LoD2", "LoD3"}
-        for lod, s in d.items():
+        for _lod, s in d.items():
             assert {"features_median", "sigma_median", "pos_error_median", "rot_error_median_deg", "failures",
                     "frames"} <= set(s)
             assert s["frames"] == 2 and 0 <= s["failures"] <= 2

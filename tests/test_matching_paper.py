@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _matching_scene import camera, real_image, street_mesh, true_pose  # noqa: E402
+from _scene import camera, real_image, street_mesh, true_pose  # noqa: E402
 
 from fusionloc.errors import ConfigError
 from fusionloc.geometry import inv_T, se3_exp

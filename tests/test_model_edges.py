@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from _scene import camera, perturb, photo, street, with_road
+from _scene import car_pose as true_pose
 from pydantic import ValidationError
-from test_model_edges_scene import camera, perturb, photo, street, true_pose, with_road
 
 from fusionloc.geometry import inv_T, pose_error, se3_exp, se3_log
 from fusionloc.matching.edges_config import ModelEdgesConfig

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
 import cv2
 import numpy as np
 import pytest
@@ -19,30 +22,8 @@ from fusionloc.render import (
 from fusionloc.types import NO_HIT_CLASS, CameraModel, SemanticMesh, SurfaceClass
 from fusionloc.viz.plots import CLASS_COLORS
 
-
-def box_mesh(boxes: list[tuple[float, float, float, float, float]]) -> SemanticMesh:
-    """Axis-aligned boxes (x0, x1, y0, y1, height) standing on z = 0: four walls and a flat roof each."""
-    verts, tris, cls, bld = [], [], [], []
-
-    def quad(p, c, b):
-        k = len(verts)
-        verts.extend(p)
-        tris.extend([[k, k + 1, k + 2], [k, k + 2, k + 3]])
-        cls.extend([c, c])
-        bld.extend([b, b])
-
-    for b, (x0, x1, y0, y1, h) in enumerate(boxes):
-        c = [(x0, y0), (x1, y0), (x1, y1), (x0, y1)]
-        for (ax, ay), (bx, by) in zip(c, c[1:] + c[:1]):
-            quad([(ax, ay, 0), (bx, by, 0), (bx, by, h), (ax, ay, h)], SurfaceClass.WALL, b)
-        quad([(x, y, h) for x, y in c], SurfaceClass.ROOF, b)
-    n = len(tris)
-    return SemanticMesh(vertices=np.array(verts, float), triangles=np.array(tris, np.int32),
-                        tri_class=np.array(cls, np.uint8), tri_building=np.array(bld, np.int32),
-                        tri_surface=np.arange(n, dtype=np.int32) // 2, tri_lod=np.full(n, 2, np.uint8),
-                        building_ids=tuple(f"b{i}" for i in range(len(boxes))), crs="EPSG:25832",
-                        origin=np.array([690000.0, 5335000.0, 500.0]))
-
+sys.path.insert(0, str(Path(__file__).parent))
+from _scene import box_mesh  # noqa: E402
 
 # a street along +x, 16 m wide: a long block on each side, a far block across the end
 CANYON = [(0, 200, 8, 20, 15), (0, 200, -20, -8, 12), (220, 240, -30, 30, 25)]

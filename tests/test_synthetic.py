@@ -41,7 +41,7 @@ def _openings_per_building(mesh):
     out = Counter()
     for cls in (SC.WINDOW, SC.DOOR):
         sel = mesh.tri_class == cls
-        for b, s in set(zip(mesh.tri_building[sel].tolist(), mesh.tri_surface[sel].tolist())):
+        for b, _s in set(zip(mesh.tri_building[sel].tolist(), mesh.tri_surface[sel].tolist())):
             out[(mesh.building_ids[b], int(cls))] += 1
     return out
 
