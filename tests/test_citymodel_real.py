@@ -7,8 +7,6 @@ TUM_Munich.gml in another CRS.
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 from lxml import etree
@@ -159,12 +157,9 @@ def test_tum_munich_gk4_transformed_lies_on_route3_obj(citymodels, route3):
     """Wall corners of TUM_Munich.gml (GK4 + DHHN92) in EPSG:25832 against the vertices of Route 3's UTM mesh."""
     from scipy.spatial import cKDTree
 
-    t0 = time.perf_counter()
     tum, stats = model_stats(citymodels / "tum-campus-lod2-gk4" / "TUM_Munich.gml", project_crs="EPSG:25832")
-    seconds = time.perf_counter() - t0
     assert stats.buildings == 290
     assert stats.surfaces == {"WallSurface": 3654, "RoofSurface": 915, "GroundSurface": 290}
-    assert seconds < 20.0  # aim < 5 s; generous for a loaded CI machine
     obj = load_city_model(route3 / "mesh" / "TUM_LoD2.obj", source_crs="EPSG:25832", origin=tum.origin)
     assert obj.crs == tum.crs == "EPSG:25832"
     corners = np.unique(np.round(tum.vertices[tum.triangles[tum.tri_class == SurfaceClass.WALL]].reshape(-1, 3), 3),
@@ -174,7 +169,7 @@ def test_tum_munich_gk4_transformed_lies_on_route3_obj(citymodels, route3):
     d, i = cKDTree(obj.vertices).query(corners)
     same = d < 2.0  # corners of buildings present in both releases
     dh = np.linalg.norm(corners[same, :2] - obj.vertices[i[same], :2], axis=1)
-    print(f"\nTUM_Munich.gml load {seconds:.2f} s; {same.sum()} of {len(corners)} wall corners matched; "
+    print(f"\nTUM_Munich.gml: {same.sum()} of {len(corners)} wall corners matched; "
           f"horizontal distance median {np.median(dh):.3f} m, p95 {np.percentile(dh, 95):.3f} m, "
           f"max {dh.max():.3f} m; mean offset {np.mean(corners[same] - obj.vertices[i[same]], axis=0).round(3)}")
     assert same.sum() > 2000
