@@ -66,24 +66,18 @@ class RunConfig(_Strict):
     prior_offset_m: float = Field(5.0, ge=0, description="only for prior = reference_perturbed")
     prior_offset_deg: float = Field(5.0, ge=0, description="only for prior = reference_perturbed")
     align_heading_window_s: float = Field(
-        5.0, ge=0, description="initial alignment: while the causal prior's heading is still unknown (its "
-        "sigma above align_heading_sigma_deg, i.e. before the GNSS track is long enough), take the heading "
-        "from the GNSS fixes within this many seconds around the frame; 0 switches it off")
+        5.0, ge=0, description="while the causal prior's heading sigma is above align_heading_sigma_deg, take "
+        "the heading from the GNSS track within this many seconds; 0: off")
     align_heading_sigma_deg: float = Field(15.0, gt=0)
     heading_guard_deg: float = Field(
-        0.0, ge=0, description="turn the causal prior to the heading of the past GNSS track (over "
-        "align_heading_window_s) when they disagree by more than this and 3 sigma of the difference; 0: off "
-        "(the default: the past track lags in turns, and on the demo seeds 0-2 its first trigger made a right "
-        "prior wrong every time)")
+        0.0, ge=0, description="turn the causal prior to the past GNSS track's heading when they disagree by "
+        "more than this and 3 sigma; 0: off, since the past track lags in turns (docs/benchmarks.md)")
     adapt_search: bool = Field(
-        True, description="model_edges: limit the along-street multi-start to 2.5 sigma of the causal prior "
-        "(no multi-start below 1 m) and size the region search's spread to twice its sigma")
+        True, description="model_edges: size the along-street multi-start (2.5 sigma, none below 1 m) and the "
+        "region search's spread (2 sigma) from the causal prior's covariance")
     region_sigma_floor_m: float = Field(
-        1.0, gt=0, description="with adapt_search: the region search's spread is at least this (it stays "
-        "within 3 spreads of the prior).  The causal prior's sigma takes consecutive map fixes as independent; "
-        "a LoD2 fix's error persists over frames, so the prior is further off than it says.  Demo seeds 0 / 1 / 2, "
-        "LoD2 batch: 0.41 / 0.32 / 0.35 m with a 0.1 m floor, 0.38 / 0.28 / 0.34 with 1 m (LoD3 0.18 / 0.14 / 0.12 "
-        "and 0.16 / 0.15 / 0.10 m); 2 m: LoD2 0.40 / 0.27 m on seeds 0 / 1")
+        1.0, gt=0, description="with adapt_search: the least spread of the region search (within 3 spreads of "
+        "the prior), since a LoD2 fix's error persists over frames and the prior is further off than its sigma")
     cull_radius_m: float = Field(250.0, gt=0)
     generalize_lod3_to_lod2: bool = Field(
         False, description="LoD2 = the LoD3 model with openings removed (same buildings)")

@@ -1,73 +1,20 @@
 """Route 3 (Arcisstraße, Munich): the seed paper's own mobile-mapping drive as a fusionloc drive folder.
 
 The source folder (``route3-munich``) holds 16 images ``307t_2021_031121_<SSSSSS>_<mmm>_9.jpg`` (time tag
-SSSSSS.mmm s), ``gnss/9_Route3.txt`` (one ``E N h`` row per image in sorted file-name order, EPSG:25832, from a
-high-grade GNSS/INS), building masks and the LoD2 mesh ``mesh/TUM_LoD2.obj`` (absolute UTM coordinates).
+SSSSSS.mmm s, GPS seconds of week), ``gnss/9_Route3.txt`` (one ``E N h`` row per image in sorted file-name order,
+EPSG:25832, from a high-grade GNSS/INS), building masks and the LoD2 mesh ``mesh/TUM_LoD2.obj`` (absolute UTM).
 
 Frames (body = the GNSS/INS reference point, x forward along the track, y left, z up):
 - reference T_world_body: the GNSS/INS position, yaw and pitch from the track (central differences), roll 0
   (the file has positions only);
-- T_body_cam: rotation from the mount angles (``mount_rotation``) and the street's vanishing point
-  (``PITCH_CORRECTION_DEG``), translation = the lever arm read as an x-forward body vector, i.e. the camera
-  2.31 m ahead of and 0.75 m right of the reference point (measured: see "Lever arm and time base" below);
+- T_body_cam: the mount angles are given in a vehicle frame with x pointing backwards, so
+  ``R_body_cam = Rz(180°) · Rz(yaw) Ry(pitch) Rx(roll) · Rx(PITCH_CORRECTION_DEG)`` with an OpenCV camera, the last
+  factor from the street's vanishing point (``street_vanishing_point``); the translation is the lever arm read as
+  an x-forward body vector (camera 2.31 m ahead of and 0.75 m right of the reference point);
 - the GNSS table is the reference positions themselves with a stated sigma, so lever_arm (antenna in body) = 0.
 
-Mount convention, measured (``tests/test_route3.py`` checks it): reading the angles as
-``R = Rz(yaw) Ry(pitch) Rx(roll)`` (scipy ``from_euler('ZYX', [yaw, pitch, roll])``) with an OpenCV camera
-puts the optical axis 11.2° below the horizon but along the body's **-x**: the angles are given in a vehicle frame
-with x pointing backwards (x back, y right, z up).  In our x-forward body frame
-``R_body_cam = Rz(180°) · Rz(yaw) Ry(pitch) Rx(roll)``.  Rendered LoD2 building masks against the segmentation
-masks (all 16 frames at 308x257 and 616x514, reference pose, GNSS height as given): IoU mean 0.771 (min 0.64,
-max 0.89) for this reading; 0.675 (min 0.56) for the literal x-forward reading, which looks backwards (a
-symmetric street looks alike both ways); 0.576 (min 0.41) for x forward / y right / z down with a
-photogrammetric camera (z backwards).
-
-Pitch, measured (``street_vanishing_point``, 16 frames at full resolution): the street's vanishing point (LSD
-segments of lane markings, kerbs and facade lines, RANSAC) sits 430 px above the image centre (frame-to-frame
-std 25 px), the mount angles on a level body put it at 473 px: the camera looks 1.05° (+-0.15° standard error)
-higher than the angles say; across, the median is 4 px (0.1°) off, nothing.  The same nose-up offset shows in
-every independent measurement: the IoU grid (+1°), an earlier model_edges' fixes (+1.8° OBJ / +1.2° CityGML
-median about the camera x axis, positive on 15 and 14 of 16 frames) and the graph's mount self-calibration from
-them (+1.6° / +0.8°; from a later matcher's fixes +0.76° / +0.27° without this correction, +0.14° / +0.03°
-with it).
-Whether it is the vehicle's pitch (the file has no attitude) or the mount, it is one constant rotation about the
-camera x axis: ``R_body_cam = Rz(180°) R_ZYX Rx(PITCH_CORRECTION_DEG)`` (Rx > 0 turns the OpenCV optical axis
-up), optical axis 10.2° below the horizon.  The principal point is not given (centre assumed); a principal point
-44 px lower would look the same to first order.
-
-Lever arm and time base, measured (the fixes sit 1-2 m *behind* the modelled camera; which of these explains it):
-- time tags: ``SSSSSS.mmm`` is GPS seconds of week (day 3 = Wednesday 10:23:02 GPS; the name's ``031121`` read
-  as dd mm yy is Wednesday 3 November 2021).  The rows were sampled at exactly these tags: the tags' intervals
-  alternate 0.501 / 0.499 s, and the speed from the rows' steps divided by the tag intervals is twice as smooth
-  (second-difference RMS 0.039 m/s) as with uniform 0.5 s steps (0.082) and four times as smooth as with the
-  alternation reversed (0.148).  So the milliseconds are parsed right and row k is the trajectory at image k's
-  tag; an 18 s leap-second or hour time-zone error would put the fixes 150 m+ off, not 1-2 m.  A constant
-  camera-trigger latency of 0.15-0.17 s would explain 1.5 m at 9 m/s, but the speed changes only 9.7 -> 7.8 m/s
-  over the 16 frames, so it predicts 0.3 m more offset at the start than at the end, below the fixes' scatter
-  (about 1 m): the data cannot tell it from a lever-arm change, and 0.15 s is implausible for a survey system.
-- lever arm read in the x-back frame of the mount angles (camera 2.31 m behind, 0.75 m left of the reference
-  point): predicts fixes 4.62 m behind and 1.50 m left of the modelled camera.  Across, the position is well
-  observed (both facades): an earlier matcher's fixes, which drifted 1.5 m along, stayed 0.1 m right (median,
-  OBJ, GNSS as given), and the matcher-free edge scan (``bench/route3.py --scan left``, all edges, 16 frames) puts
-  the camera 0.58 m (OBJ) / 0.90 m (CityGML) further *right*: the x-back reading is rejected across by 2 m.
-- reference positions at the camera itself (lever arm already applied): predicts 2.31 m behind and 0.75 m left;
-  rejected across the same way.
-- along the track the fixes cannot decide: model_edges keeps the along-track position it starts from
-  (``bench/route3.py --priors reference --prior-shift -2.31``: fixes median 2.21 m behind; ``--prior-shift
-  2.31``: 1.67 m ahead), so the 1-2 m "behind" of the earlier fixes (median
-  1.48 m) was where that matcher drifted, and the graph's self-calibration over all 16 frames returns the lever
-  arm the matcher's behaviour gives it (camera ahead by 1.12 m, 2.11 +-0.14 m or
-  -0.31 +-0.40 m (OBJ) / 3.81 +-0.49 m (CityGML) from three matcher versions; README 2.31 m).  With the
-  matcher set up as configs/route3.toml does it (``bench/route3.py --self-calibrate 5,10``) the camera comes out
-  at 2.11 / -0.67 / 0.08 m (OBJ, +-0.16 / 0.12 / 0.14) and 2.12 / -0.80 / 0.13 m (CityGML), the README's
-  2.31 / -0.75 / 0.11 m within 1.3 sigma.
-  A matcher-free check (``bench/route3.py --scan along``: vertical model edges vs image edges, 16 frames) puts
-  the camera 1.5 m (OBJ) or 2.7 m (CityGML) behind the modelled one: model-dependent, and degenerate with the
-  image scale (c x 0.975 moves the OBJ minimum from 1.6 to 1.0 m behind, c x 0.95 to 0.45 m, the fit changes
-  by < 1 %).  No along-track correction is proven, so the adapter keeps the README lever arm, read x forward.
-
-Distortion: the reference's terms (A1 = -0.0648 p, A2 = 0.0720 p, B1, B2, p = pixel size) have no stated
-model or units and were unused there; they are not applied (dist = 0).  The principal point is the image centre.
+The reference's distortion terms have no stated model or units and are not applied (dist = 0); the principal
+point is the image centre.  The measurements behind each choice, with their commands: docs/route3.md.
 """
 
 from __future__ import annotations
