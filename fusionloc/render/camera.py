@@ -199,9 +199,8 @@ class VirtualCamera:
     def _render(self, camera: CameraModel, T_world_cam: np.ndarray, rays_cam: np.ndarray, buf: np.ndarray) -> Render:
         H, W = camera.height, camera.width
         t = T_world_cam[:3, 3]
-        # world directions written straight into the ray buffer, then the origin
-        # column by column, not np.matmul: BLAS threads for a (n,3)x(3,3) product keep spinning after it and
-        # slow the ray cast that follows (model_edges per frame: 1.0-1.2 s CPU with matmul, 0.7-0.9 without)
+        # world directions written column by column into the ray buffer, not np.matmul: BLAS threads for a
+        # (n,3)x(3,3) product keep spinning after it and slow the ray cast that follows (docs/benchmarks.md)
         R = T_world_cam[:3, :3].astype(np.float32)
         x, y, z = rays_cam[:, 0], rays_cam[:, 1], rays_cam[:, 2]
         for k in range(3):
