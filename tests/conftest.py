@@ -1,4 +1,8 @@
-"""Shared fixtures: the real data folder (../shared or $FUSIONLOC_SHARED), skipped cleanly when absent."""
+"""Shared fixtures: the real data folder (../shared or $FUSIONLOC_SHARED), skipped cleanly when absent.
+
+Every test that takes the ``shared`` fixture (directly or through ``citymodels`` / ``route3``) is marked
+``shared``, so ``-m "not shared"`` leaves them out; tests over a few seconds carry ``@pytest.mark.slow``.
+"""
 
 from __future__ import annotations
 
@@ -14,6 +18,12 @@ def shared_dir() -> Path | None:
     env = os.environ.get("FUSIONLOC_SHARED")
     p = Path(env) if env else ROOT.parent / "shared"
     return p if (p / "data").is_dir() else None
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if "shared" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.shared)
 
 
 @pytest.fixture(scope="session")
