@@ -28,6 +28,7 @@ def ingolstadt(citymodels):
 
 
 # ------------------------------------------------------------------------------------------- Ingolstadt LoD3
+@pytest.mark.slow
 def test_ingolstadt_window_and_door_counts_match_the_files(ingolstadt):
     total = {"Window": 0, "Door": 0}
     for f in ingolstadt:
@@ -71,6 +72,7 @@ def _rings_cross(rings2d) -> bool:
     return False
 
 
+@pytest.mark.slow
 def test_ingolstadt_every_polygon_triangulates_to_its_area_with_holes(ingolstadt):
     """Area in the polygon's best-fit plane: exterior minus holes (shoelace) == sum of the triangles (1e-6)."""
     n = degenerate = invalid = 0
@@ -153,6 +155,7 @@ def test_fzk_haus_lod_fallback(citymodels):
 
 
 # ------------------------------------------------------------------------------------------- TUM campus vs Route 3
+@pytest.mark.slow
 def test_tum_munich_gk4_transformed_lies_on_route3_obj(citymodels, route3):
     """Wall corners of TUM_Munich.gml (GK4 + DHHN92) in EPSG:25832 against the vertices of Route 3's UTM mesh."""
     from scipy.spatial import cKDTree

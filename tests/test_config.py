@@ -62,6 +62,7 @@ def _cli(*args, cwd=None):
                           timeout=120)
 
 
+@pytest.mark.slow
 def test_cli_config_dump_and_one_line_errors(tmp_path):
     r = _cli("config", "dump")
     assert r.returncode == 0 and "[run]" in r.stdout and "method = " in r.stdout
@@ -75,6 +76,7 @@ def test_cli_config_dump_and_one_line_errors(tmp_path):
     assert r.returncode == 2 and "Traceback" not in r.stderr and "missing" in r.stderr
 
 
+@pytest.mark.slow
 def test_help_explains_every_command_with_an_example():
     r = _cli("--help")
     assert r.returncode == 0

@@ -47,6 +47,7 @@ def _hmed(res, name):
     return float(np.median(res[name]["h"]))
 
 
+@pytest.mark.slow
 def test_order_batch_isam2_ekf_gnss(lod2):
     _, res = lod2
     b, i, e, g = (_hmed(res, n) for n in ("batch", "isam2", "ekf", "gnss"))
@@ -58,12 +59,14 @@ def test_order_batch_isam2_ekf_gnss(lod2):
     assert g > 3.0  # the urban GNSS is really bad
 
 
+@pytest.mark.slow
 def test_accuracy_lod3_beats_lod2(lod2, lod3):
     b2, b3 = _hmed(lod2[1], "batch"), _hmed(lod3[1], "batch")
     assert b2 < 0.4 and b3 < 0.2 and b3 < b2, (b2, b3)
     assert _hmed(lod3[1], "ekf") < _hmed(lod2[1], "ekf")
 
 
+@pytest.mark.slow
 def test_batch_nees_is_honest(lod2, lod3):
     for _, res in (lod2, lod3):
         n6, n3 = res["batch"]["nees6"].mean(), res["batch"]["nees3"].mean()
@@ -71,6 +74,7 @@ def test_batch_nees_is_honest(lod2, lod3):
         assert 0.5 * 3 <= n3 <= 2 * 3, n3
 
 
+@pytest.mark.slow
 def test_robust_graph_survives_outliers(lod2):
     clean = _hmed(lod2[1], "batch")
     dirty = simulate_drive(frames=FRAMES, seed=0, lod=2, gnss_outliers=0.1, fix_outliers=0.1)
@@ -84,6 +88,7 @@ def test_robust_graph_survives_outliers(lod2):
 
 
 @pytest.mark.parametrize("axis", [(0.0, 0.0, 1.0), (0.0, 1.0, 0.0)], ids=["yaw", "pitch"])
+@pytest.mark.slow
 def test_mount_self_calibration(axis):
     from fusionloc.fusion import calibrate_mount
 
@@ -251,6 +256,7 @@ def test_isam2_lagged_estimate_sees_the_lag_and_no_further():
     assert np.median(errors(a, d.reference)["h"]) < np.median(errors(causal, d.reference)["h"])
 
 
+@pytest.mark.slow
 def test_gnss_bias_state_carries_over_a_stretch_without_map_fixes():
     """Map fixes in the first half only: with GNSS bias states the graph learns the multipath bias while
     the fixes last and keeps correcting the GNSS after them (three seeds, mean of the medians over the
@@ -317,6 +323,7 @@ def _constant_multipath(d, bias=(4.0, -3.0, -6.0), seed=0):
 
 
 @pytest.mark.parametrize("seed", [0, 1])
+@pytest.mark.slow
 def test_batch_is_not_outvoted_by_a_multipath_bias(seed):
     """Weak map fixes (LoD1, every 4th frame) and GNSS 5 m off horizontally for the whole drive: the batch
     with GNSS bias states (the default, iSAM2's model) stays with the fixes; taking the GNSS as white
@@ -350,6 +357,7 @@ def test_gnss_floor_is_white_noise():
     np.testing.assert_allclose(np.diag(urban.R) - urban.bias_sigma() ** 2, 0.2 * 9.0)
 
 
+@pytest.mark.slow
 def test_good_gnss_holds_the_batch_against_biased_fixes():
     """GNSS as good as it says (5 cm, floored to 1 m) and map fixes 3 m ahead along the track with a
     decimetre covariance (Route 3's fixes), one frame in four: the floored GNSS is white, so its 150 fixes

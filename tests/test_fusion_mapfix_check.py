@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from scipy.stats import chi2
 
 from fusionloc.fusion import FusionConfig
@@ -81,6 +82,7 @@ def test_robust_update_takes_a_far_fix_with_less_weight():
     assert plain > 6.0 and robust < 0.5 * plain, (plain, robust)
 
 
+@pytest.mark.slow
 def test_variance_components_make_understated_map_fix_covariances_honest():
     """Map fixes whose covariance claims 5x too small a sigma: the batch re-solve with the estimated
     noise scale brings its NEES within 2x the dof; without it the NEES is several times the dof."""

@@ -24,6 +24,7 @@ def _run(args):
     return CliRunner().invoke(app, args, catch_exceptions=False)
 
 
+@pytest.mark.slow
 def test_compare_lod_json(box_drive, tmp_path):
     out = tmp_path / "cmp.json"
     r = _run(["compare-lod", str(box_drive), "--methods", "sobel,mask_canny", "--json", str(out),

@@ -166,6 +166,7 @@ def test_covariance_consistency_over_frames(scene):
     assert 0.3 < np.mean(nees) < 40.0, nees
 
 
+@pytest.mark.slow
 def test_small_drive_through_the_frontend(small_drive):
     """On the simulator's canyon drive (photo-like images with cars, trees, balconies; 320x256), through
     ``localize_frame``: from priors 1 m / 1 deg off the LoD3 fixes stay near the truth (a regression bound:

@@ -35,6 +35,7 @@ def full_run(small_drive, tmp_path_factory):
     return run_pipeline(cfg, progress=False)
 
 
+@pytest.mark.slow
 def test_run_folder_holds_everything(full_run, small_drive):
     d = full_run.run_dir
     for name in ("config.toml", "metrics.json", "gnss.csv", "reference.tum", "report.html", "run.rrd", "DONE"):
@@ -67,6 +68,7 @@ def canyon_run(tmp_path_factory):
     return run_pipeline(cfg, progress=False)
 
 
+@pytest.mark.slow
 def test_map_fixes_beat_gnss(canyon_run):
     """The point of the tool: fusing map fixes must beat GNSS alone in a street canyon, with either LoD."""
     m = canyon_run.metrics
@@ -75,6 +77,7 @@ def test_map_fixes_beat_gnss(canyon_run):
         assert m[lod]["batch"]["availability"] > 0.5, lod
 
 
+@pytest.mark.slow
 def test_killed_run_resumes_to_the_same_metrics(full_run, small_drive, tmp_path):
     out = tmp_path / "logs"
     cfg_path = _config(tmp_path, small_drive, out)

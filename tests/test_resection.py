@@ -62,6 +62,7 @@ def test_noise_and_outliers_keep_true_inliers():
     assert false_inl <= 2
 
 
+@pytest.mark.slow
 def test_covariance_is_consistent_nees():
     """1000 trials, 1 px noise, 30 % outliers, full pipeline: mean NEES of the 6-DoF pose error within the
     95 % band of the mean of 1000 chi2(6) draws, and the share below chi2_0.95(6) within its binomial band."""
@@ -178,6 +179,7 @@ def test_seeded_ransac_is_reproducible():
     assert np.array_equal(a.inliers, b.inliers)
 
 
+@pytest.mark.slow
 def test_underestimated_sigma_is_rescaled():
     """Real noise 2.5 px, sigma_px = 1: the global test rejects, the covariance is scaled by sigma0^2 and
     Pope's test (a-posteriori sigma) replaces Baarda's, so inliers are kept and the NEES stays consistent."""

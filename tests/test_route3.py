@@ -112,6 +112,7 @@ def test_render_at_the_first_position_sees_buildings_on_both_sides(drive, vc, tm
     mpimg.imsave(tmp_path / "route3_first.png", normal_image(r))
 
 
+@pytest.mark.slow
 def test_mount_convention_matches_the_building_masks(drive, vc):
     """The x-back reading of the mount angles overlaps the segmentation best (measured: see route3.py)."""
     cam = camera_model().scaled(SCALE)
@@ -152,6 +153,7 @@ def test_gnss_rows_are_the_trajectory_at_the_file_name_times(route3):
     assert int(t[0] // 86400) == 3 and 10 * 3600 < t[0] % 86400 < 11 * 3600
 
 
+@pytest.mark.slow
 def test_street_vanishing_point_sits_where_the_mount_puts_it(drive):
     """The street's vanishing point (image lines only: no model, no matcher) is where the adapter's mount puts
     the driving direction; the mount angles alone put it ~44 px (1.05 deg) too high (measured on 16 frames)."""

@@ -15,6 +15,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+pytestmark = pytest.mark.slow  # every test shares the module fixture that matches the frames
+
 FRAMES = [0, 3, 6, 11, 14]  # spread over the drive (frames 4, 8, 9 are the matcher's hardest)
 SCALE = 0.25
 

@@ -138,6 +138,7 @@ def test_presets_differ_as_documented():
     assert set(roofs) == {"flat", "gabled", "hipped"}
 
 
+@pytest.mark.slow
 def test_same_seed_identical_files_different_seed_different_city(tmp_path):
     kw = dict(frames=3, width=96, height=80)
     a = simulate_drive(tmp_path / "a", seed=4, **kw)
@@ -324,6 +325,7 @@ def test_distorted_camera_images_match_the_model(tmp_path):
     assert (mask & r.hit).sum() / (mask | r.hit).sum() > 0.8
 
 
+@pytest.mark.slow
 def test_simulate_command_writes_a_drive_and_rejects_unknown_presets(tmp_path):
     import subprocess
     import sys

@@ -111,6 +111,7 @@ def _images(html_text: str) -> list[np.ndarray]:
     return out
 
 
+@pytest.mark.slow
 def test_report_is_self_contained_with_non_blank_figures_and_the_tables(tmp_path):
     from fusionloc.viz.report import write_report
 
@@ -167,6 +168,7 @@ if __name__ == "__main__":  # a sample report and its PNGs to look at: python te
     print(d)
 
 
+@pytest.mark.slow
 def test_report_and_evaluate_commands(tmp_path):
     import typer
     from typer.testing import CliRunner
