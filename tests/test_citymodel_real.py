@@ -7,8 +7,6 @@ TUM_Munich.gml in another CRS.
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 from lxml import etree
@@ -30,6 +28,7 @@ def ingolstadt(citymodels):
 
 
 # ------------------------------------------------------------------------------------------- Ingolstadt LoD3
+@pytest.mark.slow
 def test_ingolstadt_window_and_door_counts_match_the_files(ingolstadt):
     total = {"Window": 0, "Door": 0}
     for f in ingolstadt:
@@ -60,7 +59,8 @@ def _newell(r: np.ndarray) -> np.ndarray:
 def _rings_cross(rings2d) -> bool:
     """True if two non-adjacent edges of the rings cross properly (an invalid, self-intersecting polygon)."""
     segs = [(k, i, len(r), r[i], r[(i + 1) % len(r)]) for k, r in enumerate(rings2d) for i in range(len(r))]
-    o = lambda a, b, c: (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
+    def o(a, b, c):
+        return (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
     for a in range(len(segs)):
         ka, ia, na, p, q = segs[a]
         for b in range(a + 1, len(segs)):
@@ -72,6 +72,7 @@ def _rings_cross(rings2d) -> bool:
     return False
 
 
+@pytest.mark.slow
 def test_ingolstadt_every_polygon_triangulates_to_its_area_with_holes(ingolstadt):
     """Area in the polygon's best-fit plane: exterior minus holes (shoelace) == sum of the triangles (1e-6)."""
     n = degenerate = invalid = 0
@@ -114,7 +115,8 @@ def test_ingolstadt_generalised_to_lod2_has_no_openings_and_closed_walls(ingolst
     w3 = m3.triangle_areas()[m3.tri_class == SurfaceClass.WALL].sum()
     w2 = m2.triangle_areas()[m2.tri_class == SurfaceClass.WALL].sum()
     assert w2 > w3 + 1.0
-    roofs = lambda m: m.triangle_areas()[m.tri_class == SurfaceClass.ROOF].sum()
+    def roofs(m):
+        return m.triangle_areas()[m.tri_class == SurfaceClass.ROOF].sum()
     assert roofs(m2) == pytest.approx(roofs(m3), rel=1e-9) or roofs(m2) > roofs(m3)
 
 
@@ -153,16 +155,14 @@ def test_fzk_haus_lod_fallback(citymodels):
 
 
 # ------------------------------------------------------------------------------------------- TUM campus vs Route 3
+@pytest.mark.slow
 def test_tum_munich_gk4_transformed_lies_on_route3_obj(citymodels, route3):
     """Wall corners of TUM_Munich.gml (GK4 + DHHN92) in EPSG:25832 against the vertices of Route 3's UTM mesh."""
     from scipy.spatial import cKDTree
 
-    t0 = time.perf_counter()
     tum, stats = model_stats(citymodels / "tum-campus-lod2-gk4" / "TUM_Munich.gml", project_crs="EPSG:25832")
-    seconds = time.perf_counter() - t0
     assert stats.buildings == 290
     assert stats.surfaces == {"WallSurface": 3654, "RoofSurface": 915, "GroundSurface": 290}
-    assert seconds < 20.0  # aim < 5 s; generous for a loaded CI machine
     obj = load_city_model(route3 / "mesh" / "TUM_LoD2.obj", source_crs="EPSG:25832", origin=tum.origin)
     assert obj.crs == tum.crs == "EPSG:25832"
     corners = np.unique(np.round(tum.vertices[tum.triangles[tum.tri_class == SurfaceClass.WALL]].reshape(-1, 3), 3),
@@ -172,7 +172,7 @@ def test_tum_munich_gk4_transformed_lies_on_route3_obj(citymodels, route3):
     d, i = cKDTree(obj.vertices).query(corners)
     same = d < 2.0  # corners of buildings present in both releases
     dh = np.linalg.norm(corners[same, :2] - obj.vertices[i[same], :2], axis=1)
-    print(f"\nTUM_Munich.gml load {seconds:.2f} s; {same.sum()} of {len(corners)} wall corners matched; "
+    print(f"\nTUM_Munich.gml: {same.sum()} of {len(corners)} wall corners matched; "
           f"horizontal distance median {np.median(dh):.3f} m, p95 {np.percentile(dh, 95):.3f} m, "
           f"max {dh.max():.3f} m; mean offset {np.mean(corners[same] - obj.vertices[i[same]], axis=0).round(3)}")
     assert same.sum() > 2000

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from _scene import camera, perturb, photo, street, with_road
+from _scene import car_pose as true_pose
 from pydantic import ValidationError
-from test_model_edges_scene import camera, perturb, photo, street, true_pose, with_road
 
 from fusionloc.geometry import inv_T, pose_error, se3_exp, se3_log
 from fusionloc.matching.model_edges import (
@@ -171,6 +172,7 @@ def test_covariance_consistency_over_frames(scene):
     assert 0.3 < np.mean(nees) < 40.0, nees
 
 
+@pytest.mark.slow
 def test_small_drive_through_the_frontend(small_drive):
     """On the simulator's canyon drive (photo-like images with cars, trees, balconies; 320x256), through
     ``localize_frame``: from priors 1 m / 1 deg off the LoD3 fixes stay near the truth (a regression bound:
