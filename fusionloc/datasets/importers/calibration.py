@@ -79,20 +79,18 @@ def _read_opencv_yaml(path: Path) -> CameraModel:
         text = "%YAML:1.0\n" + text  # ROS camera_info YAML has no directive; OpenCV's reader wants one
     try:
         fs = cv2.FileStorage(text, cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_MEMORY)
-    except cv2.error as e:
-        raise InputError(path, f"cannot parse YAML ({str(e).strip().splitlines()[-1]})") from None
+    except (cv2.error, SystemError) as e:  # OpenCV's parser error surfaces as SystemError in its bindings
+        raise InputError(path, f"cannot parse YAML ({str(e).strip().splitlines()[-1][:120]})") from None
     d: dict = {}
     root = fs.root()
     for key in root.keys():
         node = root.getNode(key)
         if node.isMap():
-            m = node.mat()
-            if m is None and not node.getNode("data").empty():
-                m = node.getNode("data").mat()
-                if m is None:
-                    seq = node.getNode("data")
-                    m = np.array([seq.at(i).real() for i in range(seq.size())])
-            d[key] = m
+            if not node.getNode("dt").empty():  # !!opencv-matrix
+                d[key] = node.mat()
+            elif node.getNode("data").isSeq():  # ROS camera_info: {rows, cols, data: [...]}
+                seq = node.getNode("data")
+                d[key] = np.array([seq.at(i).real() for i in range(seq.size())])
         elif node.isSeq():
             d[key] = [node.at(i).real() for i in range(node.size())]
         elif node.isReal() or node.isInt():
