@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
@@ -32,54 +31,11 @@ def write_cube_model(path: Path, lo=BUILDING_LO, size: float = 10.0) -> Path:
     return path
 
 
-def _rat(x: float, den: int = 1_000_000):
-    from PIL import TiffImagePlugin
+def write_photo(path: Path, rgb: np.ndarray, **kw) -> Path:
+    """A JPEG with the EXIF a phone writes (see fusionloc.datasets.importers.geotag)."""
+    from fusionloc.datasets.importers.geotag import write_geotagged_jpeg
 
-    return TiffImagePlugin.IFDRational(Fraction(round(x * den), den))
-
-
-def _dms(deg: float):
-    d = int(abs(deg))
-    m = int((abs(deg) - d) * 60)
-    s = (abs(deg) - d - m / 60) * 3600
-    return (_rat(d, 1), _rat(m, 1), _rat(s, 100_000))
-
-
-def write_photo(path: Path, rgb: np.ndarray, *, lat=None, lon=None, alt=None, when="2024:05:01 14:00:00",
-                subsec=None, offset="+02:00", orientation=1, f35=26, focal_mm=None, plane_px_per_mm=None,
-                h_error=None) -> Path:
-    """A JPEG with the EXIF a phone writes (GPS IFD, DateTimeOriginal, SubSec, Offset, Orientation, focal)."""
-    from PIL import ExifTags, Image
-
-    exif = Image.Exif()
-    exif[ExifTags.Base.Orientation] = orientation
-    e = exif.get_ifd(ExifTags.IFD.Exif)
-    if when:
-        e[ExifTags.Base.DateTimeOriginal] = when
-    if subsec:
-        e[ExifTags.Base.SubsecTimeOriginal] = subsec
-    if offset:
-        e[ExifTags.Base.OffsetTimeOriginal] = offset
-    if f35:
-        e[ExifTags.Base.FocalLengthIn35mmFilm] = int(f35)
-    if focal_mm:
-        e[ExifTags.Base.FocalLength] = _rat(focal_mm, 1000)
-    if plane_px_per_mm:
-        e[ExifTags.Base.FocalPlaneXResolution] = _rat(plane_px_per_mm, 1000)
-        e[ExifTags.Base.FocalPlaneResolutionUnit] = 4  # millimetres
-    if lat is not None:
-        g = exif.get_ifd(ExifTags.IFD.GPSInfo)
-        g[ExifTags.GPS.GPSLatitudeRef] = "N" if lat >= 0 else "S"
-        g[ExifTags.GPS.GPSLatitude] = _dms(lat)
-        g[ExifTags.GPS.GPSLongitudeRef] = "E" if lon >= 0 else "W"
-        g[ExifTags.GPS.GPSLongitude] = _dms(lon)
-        if alt is not None:
-            g[ExifTags.GPS.GPSAltitudeRef] = b"\x00" if alt >= 0 else b"\x01"
-            g[ExifTags.GPS.GPSAltitude] = _rat(abs(alt), 1000)
-        if h_error is not None:
-            g[ExifTags.GPS.GPSHPositioningError] = _rat(h_error, 100)
-    Image.fromarray(rgb).save(path, exif=exif, quality=95)
-    return path
+    return write_geotagged_jpeg(path, rgb, **kw)
 
 
 def noise_image(w=600, h=400, seed=0):

@@ -150,38 +150,26 @@ def test_bad_photo_folders_end_in_one_line(tmp_path, capsys, monkeypatch):
         import_photos(far[0].parent, model, tmp_path / "d")
 
 
-def _photos_from_drive(drive_dir: Path, out: Path, n: int) -> Path:
-    """The first ``n`` frames of a simulated drive as phone photos: JPEG, EXIF GPS at the camera's true position,
-    DateTimeOriginal at the frame's time, the 35 mm equivalent focal length."""
-    from PIL import Image
-
-    from fusionloc.datasets.tum import read_tum
-
-    drive = load_drive(drive_dir)
-    cams = read_tum(drive_dir / drive.meta["camera_reference"], name="camera")
-    out.mkdir(parents=True, exist_ok=True)
-    c = drive.camera
-    f35 = c.fx * np.hypot(36, 24) / np.hypot(c.width, c.height)
-    for fr in drive.frames[:n]:
-        k = int(np.argmin(np.abs(cams.t - fr.t)))
-        x, y, z = cams.positions[k] + drive.origin
-        lon, lat = TO_LATLON.transform(x, y)
-        sec = 10.0 + fr.t
-        write_photo(out / f"IMG_{fr.index:04d}.jpg", np.asarray(Image.open(fr.image).convert("RGB")), lat=lat,
-                    lon=lon, alt=z, when=f"2024:05:01 14:00:{int(sec):02d}", subsec=f"{round(sec % 1 * 1000):03d}",
-                    f35=round(f35), h_error=1.0)
-    return out
-
-
 @pytest.mark.slow
 def test_an_imported_photo_drive_runs(small_drive, tmp_path, monkeypatch, capsys):
     from fusionloc import cli
+    from fusionloc.datasets.importers.geotag import drive_as_photos
 
-    photos = _photos_from_drive(small_drive, tmp_path / "photos", 4)
+    photos = tmp_path / "photos"
+    drive_as_photos(small_drive, photos, frames=4)
     res = import_photos(photos, small_drive / "models" / "lod2.gml", tmp_path / "walk")
     assert res.frames == 4
     drive = load_drive(tmp_path / "walk")
     assert (drive.camera.width, drive.camera.height) == (320, 256) and drive.meta["platform"] == "handheld"
+    # the photos' GNSS is the simulated camera's true position: imported back to the centimetre, on the same clock
+    from fusionloc.datasets.tum import read_tum
+
+    sim = load_drive(small_drive)
+    cams = read_tum(small_drive / sim.meta["camera_reference"], name="camera")
+    truth = np.array([cams.positions[np.argmin(np.abs(cams.t - f.t))] for f in sim.frames[:4]]) + sim.origin
+    got = np.array([g.position for g in drive.gnss]) + drive.origin
+    assert np.abs(got - truth).max() < 0.01
+    assert np.allclose([f.t for f in drive.frames], [f.t - sim.frames[0].t for f in sim.frames[:4]], atol=1e-3)
     monkeypatch.setattr(sys, "argv", ["fusionloc", "run", str(tmp_path / "walk"), "--out", str(tmp_path / "runs"),
                                       "--no-progress", "--lod", "2"])
     try:
