@@ -73,10 +73,12 @@ def write_geotagged_jpeg(path: str | Path, rgb: np.ndarray, *, lat: float | None
 
 
 def drive_as_photos(drive_dir: str | Path, out: str | Path, *, frames: int | None = None,
-                    start: str = "2024-05-01T12:00:10+00:00", h_error: float = 1.0) -> list[Path]:
+                    start: str = "2024-05-01T12:00:10+00:00", h_error: float = 1.0, noise_m: float = 0.0,
+                    seed: int = 0) -> list[Path]:
     """The drive's first ``frames`` frames as geotagged JPEGs in ``out``: EXIF GPS at the camera's reference
-    position (camera_reference.tum, else the body reference), time = ``start`` + the frame's time, the 35 mm
-    equivalent of the drive's focal length (EXIF stores it as a whole number)."""
+    position (camera_reference.tum, else the body reference) plus white noise of ``noise_m`` per horizontal axis
+    (seeded), time = ``start`` + the frame's time, the 35 mm equivalent of the drive's focal length (EXIF stores
+    it as a whole number); ``h_error`` is written as GPSHPositioningError."""
     from PIL import Image
 
     from fusionloc.datasets.drive import load_drive
@@ -100,10 +102,10 @@ def drive_as_photos(drive_dir: str | Path, out: str | Path, *, frames: int | Non
     t0 = dt.datetime.fromisoformat(start)
     c = drive.camera
     f35 = c.fx * np.hypot(36.0, 24.0) / np.hypot(c.width, c.height)
-    written = []
+    written, rng = [], np.random.default_rng(seed)
     for fr in drive.frames[:frames]:
         k = int(np.argmin(np.abs(t_ref - fr.t)))
-        x, y, z = p_ref[k] + drive.origin
+        x, y, z = p_ref[k] + drive.origin + np.r_[rng.normal(0.0, noise_m, 2), 0.0]
         lon, lat = to_ll.transform(x, y)
         local = (t0 + dt.timedelta(seconds=fr.t)).astimezone(dt.timezone(dt.timedelta(hours=2)))
         with Image.open(fr.image) as im:
