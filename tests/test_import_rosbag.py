@@ -42,7 +42,8 @@ def _rgb(k: int) -> np.ndarray:
 
 
 def write_bag(path: Path, *, ros1: bool, compressed: bool = False, frames: int = 3, gnss: bool = True,
-              info: bool = True, distortion=("plumb_bob", [0.01, 0.0, 0.0, 0.0, 0.0]), covariance_type: int = 2):
+              info: bool = True, distortion=("plumb_bob", [0.01, 0.0, 0.0, 0.0, 0.0]), covariance_type: int = 2,
+              second_camera: bool = False):
     """A bag with /cam/image (Image rgb8 or CompressedImage JPEG), /gps/fix (NavSatFix at 2 Hz over POINTS'
     first two) and /cam/info (CameraInfo once)."""
     from rosbags.rosbag1 import Writer as Writer1
@@ -55,6 +56,7 @@ def write_bag(path: Path, *, ros1: bool, compressed: bool = False, frames: int =
     with writer:
         img_type = "sensor_msgs/msg/CompressedImage" if compressed else "sensor_msgs/msg/Image"
         c_img = writer.add_connection("/cam/image", img_type, typestore=ts)
+        c_img2 = writer.add_connection("/cam2/image", img_type, typestore=ts) if second_camera else None
         c_gps = writer.add_connection("/gps/fix", "sensor_msgs/msg/NavSatFix", typestore=ts) if gnss else None
         c_inf = writer.add_connection("/cam/info", "sensor_msgs/msg/CameraInfo", typestore=ts) if info else None
         msgs = []
@@ -75,6 +77,8 @@ def write_bag(path: Path, *, ros1: bool, compressed: bool = False, frames: int =
                 msg = m[img_type](header=_header(ts, ns, ros1), height=H, width=W, encoding="rgb8",
                                   is_bigendian=0, step=W * 3, data=_rgb(k).ravel())
             msgs.append((c_img, ns, msg))
+            if c_img2 is not None:
+                msgs.append((c_img2, ns + 1, msg))
         if gnss:
             status = m["sensor_msgs/msg/NavSatStatus"](status=0, service=1)
             for j in range(2 * frames):
@@ -148,3 +152,13 @@ def test_unknown_covariance_gets_the_default_sigma(tmp_path):
     drive = load_drive(tmp_path / "d")
     assert np.allclose(drive.gnss[0].sigma, [DEFAULT_SIGMA_H_M, DEFAULT_SIGMA_H_M, DEFAULT_SIGMA_V_M])
     assert "6 GNSS covariance unknown" in res.warnings
+
+
+def test_two_cameras_need_a_topic_and_every_thins_the_frames(tmp_path):
+    bag = write_bag(tmp_path / "two.bag", ros1=True, second_camera=True, frames=5)
+    with pytest.raises(InputError, match=r"2 image topics \(/cam/image, /cam2/image\): choose one with --image-topic"):
+        import_rosbag(bag, tmp_path / "d")
+    res = import_rosbag(bag, tmp_path / "d", image_topic="/cam2/image", every=2)
+    drive = load_drive(tmp_path / "d")
+    assert res.frames == 3 and np.allclose([f.t for f in drive.frames], [0.0, 1.0, 2.0], atol=1e-6)
+
