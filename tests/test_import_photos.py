@@ -124,9 +124,11 @@ def test_photos_without_gps_are_counted_and_skipped(tmp_path, caplog):
     cut = write_photo(tmp_path / "p" / "truncated.jpg", noise_image(), lat=lat, lon=lon, alt=521.5,
                       when="2024:05:01 14:01:00")
     cut.write_bytes(cut.read_bytes()[: cut.stat().st_size // 2])  # EXIF intact, pixels cut off
+    write_photo(tmp_path / "p" / "portrait.jpg", noise_image(), lat=lat, lon=lon, alt=521.5, orientation=6,
+                when="2024:05:01 14:02:00")  # another camera: the drive holds one
     res = import_photos(tmp_path / "p", model, tmp_path / "d")
-    assert res.frames == 2 and res.skipped == 3 and len(load_drive(tmp_path / "d").gnss) == 2
-    assert "1 no GPS" in res.warnings and "2 unreadable" in res.warnings
+    assert res.frames == 2 and res.skipped == 4 and len(load_drive(tmp_path / "d").gnss) == 2
+    assert "1 no GPS" in res.warnings and "2 unreadable" in res.warnings and "1 other camera" in res.warnings
     assert any("nogps.jpg: no EXIF GPSLatitude" in r.message for r in caplog.records)
 
 
