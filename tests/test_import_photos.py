@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 
@@ -147,6 +148,10 @@ def test_bad_photo_folders_end_in_one_line(tmp_path, capsys, monkeypatch):
     lines = [ln for ln in err.splitlines() if ln.startswith("fusionloc: error")]
     assert len(lines) == 1 and str(tmp_path / "p") in lines[0] and "no usable photo" in lines[0]
     assert "1 no GPS" in lines[0]
+    _photos_at(tmp_path / "ok", POINTS)
+    (tmp_path / "ref.tum").write_text("0.0 691000 5335000 521 0 0 0 1\n1.0 691001 5335000 521 0 0 0 1\n")
+    with pytest.raises(InputError, match="ref.tum: the reference's times .* must be UTC seconds"):
+        import_photos(tmp_path / "ok", model, tmp_path / "d", reference=tmp_path / "ref.tum")
     far = _photos_at(tmp_path / "far", [[700000.0, 5335000.0, 520.0]])
     with pytest.raises(InputError, match="km outside the city model"):
         import_photos(far[0].parent, model, tmp_path / "d")
@@ -158,8 +163,9 @@ def test_an_imported_photo_drive_runs(small_drive, tmp_path, monkeypatch, capsys
     from fusionloc.datasets.importers.geotag import drive_as_photos
 
     photos = tmp_path / "photos"
-    drive_as_photos(small_drive, photos, frames=4)
-    res = import_photos(photos, small_drive / "models" / "lod2.gml", tmp_path / "walk")
+    drive_as_photos(small_drive, photos, frames=4, reference_tum=tmp_path / "truth.tum")
+    res = import_photos(photos, small_drive / "models" / "lod2.gml", tmp_path / "walk",
+                        reference=tmp_path / "truth.tum")
     assert res.frames == 4
     drive = load_drive(tmp_path / "walk")
     assert (drive.camera.width, drive.camera.height) == (320, 256) and drive.meta["platform"] == "handheld"
@@ -172,6 +178,10 @@ def test_an_imported_photo_drive_runs(small_drive, tmp_path, monkeypatch, capsys
     got = np.array([g.position for g in drive.gnss]) + drive.origin
     assert np.abs(got - truth).max() < 0.01
     assert np.allclose([f.t for f in drive.frames], [f.t - sim.frames[0].t for f in sim.frames[:4]], atol=1e-3)
+    # the reference: camera poses given in UTC and absolute CRS coordinates -> body poses on the drive's clock
+    ref_cam = drive.reference.poses @ drive.T_body_cam
+    assert np.abs(ref_cam[:, :3, 3] + drive.origin - truth).max() < 1e-6
+    assert np.allclose(drive.reference.t, [f.t for f in drive.frames], atol=1e-6)
     monkeypatch.setattr(sys, "argv", ["fusionloc", "run", str(tmp_path / "walk"), "--out", str(tmp_path / "runs"),
                                       "--no-progress", "--lod", "2"])
     try:
@@ -180,3 +190,4 @@ def test_an_imported_photo_drive_runs(small_drive, tmp_path, monkeypatch, capsys
         assert ex.code in (0, None), capsys.readouterr().err
     metrics = list((tmp_path / "runs").glob("*/metrics.json"))
     assert metrics and (metrics[0].parent / "report.html").is_file()
+    assert json.loads(metrics[0].read_text())["lod2"]  # with a reference the run scores its estimators

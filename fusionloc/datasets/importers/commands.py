@@ -28,6 +28,8 @@ def register(app: typer.Typer) -> None:
         height: str = typer.Option("auto", "--height", help="GNSS height: exif, ground (model ground + 1.5 m) or "
                                                             "auto (EXIF unless missing or >10 m off the ground)."),
         force: bool = typer.Option(False, "--force", help="Overwrite a drive folder already at --out."),
+        reference: Path = typer.Option(None, "--reference", help="TUM file of true camera poses T_world_cam in the "
+                                                                 "model's CRS, timed in UTC seconds (for evaluation)."),
     ):
         """A drive folder from geotagged photos: each photo a frame with its own GNSS fix, handheld platform.
 
@@ -36,7 +38,7 @@ def register(app: typer.Typer) -> None:
         from fusionloc.datasets.importers.photos import import_photos
 
         res = import_photos(src, model, out, calibration=calibration, max_side=max_side or None, height=height,
-                            force=force)
+                            force=force, reference=reference)
         typer.echo(res.text())
 
     @imp.command()

@@ -74,11 +74,12 @@ def write_geotagged_jpeg(path: str | Path, rgb: np.ndarray, *, lat: float | None
 
 def drive_as_photos(drive_dir: str | Path, out: str | Path, *, frames: int | None = None,
                     start: str = "2024-05-01T12:00:10+00:00", h_error: float = 1.0, noise_m: float = 0.0,
-                    seed: int = 0) -> list[Path]:
+                    seed: int = 0, reference_tum: str | Path | None = None) -> list[Path]:
     """The drive's first ``frames`` frames as geotagged JPEGs in ``out``: EXIF GPS at the camera's reference
     position (camera_reference.tum, else the body reference) plus white noise of ``noise_m`` per horizontal axis
     (seeded), time = ``start`` + the frame's time, the 35 mm equivalent of the drive's focal length (EXIF stores
-    it as a whole number); ``h_error`` is written as GPSHPositioningError."""
+    it as a whole number); ``h_error`` is written as GPSHPositioningError.  ``reference_tum``: also write the true
+    camera poses T_world_cam there, in absolute CRS coordinates and UTC seconds (``import photos --reference``)."""
     from PIL import Image
 
     from fusionloc.datasets.drive import load_drive
@@ -89,11 +90,10 @@ def drive_as_photos(drive_dir: str | Path, out: str | Path, *, frames: int | Non
     drive = load_drive(drive_dir)
     cam_ref = drive.meta.get("camera_reference")
     if cam_ref:
-        positions = read_tum(Path(drive_dir) / cam_ref, name="camera")
-        t_ref, p_ref = positions.t, positions.positions
+        cams = read_tum(Path(drive_dir) / cam_ref, name="camera")
+        t_ref, T_ref = cams.t, cams.poses
     elif drive.reference is not None:
-        t_ref = drive.reference.t
-        p_ref = np.array([(T @ drive.T_body_cam)[:3, 3] for T in drive.reference.poses])
+        t_ref, T_ref = drive.reference.t, drive.reference.poses @ drive.T_body_cam
     else:
         raise InputError(drive_dir, "the drive has no reference to place the photos at")
     if drive.crs is None:
@@ -102,10 +102,13 @@ def drive_as_photos(drive_dir: str | Path, out: str | Path, *, frames: int | Non
     t0 = dt.datetime.fromisoformat(start)
     c = drive.camera
     f35 = c.fx * np.hypot(36.0, 24.0) / np.hypot(c.width, c.height)
-    written, rng = [], np.random.default_rng(seed)
+    written, rng, truth = [], np.random.default_rng(seed), []
     for fr in drive.frames[:frames]:
         k = int(np.argmin(np.abs(t_ref - fr.t)))
-        x, y, z = p_ref[k] + drive.origin + np.r_[rng.normal(0.0, noise_m, 2), 0.0]
+        T_abs = T_ref[k].copy()
+        T_abs[:3, 3] += drive.origin
+        truth.append((t0.timestamp() + fr.t, T_abs))
+        x, y, z = T_abs[:3, 3] + np.r_[rng.normal(0.0, noise_m, 2), 0.0]
         lon, lat = to_ll.transform(x, y)
         local = (t0 + dt.timedelta(seconds=fr.t)).astimezone(dt.timezone(dt.timedelta(hours=2)))
         with Image.open(fr.image) as im:
@@ -114,4 +117,9 @@ def drive_as_photos(drive_dir: str | Path, out: str | Path, *, frames: int | Non
             Path(out) / f"IMG_{fr.index:04d}.jpg", rgb, lat=lat, lon=lon, alt=z,
             when=local.strftime("%Y:%m:%d %H:%M:%S"), subsec=f"{local.microsecond // 1000:03d}", offset="+02:00",
             f35=f35, h_error=h_error))
+    if reference_tum is not None:
+        from fusionloc.datasets.tum import write_tum
+        from fusionloc.types import Trajectory
+
+        write_tum(reference_tum, Trajectory(np.array([t for t, _ in truth]), np.array([T for _, T in truth])))
     return written

@@ -98,15 +98,38 @@ def _displayed_camera(calib: CameraModel | None, e: PhotoExif) -> tuple[CameraMo
     return None if got is None else (oriented_camera(got[0], e.orientation), got[1])
 
 
+def _reference(path: Path, t0: float, origin: np.ndarray, frame_times: list[float]):
+    """The drive's reference body poses from a TUM file of camera poses in absolute model-CRS coordinates."""
+    from fusionloc.datasets.tum import read_tum
+    from fusionloc.geometry import inv_T
+    from fusionloc.types import Trajectory
+
+    cams = read_tum(path, name="reference")
+    if len(cams) == 0:
+        raise InputError(path, "the reference holds no pose")
+    t = cams.t - t0
+    if t.max() < min(frame_times) - 1.0 or t.min() > max(frame_times) + 1.0:
+        raise InputError(path, f"the reference's times ({cams.t.min():.3f}..{cams.t.max():.3f}) do not overlap the "
+                               f"photos' (UTC seconds from {t0:.3f}); they must be UTC seconds like the EXIF times")
+    poses = cams.poses.copy()
+    poses[:, :3, 3] -= origin
+    poses = poses @ inv_T(T_BODY_CAM_VIEW)
+    order = np.argsort(t)
+    return Trajectory(t[order], poses[order], name="reference")
+
+
 def _camera_key(c: CameraModel) -> tuple:
     return (c.width, c.height, round(c.fx, 1), round(c.fy, 1), round(c.cx, 1), round(c.cy, 1))
 
 
 def import_photos(src_dir: str | Path, model: str | Path, out: str | Path, *, calibration: str | Path | None = None,
-                  max_side: int | None = DEFAULT_MAX_SIDE_PX, height: str = "auto", force: bool = False
-                  ) -> ImportSummary:
+                  max_side: int | None = DEFAULT_MAX_SIDE_PX, height: str = "auto", force: bool = False,
+                  reference: str | Path | None = None) -> ImportSummary:
     """Write a drive folder at ``out`` from the photos in ``src_dir`` for the city model ``model``.
 
+    reference: a TUM file of camera poses T_world_cam in the model's CRS (absolute coordinates, axes x right,
+    y down, z forward), timed in UTC seconds like the photos; it becomes the drive's reference (for evaluation
+    and the reference-perturbed prior).
     height: "exif" (GPSAltitude), "ground" (the model's ground under the fix + eye height) or "auto" (EXIF unless
     it is missing or over HEIGHT_DISAGREE_M from ground + eye height).
     """
@@ -207,9 +230,11 @@ def import_photos(src_dir: str | Path, model: str | Path, out: str | Path, *, ca
             xyz[i, 2], sig_z[i] = prior, GROUND_HEIGHT_SIGMA_M
             n_ground += 1
 
+    t0 = kept[0][0].t_unix
+    ref = None if reference is None else _reference(Path(reference), t0, ctx.origin,
+                                                    [r[0].t_unix - t0 for r in kept])
     out.mkdir(parents=True, exist_ok=True)
     factor = scaled_size(camera_full.width, camera_full.height, max_side)
-    t0 = kept[0][0].t_unix
     frames, gnss, per_photo, camera = [], [], [], camera_full
     for i, (e, _, _) in enumerate(kept):
         try:
@@ -237,6 +262,6 @@ def import_photos(src_dir: str | Path, model: str | Path, out: str | Path, *, ca
             "height": {"mode": height, "from_model_ground": n_ground, "eye_height_m": EYE_HEIGHT_M},
             "skipped": dict(warn.counts), "photos": per_photo}
     write_drive_tables(out, name=src_dir.name, crs=ctx.crs, origin=ctx.origin, camera=camera,
-                       T_body_cam=T_BODY_CAM_VIEW, lever_arm=np.zeros(3), frames=frames, gnss=gnss, reference=None,
+                       T_body_cam=T_BODY_CAM_VIEW, lever_arm=np.zeros(3), frames=frames, gnss=gnss, reference=ref,
                        models=ctx.drive_models(), meta=meta)
     return ImportSummary(out, len(frames), len(files) - len(frames), warn.summary(), camera, focal_source, ctx.crs)
