@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 
@@ -124,9 +125,11 @@ def test_photos_without_gps_are_counted_and_skipped(tmp_path, caplog):
     cut = write_photo(tmp_path / "p" / "truncated.jpg", noise_image(), lat=lat, lon=lon, alt=521.5,
                       when="2024:05:01 14:01:00")
     cut.write_bytes(cut.read_bytes()[: cut.stat().st_size // 2])  # EXIF intact, pixels cut off
+    write_photo(tmp_path / "p" / "portrait.jpg", noise_image(), lat=lat, lon=lon, alt=521.5, orientation=6,
+                when="2024:05:01 14:02:00")  # another camera: the drive holds one
     res = import_photos(tmp_path / "p", model, tmp_path / "d")
-    assert res.frames == 2 and res.skipped == 3 and len(load_drive(tmp_path / "d").gnss) == 2
-    assert "1 no GPS" in res.warnings and "2 unreadable" in res.warnings
+    assert res.frames == 2 and res.skipped == 4 and len(load_drive(tmp_path / "d").gnss) == 2
+    assert "1 no GPS" in res.warnings and "2 unreadable" in res.warnings and "1 other camera" in res.warnings
     assert any("nogps.jpg: no EXIF GPSLatitude" in r.message for r in caplog.records)
 
 
@@ -145,43 +148,40 @@ def test_bad_photo_folders_end_in_one_line(tmp_path, capsys, monkeypatch):
     lines = [ln for ln in err.splitlines() if ln.startswith("fusionloc: error")]
     assert len(lines) == 1 and str(tmp_path / "p") in lines[0] and "no usable photo" in lines[0]
     assert "1 no GPS" in lines[0]
+    _photos_at(tmp_path / "ok", POINTS)
+    (tmp_path / "ref.tum").write_text("0.0 691000 5335000 521 0 0 0 1\n1.0 691001 5335000 521 0 0 0 1\n")
+    with pytest.raises(InputError, match="ref.tum: the reference's times .* must be UTC seconds"):
+        import_photos(tmp_path / "ok", model, tmp_path / "d", reference=tmp_path / "ref.tum")
     far = _photos_at(tmp_path / "far", [[700000.0, 5335000.0, 520.0]])
     with pytest.raises(InputError, match="km outside the city model"):
         import_photos(far[0].parent, model, tmp_path / "d")
 
 
-def _photos_from_drive(drive_dir: Path, out: Path, n: int) -> Path:
-    """The first ``n`` frames of a simulated drive as phone photos: JPEG, EXIF GPS at the camera's true position,
-    DateTimeOriginal at the frame's time, the 35 mm equivalent focal length."""
-    from PIL import Image
-
-    from fusionloc.datasets.tum import read_tum
-
-    drive = load_drive(drive_dir)
-    cams = read_tum(drive_dir / drive.meta["camera_reference"], name="camera")
-    out.mkdir(parents=True, exist_ok=True)
-    c = drive.camera
-    f35 = c.fx * np.hypot(36, 24) / np.hypot(c.width, c.height)
-    for fr in drive.frames[:n]:
-        k = int(np.argmin(np.abs(cams.t - fr.t)))
-        x, y, z = cams.positions[k] + drive.origin
-        lon, lat = TO_LATLON.transform(x, y)
-        sec = 10.0 + fr.t
-        write_photo(out / f"IMG_{fr.index:04d}.jpg", np.asarray(Image.open(fr.image).convert("RGB")), lat=lat,
-                    lon=lon, alt=z, when=f"2024:05:01 14:00:{int(sec):02d}", subsec=f"{round(sec % 1 * 1000):03d}",
-                    f35=round(f35), h_error=1.0)
-    return out
-
-
 @pytest.mark.slow
 def test_an_imported_photo_drive_runs(small_drive, tmp_path, monkeypatch, capsys):
     from fusionloc import cli
+    from fusionloc.datasets.importers.geotag import drive_as_photos
 
-    photos = _photos_from_drive(small_drive, tmp_path / "photos", 4)
-    res = import_photos(photos, small_drive / "models" / "lod2.gml", tmp_path / "walk")
+    photos = tmp_path / "photos"
+    drive_as_photos(small_drive, photos, frames=4, reference_tum=tmp_path / "truth.tum")
+    res = import_photos(photos, small_drive / "models" / "lod2.gml", tmp_path / "walk",
+                        reference=tmp_path / "truth.tum")
     assert res.frames == 4
     drive = load_drive(tmp_path / "walk")
     assert (drive.camera.width, drive.camera.height) == (320, 256) and drive.meta["platform"] == "handheld"
+    # the photos' GNSS is the simulated camera's true position: imported back to the centimetre, on the same clock
+    from fusionloc.datasets.tum import read_tum
+
+    sim = load_drive(small_drive)
+    cams = read_tum(small_drive / sim.meta["camera_reference"], name="camera")
+    truth = np.array([cams.positions[np.argmin(np.abs(cams.t - f.t))] for f in sim.frames[:4]]) + sim.origin
+    got = np.array([g.position for g in drive.gnss]) + drive.origin
+    assert np.abs(got - truth).max() < 0.01
+    assert np.allclose([f.t for f in drive.frames], [f.t - sim.frames[0].t for f in sim.frames[:4]], atol=1e-3)
+    # the reference: camera poses given in UTC and absolute CRS coordinates -> body poses on the drive's clock
+    ref_cam = drive.reference.poses @ drive.T_body_cam
+    assert np.abs(ref_cam[:, :3, 3] + drive.origin - truth).max() < 1e-6
+    assert np.allclose(drive.reference.t, [f.t for f in drive.frames], atol=1e-6)
     monkeypatch.setattr(sys, "argv", ["fusionloc", "run", str(tmp_path / "walk"), "--out", str(tmp_path / "runs"),
                                       "--no-progress", "--lod", "2"])
     try:
@@ -190,3 +190,4 @@ def test_an_imported_photo_drive_runs(small_drive, tmp_path, monkeypatch, capsys
         assert ex.code in (0, None), capsys.readouterr().err
     metrics = list((tmp_path / "runs").glob("*/metrics.json"))
     assert metrics and (metrics[0].parent / "report.html").is_file()
+    assert json.loads(metrics[0].read_text())["lod2"]  # with a reference the run scores its estimators
