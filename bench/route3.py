@@ -143,7 +143,7 @@ def run_frames(drive, vc, frames, priors, T_true, method: str, scale: float, cfg
     """Frontend records of one method over the frames (errors against the reference camera pose).  With the
     priors' body poses and covariances, model_edges searches as far as the prior is uncertain (as in a run)."""
     from fusionloc.frontend import localize_frame
-    from fusionloc.pipeline import _search_for_prior
+    from fusionloc.prior import search_for_prior
 
     T_bc = drive.T_body_cam if T_body_cam is None else T_body_cam
     cam = drive.camera.scaled(scale) if scale != 1.0 else drive.camera
@@ -152,7 +152,7 @@ def run_frames(drive, vc, frames, priors, T_true, method: str, scale: float, cfg
         img, mask, sky = _scaled_inputs(frame, cam)
         matching = cfg.matching
         if method == "model_edges" and prior_cov is not None:
-            matching = _search_for_prior(cfg.model_copy(update={"run": cfg.run.model_copy(update={"method": method})}),
+            matching = search_for_prior(cfg.model_copy(update={"run": cfg.run.model_copy(update={"method": method})}),
                                          prior_body[k], prior_cov[k])
         fix, rec = localize_frame(img, mask, vc, cam, Tp, t=frame.t, lod=2, method=method,
                                   matching_cfg=matching, resection_cfg=cfg.resection, T_world_cam_true=Tt,
@@ -423,7 +423,8 @@ def edge_offset_scan(drive, vc, T_body_cam, axis: int, shifts: np.ndarray, scale
             "frames": list(frames), "best_per_frame_m": per, "mean_profile": mean.tolist(), "best_m": s_min,
             "best_per_frame_median_m": float(np.median(per)),
             # absolute fit (mean edge distance, px at the scan's scale) at the best shift, for comparing cameras
-            "raw_mean_profile": np.nanmean(raw, axis=0).tolist(), "raw_min_mean_px": float(np.nanmin(raw, axis=1).mean()),
+            "raw_mean_profile": np.nanmean(raw, axis=0).tolist(),
+            "raw_min_mean_px": float(np.nanmin(raw, axis=1).mean()),
             "profiles": raw.tolist()}
 
 
@@ -601,7 +602,8 @@ def frames_table(res: dict) -> str:
     lines = []
     for model, c in res.get("calibration", {}).items():
         lines.append(f"\nMount calibration ({model}, from the {c['method']} fixes with the GNSS as given): camera "
-                     f"offset in the body frame (x fwd, y left, z up) {np.round(c['translation_body_m'], 2).tolist()} m,"
+                     "offset in the body frame (x fwd, y left, z up) "
+                     f"{np.round(c['translation_body_m'], 2).tolist()} m,"
                      f" rotation (camera frame) {np.round(c['rotation_cam_deg'], 2).tolist()}°")
     for key, per in res["single"].items():
         model, prior = key.split("/")

@@ -24,7 +24,7 @@ from fusionloc.config import FusionlocConfig, dump_config
 from fusionloc.datasets.drive import Drive, load_drive, read_image
 from fusionloc.datasets.tum import write_tum
 from fusionloc.errors import FusionlocError, InputError
-from fusionloc.geometry import interpolate_poses, perturb_pose
+from fusionloc.geometry import interpolate_poses
 from fusionloc.types import GnssFix, MapFix, Trajectory
 
 log = logging.getLogger("fusionloc.pipeline")
@@ -217,146 +217,28 @@ def _read_sky(path: Path | None):
     return read_sky_mask(path)
 
 
-def _align_heading(T_world_body: np.ndarray, gnss: list[GnssFix], t: float, lever_arm: np.ndarray,
-                   window_s: float) -> np.ndarray:
-    """Initial alignment: the heading of the GNSS track around ``t`` (a line fit over +-window_s), the antenna
-    position kept.  Used only while the causal prior cannot know the heading yet (the first seconds)."""
-    near = [g for g in gnss if abs(g.t - t) <= window_s]
-    if len(near) < 2:
-        return T_world_body
-    ts = np.array([g.t for g in near])
-    xy = np.array([g.position[:2] for g in near])
-    A = np.column_stack([ts - t, np.ones(len(ts))])
-    vel = np.linalg.lstsq(A, xy, rcond=None)[0][0]  # m/s east, north
-    span = float(np.linalg.norm(vel) * (ts.max() - ts.min()))
-    sigma = float(np.median([np.linalg.norm(g.sigma[:2]) for g in near]))
-    if span < max(2.0, 2.0 * sigma):  # standing still or too noisy: no better heading than the prior's
-        return T_world_body
-    from scipy.spatial.transform import Rotation
-
-    yaw = float(np.arctan2(vel[1], vel[0]))
-    R_old = T_world_body[:3, :3]
-    antenna = T_world_body[:3, 3] + R_old @ lever_arm
-    R_new = Rotation.from_euler("z", yaw).as_matrix()
-    T = np.eye(4)
-    T[:3, :3] = R_new
-    T[:3, 3] = antenna - R_new @ lever_arm
-    return T
-
-
-def _track_heading(gnss: list[GnssFix], t0: float, t1: float, t: float) -> tuple[float, float] | None:
-    """(yaw, sigma) of the GNSS track at t from a quadratic fit over the fixes in [t0, t1]; None when the
-    track is too short or too noisy.  The multipath bias is common to neighbouring fixes and cancels in the
-    direction; sigma comes from the fit's own scatter."""
-    near = [g for g in gnss if t0 <= g.t <= t1]
-    if len(near) < 4:
-        return None
-    ts = np.array([g.t for g in near]) - t
-    xy = np.array([g.position[:2] for g in near])
-    A = np.column_stack([ts ** 2, ts, np.ones(len(ts))])
-    coef, *_ = np.linalg.lstsq(A, xy, rcond=None)
-    vel = coef[1]
-    speed = float(np.linalg.norm(vel))
-    span = speed * float(ts.max() - ts.min())
-    resid = xy - A @ coef
-    scatter = float(np.sqrt(np.sum(resid ** 2) / max(2 * (len(ts) - 3), 1)))
-    if span < 5.0 or speed < 1.0:
-        return None
-    sigma = float(np.arctan2(2.0 * max(scatter, 0.05) * np.sqrt(12.0 / len(ts)), span))
-    return float(np.arctan2(vel[1], vel[0])), sigma
-
-
-def _guard_heading(T_world_body: np.ndarray, gnss: list[GnssFix], t: float, lever_arm: np.ndarray,
-                   window_s: float, guard_deg: float, sigma_prior_yaw: float = 0.0) -> np.ndarray:
-    """Heading guard: when the causal prior's heading disagrees with the heading of the past GNSS track by more
-    than ``guard_deg`` (and 3 sigma of the difference: the track's and the prior's yaw sigma), turn the prior
-    to the track's heading about the antenna.  Wrong map fixes can turn a filter that GNSS positions alone
-    cannot turn back quickly; but the past track lags in turns, hence off by default."""
-    th = _track_heading(gnss, t - window_s, t, t)
-    if th is None:
-        return T_world_body
-    yaw_track, sigma_track = th
-    sigma = float(np.hypot(sigma_track, sigma_prior_yaw))
-    R = T_world_body[:3, :3]
-    yaw_prior = float(np.arctan2(R[1, 0], R[0, 0]))
-    d = (yaw_track - yaw_prior + np.pi) % (2 * np.pi) - np.pi
-    if abs(d) <= max(np.deg2rad(guard_deg), 3.0 * sigma):
-        return T_world_body
-    from scipy.spatial.transform import Rotation
-
-    Rz = Rotation.from_euler("z", d).as_matrix()
-    antenna = T_world_body[:3, 3] + R @ lever_arm
-    T = np.eye(4)
-    T[:3, :3] = Rz @ R
-    T[:3, 3] = antenna - T[:3, :3] @ lever_arm
-    return T
-
-
-def _search_for_prior(cfg: FusionlocConfig, T_world_body: np.ndarray, cov6: np.ndarray):
-    """model_edges searches only as far as the prior is uncertain: with a good causal prior the far starts
-    only find window aliases (a wrong fix half a window spacing away), and the region search is not needed
-    (it is sized to twice the prior's sigma, at most its configured spread)."""
-    if not cfg.run.adapt_search or cfg.run.method != "model_edges" or not np.all(np.isfinite(cov6)):
-        return cfg.matching
-    from fusionloc.geometry import position_cov_world
-
-    sigma_h = float(np.sqrt(max(np.trace(position_cov_world(T_world_body, cov6)[:2, :2]) / 2.0, 0.0)))
-    sigma_deg = float(np.rad2deg(np.sqrt(max(np.max(np.linalg.eigvalsh(cov6[:3, :3])), 0.0))))
-    me = cfg.matching.model_edges
-    search = min(me.search_m, 2.5 * sigma_h)
-    if search < 1.0:
-        search = 0.0
-    region = me.region_search and (sigma_h > 0.75 or sigma_deg > 1.5)
-    update = {"search_m": search, "region_search": region,
-              "region_sigma_m": float(np.clip(2.0 * sigma_h, min(cfg.run.region_sigma_floor_m, me.region_sigma_m),
-                                              me.region_sigma_m)),
-              "region_sigma_deg": float(np.clip(2.0 * sigma_deg, 0.5, me.region_sigma_deg))}
-    if all(getattr(me, k) == v for k, v in update.items()):
-        return cfg.matching
-    return cfg.matching.model_copy(update={"model_edges": me.model_copy(update=update)})
-
-
 def frame_loop(drive: Drive, frames, gnss: list[GnssFix], lod: int, cfg: FusionlocConfig, lod_dir: Path,
                logger=None, progress: bool = True) -> LodResult:
     """Causal loop over the frames: prior -> frontend -> map fix; cached per frame."""
     from tqdm import tqdm
 
     from fusionloc.frontend import localize_frame
-    from fusionloc.fusion import CausalPredictor
+    from fusionloc.prior import CausalPrior
     from fusionloc.render import VirtualCamera
 
     cache = lod_dir / "cache"
     cache.mkdir(parents=True, exist_ok=True)
     times = np.array([f.t for f in frames])
     T_ref_body = _reference_at(drive, times)
-    rng = np.random.default_rng(cfg.gnss_degrade.seed + 1000 * lod)
-    predictor = CausalPredictor(drive.T_body_cam, drive.lever_arm, cfg.fusion)
-    gnss_sorted = sorted(gnss, key=lambda g: g.t)
-    gi = 0
+    priors = CausalPrior(gnss, drive.T_body_cam, drive.lever_arm, cfg, lod)
     vc = None
     mesh = None
     fixes, records = [], []
     bar = tqdm(frames, desc=f"LoD{lod} frames", unit="frame", disable=not progress, leave=False)
     for k, frame in enumerate(bar):
-        while gi < len(gnss_sorted) and gnss_sorted[gi].t <= frame.t + 1e-9:
-            predictor.add_gnss(gnss_sorted[gi])
-            gi += 1
         T_true_cam = None if T_ref_body is None else T_ref_body[k] @ drive.T_body_cam
-        matching_cfg = cfg.matching
-        if cfg.run.prior == "reference_perturbed" and T_true_cam is not None:
-            T_prior_cam = perturb_pose(T_true_cam, rng, cfg.run.prior_offset_m, cfg.run.prior_offset_deg)
-        else:
-            T_prior_body, cov_prior = predictor.predict(frame.t)
-            if cfg.run.align_heading_window_s > 0 and \
-                    np.sqrt(cov_prior[2, 2]) > np.deg2rad(cfg.run.align_heading_sigma_deg):
-                T_prior_body = _align_heading(T_prior_body, gnss_sorted, frame.t, drive.lever_arm,
-                                              cfg.run.align_heading_window_s)
-            elif cfg.run.heading_guard_deg > 0:
-                T_prior_body = _guard_heading(T_prior_body, gnss_sorted, frame.t, drive.lever_arm,
-                                              cfg.run.align_heading_window_s, cfg.run.heading_guard_deg,
-                                              float(np.sqrt(max(cov_prior[2, 2], 0.0))))
-            T_prior_cam = T_prior_body @ drive.T_body_cam
-            matching_cfg = _search_for_prior(cfg, T_prior_body, cov_prior)
+        prior = priors.at(frame.t, T_true_cam)
+        T_prior_cam, matching_cfg = prior.T_world_cam, prior.matching
         cpath = cache / f"{frame.index:06d}.json"
         image = None
         if cpath.is_file():
@@ -382,8 +264,7 @@ def frame_loop(drive: Drive, frames, gnss: list[GnssFix], lod: int, cfg: Fusionl
             fix = fix_from_json(json.loads(cpath.read_text())["fix"])  # identical to a resumed run's
         if not fix.ok:
             log.debug("frame %d (LoD%d): no map fix: %s", frame.index, lod, fix.reason)
-        if fix.ok and cfg.run.prior == "causal":
-            predictor.add_map_fix(fix)
+        priors.add_map_fix(fix)
         fixes.append(fix)
         records.append(record)
         if logger is not None:
@@ -558,8 +439,9 @@ def metrics_table(metrics: dict) -> str:
                 return format(x, fmt) if isinstance(x, (int, float)) else "—"
 
             rec = (m.get("recall") or {}).get("0.5m_1deg")
+            avail = m.get("availability")
             lines.append(f"{lod_key.replace('lod', 'LoD'):<5}{name:<10}{f(m.get('h_median'), '9.2f')}m"
                          f"{f(m.get('h_rmse'), '8.2f')}m{f(m.get('v_median'), '9.2f')}m"
                          f"{f(m.get('rot_median_deg'), '8.2f')}°{f(None if rec is None else 100 * rec, '9.0f')}%"
-                         f"{f(m.get('nees_mean'), '8.2f')}{f(None if m.get('availability') is None else 100 * m['availability'], '6.0f')}%")
+                         f"{f(m.get('nees_mean'), '8.2f')}{f(None if avail is None else 100 * avail, '6.0f')}%")
     return "\n".join(lines)

@@ -99,25 +99,3 @@ def test_killed_run_resumes_to_the_same_metrics(full_run, small_drive, tmp_path)
     assert (out / "latest").resolve() == run_dir, "the second start must continue the killed run"
     resumed = json.loads((run_dir / "metrics.json").read_text())
     assert resumed == json.loads((full_run.run_dir / "metrics.json").read_text())
-
-
-def test_the_region_search_is_sized_from_the_prior_with_a_floor():
-    """model_edges' search follows the causal prior's sigma: the region search spreads twice the horizontal
-    sigma, never less than run.region_sigma_floor_m nor more than its configured spread; a confident prior
-    gets no region search at all."""
-    import numpy as np
-
-    from fusionloc.config import FusionlocConfig
-    from fusionloc.pipeline import _search_for_prior
-
-    def sized(sigma_m: float, sigma_deg: float, **run):
-        cfg = FusionlocConfig.model_validate({"run": {"method": "model_edges", **run}})
-        cov = np.diag([np.deg2rad(sigma_deg) ** 2] * 3 + [sigma_m**2] * 3)
-        return _search_for_prior(cfg, np.eye(4), cov).model_edges
-
-    me = sized(0.8, 1.0)
-    assert me.region_search and me.region_sigma_m == 1.6
-    assert sized(0.2, 2.0).region_sigma_m == 1.0  # the floor
-    assert sized(0.2, 2.0, region_sigma_floor_m=0.1).region_sigma_m == pytest.approx(0.4)
-    assert sized(20.0, 1.0).region_sigma_m == 5.0  # the configured spread
-    assert not sized(0.2, 0.5).region_search

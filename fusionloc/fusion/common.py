@@ -42,31 +42,26 @@ class Timeline:
 
 def gnss_track_at(t: float, gnss: list[GnssMeasurement], window_s: float, max_age_s: float
                   ) -> tuple[np.ndarray, np.ndarray] | None:
-    """Causal GNSS antenna position at t: a line fitted to the fixes in [t - window_s, t] (one pass drops
-    a fix more than 3 sigma off), evaluated at t; with its per-axis sigma (the mean reported sigma: the
-    multipath bias does not average out over a second).  None when there is no recent fix.
-    ``gnss`` sorted by time."""
+    """Causal GNSS antenna position at t: the robust track fit (``fusionloc.prior.fit_track``) of the fixes in
+    [t - window_s, t], evaluated at t; with its per-axis sigma (the mean reported sigma of the fixes it kept:
+    the multipath bias does not average out over a second).  None when there is no recent fix, or when the
+    fit keeps under 3/4 of them (an outlier run as long as the clean track: which one is right, GNSS cannot
+    say).  ``gnss`` sorted by time."""
+    from fusionloc.prior import fit_track
+
     ts = np.array([g.t for g in gnss])
     hi = int(np.searchsorted(ts, t + 1e-9, side="right"))
     if hi == 0 or t - ts[hi - 1] > max_age_s:
         return None
     lo = int(np.searchsorted(ts, t - window_s, side="left"))
-    sel = list(range(lo, hi))
-    z = np.array([gnss[i].z for i in sel])
-    sig = np.array([np.sqrt(np.diag(gnss[i].R)) for i in sel])
-    tt = ts[sel] - t
-    for _ in range(2):
-        if len(sel) >= 3 and np.ptp(tt) > 1e-6:
-            A = np.column_stack([np.ones(len(tt)), tt])
-            coef, *_ = np.linalg.lstsq(A, z, rcond=None)
-            res = np.abs(z - A @ coef) / sig
-            bad = res.max(axis=1) > 3.0
-            if bad.any() and (~bad).sum() >= 2:
-                z, sig, tt = z[~bad], sig[~bad], tt[~bad]
-                continue
-            return coef[0], sig.mean(axis=0)
-        break
-    return z[-1], sig[-1]
+    near = [GnssFix(g.t, g.z, np.sqrt(np.diag(g.R))) for g in gnss[lo:hi]]
+    fit = fit_track(near, t, t - window_s) if len(near) >= 3 else None
+    if fit is None:
+        return near[-1].position, near[-1].sigma
+    if fit.inliers.mean() < 0.75:
+        return None
+    kept = [g for g, ok in zip(near, fit.inliers) if ok]
+    return np.r_[fit.position, kept[-1].position[2]], np.mean([g.sigma for g in kept], axis=0)
 
 
 def check_map_fix_against_gnss(m: MapFixMeasurement, gnss: list[GnssMeasurement], cfg: FusionConfig) -> float:

@@ -1,0 +1,121 @@
+"""The causal prior: the GNSS-track fit uses the past only and shrugs off a burst of outliers; the search is
+sized from the prior's covariance; a burst of 100 m GNSS outliers early in a drive does not throw the EKF off."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fusionloc.prior import align_heading, fit_track
+from fusionloc.types import GnssFix
+
+YAW_TRUE = np.deg2rad(30.0)
+
+
+def _straight_track(seed: int = 0, speed: float = 8.0, sigma: float = 1.0, rate: float = 5.0, duration: float = 8.0,
+                    burst=(1.0, 2.0), burst_m: float = 100.0) -> list[GnssFix]:
+    rng = np.random.default_rng(seed)
+    out = []
+    for t in np.arange(0.0, duration + 1e-9, 1.0 / rate):
+        p = np.array([np.cos(YAW_TRUE), np.sin(YAW_TRUE), 0.0]) * speed * t + rng.normal(0, sigma, 3)
+        if burst[0] <= t < burst[1]:
+            p[0] += burst_m
+        out.append(GnssFix(float(t), p, np.array([sigma, sigma, 2 * sigma])))
+    return out
+
+
+def _angle(a: float, b: float) -> float:
+    return abs((a - b + np.pi) % (2 * np.pi) - np.pi)
+
+
+@pytest.mark.parametrize("t", [1.4, 2.0, 3.0, 5.0])
+def test_track_heading_survives_a_burst_of_outliers(t):
+    """A 1 s burst of fixes 100 m off inside the window: the fitted heading stays within 3 of its sigmas of
+    the truth (and within 5 deg once a second of clean track follows the burst), the burst's fixes left out."""
+    fit = fit_track(_straight_track(), t, t - 5.0)
+    assert fit is not None
+    err = _angle(fit.yaw, YAW_TRUE)
+    assert err < 3.0 * fit.yaw_sigma and fit.yaw_sigma < np.deg2rad(25.0)
+    if t >= 3.0:
+        assert np.rad2deg(err) < 5.0
+        assert fit.speed == pytest.approx(8.0, rel=0.15)
+    in_burst = (fit.times >= 1.0) & (fit.times < 2.0)
+    assert not fit.inliers[in_burst].any()
+
+
+def test_track_fit_uses_the_past_only():
+    """Fixes after t, however wrong, do not change the fit at t."""
+    clean = _straight_track(burst=(0, 0))
+    future_bad = [g if g.t <= 3.0 else GnssFix(g.t, g.position + [500.0, -300.0, 0.0], g.sigma) for g in clean]
+    a, b = fit_track(clean, 3.0, -2.0), fit_track(future_bad, 3.0, -2.0)
+    assert np.allclose(a.velocity, b.velocity) and np.allclose(a.position, b.position)
+
+
+def test_initial_alignment_before_the_burst_is_not_turned_by_it():
+    """At t = 0.8 (before a burst at 1-2 s) the alignment takes the heading of the fixes so far; the burst
+    that follows cannot reach back."""
+    gnss = _straight_track()
+    T = align_heading(np.eye(4), [g for g in gnss if g.t <= 0.8 + 1e-9], 0.8, np.zeros(3), 5.0)
+    assert np.rad2deg(_angle(np.arctan2(T[1, 0], T[0, 0]), YAW_TRUE)) < 20.0
+
+
+def test_the_region_search_is_sized_from_the_prior_with_a_floor():
+    """model_edges' search follows the causal prior's sigma: the region search spreads twice the horizontal
+    sigma, never less than run.region_sigma_floor_m nor more than its configured spread; a confident prior
+    gets no region search at all."""
+    from fusionloc.config import FusionlocConfig
+    from fusionloc.prior import search_for_prior
+
+    def sized(sigma_m: float, sigma_deg: float, **run):
+        cfg = FusionlocConfig.model_validate({"run": {"method": "model_edges", **run}})
+        cov = np.diag([np.deg2rad(sigma_deg) ** 2] * 3 + [sigma_m**2] * 3)
+        return search_for_prior(cfg, np.eye(4), cov).model_edges
+
+    me = sized(0.8, 1.0)
+    assert me.region_search and me.region_sigma_m == 1.6
+    assert sized(0.2, 2.0).region_sigma_m == 1.0  # the floor
+    assert sized(0.2, 2.0, region_sigma_floor_m=0.1).region_sigma_m == pytest.approx(0.4)
+    assert sized(20.0, 1.0).region_sigma_m == 5.0  # the configured spread
+    assert not sized(0.2, 0.5).region_search
+
+
+def _with_burst(drive: Path, out: Path, start: float = 1.0, length: float = 1.0, offset_m: float = 100.0) -> Path:
+    """A copy of the drive whose GNSS fixes in [start, start + length) s after the first are offset_m east."""
+    shutil.copytree(drive, out)
+    lines = (drive / "gnss.csv").read_text().splitlines()
+    t0 = float(lines[1].split(",")[0])
+    rows = [lines[0]]
+    for ln in lines[1:]:
+        v = [float(x) for x in ln.split(",")]
+        if start <= v[0] - t0 < start + length:
+            v[1] += offset_m
+        rows.append(",".join(f"{x:.6f}" for x in v))
+    (out / "gnss.csv").write_text("\n".join(rows) + "\n")
+    return out
+
+
+@pytest.mark.slow
+def test_a_gnss_burst_does_not_throw_the_ekf_off(tmp_path):
+    """8 frames; a 1 s burst of GNSS fixes 100 m off at t = 1 s: the EKF stays within twice its clean error."""
+    from fusionloc.config import load_config
+    from fusionloc.datasets.synthetic import simulate_drive
+    from fusionloc.pipeline import run_pipeline
+
+    drive = simulate_drive(tmp_path / "drive", preset="canyon", frames=8, seed=1, width=320, height=256,
+                           rate_hz=2.0)
+    burst = _with_burst(drive, tmp_path / "drive_burst")
+    errors = {}
+    for name, d in (("clean", drive), ("burst", burst)):
+        cfg = load_config(None, {"drive": {"path": str(d)}, "run": {"out": str(tmp_path / f"logs_{name}"),
+                                 "lods": [3], "estimators": ["ekf"]}, "rerun": {"save": False},
+                                 "report": {"enabled": False}})
+        res = run_pipeline(cfg, progress=False, resume=False)
+        errors[name] = res.metrics["lod3"]["ekf"]
+        recs = [json.loads(x) for x in (res.run_dir / "lod3" / "frames.jsonl").read_text().splitlines()]
+        errors[name + "_fixes"] = sum(r["ok"] for r in recs)
+    for key in ("h_median", "h_rmse"):
+        assert errors["burst"][key] <= 2.0 * max(errors["clean"][key], 0.1), (key, errors)
