@@ -52,7 +52,8 @@ def replay(run_dir: Path, cfg: FusionConfig) -> dict:
     from fusionloc.config import FusionlocConfig, load_config
     from fusionloc.datasets.tum import read_tum
     from fusionloc.evaluation import evaluate
-    from fusionloc.pipeline import fix_from_json, prepare_drive
+    from fusionloc.pipeline import prepare_drive
+    from fusionloc.runs import fix_from_json
     from fusionloc.types import GnssFix, Trajectory
 
     try:

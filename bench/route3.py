@@ -811,7 +811,7 @@ def main(argv=None) -> dict:
                       f"({sc['cpu_s']:.0f} CPU s)", file=sys.stderr)
         if not methods:
             if a.json:
-                from fusionloc.pipeline import _jsonable
+                from fusionloc.runs import jsonable as _jsonable
 
                 a.json.parent.mkdir(parents=True, exist_ok=True)
                 a.json.write_text(json.dumps(_jsonable(res), indent=1))
@@ -907,7 +907,7 @@ def main(argv=None) -> dict:
         print("\nOBJ quantisation:", json.dumps(res["obj_quantisation"]))
         print("OBJ vs CityGML:", json.dumps(res["model_agreement"]))
     if a.json:
-        from fusionloc.pipeline import _jsonable
+        from fusionloc.runs import jsonable as _jsonable
 
         a.json.parent.mkdir(parents=True, exist_ok=True)
         a.json.write_text(json.dumps(_jsonable(res), indent=1))

@@ -1,12 +1,8 @@
 """The wiring: drive -> per-frame map fixes (render, match, resect) -> estimators -> metrics, report, recording.
 
-A run folder (``logs/<YYYY-mm-dd_HH-MM-SS>/``) holds everything needed to understand a run afterwards:
-``config.toml`` (effective), ``reference.tum``, ``gnss.csv``, ``metrics.json``, per LoD ``lodN/frames.jsonl``,
-``lodN/trajectories/*.tum`` (+ ``*_cov.npy``), ``lodN/metrics.json``, ``report.html`` and ``run.rrd``.
-
-Per-frame results are cached in ``lodN/cache/`` (one atomically written JSON per frame), so a run killed at
-any point continues where it stopped when the same command is given again, with the same final result: the
-causal frame loop replays cached fixes through the predictor exactly as it first computed them.
+The steps of a run (``run_pipeline``): check the inputs, open the run folder (fusionloc.runs), localise
+every frame per LoD (cached per frame, so a killed run resumes to the same result), fuse with each estimator,
+evaluate against the reference where there is one, summarise, report, and mark the run complete.
 """
 
 from __future__ import annotations
@@ -21,92 +17,13 @@ from pathlib import Path
 import numpy as np
 
 from fusionloc.config import FusionlocConfig, dump_config
-from fusionloc.datasets.drive import Drive, load_drive, read_image
-from fusionloc.datasets.tum import write_tum
+from fusionloc.datasets.drive import Drive, Frame, load_drive, read_image
 from fusionloc.errors import FusionlocError, InputError
 from fusionloc.geometry import interpolate_poses
+from fusionloc.runs import FrameCache, RunFolder, fix_from_json, fix_to_json, jsonable, open_run, os_errors
 from fusionloc.types import GnssFix, MapFix, Trajectory
 
 log = logging.getLogger("fusionloc.pipeline")
-
-DONE_MARKER = "DONE"
-
-
-# ----------------------------------------------------------------------------------------------- run folders
-def new_run_dir(out: str | Path) -> Path:
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    stamp = time.strftime("%Y-%m-%d_%H-%M-%S")
-    run_dir = out / stamp
-    k = 1
-    while run_dir.exists():
-        run_dir = out / f"{stamp}_{k}"
-        k += 1
-    run_dir.mkdir()
-    return run_dir
-
-
-def point_latest(out: str | Path, run_dir: Path) -> None:
-    latest = Path(out) / "latest"
-    tmp = Path(out) / ".latest.tmp"
-    if tmp.is_symlink() or tmp.exists():
-        tmp.unlink()
-    tmp.symlink_to(run_dir.name)
-    os.replace(tmp, latest)
-
-
-def find_resumable(out: str | Path, config_text: str) -> Path | None:
-    """The newest unfinished run in ``out`` made with the identical effective configuration."""
-    out = Path(out)
-    if not out.is_dir():
-        return None
-    runs = sorted((p for p in out.iterdir() if p.is_dir() and not p.is_symlink() and (p / "config.toml").is_file()),
-                  key=lambda p: p.name, reverse=True)
-    for p in runs[:20]:
-        if not (p / DONE_MARKER).exists() and (p / "config.toml").read_text() == config_text:
-            return p
-    return None
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-# ------------------------------------------------------------------------------------------------ fix caching
-def fix_to_json(fix: MapFix) -> dict:
-    return {"t": fix.t, "T_world_cam": np.asarray(fix.T_world_cam).tolist(), "cov": np.asarray(fix.cov).tolist(),
-            "ok": fix.ok, "reason": fix.reason, "method": fix.method, "lod": fix.lod,
-            "n_correspondences": fix.n_correspondences, "n_inliers": fix.n_inliers,
-            "residual_rms_px": fix.residual_rms_px, "sigma0": fix.sigma0, "iterations": fix.iterations}
-
-
-def fix_from_json(d: dict) -> MapFix:
-    return MapFix(t=d["t"], T_world_cam=np.asarray(d["T_world_cam"], float), cov=np.asarray(d["cov"], float),
-                  ok=d["ok"], reason=d["reason"], method=d["method"], lod=d["lod"],
-                  n_correspondences=d["n_correspondences"], n_inliers=d["n_inliers"],
-                  residual_rms_px=d["residual_rms_px"], sigma0=d["sigma0"], iterations=d["iterations"])
-
-
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    if isinstance(x, (np.floating, float)):
-        return float(x) if np.isfinite(x) else None
-    if isinstance(x, np.integer):
-        return int(x)
-    if isinstance(x, np.bool_):
-        return bool(x)
-    return x
-
 
 # ------------------------------------------------------------------------------------------------- the drive
 def resolve_data_path(path: str | Path) -> Path:
@@ -217,17 +134,16 @@ def _read_sky(path: Path | None):
     return read_sky_mask(path)
 
 
-def frame_loop(drive: Drive, frames, gnss: list[GnssFix], lod: int, cfg: FusionlocConfig, lod_dir: Path,
-               logger=None, progress: bool = True) -> LodResult:
-    """Causal loop over the frames: prior -> frontend -> map fix; cached per frame."""
+def frame_loop(drive: Drive, frames, gnss: list[GnssFix], lod: int, cfg: FusionlocConfig,
+               cache: FrameCache | None = None, logger=None, progress: bool = True) -> LodResult:
+    """Causal loop over the frames: prior -> frontend -> map fix; each fix taken from ``cache`` when it holds
+    one made from the same inputs and prior, else computed (and stored there)."""
     from tqdm import tqdm
 
     from fusionloc.frontend import localize_frame
     from fusionloc.prior import CausalPrior
     from fusionloc.render import VirtualCamera
 
-    cache = lod_dir / "cache"
-    cache.mkdir(parents=True, exist_ok=True)
     times = np.array([f.t for f in frames])
     T_ref_body = _reference_at(drive, times)
     priors = CausalPrior(gnss, drive.T_body_cam, drive.lever_arm, cfg, lod)
@@ -239,11 +155,11 @@ def frame_loop(drive: Drive, frames, gnss: list[GnssFix], lod: int, cfg: Fusionl
         T_true_cam = None if T_ref_body is None else T_ref_body[k] @ drive.T_body_cam
         prior = priors.at(frame.t, T_true_cam)
         T_prior_cam, matching_cfg = prior.T_world_cam, prior.matching
-        cpath = cache / f"{frame.index:06d}.json"
+        key = cache.key(frame, T_prior_cam) if cache is not None else ""
+        hit = cache.get(frame.index, key) if cache is not None else None
         image = None
-        if cpath.is_file():
-            d = json.loads(cpath.read_text())
-            fix, record = fix_from_json(d["fix"]), d["record"]
+        if hit is not None:
+            fix, record = hit
         else:
             if vc is None:
                 mesh = load_run_mesh(drive, lod, cfg)
@@ -257,11 +173,15 @@ def frame_loop(drive: Drive, frames, gnss: list[GnssFix], lod: int, cfg: Fusionl
                                              resection_cfg=cfg.resection, T_world_cam_true=T_true_cam, sky=sky)
             except FusionlocError as e:  # an unreadable frame is skipped with its reason
                 fix, record = MapFix.failed(frame.t, str(e), cfg.run.method, lod), {"ok": False, "reason": str(e)}
-            record = _jsonable(dict(record, frame=frame.index, t=frame.t, lod=lod,
-                                    prior_pos_error=None if T_true_cam is None else
-                                    float(np.linalg.norm(T_prior_cam[:3, 3] - T_true_cam[:3, 3]))))
-            _atomic_write(cpath, json.dumps({"fix": _jsonable(fix_to_json(fix)), "record": record}))
-            fix = fix_from_json(json.loads(cpath.read_text())["fix"])  # identical to a resumed run's
+            record = jsonable(dict(record, frame=frame.index, t=frame.t, lod=lod,
+                                   prior_pos_error=None if T_true_cam is None else
+                                   float(np.linalg.norm(T_prior_cam[:3, 3] - T_true_cam[:3, 3]))))
+            if cache is not None:  # the fix as read back: a fresh run continues exactly as a resumed one
+                fix, record = cache.put(frame.index, key, fix, record)
+            else:
+                fix = fix_from_json(json.loads(json.dumps(fix_to_json(fix))))
+        if logger is not None and vc is None:  # a resumed run's recording shows the cached frames' renders too
+            vc = VirtualCamera(load_run_mesh(drive, lod, cfg))
         if not fix.ok:
             log.debug("frame %d (LoD%d): no map fix: %s", frame.index, lod, fix.reason)
         priors.add_map_fix(fix)
@@ -271,9 +191,6 @@ def frame_loop(drive: Drive, frames, gnss: list[GnssFix], lod: int, cfg: Fusionl
             _log_frame(logger, drive, frame, lod, fix, T_prior_cam, image, vc, cfg)
         bar.set_postfix(ok=sum(f.ok for f in fixes))
     bar.close()
-    with open(lod_dir / "frames.jsonl", "w") as f:
-        for r in records:
-            f.write(json.dumps(r) + "\n")
     return LodResult(lod=lod, fixes=fixes, records=records)
 
 
@@ -314,29 +231,22 @@ class RunResult:
     metrics: dict
     drive: Drive
     seconds: float
+    summary: dict = field(default_factory=dict)
 
 
-def run_pipeline(cfg: FusionlocConfig, *, run_dir: Path | None = None, resume: bool = True,
-                 progress: bool = True, rerun_save: Path | None = None, rerun_spawn: bool = False,
-                 rerun_connect: str | None = None) -> RunResult:
-    from fusionloc.evaluation import evaluate
-    from fusionloc.fusion import run_estimator
+@dataclass
+class RunInputs:
+    """What a run works on, checked before any run folder exists (a bad drive leaves nothing behind)."""
 
-    t_start = time.time()
-    config_text = dump_config(cfg)
-    out = Path(cfg.run.out)
-    if run_dir is None:
-        run_dir = find_resumable(out, config_text) if resume else None
-        if run_dir is not None:
-            log.info("resuming the unfinished run %s", run_dir)
-        else:
-            run_dir = new_run_dir(out)
-        point_latest(out, run_dir)
-    run_dir = Path(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    _atomic_write(run_dir / "config.toml", config_text)
+    drive: Drive
+    frames: list[Frame]
+    gnss: list[GnssFix]
+    times: np.ndarray
+    reference: Trajectory | None  # at the frame times
 
-    drive = prepare_drive(cfg, out / "drives", progress)
+
+def prepare_inputs(cfg: FusionlocConfig, progress: bool = True) -> RunInputs:
+    drive = prepare_drive(cfg, Path(cfg.run.out) / "drives", progress)
     frames = drive.frames[cfg.drive.first_frame:]
     if cfg.drive.max_frames:
         frames = frames[:cfg.drive.max_frames]
@@ -345,103 +255,126 @@ def run_pipeline(cfg: FusionlocConfig, *, run_dir: Path | None = None, resume: b
     gnss = degrade_gnss(drive, cfg) if cfg.gnss_degrade.enabled else list(drive.gnss)
     if not gnss:
         raise InputError(drive.root, "the drive has no GNSS fixes")
-    with open(run_dir / "gnss.csv", "w") as f:
-        f.write("t,x,y,z,sigma_x,sigma_y,sigma_z\n")
-        for g in gnss:
-            f.write(",".join(f"{v:.6f}" for v in [g.t, *g.position, *g.sigma]) + "\n")
     times = np.array([fr.t for fr in frames])
     ref = None
     if drive.reference is not None and len(drive.reference):
         ref = Trajectory(times, _reference_at(drive, times), name="reference")
-        write_tum(run_dir / "reference.tum", ref)
+    return RunInputs(drive, frames, gnss, times, ref)
 
-    logger = None
-    want_rrd = cfg.rerun.save or rerun_save or rerun_spawn or rerun_connect or cfg.rerun.spawn or cfg.rerun.connect
-    if want_rrd:
-        from fusionloc.viz.rerun_log import RerunLogger
 
-        save = rerun_save or (run_dir / "run.rrd" if cfg.rerun.save else None)
-        logger = RerunLogger(save=save, spawn=rerun_spawn or cfg.rerun.spawn,
-                             connect=rerun_connect or (cfg.rerun.connect or None))
+def open_recording(cfg: FusionlocConfig, run: RunFolder, inputs: RunInputs, rerun_save: Path | None,
+                   rerun_spawn: bool, rerun_connect: str | None):
+    """(rerun logger with the model, the reference and the GNSS fixes logged, the model) or (None, None) when
+    no sink is asked for."""
+    if not (cfg.rerun.save or rerun_save or rerun_spawn or rerun_connect or cfg.rerun.spawn or cfg.rerun.connect):
+        return None, None
+    from fusionloc.viz.rerun_log import RerunLogger
+
+    save = rerun_save or (run.rrd_path if cfg.rerun.save else None)
+    logger = RerunLogger(save=save, spawn=rerun_spawn or cfg.rerun.spawn,
+                         connect=rerun_connect or (cfg.rerun.connect or None))
+    mesh = load_run_mesh(inputs.drive, cfg.run.lods[0], cfg)
+    logger.log_model(mesh)
+    if inputs.reference is not None:
+        logger.log_trajectory("reference", inputs.reference)
+    gnss = inputs.gnss
+    gp = np.stack([np.eye(4)] * len(gnss))
+    gp[:, :3, 3] = [g.position for g in gnss]
+    logger.log_trajectory("gnss_fixes", Trajectory(np.array([g.t for g in gnss]), gp, name="gnss_fixes"))
+    return logger, mesh
+
+
+def localise(run: RunFolder, inputs: RunInputs, lod: int, cfg: FusionlocConfig, logger, progress: bool) -> LodResult:
+    """Map fixes of every frame at ``lod`` (cached entries reused where they still fit), written to frames.jsonl."""
+    cache = run.frame_cache(lod, cfg, inputs.drive, inputs.gnss)
+    res = frame_loop(inputs.drive, inputs.frames, inputs.gnss, lod, cfg, cache=cache, logger=logger,
+                     progress=progress)
+    cache.report()
+    run.write_frames(lod, res.records)
+    return res
+
+
+def fuse(run: RunFolder, inputs: RunInputs, res: LodResult, cfg: FusionlocConfig, logger) -> LodResult:
+    """Every estimator over the GNSS and the LoD's map fixes; trajectories written, metrics where a reference is."""
+    from fusionloc.evaluation import evaluate
+    from fusionloc.fusion import run_estimator
+
+    ok_fixes = [f for f in res.fixes if f.ok]
+    availability = len(ok_fixes) / len(inputs.frames)
+    ref = inputs.reference
+    for name in cfg.run.estimators:
+        traj = run_estimator(name, inputs.times, inputs.gnss, ok_fixes, inputs.drive.T_body_cam,
+                             inputs.drive.lever_arm, cfg.fusion)
+        run.write_trajectory(res.lod, name, traj)
+        res.trajectories[name] = traj
         if ref is not None:
-            logger.log_trajectory("reference", ref)
-        gt = np.array([g.t for g in gnss])
-        gp = np.stack([np.eye(4)] * len(gnss))
-        gp[:, :3, 3] = [g.position for g in gnss]
-        logger.log_trajectory("gnss_fixes", Trajectory(gt, gp, name="gnss_fixes"))
+            res.metrics[name] = jsonable(evaluate(traj, ref, availability=availability if name != "gnss" else 0.0))
+        if logger is not None:
+            _log_estimate(logger, f"lod{res.lod}/{name}", traj, ref)
+    run.write_metrics(res.metrics, res.lod)
+    return res
 
-    all_metrics: dict[str, dict] = {}
-    mesh_for_report = None
-    for lod in cfg.run.lods:
-        lod_dir = run_dir / f"lod{lod}"
-        lod_dir.mkdir(exist_ok=True)
-        if logger is not None and mesh_for_report is None:
-            mesh_for_report = load_run_mesh(drive, lod, cfg)
-            logger.log_model(mesh_for_report)
-        res = frame_loop(drive, frames, gnss, lod, cfg, lod_dir, logger=logger, progress=progress)
-        ok_fixes = [f for f in res.fixes if f.ok]
-        availability = len(ok_fixes) / len(frames)
-        lod_metrics = {}
-        for name in cfg.run.estimators:
-            traj = run_estimator(name, times, gnss, ok_fixes, drive.T_body_cam, drive.lever_arm, cfg.fusion)
-            traj_dir = lod_dir / "trajectories"
-            write_tum(traj_dir / f"{name}.tum", traj)
-            if traj.cov is not None:
-                np.save(traj_dir / f"{name}_cov.npy", traj.cov)
-            if ref is not None:
-                m = evaluate(traj, ref, availability=availability if name != "gnss" else 0.0)
-                lod_metrics[name] = _jsonable(m)
+
+def summarise(run: RunFolder, inputs: RunInputs, results: list[LodResult]) -> tuple[dict, dict]:
+    """metrics.json (against the reference, where there is one) and summary.json (what needs none)."""
+    from fusionloc.viz.summary import run_summary
+
+    metrics = {f"lod{r.lod}": r.metrics for r in results if r.metrics}
+    run.write_metrics(metrics)
+    summary = run_summary(results, inputs.gnss, len(inputs.frames), inputs.drive.lever_arm)
+    run.write_summary(summary)
+    return metrics, summary
+
+
+def write_report(run: RunFolder, inputs: RunInputs, cfg: FusionlocConfig, mesh) -> None:
+    """report.html; a report problem is a warning, never the loss of the results."""
+    if not cfg.report.enabled:
+        return
+    try:
+        from fusionloc.viz.report import write_report as write_html
+
+        write_html(run.root, mesh if mesh is not None else load_run_mesh(inputs.drive, cfg.run.lods[-1], cfg))
+    except Exception as e:
+        log.warning("report not written: %s", e)
+        if log.isEnabledFor(logging.DEBUG):
+            log.exception("report")
+
+
+def run_pipeline(cfg: FusionlocConfig, *, run_dir: Path | None = None, resume: bool = True,
+                 progress: bool = True, rerun_save: Path | None = None, rerun_spawn: bool = False,
+                 rerun_connect: str | None = None) -> RunResult:
+    """One run into a locked run folder (``run_dir``, else resumed or new under ``cfg.run.out``); ``latest``
+    points at it once it completed."""
+    t_start = time.time()
+    with os_errors():
+        inputs = prepare_inputs(cfg, progress)
+        with open_run(cfg.run.out, dump_config(cfg), run_dir=run_dir, resume=resume) as run:
+            run.write_gnss(inputs.gnss)
+            if inputs.reference is not None:
+                run.write_reference(inputs.reference)
+            logger, mesh = open_recording(cfg, run, inputs, rerun_save, rerun_spawn, rerun_connect)
+            try:
+                results = [fuse(run, inputs, localise(run, inputs, lod, cfg, logger, progress), cfg, logger)
+                           for lod in cfg.run.lods]
+            finally:
                 if logger is not None:
-                    _log_estimate(logger, f"lod{lod}/{name}", traj, ref)
-        _atomic_write(lod_dir / "metrics.json", json.dumps(lod_metrics, indent=2))
-        all_metrics[f"lod{lod}"] = lod_metrics
-    _atomic_write(run_dir / "metrics.json", json.dumps(all_metrics, indent=2))
-    if logger is not None:
-        logger.close()
-    if cfg.report.enabled:
-        try:
-            from fusionloc.viz.report import write_report
-
-            if mesh_for_report is None:
-                mesh_for_report = load_run_mesh(drive, cfg.run.lods[-1], cfg)
-            write_report(run_dir, mesh_for_report)
-        except Exception as e:  # a report problem must not lose the results
-            log.warning("report not written: %s", e)
-            if log.isEnabledFor(logging.DEBUG):
-                log.exception("report")
-    seconds = time.time() - t_start
-    _atomic_write(run_dir / DONE_MARKER, f"{seconds:.1f} s\n")
-    return RunResult(run_dir=run_dir, metrics=all_metrics, drive=drive, seconds=seconds)
+                    logger.close()
+            metrics, summary = summarise(run, inputs, results)
+            write_report(run, inputs, cfg, mesh)
+            seconds = time.time() - t_start
+            run.finish(seconds, Path(cfg.run.out) if run_dir is None else None)
+    return RunResult(run_dir=run.root, metrics=metrics, drive=inputs.drive, seconds=seconds, summary=summary)
 
 
-def _log_estimate(logger, name: str, traj: Trajectory, ref: Trajectory) -> None:
-    """An estimator's path, its errors against the reference over time, and its 3-sigma position ellipsoids."""
+def _log_estimate(logger, name: str, traj: Trajectory, ref: Trajectory | None) -> None:
+    """An estimator's path, its 3-sigma position ellipsoids and, with a reference, its errors over time."""
     from fusionloc.geometry import pose_error, position_cov_world
 
     logger.log_trajectory(name, traj)
-    h = np.linalg.norm(traj.poses[:, :2, 3] - ref.poses[:, :2, 3], axis=1)
-    rot = np.array([np.rad2deg(pose_error(T, R)[1]) for T, R in zip(traj.poses, ref.poses)])
-    logger.log_error_series(name, traj.t, h, rot)
+    if ref is not None:
+        h = np.linalg.norm(traj.poses[:, :2, 3] - ref.poses[:, :2, 3], axis=1)
+        rot = np.array([np.rad2deg(pose_error(T, R)[1]) for T, R in zip(traj.poses, ref.poses)])
+        logger.log_error_series(name, traj.t, h, rot)
     if traj.cov is not None:
         cov3 = np.array([position_cov_world(T, c) for T, c in zip(traj.poses, traj.cov)])
         logger.log_covariances(name, traj.t, traj.poses[:, :3, 3], cov3)
-
-
-# ------------------------------------------------------------------------------------------------- tables
-def metrics_table(metrics: dict) -> str:
-    """The comparison table printed at the end of a run (per LoD and estimator)."""
-    head = f"{'LoD':<5}{'estimator':<10}{'h median':>10}{'h RMS':>9}{'v median':>10}{'rot med':>9}" \
-           f"{'<0.5m/1°':>10}{'NEES':>8}{'avail':>7}"
-    lines = [head, "-" * len(head)]
-    for lod_key, per in metrics.items():
-        for name, m in per.items():
-            def f(x, fmt):
-                return format(x, fmt) if isinstance(x, (int, float)) else "—"
-
-            rec = (m.get("recall") or {}).get("0.5m_1deg")
-            avail = m.get("availability")
-            lines.append(f"{lod_key.replace('lod', 'LoD'):<5}{name:<10}{f(m.get('h_median'), '9.2f')}m"
-                         f"{f(m.get('h_rmse'), '8.2f')}m{f(m.get('v_median'), '9.2f')}m"
-                         f"{f(m.get('rot_median_deg'), '8.2f')}°{f(None if rec is None else 100 * rec, '9.0f')}%"
-                         f"{f(m.get('nees_mean'), '8.2f')}{f(None if avail is None else 100 * avail, '6.0f')}%")
-    return "\n".join(lines)

@@ -18,14 +18,18 @@ def _rerun_opts():
 
 
 def _finish(res, title: str) -> None:
-    from fusionloc.pipeline import metrics_table
+    from fusionloc.viz.summary import metrics_table, summary_table
 
     typer.echo("")
     typer.echo(title)
-    typer.echo(metrics_table(res.metrics) if res.metrics else "(no reference trajectory: no metrics)")
+    if res.metrics:
+        typer.echo(metrics_table(res.metrics))
+    else:
+        typer.echo("(no reference trajectory: what the run can say without one)")
+        typer.echo(summary_table(res.summary))
     typer.echo("")
     typer.echo(f"results:   {res.run_dir}")
-    for name in ("metrics.json", "report.html", "run.rrd"):
+    for name in ("metrics.json", "summary.json", "report.html", "run.rrd"):
         if (res.run_dir / name).exists():
             typer.echo(f"  {name:<12} {res.run_dir / name}")
     typer.echo(f"took {res.seconds:.0f} s")

@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fusionloc.datasets.tum import write_tum
 from fusionloc.evaluation import evaluate
 from fusionloc.geometry import body_pose_from_heading, se3_exp
+from fusionloc.runs import RunFolder
 from fusionloc.types import SemanticMesh, SurfaceClass, Trajectory
 
 #: horizontal noise per estimator (m) at LoD2; LoD3 halves it
@@ -55,22 +55,19 @@ def street_drive(n: int = 40, rate: float = 2.0) -> Trajectory:
 
 
 def make_run_folder(run_dir: Path, seed: int = 0) -> tuple[Path, dict]:
-    """A run folder as pipeline.py writes it, from a synthetic drive with known estimator noise."""
+    """A run folder written with fusionloc.runs, from a synthetic drive with known estimator noise."""
+    from fusionloc.types import GnssFix
+
     rng = np.random.default_rng(seed)
     ref = street_drive()
-    run_dir.mkdir(parents=True, exist_ok=True)
-    write_tum(run_dir / "reference.tum", ref)
-    (run_dir / "config.toml").write_text('[run]\nestimators = ["gnss", "ekf", "isam2", "batch"]\n')
+    run = RunFolder(run_dir)
+    run.write_reference(ref)
+    run.write_config('[run]\nestimators = ["gnss", "ekf", "isam2", "batch"]\n')
     g = ref.positions + rng.normal(size=(len(ref), 3)) * [4.0, 4.0, 6.0] + [3.0, -2.0, 0.0]
-    with open(run_dir / "gnss.csv", "w") as f:
-        f.write("t,x,y,z,sigma_x,sigma_y,sigma_z\n")
-        for t, p in zip(ref.t, g):
-            f.write(",".join(f"{v:.6f}" for v in [t, *p, 5.0, 5.0, 8.0]) + "\n")
+    run.write_gnss([GnssFix(float(t), p, np.array([5.0, 5.0, 8.0])) for t, p in zip(ref.t, g)])
     metrics: dict = {}
     for lod in (2, 3):
         scale = 1.0 if lod == 2 else 0.5
-        lod_dir = run_dir / f"lod{lod}"
-        (lod_dir / "trajectories").mkdir(parents=True)
         ok = rng.random(len(ref)) > (0.3 if lod == 2 else 0.15)
         per = {}
         for name, sigma in NOISE.items():
@@ -78,27 +75,24 @@ def make_run_folder(run_dir: Path, seed: int = 0) -> tuple[Path, dict]:
             cov = np.diag([np.radians(0.3 * s)] * 3 + [s, s, 0.5 * s]) ** 2
             L = np.linalg.cholesky(cov)
             poses = np.stack([T @ se3_exp(-(L @ rng.normal(size=6))) for T in ref.poses])
-            traj = Trajectory(ref.t.copy(), poses, np.repeat(cov[None], len(ref), axis=0), name)
-            write_tum(lod_dir / "trajectories" / f"{name}.tum", traj)
-            if name != "gnss":
-                np.save(lod_dir / "trajectories" / f"{name}_cov.npy", traj.cov)
-            else:
-                traj = Trajectory(traj.t, traj.poses, None, name)
+            traj = Trajectory(ref.t.copy(), poses, None if name == "gnss" else np.repeat(cov[None], len(ref), axis=0),
+                              name)
+            run.write_trajectory(lod, name, traj)
             per[name] = evaluate(traj, ref, availability=0.0 if name == "gnss" else float(ok.mean()))
         metrics[f"lod{lod}"] = per
-        with open(lod_dir / "frames.jsonl", "w") as f:
-            for k, t in enumerate(ref.t):
-                nf = int(rng.integers(400, 900) * (1.6 if lod == 3 else 1.0))
-                rec = {"frame": k, "t": float(t), "lod": lod, "method": "model_edges", "ok": bool(ok[k]),
-                       "reason": "" if ok[k] else "too few inliers (12 < 20)", "n_features": nf,
-                       "n_matched": nf // 2, "n_off_model": nf // 10,
-                       "n_inliers": int(nf * 0.2) if ok[k] else 12,
-                       "residual_rms_px": 1.2, "pos_error": float(abs(rng.normal()) * 0.3 * scale) if ok[k] else None,
-                       "rot_error_deg": float(abs(rng.normal()) * 0.2 * scale) if ok[k] else None,
-                       "prior_pos_error": 1.5}
-                f.write(json.dumps(rec) + "\n")
-        (lod_dir / "metrics.json").write_text(json.dumps(per))
-    (run_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
+        records = []
+        for k, t in enumerate(ref.t):
+            nf = int(rng.integers(400, 900) * (1.6 if lod == 3 else 1.0))
+            records.append({"frame": k, "t": float(t), "lod": lod, "method": "model_edges", "ok": bool(ok[k]),
+                            "reason": "" if ok[k] else "too few inliers (12 < 20)", "n_features": nf,
+                            "n_matched": nf // 2, "n_off_model": nf // 10,
+                            "n_inliers": int(nf * 0.2) if ok[k] else 12, "residual_rms_px": 1.2,
+                            "pos_error": float(abs(rng.normal()) * 0.3 * scale) if ok[k] else None,
+                            "rot_error_deg": float(abs(rng.normal()) * 0.2 * scale) if ok[k] else None,
+                            "prior_pos_error": 1.5})
+        run.write_frames(lod, records)
+        run.write_metrics(per, lod)
+    run.write_metrics(metrics)
     return run_dir, metrics
 
 
@@ -117,7 +111,7 @@ def test_report_is_self_contained_with_non_blank_figures_and_the_tables(tmp_path
 
     run_dir, metrics = make_run_folder(tmp_path / "logs" / "2026-01-01_00-00-00")
     out = write_report(run_dir, box_city())
-    assert out == run_dir / "report.html" and out.is_file()
+    assert out == RunFolder(run_dir).report_path and out.is_file()
     text = out.read_text()
     # self-contained: no link to any file or URL except embedded data
     assert not re.search(r"src=['\"](?!data:)", text) and "<link" not in text
@@ -144,12 +138,12 @@ def test_report_without_reference_or_mesh_still_written(tmp_path):
     from fusionloc.viz.report import write_report
 
     run_dir, _ = make_run_folder(tmp_path / "run")
-    (run_dir / "reference.tum").unlink()
+    RunFolder(run_dir).reference_path.unlink()
     text = write_report(run_dir, None).read_text()
     imgs = _images(text)
     assert len(imgs) == 2  # top view and features; no errors without a reference
     assert all(float(i[..., :3].std()) > 0.01 for i in imgs)
-    assert "no reference.tum" in text
+    assert "no reference trajectory" in text
 
 
 if __name__ == "__main__":  # a sample report and its PNGs to look at: python tests/test_viz_report.py [DIR] (logs/)
@@ -181,11 +175,12 @@ def test_report_and_evaluate_commands(tmp_path):
     run_dir, metrics = make_run_folder(tmp_path / "run")
     r = CliRunner().invoke(app, ["report", str(run_dir), "--no-model"])
     assert r.exit_code == 0, r.output
-    assert (run_dir / "report.html").is_file() and len(_images((run_dir / "report.html").read_text())) == 5
+    run = RunFolder(run_dir)
+    assert run.report_path.is_file() and len(_images(run.report_path.read_text())) == 5
 
-    tum = run_dir / "lod3" / "trajectories" / "batch.tum"
-    r = CliRunner().invoke(app, ["evaluate", str(tum), str(run_dir / "reference.tum"), "--json",
-                                 "--cov", str(tum.with_name("batch_cov.npy"))])
+    tum = run.trajectory_path(3, "batch")
+    r = CliRunner().invoke(app, ["evaluate", str(tum), str(run.reference_path), "--json",
+                                 "--cov", str(run.covariance_path(3, "batch"))])
     assert r.exit_code == 0, r.output
     m = json.loads(r.output)
     assert m["h_median"] == pytest.approx(metrics["lod3"]["batch"]["h_median"], abs=1e-6)
