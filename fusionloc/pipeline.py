@@ -20,7 +20,17 @@ from fusionloc.config import FusionlocConfig, dump_config
 from fusionloc.datasets.drive import Drive, Frame, load_drive, read_image
 from fusionloc.errors import FusionlocError, InputError
 from fusionloc.geometry import interpolate_poses
-from fusionloc.runs import FrameCache, RunFolder, fix_from_json, fix_to_json, jsonable, open_run, os_errors
+from fusionloc.runs import (
+    FrameCache,
+    RunFolder,
+    fix_entry,
+    fix_from_json,
+    fix_to_json,
+    jsonable,
+    open_run,
+    os_errors,
+    read_fix_entry,
+)
 from fusionloc.types import GnssFix, MapFix, Trajectory
 
 log = logging.getLogger("fusionloc.pipeline")
@@ -156,7 +166,7 @@ def frame_loop(drive: Drive, frames, gnss: list[GnssFix], lod: int, cfg: Fusionl
         prior = priors.at(frame.t, T_true_cam)
         T_prior_cam, matching_cfg = prior.T_world_cam, prior.matching
         key = cache.key(frame, T_prior_cam) if cache is not None else ""
-        hit = cache.get(frame.index, key) if cache is not None else None
+        hit = cache.get(frame.index, key, read_fix_entry) if cache is not None else None
         image = None
         if hit is not None:
             fix, record = hit
@@ -177,7 +187,7 @@ def frame_loop(drive: Drive, frames, gnss: list[GnssFix], lod: int, cfg: Fusionl
                                    prior_pos_error=None if T_true_cam is None else
                                    float(np.linalg.norm(T_prior_cam[:3, 3] - T_true_cam[:3, 3]))))
             if cache is not None:  # the fix as read back: a fresh run continues exactly as a resumed one
-                fix, record = cache.put(frame.index, key, fix, record)
+                fix, record = cache.put(frame.index, key, fix_entry(fix, record), read_fix_entry)
             else:
                 fix = fix_from_json(json.loads(json.dumps(fix_to_json(fix))))
         if logger is not None and vc is None:  # a resumed run's recording shows the cached frames' renders too

@@ -48,7 +48,7 @@ def register(app: typer.Typer) -> None:
     ):
         """Simulate a street canyon, localise against LoD2 and LoD3, fuse with every estimator, print the table.
 
-        Example: fusionloc demo            (about 2-4 minutes on 2 cores; results in logs/latest/)
+        Example: fusionloc demo            (results in logs/latest/)
         """
         from fusionloc.config import CONFIG_DIR, load_config
         from fusionloc.pipeline import run_pipeline
@@ -75,7 +75,7 @@ def register(app: typer.Typer) -> None:
         method: str = typer.Option(None, help="Matcher name (see `fusionloc compare-lod --help`)."),
         out: Path = typer.Option(None, "--out", help="Where run folders go (default logs/)."),
         run_dir: Path = typer.Option(None, "--run-dir", help="Write into exactly this folder (resumes it)."),
-        fresh: bool = typer.Option(False, "--fresh", help="Do not resume an unfinished identical run."),
+        fresh: bool = typer.Option(False, "--fresh", help="A new run folder, not the unfinished identical run."),
         max_frames: int = typer.Option(None, help="Use only the first N frames."),
         no_progress: bool = typer.Option(False, "--no-progress"),
         rerun_save: Path | None = rs, rerun_spawn: bool = rspawn, rerun_connect: str | None = rconn,

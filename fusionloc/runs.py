@@ -27,10 +27,10 @@ import os
 import re
 import shutil
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -46,6 +46,7 @@ LOCK_NAME = ".lock"
 #: bumped when a cache entry's content changes meaning; older entries are then recomputed
 CACHE_VERSION = 2
 GNSS_HEADER = "t,x,y,z,sigma_x,sigma_y,sigma_z"
+T = TypeVar("T")
 
 
 class RunFolderError(FusionlocError):
@@ -103,6 +104,18 @@ def fix_from_json(d: dict) -> MapFix:
     return MapFix(t=d["t"], T_world_cam=T, cov=cov, ok=d["ok"], reason=d["reason"], method=d["method"],
                   lod=d["lod"], n_correspondences=d["n_correspondences"], n_inliers=d["n_inliers"],
                   residual_rms_px=d["residual_rms_px"], sigma0=d["sigma0"], iterations=d["iterations"])
+
+
+def fix_entry(fix: MapFix, record: dict) -> dict:
+    """A frame's cache entry: its map fix and its per-frame record."""
+    return {"fix": fix_to_json(fix), "record": jsonable(record)}
+
+
+def read_fix_entry(d: dict) -> tuple[MapFix, dict]:
+    """The inverse of fix_entry; KeyError, TypeError or ValueError when the entry is malformed."""
+    if not isinstance(d["record"], dict):
+        raise ValueError("record is not a JSON object")
+    return fix_from_json(d["fix"]), d["record"]
 
 
 # ------------------------------------------------------------------------------------------- atomic writes
@@ -531,7 +544,9 @@ class FrameCache:
     def path(self, index: int) -> Path:
         return self.folder / f"{index:06d}.json"
 
-    def get(self, index: int, key: str) -> tuple[MapFix, dict] | None:
+    def get(self, index: int, key: str, decode: Callable[[dict], T]) -> T | None:
+        """The decoded entry of frame ``index`` when it exists, reads and was made with ``key``; else None
+        (counted: a damaged entry, or a stale one)."""
         path = self.path(index)
         if not path.is_file():
             return None
@@ -542,23 +557,20 @@ class FrameCache:
             if d.get("key") != key:
                 self.stale += 1
                 return None
-            fix, record = fix_from_json(d["fix"]), d["record"]
-            if not isinstance(record, dict):
-                raise ValueError("record is not a JSON object")
-        except (OSError, ValueError, KeyError, TypeError) as e:  # JSONDecodeError is a ValueError
+            value = decode(d)
+        except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:  # JSONDecodeError is a ValueError
             self.unreadable.append(f"{path.name}: {type(e).__name__}: {e}")
             return None
         self.hits += 1
-        return fix, record
+        return value
 
-    def put(self, index: int, key: str, fix: MapFix, record: dict) -> tuple[MapFix, dict]:
-        """Store the entry; returns the fix as read back, so a fresh run continues exactly as a resumed one."""
-        d = {"version": CACHE_VERSION, "key": key, "fix": fix_to_json(fix), "record": jsonable(record)}
-        text = json.dumps(d)
+    def put(self, index: int, key: str, payload: dict, decode: Callable[[dict], T]) -> T:
+        """Store ``payload`` (a JSON object) for frame ``index``; returns it decoded as read back, so a fresh run
+        continues exactly as a resumed one."""
+        text = json.dumps({"version": CACHE_VERSION, "key": key, **jsonable(payload)})
         atomic_write_text(self.path(index), text)
         self.computed += 1
-        back = json.loads(text)
-        return fix_from_json(back["fix"]), back["record"]
+        return decode(json.loads(text))
 
     def report(self) -> None:
         """One counted warning for entries that could not be read or no longer fit the inputs."""

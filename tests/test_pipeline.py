@@ -22,7 +22,8 @@ METRIC_KEYS = {"h_median", "h_rmse", "v_median", "rot_median_deg", "recall", "ne
 
 def _config(tmp_path: Path, drive: Path, out: Path, **run) -> Path:
     p = tmp_path / f"cfg_{out.name}.toml"
-    lines = [f'[drive]\npath = "{drive}"\n', f'[run]\nout = "{out}"\nlods = [2, 3]\n']
+    run = {"out": str(out), "lods": [2, 3], **run}
+    lines = [f'[drive]\npath = "{drive}"\n', "[run]\n"]
     lines += [f"{k} = {json.dumps(v)}\n" for k, v in run.items()]
     lines += ["[rerun]\nsave = true\n"]
     p.write_text("".join(lines))

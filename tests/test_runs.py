@@ -67,16 +67,17 @@ def test_cache_entry_round_trip_and_damaged_entries_are_recomputed(tmp_path, cap
     cache = runs.FrameCache(tmp_path / "cache", "base")
     frame = SimpleNamespace(index=3, t=1.5, image=None, mask=None)
     key = cache.key(frame, np.eye(4))
-    fix, record = cache.put(3, key, _fix(), {"ok": True, "n_inliers": np.int64(30), "sigma": float("nan")})
+    entry = runs.fix_entry(_fix(), {"ok": True, "n_inliers": np.int64(30), "sigma": float("nan")})
+    fix, record = cache.put(3, key, entry, runs.read_fix_entry)
     assert record == {"ok": True, "n_inliers": 30, "sigma": None}
-    hit = cache.get(3, key)
+    hit = cache.get(3, key, runs.read_fix_entry)
     assert hit is not None and np.array_equal(hit[0].T_world_cam, fix.T_world_cam) and hit[1] == record
-    assert cache.get(3, cache.key(frame, np.eye(4) + 1e-3)) is None  # another prior: stale
+    assert cache.get(3, cache.key(frame, np.eye(4) + 1e-3), runs.read_fix_entry) is None  # another prior: stale
     for damage in (b"", b"\x00garbage{", b'{"key": "x"}', b"[1, 2]"):
         cache.path(3).write_bytes(damage)
-        assert cache.get(3, key) is None
+        assert cache.get(3, key, runs.read_fix_entry) is None
     cache.path(3).write_text(json.dumps({"key": key, "fix": {"t": 1}, "record": {}}))
-    assert cache.get(3, key) is None
+    assert cache.get(3, key, runs.read_fix_entry) is None
     with caplog.at_level(logging.WARNING, logger="fusionloc.runs"):
         cache.report()
     # unreadable: empty, garbage, not an object, a fix without its fields; stale: another prior, another key
