@@ -491,8 +491,11 @@ def file_stamp(path: Path | None) -> str:
     that keeps the times does not)."""
     if path is None:
         return "-"
+    path = Path(path)
+    if path.is_dir():  # a folder of tiles: a tile rewritten in place leaves the folder's own time as it was
+        return _sha(*(f"{p.relative_to(path)}={file_stamp(p)}" for p in sorted(path.rglob("*")) if p.is_file()))
     try:
-        st = Path(path).stat()
+        st = path.stat()
     except OSError:
         return "absent"
     return f"{st.st_size}:{st.st_mtime_ns}"

@@ -115,6 +115,17 @@ def test_an_image_rewritten_changes_its_frame_key(tmp_path):
     assert cache.key(frame, np.eye(4)) != key
 
 
+def test_a_tile_rewritten_in_a_model_folder_changes_the_stamp(tmp_path):
+    tiles = tmp_path / "tiles"
+    (tiles / "a").mkdir(parents=True)
+    tile = tiles / "a" / "1.gml"
+    tile.write_text("x")
+    before = runs.file_stamp(tiles)
+    st = tile.stat()
+    os.utime(tile, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    assert runs.file_stamp(tiles) != before
+
+
 def test_tables_round_trip(tmp_path):
     from fusionloc.types import Trajectory
 
