@@ -18,6 +18,7 @@ def _rerun_opts():
 
 
 def _finish(res, title: str) -> None:
+    from fusionloc.runs import RunFolder
     from fusionloc.viz.summary import metrics_table, summary_table
 
     typer.echo("")
@@ -29,9 +30,10 @@ def _finish(res, title: str) -> None:
         typer.echo(summary_table(res.summary))
     typer.echo("")
     typer.echo(f"results:   {res.run_dir}")
-    for name in ("metrics.json", "summary.json", "report.html", "run.rrd"):
-        if (res.run_dir / name).exists():
-            typer.echo(f"  {name:<12} {res.run_dir / name}")
+    run = RunFolder(res.run_dir)
+    for path in (run.metrics_path, run.summary_path, run.report_path, run.rrd_path):
+        if path.exists():
+            typer.echo(f"  {path.name:<12} {path}")
     typer.echo(f"took {res.seconds:.0f} s")
 
 

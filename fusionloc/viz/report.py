@@ -194,11 +194,12 @@ def write_report(run_dir: str | Path, mesh: SemanticMesh | None) -> Path:
 
     parts.append("<h2>Results</h2>" + (metrics_table_html(run.metrics) if run.metrics else
                                         "<p class='note'>no reference: no errors to show</p>"))
+    if run.metrics:
+        parts.append("<p>Errors are absolute (no alignment), body frame, local east-north-up; recall counts frames "
+                     "with 3D position error &lt; d and rotation error &lt; a; NEES of an honest 6-DoF covariance "
+                     "is about 6.</p>")
     if run.summary:
-        parts.append("<h2>Without a reference</h2>" + summary_table_html(run.summary))
-    parts.append("<p>Errors are absolute (no alignment), body frame, local east-north-up; recall counts frames "
-                 "with 3D position error &lt; d and rotation error &lt; a; NEES of an honest 6-DoF covariance "
-                 "is about 6.</p>")
+        parts.append("<h2>Map fixes and agreement with GNSS</h2>" + summary_table_html(run.summary))
     figure("Top view", lambda: figures.fig_top_view(run, mesh, errs),
            "Reference (black), GNSS fixes (grey dots) and every estimator; LoD3 solid, LoD2 dashed.")
     if errs:
