@@ -89,6 +89,7 @@ def test_source_crs_overrides_a_named_but_unknown_crs(tmp_path):
     assert any("read as the given source CRS EPSG:25832" in k for k in stats.warnings)
 
 
+@pytest.mark.slow
 def test_model_info_describes_a_model_without_crs(tmp_path):
     import json
 
@@ -108,6 +109,7 @@ def test_model_info_describes_a_model_without_crs(tmp_path):
 
 
 @pytest.mark.shared
+@pytest.mark.slow
 def test_tum_campus_gk4(citymodels):
     mesh, stats = model_stats(citymodels / "tum-campus-lod2-gk4" / "TUM_Munich.gml")
     assert stats.buildings == 290 and mesh.crs == "EPSG:31468+5783"

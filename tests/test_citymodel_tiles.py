@@ -45,6 +45,7 @@ def test_index_holds_every_tile_with_its_bbox(tiled_drive, kind):
 
 
 @pytest.mark.parametrize("lod, kind", [(2, "lod2"), (3, "lod3_json")])
+@pytest.mark.slow
 def test_run_with_a_tile_folder_loads_the_corridor_only(tiled_drive, lod, kind):
     """The corridor's tiles give exactly the triangles the whole file gives after the same cull."""
     from fusionloc.datasets.drive import load_drive
