@@ -35,6 +35,9 @@ def _main(debug: bool = typer.Option(False, "--debug", help="Show full traceback
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
     for noisy in ("matplotlib", "PIL", "numexpr"):
         logging.getLogger(noisy).setLevel(logging.WARNING)
+    from fusionloc.counted import capture_library_warnings
+
+    capture_library_warnings()  # numpy / OpenCV / PIL warnings counted, not printed per frame
 
 
 def _register_all() -> None:
@@ -56,8 +59,12 @@ _register_all()
 
 
 def main() -> None:
+    import atexit
+
+    from fusionloc.counted import summary_line
     from fusionloc.errors import FusionlocError
 
+    atexit.register(lambda: summary_line() and print(f"fusionloc: {summary_line()}", file=sys.stderr))
     try:
         app(standalone_mode=False)
     except FusionlocError as e:

@@ -7,6 +7,8 @@ naming the key and what is allowed.
 
 from __future__ import annotations
 
+import math
+
 try:
     import tomllib
 except ModuleNotFoundError:  # Python 3.10
@@ -184,9 +186,23 @@ def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None
     if overrides:
         data = _merge(data, overrides)
     try:
-        return FusionlocConfig.model_validate(data)
+        cfg = FusionlocConfig.model_validate(data)
     except ValidationError as e:
         raise ConfigError(_error_line(e, source)) from None
+    _check_finite(cfg, source)
+    return cfg
+
+
+def _check_finite(model: BaseModel, source: str, prefix: str = "") -> None:
+    """No setting takes inf or nan: a bound, floor or sigma of inf breaks the arithmetic far from the config."""
+    for name, value in model:
+        key = f"{prefix}{name}"
+        if isinstance(value, BaseModel):
+            _check_finite(value, source, key + ".")
+        values = value if isinstance(value, (list, tuple)) else [value]
+        for v in values:
+            if isinstance(v, float) and not math.isfinite(v):
+                raise ConfigError(f"{source}: {key} = {v}: must be a finite number")
 
 
 def _toml_value(v: Any) -> str:

@@ -73,10 +73,20 @@ class _Reader:
         if d.get("type") != "CityJSON":
             raise InputError(self.path, f"not a CityJSON document (type {d.get('type')!r})")
         self.version = str(d.get("version", ""))
+        if self.version.split(".")[:2] not in (["1", "0"], ["1", "1"], ["2", "0"]):
+            raise InputError(self.path, f"'version' {d.get('version')!r} is not a CityJSON version this reader "
+                                        f"knows (1.0, 1.1, 2.0)")
         self.raw.fmt = f"CityJSON {self.version}".strip()
         tr = d.get("transform")
-        self.scale = np.asarray(tr.get("scale", [1, 1, 1]), np.float64) if tr else np.ones(3)
-        self.translate = np.asarray(tr.get("translate", [0, 0, 0]), np.float64) if tr else np.zeros(3)
+        if tr is not None:
+            if not isinstance(tr, dict) or "scale" not in tr or "translate" not in tr:
+                raise InputError(self.path, "'transform' needs both 'scale' and 'translate' (3 numbers each)")
+            self.scale = self._triple(tr["scale"], "transform.scale")
+            self.translate = self._triple(tr["translate"], "transform.translate")
+            if np.any(self.scale == 0):
+                raise InputError(self.path, "'transform.scale' holds a 0")
+        else:
+            self.scale, self.translate = np.ones(3), np.zeros(3)
         rs = (d.get("metadata") or {}).get("referenceSystem")
         if isinstance(rs, str) and rs.strip():
             self.raw.default_srs = rs
@@ -85,11 +95,22 @@ class _Reader:
             self.templates = gt.get("templates", [])
             self.template_vertices = np.asarray(gt.get("vertices-templates", []), np.float64).reshape(-1, 3)
 
+    def _triple(self, v, field: str) -> np.ndarray:
+        try:
+            a = np.asarray(v, np.float64)
+        except (TypeError, ValueError):
+            a = np.zeros(0)
+        if a.shape != (3,) or not np.all(np.isfinite(a)):
+            raise InputError(self.path, f"'{field}' must be 3 finite numbers, not {v!r}")
+        return a
+
     def _vertices(self, verts) -> np.ndarray:
         try:
             v = np.asarray(verts, np.float64).reshape(-1, 3)
         except (ValueError, TypeError):
             raise InputError(self.path, "the vertices are not a list of [x, y, z] numbers") from None
+        if not np.all(np.isfinite(v)):
+            raise InputError(self.path, "'vertices' holds a value that is not a finite number")
         return v * self.scale + self.translate
 
     def _root(self, objs: dict, oid: str) -> str:
@@ -152,8 +173,15 @@ class _Reader:
             if self.templates is None:
                 self.raw.warnings["geometry instances without templates skipped"] += 1
                 return
-            t = self.templates[g["template"]]
-            ref = V[int(g["boundaries"][0])]
+            ti = g.get("template")
+            if not isinstance(ti, int) or not 0 <= ti < len(self.templates):
+                raise InputError(self.path, f"'template' {ti!r} is not one of the {len(self.templates)} "
+                                            f"geometry-templates", obj=oid)
+            t = self.templates[ti]
+            r = int(g["boundaries"][0])
+            if not 0 <= r < len(V):
+                raise InputError(self.path, f"a GeometryInstance's reference point {r} does not exist", obj=oid)
+            ref = V[r]
             M = np.asarray(g.get("transformationMatrix", np.eye(4).ravel()), np.float64).reshape(4, 4)
             TV = self.template_vertices
             verts = (np.column_stack([TV, np.ones(len(TV))]) @ M.T)[:, :3] + ref
@@ -170,9 +198,13 @@ class _Reader:
                     cls = _SURFACE_CLASS.get(st, SurfaceClass.OTHER)
                 sem_id = f"{oid}/g{gi}/s{sem}"
             try:
-                rings = [verts[np.asarray(r, np.int64)] for r in surf if len(r)]
+                idx = [np.asarray(r, np.int64) for r in surf if len(r)]
+                if any(i.ndim != 1 or i.min() < 0 or i.max() >= len(verts) for i in idx):
+                    raise IndexError
+                rings = [verts[i] for i in idx]
             except (IndexError, TypeError, ValueError):
-                raise InputError(self.path, "a boundary refers to a vertex that does not exist", obj=oid) from None
+                raise InputError(self.path, f"a boundary refers to a vertex that does not exist (indices run "
+                                            f"0 .. {len(verts) - 1})", obj=oid) from None
             if not rings:
                 continue
             opening = sem_id if cls in (SurfaceClass.WINDOW, SurfaceClass.DOOR) else None

@@ -152,6 +152,38 @@ def _generalise(polys: list[RawPolygon]) -> list[RawPolygon]:
     return out
 
 
+#: a building whose centre lies this far from the median centre of the model, and FAR_FACTOR times farther
+#: than the median building does, is no part of this city (a typo in its coordinates or its srsName)
+FAR_MIN_M = 10_000.0
+FAR_FACTOR = 20.0
+#: models wider than this get a warning (a state's LoD2 comes in tiles far smaller)
+MAX_MODEL_EXTENT_M = 200_000.0
+
+
+def _near_the_rest(V: np.ndarray, T: np.ndarray, B: np.ndarray, raw: RawModel) -> np.ndarray:
+    """Per triangle: False for the triangles of buildings far from all the others (dropped, counted)."""
+    keep = np.ones(len(T), bool)
+    ok = B >= 0
+    if not ok.any():
+        return keep
+    n = int(B[ok].max()) + 1
+    p = V[T[ok, 0], :2]
+    cnt = np.bincount(B[ok], minlength=n).astype(float)
+    have = cnt > 0
+    if have.sum() < 3:
+        return keep
+    centres = np.column_stack([np.bincount(B[ok], p[:, 0], n), np.bincount(B[ok], p[:, 1], n)])[have] / \
+        cnt[have, None]
+    d = np.hypot(*(centres - np.median(centres, axis=0)).T)
+    far_ids = np.nonzero(have)[0][d > max(FAR_MIN_M, FAR_FACTOR * float(np.median(d)))]
+    if len(far_ids):
+        names = ", ".join(raw.building_ids[i] for i in far_ids[:3]) + (" ..." if len(far_ids) > 3 else "")
+        raw.warnings[f"buildings more than {FAR_MIN_M / 1000:.0f} km from the rest of the model dropped "
+                     f"({names})"] += len(far_ids)
+        keep &= ~np.isin(B, far_ids)
+    return keep
+
+
 def _source_crs(raw: RawModel, groups: dict, source_crs, describe_without_crs: bool) -> dict | None:
     """Each polygon group's CRS: its srsName, else the file's, else ``source_crs``; None for a CRS-less model
     that is only described.  ``source_crs`` also stands in for a srsName that is named but unknown."""
@@ -288,24 +320,35 @@ def build_mesh(raw: RawModel, lod: int | None = None, *, generalize_to_lod2: boo
         tlod.append(np.concatenate(g["lod"]))
     V = np.concatenate(verts)
     T = np.concatenate(tris)
+    B = np.concatenate(bld)
+    C = np.concatenate(cls)
+    S_all, L_all = np.concatenate(srf), np.concatenate(tlod)
+    if dst is not None and len({geo.crs_name(c) for c in crs_of.values()}) > 1:
+        raw.warnings[f"polygons in {len(set(map(geo.crs_name, crs_of.values())))} different CRS (srsName): "
+                     f"{', '.join(sorted(set(map(geo.crs_name, crs_of.values()))))}"] += 1
+    keep = _near_the_rest(V, T, B, raw)
+    if not keep.all():
+        T, B, C, S_all, L_all = T[keep], B[keep], C[keep], S_all[keep], L_all[keep]
     used_v = np.zeros(len(V), bool)
     used_v[T.ravel()] = True
     lo, hi = V[used_v].min(axis=0), V[used_v].max(axis=0)
+    if np.hypot(*(hi - lo)[:2]) > MAX_MODEL_EXTENT_M:
+        raw.warnings[f"the model spans {np.hypot(*(hi - lo)[:2]) / 1000:.0f} km (a mixed or wrong srsName?)"] += 1
     org = geo.local_origin(V[used_v]) if origin is None else np.asarray(origin, np.float64).reshape(3)
-    B = np.concatenate(bld)
-    C = np.concatenate(cls)
     mesh = SemanticMesh(
         vertices=V - org,
         triangles=T.astype(np.int32),
         tri_class=C.astype(np.uint8),
         tri_building=B.astype(np.int32),
-        tri_surface=np.concatenate(srf).astype(np.int32),
-        tri_lod=np.concatenate(tlod).astype(np.uint8),
+        tri_surface=S_all.astype(np.int32),
+        tri_lod=L_all.astype(np.uint8),
         building_ids=tuple(raw.building_ids),
         surface_ids=tuple(surface_ids),
         crs=None if dst is None else geo.crs_name(dst),
         origin=org,
     )
+    if not keep.all():
+        mesh = mesh.select(np.ones(mesh.n_triangles, bool))  # the dropped buildings' vertices go too
     S = mesh.tri_surface
     classes, surfaces = {}, {}
     for c in np.unique(C):

@@ -30,6 +30,7 @@ from fusionloc.errors import InputError
 from fusionloc.types import CameraModel, GnssFix, Trajectory
 
 FORMAT_NAME = "fusionloc-drive"
+FORMAT_VERSION = 1
 
 
 @dataclass(frozen=True)
@@ -83,6 +84,9 @@ def camera_from_json(d: dict, path: Path) -> tuple[CameraModel, np.ndarray, np.n
         raise InputError(path, f"bad camera description ({e!r}); needs width, height, fx, fy, cx, cy") from None
     if T.shape != (4, 4) or lever.shape != (3,):
         raise InputError(path, "T_body_cam must be 4x4 and lever_arm 3 numbers")
+    from fusionloc.datasets.checks import check_camera
+
+    check_camera(cam, T, lever, path)
     return cam, T, lever
 
 
@@ -90,7 +94,10 @@ def read_image(path: str | Path) -> np.ndarray:
     """A frame's image as (H,W,3) uint8 RGB; InputError naming the file when it cannot be read."""
     import cv2
 
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    from fusionloc.counted import captured_stderr
+
+    with captured_stderr(str(path)):  # libpng / OpenCV warnings become counted ones
+        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
         raise InputError(path, "cannot read image")
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
@@ -105,8 +112,14 @@ def load_drive(root: str | Path) -> Drive:
         man = json.loads(mpath.read_text())
     except json.JSONDecodeError as e:
         raise InputError(mpath, f"invalid JSON ({e})") from None
-    if man.get("format") != FORMAT_NAME:
+    if not isinstance(man, dict) or man.get("format") != FORMAT_NAME:
         raise InputError(mpath, f"'format' must be '{FORMAT_NAME}'")
+    if man.get("version") != FORMAT_VERSION:
+        raise InputError(mpath, f"'version' {man.get('version')!r} is not {FORMAT_VERSION}, the version this "
+                                f"fusionloc reads")
+    from fusionloc.datasets import checks
+
+    origin = checks.check_origin(man.get("origin", [0, 0, 0]), mpath)
     cpath = root / man.get("camera", "camera.json")
     try:
         cam_json = json.loads(cpath.read_text())
@@ -121,7 +134,9 @@ def load_drive(root: str | Path) -> Drive:
             for i, row in enumerate(csv.DictReader(f)):
                 mask = row.get("mask") or ""
                 frames.append(Frame(i, float(row["t"]), root / row["image"], (root / mask) if mask else None))
-    except (OSError, KeyError, ValueError) as e:
+                if not np.isfinite(frames[-1].t):
+                    raise InputError(fpath, f"row {i + 2}: 't' = {row['t']} is not a finite number")
+    except (OSError, KeyError, TypeError, ValueError) as e:
         raise InputError(fpath, f"bad frame table ({e!r}); columns t,image,mask") from None
 
     gnss = []
@@ -133,6 +148,7 @@ def load_drive(root: str | Path) -> Drive:
             raise InputError(gpath, f"bad GNSS table ({e}); columns t,x,y,z,sigma_x,sigma_y,sigma_z") from None
         if a.size and a.shape[1] != 7:
             raise InputError(gpath, "GNSS rows need 7 columns t,x,y,z,sigma_x,sigma_y,sigma_z")
+        a = checks.check_gnss(a, gpath) if a.size else a
         gnss = [GnssFix(float(r[0]), r[1:4].copy(), r[4:7].copy()) for r in a]
 
     ref = None
@@ -140,9 +156,15 @@ def load_drive(root: str | Path) -> Drive:
         from fusionloc.datasets.tum import read_tum
 
         ref = read_tum(root / man["reference"], name="reference")
-    models = {int(k): root / v for k, v in (man.get("models") or {}).items()}
+    try:
+        models = {int(k): root / v for k, v in (man.get("models") or {}).items()}
+    except (AttributeError, TypeError, ValueError):
+        raise InputError(mpath, "'models' must map LoD numbers to paths, e.g. {\"2\": \"models/lod2.gml\"}") from None
+    frames = checks.frames_within_span(frames, np.array([g.t for g in gnss]),
+                                       None if ref is None else ref.t, fpath)
+    checks.check_image_size(frames, camera, cpath)
     return Drive(root=root, name=man.get("name", root.name), crs=man.get("crs"),
-                 origin=np.asarray(man.get("origin", [0, 0, 0]), float), camera=camera, T_body_cam=T_body_cam,
+                 origin=origin, camera=camera, T_body_cam=T_body_cam,
                  lever_arm=lever, frames=frames, gnss=gnss, reference=ref, models=models, seed=man.get("seed"),
                  meta=man.get("meta", {}))
 
@@ -168,7 +190,8 @@ def write_drive_tables(root: str | Path, *, name: str, crs: str | None, origin: 
             f.write(",".join(f"{v:.6f}" for v in [g.t, *g.position, *g.sigma]) + "\n")
     if reference is not None:
         write_tum(root / "reference.tum", reference)
-    man = {"format": FORMAT_NAME, "version": 1, "name": name, "crs": crs, "origin": list(map(float, origin)),
+    man = {"format": FORMAT_NAME, "version": FORMAT_VERSION, "name": name, "crs": crs,
+           "origin": list(map(float, origin)),
            "camera": "camera.json", "frames": "frames.csv", "gnss": "gnss.csv",
            "reference": "reference.tum" if reference is not None else None,
            "models": {str(k): v for k, v in models.items()}, "seed": seed, "meta": meta or {}}

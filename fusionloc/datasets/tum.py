@@ -29,5 +29,8 @@ def read_tum(path: str | Path, name: str = "") -> Trajectory:
         return Trajectory(np.zeros(0), np.zeros((0, 4, 4)), name=name)
     if a.shape[1] != 8:
         raise InputError(path, f"a TUM row has 8 columns (t tx ty tz qx qy qz qw), found {a.shape[1]}")
+    from fusionloc.datasets.checks import check_tum
+
+    a = check_tum(a, Path(path))
     poses = np.stack([make_T(R_from_quat_xyzw(r[4:8]), r[1:4]) for r in a])
     return Trajectory(a[:, 0].copy(), poses, name=name or Path(path).stem)
