@@ -90,3 +90,20 @@ def test_model_index_cli(tiled_drive):
     r = CliRunner().invoke(app, ["model", "index", str(tiled_drive / "models" / "tiles" / "lod2")])
     assert r.exit_code == 0, r.output
     assert "tiles" in r.output and "EPSG:25832" in r.output
+
+
+def test_tile_window_loads_ahead_and_drops_behind(tiled_drive):
+    from fusionloc.citymodel.tiles import TileWindow
+    from fusionloc.datasets.drive import load_drive
+
+    folder = tiled_drive / "models" / "tiles" / "lod2"
+    index_tiles(folder)
+    drive = load_drive(tiled_drive)
+    w = TileWindow(folder, 10.0, lod=2, project_crs=drive.crs, origin=drive.origin, margin_m=5.0)
+    held = []
+    for p in drive.reference.positions[::5]:
+        w.update(p)
+        held.append(set(w.loaded))
+        assert w.mesh.n_triangles > 0
+    assert held[0] - held[-1], "the tiles at the start are dropped once the drive has passed them"
+    assert max(len(h) for h in held) < len(tile_files(folder))

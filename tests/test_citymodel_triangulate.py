@@ -1,6 +1,7 @@
 """Polygon triangulation: holes subtracted, winding kept, degenerate polygons refused."""
 
 import numpy as np
+import pytest
 
 from fusionloc.citymodel.triangulate import polygon_area, triangulate_polygon, triangulated_area
 
@@ -52,3 +53,27 @@ def test_degenerate_polygons_are_refused():
     assert triangulate_polygon(np.array([[0, 0, 0], [1, 0, 0], [0, 0, 0]], float)) is None   # 2 points
     assert triangulate_polygon(np.array([[0, 0, 0], [1, 1, 1], [2, 2, 2], [0, 0, 0]], float)) is None  # a line
     assert triangulate_polygon(np.zeros((0, 3))) is None
+
+
+@pytest.mark.parametrize("ring", [
+    [[0, 0, 0], [4, 0, 0], [4, 3, 0], [0, 3, 0]],        # convex
+    [[0, 0, 0], [4, 0, 0], [1, 1, 0], [0, 4, 0]],        # concave at corner 2: the 1-3 diagonal
+    [[1, 1, 0], [0, 4, 0], [0, 0, 0], [4, 0, 0]],        # concave at corner 0
+    [[0, 0, 0], [5, 0, 0], [5, 0, 9], [0, 0, 9]],        # a wall
+])
+def test_quad_split_keeps_area_and_facing(ring):
+    from fusionloc.citymodel.raw import _quad
+    from fusionloc.citymodel.triangulate import newell_normal, polygon_area, triangulated_area
+
+    r = np.asarray(ring, float)
+    v, t = _quad(r)
+    assert triangulated_area(v, t) == pytest.approx(polygon_area(r))
+    n = newell_normal(r)
+    tv = v[t]
+    assert np.all(np.cross(tv[:, 1] - tv[:, 0], tv[:, 2] - tv[:, 0]) @ n > 0)
+
+
+def test_quad_degenerate_is_left_to_the_general_path():
+    from fusionloc.citymodel.raw import _quad
+
+    assert _quad(np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0]], float)) is None

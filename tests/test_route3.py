@@ -189,7 +189,7 @@ def _fake_route3(root, names, rows):
     (root / "gnss").mkdir()
     (root / "mesh").mkdir()
     for n in names:
-        Image.fromarray(np.zeros((4, 4, 3), np.uint8)).save(root / "images" / n)
+        Image.fromarray(np.zeros((2056, 2464, 3), np.uint8)).save(root / "images" / n)
     np.savetxt(root / "gnss" / "9_Route3.txt", np.asarray(rows, float), fmt="%.6f")
     (root / "mesh" / "TUM_LoD2.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
     return root

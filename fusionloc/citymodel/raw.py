@@ -245,6 +245,10 @@ def build_mesh(raw: RawModel, lod: int | None = None, *, generalize_to_lod2: boo
         ext = clean_ring(p.rings[0])
         if len(ext) == 3 and len(p.rings) == 1:
             res = _triangle(ext)
+        elif len(ext) == 4 and len(p.rings) == 1:  # most walls and roof planes: split, no plane fit
+            res = _quad(ext)
+            if res is None:
+                res = triangulate_polygon(ext, ())
         else:
             res = triangulate_polygon(ext, p.rings[1:])
         if res is None:
@@ -393,6 +397,33 @@ def summarize_mesh(mesh: SemanticMesh) -> dict:
         "crs": mesh.crs,
         "bbox": [v.min(axis=0).tolist(), v.max(axis=0).tolist()] if len(v) else None,
     }
+
+
+def _cross(a, b):
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def _quad(ring: np.ndarray):
+    """A 4-corner polygon as two triangles along a diagonal that keeps both facing like the ring (the 0-2
+    diagonal, else 1-3 for a concave corner); None when neither does (left to the general triangulation)."""
+    r = (ring - ring[0]).tolist()
+    n = [0.0, 0.0, 0.0]
+    for k in range(4):  # Newell's normal
+        (x1, y1, z1), (x2, y2, z2) = r[k], r[(k + 1) % 4]
+        n[0] += (y1 - y2) * (z1 + z2)
+        n[1] += (z1 - z2) * (x1 + x2)
+        n[2] += (x1 - x2) * (y1 + y2)
+    for tris in (((0, 1, 2), (0, 2, 3)), ((0, 1, 3), (1, 2, 3))):
+        ok = True
+        for i, j, k in tris:
+            a, b, c = r[i], r[j], r[k]
+            t = _cross([b[0] - a[0], b[1] - a[1], b[2] - a[2]], [c[0] - a[0], c[1] - a[1], c[2] - a[2]])
+            if t[0] * n[0] + t[1] * n[1] + t[2] * n[2] <= 0 or t[0] ** 2 + t[1] ** 2 + t[2] ** 2 < 4e-16:
+                ok = False
+                break
+        if ok:
+            return np.asarray(ring, np.float64), np.array(tris, np.int32)
+    return None
 
 
 def _triangle(ring: np.ndarray):

@@ -51,14 +51,78 @@ def tile_files(folder: Path) -> list[Path]:
     return out
 
 
-def _tile_entry(path: Path, folder: Path, crs, source_crs) -> tuple[dict, str]:
-    """One tile's index entry, with its bbox in ``crs`` (None: the tile's own CRS, returned as the 2nd value)."""
-    from fusionloc.citymodel import model_stats
+def _raw_extent(raw, source_crs, crs) -> tuple[list, str]:
+    """The bbox of a tile's raw polygons in ``crs`` (None: the tile's own CRS, or its UTM zone), and that CRS."""
+    from fusionloc import geo
 
-    mesh, s = model_stats(path, source_crs=source_crs, project_crs=crs)
-    entry = {"file": path.relative_to(folder).as_posix(), "crs": s.crs, "lods": s.lods_available,
-             "buildings": s.buildings, "triangles": s.triangles, "bbox": s.bbox, "warnings": s.warnings}
-    return entry, mesh.crs
+    groups: dict = {}
+    for p in raw.polygons:
+        groups.setdefault(p.srs or raw.default_srs or source_crs, []).append(p.rings[0])
+    for c in raw.chunks:
+        groups.setdefault(c.srs or raw.default_srs or source_crs, []).append(c.vertices)
+    if None in groups:
+        raise InputError(raw.path, "the tile names no CRS (srsName / referenceSystem); give --source-crs")
+    dst = None if crs is None else geo.parse_srs(crs, raw.path)
+    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+    for srs, rings in groups.items():
+        src = geo.parse_srs(srs, raw.path)
+        v = np.concatenate(rings)
+        if raw.axis_order_of_crs and geo.lat_first(src) and np.all(np.abs(v[:, 0]) <= 90.0):
+            v = v[:, [1, 0, 2]]
+        if dst is None:
+            dst = geo.default_project_crs(src, v)
+        v = geo.transform_points(v, src, dst, raw.path)
+        lo, hi = np.minimum(lo, v.min(axis=0)), np.maximum(hi, v.max(axis=0))
+    return [lo.tolist(), hi.tolist()], geo.crs_name(dst)
+
+
+def _tile_entry(path: Path, folder: Path, crs, source_crs) -> tuple[dict, str]:
+    """One tile's index entry from its polygons (no triangulation), bbox in ``crs`` (None: the tile's own)."""
+    from fusionloc.citymodel import read_raw
+
+    raw = read_raw(path)
+    if not raw.polygons and not raw.chunks:
+        raise InputError(path, "the city model has no surfaces")
+    bbox, tile_crs = _raw_extent(raw, source_crs, crs)
+    entry = {"file": path.relative_to(folder).as_posix(), "crs": tile_crs, "format": raw.fmt,
+             "lods": sorted({p.lod for p in raw.polygons} | {c.lod for c in raw.chunks}),
+             "buildings": len({p.building for p in raw.polygons}), "polygons": len(raw.polygons),
+             "bbox": bbox, "warnings": dict(raw.warnings)}
+    return entry, tile_crs
+
+
+def _buildings_near(raw, track_project: np.ndarray, project_crs, source_crs, radius_m: float) -> None:
+    """Drop (in place) the polygons of buildings whose bbox lies entirely beyond ``radius_m`` of the track:
+    the cull after loading would remove every triangle of them, so they are not triangulated at all."""
+    from scipy.spatial import cKDTree
+
+    from fusionloc import geo
+
+    if not raw.polygons or len(track_project) == 0:
+        return
+    dst = geo.parse_srs(project_crs, raw.path)
+    nb = len(raw.building_ids)
+    lo, hi = np.full((nb, 2), np.inf), np.full((nb, 2), -np.inf)
+    for p in raw.polygons:
+        r = p.rings[0]
+        lo[p.building] = np.minimum(lo[p.building], r[:, :2].min(axis=0))
+        hi[p.building] = np.maximum(hi[p.building], r[:, :2].max(axis=0))
+    srs = {p.srs or raw.default_srs or source_crs for p in raw.polygons}
+    if len(srs) != 1 or None in srs:
+        return  # mixed or missing CRS: leave it to build_mesh, which reports them
+    src = geo.parse_srs(srs.pop(), raw.path)
+    if geo.is_geographic(src):
+        return
+    xyz = np.column_stack([track_project[:, :2], np.zeros(len(track_project))])
+    track = geo.transform_points(xyz, dst, src, raw.path)[:, :2]
+    tree = cKDTree(_densify(track, max(radius_m / 4.0, 1.0)))
+    have = np.all(np.isfinite(lo), axis=1)
+    centre, half = (lo + hi) / 2, np.hypot(*((hi - lo) / 2).T)
+    near = np.zeros(nb, bool)
+    if have.any():
+        d, _ = tree.query(centre[have])
+        near[have] = d <= radius_m + half[have] + radius_m / 4.0  # the densified track's spacing as slack
+    raw.polygons = [p for p in raw.polygons if near[p.building]]
 
 
 def index_tiles(folder, *, crs: str | None = None, source_crs: str | None = None, out=None,
@@ -157,7 +221,8 @@ def load_tiles_near(path, track_local: np.ndarray, radius_m: float, *, lod: int 
     files loaded.
     """
     from fusionloc import geo
-    from fusionloc.citymodel import load_city_model
+    from fusionloc.citymodel import read_raw
+    from fusionloc.citymodel.raw import build_mesh
 
     index, folder = read_index(path)
     project_crs = project_crs or index.get("crs")
@@ -172,11 +237,16 @@ def load_tiles_near(path, track_local: np.ndarray, radius_m: float, *, lod: int 
         raise InputError(path, f"no tile of the index lies within {radius_m:g} m of the drive (is the drive in "
                                f"the index's CRS {index.get('crs')}?)")
     meshes, files = [], []
+    track_project = np.asarray(track_local, float)[:, :2] + origin[:2]
     for t in chosen:
         f = folder / t["file"]
+        raw = read_raw(f, lod_hint=lod)
+        _buildings_near(raw, track_project, project_crs, source_crs, radius_m)
+        if not raw.polygons and not raw.chunks:
+            continue
         try:
-            m = load_city_model(f, lod=lod, generalize_to_lod2=generalize_to_lod2, source_crs=source_crs,
-                                project_crs=project_crs, origin=origin)
+            m = build_mesh(raw, lod, generalize_to_lod2=generalize_to_lod2, source_crs=source_crs,
+                           project_crs=project_crs, origin=origin)[0]
         except InputError as e:
             if "has no surfaces at LoD" in str(e):  # a tile without the LoD asked for adds nothing
                 continue
@@ -200,3 +270,62 @@ def load_model_near(path, track_local: np.ndarray, radius_m: float, *, lod: int 
                                source_crs=source_crs, generalize_to_lod2=generalize_to_lod2)[0]
     return load_city_model(path, lod=lod, generalize_to_lod2=generalize_to_lod2, source_crs=source_crs,
                            project_crs=project_crs, origin=origin)
+
+
+class TileWindow:
+    """The tiles around a moving position: loaded as the drive comes within ``radius_m`` of them, dropped once
+    it is ``radius_m + margin_m`` away, so memory follows the neighbourhood, not the length of the drive."""
+
+    def __init__(self, path, radius_m: float, *, lod: int | None, project_crs, origin, source_crs=None,
+                 margin_m: float | None = None):
+        from fusionloc import geo
+
+        self.index, self.folder = read_index(path)
+        self.path = path
+        self.radius_m = float(radius_m)
+        self.margin_m = self.radius_m / 2 if margin_m is None else float(margin_m)
+        self.lod, self.source_crs = lod, source_crs
+        self.project_crs = project_crs or self.index.get("crs")
+        self.origin = np.asarray(origin, float).reshape(3)
+        src, dst = geo.parse_srs(self.project_crs), geo.parse_srs(self.index.get("crs") or self.project_crs)
+        self._to_index = None if geo.crs_name(src) == geo.crs_name(dst) else (src, dst)
+        self.loaded: dict[str, SemanticMesh] = {}
+        self._mesh: SemanticMesh | None = None
+
+    def _index_xy(self, position_local) -> np.ndarray:
+        from fusionloc import geo
+
+        p = np.asarray(position_local, float).reshape(-1)[:3].copy()
+        p = np.concatenate([p, np.zeros(3 - len(p))]) + self.origin
+        if self._to_index is not None:
+            p = geo.transform_points(p[None], *self._to_index, self.path)[0]
+        return p[None, :2]
+
+    def update(self, position_local) -> bool:
+        """Load the tiles now within reach and drop those left behind; True when the tile set changed."""
+        from fusionloc.citymodel import load_city_model
+
+        xy = self._index_xy(position_local)
+        want = {t["file"] for t in tiles_near(self.index, xy, self.radius_m)}
+        keep = {t["file"] for t in tiles_near(self.index, xy, self.radius_m + self.margin_m)}
+        new, gone = want - set(self.loaded), set(self.loaded) - keep
+        for f in gone:
+            del self.loaded[f]
+        for f in sorted(new):
+            try:
+                self.loaded[f] = load_city_model(self.folder / f, lod=self.lod, source_crs=self.source_crs,
+                                                 project_crs=self.project_crs, origin=self.origin)
+            except InputError as e:
+                if "has no surfaces at LoD" not in str(e):
+                    raise
+                self.loaded[f] = SemanticMesh.empty(self.project_crs, self.origin)
+        if new or gone:
+            self._mesh = None
+        return bool(new or gone)
+
+    @property
+    def mesh(self) -> SemanticMesh:
+        """The loaded tiles as one mesh (rebuilt only after a change)."""
+        if self._mesh is None:
+            self._mesh = SemanticMesh.concatenate([self.loaded[f] for f in sorted(self.loaded)])
+        return self._mesh
