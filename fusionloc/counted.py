@@ -59,11 +59,12 @@ def capture_library_warnings() -> None:
         return
     _INSTALLED["done"] = True
     warnings.showwarning = _showwarning
-    warnings.simplefilter("default")  # each kind reaches the counter (the counter logs it once)
+    warnings.simplefilter("always")  # every occurrence reaches the counter (which logs each kind once)
     try:
         import cv2
 
-        cv2.setLogLevel(2)  # errors only: its warnings duplicate the InputError the readers raise
+        # errors only: its warnings (a file it cannot read) duplicate the InputError the readers raise
+        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)
     except (ImportError, AttributeError):
         pass
 

@@ -261,3 +261,24 @@ def test_libpng_and_numpy_warnings_are_counted(tmp_path, capfd):
         assert any("RuntimeWarning: divide by zero" in k for k in COUNTS)
     finally:
         warnings.showwarning = saved
+
+
+def test_cli_counts_library_warnings_instead_of_printing_them(tmp_path):
+    """`fusionloc` installs the capture: OpenCV's own logger is quieted and the tally is printed once."""
+    import subprocess
+    import sys
+
+    code = ("import sys, warnings; sys.argv = ['fusionloc', 'model', 'info', sys.argv[1]]\n"
+            "import numpy as np, cv2\n"
+            "from fusionloc import cli\n"
+            "from fusionloc.counted import capture_library_warnings\n"
+            "capture_library_warnings(); np.log(np.zeros(3)); np.log(np.zeros(3))\n"
+            "assert cv2.utils.logging.getLogLevel() == cv2.utils.logging.LOG_LEVEL_ERROR\n"
+            "cli.main()\n")
+    from tests.test_citymodel_crs import _box_citygml
+
+    p = _box_citygml(tmp_path / "m.gml", "EPSG:25832", 691000.0, 5336000.0, 500.0)
+    r = subprocess.run([sys.executable, "-c", code, str(p)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stderr.count("divide by zero") == 2  # logged once, then in the tally (not once per occurrence)
+    assert "fusionloc: warnings: 2 x RuntimeWarning: divide by zero" in r.stderr
