@@ -49,6 +49,9 @@ def _sniff(path: Path) -> str:
 def read_raw(path, lod_hint: int | None = None) -> RawModel:
     """Parse a city-model file into the readers' intermediate form (no triangulation, no CRS transform)."""
     path = Path(path)
+    if path.is_dir():
+        raise InputError(path, "a folder, not a model file (a folder of tiles: `fusionloc model index` it, and "
+                               "give the folder as the drive's model)")
     if not path.is_file():
         raise InputError(path, "file not found")
     kind = _sniff(path)
