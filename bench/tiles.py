@@ -4,8 +4,8 @@
 
 Writes (once, kept in --out) a grid city of --extent x --extent metres as --tile tiles, CityGML and gzipped
 CityJSON, and indexes both (`fusionloc model index`).  Then, each in a fresh process:
-  - corridor: the tiles within 250 m (the run's cull radius) of a 1 / 2.5 / 5 km drive along the streets,
-    loaded at once as `fusionloc run` does (citymodel.tiles.load_tiles_near): seconds, peak resident memory;
+  - corridor: the tiles within 250 m (the run's cull radius) of a 1 / 2.5 / 5 / 10 km drive along the streets,
+    loaded at once as `fusionloc run` does (citymodel.tiles.load_tiles_near): load_s, load_cpu_s, load_peak_mb;
   - window: the same drives walked in 10 m steps with citymodel.tiles.TileWindow (tiles loaded ahead, dropped
     behind): peak memory and the most tiles held at once;
   - render: one 616x514 virtual-camera frame on the 5 km corridor's mesh against one in the demo's canyon.
@@ -48,7 +48,8 @@ t, cpu = time.perf_counter(), time.process_time()
 out = {"mode": mode, "length_m": length, "tiles_total": len(index["tiles"])}
 if mode == "corridor":
     mesh, files = load_tiles_near(folder, track, radius, lod=2, project_crs=index["crs"], origin=origin)
-    out.update(tiles=len(files), buildings=int(len(np.unique(mesh.tri_building))), triangles=mesh.n_triangles)
+    out.update(tiles=len(files), buildings=int(len(np.unique(mesh.tri_building))), triangles=mesh.n_triangles,
+               load_s=time.perf_counter() - t, load_cpu_s=time.process_time() - cpu, load_peak_mb=hwm_mb())
     if len(sys.argv) > 6:
         from fusionloc.datasets.synthetic import default_camera
         from fusionloc.datasets.synthetic.city import generate_city, lod2
@@ -136,7 +137,7 @@ def main() -> None:
     print(f"city: {city}")
     rows = []
     for kind in ("citygml", "cityjson"):
-        for length in (1000.0, 2500.0, 5000.0):
+        for length in (1000.0, 2500.0, 5000.0, 10000.0):
             for mode in ("corridor", "window"):
                 extra = ["render"] if (mode, length, kind) == ("corridor", 5000.0, "citygml") else []
                 r = _child(mode, a.out / kind, length, RADIUS_M, json.dumps(city["origin"]), *extra)
