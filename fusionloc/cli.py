@@ -59,12 +59,10 @@ _register_all()
 
 
 def main() -> None:
-    import atexit
-
-    from fusionloc.counted import summary_line
+    from fusionloc.counted import print_summary_at_exit
     from fusionloc.errors import FusionlocError
 
-    atexit.register(lambda: summary_line() and print(f"fusionloc: {summary_line()}", file=sys.stderr))
+    print_summary_at_exit()
     try:
         app(standalone_mode=False)
     except FusionlocError as e:

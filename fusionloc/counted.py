@@ -41,6 +41,21 @@ def summary_line() -> str | None:
     return "warnings: " + "; ".join(f"{n} x {k}" for k, n in COUNTS.most_common())
 
 
+def print_summary_at_exit() -> None:
+    """Print the tally on stderr when the process ends (registered once)."""
+    if _INSTALLED.get("atexit"):
+        return
+    _INSTALLED["atexit"] = True
+    import atexit
+
+    def _print() -> None:
+        line = summary_line()
+        if line:
+            print(f"fusionloc: {line}", file=sys.stderr)
+
+    atexit.register(_print)
+
+
 def _kind_of(text: str) -> str:
     """A message with its numbers and quoted names taken out: the same warning on other frames is one kind."""
     text = " ".join(text.split())
