@@ -45,7 +45,7 @@ def _register_all() -> None:
 
     for mod in ("fusionloc.citymodel.commands", "fusionloc.render.commands", "fusionloc.datasets.commands",
                 "fusionloc.matching.commands", "fusionloc.viz.commands", "fusionloc.pipeline_commands",
-                "fusionloc.datasets.importers.commands"):
+                "fusionloc.datasets.importers.commands", "fusionloc.segmentation.commands"):
         try:
             m = importlib.import_module(mod)
         except ModuleNotFoundError as e:

@@ -1,0 +1,141 @@
+"""The shipped street segmentation: ``street.onnx`` (trained by fusionloc.segmentation.train) at low resolution,
+its class scores interpolated up, then the sky kept where it reaches the top of the image.
+
+The network sees the image at ``WORK_WIDTH`` px; the scores are upsampled bilinearly to at most ``REFINE_WIDTH``
+px and the labels taken there, then enlarged to the image with nearest neighbour (the outline is smooth to a
+pixel of the refine resolution).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from fusionloc.errors import InputError
+from fusionloc.segmentation.labels import BUILDING, CLASSES, GROUND, OTHER, SKY, VEGETATION, VEHICLE, WORK_WIDTH
+
+MODEL_PATH = Path(__file__).with_name("street.onnx")
+#: width (px) at which the labels are taken from the interpolated scores
+REFINE_WIDTH = 640
+#: a sky region not touching the top border is kept only above this share of the image (sky seen through
+#: gaps in trees or between buildings is open upwards; a bright wall or window is not)
+ISOLATED_SKY_MIN_SHARE = 0.01
+
+
+@dataclass(frozen=True)
+class Segmentation:
+    """labels: (H,W) uint8 class index into CLASSES (sky 0, building 1, ground 2, vegetation 3, vehicle 4,
+    other 5); method: what made it ("street.onnx", "onnx:<file>", "masks")."""
+
+    labels: np.ndarray
+    method: str = "street.onnx"
+
+    def mask(self, cls: int) -> np.ndarray:
+        return self.labels == cls
+
+    @property
+    def sky(self) -> np.ndarray:
+        return self.labels == SKY
+
+    @property
+    def building(self) -> np.ndarray:
+        return self.labels == BUILDING
+
+    @property
+    def ground(self) -> np.ndarray:
+        return self.labels == GROUND
+
+    @property
+    def vegetation(self) -> np.ndarray:
+        return self.labels == VEGETATION
+
+    @property
+    def vehicle(self) -> np.ndarray:
+        return self.labels == VEHICLE
+
+    @property
+    def other(self) -> np.ndarray:
+        return self.labels == OTHER
+
+
+class StreetSegmenter:
+    """The shipped model in one onnxruntime session (made once per process; single-threaded so that frames can
+    run in parallel processes)."""
+
+    def __init__(self, path: str | Path = MODEL_PATH, threads: int = 1):
+        import onnxruntime as ort
+
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise InputError(self.path, "the shipped segmentation model is missing (reinstall fusionloc or "
+                             "retrain it: python -m fusionloc.segmentation.train)")
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = threads
+        opts.inter_op_num_threads = 1
+        try:
+            self.session = ort.InferenceSession(str(self.path), opts, providers=["CPUExecutionProvider"])
+        except Exception as e:  # onnxruntime raises its own exception types
+            raise InputError(self.path, f"cannot load the ONNX model ({e})") from None
+        meta = self.session.get_modelmeta().custom_metadata_map
+        self.work_width = int(meta.get("work_width", WORK_WIDTH))
+        self.classes = tuple(json.loads(meta["classes"])) if "classes" in meta else CLASSES
+
+    def scores(self, image: np.ndarray) -> np.ndarray:
+        """(C, h, w) float32 class logits at the working width."""
+        H, W = image.shape[:2]
+        size = (self.work_width, max(8, round(H * self.work_width / W)))
+        small = cv2.resize(image[..., :3], size, interpolation=cv2.INTER_AREA).astype(np.float32)
+        return self.session.run(None, {"image": np.ascontiguousarray(small.transpose(2, 0, 1)[None])})[0][0]
+
+    def __call__(self, image: np.ndarray) -> Segmentation:
+        img = np.asarray(image)
+        if img.ndim != 3 or img.shape[2] < 3 or img.shape[0] < 8 or img.shape[1] < 8:
+            raise ValueError(f"segmentation needs an (H,W,3) RGB image, got {img.shape}")
+        H, W = img.shape[:2]
+        s = self.scores(img)
+        rw = min(W, REFINE_WIDTH)
+        rh = max(8, round(H * rw / W))
+        up = cv2.resize(np.ascontiguousarray(s.transpose(1, 2, 0)), (rw, rh), interpolation=cv2.INTER_LINEAR)
+        labels = np.argmax(up, axis=2).astype(np.uint8)
+        labels = _open_sky(labels, up)
+        if (rh, rw) != (H, W):
+            labels = cv2.resize(labels, (W, H), interpolation=cv2.INTER_NEAREST)
+        return Segmentation(labels, self.path.name)
+
+
+def _open_sky(labels: np.ndarray, scores: np.ndarray) -> np.ndarray:
+    """Small sky regions that do not touch the top border go to their second-best class."""
+    sky = (labels == SKY).astype(np.uint8)
+    n, comp, stats, _ = cv2.connectedComponentsWithStats(sky, connectivity=8)
+    if n <= 2:
+        return labels
+    keep = np.zeros(n, bool)
+    keep[1:] = (stats[1:, cv2.CC_STAT_TOP] == 0) | (stats[1:, cv2.CC_STAT_AREA] >= ISOLATED_SKY_MIN_SHARE * sky.size)
+    drop = (comp > 0) & ~keep[comp]
+    if drop.any():
+        second = scores[drop].copy()
+        second[:, SKY] = -np.inf
+        labels = labels.copy()
+        labels[drop] = np.argmax(second, axis=1)
+    return labels
+
+
+_SEGMENTER: dict[str, StreetSegmenter] = {}
+
+
+def segment_image(image: np.ndarray, *, model: str | Path | None = None) -> Segmentation:
+    """Sky, building, ground, vegetation, vehicle and other of a street photo ((H,W,3) uint8 RGB) by the shipped
+    model (or another file trained by fusionloc.segmentation.train)."""
+    key = str(model or MODEL_PATH)
+    seg = _SEGMENTER.get(key)
+    if seg is None:
+        seg = _SEGMENTER[key] = StreetSegmenter(key)
+    return seg(image)
+
+
+__all__ = ["Segmentation", "StreetSegmenter", "segment_image", "SKY", "BUILDING", "GROUND", "VEGETATION",
+           "VEHICLE", "OTHER"]

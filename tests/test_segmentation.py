@@ -1,0 +1,126 @@
+"""fusionloc's own segmentation: the shipped model loads and segments synthetic and real street images, the
+training code learns, ``fusionloc segment`` writes Cityscapes-palette PNGs."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from fusionloc.segmentation import BUILDING, CLASSES, PALETTE, SKY, StreetSegmenter, segment_image
+from fusionloc.segmentation.street import MODEL_PATH
+
+ROOT = Path(__file__).resolve().parents[1]
+CITYSCAPES_SKY, CITYSCAPES_BUILDING = (70, 130, 180), (70, 70, 70)
+
+
+def _rgb(path: Path) -> np.ndarray:
+    return cv2.cvtColor(cv2.imread(str(path), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+
+
+def _iou(pred: np.ndarray, truth: np.ndarray) -> float:
+    return float((pred & truth).sum() / max((pred | truth).sum(), 1))
+
+
+def _is(rgb: np.ndarray, colour) -> np.ndarray:
+    return np.all(np.abs(rgb.astype(int) - colour) <= 8, axis=2)
+
+
+def test_shipped_model_loads_and_is_small():
+    seg = StreetSegmenter()
+    assert seg.classes == CLASSES
+    assert MODEL_PATH.stat().st_size < 1 << 20  # the repository warns on files over 1 MiB
+    out = seg(np.full((100, 120, 3), 128, np.uint8))
+    assert out.labels.shape == (100, 120) and out.labels.dtype == np.uint8 and out.labels.max() < len(CLASSES)
+
+
+def test_rejects_a_grey_image():
+    with pytest.raises(ValueError, match="RGB"):
+        segment_image(np.zeros((50, 60), np.uint8))
+
+
+@pytest.mark.slow
+def test_synthetic_canyon_meets_its_target(small_drive):
+    sky, bld = [], []
+    for mask in sorted((small_drive / "masks").glob("*.png")):
+        truth = _rgb(mask)
+        seg = segment_image(_rgb(next((small_drive / "images").glob(f"{mask.stem}.*"))))
+        sky.append(_iou(seg.sky, _is(truth, CITYSCAPES_SKY)))
+        bld.append(_iou(seg.building, _is(truth, CITYSCAPES_BUILDING)))
+    assert np.median(sky) >= 0.9, sky
+    assert np.median(bld) >= 0.8, bld
+
+
+@pytest.mark.shared
+def test_real_camvid_frames(shared):
+    root = shared / "data" / "camvid" / "val"
+    names = sorted((root / "images").glob("*.png"))[::25]
+    sky, bld = [], []
+    for img in names:
+        lab = cv2.imread(str(root / "labels" / img.name), cv2.IMREAD_UNCHANGED)
+        seg = segment_image(_rgb(img))
+        sky.append(_iou(seg.sky, lab == 0))
+        bld.append(_iou(seg.building, lab == 1))
+    assert np.median(sky) >= 0.8, sky
+    assert np.median(bld) >= 0.6, bld
+
+
+@pytest.mark.shared
+def test_real_route3_frames(route3):
+    sky, bld = [], []
+    for stem in ("307t_2021_031121_296582_251_9", "307t_2021_031121_296585_752_9", "307t_2021_031121_296589_251_9"):
+        rgb = cv2.resize(_rgb(route3 / "images" / f"{stem}.jpg"), (1232, 1028), interpolation=cv2.INTER_AREA)
+        truth = cv2.resize(_rgb(route3 / "masks-cityscapes" / f"{stem}_seg.png"), (1232, 1028),
+                           interpolation=cv2.INTER_NEAREST)
+        seg = segment_image(rgb)
+        sky.append(_iou(seg.sky, _is(truth, CITYSCAPES_SKY)))
+        bld.append(_iou(seg.building, _is(truth, CITYSCAPES_BUILDING)))
+    assert np.median(sky) >= ROUTE3_SKY_FLOOR, sky
+    assert np.median(bld) >= ROUTE3_BUILDING_FLOOR, bld
+
+
+#: lower bounds a regression must not cross (the targets and the measured values are in docs/segmentation.md)
+ROUTE3_SKY_FLOOR, ROUTE3_BUILDING_FLOOR = 0.6, 0.4
+
+
+def test_training_learns_a_separable_problem():
+    from fusionloc.segmentation.train import train_mlp
+
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(4000, 3)).astype(np.float32) * [1, 10, 100] + [0, 5, 50]
+    y = (X[:, 0] > 0).astype(np.int64) + 2 * (X[:, 1] > 5)
+    layers = train_mlp(X, y, [16], 4, rng, epochs=20, lr=1e-2, batch=256)
+    h = np.maximum(X @ layers[0][0].T + layers[0][1], 0)
+    pred = np.argmax(h @ layers[1][0].T + layers[1][1], axis=1)
+    assert np.mean(pred == y) > 0.95  # the folded-in standardisation works on raw features
+
+
+def test_cli_writes_palette_pngs(tmp_path):
+    img = np.zeros((120, 160, 3), np.uint8)
+    img[:40] = (150, 190, 235)  # a sky-blue band over grey
+    img[40:] = (90, 90, 95)
+    cv2.imwrite(str(tmp_path / "street.png"), img[..., ::-1])
+    r = subprocess.run([sys.executable, "-m", "fusionloc.cli", "segment", str(tmp_path / "street.png"),
+                        "--out", str(tmp_path / "masks"), "--overlay"], capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    out = _rgb(tmp_path / "masks" / "street_seg.png")
+    assert out.shape == img.shape
+    colours = {tuple(c) for c in out.reshape(-1, 3)}
+    assert colours <= {tuple(int(v) for v in c) for c in PALETTE}
+    assert (tmp_path / "masks" / "street_overlay.png").is_file()
+    # what the pipeline reads back as a drive's mask
+    from fusionloc.matching.masks import read_building_mask, read_sky_mask
+
+    seg = segment_image(img)
+    assert np.array_equal(read_building_mask(tmp_path / "masks" / "street_seg.png"), seg.labels == BUILDING)
+    assert np.array_equal(read_sky_mask(tmp_path / "masks" / "street_seg.png"), seg.labels == SKY)
+
+
+def test_cli_names_a_missing_image(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "fusionloc.cli", "segment", str(tmp_path / "nope.jpg"),
+                        "--out", str(tmp_path)], capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 2 and "nope.jpg" in r.stderr and "Traceback" not in r.stderr
