@@ -99,14 +99,10 @@ def _grids(g: GraphBuilder, like: str) -> tuple[str, str, str, str]:
 
 
 def pixel_features(g: GraphBuilder, image: str) -> tuple[str, int]:
-    """(1, F, H, W) per-pixel features of the white-balanced image: colour (absolute, relative to the image's
-    mean, chromaticity), gradient magnitudes at two scales, their local means at POOL_SIZES, how axis-aligned
-    the local edges are, local contrast, image row and column."""
-    raw = g.op("Mul", image, g.const(1.0 / 255.0))
-    # grey-world white balance: each channel scaled so that its image mean is the mean of all three (cameras
-    # and light differ in colour cast far more than the scenes do)
-    channel_mean = g.op("Add", g.op("GlobalAveragePool", raw), g.const(1e-3))
-    x = g.op("Mul", raw, g.op("Div", g.op("ReduceMean", channel_mean, axes=[1], keepdims=1), channel_mean))
+    """(1, F, H, W) per-pixel features: colour (absolute, relative to the image's mean, chromaticity), gradient
+    magnitudes at two scales, their local means at POOL_SIZES, how axis-aligned the local edges are, local
+    contrast, image row and column."""
+    x = g.op("Mul", image, g.const(1.0 / 255.0))
     colour = np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1], [0.299, 0.587, 0.114],
                        [1, -1, 0], [0.5, 0.5, -1]], np.float32)[:, :, None, None]
     c6 = g.conv(x, colour)

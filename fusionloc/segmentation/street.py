@@ -1,5 +1,5 @@
 """The shipped street segmentation: ``street.onnx`` (trained by fusionloc.segmentation.train) at low resolution,
-its class scores interpolated up, then the sky kept where it reaches the top of the image.
+the sky kept where it reaches the top of the image, the class scores interpolated up.
 
 The network sees the image at ``WORK_WIDTH`` px; the scores are upsampled bilinearly to at most ``REFINE_WIDTH``
 px and the labels taken there, then enlarged to the image with nearest neighbour (the outline is smooth to a
@@ -96,32 +96,28 @@ class StreetSegmenter:
         if img.ndim != 3 or img.shape[2] < 3 or img.shape[0] < 8 or img.shape[1] < 8:
             raise ValueError(f"segmentation needs an (H,W,3) RGB image, got {img.shape}")
         H, W = img.shape[:2]
-        s = self.scores(img)
+        s = np.ascontiguousarray(self.scores(img).transpose(1, 2, 0))
+        _close_isolated_sky(s)
         rw = min(W, REFINE_WIDTH)
         rh = max(8, round(H * rw / W))
-        up = cv2.resize(np.ascontiguousarray(s.transpose(1, 2, 0)), (rw, rh), interpolation=cv2.INTER_LINEAR)
+        up = cv2.resize(s, (rw, rh), interpolation=cv2.INTER_LINEAR)
         labels = np.argmax(up, axis=2).astype(np.uint8)
-        labels = _open_sky(labels, up)
         if (rh, rw) != (H, W):
             labels = cv2.resize(labels, (W, H), interpolation=cv2.INTER_NEAREST)
         return Segmentation(labels, self.path.name)
 
 
-def _open_sky(labels: np.ndarray, scores: np.ndarray) -> np.ndarray:
-    """Small sky regions that do not touch the top border go to their second-best class."""
-    sky = (labels == SKY).astype(np.uint8)
+def _close_isolated_sky(scores: np.ndarray) -> None:
+    """Sky regions (of the working-resolution argmax) that neither touch the top border nor are large lose the
+    sky class in place (scores: (h,w,C) logits)."""
+    sky = (np.argmax(scores, axis=2) == SKY).astype(np.uint8)
     n, comp, stats, _ = cv2.connectedComponentsWithStats(sky, connectivity=8)
     if n <= 2:
-        return labels
+        return
     keep = np.zeros(n, bool)
     keep[1:] = (stats[1:, cv2.CC_STAT_TOP] == 0) | (stats[1:, cv2.CC_STAT_AREA] >= ISOLATED_SKY_MIN_SHARE * sky.size)
     drop = (comp > 0) & ~keep[comp]
-    if drop.any():
-        second = scores[drop].copy()
-        second[:, SKY] = -np.inf
-        labels = labels.copy()
-        labels[drop] = np.argmax(second, axis=1)
-    return labels
+    scores[drop, SKY] = -1e9
 
 
 _SEGMENTER: dict[str, StreetSegmenter] = {}

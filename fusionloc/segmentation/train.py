@@ -51,10 +51,10 @@ def load_camvid(folder: Path) -> list[tuple[np.ndarray, np.ndarray, str]]:
 
 
 def augment(rgb: np.ndarray, lab: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """A random crop (45-100 % of each side, so the horizon moves and the scale changes), a flip, a colour
+    """A random crop (65-100 % of each side, so the horizon moves and the scale changes), a flip, a colour
     mix near identity (white balance and hue), a saturation, gain and gamma, resized to the working width."""
     H, W = lab.shape
-    h = int(H * rng.uniform(0.45, 1.0))
+    h = int(H * rng.uniform(0.65, 1.0))
     w = int(min(W, h * W / H * rng.uniform(0.85, 1.15)))
     y0, x0 = rng.integers(0, H - h + 1), rng.integers(0, W - w + 1)
     rgb, lab = rgb[y0:y0 + h, x0:x0 + w], lab[y0:y0 + h, x0:x0 + w]
@@ -158,7 +158,7 @@ def train_mlp(X: np.ndarray, y: np.ndarray, hidden: list[int], n_classes: int, r
     return layers
 
 
-def train(camvid: Path, out: Path, *, variants: int = 2, pixels: int = 2500, epochs: int = 12, seed: int = 0,
+def train(camvid: Path, out: Path, *, variants: int = 3, pixels: int = 1200, epochs: int = 8, seed: int = 0,
           hidden: int = 32) -> dict:
     import onnx
 
@@ -197,9 +197,9 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--camvid", type=Path, required=True, help="CamVid split folder with images/ and labels/")
     ap.add_argument("--out", type=Path, default=Path(__file__).with_name("street.onnx"))
-    ap.add_argument("--variants", type=int, default=2, help="random crops / colour changes per frame")
-    ap.add_argument("--pixels", type=int, default=2500, help="sampled pixels per variant")
-    ap.add_argument("--epochs", type=int, default=12)
+    ap.add_argument("--variants", type=int, default=3, help="random crops / colour changes per frame")
+    ap.add_argument("--pixels", type=int, default=1200, help="sampled pixels per variant")
+    ap.add_argument("--epochs", type=int, default=8)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--hidden", type=int, default=32, help="width of the MLPs' hidden layers")
     a = ap.parse_args(argv)
