@@ -11,6 +11,7 @@ import json
 import logging
 import os
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -153,7 +154,9 @@ def frame_loop(drive: Drive, frames, gnss: list[GnssFix], lod: int, cfg: Fusionl
     from fusionloc.frontend import localize_frame
     from fusionloc.prior import CausalPrior
     from fusionloc.render import VirtualCamera
+    from fusionloc.segmentation.frames import frame_masks, warn_unsegmented
 
+    mask_counts: Counter = Counter()
     times = np.array([f.t for f in frames])
     T_ref_body = _reference_at(drive, times)
     priors = CausalPrior(gnss, drive.T_body_cam, drive.lever_arm, cfg, lod)
@@ -178,6 +181,7 @@ def frame_loop(drive: Drive, frames, gnss: list[GnssFix], lod: int, cfg: Fusionl
                 image = read_image(frame.image)
                 mask = _read_mask(frame.mask)
                 sky = _read_sky(frame.mask)
+                mask, sky = frame_masks(image, mask, sky, matching_cfg, mask_counts)
                 fix, record = localize_frame(image, mask, vc, drive.camera, T_prior_cam, t=frame.t, lod=lod,
                                              method=cfg.run.method, matching_cfg=matching_cfg,
                                              resection_cfg=cfg.resection, T_world_cam_true=T_true_cam, sky=sky)
@@ -201,6 +205,7 @@ def frame_loop(drive: Drive, frames, gnss: list[GnssFix], lod: int, cfg: Fusionl
             _log_frame(logger, drive, frame, lod, fix, T_prior_cam, image, vc, cfg)
         bar.set_postfix(ok=sum(f.ok for f in fixes))
     bar.close()
+    warn_unsegmented(mask_counts, f"LoD{lod}")
     return LodResult(lod=lod, fixes=fixes, records=records)
 
 

@@ -103,7 +103,9 @@ class MatchingConfig(_Strict):
     drop_classes: list[int] = Field(
         default_factory=list, description="SurfaceClass values whose lifted points are dropped (e.g. [2] roofs)")
     segmentation_model: str = Field("", description="ONNX model that segments buildings in the real image; "
-                                    "empty: masks from files / the drive")
+                                    "empty: masks from files / the drive, else the shipped segmentation")
+    shipped_segmentation: bool = Field(True, description="frames without mask files or segmentation_model get "
+                                       "their building and sky masks from fusionloc's own street segmentation")
     segmentation_building_class: int = Field(2, ge=0, description="output channel of the building class "
                                              "(2 in the Cityscapes label order)")
     segmentation_input_size: tuple[int, int] | None = Field(
