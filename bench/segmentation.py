@@ -23,13 +23,11 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from fusionloc.segmentation import BUILDING, SKY, segment_image  # noqa: E402
+from fusionloc.segmentation.labels import VIEW_COLOURS, overlay  # noqa: E402
 
 CITYSCAPES_SKY = (70, 130, 180)
 CITYSCAPES_BUILDING = (70, 70, 70)
 ROUTE3_SIZE = (1232, 1028)
-#: overlay colours, brighter than the Cityscapes palette so that each class shows over a photo
-VIEW = np.array([(40, 140, 255), (255, 40, 40), (200, 60, 255), (40, 220, 40), (255, 230, 0), (0, 240, 240)],
-                np.uint8)
 
 
 def _rgb(path: Path) -> np.ndarray:
@@ -77,13 +75,10 @@ def iou(pred: np.ndarray, truth: np.ndarray) -> float:
     return float((pred & truth).sum() / (pred | truth).sum())
 
 
-def overlay(rgb: np.ndarray, labels: np.ndarray, truth: np.ndarray | None = None) -> np.ndarray:
-    """The photo with the labels' palette colours blended over it; the truth's sky / building beside it."""
-    left = (0.55 * rgb + 0.45 * VIEW[labels]).astype(np.uint8)
-    if truth is None:
-        return left
-    t = np.where(truth[..., None] == 255, rgb // 3, VIEW[np.minimum(truth, len(VIEW) - 1)])
-    return np.hstack([left, t.astype(np.uint8)])
+def overlay_with_truth(rgb: np.ndarray, labels: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """The photo with the labels blended over it; the truth's sky / building beside it."""
+    t = np.where(truth[..., None] == 255, rgb // 3, VIEW_COLOURS[np.minimum(truth, len(VIEW_COLOURS) - 1)])
+    return np.hstack([overlay(rgb, labels), t.astype(np.uint8)])
 
 
 def score(name: str, frames, overlays: Path | None) -> dict:
@@ -96,7 +91,7 @@ def score(name: str, frames, overlays: Path | None) -> dict:
         bld.append(iou(seg.building, truth == BUILDING))
         if overlays is not None:
             (overlays / name).mkdir(parents=True, exist_ok=True)
-            big = overlay(rgb, seg.labels, truth)
+            big = overlay_with_truth(rgb, seg.labels, truth)
             big = cv2.resize(big, (min(big.shape[1], 1280), round(big.shape[0] * min(big.shape[1], 1280)
                                                                   / big.shape[1])), interpolation=cv2.INTER_AREA)
             cv2.imwrite(str(overlays / name / f"{stem}.png"), cv2.cvtColor(big, cv2.COLOR_RGB2BGR))

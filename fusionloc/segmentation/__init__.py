@@ -11,7 +11,8 @@ from __future__ import annotations
 import importlib
 
 _NAMES = {
-    "labels": ("BUILDING", "CLASSES", "GROUND", "OTHER", "PALETTE", "SKY", "VEGETATION", "VEHICLE", "WORK_WIDTH"),
+    "labels": ("BUILDING", "CLASSES", "GROUND", "OTHER", "PALETTE", "SKY", "VEGETATION", "VEHICLE", "WORK_WIDTH",
+               "VIEW_COLOURS", "overlay"),
     "street": ("Segmentation", "StreetSegmenter", "segment_image"),
     "onnx_model": ("OnnxSegmenter", "segment_buildings"),
 }

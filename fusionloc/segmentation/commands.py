@@ -53,7 +53,8 @@ def segment_command(
     import numpy as np
     from tqdm import tqdm
 
-    from fusionloc.segmentation import PALETTE, segment_image
+    from fusionloc.segmentation import segment_image
+    from fusionloc.segmentation.labels import overlay
 
     log = logging.getLogger("fusionloc")
     out.mkdir(parents=True, exist_ok=True)
@@ -63,8 +64,8 @@ def segment_command(
         seg = segment_image(rgb, model=model)
         write_palette_png(out / f"{path.stem}_seg.png", seg.labels)
         if overlay:
-            blend = (0.5 * rgb + 0.5 * PALETTE[seg.labels]).astype(np.uint8)
-            cv2.imwrite(str(out / f"{path.stem}_overlay.png"), cv2.cvtColor(blend, cv2.COLOR_RGB2BGR))
+            cv2.imwrite(str(out / f"{path.stem}_overlay.png"), cv2.cvtColor(overlay(rgb, seg.labels),
+                                                                            cv2.COLOR_RGB2BGR))
         shares.append((seg.sky.mean(), seg.building.mean()))
     s = np.asarray(shares)
     log.info("segmented %d images into %s: sky %.0f %%, building %.0f %% of the pixels on average", len(images),
