@@ -464,6 +464,7 @@ def open_run(out: str | Path, config_text: str, *, run_dir: Path | None = None,
                 run = RunFolder(new_run_dir(out), created=True)
             run.lock = FolderLock(run.root).acquire()
     try:
+        (run.root / DONE_MARKER).unlink(missing_ok=True)  # a folder being written is not complete
         run.write_config(config_text)
         yield run
     except BaseException:

@@ -54,6 +54,15 @@ def test_latest_moves_only_when_a_run_completes(tmp_path):
     assert runs.latest(tmp_path).root == run.root.resolve()
 
 
+def test_a_completed_folder_written_again_is_not_complete_until_it_finishes(tmp_path):
+    with runs.open_run(tmp_path, "a") as run:
+        run.finish(1.0, tmp_path)
+    with pytest.raises(RuntimeError), runs.open_run(tmp_path, "a", run_dir=run.root):
+        assert not run.done
+        raise RuntimeError("killed half way")
+    assert not run.done and run.root.is_dir()
+
+
 def test_os_errors_end_in_one_line_naming_the_path(tmp_path):
     blocker = tmp_path / "a_file"
     blocker.write_text("not a folder")
