@@ -12,45 +12,40 @@ Layout of ``<out>/<YYYY-mm-dd_HH-MM-SS>/`` (every writer and reader of it is her
     lod<N>/cache/<frame>.json   one map fix per frame, keyed by a fingerprint of everything it depends on
 
 ``<out>/latest`` points at the newest completed run.  A run holds an exclusive lock on its folder, so a second
-run cannot resume (and corrupt) a folder that another one is writing.
+run cannot resume (and corrupt) a folder that another one is writing (fusionloc.run_lock).  The frame cache's
+keys and entries are in fusionloc.run_cache; its names are imported from here.
 """
 
 from __future__ import annotations
 
 import contextlib
 import errno
-import fcntl
-import hashlib
 import json
 import logging
 import os
 import re
 import shutil
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any
 
 import numpy as np
 
 from fusionloc.datasets.tum import read_tum, write_tum
-from fusionloc.errors import FusionlocError, InputError
+from fusionloc.errors import InputError
+from fusionloc.run_lock import FolderLock, RunFolderError
+from fusionloc.run_lock import is_locked as is_locked
 from fusionloc.types import GnssFix, MapFix, Trajectory
 
 log = logging.getLogger("fusionloc.runs")
 
 DONE_MARKER = "DONE"
 LATEST = "latest"
-LOCK_NAME = ".lock"
 #: bumped when a cache entry's content changes meaning; older entries are then recomputed
 CACHE_VERSION = 2
 GNSS_HEADER = "t,x,y,z,sigma_x,sigma_y,sigma_z"
-T = TypeVar("T")
-
-
-class RunFolderError(FusionlocError):
-    """The run folder cannot be used: locked by another run, or the disk refused a write."""
 
 
 # ------------------------------------------------------------------------------------------------ OS errors
@@ -145,64 +140,6 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
 def atomic_write_text(path: str | Path, text: str) -> None:
     with atomic_path(path) as tmp:
         tmp.write_text(text, encoding="utf-8")
-
-
-# ---------------------------------------------------------------------------------------------- the lock
-class FolderLock:
-    """An exclusive advisory lock (flock) on ``folder/.lock`` holding the owner's pid.  The kernel releases it
-    when the process ends, killed or not, so a lock never outlives its run."""
-
-    def __init__(self, folder: Path):
-        self.path = Path(folder) / LOCK_NAME
-        self.fd: int | None = None
-
-    def holder(self) -> str:
-        try:
-            pid = self.path.read_text().strip()
-        except OSError:
-            pid = ""
-        return f"pid {pid}" if pid else "a process"
-
-    def acquire(self) -> FolderLock:
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            os.close(fd)
-            raise RunFolderError(f"{self.path.parent}: another fusionloc run ({self.holder()}) is writing this "
-                                 "folder; wait for it to end, or start a new folder with --fresh") from None
-        os.ftruncate(fd, 0)
-        os.write(fd, f"{os.getpid()}\n".encode())
-        self.fd = fd
-        return self
-
-    def release(self) -> None:
-        if self.fd is not None:
-            with contextlib.suppress(OSError):
-                os.ftruncate(self.fd, 0)
-            os.close(self.fd)  # closing drops the flock
-            self.fd = None
-
-    def __enter__(self) -> FolderLock:
-        return self.acquire()
-
-    def __exit__(self, *exc: object) -> None:
-        self.release()
-
-
-def is_locked(folder: Path) -> bool:
-    """Whether a live run holds ``folder``'s lock."""
-    path = Path(folder) / LOCK_NAME
-    if not path.is_file():
-        return False
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
-    except BlockingIOError:
-        return True
-    finally:
-        os.close(fd)
-    return False
 
 
 # ------------------------------------------------------------------------------------------- the run folder
@@ -384,7 +321,7 @@ class RunFolder:
 
     def frame_cache(self, lod: int, cfg: Any, drive: Any, gnss: list[GnssFix]) -> FrameCache:
         """The cache of ``lod``'s map fixes, keyed to this configuration and these inputs."""
-        return FrameCache(self.cache_dir(lod), _sha(config_fingerprint(cfg), inputs_fingerprint(drive, gnss, lod)))
+        return FrameCache(self.cache_dir(lod), cache_base_key(cfg, drive, gnss, lod))
 
     # the end of a run
     def finish(self, seconds: float, out: Path | None = None) -> None:
@@ -475,112 +412,9 @@ def open_run(out: str | Path, config_text: str, *, run_dir: Path | None = None,
         run.lock.release()
 
 
-# ------------------------------------------------------------------------------------------- fingerprints
-def _sha(*parts: Any) -> str:
-    h = hashlib.sha256()
-    for p in parts:
-        if isinstance(p, np.ndarray):
-            h.update(np.ascontiguousarray(p, dtype=np.float64).tobytes())
-        else:
-            h.update(str(p).encode())
-        h.update(b"\0")
-    return h.hexdigest()
-
-
-def file_stamp(path: Path | None) -> str:
-    """A file's identity for the cache: size and modification time (a rewrite changes them, a copy of the drive
-    that keeps the times does not)."""
-    if path is None:
-        return "-"
-    path = Path(path)
-    if path.is_dir():  # a folder of tiles: a tile rewritten in place leaves the folder's own time as it was
-        return _sha(*(f"{p.relative_to(path)}={file_stamp(p)}" for p in sorted(path.rglob("*")) if p.is_file()))
-    try:
-        st = path.stat()
-    except OSError:
-        return "absent"
-    return f"{st.st_size}:{st.st_mtime_ns}"
-
-
-#: configuration parts that never change a frame's map fix (the drive itself is fingerprinted by its inputs)
-_NOT_PER_FRAME = {"rerun": True, "report": True, "run": {"out", "estimators", "lods"}, "drive": {"path"}}
-
-
-def config_fingerprint(cfg: Any) -> str:
-    """The configuration that can change a map fix (pydantic model; output and display settings left out)."""
-    return _sha(json.dumps(cfg.model_dump(mode="json", exclude=_NOT_PER_FRAME), sort_keys=True))
-
-
-def inputs_fingerprint(drive: Any, gnss: list[GnssFix], lod: int) -> str:
-    """The drive's inputs that every frame depends on: camera, mount, GNSS used, reference, the city models."""
-    cam = drive.camera
-    g = np.array([[f.t, *f.position, *f.sigma] for f in gnss], float).reshape(-1, 7)
-    ref = drive.reference
-    models = sorted((k, file_stamp(Path(p))) for k, p in drive.models.items())
-    return _sha(lod, cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy, tuple(cam.dist),
-                np.asarray(drive.T_body_cam), np.asarray(drive.lever_arm), np.asarray(drive.origin), drive.crs, g,
-                "-" if ref is None else np.asarray(ref.poses), "-" if ref is None else np.asarray(ref.t), models)
-
-
-# -------------------------------------------------------------------------------------------- frame cache
-@dataclass
-class FrameCache:
-    """One JSON entry per frame.  An entry is used only when its key, a fingerprint of the configuration, the
-    drive's inputs, the frame's image and mask and the prior it was matched from, equals the key of now; an
-    entry that cannot be read is recomputed and counted, never fatal."""
-
-    folder: Path
-    base_key: str
-    hits: int = 0
-    computed: int = 0
-    unreadable: list[str] = field(default_factory=list)
-    stale: int = 0
-
-    def __post_init__(self) -> None:
-        self.folder = Path(self.folder)
-        self.folder.mkdir(parents=True, exist_ok=True)
-
-    def key(self, frame: Any, T_prior_cam: np.ndarray) -> str:
-        """The prior is rounded to 1e-9 (m, rotation entries) so a replay that differs in the last bit hits."""
-        return _sha(self.base_key, CACHE_VERSION, frame.index, frame.t, file_stamp(frame.image),
-                    file_stamp(frame.mask), np.round(np.asarray(T_prior_cam, float), 9))
-
-    def path(self, index: int) -> Path:
-        return self.folder / f"{index:06d}.json"
-
-    def get(self, index: int, key: str, decode: Callable[[dict], T]) -> T | None:
-        """The decoded entry of frame ``index`` when it exists, reads and was made with ``key``; else None
-        (counted: a damaged entry, or a stale one)."""
-        path = self.path(index)
-        if not path.is_file():
-            return None
-        try:
-            d = json.loads(path.read_text())
-            if not isinstance(d, dict):
-                raise ValueError("not a JSON object")
-            if d.get("key") != key:
-                self.stale += 1
-                return None
-            value = decode(d)
-        except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:  # JSONDecodeError is a ValueError
-            self.unreadable.append(f"{path.name}: {type(e).__name__}: {e}")
-            return None
-        self.hits += 1
-        return value
-
-    def put(self, index: int, key: str, payload: dict, decode: Callable[[dict], T]) -> T:
-        """Store ``payload`` (a JSON object) for frame ``index``; returns it decoded as read back, so a fresh run
-        continues exactly as a resumed one."""
-        text = json.dumps({"version": CACHE_VERSION, "key": key, **jsonable(payload)})
-        atomic_write_text(self.path(index), text)
-        self.computed += 1
-        return decode(json.loads(text))
-
-    def report(self) -> None:
-        """One counted warning for entries that could not be read or no longer fit the inputs."""
-        if self.unreadable:
-            log.warning("%s: %d cache entries unreadable, recomputed (first: %s)", self.folder,
-                        len(self.unreadable), self.unreadable[0])
-        if self.stale:
-            log.warning("%s: %d cache entries made from other inputs, configuration or prior, recomputed",
-                        self.folder, self.stale)
+# the frame cache lives in fusionloc.run_cache; its names are part of the run folder's interface
+from fusionloc.run_cache import FrameCache as FrameCache  # noqa: E402
+from fusionloc.run_cache import cache_base_key as cache_base_key  # noqa: E402
+from fusionloc.run_cache import config_fingerprint as config_fingerprint  # noqa: E402
+from fusionloc.run_cache import file_stamp as file_stamp  # noqa: E402
+from fusionloc.run_cache import inputs_fingerprint as inputs_fingerprint  # noqa: E402
