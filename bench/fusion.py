@@ -2,6 +2,11 @@
 
     .venv/bin/python bench/fusion.py [--frames 1000 5000 10000] [--solver auto|gtsam|sparse]
     .venv/bin/python bench/fusion.py --replay RUN_DIR... [--fusion JSON]
+    .venv/bin/python bench/fusion.py --factor-cost 20000
+
+``--factor-cost N``: one linearisation of N motion factors, our Python CustomFactor against GTSAM's
+compiled ConstantVelocityFactor (NavState) and BetweenFactorPose3 on the same chain: what moving the hot
+path onto compiled factors would gain per Gauss-Newton step.
 
 ``--replay``: the estimators again on the map fixes a pipeline run cached (``lodN/cache/*.json``), with its
 GNSS (gnss.csv) and reference (reference.tum), so a fusion change is measured on a real frontend's fixes in
@@ -43,6 +48,42 @@ def bench(frames: int, solver: str, gnss_offset: float = 0.1) -> dict:
             "peak_traced_mb": peak / 2**20,
             "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
             "h_median_m": float(np.median(e["h"])), "nees6": float(np.mean(e["nees6"]))}
+
+
+def factor_cost(n: int) -> dict:
+    """Seconds for one graph.linearize of n motion factors of each sort (same chain of states)."""
+    import gtsam
+    from gtsam.symbol_shorthand import N, V, W, X
+
+    from fusionloc.measurements import ConstantVelocity, StateKeys
+    from fusionloc.measurements.config import MotionModelConfig
+
+    dt, speed = 0.5, 10.0
+    cv = ConstantVelocity(dt, MotionModelConfig())
+    noise6 = gtsam.noiseModel.Isotropic.Sigma(6, 0.1)
+    noise9 = gtsam.noiseModel.Isotropic.Sigma(9, 0.1)
+    values = gtsam.Values()
+    graphs = {k: gtsam.NonlinearFactorGraph() for k in ("custom", "ConstantVelocityFactor", "BetweenFactorPose3")}
+    step = gtsam.Pose3(gtsam.Rot3.Yaw(0.01), np.array([speed * dt, 0.0, 0.0]))
+    pose = gtsam.Pose3()
+    for k in range(n + 1):
+        values.insert(X(k), pose)
+        values.insert(V(k), np.array([speed, 0.0, 0.0]))
+        values.insert(W(k), np.array([0.0, 0.0, 0.02]))
+        values.insert(N(k), gtsam.NavState(pose.rotation(), pose.translation(), pose.rotation().rotate(
+            np.array([speed, 0.0, 0.0]))))
+        if k:
+            for f in cv.factors(StateKeys(X(k - 1), V(k - 1), W(k - 1)), StateKeys(X(k), V(k), W(k))):
+                graphs["custom"].add(f)
+            graphs["ConstantVelocityFactor"].add(gtsam.ConstantVelocityFactor(N(k - 1), N(k), dt, noise9))
+            graphs["BetweenFactorPose3"].add(gtsam.BetweenFactorPose3(X(k - 1), X(k), step, noise6))
+        pose = pose.compose(step)
+    out = {}
+    for name, g in graphs.items():
+        t0 = time.perf_counter()
+        g.linearize(values)
+        out[name] = time.perf_counter() - t0
+    return out
 
 
 def replay(run_dir: Path, cfg: FusionConfig) -> dict:
@@ -88,7 +129,14 @@ def main() -> None:
                     help="GNSS fix time after each frame (s); 0 = GNSS on the frame times (one state per frame)")
     ap.add_argument("--replay", type=Path, nargs="+", help="pipeline run folders (see above)")
     ap.add_argument("--fusion", default="{}", help="FusionConfig overrides as JSON (with --replay)")
+    ap.add_argument("--factor-cost", type=int, metavar="N", help="time one linearisation of N motion factors")
     a = ap.parse_args()
+    if a.factor_cost:
+        cost = factor_cost(a.factor_cost)
+        for name, sec in cost.items():
+            print(f"{name:<24} {sec:8.3f} s  {1e6 * sec / a.factor_cost:8.1f} us/factor  "
+                  f"x{sec / cost['custom']:.4f} of custom")
+        return
     if a.replay:
         cfg = FusionConfig.model_validate(json.loads(a.fusion))
         print(f"{'run':<40} {'lod':<5}" + "".join(f"{n + ' h/NEES':>17}" for n in ("gnss", "ekf", "isam2", "batch"))
