@@ -336,3 +336,29 @@ def test_a_new_sensor_plugs_into_every_estimator():
                 assert err > 0.2, (name, err)  # GNSS alone: its vertical error is metres
             else:
                 assert err < limit, (name, err)
+
+
+def test_gnss_bias_chain_with_a_kernel_lets_the_bias_jump():
+    """GnssBiasConfig.robust on the Gauss-Markov step: a small step costs what the Gaussian's does, a jump
+    into an NLOS episode (tens of sigmas) costs far less, so one step explains the episode."""
+    from gtsam.symbol_shorthand import B
+
+    from fusionloc.measurements import GaussMarkovBias
+    from fusionloc.measurements.config import RobustConfig
+
+    cauchy = RobustConfig(kernel="cauchy", parameter=2.385)
+    sigma = np.array([1.0, 1.0, 2.0])
+    plain, robust = GaussMarkovBias(0.2, 30.0, sigma), GaussMarkovBias(0.2, 30.0, sigma, cauchy)
+    for jump, same in ((0.01, True), (30.0, False)):
+        values = gtsam.Values()
+        values.insert(B(0), np.zeros(3))
+        values.insert(B(1), np.array([jump, 0.0, 0.0]))
+        e_plain, e_robust = plain.factor(B(0), B(1)).error(values), robust.factor(B(0), B(1)).error(values)
+        if same:
+            assert e_robust == pytest.approx(e_plain, rel=1e-3)
+        else:
+            assert e_robust < 0.01 * e_plain
+    p0 = GaussMarkovBias.prior(B(0), sigma, cauchy)
+    values = gtsam.Values()
+    values.insert(B(0), np.array([30.0, 0.0, 0.0]))
+    assert p0.error(values) < 0.1 * GaussMarkovBias.prior(B(0), sigma).error(values)

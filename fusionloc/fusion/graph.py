@@ -59,6 +59,7 @@ class _BiasChain:
 
     def __init__(self, cfg: FusionConfig):
         self.tau = cfg.gnss.bias.tau_s
+        self.robust = cfg.gnss.bias.robust
         self.j = 0
         self.prev: GnssMeasurement | None = None
         self.last = np.zeros(3)  # the latest bias estimate (iSAM2's guess for the next one)
@@ -66,10 +67,10 @@ class _BiasChain:
     def add(self, k: int, m: GnssMeasurement, robust: bool, values: gtsam.Values) -> list:
         key = B(self.j)
         if self.prev is None:
-            out = [GaussMarkovBias.prior(key, m.bias_sigma())]
+            out = [GaussMarkovBias.prior(key, m.bias_sigma(), self.robust if robust else None)]
             guess = np.zeros(3)
         else:
-            gm = GaussMarkovBias(m.t - self.prev.t, self.tau, m.bias_sigma())
+            gm = GaussMarkovBias(m.t - self.prev.t, self.tau, m.bias_sigma(), self.robust if robust else None)
             out = [gm.factor(B(self.j - 1), key)]
             guess = gm.phi * self.last
         values.insert(key, guess)

@@ -76,14 +76,18 @@ class Linearization(NamedTuple):
     R: np.ndarray
 
 
-def noise_model(cov: np.ndarray, robust: RobustConfig | None = None) -> gtsam.noiseModel.Base:
-    """A Gaussian with full covariance, wrapped in the configured M-estimator."""
-    base = gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov, float))
+def with_kernel(base: gtsam.noiseModel.Base, robust: RobustConfig | None) -> gtsam.noiseModel.Base:
+    """``base`` wrapped in the configured M-estimator (as it is without one)."""
     if robust is None or robust.kernel == "none":
         return base
     mest = gtsam.noiseModel.mEstimator
     est = (mest.Huber if robust.kernel == "huber" else mest.Cauchy).Create(robust.parameter)
     return gtsam.noiseModel.Robust.Create(est, base)
+
+
+def noise_model(cov: np.ndarray, robust: RobustConfig | None = None) -> gtsam.noiseModel.Base:
+    """A Gaussian with full covariance, wrapped in the configured M-estimator."""
+    return with_kernel(gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov, float)), robust)
 
 
 def robust_weight(e_norm: float, robust: RobustConfig | None) -> float:

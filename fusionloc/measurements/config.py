@@ -35,6 +35,10 @@ class GnssBiasConfig(_Strict):
     fraction: float = Field(default=0.8, ge=0, lt=1, description="share of each fix's stated variance that is "
                             "bias; the floor's addition is white: a receiver stating centimetres states no multipath")
     tau_s: float = Field(default=30.0, gt=0, description="correlation time of urban multipath")
+    robust: RobustConfig = Field(
+        default=RobustConfig(), description="M-estimator on the bias chain (the first bias's prior and each "
+        "Gauss-Markov step): with one the bias can jump into an NLOS episode at the cost of one outlier, "
+        "not of every fix in the episode")
 
 
 class GnssModelConfig(_Strict):

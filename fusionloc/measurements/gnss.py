@@ -6,8 +6,17 @@ import gtsam
 import numpy as np
 
 from fusionloc.geometry import skew
-from fusionloc.measurements.base import GNSS, Linearization, Measurement, State, StateKeys, custom_factor, noise_model
-from fusionloc.measurements.config import GnssModelConfig
+from fusionloc.measurements.base import (
+    GNSS,
+    Linearization,
+    Measurement,
+    State,
+    StateKeys,
+    custom_factor,
+    noise_model,
+    with_kernel,
+)
+from fusionloc.measurements.config import GnssModelConfig, RobustConfig
 from fusionloc.types import GnssFix
 
 
@@ -74,11 +83,13 @@ class GnssMeasurement(Measurement):
 
 class GaussMarkovBias:
     """Between two GNSS biases dt apart: b_j = phi b_i + w, phi = exp(-dt / tau),
-    w ~ N(0, sigma_j^2 (1 - phi^2)) per axis (sigma_j: the later fix's bias sigma)."""
+    w ~ N(0, sigma_j^2 (1 - phi^2)) per axis (sigma_j: the later fix's bias sigma); ``robust``: an
+    M-estimator on w, which lets the bias jump (GnssBiasConfig.robust)."""
 
-    def __init__(self, dt: float, tau_s: float, sigma: np.ndarray):
+    def __init__(self, dt: float, tau_s: float, sigma: np.ndarray, robust: RobustConfig | None = None):
         self.phi = float(np.exp(-max(float(dt), 0.0) / tau_s))
         self.q = np.maximum(np.asarray(sigma, float) ** 2 * (1.0 - self.phi ** 2), 1e-6)
+        self.robust = robust
 
     def error(self, bi: np.ndarray, bj: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return bj - self.phi * bi, -self.phi * np.eye(3), np.eye(3)
@@ -88,8 +99,10 @@ class GaussMarkovBias:
             e, Hi, Hj = self.error(values.atVector(ki), values.atVector(kj))
             return e, [Hi, Hj]
 
-        return custom_factor(gtsam.noiseModel.Diagonal.Variances(self.q), [ki, kj], fn)
+        return custom_factor(with_kernel(gtsam.noiseModel.Diagonal.Variances(self.q), self.robust), [ki, kj], fn)
 
     @staticmethod
-    def prior(key: int, sigma: np.ndarray) -> gtsam.NonlinearFactor:
-        return gtsam.PriorFactorVector(key, np.zeros(3), gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigma, float)))
+    def prior(key: int, sigma: np.ndarray, robust: RobustConfig | None = None) -> gtsam.NonlinearFactor:
+        """The stationary prior b ~ N(0, sigma^2) of the first bias."""
+        noise = with_kernel(gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigma, float)), robust)
+        return gtsam.PriorFactorVector(key, np.zeros(3), noise)
