@@ -64,7 +64,9 @@ class RunConfig(_Strict):
     method: str = "model_edges"
     estimators: list[str] = list(ESTIMATORS)
     out: str = "logs"
-    prior: Literal["causal", "gnss", "reference_perturbed"] = "causal"
+    prior: Literal["causal", "gnss", "reference_perturbed", "offline"] = Field(
+        "causal", description="offline: every frame from the GNSS-only smoother over the whole drive, so the "
+        "frames are independent and `run --workers` localises them in parallel chunks")
     prior_offset_m: float = Field(5.0, ge=0, description="only for prior = reference_perturbed")
     prior_offset_deg: float = Field(5.0, ge=0, description="only for prior = reference_perturbed")
     align_heading_window_s: float = Field(

@@ -152,14 +152,14 @@ def frame_loop(drive: Drive, frames, gnss: list[GnssFix], lod: int, cfg: Fusionl
     from tqdm import tqdm
 
     from fusionloc.frontend import localize_frame
-    from fusionloc.prior import CausalPrior
+    from fusionloc.prior import make_prior
     from fusionloc.render import VirtualCamera
     from fusionloc.segmentation.frames import frame_masks, warn_unsegmented
 
     mask_counts: Counter = Counter()
     times = np.array([f.t for f in frames])
     T_ref_body = _reference_at(drive, times)
-    priors = CausalPrior(gnss, drive.T_body_cam, drive.lever_arm, cfg, lod)
+    priors = make_prior(gnss, drive.T_body_cam, drive.lever_arm, cfg, lod, times)
     vc = None
     mesh = None
     fixes, records = [], []

@@ -71,7 +71,7 @@ def register(app: typer.Typer) -> None:
 
     @app.command()
     def run(
-        target: Path = typer.Argument(..., help="A config file (.toml) or a drive folder."),
+        targets: list[Path] = typer.Argument(..., help="Config files (.toml) or drive folders (or a quoted glob)."),
         estimators: str = typer.Option(None, help="Comma list of gnss,ekf,isam2,batch."),
         lod: list[int] = typer.Option(None, "--lod", help="LoD to use (2 or 3); repeat for both."),
         method: str = typer.Option(None, help="Matcher name (see `fusionloc compare-lod --help`)."),
@@ -80,6 +80,8 @@ def register(app: typer.Typer) -> None:
         fresh: bool = typer.Option(False, "--fresh", help="A new run folder, not the unfinished identical run."),
         max_frames: int = typer.Option(None, help="Use only the first N frames."),
         no_progress: bool = typer.Option(False, "--no-progress"),
+        workers: int = typer.Option(None, help="Run on N local Dask processes (drives, offline frame chunks)."),
+        scheduler: str = typer.Option(None, help="Run on the Dask cluster at this address (tcp://HOST:8786)."),
         rerun_save: Path | None = rs, rerun_spawn: bool = rspawn, rerun_connect: str | None = rconn,
     ):
         """Run the pipeline on a drive folder or a config file and write a run folder.
@@ -88,28 +90,36 @@ def register(app: typer.Typer) -> None:
           fusionloc run configs/demo.toml
           fusionloc run DRIVE --lod 3 --method model_edges --estimators ekf,batch --out logs
           fusionloc run configs/route3.toml
+          fusionloc run drives/a drives/b --workers 2     (one run folder each, in parallel)
         """
         from fusionloc.config import load_config, target_config
+        from fusionloc.distributed import expand_targets
         from fusionloc.errors import FusionlocError
         from fusionloc.pipeline import run_pipeline
 
-        cfg_path, over = target_config(target)
-        r = over.setdefault("run", {})
-        if estimators:
-            r["estimators"] = [e.strip() for e in estimators.split(",") if e.strip()]
-        if lod:
-            r["lods"] = list(lod)
-        if method:
-            r["method"] = method
-        if out is not None:
-            r["out"] = str(out)
-        if max_frames:
-            over.setdefault("drive", {})["max_frames"] = max_frames
-        cfg = load_config(cfg_path, over)
-        from fusionloc.matching import MATCHERS
+        cfgs = []
+        for target in expand_targets(targets):
+            cfg_path, over = target_config(target)
+            r = over.setdefault("run", {})
+            if estimators:
+                r["estimators"] = [e.strip() for e in estimators.split(",") if e.strip()]
+            if lod:
+                r["lods"] = list(lod)
+            if method:
+                r["method"] = method
+            if out is not None:
+                r["out"] = str(out)
+            if max_frames:
+                over.setdefault("drive", {})["max_frames"] = max_frames
+            cfgs.append(cfg := load_config(cfg_path, over))
+            from fusionloc.matching import MATCHERS
 
-        if cfg.run.method not in MATCHERS:
-            raise FusionlocError(f"run.method: unknown matcher '{cfg.run.method}' (allowed: {', '.join(MATCHERS)})")
+            if cfg.run.method not in MATCHERS:
+                raise FusionlocError(f"run.method: unknown matcher '{cfg.run.method}' (allowed: {', '.join(MATCHERS)})")
+        if workers or scheduler or len(cfgs) > 1:
+            from fusionloc.distributed import run_drives_cli
+
+            return run_drives_cli(cfgs, workers=workers, scheduler=scheduler, resume=not fresh, run_dir=run_dir)
         res = run_pipeline(cfg, run_dir=run_dir, resume=not fresh, progress=not no_progress,
                            rerun_save=rerun_save, rerun_spawn=rerun_spawn, rerun_connect=rerun_connect)
         _finish(res, f"fusionloc run: {res.drive.name}, matcher {cfg.run.method}")

@@ -245,3 +245,35 @@ class CausalPrior:
         """A frame's map fix, for the frames after it (only the causal prior takes them)."""
         if fix.ok and self.cfg.run.prior == "causal":
             self.predictor.add_map_fix(fix)
+
+
+class OfflinePrior:
+    """Each frame's prior from the GNSS-only smoother over the whole drive (past and future fixes): a pure
+    function of the frame time and the GNSS, so frames can be localised in any order or in parallel chunks."""
+
+    def __init__(self, gnss: Sequence[GnssFix], T_body_cam: np.ndarray, lever_arm: np.ndarray,
+                 cfg: FusionlocConfig, times: np.ndarray):
+        from fusionloc.fusion import run_estimator
+
+        self.cfg = cfg
+        self.T_body_cam = np.asarray(T_body_cam, float)
+        self.times = np.asarray(times, float)
+        # the smoother evaluates each time on its own (interpolation and a window fit), so a chunk's
+        # priors equal the whole drive's at the same frames
+        self.smoothed = run_estimator("gnss", self.times, list(gnss), [], self.T_body_cam, lever_arm, cfg.fusion)
+
+    def at(self, t: float, T_true_cam: np.ndarray | None = None) -> Prior:
+        k = int(np.argmin(np.abs(self.times - t)))
+        T_body, cov = self.smoothed.poses[k], self.smoothed.cov[k]
+        return Prior(T_body @ self.T_body_cam, T_body, cov, search_for_prior(self.cfg, T_body, cov), "offline")
+
+    def add_map_fix(self, fix: MapFix) -> None:
+        """Map fixes do not feed the offline prior (it would make the frames depend on each other)."""
+
+
+def make_prior(gnss: Sequence[GnssFix], T_body_cam: np.ndarray, lever_arm: np.ndarray, cfg: FusionlocConfig,
+               lod: int, times: np.ndarray) -> CausalPrior | OfflinePrior:
+    """The prior of ``cfg.run.prior`` for the frames at ``times``."""
+    if cfg.run.prior == "offline":
+        return OfflinePrior(gnss, T_body_cam, lever_arm, cfg, times)
+    return CausalPrior(gnss, T_body_cam, lever_arm, cfg, lod)

@@ -1,0 +1,203 @@
+"""Runs on Dask: several drives in parallel, and one drive's frames in parallel chunks (``run.prior = "offline"``).
+
+A task is a pure function of paths and the effective configuration (as TOML text): workers read the drive
+and the city model from shared storage, never a pickled mesh.  The run folder is chosen on the client and
+handed to every task, so a task retried after its worker died writes into the same folder and resumes from
+the frames already cached there.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import glob
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from fusionloc.config import FusionlocConfig, dump_config
+from fusionloc.errors import FusionlocError
+
+log = logging.getLogger("fusionloc.distributed")
+
+#: times a task is run again after it raised (a worker's death is retried by the scheduler on its own,
+#: up to ``distributed.scheduler.allowed-failures``)
+RETRIES = 2
+
+
+@dataclass
+class DriveRun:
+    """What a drive's run hands back to the client (small: no drive, no mesh)."""
+
+    run_dir: Path
+    metrics: dict
+    name: str
+    seconds: float
+    frames: int
+
+
+def expand_targets(targets: list[str | Path]) -> list[Path]:
+    """Targets as given, a quoted glob expanded (sorted); a pattern that matches nothing is an error."""
+    out: list[Path] = []
+    for t in targets:
+        s = str(t)
+        if not Path(s).exists() and any(c in s for c in "*?["):
+            hits = sorted(glob.glob(s))
+            if not hits:
+                raise FusionlocError(f"{s}: the pattern matches no drive folder or config file")
+            out.extend(Path(h) for h in hits)
+        else:
+            out.append(Path(s))
+    return out
+
+
+@contextlib.contextmanager
+def dask_client(workers: int | None = None, scheduler: str | None = None):
+    """A client of the cluster at ``scheduler``, else of a LocalCluster of ``workers`` processes."""
+    from distributed import Client, LocalCluster
+
+    if scheduler:
+        try:
+            client = Client(scheduler, timeout="20s")
+        except OSError as e:
+            raise FusionlocError(f"--scheduler {scheduler}: no Dask scheduler answers ({e})") from None
+        with client:
+            yield client
+        return
+    # one thread a process: open3d's ray casting and numpy's BLAS start their own threads, and N processes
+    # with several threads each would oversubscribe the cores
+    with LocalCluster(n_workers=max(int(workers or 1), 1), threads_per_worker=1, processes=True,
+                      dashboard_address=None, silence_logs=logging.WARNING) as cluster, Client(cluster) as client:
+        yield client
+
+
+def _config_of(config_text: str) -> FusionlocConfig:
+    from fusionloc.config import load_config
+
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # Python 3.10
+        import tomli as tomllib
+    return load_config(None, tomllib.loads(config_text))
+
+
+def choose_run_dir(cfg: FusionlocConfig, resume: bool = True) -> Path:
+    """The run folder of ``cfg``: its unfinished identical run (resume), else a new one; config.toml written."""
+    from fusionloc.pipeline import _atomic_write, find_resumable, new_run_dir, point_latest
+
+    text = dump_config(cfg)
+    run_dir = find_resumable(cfg.run.out, text) if resume else None
+    if run_dir is None:
+        run_dir = new_run_dir(cfg.run.out)
+    else:
+        log.info("resuming the unfinished run %s", run_dir)
+    point_latest(cfg.run.out, run_dir)
+    _atomic_write(run_dir / "config.toml", text)
+    return run_dir
+
+
+def run_drive_task(config_text: str, run_dir: str, *chunks_done) -> DriveRun:
+    """One drive through ``pipeline.run_pipeline`` into ``run_dir`` (frames already cached are replayed)."""
+    from fusionloc.pipeline import run_pipeline
+
+    res = run_pipeline(_config_of(config_text), run_dir=Path(run_dir), progress=False)
+    n = sum(1 for _ in (Path(run_dir)).glob("lod*/cache/*.json"))
+    return DriveRun(run_dir=res.run_dir, metrics=res.metrics, name=res.drive.name, seconds=res.seconds, frames=n)
+
+
+def _run_frames(cfg: FusionlocConfig):
+    """The drive, its frames and GNSS exactly as ``run_pipeline`` selects them."""
+    from fusionloc.pipeline import degrade_gnss, prepare_drive
+
+    drive = prepare_drive(cfg, Path(cfg.run.out) / "drives", progress=False)
+    frames = drive.frames[cfg.drive.first_frame:]
+    if cfg.drive.max_frames:
+        frames = frames[:cfg.drive.max_frames]
+    gnss = degrade_gnss(drive, cfg) if cfg.gnss_degrade.enabled else list(drive.gnss)
+    return drive, frames, gnss
+
+
+def localise_chunk_task(config_text: str, run_dir: str, start: int, stop: int) -> int:
+    """Frames [start, stop) of an offline run localised into the run folder's cache, every LoD."""
+    from fusionloc.pipeline import frame_loop
+
+    cfg = _config_of(config_text)
+    drive, frames, gnss = _run_frames(cfg)
+    for lod in cfg.run.lods:
+        frame_loop(drive, frames[start:stop], gnss, lod, cfg, Path(run_dir) / f"lod{lod}", progress=False,
+                   write_records=False)
+    return stop - start
+
+
+def chunk_bounds(n_frames: int, n_chunks: int) -> list[tuple[int, int]]:
+    """``n_chunks`` contiguous ranges covering [0, n_frames), sizes within one of each other."""
+    n_chunks = max(1, min(n_chunks, n_frames))
+    edges = [round(i * n_frames / n_chunks) for i in range(n_chunks + 1)]
+    return [(a, b) for a, b in zip(edges[:-1], edges[1:]) if b > a]
+
+
+def submit_drive(client, cfg: FusionlocConfig, run_dir: Path, chunks_per_worker: int = 2, retries: int = RETRIES):
+    """The future of one drive: an offline drive's frame chunks first (in parallel), then the drive's run."""
+    text = dump_config(cfg)
+    deps = []
+    if cfg.run.prior == "offline":
+        _, frames, _ = _run_frames(cfg)  # on the client: simulates a synthetic drive once, before the chunks
+        n_workers = max(len(client.scheduler_info(n_workers=-1)["workers"]), 1)
+        deps = [client.submit(localise_chunk_task, text, str(run_dir), a, b, retries=retries, pure=False,
+                              key=f"chunk-{run_dir.name}-{a}-{b}")
+                for a, b in chunk_bounds(len(frames), n_workers * chunks_per_worker)]
+    return client.submit(run_drive_task, text, str(run_dir), *deps, retries=retries, pure=False,
+                         key=f"drive-{run_dir.parent.name}-{run_dir.name}")
+
+
+def run_drives(cfgs: list[FusionlocConfig], *, workers: int | None = None, scheduler: str | None = None,
+               resume: bool = True, retries: int = RETRIES, run_dir: Path | None = None) -> list[DriveRun]:
+    """Every config's drive in its own run folder, in parallel on Dask; the results in the configs' order.
+    ``run_dir``: exactly this folder for a single drive (resumed)."""
+    from distributed import wait
+
+    if run_dir is not None and len(cfgs) != 1:
+        raise FusionlocError(f"--run-dir {run_dir}: one folder for {len(cfgs)} drives; leave it out")
+    run_dirs: list[Path] = []
+    for cfg in cfgs:
+        if run_dir is not None:
+            Path(run_dir).mkdir(parents=True, exist_ok=True)
+            run_dirs.append(Path(run_dir))
+            break
+        run_dir = choose_run_dir(cfg, resume)
+        if run_dir in run_dirs:  # two identical configs: the second gets its own folder
+            run_dir = choose_run_dir(cfg, resume=False)
+        run_dirs.append(run_dir)
+        run_dir = None
+    with dask_client(workers, scheduler) as client:
+        futures = [submit_drive(client, cfg, d, retries=retries) for cfg, d in zip(cfgs, run_dirs)]
+        wait(futures)
+        out = []
+        for cfg, d, fut in zip(cfgs, run_dirs, futures):
+            if fut.status != "finished":
+                exc = fut.exception()
+                if isinstance(exc, FusionlocError):
+                    raise FusionlocError(f"{cfg.drive.path or 'simulated drive'}: {exc}") from None
+                raise FusionlocError(f"{d}: the drive's task failed on Dask ({type(exc).__name__}: {exc}); "
+                                     "run the same command again to resume it") from None
+            out.append(fut.result())
+    return out
+
+
+def run_drives_cli(cfgs: list[FusionlocConfig], *, workers: int | None, scheduler: str | None, resume: bool,
+                   run_dir: Path | None) -> None:
+    """``fusionloc run D1 D2 ... --workers N``: the drives on Dask, each drive's table and folder printed."""
+    import typer
+
+    from fusionloc.pipeline import metrics_table
+
+    where = f"the Dask cluster at {scheduler}" if scheduler else f"{max(workers or 1, 1)} local Dask worker(s)"
+    typer.echo(f"fusionloc run: {len(cfgs)} drive(s) on {where}")
+    t0 = time.time()
+    results = run_drives(cfgs, workers=workers, scheduler=scheduler, resume=resume, run_dir=run_dir)
+    for res in results:
+        typer.echo("")
+        typer.echo(f"{res.name}: {res.frames} frames")
+        typer.echo(metrics_table(res.metrics) if res.metrics else "(no reference trajectory: no metrics)")
+        typer.echo(f"results:   {res.run_dir}")
+    typer.echo(f"took {time.time() - t0:.0f} s")
