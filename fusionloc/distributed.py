@@ -56,6 +56,8 @@ def dask_client(workers: int | None = None, scheduler: str | None = None):
     """A client of the cluster at ``scheduler``, else of a LocalCluster of ``workers`` processes."""
     from distributed import Client, LocalCluster
 
+    if not log.isEnabledFor(logging.DEBUG):  # the cluster's own INFO lines would bury the run's output
+        logging.getLogger("distributed").setLevel(logging.WARNING)
     if scheduler:
         try:
             client = Client(scheduler, timeout="20s")
@@ -67,7 +69,7 @@ def dask_client(workers: int | None = None, scheduler: str | None = None):
     # one thread a process: open3d's ray casting and numpy's BLAS start their own threads, and N processes
     # with several threads each would oversubscribe the cores
     with LocalCluster(n_workers=max(int(workers or 1), 1), threads_per_worker=1, processes=True,
-                      dashboard_address=None, silence_logs=logging.WARNING) as cluster, Client(cluster) as client:
+                      dashboard_address=":0", silence_logs=logging.ERROR) as cluster, Client(cluster) as client:
         yield client
 
 
@@ -96,11 +98,24 @@ def choose_run_dir(cfg: FusionlocConfig, resume: bool = True) -> Path:
     return run_dir
 
 
+@contextlib.contextmanager
+def _plain_errors():
+    """A user error raised on a worker as a plain FusionlocError: the client unpickles it (InputError's
+    own arguments do not survive pickling) and prints its one line."""
+    try:
+        yield
+    except FusionlocError as e:
+        if type(e) is FusionlocError:
+            raise
+        raise FusionlocError(str(e)) from None
+
+
 def run_drive_task(config_text: str, run_dir: str, *chunks_done) -> DriveRun:
     """One drive through ``pipeline.run_pipeline`` into ``run_dir`` (frames already cached are replayed)."""
     from fusionloc.pipeline import run_pipeline
 
-    res = run_pipeline(_config_of(config_text), run_dir=Path(run_dir), progress=False)
+    with _plain_errors():
+        res = run_pipeline(_config_of(config_text), run_dir=Path(run_dir), progress=False)
     n = sum(1 for _ in (Path(run_dir)).glob("lod*/cache/*.json"))
     return DriveRun(run_dir=res.run_dir, metrics=res.metrics, name=res.drive.name, seconds=res.seconds, frames=n)
 
@@ -122,10 +137,11 @@ def localise_chunk_task(config_text: str, run_dir: str, start: int, stop: int) -
     from fusionloc.pipeline import frame_loop
 
     cfg = _config_of(config_text)
-    drive, frames, gnss = _run_frames(cfg)
-    for lod in cfg.run.lods:
-        frame_loop(drive, frames[start:stop], gnss, lod, cfg, Path(run_dir) / f"lod{lod}", progress=False,
-                   write_records=False)
+    with _plain_errors():
+        drive, frames, gnss = _run_frames(cfg)
+        for lod in cfg.run.lods:
+            frame_loop(drive, frames[start:stop], gnss, lod, cfg, Path(run_dir) / f"lod{lod}", progress=False,
+                       write_records=False)
     return stop - start
 
 
@@ -158,26 +174,22 @@ def run_drives(cfgs: list[FusionlocConfig], *, workers: int | None = None, sched
 
     if run_dir is not None and len(cfgs) != 1:
         raise FusionlocError(f"--run-dir {run_dir}: one folder for {len(cfgs)} drives; leave it out")
-    run_dirs: list[Path] = []
-    for cfg in cfgs:
-        if run_dir is not None:
-            Path(run_dir).mkdir(parents=True, exist_ok=True)
-            run_dirs.append(Path(run_dir))
-            break
-        run_dir = choose_run_dir(cfg, resume)
-        if run_dir in run_dirs:  # two identical configs: the second gets its own folder
-            run_dir = choose_run_dir(cfg, resume=False)
-        run_dirs.append(run_dir)
-        run_dir = None
-    with dask_client(workers, scheduler) as client:
+    with dask_client(workers, scheduler) as client:  # connected first: a wrong address leaves no folder
+        run_dirs: list[Path] = []
+        for cfg in cfgs:
+            d = Path(run_dir) if run_dir is not None else choose_run_dir(cfg, resume)
+            if d in run_dirs:  # two identical configs: the second gets its own folder
+                d = choose_run_dir(cfg, resume=False)
+            d.mkdir(parents=True, exist_ok=True)
+            run_dirs.append(d)
         futures = [submit_drive(client, cfg, d, retries=retries) for cfg, d in zip(cfgs, run_dirs)]
         wait(futures)
         out = []
-        for cfg, d, fut in zip(cfgs, run_dirs, futures):
+        for d, fut in zip(run_dirs, futures):
             if fut.status != "finished":
                 exc = fut.exception()
                 if isinstance(exc, FusionlocError):
-                    raise FusionlocError(f"{cfg.drive.path or 'simulated drive'}: {exc}") from None
+                    raise FusionlocError(str(exc)) from None
                 raise FusionlocError(f"{d}: the drive's task failed on Dask ({type(exc).__name__}: {exc}); "
                                      "run the same command again to resume it") from None
             out.append(fut.result())

@@ -152,3 +152,19 @@ def test_a_killed_worker_loses_no_frame_and_the_run_resumes(tiny_drives, tmp_pat
     assert res.frames == 4
     alone = run_pipeline(_cfg(tiny_drives[1], tmp_path / "serial"), progress=False)
     _assert_same_metrics(_metrics(run_dir), _metrics(alone.run_dir))
+
+
+@pytest.mark.slow
+def test_a_broken_drive_on_a_worker_is_one_line_naming_it(tmp_path):
+    from typer.testing import CliRunner
+
+    from fusionloc.cli import app
+
+    broken = tmp_path / "broken_drive"
+    broken.mkdir()
+    (broken / "manifest.json").write_text("{not json")
+    r = CliRunner().invoke(app, ["run", str(broken), "--workers", "1", "--out", str(tmp_path / "logs")])
+    assert r.exit_code != 0
+    assert isinstance(r.exception, FusionlocError)  # the CLI prints it as one line
+    assert "broken_drive/manifest.json" in str(r.exception)
+    assert "Traceback" not in r.output
