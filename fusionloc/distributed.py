@@ -34,6 +34,7 @@ class DriveRun:
     name: str
     seconds: float
     frames: int
+    summary: dict
 
 
 def expand_targets(targets: list[str | Path]) -> list[Path]:
@@ -84,18 +85,12 @@ def _config_of(config_text: str) -> FusionlocConfig:
 
 
 def choose_run_dir(cfg: FusionlocConfig, resume: bool = True) -> Path:
-    """The run folder of ``cfg``: its unfinished identical run (resume), else a new one; config.toml written."""
-    from fusionloc.pipeline import _atomic_write, find_resumable, new_run_dir, point_latest
+    """The run folder of ``cfg``: its unfinished identical run (resume), else a new one; config.toml written.
+    The lock is released again: the drive's task takes it for the run."""
+    from fusionloc.runs import open_run
 
-    text = dump_config(cfg)
-    run_dir = find_resumable(cfg.run.out, text) if resume else None
-    if run_dir is None:
-        run_dir = new_run_dir(cfg.run.out)
-    else:
-        log.info("resuming the unfinished run %s", run_dir)
-    point_latest(cfg.run.out, run_dir)
-    _atomic_write(run_dir / "config.toml", text)
-    return run_dir
+    with open_run(cfg.run.out, dump_config(cfg), resume=resume) as run:
+        return run.root
 
 
 @contextlib.contextmanager
@@ -113,35 +108,29 @@ def _plain_errors():
 def run_drive_task(config_text: str, run_dir: str, *chunks_done) -> DriveRun:
     """One drive through ``pipeline.run_pipeline`` into ``run_dir`` (frames already cached are replayed)."""
     from fusionloc.pipeline import run_pipeline
+    from fusionloc.runs import RunFolder
 
     with _plain_errors():
         res = run_pipeline(_config_of(config_text), run_dir=Path(run_dir), progress=False)
-    n = sum(1 for _ in (Path(run_dir)).glob("lod*/cache/*.json"))
-    return DriveRun(run_dir=res.run_dir, metrics=res.metrics, name=res.drive.name, seconds=res.seconds, frames=n)
-
-
-def _run_frames(cfg: FusionlocConfig):
-    """The drive, its frames and GNSS exactly as ``run_pipeline`` selects them."""
-    from fusionloc.pipeline import degrade_gnss, prepare_drive
-
-    drive = prepare_drive(cfg, Path(cfg.run.out) / "drives", progress=False)
-    frames = drive.frames[cfg.drive.first_frame:]
-    if cfg.drive.max_frames:
-        frames = frames[:cfg.drive.max_frames]
-    gnss = degrade_gnss(drive, cfg) if cfg.gnss_degrade.enabled else list(drive.gnss)
-    return drive, frames, gnss
+    folder = RunFolder(Path(run_dir))
+    n = sum(folder.cached_frames(lod) for lod in folder.lods())
+    return DriveRun(run_dir=res.run_dir, metrics=res.metrics, name=res.drive.name, seconds=res.seconds, frames=n,
+                    summary=res.summary)
 
 
 def localise_chunk_task(config_text: str, run_dir: str, start: int, stop: int) -> int:
-    """Frames [start, stop) of an offline run localised into the run folder's cache, every LoD."""
-    from fusionloc.pipeline import frame_loop
+    """Frames [start, stop) of an offline run localised into the run folder's cache, every LoD (the drive's
+    run then finds them there, keyed to the same inputs and prior)."""
+    from fusionloc.pipeline import frame_loop, prepare_inputs
+    from fusionloc.runs import RunFolder
 
     cfg = _config_of(config_text)
     with _plain_errors():
-        drive, frames, gnss = _run_frames(cfg)
+        inputs = prepare_inputs(cfg, progress=False)
+        folder = RunFolder(Path(run_dir))
         for lod in cfg.run.lods:
-            frame_loop(drive, frames[start:stop], gnss, lod, cfg, Path(run_dir) / f"lod{lod}", progress=False,
-                       write_records=False)
+            cache = folder.frame_cache(lod, cfg, inputs.drive, inputs.gnss)
+            frame_loop(inputs.drive, inputs.frames[start:stop], inputs.gnss, lod, cfg, cache=cache, progress=False)
     return stop - start
 
 
@@ -157,7 +146,9 @@ def submit_drive(client, cfg: FusionlocConfig, run_dir: Path, chunks_per_worker:
     text = dump_config(cfg)
     deps = []
     if cfg.run.prior == "offline":
-        _, frames, _ = _run_frames(cfg)  # on the client: simulates a synthetic drive once, before the chunks
+        from fusionloc.pipeline import prepare_inputs
+
+        frames = prepare_inputs(cfg, progress=False).frames  # on the client: a synthetic drive is simulated once
         n_workers = max(len(client.scheduler_info(n_workers=-1)["workers"]), 1)
         deps = [client.submit(localise_chunk_task, text, str(run_dir), a, b, retries=retries, pure=False,
                               key=f"chunk-{run_dir.name}-{a}-{b}")
@@ -171,6 +162,8 @@ def run_drives(cfgs: list[FusionlocConfig], *, workers: int | None = None, sched
     """Every config's drive in its own run folder, in parallel on Dask; the results in the configs' order.
     ``run_dir``: exactly this folder for a single drive (resumed)."""
     from distributed import wait
+
+    from fusionloc.runs import point_latest
 
     if run_dir is not None and len(cfgs) != 1:
         raise FusionlocError(f"--run-dir {run_dir}: one folder for {len(cfgs)} drives; leave it out")
@@ -193,6 +186,8 @@ def run_drives(cfgs: list[FusionlocConfig], *, workers: int | None = None, sched
                 raise FusionlocError(f"{d}: the drive's task failed on Dask ({type(exc).__name__}: {exc}); "
                                      "run the same command again to resume it") from None
             out.append(fut.result())
+    for cfg, res in zip(cfgs, out if run_dir is None else []):  # as a serial run: latest = the newest complete
+        point_latest(cfg.run.out, res.run_dir)
     return out
 
 
@@ -201,15 +196,12 @@ def run_drives_cli(cfgs: list[FusionlocConfig], *, workers: int | None, schedule
     """``fusionloc run D1 D2 ... --workers N``: the drives on Dask, each drive's table and folder printed."""
     import typer
 
-    from fusionloc.pipeline import metrics_table
+    from fusionloc.pipeline_commands import _finish
 
     where = f"the Dask cluster at {scheduler}" if scheduler else f"{max(workers or 1, 1)} local Dask worker(s)"
     typer.echo(f"fusionloc run: {len(cfgs)} drive(s) on {where}")
     t0 = time.time()
-    results = run_drives(cfgs, workers=workers, scheduler=scheduler, resume=resume, run_dir=run_dir)
-    for res in results:
-        typer.echo("")
-        typer.echo(f"{res.name}: {res.frames} frames")
-        typer.echo(metrics_table(res.metrics) if res.metrics else "(no reference trajectory: no metrics)")
-        typer.echo(f"results:   {res.run_dir}")
-    typer.echo(f"took {time.time() - t0:.0f} s")
+    for cfg, res in zip(cfgs, run_drives(cfgs, workers=workers, scheduler=scheduler, resume=resume,
+                                         run_dir=run_dir)):
+        _finish(res, f"fusionloc run: {res.name} ({res.frames} frames), matcher {cfg.run.method}")
+    typer.echo(f"all drives took {time.time() - t0:.0f} s")
