@@ -317,3 +317,27 @@ def test_region_search_stays_within_its_bound_of_the_prior(scene):
     # with room to move it does go towards the truth
     wide = region_align(scene[3], cam, building, sky, Tp, sigma_m=2.0, sigma_deg=1.0)
     assert pose_error(wide.T_world_cam, T)[0] < pose_error(Tp, T)[0] - 1.0
+
+
+def test_probes_in_a_basin_of_their_own_widen_the_covariance_along_them():
+    """A probe 1 m along x at the best's cost (a flat or second minimum) puts the covariance's sigma along x
+    near a metre; a costly probe and one back in the best's basin leave the covariance as it is."""
+    from fusionloc.matching.model_edges.matcher import widen_towards_probes
+    from fusionloc.matching.model_edges.search import Candidate
+
+    cov = np.diag([1e-4] * 3 + [0.01] * 3)
+    best = Candidate(100.0, np.eye(4))
+    T_probe = np.eye(4)
+    T_probe[0, 3] = 1.0
+    flat, n = widen_towards_probes(cov, best, [Candidate(100.0, T_probe)], cost_scale=50.0)
+    assert n == 1
+    xi = se3_log(T_probe)
+    assert float(xi @ np.linalg.solve(flat, xi)) <= 1.0 + 1e-9
+    assert np.sqrt(flat[3, 3]) > 0.7 and np.allclose(flat[4:, 4:], cov[4:, 4:])
+    # the cost rises by far more than a 10-sigma step would explain: the covariance stands
+    steep, n = widen_towards_probes(cov, best, [Candidate(100.0 + 0.5 * 50.0 * 1e4, T_probe)], cost_scale=50.0)
+    assert n == 0 and np.array_equal(steep, cov)
+    T_back = np.eye(4)
+    T_back[0, 3] = 0.1
+    same, n = widen_towards_probes(cov, best, [Candidate(100.0, T_back)], cost_scale=50.0)
+    assert n == 0 and np.array_equal(same, cov)

@@ -157,6 +157,11 @@ class ModelEdgesConfig(BaseModel):
         "is off along its whole length): the covariance is inflated by max(1, this / sample spacing), both in px "
         "of the finest working level")
 
+    probe_m: float = Field(1.5, ge=0, description="after the search, the pose is tried this far ahead and "
+                           "behind along the street (finest level): a probe that stays in a basin of its own at "
+                           "a cost the covariance does not explain widens it along the street (0 = off)")
+    probe_iterations: int = Field(6, ge=1, description="LM iterations of each probe (it only has to show "
+                                  "whether it returns to the best's basin)")
     rival_cost_ratio: float = Field(1.1, ge=1.0, description="a distinct final candidate whose cost is within "
                                     "this factor of the best one is a rival: the pose difference is added to "
                                     "the covariance (ambiguity made visible instead of a confident wrong fix)")

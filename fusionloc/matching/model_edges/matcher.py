@@ -63,10 +63,10 @@ class ModelEdgesMatcher(MatcherBase):
             sets_start = self._model_edges(start_edges, render, full_cam.width, info)
             search = EdgeSearch(self.cfg, levels, T_prior, vc, self.render_camera(full_cam), full_cam.width,
                                 mask is not None, self._coarse_kinds())
-            best, me_fine, rivals = self._search(search, T_start, sets_start, render, region_moved,
+            best, me_fine, rivals, probes = self._search(search, T_start, sets_start, render, region_moved,
                                                  wide=not info.get("region_ran") or self.cfg.search_after_region,
                                                  info=info)
-            fix, corr = self._fix(best, me_fine, rivals, levels[0], full_cam, T_prior, info)
+            fix, corr = self._fix(best, me_fine, rivals, probes, levels[0], full_cam, T_prior, info)
         except _Failed as e:
             return self._fail(str(e), info, t0)
         sec["total"] = time.perf_counter() - t0
@@ -121,10 +121,11 @@ class ModelEdgesMatcher(MatcherBase):
         return sets
 
     def _search(self, search: EdgeSearch, T_start: np.ndarray, sets_start: EdgeSets, render, region_moved: bool,
-                wide: bool, info: dict) -> tuple[Candidate, ModelEdges, list[np.ndarray]]:
+                wide: bool, info: dict) -> tuple[Candidate, ModelEdges, list[np.ndarray], list[Candidate]]:
         """Step 4: coarse to fine from the start (the along-street multi-start and basin hops where no
         region search ran: they are the search without it), local candidates, rivals, the refinement at a
-        fresh render.  Returns the best candidate, its finest samples and the rivals' tangent offsets."""
+        fresh render, the probes along the street.  Returns the best candidate, its finest samples, the rivals'
+        tangent offsets and the probes."""
         cfg = self.cfg
         t2 = time.perf_counter()
         starts = along_street_starts(T_start, cfg) if wide else [T_start]
@@ -143,19 +144,20 @@ class ModelEdgesMatcher(MatcherBase):
         rivals = search.rivals(best, cands)
         info["rivals"] = len(rivals)
         best, me_fine = search.refine_at_fresh_render(best)
+        probes = search.probe(best)
         self.trace = best.trace
         if search.n_rerenders:
             info["seconds"]["rerender"] = search.rerender_seconds
         info["seconds"]["optimise"] = time.perf_counter() - t2 - search.rerender_seconds
         info.update(iterations=search.n_iterations, rerenders=search.n_rerenders, starts=len(starts),
                     final_cost=float(best.cost))
-        return best, me_fine, rivals
+        return best, me_fine, rivals, probes
 
-    def _fix(self, best: Candidate, me: ModelEdges, rivals: list[np.ndarray], lvl: EdgeLevel,
+    def _fix(self, best: Candidate, me: ModelEdges, rivals: list[np.ndarray], probes: list[Candidate], lvl: EdgeLevel,
              full_cam: CameraModel, T_prior: np.ndarray, info: dict) -> tuple[MatcherFix, Correspondences]:
         """Step 5: the final residuals on the finest level (full-image pixels), the gates and the
         covariance (normal matrix scaled by sigma0^2, inflated for correlated neighbouring samples, plus the
-        rivals' second moment)."""
+        rivals' second moment, widened towards probes whose cost the covariance does not explain)."""
         cfg, T = self.cfg, best.T
         Wf, Hf = full_cam.width, full_cam.height
         a = associate(T, me, lvl, cfg.dt_truncate_px, bins_for(me.theta, cfg.n_orientation_bins), True)
@@ -197,6 +199,11 @@ class ModelEdgesMatcher(MatcherBase):
         cov = s * inflation * Qxx
         for xi in rivals:  # a two-point mixture around the solution: its second moment
             cov = cov + np.outer(xi, xi)
+        # cov = s * inflation * N^-1 with N = H_fwd / (sx sigma_px)^2, H_fwd the Hessian of the level cost's
+        # model-to-image part; the image-to-model part adds reverse_weight times as much
+        rw = cfg.reverse_weight if cfg.reverse_on_finest else 0.0
+        cov, info["weak_probes"] = widen_towards_probes(cov, best, probes,
+                                                        (1 + rw) * s * inflation * (sx * cfg.sigma_px) ** 2)
         cov = 0.5 * (cov + cov.T)
         info.update(sigma0=float(np.sqrt(sigma0_sq)), cov_inflation=inflation, spacing_px=me.spacing_px)
 
@@ -213,6 +220,25 @@ class ModelEdgesMatcher(MatcherBase):
         empty = Correspondences(uv=np.zeros((0, 2)), xyz=np.zeros((0, 3)), surface_class=np.zeros(0, np.uint8),
                                 method=self.name, n_features=int(info.get("n_model_edge_px", 0)))
         return MatchResult(correspondences=empty, reason=reason, info=info)
+
+
+def widen_towards_probes(cov: np.ndarray, best: Candidate, probes: list[Candidate],
+                         cost_scale: float) -> tuple[np.ndarray, int]:
+    """cov widened so that no probe in a basin of its own lies further out (Mahalanobis d^2) than its cost
+    says: near the minimum the cost rises by d^2 / 2 * cost_scale for a pose d^2 out under cov (cost_scale:
+    cov = cost_scale * H^-1 with H the cost's Hessian), so a flat or second minimum along a direction gives
+    a large sigma along it.  Returns (cov, how many probes widened it)."""
+    n = 0
+    T_inv = inv_T(best.T)
+    for p in probes:
+        if not np.isfinite(p.cost) or np.linalg.norm(p.T[:3, 3] - best.T[:3, 3]) <= 0.2:
+            continue  # back in the best's basin
+        xi = se3_log(T_inv @ p.T)
+        d2_cost = max(2.0 * (p.cost - best.cost) / cost_scale, 1.0)
+        if float(xi @ np.linalg.solve(cov, xi)) > d2_cost:
+            cov = cov + np.outer(xi, xi) / d2_cost  # afterwards xi lies within d2_cost
+            n += 1
+    return cov, n
 
 
 def _image_camera(render_cam: CameraModel, width: int, height: int) -> CameraModel:

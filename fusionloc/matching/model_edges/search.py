@@ -31,18 +31,24 @@ class Candidate:
     sets: EdgeSets | None = None
 
 
-def along_street_starts(T_start: np.ndarray, cfg: ModelEdgesConfig) -> list[np.ndarray]:
-    """Start poses: T_start and, with search_m > 0, shifts along the camera's horizontal forward (and with
-    search_lateral sideways) direction, the weakly constrained ones in a street canyon; nearest first."""
-    if cfg.search_m <= 0 or cfg.search_steps < 1:
-        return [T_start.copy()]
-    R = T_start[:3, :3]
+def horizontal_axes(T_world_cam: np.ndarray) -> list[np.ndarray]:
+    """The camera's forward and sideways axes made horizontal (unit world vectors)."""
+    R = T_world_cam[:3, :3]
     dirs = []
     for col in (2, 0):
         d = R[:, col].copy()
         d[2] = 0.0
         n = np.linalg.norm(d)
         dirs.append(d / n if n > 1e-6 else R[:, col])
+    return dirs
+
+
+def along_street_starts(T_start: np.ndarray, cfg: ModelEdgesConfig) -> list[np.ndarray]:
+    """Start poses: T_start and, with search_m > 0, shifts along the camera's horizontal forward (and with
+    search_lateral sideways) direction, the weakly constrained ones in a street canyon; nearest first."""
+    if cfg.search_m <= 0 or cfg.search_steps < 1:
+        return [T_start.copy()]
+    dirs = horizontal_axes(T_start)
     steps = np.linspace(-cfg.search_m, cfg.search_m, 2 * cfg.search_steps + 1)
     out = []
     for a in steps:
@@ -204,6 +210,22 @@ class EdgeSearch:
         return [se3_log(inv_T(best.T) @ c.T) for c in cands[1:]
                 if c.cost <= self.cfg.rival_cost_ratio * best.cost
                 and np.linalg.norm(c.T[:3, 3] - best.T[:3, 3]) > 0.2]
+
+    def probe(self, best: Candidate) -> list[Candidate]:
+        """The best pose shifted by +-probe_m along the camera's horizontal forward axis (the weakly observed
+        direction in a street), each refined on the finest level with the best's samples: where a probe
+        stays in a basin of its own, its cost says how much the image tells the two apart."""
+        cfg = self.cfg
+        if cfg.probe_m <= 0 or best.sets is None:
+            return []
+        fwd = horizontal_axes(best.T)[0]
+        out = []
+        for sgn in (-1.0, 1.0):
+            T0 = best.T.copy()
+            T0[:3, 3] += sgn * cfg.probe_m * fwd
+            T, cost = self.refine(T0, self.order[-1:], best.sets, None, cfg.probe_iterations)
+            out.append(Candidate(cost, T))
+        return out
 
     def refine_at_fresh_render(self, best: Candidate) -> tuple[Candidate, ModelEdges]:
         """The best pose refined on the finest level at a render from itself (rerenders times: fresh
