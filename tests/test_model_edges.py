@@ -320,8 +320,9 @@ def test_region_search_stays_within_its_bound_of_the_prior(scene):
 
 
 def test_probes_in_a_basin_of_their_own_widen_the_covariance_along_them():
-    """A probe 1 m along x at the best's cost (a flat or second minimum) puts the covariance's sigma along x
-    near a metre; a costly probe and one back in the best's basin leave the covariance as it is."""
+    """A probe 1 m along x at the best's cost (a flat cost or a second minimum) is an even mixture: sigma
+    along x grows to about half a metre; a probe far costlier and one back in the best's basin leave the
+    covariance as it is."""
     from fusionloc.matching.model_edges.matcher import widen_towards_probes
     from fusionloc.matching.model_edges.search import Candidate
 
@@ -331,12 +332,10 @@ def test_probes_in_a_basin_of_their_own_widen_the_covariance_along_them():
     T_probe[0, 3] = 1.0
     flat, n = widen_towards_probes(cov, best, [Candidate(100.0, T_probe)], cost_scale=50.0)
     assert n == 1
-    xi = se3_log(T_probe)
-    assert float(xi @ np.linalg.solve(flat, xi)) <= 1.0 + 1e-9
-    assert np.sqrt(flat[3, 3]) > 0.7 and np.allclose(flat[4:, 4:], cov[4:, 4:])
-    # the cost rises by far more than a 10-sigma step would explain: the covariance stands
-    steep, n = widen_towards_probes(cov, best, [Candidate(100.0 + 0.5 * 50.0 * 1e4, T_probe)], cost_scale=50.0)
-    assert n == 0 and np.array_equal(steep, cov)
+    np.testing.assert_allclose(flat[3, 3], 0.01 + 0.5, rtol=1e-9)
+    assert np.allclose(flat[4:, 4:], cov[4:, 4:]) and np.allclose(flat[:3, :3], cov[:3, :3])
+    steep, n = widen_towards_probes(cov, best, [Candidate(100.0 + 50.0 * 20, T_probe)], cost_scale=50.0)
+    assert n == 0 and np.allclose(steep, cov, atol=1e-8)
     T_back = np.eye(4)
     T_back[0, 3] = 0.1
     same, n = widen_towards_probes(cov, best, [Candidate(100.0, T_back)], cost_scale=50.0)

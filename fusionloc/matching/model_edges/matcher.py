@@ -224,20 +224,21 @@ class ModelEdgesMatcher(MatcherBase):
 
 def widen_towards_probes(cov: np.ndarray, best: Candidate, probes: list[Candidate],
                          cost_scale: float) -> tuple[np.ndarray, int]:
-    """cov widened so that no probe in a basin of its own lies further out (Mahalanobis d^2) than its cost
-    says: near the minimum the cost rises by d^2 / 2 * cost_scale for a pose d^2 out under cov (cost_scale:
-    cov = cost_scale * H^-1 with H the cost's Hessian), so a flat or second minimum along a direction gives
-    a large sigma along it.  Returns (cov, how many probes widened it)."""
+    """cov plus the second moment of each probe that stays in a basin of its own, weighted by how likely the
+    cost makes it against the best: cov = cost_scale * H^-1 (H the cost's Hessian) makes the cost a
+    log-likelihood, exp(-(c_probe - c_best) / cost_scale) the probe's odds.  A flat cost or a second minimum
+    along a direction gives a large sigma along it; a clearly worse one changes nothing.  Returns (cov, how
+    many probes widened it by more than a tenth of their offset)."""
     n = 0
     T_inv = inv_T(best.T)
     for p in probes:
         if not np.isfinite(p.cost) or np.linalg.norm(p.T[:3, 3] - best.T[:3, 3]) <= 0.2:
             continue  # back in the best's basin
+        odds = float(np.exp(-min(max((p.cost - best.cost) / cost_scale, 0.0), 700.0)))
+        w = odds / (1.0 + odds)  # the probe's weight in a two-point mixture with the best
         xi = se3_log(T_inv @ p.T)
-        d2_cost = max(2.0 * (p.cost - best.cost) / cost_scale, 1.0)
-        if float(xi @ np.linalg.solve(cov, xi)) > d2_cost:
-            cov = cov + np.outer(xi, xi) / d2_cost  # afterwards xi lies within d2_cost
-            n += 1
+        cov = cov + w * np.outer(xi, xi)
+        n += int(w > 0.01)
     return cov, n
 
 

@@ -1,0 +1,114 @@
+"""model_edges over many canyon seeds, with and without masks: the per-seed table of docs/model_edges.md.
+
+    .venv/bin/python bench/model_edges_seeds.py --seeds 21-30 --frames 8 --out logs/bench/seeds [--table-only]
+
+For every seed a canyon drive is simulated into OUT/s<seed> (kept; an existing one is reused), and a copy
+OUT/s<seed>_nomask without its masks folder (frames.csv without masks: the matcher sees the image alone).
+bench/frontend.py then runs on both (5 m / 5 deg priors, LoD3 and LoD2, 616x514) into OUT/<tag>_s<seed>[_nomask].json,
+and the table of median position error, failures and NEES (mean / median) per seed is printed as markdown,
+with the median over all frames of all seeds.  --table-only prints the table of the JSON files already there;
+--cfg passes ModelEdgesConfig overrides (JSON) and --tag names the variant.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def seed_list(text: str) -> list[int]:
+    out: list[int] = []
+    for part in text.split(","):
+        a, _, b = part.partition("-")
+        out += list(range(int(a), int(b or a) + 1))
+    return out
+
+
+def drives(out: Path, seed: int, frames: int) -> tuple[Path, Path]:
+    """The drive of a seed and its copy without masks (made once)."""
+    d, n = out / f"s{seed}", out / f"s{seed}_nomask"
+    if not (d / "manifest.json").exists():
+        subprocess.run([sys.executable, "-m", "fusionloc.cli", "simulate", "--preset", "canyon", "--frames",
+                        str(frames), "--seed", str(seed), "--rate", "1", "--out", str(d)], check=True)
+    if not n.exists():
+        shutil.copytree(d, n)
+        shutil.rmtree(n / "masks", ignore_errors=True)
+        rows = list(csv.DictReader(open(n / "frames.csv")))
+        with open(n / "frames.csv", "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(["t", "image", "mask"])
+            w.writerows([r["t"], r["image"], ""] for r in rows)
+    return d, n
+
+
+def table(out: Path, tag: str, seeds: list[int]) -> str:
+    lines = ["| seed | masks | LoD3 median m | LoD3 failed | LoD3 NEES mean / median | LoD2 median m | LoD2 failed "
+             "| LoD2 NEES mean / median |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    pooled: dict = {}
+    for masks in ("yes", "no"):
+        for s in seeds:
+            f = out / f"{tag}_s{s}{'' if masks == 'yes' else '_nomask'}.json"
+            if not f.exists():
+                continue
+            res = json.loads(f.read_text())
+            cells = []
+            for lod in (3, 2):
+                key = next((k for k in res if k.startswith(f"LoD{lod}@")), None)
+                if key is None:
+                    cells += ["-"] * 3
+                    continue
+                rows, summ = res[key]["rows"], res[key]["summary"]
+                pe = [r["pos_error"] if r["ok"] else np.inf for r in rows]
+                pooled.setdefault((masks, lod), {"pe": [], "nees": []})
+                pooled[(masks, lod)]["pe"] += pe
+                pooled[(masks, lod)]["nees"] += [r["nees"] for r in rows if r["ok"]]
+                cells += [f"{summ['pos_error_median']:.2f}", f"{summ['failures']}/{summ['frames']}",
+                          f"{summ['nees_mean']:.1f} / {summ['nees_median']:.1f}"]
+            lines.append(f"| {s} | {masks} | " + " | ".join(cells) + " |")
+    for masks in ("yes", "no"):
+        cells = []
+        for lod in (3, 2):
+            p = pooled.get((masks, lod))
+            if not p:
+                cells += ["-"] * 3
+                continue
+            cells += [f"**{np.median(p['pe']):.2f}**", f"{int(np.sum(np.isinf(p['pe'])))}/{len(p['pe'])}",
+                      f"{np.mean(p['nees']):.1f} / {np.median(p['nees']):.1f}" if p["nees"] else "-"]
+        lines.append(f"| all frames | {masks} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seeds", default="21-30", help="e.g. 21-30 or 21,23,25")
+    ap.add_argument("--frames", type=int, default=8)
+    ap.add_argument("--out", type=Path, default=ROOT / "logs" / "bench" / "seeds")
+    ap.add_argument("--tag", default="model_edges")
+    ap.add_argument("--cfg", default="{}", help="ModelEdgesConfig overrides as JSON")
+    ap.add_argument("--table-only", action="store_true")
+    a = ap.parse_args(argv)
+    seeds = seed_list(a.seeds)
+    a.out.mkdir(parents=True, exist_ok=True)
+    if not a.table_only:
+        for s in seeds:
+            for drive in drives(a.out, s, a.frames):
+                f = a.out / f"{a.tag}_{drive.name}.json"
+                if not f.exists():
+                    subprocess.run([sys.executable, str(ROOT / "bench" / "frontend.py"), "--drive", str(drive),
+                                    "--scales", "1", "--frames", str(a.frames), "--lods", "3", "2",
+                                    "--offset-m", "5", "--offset-deg", "5", "--cfg", a.cfg, "--json", str(f)],
+                                   check=True)
+    print(table(a.out, a.tag, seeds))
+
+
+if __name__ == "__main__":
+    main()
