@@ -6,6 +6,8 @@ matcher modules are imported on first use so that ``import fusionloc.matching`` 
 
 from fusionloc.matching.registry import (
     Matcher,
+    MatcherBase,
+    MatcherFix,
     MatchResult,
     get_matcher,
     load_builtin_matchers,
@@ -27,5 +29,5 @@ def __getattr__(name):  # PEP 562: MATCHERS is filled on first access
     raise AttributeError(f"module 'fusionloc.matching' has no attribute {name!r}")
 
 
-__all__ = ["MATCHERS", "PAPER_METHODS", "MatchResult", "Matcher", "MatchingConfig", "get_matcher",
-           "load_builtin_matchers", "matcher_names", "register_matcher"]
+__all__ = ["MATCHERS", "PAPER_METHODS", "MatchResult", "Matcher", "MatcherBase", "MatcherFix", "MatchingConfig",
+           "get_matcher", "load_builtin_matchers", "matcher_names", "register_matcher"]
