@@ -160,7 +160,7 @@ class ModelEdgesConfig(BaseModel):
     probe_m: float = Field(1.5, ge=0, description="after the search, the pose is tried this far ahead and "
                            "behind along the street (finest level): a probe that stays in a basin of its own at "
                            "a cost the covariance does not explain widens it along the street (0 = off)")
-    probe_iterations: int = Field(6, ge=1, description="LM iterations of each probe (it only has to show "
+    probe_iterations: int = Field(4, ge=1, description="LM iterations of each probe (it only has to show "
                                   "whether it returns to the best's basin)")
     rival_cost_ratio: float = Field(1.1, ge=1.0, description="a distinct final candidate whose cost is within "
                                     "this factor of the best one is a rival: the pose difference is added to "

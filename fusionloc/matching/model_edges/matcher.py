@@ -63,9 +63,10 @@ class ModelEdgesMatcher(MatcherBase):
             sets_start = self._model_edges(start_edges, render, full_cam.width, info)
             search = EdgeSearch(self.cfg, levels, T_prior, vc, self.render_camera(full_cam), full_cam.width,
                                 mask is not None, self._coarse_kinds())
-            best, me_fine, rivals, probes = self._search(search, T_start, sets_start, render, region_moved,
-                                                 wide=not info.get("region_ran") or self.cfg.search_after_region,
-                                                 info=info)
+            # the along-street multi-start and the basin hops are the search without a region search
+            wide = not info["region_ran"] or self.cfg.search_after_region
+            best, me_fine, rivals, probes = self._search(search, T_start, sets_start, render, region_moved, wide,
+                                                         info)
             fix, corr = self._fix(best, me_fine, rivals, probes, levels[0], full_cam, T_prior, info)
         except _Failed as e:
             return self._fail(str(e), info, t0)
