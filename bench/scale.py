@@ -1,7 +1,16 @@
-"""Scale figures: frames localised per second on 1 and 2 Dask workers (an offline-prior drive in chunks).
+"""Scale figures in one run: Dask workers, the batch smoother's growth, city tiles, the virtual camera.
 
-    .venv/bin/python bench/scale.py [--frames 16 --width 320 --height 256] [--workers 1 2] [--repeat 3]
-                                    [--json FILE]
+    .venv/bin/python bench/scale.py [--parts workers batch tiles render] [--json FILE]
+        [--frames 16 --width 320 --height 256] [--workers 1 2] [--repeat 3]
+        [--batch-frames 1000 10000 100000] [--batch-timeout 900]
+
+``batch``: bench/fusion.py's simulated drive (two states a frame) smoothed at each size in a fresh process:
+``batch_s`` (wall) and ``batch_rss_mb`` (the process's peak RSS); a size that runs past --batch-timeout is
+recorded as null with the reason.  ``tiles``: bench/tiles.py's tiled grid city, the 5 km drive's corridor:
+``tiles_load_s`` and ``tiles_rss_mb`` (CityGML and CityJSON).  ``render``: bench/render.py on Route 3 (needs
+../shared): ``render_ratio_to_open3d`` per resolution.  ``workers``: as follows.
+
+Workers:
 
 A canyon drive is simulated into a temporary folder (or --drive DIR is used) and run with ``run.prior =
 "offline"`` through ``fusionloc.distributed`` on a LocalCluster of N worker processes (one thread each),
@@ -76,8 +85,74 @@ def worker_figures(drive: Path, out: Path, worker_counts: list[int], repeat: int
                                           for n in worker_counts)}
 
 
+_BATCH_CHILD = """
+import json, runpy, sys
+bench = runpy.run_path(sys.argv[1])["bench"]
+print(json.dumps(bench(int(sys.argv[2]), "auto")))
+"""
+
+
+def _python(args: list[str], timeout: float) -> tuple[dict | None, str]:
+    """Run this interpreter on args; (its last stdout line as JSON, '') or (None, why)."""
+    import subprocess
+
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    try:
+        r = subprocess.run([sys.executable, *args], capture_output=True, text=True, env=env, cwd=ROOT,
+                           timeout=timeout)
+    except subprocess.TimeoutExpired:
+        return None, f"ran past {timeout:g} s"
+    if r.returncode:
+        return None, (r.stderr.strip().splitlines() or [f"exit {r.returncode}"])[-1]
+    return r.stdout, ""
+
+
+def batch_figures(sizes: list[int], timeout: float) -> dict:
+    """batch_s and batch_rss_mb per drive length, each in a fresh process (so the RSS is that size's)."""
+    out: dict = {"batch_s": {}, "batch_rss_mb": {}, "batch_h_median_m": {}, "batch_notes": {}}
+    for n in sizes:
+        text, why = _python(["-c", _BATCH_CHILD, str(ROOT / "bench" / "fusion.py"), str(n)], timeout)
+        r = json.loads(text.strip().splitlines()[-1]) if text else None
+        out["batch_s"][str(n)] = None if r is None else r["wall_s"]
+        out["batch_rss_mb"][str(n)] = None if r is None else r["max_rss_mb"]
+        out["batch_h_median_m"][str(n)] = None if r is None else r["h_median_m"]
+        if why:
+            out["batch_notes"][str(n)] = why
+        print(f"batch {n} frames: {out['batch_s'][str(n)]} s, {out['batch_rss_mb'][str(n)]} MB {why}", flush=True)
+    return out
+
+
+def tiles_figures(tmp: Path, timeout: float) -> dict:
+    """The 5 km drive's corridor load from bench/tiles.py's city (CityGML and CityJSON tiles)."""
+    path = tmp / "tiles.json"
+    _, why = _python([str(ROOT / "bench" / "tiles.py"), "--out", str(tmp / "city"), "--json", str(path)], timeout)
+    if why:
+        return {"tiles_load_s": None, "tiles_rss_mb": None, "tiles_notes": why}
+    runs = [r for r in json.loads(path.read_text())["runs"] if r["mode"] == "corridor" and r["length_m"] == 5000.0]
+    return {"tiles_load_s": {r["format"]: r["load_s"] for r in runs},
+            "tiles_rss_mb": {r["format"]: r["load_peak_mb"] for r in runs},
+            "tiles_loaded": {r["format"]: r["tiles"] for r in runs}}
+
+
+def render_figures(timeout: float) -> dict:
+    """Our render's speed as a share of open3d's bare cast on the same rays (bench/render.py, Route 3)."""
+    text, why = _python([str(ROOT / "bench" / "render.py"), "--json"], timeout)
+    if why:
+        return {"render_ratio_to_open3d": None, "render_notes": why}
+    res = json.loads(text)
+    return {"render_ratio_to_open3d": {f"{r['width']}x{r['height']}": r["render_ratio_to_open3d"]
+                                       for r in res["render"]},
+            "render_all_fields_ratio_to_open3d": {f"{r['width']}x{r['height']}":
+                                                  r["open3d_cast_s"] / r["render_all_fields_s"]
+                                                  for r in res["render"]}}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--parts", nargs="+", default=["workers", "batch", "tiles", "render"],
+                    choices=["workers", "batch", "tiles", "render"])
+    ap.add_argument("--batch-frames", type=int, nargs="+", default=[1000, 10000, 100000])
+    ap.add_argument("--batch-timeout", type=float, default=900.0, help="seconds per batch size")
     ap.add_argument("--drive", type=Path, help="a drive folder (default: simulate a canyon drive)")
     ap.add_argument("--frames", type=int, default=16)
     ap.add_argument("--width", type=int, default=320)
@@ -88,20 +163,28 @@ def main() -> None:
     ap.add_argument("--json", type=Path, help="write the figures to this file")
     args = ap.parse_args()
 
+    load_before = os.getloadavg()
+    out: dict = {}
     with tempfile.TemporaryDirectory(prefix="fusionloc_scale_") as tmp:
-        drive = args.drive
-        if drive is None:
-            from fusionloc.datasets.synthetic import simulate_drive
+        if "render" in args.parts:
+            out.update(render_figures(600.0))
+        if "tiles" in args.parts:
+            out.update(tiles_figures(Path(tmp), 1800.0))
+        if "batch" in args.parts:
+            out.update(batch_figures(args.batch_frames, args.batch_timeout))
+        if "workers" in args.parts:
+            drive = args.drive
+            if drive is None:
+                from fusionloc.datasets.synthetic import simulate_drive
 
-            drive = Path(tmp) / "drive"
-            simulate_drive(drive, preset="canyon", frames=args.frames, seed=args.seed, width=args.width,
-                           height=args.height, rate_hz=2.0)
-        load_before = os.getloadavg()
-        out = {"workers": worker_figures(drive, Path(tmp) / "runs", args.workers, args.repeat)}
+                drive = Path(tmp) / "drive"
+                simulate_drive(drive, preset="canyon", frames=args.frames, seed=args.seed, width=args.width,
+                               height=args.height, rate_hz=2.0)
+            out["workers"] = worker_figures(drive, Path(tmp) / "runs", args.workers, args.repeat)
+            out["frames_per_s"] = out["workers"]["frames_per_s"]
         out["machine"] = {"cpu_count": os.cpu_count(), "loadavg_before": load_before,
                           "loadavg_after": os.getloadavg(), "frames": args.frames,
                           "image": [args.width, args.height]}
-        out["frames_per_s"] = out["workers"]["frames_per_s"]
     print(json.dumps(out, indent=2))
     if args.json:
         args.json.write_text(json.dumps(out, indent=2) + "\n")
