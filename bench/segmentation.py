@@ -7,6 +7,10 @@ masks, CamVid's validation split and the truth masks of a synthetic drive, and i
 Route 3's images are scored at 1232x1028 (the size the pipeline works at), its masks resized by nearest neighbour.
 A frame whose truth has none of a class is left out of that class's median.  --overlays DIR writes each frame's
 photo with its labels painted over (left) beside the truth (right).
+
+--prior truth|perturbed refines the labels with the city model rendered at the prior pose (Route 3: its
+GNSS/INS track poses; a synthetic drive: its reference) exactly (σ 5 cm / 1° on Route 3, 5 cm / 0.2° on a
+synthetic drive) or moved by 1 m / 1° in a random direction per frame (σ 1 m / 1°).  CamVid has no model.
 """
 
 from __future__ import annotations
@@ -53,6 +57,39 @@ def route3_frames(shared: Path):
         yield img.stem, rgb, cv2.resize(truth, ROUTE3_SIZE, interpolation=cv2.INTER_NEAREST)
 
 
+class ModelPriors:
+    """Per image stem: the prior's render of a drive's city model (LoD ``lod``) and its uncertain band."""
+
+    def __init__(self, drive, lod: int, mode: str, sigma_pos_m: float, sigma_rot_rad: float, seed: int = 0):
+        from scipy.spatial.transform import Rotation
+
+        from fusionloc.config import FusionlocConfig
+        from fusionloc.geometry import make_T
+        from fusionloc.pipeline import _reference_at, load_run_mesh
+        from fusionloc.render import VirtualCamera
+
+        self.vc = VirtualCamera(load_run_mesh(drive, lod, FusionlocConfig()))
+        self.camera = drive.camera
+        rng = np.random.default_rng(seed)
+        T_ref = _reference_at(drive, np.array([f.t for f in drive.frames])) @ drive.T_body_cam
+        self.T = {}
+        for f, T in zip(drive.frames, T_ref):
+            if mode == "perturbed":  # 1 m / 1 deg in a random direction, about a random axis
+                d, a = rng.normal(size=3), rng.normal(size=3)
+                dT = make_T(Rotation.from_rotvec(np.deg2rad(1.0) * a / np.linalg.norm(a)).as_matrix(),
+                            d / np.linalg.norm(d))
+                T = T @ dT
+            self.T[Path(f.image).stem] = T
+        self.sigma_pos_m, self.sigma_rot_rad = (1.0, np.deg2rad(1.0)) if mode == "perturbed" else \
+            (sigma_pos_m, sigma_rot_rad)
+
+    def refine(self, stem: str, rgb: np.ndarray, seg):
+        from fusionloc.segmentation.refine import band_from_prior, refine_with_model, render_prior
+
+        r = render_prior(self.vc, self.camera, self.T[stem])
+        return refine_with_model(rgb, seg, r, band_from_prior(r, self.sigma_pos_m, self.sigma_rot_rad))
+
+
 def camvid_frames(shared: Path):
     root = shared / "data" / "camvid" / "val"
     for img in sorted((root / "images").glob("*.png")):
@@ -81,12 +118,16 @@ def overlay_with_truth(rgb: np.ndarray, labels: np.ndarray, truth: np.ndarray) -
     return np.hstack([overlay(rgb, labels), t.astype(np.uint8)])
 
 
-def score(name: str, frames, overlays: Path | None) -> dict:
-    sky, bld, secs = [], [], []
+def score(name: str, frames, overlays: Path | None, priors: ModelPriors | None = None) -> dict:
+    sky, bld, secs, secs_refine = [], [], [], []
     for stem, rgb, truth in frames:
         t0 = time.perf_counter()
         seg = segment_image(rgb)
         secs.append(time.perf_counter() - t0)
+        if priors is not None:
+            t0 = time.perf_counter()
+            seg = priors.refine(stem, rgb, seg)
+            secs_refine.append(time.perf_counter() - t0)
         sky.append(iou(seg.sky, truth == SKY))
         bld.append(iou(seg.building, truth == BUILDING))
         if overlays is not None:
@@ -98,7 +139,8 @@ def score(name: str, frames, overlays: Path | None) -> dict:
     h, w = rgb.shape[:2]
     return {"set": name, "frames": len(sky), "size": f"{w}x{h}", "sky": float(np.nanmedian(sky)),
             "building": float(np.nanmedian(bld)), "sky_p10": float(np.nanpercentile(sky, 10)),
-            "building_p10": float(np.nanpercentile(bld, 10)), "ms": 1000 * float(np.median(secs))}
+            "building_p10": float(np.nanpercentile(bld, 10)), "ms": 1000 * float(np.median(secs)),
+            "refine_ms": 1000 * float(np.median(secs_refine)) if secs_refine else float("nan")}
 
 
 def time_full_frame(n: int = 10) -> float:
@@ -121,18 +163,37 @@ def main() -> None:
     ap.add_argument("--out", type=Path, help="write the table (markdown) here too")
     ap.add_argument("--sets", default="route3,camvid", help="real sets to score (comma separated)")
     ap.add_argument("--overlays", type=Path, help="write overlay PNGs under this folder")
+    ap.add_argument("--prior", choices=("none", "truth", "perturbed"), default="none",
+                    help="refine with the city model at the reference pose, or at it moved by 1 m / 1 deg")
+    ap.add_argument("--lod", type=int, default=2, help="the city model's LoD a synthetic drive's prior renders")
     a = ap.parse_args()
     rows = []
+    tag = "" if a.prior == "none" else f" +model ({a.prior})"
     if "route3" in a.sets and (a.shared / "data" / "route3-munich").is_dir():
-        rows.append(score("route3", route3_frames(a.shared), a.overlays))
+        priors = None
+        if a.prior != "none":
+            import tempfile
+
+            from fusionloc.datasets.route3 import route3_drive
+
+            drive = route3_drive(a.shared / "data" / "route3-munich", Path(tempfile.mkdtemp(prefix="segbench")))
+            priors = ModelPriors(drive, 2, a.prior, 0.05, np.deg2rad(1.0))  # track attitude: roll taken as 0
+        rows.append(score("route3" + tag, route3_frames(a.shared), a.overlays, priors))
     if "camvid" in a.sets and (a.shared / "data" / "camvid" / "val").is_dir():
         rows.append(score("camvid-val", camvid_frames(a.shared), a.overlays))
     for d in a.synthetic:
-        rows.append(score(f"synthetic:{d.name}", synthetic_frames(d), a.overlays))
-    lines = ["| set | frames | size | sky IoU median | building IoU median | sky p10 | building p10 | ms / image |",
-             "| --- | ---: | --- | ---: | ---: | ---: | ---: | ---: |"]
+        priors = None
+        if a.prior != "none":
+            from fusionloc.datasets.drive import load_drive
+
+            priors = ModelPriors(load_drive(d), a.lod, a.prior, 0.05, np.deg2rad(0.2))
+        rows.append(score(f"synthetic:{d.name}" + (tag and f" +LoD{a.lod}{tag[6:]}"), synthetic_frames(d),
+                          a.overlays, priors))
+    lines = ["| set | frames | size | sky IoU median | building IoU median | sky p10 | building p10 | ms / image "
+             "| refine ms |", "| --- | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
     lines += [f"| {r['set']} | {r['frames']} | {r['size']} | {r['sky']:.3f} | {r['building']:.3f} | "
-              f"{r['sky_p10']:.3f} | {r['building_p10']:.3f} | {r['ms']:.0f} |" for r in rows]
+              f"{r['sky_p10']:.3f} | {r['building_p10']:.3f} | {r['ms']:.0f} | "
+              f"{'' if np.isnan(r['refine_ms']) else round(r['refine_ms'])} |" for r in rows]
     lines.append(f"\nOne 1232x1028 frame: {1000 * time_full_frame():.0f} ms (median of 10, 1 thread).")
     text = "\n".join(lines)
     print(text)

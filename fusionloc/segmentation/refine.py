@@ -1,0 +1,151 @@
+"""Model-guided refinement of a segmentation: the city model rendered at the prior pose says where sky and
+building must be, except in a band along its silhouette as wide as the prior's uncertainty projected into
+the image; OpenCV's GrabCut, seeded from the render outside the band and from the per-pixel labels inside it,
+draws the outlines from the photo's colours.
+
+    render = render_prior(vc, camera, T_world_cam)            # at REFINE_WORK_WIDTH px
+    band = band_from_prior(render, sigma_pos_m, sigma_rot_rad)  # px at the render's size, per pixel
+    seg = refine_with_model(image, seg, render, band)
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from fusionloc.segmentation.labels import BUILDING, GROUND, OTHER, SKY, VEHICLE
+from fusionloc.segmentation.street import Segmentation
+from fusionloc.types import SurfaceClass
+
+#: width (px) at which the render and GrabCut work: the outline to a few full-resolution pixels, GrabCut's
+#: cost a few tens of ms
+REFINE_WORK_WIDTH = 240
+#: the band's half-width in prior sigmas: the true silhouette lies inside it for most priors
+BAND_SIGMAS = 2.0
+#: a LoD2 model's own geometric error (roof overhangs, generalised facades), added to the prior's position sigma
+MODEL_SIGMA_M = 0.5
+#: the band never narrower than this (px at the working size): the render's and the resampling's own pixel
+MIN_BAND_PX = 2.0
+#: GrabCut's iterations: its colour models settle within a few
+GRABCUT_ITERATIONS = 2
+#: surface classes that are the building (what the photo's building pixels show); OTHER too: a city model
+#: without surface semantics (an OBJ) is all building
+_BUILDING_CLASSES = np.array([c in (SurfaceClass.OTHER, SurfaceClass.WALL, SurfaceClass.ROOF, SurfaceClass.CLOSURE,
+                                    SurfaceClass.OUTER_CEILING, SurfaceClass.OUTER_FLOOR, SurfaceClass.WINDOW,
+                                    SurfaceClass.DOOR, SurfaceClass.INSTALLATION, SurfaceClass.WINDOW_FRAME)
+                              for c in range(256)])
+
+# what the render says of a pixel
+_R_BUILDING, _R_SKY, _R_BELOW = 0, 1, 2
+
+
+def render_prior(vc, camera, T_world_cam: np.ndarray, width: int = REFINE_WORK_WIDTH):
+    """The city model (a VirtualCamera) rendered at ``T_world_cam`` with ``camera`` scaled to ``width`` px."""
+    return vc.render(camera.scaled(min(1.0, width / camera.width)), T_world_cam)
+
+
+def _world_up_elevation(render) -> np.ndarray:
+    """(H,W) elevation (rad) of each pixel's ray above the local horizontal (world z up)."""
+    H, W = render.hit.shape
+    d = render.rays_cam.astype(np.float64) @ render.T_world_cam[:3, :3].T
+    return np.arcsin(np.clip(d[:, 2], -1.0, 1.0)).reshape(H, W)
+
+
+def render_regions(render) -> np.ndarray:
+    """(H,W) uint8: building where the ray hits a building surface, sky where it hits nothing above the
+    horizon, below elsewhere (the ground, which a city model mostly lacks)."""
+    bld = render.hit & _BUILDING_CLASSES[render.surface_class]
+    up = ~render.hit & (_world_up_elevation(render) > 0)
+    return np.where(bld, _R_BUILDING, np.where(up, _R_SKY, _R_BELOW)).astype(np.uint8)
+
+
+def band_from_prior(render, sigma_pos_m: float, sigma_rot_rad: float, *, sigmas: float = BAND_SIGMAS,
+                    model_sigma_m: float = MODEL_SIGMA_M) -> np.ndarray:
+    """(H,W) bool at the render's size: the pixels whose class the render cannot vouch for, within
+    f·σ_pos/depth + f·σ_rot (times ``sigmas``) of the silhouette's building edge or of the horizon."""
+    f = float(np.hypot(render.camera.fx, render.camera.fy) / np.sqrt(2.0))
+    regions = render_regions(render)
+    bld = (regions == _R_BUILDING).astype(np.uint8)
+    edge = (bld > 0) & (cv2.erode(bld, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_REPLICATE) == 0)
+    sig_pos = float(np.hypot(sigma_pos_m, model_sigma_m))
+    depth = np.where(edge, render.depth, np.inf)
+    radius = np.maximum(sigmas * f * (sig_pos / np.maximum(depth, 0.5) + sigma_rot_rad), MIN_BAND_PX)
+    band = np.zeros(bld.shape, bool)
+    if edge.any():  # dilate each edge pixel by its own radius, in radius bins a factor sqrt(2) apart
+        r = radius[edge]
+        levels = MIN_BAND_PX * np.sqrt(2.0) ** np.arange(0, 1 + np.ceil(2 * np.log2(r.max() / MIN_BAND_PX)))
+        for lo, hi in zip(np.r_[0.0, levels[:-1]], levels):
+            sel = edge & (radius > lo) & (radius <= hi)
+            if sel.any():
+                dist = cv2.distanceTransform((~sel).astype(np.uint8), cv2.DIST_L2, 3)
+                band |= dist <= hi
+    band |= np.abs(_world_up_elevation(render)) <= max(sigmas * sigma_rot_rad, MIN_BAND_PX / f)
+    return band
+
+
+def _grabcut(image: np.ndarray, gc: np.ndarray) -> np.ndarray:
+    """GrabCut from a GC_* seed mask; the seeds' foreground where it cannot run (one side without pixels)."""
+    fg = (gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD)
+    if fg.all() or not fg.any():
+        return fg
+    bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
+    m = gc.copy()
+    cv2.grabCut(image, m, None, bgd, fgd, GRABCUT_ITERATIONS, cv2.GC_INIT_WITH_MASK)
+    return (m == cv2.GC_FGD) | (m == cv2.GC_PR_FGD)
+
+
+def _seeds(band: np.ndarray, label_fg: np.ndarray, rules: list[tuple[np.ndarray, int]]) -> np.ndarray:
+    """GC_* mask: outside the band each (where, GC value) of ``rules`` in turn (later ones win), sure
+    background elsewhere; inside the band the labels' vote, probable only."""
+    gc = np.full(band.shape, cv2.GC_BGD, np.uint8)
+    for where, value in rules:
+        gc[where] = value
+    gc[band] = np.where(label_fg[band], cv2.GC_PR_FGD, cv2.GC_PR_BGD)
+    return gc
+
+
+def refine_with_model(image: np.ndarray, seg: Segmentation, render, band_px) -> Segmentation:
+    """``seg`` ((H,W) labels of ``image``, (H,W,3) uint8 RGB) with its sky and building redrawn by GrabCut
+    seeded from ``render`` (the city model at the prior pose) outside the uncertain band and from ``seg``
+    inside it.  band_px: (h,w) bool at the render's size (``band_from_prior``) or a width in px there.
+
+    Outside the band: a modelled wall hides the sky (sky: sure background); the render's open sky is probably
+    sky (trees and unmodelled buildings may stand in it: the colours decide), surely so where the labels agree;
+    below the horizon without a hit is no sky.  The render's wall is probably building (trees in front: the
+    colours decide) unless the labels see a vehicle or the ground there, surely so where the labels agree;
+    elsewhere the labels' building is probable only (a city model mostly lacks the ground, and its walls' foot
+    may end above the real one: a miss below the horizon says little of buildings), their vehicle or ground
+    there surely none.
+    """
+    H, W = image.shape[:2]
+    h, w = render.hit.shape
+    regions = render_regions(render)
+    if np.isscalar(band_px):
+        bld = (regions == _R_BUILDING).astype(np.uint8)
+        edge = bld - cv2.erode(bld, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_REPLICATE)
+        band = cv2.distanceTransform(1 - edge, cv2.DIST_L2, 3) <= max(float(band_px), MIN_BAND_PX)
+    else:
+        band = np.asarray(band_px, bool)
+    small = np.ascontiguousarray(cv2.resize(image[..., :3], (w, h), interpolation=cv2.INTER_AREA)[..., ::-1])
+    labels = cv2.resize(seg.labels, (w, h), interpolation=cv2.INTER_NEAREST)
+    r_bld, r_sky, r_below = regions == _R_BUILDING, regions == _R_SKY, regions == _R_BELOW
+    l_sky, l_bld = labels == SKY, labels == BUILDING
+    l_not_city = (labels == VEHICLE) | (labels == GROUND)  # what no city model holds
+
+    sky_gc = _seeds(band, l_sky, [(r_sky, cv2.GC_PR_FGD), (r_sky & l_sky, cv2.GC_FGD)])
+    sky = _grabcut(small, sky_gc)
+    bld_gc = _seeds(band, l_bld, [(r_sky | r_below, cv2.GC_PR_BGD), (r_below & l_not_city, cv2.GC_BGD),
+                                  (r_bld, cv2.GC_PR_FGD), (r_bld & l_not_city, cv2.GC_PR_BGD),
+                                  (l_bld, cv2.GC_PR_FGD), (r_bld & l_bld, cv2.GC_FGD)])
+    bld_gc[sky] = cv2.GC_BGD
+    building = _grabcut(small, bld_gc) & ~sky
+
+    def up(m: np.ndarray) -> np.ndarray:
+        return cv2.resize(m.astype(np.float32), (W, H), interpolation=cv2.INTER_LINEAR) > 0.5
+
+    sky_full, bld_full = up(sky), up(building)
+    out = seg.labels.copy()
+    out[((out == SKY) & ~sky_full) | ((out == BUILDING) & ~bld_full)] = OTHER
+    out[bld_full] = BUILDING
+    out[sky_full] = SKY
+    return Segmentation(out, seg.method + "+model")
