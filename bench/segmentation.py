@@ -131,11 +131,12 @@ def score(name: str, frames, overlays: Path | None, priors: ModelPriors | None =
         sky.append(iou(seg.sky, truth == SKY))
         bld.append(iou(seg.building, truth == BUILDING))
         if overlays is not None:
-            (overlays / name).mkdir(parents=True, exist_ok=True)
+            folder = overlays / "".join(c if c.isalnum() or c in "-_" else "_" for c in name).strip("_")
+            folder.mkdir(parents=True, exist_ok=True)
             big = overlay_with_truth(rgb, seg.labels, truth)
             big = cv2.resize(big, (min(big.shape[1], 1280), round(big.shape[0] * min(big.shape[1], 1280)
                                                                   / big.shape[1])), interpolation=cv2.INTER_AREA)
-            cv2.imwrite(str(overlays / name / f"{stem}.png"), cv2.cvtColor(big, cv2.COLOR_RGB2BGR))
+            cv2.imwrite(str(folder / f"{stem}.png"), cv2.cvtColor(big, cv2.COLOR_RGB2BGR))
     h, w = rgb.shape[:2]
     return {"set": name, "frames": len(sky), "size": f"{w}x{h}", "sky": float(np.nanmedian(sky)),
             "building": float(np.nanmedian(bld)), "sky_p10": float(np.nanpercentile(sky, 10)),

@@ -13,15 +13,15 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from fusionloc.segmentation.labels import BUILDING, GROUND, OTHER, SKY, VEHICLE
+from fusionloc.segmentation.labels import BUILDING, GROUND, OTHER, SKY, VEGETATION, VEHICLE
 from fusionloc.segmentation.street import Segmentation
 from fusionloc.types import SurfaceClass
 
 #: width (px) at which the render and GrabCut work: the outline to a few full-resolution pixels, GrabCut's
 #: cost a few tens of ms
 REFINE_WORK_WIDTH = 240
-#: the band's half-width in prior sigmas: the true silhouette lies inside it for most priors
-BAND_SIGMAS = 2.0
+#: the band's half-width in prior sigmas (outside it the render's seeds are mostly probable ones, not sure)
+BAND_SIGMAS = 1.0
 #: a LoD2 model's own geometric error (roof overhangs, generalised facades), added to the prior's position sigma
 MODEL_SIGMA_M = 0.5
 #: the band never narrower than this (px at the working size): the render's and the resampling's own pixel
@@ -35,8 +35,15 @@ _BUILDING_CLASSES = np.array([c in (SurfaceClass.OTHER, SurfaceClass.WALL, Surfa
                                     SurfaceClass.DOOR, SurfaceClass.INSTALLATION, SurfaceClass.WINDOW_FRAME)
                               for c in range(256)])
 
-# what the render says of a pixel
-_R_BUILDING, _R_SKY, _R_BELOW = 0, 1, 2
+#: a run's city model ends near the cull radius; beyond it stand buildings and trees of about this height, so
+#: a miss below the elevation they subtend there does not vouch for the sky
+UNMODELLED_HEIGHT_M = 20.0
+MODEL_RADIUS_M = 250.0
+
+_CROP_MARGIN_PX = 8
+
+# what the render says of a pixel: a building, open sky, a miss near the horizon, a miss below it
+_R_BUILDING, _R_SKY, _R_FAR, _R_BELOW = 0, 1, 2, 3
 
 
 def render_prior(vc, camera, T_world_cam: np.ndarray, width: int = REFINE_WORK_WIDTH):
@@ -51,12 +58,15 @@ def _world_up_elevation(render) -> np.ndarray:
     return np.arcsin(np.clip(d[:, 2], -1.0, 1.0)).reshape(H, W)
 
 
-def render_regions(render) -> np.ndarray:
-    """(H,W) uint8: building where the ray hits a building surface, sky where it hits nothing above the
-    horizon, below elsewhere (the ground, which a city model mostly lacks)."""
+def render_regions(render, model_radius_m: float = MODEL_RADIUS_M) -> np.ndarray:
+    """(H,W) uint8: building where the ray hits a building surface; sky where it hits nothing above what stands
+    beyond the model's reach, far between that and the horizon; below elsewhere (the ground, which a city model
+    mostly lacks)."""
     bld = render.hit & _BUILDING_CLASSES[render.surface_class]
-    up = ~render.hit & (_world_up_elevation(render) > 0)
-    return np.where(bld, _R_BUILDING, np.where(up, _R_SKY, _R_BELOW)).astype(np.uint8)
+    elev = _world_up_elevation(render)
+    far = np.arctan2(UNMODELLED_HEIGHT_M, model_radius_m)
+    return np.where(bld, _R_BUILDING, np.where(render.hit | (elev <= 0), _R_BELOW,
+                                               np.where(elev > far, _R_SKY, _R_FAR))).astype(np.uint8)
 
 
 def band_from_prior(render, sigma_pos_m: float, sigma_rot_rad: float, *, sigmas: float = BAND_SIGMAS,
@@ -88,10 +98,23 @@ def _grabcut(image: np.ndarray, gc: np.ndarray) -> np.ndarray:
     fg = (gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD)
     if fg.all() or not fg.any():
         return fg
+    # only the rows and columns holding undecided pixels (and a margin of sure ones for the colour models)
+    rows, cols = np.nonzero(np.any((gc == cv2.GC_PR_FGD) | (gc == cv2.GC_PR_BGD), axis=1))[0], \
+        np.nonzero(np.any((gc == cv2.GC_PR_FGD) | (gc == cv2.GC_PR_BGD), axis=0))[0]
+    if not len(rows):
+        return fg
+    m = _CROP_MARGIN_PX
+    y0, y1 = max(rows[0] - m, 0), min(rows[-1] + m + 1, gc.shape[0])
+    x0, x1 = max(cols[0] - m, 0), min(cols[-1] + m + 1, gc.shape[1])
+    sub = gc[y0:y1, x0:x1].copy()
+    sub_fg = (sub == cv2.GC_FGD) | (sub == cv2.GC_PR_FGD)
+    if sub_fg.all() or not sub_fg.any():
+        return fg
     bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
-    m = gc.copy()
-    cv2.grabCut(image, m, None, bgd, fgd, GRABCUT_ITERATIONS, cv2.GC_INIT_WITH_MASK)
-    return (m == cv2.GC_FGD) | (m == cv2.GC_PR_FGD)
+    cv2.grabCut(np.ascontiguousarray(image[y0:y1, x0:x1]), sub, None, bgd, fgd, GRABCUT_ITERATIONS,
+                cv2.GC_INIT_WITH_MASK)
+    fg[y0:y1, x0:x1] = (sub == cv2.GC_FGD) | (sub == cv2.GC_PR_FGD)
+    return fg
 
 
 def _seeds(band: np.ndarray, label_fg: np.ndarray, rules: list[tuple[np.ndarray, int]]) -> np.ndarray:
@@ -110,12 +133,13 @@ def refine_with_model(image: np.ndarray, seg: Segmentation, render, band_px) -> 
     inside it.  band_px: (h,w) bool at the render's size (``band_from_prior``) or a width in px there.
 
     Outside the band: a modelled wall hides the sky (sky: sure background); the render's open sky is probably
-    sky (trees and unmodelled buildings may stand in it: the colours decide), surely so where the labels agree;
-    below the horizon without a hit is no sky.  The render's wall is probably building (trees in front: the
-    colours decide) unless the labels see a vehicle or the ground there, surely so where the labels agree;
-    elsewhere the labels' building is probable only (a city model mostly lacks the ground, and its walls' foot
-    may end above the real one: a miss below the horizon says little of buildings), their vehicle or ground
-    there surely none.
+    sky (unmodelled things may stand in it: the colours decide), surely so where the labels agree, a tree the
+    labels see there probably not; near the horizon, where unmodelled things stand beyond the model's reach,
+    the labels stand; below the horizon a miss is no sky.  The render's wall is probably building (trees in
+    front: the colours decide) unless the labels see a vehicle or the ground there, surely so where the labels
+    agree; elsewhere the labels' building is probable only (a city model mostly lacks the ground, and its
+    walls' foot may end above the real one: a miss below the horizon says little of buildings), their vehicle
+    or ground there surely none.
     """
     H, W = image.shape[:2]
     h, w = render.hit.shape
@@ -128,13 +152,14 @@ def refine_with_model(image: np.ndarray, seg: Segmentation, render, band_px) -> 
         band = np.asarray(band_px, bool)
     small = np.ascontiguousarray(cv2.resize(image[..., :3], (w, h), interpolation=cv2.INTER_AREA)[..., ::-1])
     labels = cv2.resize(seg.labels, (w, h), interpolation=cv2.INTER_NEAREST)
-    r_bld, r_sky, r_below = regions == _R_BUILDING, regions == _R_SKY, regions == _R_BELOW
+    r_bld, r_sky, r_far, r_below = (regions == k for k in (_R_BUILDING, _R_SKY, _R_FAR, _R_BELOW))
     l_sky, l_bld = labels == SKY, labels == BUILDING
     l_not_city = (labels == VEHICLE) | (labels == GROUND)  # what no city model holds
 
-    sky_gc = _seeds(band, l_sky, [(r_sky, cv2.GC_PR_FGD), (r_sky & l_sky, cv2.GC_FGD)])
+    sky_gc = _seeds(band, l_sky, [(r_sky, cv2.GC_PR_FGD), (r_sky & (labels == VEGETATION), cv2.GC_PR_BGD),
+                                  ((r_sky | r_far) & l_sky, cv2.GC_FGD)])
     sky = _grabcut(small, sky_gc)
-    bld_gc = _seeds(band, l_bld, [(r_sky | r_below, cv2.GC_PR_BGD), (r_below & l_not_city, cv2.GC_BGD),
+    bld_gc = _seeds(band, l_bld, [(r_sky | r_far | r_below, cv2.GC_PR_BGD), (r_below & l_not_city, cv2.GC_BGD),
                                   (r_bld, cv2.GC_PR_FGD), (r_bld & l_not_city, cv2.GC_PR_BGD),
                                   (l_bld, cv2.GC_PR_FGD), (r_bld & l_bld, cv2.GC_FGD)])
     bld_gc[sky] = cv2.GC_BGD
