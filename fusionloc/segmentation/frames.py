@@ -6,16 +6,38 @@ from __future__ import annotations
 
 import logging
 from collections import Counter
+from dataclasses import dataclass
 
 import numpy as np
 
 log = logging.getLogger("fusionloc.segmentation")
 
 
+@dataclass(frozen=True)
+class PriorView:
+    """The city model seen from a frame's prior: vc a VirtualCamera of the run's mesh, the camera, the prior's
+    T_world_cam and its 1-sigma position (m) and rotation (rad) uncertainty (``sigmas_from_cov``)."""
+
+    vc: object
+    camera: object
+    T_world_cam: np.ndarray
+    sigma_pos_m: float
+    sigma_rot_rad: float
+
+
+def sigmas_from_cov(cov6: np.ndarray) -> tuple[float, float]:
+    """(position sigma m, rotation sigma rad) of a [rot, trans] 6x6 pose covariance: the largest axis of each."""
+    c = np.asarray(cov6, float)
+    return (float(np.sqrt(max(np.linalg.eigvalsh(c[3:, 3:]).max(), 0.0))),
+            float(np.sqrt(max(np.linalg.eigvalsh(c[:3, :3]).max(), 0.0))))
+
+
 def frame_masks(image: np.ndarray, mask: np.ndarray | None, sky: np.ndarray | None, matching_cfg,
-                counts: Counter) -> tuple[np.ndarray | None, np.ndarray | None]:
+                counts: Counter, prior_view: PriorView | None = None) -> tuple[np.ndarray | None, np.ndarray | None]:
     """(building, sky) (H,W) bool masks for ``image`` ((H,W,3) uint8 RGB); mask / sky: those read from the
-    frame's mask file (None without one).  counts gains one of 'files', 'onnx_model', 'shipped', 'none'."""
+    frame's mask file (None without one).  With ``prior_view`` the shipped segmentation is refined by the city
+    model rendered at the prior (``refine_with_model``).  counts gains one of 'files', 'onnx_model', 'shipped',
+    'shipped+model', 'none'."""
     if mask is not None:
         counts["files"] += 1
         return mask, sky
@@ -33,6 +55,20 @@ def frame_masks(image: np.ndarray, mask: np.ndarray | None, sky: np.ndarray | No
         log.debug("no segmentation: %s", e)
         counts["none"] += 1
         return None, sky
+    if prior_view is not None:
+        import cv2
+
+        from fusionloc.segmentation.refine import band_from_prior, refine_with_model, render_prior
+
+        try:
+            r = render_prior(prior_view.vc, prior_view.camera, prior_view.T_world_cam)
+            seg = refine_with_model(image, seg, r, band_from_prior(r, prior_view.sigma_pos_m,
+                                                                   prior_view.sigma_rot_rad))
+        except cv2.error as e:  # GrabCut on a degenerate crop: the frame keeps the model's labels
+            log.debug("no model-guided refinement: %s", e)
+        else:
+            counts["shipped+model"] += 1
+            return seg.building, seg.sky
     counts["shipped"] += 1
     return seg.building, seg.sky
 

@@ -81,14 +81,13 @@ def band_from_prior(render, sigma_pos_m: float, sigma_rot_rad: float, *, sigmas:
     depth = np.where(edge, render.depth, np.inf)
     radius = np.maximum(sigmas * f * (sig_pos / np.maximum(depth, 0.5) + sigma_rot_rad), MIN_BAND_PX)
     band = np.zeros(bld.shape, bool)
-    if edge.any():  # dilate each edge pixel by its own radius, in radius bins a factor sqrt(2) apart
-        r = radius[edge]
-        levels = MIN_BAND_PX * np.sqrt(2.0) ** np.arange(0, 1 + np.ceil(2 * np.log2(r.max() / MIN_BAND_PX)))
-        for lo, hi in zip(np.r_[0.0, levels[:-1]], levels):
-            sel = edge & (radius > lo) & (radius <= hi)
-            if sel.any():
-                dist = cv2.distanceTransform((~sel).astype(np.uint8), cv2.DIST_L2, 3)
-                band |= dist <= hi
+    if edge.any():  # each pixel within the radius of its nearest edge pixel
+        dist, nearest = cv2.distanceTransformWithLabels((~edge).astype(np.uint8), cv2.DIST_L2, 5,
+                                                        labelType=cv2.DIST_LABEL_PIXEL)
+        ys, xs = np.nonzero(edge)
+        # labels number the edge pixels 1.. in scan order, the order np.nonzero gives them
+        r_of_label = np.r_[0.0, radius[ys, xs]]
+        band = dist <= r_of_label[nearest]
     band |= np.abs(_world_up_elevation(render)) <= max(sigmas * sigma_rot_rad, MIN_BAND_PX / f)
     return band
 

@@ -1,0 +1,99 @@
+"""Model-guided refinement: the city model rendered at a prior pose repairs a segmentation that calls facades
+vegetation and pale sky building; the band is as wide as the prior's sigma projected into the image."""
+
+from __future__ import annotations
+
+from collections import Counter
+
+import numpy as np
+from _scene import box_mesh, car_pose, street, with_road
+
+from fusionloc.geometry import look_at, perturb_pose
+from fusionloc.render import VirtualCamera
+from fusionloc.segmentation.labels import BUILDING, GROUND, SKY, VEGETATION
+from fusionloc.segmentation.refine import band_from_prior, refine_with_model, render_prior, render_regions
+from fusionloc.segmentation.street import Segmentation
+from fusionloc.types import CameraModel
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    return float((a & b).sum() / (a | b).sum())
+
+
+def _scene(seed: int = 0):
+    """A true world (LoD2 street and road), its photo (blue sky, one colour per facade, grey road), the true
+    labels and the city model (the street without the road)."""
+    model = street(lod3=False, seed=seed)
+    cam = CameraModel(480, 360, 380.0, 380.0, 239.5, 179.5)
+    T = car_pose(20.0)
+    world = VirtualCamera(with_road(model)).render(cam, T)
+    rng = np.random.default_rng(seed)
+    colours = rng.uniform(90, 220, (int(world.building.max()) + 2, 3))
+    img = np.where(world.building[..., None] >= 0, colours[np.clip(world.building, 0, None)], 0.0)
+    img = np.where((world.hit & (world.building < 0))[..., None], (110, 110, 115), img)
+    rows = np.linspace(0, 1, cam.height)[:, None] * np.ones((1, cam.width))
+    sky = np.stack([80 + 120 * rows, 140 + 80 * rows, np.full_like(rows, 235)], axis=2)  # paler to the horizon
+    img = np.where(~world.hit[..., None], sky, img)
+    img = np.clip(img + rng.normal(0, 4, img.shape), 0, 255).astype(np.uint8)
+    truth = np.where(~world.hit, SKY, np.where(world.building >= 0, BUILDING, GROUND)).astype(np.uint8)
+    return img, truth, VirtualCamera(model), cam, T
+
+
+def _corrupted(truth: np.ndarray) -> np.ndarray:
+    """The shipped model's failures: half of the facades called vegetation, the sky's lower third building."""
+    bad = truth.copy()
+    H, W = truth.shape
+    cols = np.arange(W)[None, :] < W // 2
+    bad[(truth == BUILDING) & cols] = VEGETATION
+    sky_rows = np.nonzero((truth == SKY).any(axis=1))[0]
+    low = np.arange(H)[:, None] > sky_rows.max() - (sky_rows.max() - sky_rows.min()) // 3
+    bad[(truth == SKY) & low] = BUILDING
+    return bad
+
+
+def test_refinement_repairs_facades_and_sky_from_1m_1deg_priors():
+    img, truth, vc, cam, T = _scene()
+    bad = Segmentation(_corrupted(truth))
+    before = (_iou(bad.sky, truth == SKY), _iou(bad.building, truth == BUILDING))
+    after = []
+    for seed in (3, 4, 5):  # three priors 1 m / 1 deg off
+        r = render_prior(vc, cam, perturb_pose(T, np.random.default_rng(seed), 1.0, 1.0))
+        seg = refine_with_model(img, bad, r, band_from_prior(r, 1.0, np.deg2rad(1.0)))
+        assert seg.labels.shape == truth.shape and seg.method.endswith("+model")
+        after.append((_iou(seg.sky, truth == SKY), _iou(seg.building, truth == BUILDING)))
+    sky, building = np.array(after).T
+    assert before[1] < 0.6 and before[0] < 0.9, before
+    assert sky.min() > 0.88 and np.median(sky) > 0.9 and building.min() > 0.75 and np.median(building) > 0.9, after
+
+
+def test_band_width_is_the_prior_sigma_projected():
+    """A wall 20 m ahead: its vertical edge's band is f*(sqrt(sigma^2 + model^2)/20 + sigma_rot) wide."""
+    vc = VirtualCamera(box_mesh([(20.0, 30.0, -5.0, 5.0, 30.0)]))
+    cam = CameraModel(240, 240, 200.0, 200.0, 119.5, 119.5)
+    T = look_at(np.array([0.0, 0.0, 1.5]), np.array([20.0, 0.0, 1.5]))
+    r = render_prior(vc, cam, T)
+    regions = render_regions(r)
+    row = 60  # above the horizon: left of the wall is open sky
+    wall = np.nonzero(regions[row] == 0)[0]
+    assert len(wall) and wall[0] > 40
+    for sig_pos, sig_rot in ((0.2, 0.0), (2.0, np.deg2rad(2.0))):
+        band = band_from_prior(r, sig_pos, sig_rot)
+        expected = 200.0 * (np.hypot(sig_pos, 0.5) / 20.0 + sig_rot)
+        inside = np.nonzero(band[row])[0]
+        left = wall[0] - inside[inside <= wall[0]].min()
+        assert abs(left - expected) <= 1.5, (sig_pos, left, expected)
+
+
+def test_frame_masks_refines_with_the_prior_view():
+    from fusionloc.matching.config import MatchingConfig
+    from fusionloc.segmentation.frames import PriorView, frame_masks, sigmas_from_cov
+
+    img, truth, vc, cam, T = _scene(1)
+    counts: Counter = Counter()
+    cov = np.diag([np.deg2rad(1.0) ** 2] * 3 + [1.0] * 3)
+    view = PriorView(vc, cam, T, *sigmas_from_cov(cov))
+    assert np.allclose((view.sigma_pos_m, view.sigma_rot_rad), (1.0, np.deg2rad(1.0)))
+    building, sky = frame_masks(img, None, None, MatchingConfig(), counts, prior_view=view)
+    plain, _ = frame_masks(img, None, None, MatchingConfig(), counts)
+    assert counts == Counter({"shipped+model": 1, "shipped": 1})
+    assert _iou(building, truth == BUILDING) > max(0.8, _iou(plain, truth == BUILDING))
