@@ -188,7 +188,7 @@ def main() -> None:
             from fusionloc.datasets.drive import load_drive
 
             priors = ModelPriors(load_drive(d), a.lod, a.prior, 0.05, np.deg2rad(0.2))
-        rows.append(score(f"synthetic:{d.name}" + (tag and f" +LoD{a.lod}{tag[6:]}"), synthetic_frames(d),
+        rows.append(score(f"synthetic:{d.name}" + (tag and f" +LoD{a.lod} ({a.prior})"), synthetic_frames(d),
                           a.overlays, priors))
     lines = ["| set | frames | size | sky IoU median | building IoU median | sky p10 | building p10 | ms / image "
              "| refine ms |", "| --- | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
