@@ -15,6 +15,7 @@ _NAMES = {
                "VIEW_COLOURS", "overlay"),
     "street": ("Segmentation", "StreetSegmenter", "segment_image"),
     "onnx_model": ("OnnxSegmenter", "segment_buildings"),
+    "refine": ("band_from_prior", "refine_with_model", "render_prior"),
 }
 _WHERE = {name: mod for mod, names in _NAMES.items() for name in names}
 __all__ = sorted(_WHERE)
