@@ -187,7 +187,7 @@ def frame_loop(drive: Drive, frames, gnss: list[GnssFix], lod: int, cfg: Fusionl
                                              resection_cfg=cfg.resection, T_world_cam_true=T_true_cam, sky=sky)
             except FusionlocError as e:  # an unreadable frame is skipped with its reason
                 fix, record = MapFix.failed(frame.t, str(e), cfg.run.method, lod), {"ok": False, "reason": str(e)}
-            record = jsonable(dict(record, frame=frame.index, t=frame.t, lod=lod,
+            record = jsonable(dict(record, frame=frame.index, t=frame.t, lod=lod, T_prior_cam=T_prior_cam,
                                    prior_pos_error=None if T_true_cam is None else
                                    float(np.linalg.norm(T_prior_cam[:3, 3] - T_true_cam[:3, 3]))))
             if cache is not None:  # the fix as read back: a fresh run continues exactly as a resumed one
@@ -213,6 +213,7 @@ def _log_frame(logger, drive, frame, lod, fix, T_prior_cam, image, vc, cfg) -> N
     """Real image, the virtual image at the final pose and the model edges drawn over the image."""
     try:
         from fusionloc.render.images import edge_image, normal_image
+        from fusionloc.viz.overlays import log_frame_overlays
 
         if image is None:
             image = read_image(frame.image)
@@ -227,6 +228,7 @@ def _log_frame(logger, drive, frame, lod, fix, T_prior_cam, image, vc, cfg) -> N
             edges_uv = np.column_stack([eu, ev]).astype(float)
         logger.log_frame(frame.index, frame.t, cam, T, small, virtual_image=virt, edges_uv=edges_uv,
                          name=f"lod{lod}/camera")
+        log_frame_overlays(logger, f"lod{lod}/camera", cam, small, frame.mask, cfg.matching, vc, T_prior_cam, fix)
     except Exception as e:  # the recording must never end a run
         log.debug("rerun frame %d: %s", frame.index, e)
 
@@ -348,11 +350,25 @@ def write_report(run: RunFolder, inputs: RunInputs, cfg: FusionlocConfig, mesh) 
     try:
         from fusionloc.viz.report import write_report as write_html
 
+        _write_gallery(run, inputs, cfg)
         write_html(run.root, mesh if mesh is not None else load_run_mesh(inputs.drive, cfg.run.lods[-1], cfg))
     except Exception as e:
         log.warning("report not written: %s", e)
         if log.isEnabledFor(logging.DEBUG):
             log.exception("report")
+
+
+def _write_gallery(run: RunFolder, inputs: RunInputs, cfg: FusionlocConfig) -> None:
+    """The report's pictures of a few frames per LoD; a problem costs the pictures, not the report."""
+    from fusionloc.render import VirtualCamera
+    from fusionloc.viz.overlays import write_gallery
+
+    for lod in cfg.run.lods:
+        try:
+            vc = VirtualCamera(load_run_mesh(inputs.drive, lod, cfg))
+            write_gallery(run, lod, inputs.frames, inputs.drive.camera, vc, cfg.matching)
+        except Exception as e:
+            log.warning("report gallery (LoD%d) not written: %s", lod, e)
 
 
 def run_pipeline(cfg: FusionlocConfig, *, run_dir: Path | None = None, resume: bool = True,

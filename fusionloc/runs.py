@@ -193,6 +193,10 @@ class RunFolder:
     def cache_dir(self, lod: int) -> Path:
         return self.lod_dir(lod) / "cache"
 
+    def gallery_path(self, lod: int, frame: int) -> Path:
+        """The report's picture of one frame: segmentation and model outline at the prior and at the fix."""
+        return self.lod_dir(lod) / "gallery" / f"frame_{frame:06d}.png"
+
     def trajectory_path(self, lod: int, estimator: str) -> Path:
         return self.lod_dir(lod) / "trajectories" / f"{estimator}.tum"
 

@@ -19,6 +19,7 @@ from fusionloc.runs import RunFolder, atomic_write_text
 from fusionloc.types import SemanticMesh, Trajectory
 from fusionloc.viz import figures
 from fusionloc.viz.figures import estimator_key
+from fusionloc.viz.overlays import gallery_html
 
 log = logging.getLogger(__name__)
 
@@ -171,7 +172,8 @@ def summary_table_html(summary: dict) -> str:
 _CSS = """body{font-family:system-ui,sans-serif;margin:2em;max-width:1300px;color:#222}
 table{border-collapse:collapse;font-size:13px;margin:1em 0}td,th{border:1px solid #ccc;padding:3px 7px;
 text-align:right}th{background:#f0f0f0}td:nth-child(-n+2){text-align:left}img{max-width:100%;
-border:1px solid #ddd;margin:0.5em 0}.note{color:#a40}pre{background:#f7f7f7;padding:1em;overflow:auto}"""
+border:1px solid #ddd;margin:0.5em 0}figure{display:inline-block;margin:0 1em 1em 0;max-width:640px}
+figcaption{font-size:13px}.note{color:#a40}pre{background:#f7f7f7;padding:1em;overflow:auto}"""
 
 
 def write_report(run_dir: str | Path, mesh: SemanticMesh | None) -> Path:
@@ -211,6 +213,7 @@ def write_report(run_dir: str | Path, mesh: SemanticMesh | None) -> Path:
                "Normalised estimation error squared of the reported 6-DoF covariance.")
     figure("Features per method", lambda: figures.fig_features(run),
            "Median features found, 2D-2D matches and resection inliers per frame, per matching method, for each LoD.")
+    parts.append(gallery_html(run.run_dir, sorted(run.lods)))
     parts.append("<h2>Map fixes per frame</h2>" + frames_table_html(run))
     if run.notes:
         parts.append("<h2>Notes</h2><ul>" + "".join(f"<li class='note'>{html.escape(n)}</li>"

@@ -10,6 +10,9 @@ Entity layout (kept stable so tests and blueprints can rely on it):
     world/<name>/image             Pinhole + Image (the real image)
     world/<name>/image/virtual     Image, the virtual render at the same pose
     world/<name>/image/edges       Points2D, model edges drawn over the image
+    world/<name>/image/segmentation         SegmentationImage of the frame (classes: AnnotationContext on world)
+    world/<name>/image/silhouette/prior     LineStrips2D, the model's outline at the prior pose
+    world/<name>/image/silhouette/fix       LineStrips2D, the model's outline at the map fix (absent: no fix)
     world/covariance/<name>        Ellipsoids3D, 3-sigma position covariance ("time")
     errors/<name>/h, errors/<name>/rot_deg   Scalars ("time")
 
@@ -59,6 +62,7 @@ class RerunLogger:
         self.enabled = bool(save or spawn or connect)
         self.cameras: list[str] = []
         self.error_series: list[str] = []
+        self._classes_logged = False
         self.save_path = Path(save) if save else None
         self.rec = None
         if not self.enabled:
@@ -141,6 +145,41 @@ class RerunLogger:
         if edges_uv is not None and len(edges_uv):
             uv = np.asarray(edges_uv, float).reshape(-1, 2)
             self.rec.log(f"world/{name}/image/edges", rr.Points2D(uv, colors=[(0, 255, 255)], radii=[0.6]))
+
+    def _annotation_context(self) -> None:
+        if self._classes_logged:
+            return
+        rr = self._rr
+        from fusionloc.segmentation import CLASSES, PALETTE
+
+        self._classes_logged = True
+        self.rec.log("world", rr.AnnotationContext(
+            [rr.AnnotationInfo(id=i, label=c, color=tuple(int(v) for v in PALETTE[i])) for i, c in enumerate(CLASSES)]),
+            static=True)
+
+    def log_overlays(self, name: str, labels: np.ndarray | None, prior_strips: list[np.ndarray],
+                     fix_strips: list[np.ndarray]) -> None:
+        """The frame's segmentation and the model outline at the prior and at the fix over the image of the
+        last :meth:`log_frame` of camera ``name`` (same time); outlines in that image's pixels."""
+        if not self.enabled:
+            return
+        from fusionloc.viz.overlays import FIX_COLOUR, PRIOR_COLOUR
+
+        rr = self._rr
+        base = f"world/{_clean(name)}/image"
+        if labels is not None:
+            self._annotation_context()
+            self.rec.log(f"{base}/segmentation", rr.SegmentationImage(np.ascontiguousarray(labels, np.uint8),
+                                                                      opacity=0.4, draw_order=1.0))
+        else:
+            self.rec.log(f"{base}/segmentation", rr.Clear(recursive=False))
+        for what, strips, colour in (("prior", prior_strips, PRIOR_COLOUR), ("fix", fix_strips, FIX_COLOUR)):
+            if strips:
+                self.rec.log(f"{base}/silhouette/{what}", rr.LineStrips2D(
+                    strips, colors=[colour], radii=[0.8], labels=[f"model outline at the {what}"],
+                    show_labels=False, draw_order=3.0 if what == "fix" else 2.0))
+            else:  # the previous frame's outline must not stay on this one
+                self.rec.log(f"{base}/silhouette/{what}", rr.Clear(recursive=False))
 
     def _series_style(self, name: str) -> None:
         if name in self.error_series:
