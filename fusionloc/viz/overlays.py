@@ -150,8 +150,20 @@ def pick_frames(records: list[dict], n: int = GALLERY_FRAMES) -> list[tuple[str,
     return [(f"{names[i]} by {scored[i][1]} ({scored[i][0]:.2f} m)", scored[i][2]) for i in idx]
 
 
-def _fix_pose(run: RunFolder, lod: int, frame: int) -> np.ndarray | None:
-    path = run.cache_dir(lod) / f"{frame:06d}.json"
+def _pose(value) -> np.ndarray | None:
+    """A finite (4,4) pose from a record's JSON value, else None (missing, or NaN written as null)."""
+    try:
+        T = np.asarray(value, float)
+    except (TypeError, ValueError):
+        return None
+    return T if T.shape == (4, 4) and np.isfinite(T).all() else None
+
+
+def _fix_pose(run: RunFolder, lod: int, rec: dict) -> np.ndarray | None:
+    """The fix's pose: from the frame's record where it carries one, else from the frame's cache entry."""
+    if rec.get("T_world_cam") is not None:
+        return _pose(rec["T_world_cam"]) if rec.get("ok") else None
+    path = run.cache_dir(lod) / f"{rec['frame']:06d}.json"
     try:
         fix, _ = read_fix_entry(json.loads(path.read_text()))
     except (OSError, ValueError, KeyError, TypeError):
@@ -177,9 +189,8 @@ def write_gallery(run: RunFolder, lod: int, frames, camera, vc, matching_cfg, wi
             continue
         image = read_image(frame.image)
         small = image if scale == 1.0 else cv2.resize(image, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
-        T_prior = rec.get("T_prior_cam")
-        prior = model_silhouette(vc, cam, None if T_prior is None else np.asarray(T_prior, float))
-        fix = model_silhouette(vc, cam, _fix_pose(run, lod, frame.index))
+        prior = model_silhouette(vc, cam, _pose(rec.get("T_prior_cam")))
+        fix = model_silhouette(vc, cam, _fix_pose(run, lod, rec))
         png = run.gallery_path(lod, frame.index)
         png.parent.mkdir(parents=True, exist_ok=True)
         cv2.imwrite(str(png), cv2.cvtColor(draw_overlay(small, frame_labels(small, frame.mask, matching_cfg),
