@@ -112,8 +112,8 @@ def draw_overlay(image: np.ndarray, labels: np.ndarray | None, prior: list[np.nd
         out[labels == OTHER] = rgb[labels == OTHER]
     for strips, colour in ((prior, PRIOR_COLOUR), (fix, FIX_COLOUR)):
         polys = [np.rint(s - 0.5).astype(np.int32).reshape(-1, 1, 2) for s in strips]
-        cv2.polylines(out, polys, False, (0, 0, 0), 3, cv2.LINE_8)
-        cv2.polylines(out, polys, False, colour, 1, cv2.LINE_8)  # crisp: exact colours
+        cv2.polylines(out, polys, False, (0, 0, 0), 4, cv2.LINE_8)
+        cv2.polylines(out, polys, False, colour, 2, cv2.LINE_8)  # crisp: exact colours
     return out
 
 
