@@ -24,6 +24,8 @@ PRIOR_COLOUR = (255, 140, 0)
 FIX_COLOUR = (255, 255, 255)
 #: frames shown per LoD in the report (worst, median, best)
 GALLERY_FRAMES = 3
+#: width (px) at which outlines are cast; the render's cost grows with its pixels
+OUTLINE_WIDTH = 640
 
 
 def frame_labels(image: np.ndarray, mask_path: Path | None, matching_cfg) -> np.ndarray | None:
@@ -90,10 +92,14 @@ def silhouette_strips(hit: np.ndarray) -> list[np.ndarray]:
 
 
 def model_silhouette(vc, camera, T_world_cam: np.ndarray | None) -> list[np.ndarray]:
-    """The model's outline in ``camera`` at ``T_world_cam`` ([] without a model or a finite pose)."""
+    """The model's outline in ``camera``'s pixels at ``T_world_cam`` ([] without a model or a finite pose);
+    cast at most ``OUTLINE_WIDTH`` px wide, since a picture needs no finer outline than that."""
     if vc is None or T_world_cam is None or not np.isfinite(T_world_cam).all():
         return []
-    return silhouette_strips(vc.render(camera, np.asarray(T_world_cam, float)).hit)
+    cast = camera.scaled(OUTLINE_WIDTH / camera.width) if camera.width > OUTLINE_WIDTH else camera
+    strips = silhouette_strips(vc.render(cast, np.asarray(T_world_cam, float)).hit)
+    scale = np.array([camera.width / cast.width, camera.height / cast.height])
+    return [s * scale for s in strips]  # pixel-corner coordinates scale with the image
 
 
 def draw_overlay(image: np.ndarray, labels: np.ndarray | None, prior: list[np.ndarray],
