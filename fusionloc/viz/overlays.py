@@ -124,12 +124,14 @@ def draw_overlay(image: np.ndarray, labels: np.ndarray | None, prior: list[np.nd
 
 
 def log_frame_overlays(logger, name: str, camera, image: np.ndarray, mask_path: Path | None, matching_cfg,
-                       vc, T_prior_cam: np.ndarray, fix) -> None:
+                       vc, T_prior_cam: np.ndarray, fix, labels: np.ndarray | None = None) -> None:
     """Segmentation and model outlines at the prior and at the fix over the frame's image in the recording
-    (``image`` at the resolution of ``camera``, the one the recording shows)."""
+    (``image`` at the resolution of ``camera``, the one the recording shows).  ``labels``: the segmentation
+    the frame loop used, at that resolution, where it hands it over (else computed as ``frame_labels``)."""
     if logger is None or not logger.enabled:
         return
-    labels = frame_labels(image, mask_path, matching_cfg)
+    if labels is None:
+        labels = frame_labels(image, mask_path, matching_cfg)
     fix_pose = fix.T_world_cam if fix.ok else None
     logger.log_overlays(name, labels, model_silhouette(vc, camera, T_prior_cam),
                         model_silhouette(vc, camera, fix_pose))
