@@ -52,7 +52,7 @@ def replay(run_dir: Path, cfg: FusionConfig) -> dict:
     from fusionloc.config import FusionlocConfig, load_config
     from fusionloc.datasets.tum import read_tum
     from fusionloc.evaluation import evaluate
-    from fusionloc.pipeline import fix_from_json, prepare_drive
+    from fusionloc.pipeline import prepare_drive, read_cached_record
     from fusionloc.types import GnssFix, Trajectory
 
     try:
@@ -68,7 +68,10 @@ def replay(run_dir: Path, cfg: FusionConfig) -> dict:
     out = {}
     for lod_dir in sorted(run_dir.glob("lod*")):
         files = sorted((lod_dir / "cache").glob("*.json"))
-        fixes = [fix_from_json(json.loads(f.read_text())["fix"]) for f in files]
+        records = [read_cached_record(f) for f in files]
+        if any(r is None for r in records):
+            raise SystemExit(f"{lod_dir}: cache entries without a FrameRecord (a run of an older version): rerun it")
+        fixes = [r.fix() for r in records if r is not None]
         ok = [f for f in fixes if f.ok]
         row = {}
         for name in ("gnss", "ekf", "isam2", "batch"):

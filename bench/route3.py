@@ -125,10 +125,10 @@ def _scaled_inputs(frame, cam):
     import cv2
 
     from fusionloc.datasets.drive import read_image
-    from fusionloc.pipeline import _read_mask, _read_sky
+    from fusionloc.pipeline import read_mask, read_sky
 
     img = read_image(frame.image)
-    mask, sky = _read_mask(frame.mask), _read_sky(frame.mask)
+    mask, sky = read_mask(frame.mask), read_sky(frame.mask)
     if (img.shape[1], img.shape[0]) != (cam.width, cam.height):
         img = cv2.resize(img, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
         size = (cam.width, cam.height)
@@ -157,7 +157,7 @@ def run_frames(drive, vc, frames, priors, T_true, method: str, scale: float, cfg
         fix, rec = localize_frame(img, mask, vc, cam, Tp, t=frame.t, lod=2, method=method,
                                   matching_cfg=matching, resection_cfg=cfg.resection, T_world_cam_true=Tt,
                                   sky=sky)
-        rec = dict(rec, frame=frame.index, t=frame.t)
+        rec = dict(rec.to_json(), frame=frame.index, t=frame.t)
         if fix.ok:
             rec["T_world_cam"] = fix.T_world_cam.tolist()
             rec["cov"] = np.asarray(fix.cov).tolist()
@@ -355,12 +355,12 @@ def _image_edge_dts(frame, cam, trunc: float):
     import cv2
 
     from fusionloc.datasets.drive import read_image
-    from fusionloc.pipeline import _read_mask
+    from fusionloc.pipeline import read_mask
 
     g = read_image(frame.image)
     g = cv2.cvtColor(g, cv2.COLOR_RGB2GRAY) if g.ndim == 3 else g
     g = cv2.resize(g, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
-    m = _read_mask(frame.mask)
+    m = read_mask(frame.mask)
     m = (np.ones(g.shape, bool) if m is None else
          cv2.resize(m.astype(np.uint8), (cam.width, cam.height), interpolation=cv2.INTER_NEAREST) > 0)
     m = cv2.dilate(m.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
@@ -436,14 +436,14 @@ def outline_offset_scan(drive, vc, T_body_cam, shifts: np.ndarray, scale: float 
     and contrast (median cost minus the minimum, px)."""
     from fusionloc.datasets.drive import read_image
     from fusionloc.matching.along_track import along_track_costs, image_vertical_edges, parabolic_minimum
-    from fusionloc.pipeline import _read_mask
+    from fusionloc.pipeline import read_mask
 
     cam = drive.camera.scaled(scale)
     frames = range(len(drive.frames)) if frames is None else frames
     per, curv, contrast, prof = [], [], [], []
     for k in frames:
         fr = drive.frames[k]
-        edges = image_vertical_edges(read_image(fr.image), cam, _read_mask(fr.mask), pad=max_du + 2)
+        edges = image_vertical_edges(read_image(fr.image), cam, read_mask(fr.mask), pad=max_du + 2)
         Tb = drive.reference.poses[k]
         c, _, _ = along_track_costs(vc, cam, Tb @ T_body_cam, edges, Tb[:3, 0], shifts, max_du_px=max_du,
                                     kinds=tuple(kinds))
@@ -474,7 +474,7 @@ def sky_offset_scan(drive, vc, T_body_cam, shifts: np.ndarray, scale: float = 0.
     import cv2
 
     from fusionloc.matching.model_edges import edge_normal_angle
-    from fusionloc.pipeline import _read_sky
+    from fusionloc.pipeline import read_sky
 
     cam = drive.camera.scaled(scale)
     H, W = cam.height, cam.width
@@ -497,7 +497,7 @@ def sky_offset_scan(drive, vc, T_body_cam, shifts: np.ndarray, scale: float = 0.
 
     per, prof = [], []
     for k in frames:
-        sky = cv2.resize(_read_sky(drive.frames[k].mask).astype(np.uint8), (W, H),
+        sky = cv2.resize(read_sky(drive.frames[k].mask).astype(np.uint8), (W, H),
                          interpolation=cv2.INTER_NEAREST) > 0
         s_img, v_img = skyline(~sky), np.nonzero(vertical_outline(sky))
         dt_img = dt_of(vertical_outline(sky))
@@ -546,7 +546,7 @@ def apply_along_track(drive, vc, frames, records: list[dict], T_true, T_bc, scal
     from fusionloc.frontend import localize_frame
     from fusionloc.geometry import pose_error
     from fusionloc.matching.along_track import along_track_search, image_vertical_edges, set_along_track_variance
-    from fusionloc.pipeline import _read_mask
+    from fusionloc.pipeline import read_mask
 
     cam = drive.camera.scaled(scale)
     me = cfg.matching.model_edges.model_copy(update={"search_m": 0.0, "region_search": False})
@@ -564,7 +564,7 @@ def apply_along_track(drive, vc, frames, records: list[dict], T_true, T_bc, scal
         d /= np.linalg.norm(d)
         at = None
         if mode != "cov":  # the control needs no search
-            edges = image_vertical_edges(read_image(frame.image), cam, _read_mask(frame.mask))
+            edges = image_vertical_edges(read_image(frame.image), cam, read_mask(frame.mask))
             at = along_track_search(vc, cam, Tf, edges, direction=d, range_m=range_m)
             r["along_track"] = {"shift_m": at.shift_m, "ok": at.ok, "reason": at.reason, "curvature": at.curvature,
                                 "contrast_px": at.contrast, "du_px": at.du_px, "cost": at.cost.tolist()}
@@ -574,7 +574,7 @@ def apply_along_track(drive, vc, frames, records: list[dict], T_true, T_bc, scal
             T_new, cov = (Tf if at is None else at.T_world_cam), np.array(r["cov"], float)
             if mode == "rerun":
                 img, mask, sky = _scaled_inputs(frame, cam)
-                fix, rec2 = localize_frame(img, mask, vc, cam, T_new, t=frame.t, lod=2, method="model_edges",
+                fix, _ = localize_frame(img, mask, vc, cam, T_new, t=frame.t, lod=2, method="model_edges",
                                            matching_cfg=tight, resection_cfg=cfg.resection,
                                            T_world_cam_true=T_true[k], sky=sky)
                 if fix.ok:
@@ -811,10 +811,10 @@ def main(argv=None) -> dict:
                       f"({sc['cpu_s']:.0f} CPU s)", file=sys.stderr)
         if not methods:
             if a.json:
-                from fusionloc.pipeline import _jsonable
+                from fusionloc.types import to_jsonable
 
                 a.json.parent.mkdir(parents=True, exist_ok=True)
-                a.json.write_text(json.dumps(_jsonable(res), indent=1))
+                a.json.write_text(json.dumps(to_jsonable(res), indent=1))
             return res
     old = json.loads(a.reuse.read_text())["records"] if a.reuse else {}
     prior_modes = [p for p in a.priors.split(",") if p]
@@ -907,10 +907,10 @@ def main(argv=None) -> dict:
         print("\nOBJ quantisation:", json.dumps(res["obj_quantisation"]))
         print("OBJ vs CityGML:", json.dumps(res["model_agreement"]))
     if a.json:
-        from fusionloc.pipeline import _jsonable
+        from fusionloc.types import to_jsonable
 
         a.json.parent.mkdir(parents=True, exist_ok=True)
-        a.json.write_text(json.dumps(_jsonable(res), indent=1))
+        a.json.write_text(json.dumps(to_jsonable(res), indent=1))
     return res
 
 

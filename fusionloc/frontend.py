@@ -1,9 +1,9 @@
 """One frame through the map frontend: render the model at the prior, match, resect -> a MapFix and a record.
 
 ``localize_frame`` is a pure function of (image, mask, model, prior): it keeps no state between frames, so that
-frames can run in a process pool.  A bad frame never raises: it comes back as ``MapFix.failed`` with a reason
-(and ``record["ok"] = False``).  Only user mistakes that would fail every frame (an unknown method name, a missing
-segmentation model) raise, as ConfigError / InputError.
+frames can run in a process pool.  A bad frame never raises: it comes back as ``MapFix.failed`` and a
+``FrameRecord`` with ``ok`` False, a reason and its ``Reason`` code.  Only user mistakes that would fail every
+frame (an unknown method name, a missing segmentation model) raise, as ConfigError / InputError.
 """
 
 from __future__ import annotations
@@ -19,7 +19,8 @@ from fusionloc.errors import FusionlocError
 from fusionloc.geometry import pose_error, position_cov_world
 from fusionloc.matching.config import MatchingConfig
 from fusionloc.matching.registry import get_matcher
-from fusionloc.types import CameraModel, MapFix
+from fusionloc.types import CameraModel, FrameRecord, MapFix, Reason, Trajectory
+from fusionloc.types import finite_or_none as _num
 
 log = logging.getLogger("fusionloc.frontend")
 
@@ -56,15 +57,6 @@ def _render(vc, camera: CameraModel, T: np.ndarray):
     return r, False
 
 
-def _num(x) -> float | None:
-    """JSON-friendly float: None for NaN/inf."""
-    try:
-        x = float(x)
-    except (TypeError, ValueError):
-        return None
-    return x if math.isfinite(x) else None
-
-
 def _check_image(image, camera: CameraModel) -> tuple[np.ndarray | None, str]:
     if not isinstance(image, np.ndarray) or image.ndim not in (2, 3) or image.size == 0:
         return None, f"image is not an (H,W,3) array (got {getattr(image, 'shape', type(image).__name__)})"
@@ -85,7 +77,7 @@ def _check_image(image, camera: CameraModel) -> tuple[np.ndarray | None, str]:
 def localize_frame(image: np.ndarray, mask: np.ndarray | None, vc, camera: CameraModel, T_prior_cam: np.ndarray, *,
                    t: float, lod: int, method: str, matching_cfg: MatchingConfig | None = None,
                    resection_cfg=None, T_world_cam_true: np.ndarray | None = None,
-                   sky: np.ndarray | None = None) -> tuple[MapFix, dict]:
+                   sky: np.ndarray | None = None) -> tuple[MapFix, FrameRecord]:
     """The map fix of one image.
 
     image: (H,W,3) uint8 RGB; mask: (H,W) bool building mask or None (then the ONNX model of
@@ -93,32 +85,29 @@ def localize_frame(image: np.ndarray, mask: np.ndarray | None, vc, camera: Camer
     Cityscapes mask; model_edges' region search uses it); vc: VirtualCamera of the city model (local frame);
     T_prior_cam: (4,4) prior T_world_cam where the model is rendered and the resection starts;
     T_world_cam_true: the reference camera pose, for the error fields of the record.
-    Returns (MapFix, record) with the record keys listed in the team brief (JSON-serialisable).
+    Returns (MapFix, FrameRecord).
     """
     cfg = matching_cfg if matching_cfg is not None else MatchingConfig()
     matcher = _matcher(method, cfg)
     t_start = time.perf_counter()
     sec = {"render": 0.0, "match": 0.0, "resect": 0.0, "total": 0.0}
-    rec: dict = {"ok": False, "reason": "", "method": method, "lod": int(lod), "n_features": 0, "n_matched": 0,
-                 "n_off_model": 0, "n_correspondences": 0, "n_inliers": 0, "residual_rms_px": None,
-                 "sigma_pos": None, "sigma_rot_deg": None, "pos_error": None, "rot_error_deg": None,
-                 "seconds": sec}
+    rec: dict = {"t": float(t), "ok": False, "method": method, "lod": int(lod), "seconds": sec}
     T_prior_cam = np.asarray(T_prior_cam, float)
     if T_world_cam_true is not None:
         pe, re = pose_error(T_prior_cam, np.asarray(T_world_cam_true, float))
         rec["prior_pos_error"], rec["prior_rot_error_deg"] = _num(pe), _num(math.degrees(re))
 
-    def fail(reason: str, n_corr: int = 0) -> tuple[MapFix, dict]:
+    def fail(code: Reason, reason: str, n_corr: int = 0) -> tuple[MapFix, FrameRecord]:
         sec["total"] = time.perf_counter() - t_start
-        rec["reason"] = reason
+        rec.update(reason=reason, reason_code=code)
         log.debug("frame t=%.3f %s LoD%d failed: %s", t, method, lod, reason)
-        return MapFix.failed(t, reason, method=method, lod=int(lod), n_correspondences=n_corr), rec
+        return MapFix.failed(t, reason, method=method, lod=int(lod), n_correspondences=n_corr), _record(rec)
 
     if T_prior_cam.shape != (4, 4) or not np.all(np.isfinite(T_prior_cam)):
-        return fail("prior pose is not a finite 4x4 transform")
+        return fail(Reason.BAD_PRIOR, "prior pose is not a finite 4x4 transform")
     img, why = _check_image(image, camera)
     if img is None:
-        return fail(why)
+        return fail(Reason.BAD_IMAGE, why)
     if mask is None and cfg.segmentation_model and cfg.mask.use:
         try:
             from fusionloc.matching.segmentation import segment_buildings
@@ -127,11 +116,12 @@ def localize_frame(image: np.ndarray, mask: np.ndarray | None, vc, camera: Camer
         except FusionlocError:  # a missing or broken model file: the user's mistake, for every frame
             raise
         except Exception as e:  # a model that cannot run on this frame
-            return fail(f"segmentation failed: {e}")
+            return fail(Reason.SEGMENTATION_FAILED, f"segmentation failed: {e}")
     if mask is not None:
         mask = np.asarray(mask).astype(bool)
         if mask.shape != img.shape[:2]:
-            return fail(f"mask is {mask.shape[1]}x{mask.shape[0]} but the image is {img.shape[1]}x{img.shape[0]}")
+            return fail(Reason.BAD_IMAGE, f"mask is {mask.shape[1]}x{mask.shape[0]} but the image is "
+                        f"{img.shape[1]}x{img.shape[0]}")
 
     fix = None
     T_render = T_prior_cam
@@ -157,13 +147,13 @@ def localize_frame(image: np.ndarray, mask: np.ndarray | None, vc, camera: Camer
         except Exception as e:
             sec["render"] += time.perf_counter() - t0
             if fix is None:
-                return fail(f"render failed: {e}")
+                return fail(Reason.RENDER_FAILED, f"render failed: {e}")
             break
         t1 = time.perf_counter()
         sec["render"] += t1 - t0
         if not deferred and not render.hit.any():
             if fix is None:
-                return fail("the model is not in view at the prior pose")
+                return fail(Reason.NOT_IN_VIEW, "the model is not in view at the prior pose")
             break
         try:
             sky_ok = sky is not None and sky.shape == img.shape[:2]
@@ -172,7 +162,7 @@ def localize_frame(image: np.ndarray, mask: np.ndarray | None, vc, camera: Camer
             sec["match"] += time.perf_counter() - t1
             log.debug("matcher %s raised", method, exc_info=True)
             if fix is None:
-                return fail(f"matcher error: {type(e).__name__}: {e}")
+                return fail(Reason.MATCHER_ERROR, f"matcher error: {type(e).__name__}: {e}")
             break
         t2 = time.perf_counter()
         sec["match"] += t2 - t1
@@ -190,7 +180,7 @@ def localize_frame(image: np.ndarray, mask: np.ndarray | None, vc, camera: Camer
         if res.fix is not None:  # the matcher estimated the pose itself (model_edges): no re-render
             T = np.asarray(res.fix.T_world_cam, float)
             if not np.all(np.isfinite(T)):
-                return fail("matcher returned no pose", len(corr))
+                return fail(Reason.MATCHER_FAILED, "matcher returned no pose", len(corr))
             fix = MapFix(t=t, T_world_cam=T, cov=np.asarray(res.fix.cov, float), ok=True, method=method,
                          lod=int(lod), n_correspondences=len(corr), n_inliers=int(res.fix.n_inliers),
                          residual_rms_px=float(res.fix.residual_rms_px), sigma0=float(res.fix.sigma0),
@@ -199,7 +189,8 @@ def localize_frame(image: np.ndarray, mask: np.ndarray | None, vc, camera: Camer
             break
         if not res.ok or len(corr) == 0:
             if fix is None:
-                return fail(res.reason or "no correspondences", len(corr))
+                code = Reason.NO_CORRESPONDENCES if res.ok else Reason.MATCHER_FAILED
+                return fail(code, res.reason or "no correspondences", len(corr))
             break
         try:
             from fusionloc.resection import resect
@@ -209,12 +200,12 @@ def localize_frame(image: np.ndarray, mask: np.ndarray | None, vc, camera: Camer
             sec["resect"] += time.perf_counter() - t2
             log.debug("resection raised", exc_info=True)
             if fix is None:
-                return fail(f"resection error: {type(e).__name__}: {e}", len(corr))
+                return fail(Reason.RESECTION_FAILED, f"resection error: {type(e).__name__}: {e}", len(corr))
             break
         sec["resect"] += time.perf_counter() - t2
         if not new.ok:
             if fix is None:
-                return fail(new.reason or "resection failed", len(corr))
+                return fail(Reason.RESECTION_FAILED, new.reason or "resection failed", len(corr))
             break
         fix = new
         rec.update(counts)
@@ -224,13 +215,31 @@ def localize_frame(image: np.ndarray, mask: np.ndarray | None, vc, camera: Camer
         T_render = fix.T_world_cam
 
     rec.update(ok=True, n_inliers=int(fix.n_inliers), residual_rms_px=_num(fix.residual_rms_px),
-               sigma0=_num(fix.sigma0), iterations=int(fix.iterations))
+               sigma0=_num(fix.sigma0), iterations=int(fix.iterations), T_world_cam=np.asarray(fix.T_world_cam, float),
+               cov=np.asarray(fix.cov, float) if np.all(np.isfinite(fix.cov)) else None)
     if np.all(np.isfinite(fix.cov)):
         cp = position_cov_world(fix.T_world_cam, fix.cov)
-        rec["sigma_pos"] = [_num(s) for s in np.sqrt(np.clip(np.diag(cp), 0, None))]
-        rec["sigma_rot_deg"] = [_num(math.degrees(s)) for s in np.sqrt(np.clip(np.diag(fix.cov)[:3], 0, None))]
+        rec["sigma_pos"] = tuple(_num(s) for s in np.sqrt(np.clip(np.diag(cp), 0, None)))
+        rec["sigma_rot_deg"] = tuple(_num(math.degrees(s)) for s in np.sqrt(np.clip(np.diag(fix.cov)[:3], 0, None)))
     if T_world_cam_true is not None:
         pe, re = pose_error(fix.T_world_cam, np.asarray(T_world_cam_true, float))
         rec["pos_error"], rec["rot_error_deg"] = _num(pe), _num(math.degrees(re))
     sec["total"] = time.perf_counter() - t_start
-    return fix, rec
+    return fix, _record(rec)
+
+
+def _record(rec: dict) -> FrameRecord:
+    return FrameRecord(**rec)
+
+
+def with_reference_errors(records: list[FrameRecord], reference_cam: Trajectory) -> list[FrameRecord]:
+    """The records with each fix's horizontal error and its split along the reference camera's direction of
+    travel and across it (left positive); ``reference_cam``: the reference camera poses at the records' times."""
+    from dataclasses import replace
+
+    from fusionloc.evaluation import per_frame_errors
+
+    poses = np.array([r.T_world_cam if r.T_world_cam is not None else np.full((4, 4), np.nan) for r in records])
+    err = per_frame_errors(Trajectory(reference_cam.t, poses), reference_cam)
+    return [replace(r, h_error=_num(h), along_error=_num(a), cross_error=_num(c)) if r.ok else r
+            for r, h, a, c in zip(records, err["h"], err["along"], err["cross"])]

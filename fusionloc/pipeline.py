@@ -15,7 +15,7 @@ import json
 import logging
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +25,7 @@ from fusionloc.datasets.drive import Drive, load_drive, read_image
 from fusionloc.datasets.tum import write_tum
 from fusionloc.errors import FusionlocError, InputError
 from fusionloc.geometry import interpolate_poses
-from fusionloc.types import GnssFix, MapFix, Trajectory
+from fusionloc.types import FrameRecord, GnssFix, MapFix, Reason, Trajectory, to_jsonable
 
 log = logging.getLogger("fusionloc.pipeline")
 
@@ -78,34 +78,17 @@ def _atomic_write(path: Path, text: str) -> None:
 
 
 # ------------------------------------------------------------------------------------------------ fix caching
-def fix_to_json(fix: MapFix) -> dict:
-    return {"t": fix.t, "T_world_cam": np.asarray(fix.T_world_cam).tolist(), "cov": np.asarray(fix.cov).tolist(),
-            "ok": fix.ok, "reason": fix.reason, "method": fix.method, "lod": fix.lod,
-            "n_correspondences": fix.n_correspondences, "n_inliers": fix.n_inliers,
-            "residual_rms_px": fix.residual_rms_px, "sigma0": fix.sigma0, "iterations": fix.iterations}
+def read_cached_record(path: Path) -> FrameRecord | None:
+    """The cached FrameRecord of a frame, None when there is none (or one from before records held the fix)."""
+    if not path.is_file():
+        return None
+    d = json.loads(path.read_text()).get("record") or {}
+    return FrameRecord.from_json(d) if "reason_code" in d else None
 
 
-def fix_from_json(d: dict) -> MapFix:
-    return MapFix(t=d["t"], T_world_cam=np.asarray(d["T_world_cam"], float), cov=np.asarray(d["cov"], float),
-                  ok=d["ok"], reason=d["reason"], method=d["method"], lod=d["lod"],
-                  n_correspondences=d["n_correspondences"], n_inliers=d["n_inliers"],
-                  residual_rms_px=d["residual_rms_px"], sigma0=d["sigma0"], iterations=d["iterations"])
-
-
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    if isinstance(x, (np.floating, float)):
-        return float(x) if np.isfinite(x) else None
-    if isinstance(x, np.integer):
-        return int(x)
-    if isinstance(x, np.bool_):
-        return bool(x)
-    return x
+def write_frames(path: Path, records: list[FrameRecord]) -> None:
+    """frames.jsonl: one FrameRecord per line."""
+    _atomic_write(path, "".join(json.dumps(r.to_json()) + "\n" for r in records))
 
 
 # ------------------------------------------------------------------------------------------------- the drive
@@ -189,7 +172,7 @@ def load_run_mesh(drive: Drive, lod: int, cfg: FusionlocConfig):
 class LodResult:
     lod: int
     fixes: list[MapFix]
-    records: list[dict]
+    records: list[FrameRecord]
     trajectories: dict[str, Trajectory] = field(default_factory=dict)
     metrics: dict[str, dict] = field(default_factory=dict)
 
@@ -200,7 +183,7 @@ def _reference_at(drive: Drive, times: np.ndarray) -> np.ndarray | None:
     return interpolate_poses(drive.reference.t, drive.reference.poses, times)
 
 
-def _read_mask(path: Path | None):
+def read_mask(path: Path | None):
     if path is None or not path.is_file():
         return None
     from fusionloc.matching.masks import read_building_mask
@@ -208,7 +191,7 @@ def _read_mask(path: Path | None):
     return read_building_mask(path)
 
 
-def _read_sky(path: Path | None):
+def read_sky(path: Path | None):
     """The sky of a Cityscapes-palette mask file (None for binary masks or none)."""
     if path is None or not path.is_file():
         return None
@@ -222,7 +205,7 @@ def frame_loop(drive: Drive, frames, gnss: list[GnssFix], lod: int, cfg: Fusionl
     """Causal loop over the frames: prior -> frontend -> map fix; cached per frame."""
     from tqdm import tqdm
 
-    from fusionloc.frontend import localize_frame
+    from fusionloc.frontend import localize_frame, with_reference_errors
     from fusionloc.prior import CausalPrior
     from fusionloc.render import VirtualCamera
 
@@ -241,27 +224,26 @@ def frame_loop(drive: Drive, frames, gnss: list[GnssFix], lod: int, cfg: Fusionl
         T_prior_cam, matching_cfg = prior.T_world_cam, prior.matching
         cpath = cache / f"{frame.index:06d}.json"
         image = None
-        if cpath.is_file():
-            d = json.loads(cpath.read_text())
-            fix, record = fix_from_json(d["fix"]), d["record"]
-        else:
+        record = read_cached_record(cpath)
+        if record is None:
             if vc is None:
                 mesh = load_run_mesh(drive, lod, cfg)
                 vc = VirtualCamera(mesh)
             try:
                 image = read_image(frame.image)
-                mask = _read_mask(frame.mask)
-                sky = _read_sky(frame.mask)
-                fix, record = localize_frame(image, mask, vc, drive.camera, T_prior_cam, t=frame.t, lod=lod,
-                                             method=cfg.run.method, matching_cfg=matching_cfg,
-                                             resection_cfg=cfg.resection, T_world_cam_true=T_true_cam, sky=sky)
+                mask = read_mask(frame.mask)
+                sky = read_sky(frame.mask)
+                _, record = localize_frame(image, mask, vc, drive.camera, T_prior_cam, t=frame.t, lod=lod,
+                                           method=cfg.run.method, matching_cfg=matching_cfg,
+                                           resection_cfg=cfg.resection, T_world_cam_true=T_true_cam, sky=sky)
             except FusionlocError as e:  # an unreadable frame is skipped with its reason
-                fix, record = MapFix.failed(frame.t, str(e), cfg.run.method, lod), {"ok": False, "reason": str(e)}
-            record = _jsonable(dict(record, frame=frame.index, t=frame.t, lod=lod,
-                                    prior_pos_error=None if T_true_cam is None else
-                                    float(np.linalg.norm(T_prior_cam[:3, 3] - T_true_cam[:3, 3]))))
-            _atomic_write(cpath, json.dumps({"fix": _jsonable(fix_to_json(fix)), "record": record}))
-            fix = fix_from_json(json.loads(cpath.read_text())["fix"])  # identical to a resumed run's
+                record = FrameRecord(t=frame.t, lod=lod, method=cfg.run.method, reason=str(e),
+                                     reason_code=Reason.BAD_IMAGE)
+            prior_error = None if T_true_cam is None else float(np.linalg.norm(T_prior_cam[:3, 3] - T_true_cam[:3, 3]))
+            record = replace(record, frame=frame.index, t=frame.t, lod=lod, prior_pos_error=prior_error)
+            _atomic_write(cpath, json.dumps({"record": record.to_json()}))
+            record = read_cached_record(cpath)  # identical to a resumed run's
+        fix = record.fix()
         if not fix.ok:
             log.debug("frame %d (LoD%d): no map fix: %s", frame.index, lod, fix.reason)
         priors.add_map_fix(fix)
@@ -271,9 +253,9 @@ def frame_loop(drive: Drive, frames, gnss: list[GnssFix], lod: int, cfg: Fusionl
             _log_frame(logger, drive, frame, lod, fix, T_prior_cam, image, vc, cfg)
         bar.set_postfix(ok=sum(f.ok for f in fixes))
     bar.close()
-    with open(lod_dir / "frames.jsonl", "w") as f:
-        for r in records:
-            f.write(json.dumps(r) + "\n")
+    if T_ref_body is not None:
+        records = with_reference_errors(records, Trajectory(times, T_ref_body @ drive.T_body_cam))
+    write_frames(lod_dir / "frames.jsonl", records)
     return LodResult(lod=lod, fixes=fixes, records=records)
 
 
@@ -390,7 +372,7 @@ def run_pipeline(cfg: FusionlocConfig, *, run_dir: Path | None = None, resume: b
                 np.save(traj_dir / f"{name}_cov.npy", traj.cov)
             if ref is not None:
                 m = evaluate(traj, ref, availability=availability if name != "gnss" else 0.0)
-                lod_metrics[name] = _jsonable(m)
+                lod_metrics[name] = to_jsonable(m)
                 if logger is not None:
                     _log_estimate(logger, f"lod{lod}/{name}", traj, ref)
         _atomic_write(lod_dir / "metrics.json", json.dumps(lod_metrics, indent=2))

@@ -12,8 +12,9 @@ Conventions (see README "Conventions"):
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from enum import IntEnum
+import math
+from dataclasses import dataclass, field, fields
+from enum import Enum, IntEnum
 
 import numpy as np
 
@@ -294,3 +295,128 @@ class Trajectory:
     @property
     def positions(self) -> np.ndarray:
         return self.poses[:, :3, 3]
+
+
+class Reason(str, Enum):
+    """Why a frame gave no map fix (``OK`` when it did): the fixed set a run reports and the README explains."""
+
+    OK = "ok"
+    BAD_IMAGE = "bad_image"            # unreadable, wrong size or channels, a mask that does not fit
+    BAD_PRIOR = "bad_prior"            # the prior pose is not a finite transform
+    SEGMENTATION_FAILED = "segmentation_failed"
+    RENDER_FAILED = "render_failed"
+    NOT_IN_VIEW = "not_in_view"        # the model is not in view at the prior
+    MATCHER_ERROR = "matcher_error"    # the matcher raised
+    MATCHER_FAILED = "matcher_failed"  # the matcher found no pose (model_edges: too few edge inliers, ...)
+    NO_CORRESPONDENCES = "no_correspondences"
+    RESECTION_FAILED = "resection_failed"
+
+
+def finite_or_none(x: object) -> float | None:
+    """A finite float, else None (JSON has no NaN)."""
+    try:
+        v = float(x)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        return None
+    return v if math.isfinite(v) else None
+
+
+def _plain(x: object) -> object:
+    """Strict-JSON values: numpy scalars and arrays to Python, NaN/inf to None."""
+    if isinstance(x, dict):
+        return {str(k): _plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple, np.ndarray)):
+        return [_plain(v) for v in x]
+    if isinstance(x, (bool, np.bool_)):
+        return bool(x)
+    if isinstance(x, (int, np.integer)):
+        return int(x)
+    if isinstance(x, (float, np.floating)):
+        return finite_or_none(x)
+    return x
+
+
+def to_jsonable(x: object) -> object:
+    """Any nest of dicts, lists, numpy arrays and scalars as strict-JSON values (NaN/inf -> null): the one
+    cleaner every JSON writer of the package uses."""
+    return _plain(x)
+
+
+def _array(x: object, shape: tuple[int, ...]) -> np.ndarray | None:
+    if x is None:
+        return None
+    a = np.array(x, dtype=float)  # null entries become NaN
+    return a.reshape(shape)
+
+
+@dataclass(frozen=True)
+class FrameRecord:
+    """What happened to one image: counts, the fix (pose, covariance, sigmas), errors where a reference
+    exists, seconds per stage and why it failed.
+
+    T_world_cam: (4,4) the fix (None without one); cov: (6,6) [rotation, translation] of T_world_cam;
+    sigma_pos: (3,) m world axes; sigma_rot_deg: (3,) about the camera axes; pos_error / rot_error_deg: the
+    fix against the reference camera; h_error / along_error / cross_error: its horizontal error and the split
+    along the reference body's heading and across it (left positive); prior_*: the prior against the reference;
+    seconds: stage -> s (render, match, resect, total); match_info: the matcher's own extras.
+    """
+
+    t: float
+    lod: int
+    method: str
+    ok: bool = False
+    reason: str = ""
+    reason_code: Reason = Reason.OK
+    frame: int = -1
+    n_features: int = 0
+    n_matched: int = 0
+    n_off_model: int = 0
+    n_correspondences: int = 0
+    n_inliers: int = 0
+    residual_rms_px: float | None = None
+    sigma0: float | None = None
+    iterations: int = 0
+    rounds: int = 0
+    T_world_cam: np.ndarray | None = None
+    cov: np.ndarray | None = None
+    sigma_pos: tuple[float | None, ...] | None = None
+    sigma_rot_deg: tuple[float | None, ...] | None = None
+    pos_error: float | None = None
+    rot_error_deg: float | None = None
+    h_error: float | None = None
+    along_error: float | None = None
+    cross_error: float | None = None
+    prior_pos_error: float | None = None
+    prior_rot_error_deg: float | None = None
+    seconds: dict[str, float] = field(default_factory=dict)
+    render_cached: bool = False
+    prior_render_cast: bool | None = None
+    match_info: dict = field(default_factory=dict)
+
+    def fix(self) -> MapFix:
+        """The map fix this record holds (``MapFix.failed`` with the reason when it holds none)."""
+        if not self.ok or self.T_world_cam is None:
+            return MapFix.failed(self.t, self.reason, self.method, self.lod, self.n_correspondences)
+        cov = self.cov if self.cov is not None else np.full((6, 6), np.nan)
+        return MapFix(t=self.t, T_world_cam=self.T_world_cam, cov=cov, ok=True, method=self.method, lod=self.lod,
+                      n_correspondences=self.n_correspondences, n_inliers=self.n_inliers,
+                      residual_rms_px=float("nan") if self.residual_rms_px is None else self.residual_rms_px,
+                      sigma0=float("nan") if self.sigma0 is None else self.sigma0, iterations=self.iterations)
+
+    def to_json(self) -> dict:
+        """A strict-JSON dict (NaN -> null); ``from_json`` reads it back."""
+        d = {f.name: getattr(self, f.name) for f in fields(self)}
+        d["reason_code"] = self.reason_code.value
+        return _plain(d)  # type: ignore[return-value]
+
+    @staticmethod
+    def from_json(d: dict) -> FrameRecord:
+        names = {f.name for f in fields(FrameRecord)}
+        kw = {k: v for k, v in d.items() if k in names}
+        kw["reason_code"] = Reason(kw.get("reason_code") or Reason.OK.value)
+        kw["T_world_cam"] = _array(kw.get("T_world_cam"), (4, 4))
+        kw["cov"] = _array(kw.get("cov"), (6, 6))
+        for k in ("sigma_pos", "sigma_rot_deg"):
+            if kw.get(k) is not None:
+                kw[k] = tuple(kw[k])
+        return FrameRecord(**kw)

@@ -18,6 +18,7 @@ from fusionloc.geometry import make_T, se3_exp
 from fusionloc.matching import MatchResult, register_matcher
 from fusionloc.matching.features import empty_correspondences
 from fusionloc.matching.registry import MatcherBase, MatcherFix
+from fusionloc.types import FrameRecord, Reason
 
 KEYS = {"ok", "reason", "method", "lod", "n_features", "n_matched", "n_off_model", "n_correspondences", "n_inliers",
         "residual_rms_px", "sigma_pos", "sigma_rot_deg", "pos_error", "rot_error_deg", "seconds"}
@@ -33,23 +34,25 @@ def test_good_frame(scene, method):
     s = scene
     fix, rec = localize_frame(s["img"], s["mask"], s["vc"], s["cam"], s["T_prior"], t=1.5, lod=3, method=method,
                               T_world_cam_true=s["T"])
-    assert KEYS <= set(rec) and set(rec["seconds"]) == {"render", "match", "resect", "total"}
-    json.dumps(rec)
-    assert fix.ok and rec["ok"] and fix.t == 1.5 and fix.lod == 3 and fix.method == method
-    assert rec["prior_pos_error"] > 0.8
-    assert rec["pos_error"] < 0.3 and rec["rot_error_deg"] < 0.3  # from ~0.85 m / 1 deg off
-    assert rec["n_inliers"] >= 20 and rec["n_correspondences"] >= rec["n_inliers"]
-    assert len(rec["sigma_pos"]) == 3 and all(0 < x < 0.5 for x in rec["sigma_pos"])
-    assert rec["seconds"]["total"] >= rec["seconds"]["match"] > 0
+    assert KEYS <= set(rec.to_json()) and set(rec.seconds) == {"render", "match", "resect", "total"}
+    assert FrameRecord.from_json(json.loads(json.dumps(rec.to_json()))).to_json() == rec.to_json()
+    assert rec.reason_code is Reason.OK and np.allclose(rec.fix().T_world_cam, fix.T_world_cam)
+    assert fix.ok and rec.ok and fix.t == 1.5 and fix.lod == 3 and fix.method == method
+    assert rec.prior_pos_error > 0.8
+    assert rec.pos_error < 0.3 and rec.rot_error_deg < 0.3  # from ~0.85 m / 1 deg off
+    assert rec.n_inliers >= 20 and rec.n_correspondences >= rec.n_inliers
+    assert len(rec.sigma_pos) == 3 and all(0 < x < 0.5 for x in rec.sigma_pos)
+    assert rec.seconds["total"] >= rec.seconds["match"] > 0
 
 
 def test_black_image_fails_with_reason(scene):
     s = scene
     fix, rec = localize_frame(np.zeros_like(s["img"]), None, s["vc"], s["cam"], s["T_prior"], t=0.0, lod=2,
                               method="corresponding", T_world_cam_true=s["T"])
-    assert not fix.ok and fix.reason and rec["reason"] == fix.reason and not rec["ok"]
-    assert np.isnan(fix.T_world_cam).all() and rec["pos_error"] is None
-    json.dumps(rec)
+    assert not fix.ok and fix.reason and rec.reason == fix.reason and not rec.ok
+    assert np.isnan(fix.T_world_cam).all() and rec.pos_error is None
+    assert rec.reason_code is not Reason.OK
+    json.dumps(rec.to_json())
 
 
 @pytest.mark.parametrize("bad", ["size", "mask", "prior", "sky", "no_mask"])
@@ -67,7 +70,7 @@ def test_bad_inputs_fail_not_raise(scene, bad):
     elif bad == "no_mask":
         mask = None
     fix, rec = localize_frame(img, mask, s["vc"], s["cam"], T_prior, t=0.0, lod=2, method=method)
-    assert not fix.ok and rec["reason"], bad
+    assert not fix.ok and rec.reason, bad
 
 
 def test_unknown_method_is_a_config_error(scene):
@@ -101,12 +104,12 @@ def pose_matcher():
 def test_matcher_pose_and_matcher_exception(scene, pose_matcher):
     s = scene
     fix, rec = localize_frame(s["img"], None, s["vc"], s["cam"], s["T_prior"], t=0.0, lod=3, method="_test_pose")
-    assert fix.ok and rec["n_inliers"] == 42
+    assert fix.ok and rec.n_inliers == 42
     assert np.allclose(fix.T_world_cam[:3, 3], (s["T_prior"] @ se3_exp(np.r_[0, 0, 0, 0.1, 0, 0]))[:3, 3])
-    assert np.allclose(rec["sigma_pos"], [0.01] * 3)
+    assert np.allclose(rec.sigma_pos, [0.01] * 3)
     fix, rec = localize_frame(np.zeros_like(s["img"]), None, s["vc"], s["cam"], s["T_prior"], t=0.0, lod=3,
                               method="_test_pose")
-    assert not fix.ok and "boom" in rec["reason"]
+    assert not fix.ok and "boom" in rec.reason
 
 
 def test_mask_from_onnx_segmentation(scene, tmp_path):
@@ -121,7 +124,7 @@ def test_mask_from_onnx_segmentation(scene, tmp_path):
     cfg = MatchingConfig(segmentation_model=str(_tiny_model(tmp_path / "seg.onnx")), segmentation_normalize="unit")
     fix, rec = localize_frame(img, None, s["vc"], s["cam"], s["T_prior"], t=0.0, lod=3, method="mask",
                               matching_cfg=cfg)
-    assert rec["n_correspondences"] > 0, rec["reason"]
+    assert rec.n_correspondences > 0, rec.reason
     cfg_bad = MatchingConfig(segmentation_model=str(tmp_path / "missing.onnx"))
     with pytest.raises(ConfigError, match="missing.onnx"):  # a user mistake, not a bad frame
         localize_frame(img, None, s["vc"], s["cam"], s["T_prior"], t=0.0, lod=3, method="mask", matching_cfg=cfg_bad)
@@ -133,7 +136,7 @@ def test_repeat_is_identical(scene):
     args = (s["img"], s["mask"], s["vc"], s["cam"], s["T_prior"])
     f1, r1 = localize_frame(*args, t=0.0, lod=3, method="canny")
     f2, r2 = localize_frame(*args, t=0.0, lod=3, method="canny")
-    assert r2.get("render_cached") and f1.ok == f2.ok
+    assert r2.render_cached and f1.ok == f2.ok
     assert np.array_equal(f1.T_world_cam, f2.T_world_cam)
 
 
@@ -157,7 +160,7 @@ def test_model_edges_frame_defers_the_prior_render(scene):
     s = scene
     fix, rec = localize_frame(s["img"], s["mask"], s["vc"], s["cam"], s["T_prior"], t=0.0, lod=3,
                               method="model_edges", T_world_cam_true=s["T"])
-    assert fix.ok and rec["pos_error"] < 0.3 and rec["rot_error_deg"] < 0.3
-    assert isinstance(rec["prior_render_cast"], bool)
-    assert "prior_render_cast" not in localize_frame(s["img"], s["mask"], s["vc"], s["cam"], s["T_prior"], t=0.0,
-                                                     lod=3, method="sobel")[1]
+    assert fix.ok and rec.pos_error < 0.3 and rec.rot_error_deg < 0.3
+    assert isinstance(rec.prior_render_cast, bool)
+    assert localize_frame(s["img"], s["mask"], s["vc"], s["cam"], s["T_prior"], t=0.0,
+                          lod=3, method="sobel")[1].prior_render_cast is None

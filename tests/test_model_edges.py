@@ -200,10 +200,10 @@ def test_small_drive_through_the_frontend(small_drive):
         fix, rec = localize_frame(img, mask, vc, drive.camera, Tp, t=fr.t, lod=3, method="model_edges",
                                   T_world_cam_true=T_cam[i])
         if fix.ok:
-            assert np.all(np.isfinite(fix.cov)) and rec["sigma_pos"] is not None
-            errs.append(rec["pos_error"])
+            assert np.all(np.isfinite(fix.cov)) and rec.sigma_pos is not None
+            errs.append(rec.pos_error)
         else:
-            assert fix.reason and rec["reason"] == fix.reason
+            assert fix.reason and rec.reason == fix.reason
             errs.append(np.inf)
     print("small_drive LoD3 errors from 1 m / 1 deg priors:", np.round(errs, 2))
     assert np.median(errs) < 1.5, errs

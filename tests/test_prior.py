@@ -117,5 +117,9 @@ def test_a_gnss_burst_does_not_throw_the_ekf_off(tmp_path):
         errors[name] = res.metrics["lod3"]["ekf"]
         recs = [json.loads(x) for x in (res.run_dir / "lod3" / "frames.jsonl").read_text().splitlines()]
         errors[name + "_fixes"] = sum(r["ok"] for r in recs)
+        for r in recs:  # frames.jsonl holds each fix's pose, covariance and its errors against the reference
+            if r["ok"]:
+                assert np.shape(r["T_world_cam"]) == (4, 4) and np.shape(r["cov"]) == (6, 6)
+                assert r["h_error"] == pytest.approx(np.hypot(r["along_error"], r["cross_error"]), abs=1e-9)
     for key in ("h_median", "h_rmse"):
         assert errors["burst"][key] <= 2.0 * max(errors["clean"][key], 0.1), (key, errors)

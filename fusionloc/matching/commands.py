@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import logging
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -53,17 +54,6 @@ def summarise(records: list[dict]) -> dict:
     }
 
 
-def perturbed_prior(T: np.ndarray, rng: np.random.Generator, off_m: float, off_deg: float) -> np.ndarray:
-    """T moved by exactly ``off_m`` in a random direction and rotated by exactly ``off_deg`` about a random axis."""
-    from fusionloc.geometry import so3_exp
-
-    d, a = rng.normal(size=3), rng.normal(size=3)
-    out = np.array(T, float, copy=True)
-    out[:3, :3] = T[:3, :3] @ so3_exp(a / np.linalg.norm(a) * np.radians(off_deg))
-    out[:3, 3] = T[:3, 3] + d / np.linalg.norm(d) * off_m
-    return out
-
-
 def compare_lod(drive, cfg, methods: list[str], lods=(2, 3), max_frames: int | None = None, seed: int = 0,
                 progress: bool = True, scale: float = 1.0) -> dict:
     """Run every method with every LoD on the drive's frames; returns the JSON document of ``compare-lod``.
@@ -75,10 +65,11 @@ def compare_lod(drive, cfg, methods: list[str], lods=(2, 3), max_frames: int | N
     from fusionloc.datasets.drive import read_image
     from fusionloc.errors import FusionlocError, InputError
     from fusionloc.frontend import localize_frame
-    from fusionloc.geometry import interpolate_poses
+    from fusionloc.geometry import interpolate_poses, perturb_pose
     from fusionloc.matching.masks import read_building_mask
     from fusionloc.pipeline import load_run_mesh
     from fusionloc.render import VirtualCamera
+    from fusionloc.types import FrameRecord, Reason
 
     if drive.reference is None or len(drive.reference) == 0:
         raise InputError(drive.root, "compare-lod needs a reference trajectory (the priors are the reference "
@@ -92,7 +83,7 @@ def compare_lod(drive, cfg, methods: list[str], lods=(2, 3), max_frames: int | N
     T_true = [T @ drive.T_body_cam for T in T_ref_body]
     off_m, off_deg = cfg.run.prior_offset_m, cfg.run.prior_offset_deg
     # one prior per frame, the same for every method and LoD
-    priors = [perturbed_prior(T, np.random.default_rng([seed, f.index]), off_m, off_deg)
+    priors = [perturb_pose(T, np.random.default_rng([seed, f.index]), off_m, off_deg)
               for T, f in zip(T_true, frames)]
     camera = drive.camera if scale == 1.0 else drive.camera.scaled(scale)
     out: dict = {"drive": str(drive.root), "frames": len(frames), "scale": scale,
@@ -119,14 +110,14 @@ def compare_lod(drive, cfg, methods: list[str], lods=(2, 3), max_frames: int | N
                                           interpolation=cv2.INTER_NEAREST).astype(bool)
             except FusionlocError as e:
                 for m in methods:
-                    recs[m].append({"ok": False, "reason": str(e), "frame": frame.index})
+                    recs[m].append(FrameRecord(t=frame.t, lod=lod, method=m, reason=str(e),
+                                               reason_code=Reason.BAD_IMAGE, frame=frame.index).to_json())
                 continue
             for m in methods:
                 _, rec = localize_frame(image, mask, vc, camera, T_prior, t=frame.t, lod=lod, method=m,
                                         matching_cfg=cfg.matching, resection_cfg=cfg.resection,
                                         T_world_cam_true=T_cam)
-                rec["frame"] = frame.index
-                recs[m].append(rec)
+                recs[m].append(replace(rec, frame=frame.index).to_json())
         bar.close()
         for m in methods:
             out["methods"][m][f"LoD{lod}"] = summarise(recs[m])
@@ -218,6 +209,7 @@ def register(app: typer.Typer) -> None:
         from fusionloc.config import load_config, target_config
         from fusionloc.errors import ConfigError
         from fusionloc.pipeline import prepare_drive
+        from fusionloc.types import to_jsonable
 
         cfg_path, over = target_config(target)
         r = over.setdefault("run", {})
@@ -242,20 +234,5 @@ def register(app: typer.Typer) -> None:
         typer.echo(format_table(res))
         if json_out is not None:
             json_out.parent.mkdir(parents=True, exist_ok=True)
-            json_out.write_text(json.dumps(_clean(res), indent=1, allow_nan=False))
+            json_out.write_text(json.dumps(to_jsonable(res), indent=1, allow_nan=False))
             typer.echo(f"wrote {json_out}")
-
-
-def _clean(x):
-    """Strict JSON: numpy scalars to Python, NaN/inf to null."""
-    if isinstance(x, dict):
-        return {str(k): _clean(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple, np.ndarray)):
-        return [_clean(v) for v in x]
-    if isinstance(x, (bool, np.bool_)):
-        return bool(x)
-    if isinstance(x, (int, np.integer)):
-        return int(x)
-    if isinstance(x, (float, np.floating)):
-        return float(x) if np.isfinite(x) else None
-    return x
