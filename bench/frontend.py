@@ -5,11 +5,11 @@
 
 Without --drive a canyon drive (616x514) is simulated into a temporary folder (fusionloc.datasets.synthetic).
 For every frame the prior is the true camera pose moved by --offset-m in a random direction and rotated by
---offset-deg about a random axis (seeded; the pipeline's ``reference_perturbed`` prior).  As in a run, the
-render at the prior (at ``ModelEdgesMatcher.render_camera``, i.e. at most render_width wide) is handed over
-deferred: it is cast only where ``model_edges`` reads it (its region search did not move; its time is then
-part of the match), and ``model_edges`` aligns the model.  Per LoD and image size it prints the median / 90 % position and rotation error,
-the fraction under 0.3 m, failures, the mean NEES of the 6-DoF covariance (6 if honest) and per-stage
+--offset-deg about a random axis (seeded; the pipeline's ``reference_perturbed`` prior).  The frames go through
+the run's frame loop (``fusionloc.frame_loop.localize_frames``): the render at the prior is handed over
+deferred (cast only where ``model_edges`` reads it; its time is then part of the match), and ``model_edges``
+aligns the model.  Per LoD and image size it prints the median / 90 % position and rotation error, the fraction
+under 0.3 m, failures, the mean NEES of the 6-DoF covariance (6 if honest) and per-stage
 seconds (render, image edges, model edges, optimisation, re-render, total).  --scales 2 upsamples the
 drive's images, masks and camera to 1232x1028, which measures the time at that size (the accuracy is that
 of the 616 px content).  Wall-clock times on a shared 2-core machine are inflated by the other load; the
@@ -49,17 +49,19 @@ def draw_overlay(path: Path, image, vc, camera, cfg, poses_colours):
 
 def run(drive_dir: Path, lods, scales, off_m, off_deg, max_frames, overlay_dir, seed, cfg_over) -> dict:
     from fusionloc.citymodel import load_city_model
+    from fusionloc.config import FusionlocConfig
     from fusionloc.datasets.drive import load_drive
-    from fusionloc.matching.masks import read_building_mask, read_sky_mask
-    from fusionloc.matching.model_edges import ModelEdgesConfig, ModelEdgesMatcher
-    from fusionloc.render import DeferredRender, VirtualCamera, cull_near
+    from fusionloc.frame_loop import GivenPriors, frame_inputs, localize_frames
+    from fusionloc.matching.model_edges import ModelEdgesConfig
+    from fusionloc.render import VirtualCamera, cull_near
 
     drive = load_drive(drive_dir)
     frames = drive.frames[:max_frames] if max_frames else drive.frames
     ref = drive.reference
     T_cam = interpolate_poses(ref.t, ref.poses, np.array([f.t for f in frames])) @ drive.T_body_cam
     cfg = ModelEdgesConfig(**cfg_over)
-    M = ModelEdgesMatcher(cfg)
+    run_cfg = FusionlocConfig.model_validate({"run": {"method": "model_edges"}})
+    run_cfg = run_cfg.model_copy(update={"matching": run_cfg.matching.model_copy(update={"model_edges": cfg})})
     results: dict = {}
     for lod in lods:
         mesh = load_city_model(drive.model_path(lod), lod=lod, origin=drive.origin)
@@ -68,45 +70,38 @@ def run(drive_dir: Path, lods, scales, off_m, off_deg, max_frames, overlay_dir, 
         for scale in scales:
             cam = drive.camera if scale == 1 else drive.camera.scaled(scale)
             rng = np.random.default_rng(seed)
+            priors = [perturb_pose(T, rng, off_m, off_deg) for T in T_cam]
+            cpu = []
+            clock = [time.process_time()]
+
+            def tick(frame, record, prior, image, cpu=cpu, clock=clock):
+                now = time.process_time()
+                cpu.append(now - clock[0])
+                clock[0] = now
+
+            records = localize_frames(frames, GivenPriors(priors, run_cfg.matching), vc, cam, run_cfg, lod=lod,
+                                      T_true_cam=T_cam, on_frame=tick)["model_edges"]
             rows = []
-            for i, fr in enumerate(frames):
-                img = cv2.cvtColor(cv2.imread(str(fr.image)), cv2.COLOR_BGR2RGB)
-                mask = read_building_mask(fr.mask) if fr.mask else None
-                sky = read_sky_mask(fr.mask) if fr.mask else None
-                if scale != 1:
-                    img = cv2.resize(img, (cam.width, cam.height), interpolation=cv2.INTER_LINEAR)
-                    if mask is not None:
-                        mask = cv2.resize(mask.astype(np.uint8), (cam.width, cam.height),
-                                          interpolation=cv2.INTER_NEAREST) > 0
-                    if sky is not None:
-                        sky = cv2.resize(sky.astype(np.uint8), (cam.width, cam.height),
-                                         interpolation=cv2.INTER_NEAREST) > 0
-                T = T_cam[i]
-                Tp = perturb_pose(T, rng, off_m, off_deg)
-                t0 = time.perf_counter()
-                c0 = time.process_time()
-                render = DeferredRender(vc, M.render_camera(cam), Tp)
-                t_render = time.perf_counter() - t0
-                res = M.match(img, mask, render, vc, sky=sky)
-                t_total = time.perf_counter() - t0
-                cpu = time.process_time() - c0
-                sec = {k: round(float(v), 4) for k, v in res.info.get("seconds", {}).items()}
-                row = {"frame": i, "render": t_render, "total": t_total, "cpu": cpu, "prior_render_cast": render.was_cast, **{f"t_{k}": v for k, v in sec.items()},
-                       "ok": res.T_world_cam is not None, "reason": res.reason}
-                if res.T_world_cam is not None:
-                    dp, dr = pose_error(res.T_world_cam, T)
-                    xi = se3_log(inv_T(res.T_world_cam) @ T)
-                    row.update(pos_error=dp, rot_error_deg=float(np.rad2deg(dr)),
-                               err_cam=((res.T_world_cam[:3, 3] - T[:3, 3]) @ T[:3, :3]).tolist(),
-                               nees=float(xi @ np.linalg.solve(res.cov, xi)),
-                               sigma_pos=np.sqrt(np.diag(res.cov)[3:]).tolist(),
-                               residual_px=res.info.get("final_residual_px"))
+            for i, rec in enumerate(records):
+                sec = {k: round(float(v), 4) for k, v in rec.match_info.get("seconds", {}).items()}
+                row = {"frame": i, "render": rec.seconds.get("render"), "total": rec.seconds.get("total"),
+                       "cpu": cpu[i], "prior_render_cast": rec.prior_render_cast,
+                       **{f"t_{k}": v for k, v in sec.items()}, "ok": rec.ok, "reason": rec.reason}
+                if rec.ok:
+                    T, Tf, cov = T_cam[i], rec.T_world_cam, rec.cov
+                    xi = se3_log(inv_T(Tf) @ T)
+                    row.update(pos_error=rec.pos_error, rot_error_deg=rec.rot_error_deg,
+                               err_cam=((Tf[:3, 3] - T[:3, 3]) @ T[:3, :3]).tolist(),
+                               nees=float(xi @ np.linalg.solve(cov, xi)) if cov is not None else float("nan"),
+                               sigma_pos=np.sqrt(np.diag(cov)[3:]).tolist() if cov is not None else None,
+                               residual_px=rec.match_info.get("final_residual_px"))
                 rows.append(row)
                 if overlay_dir is not None and i < 3 and scale == 1:
                     overlay_dir.mkdir(parents=True, exist_ok=True)
-                    sol = [(res.T_world_cam, (0, 255, 0))] if res.T_world_cam is not None else []
+                    img = frame_inputs(frames[i], cam)[0]
+                    sol = [(rec.T_world_cam, (0, 255, 0))] if rec.ok else []
                     draw_overlay(overlay_dir / f"lod{lod}_frame{i:02d}.png", img, vc, cam, cfg,
-                                 [(Tp, (255, 0, 0))] + sol)
+                                 [(priors[i], (255, 0, 0))] + sol)
             key = f"LoD{lod}@{cam.width}x{cam.height}"
             results[key] = {"summary": _summary(rows), "rows": rows}
             _print(key, results[key]["summary"])
@@ -158,8 +153,9 @@ def run_street(lods, scales, n, off_m, off_deg, overlay_dir, seed, cfg_over) -> 
                     sol = [(res.T_world_cam, (0, 255, 0))] if res.T_world_cam is not None else []
                     draw_overlay(overlay_dir / f"street_lod{lod}_frame{i:02d}.png", img, vc, cam, cfg,
                                  [(Tp, (255, 0, 0))] + sol)
-            results[f"street LoD{lod}@{cam.width}x{cam.height}"] = {"summary": _summary(rows), "rows": rows}
-            _print(f"street LoD{lod}@{cam.width}x{cam.height}", results[f"street LoD{lod}@{cam.width}x{cam.height}"]["summary"])
+            key = f"street LoD{lod}@{cam.width}x{cam.height}"
+            results[key] = {"summary": _summary(rows), "rows": rows}
+            _print(key, results[key]["summary"])
     return results
 
 

@@ -121,46 +121,25 @@ def gnss_priors(drive, times: np.ndarray, gnss: list, fusion_cfg, T_body_cam=Non
     return traj.poses @ T_bc, traj.poses, traj.cov
 
 
-def _scaled_inputs(frame, cam):
-    import cv2
-
-    from fusionloc.datasets.drive import read_image
-    from fusionloc.pipeline import read_mask, read_sky
-
-    img = read_image(frame.image)
-    mask, sky = read_mask(frame.mask), read_sky(frame.mask)
-    if (img.shape[1], img.shape[0]) != (cam.width, cam.height):
-        img = cv2.resize(img, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
-        size = (cam.width, cam.height)
-        mask, sky = (None if m is None else cv2.resize(m.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
-                     for m in (mask, sky))
-    return img, mask, sky
-
-
 # ----------------------------------------------------------------------------------------------- runs
 def run_frames(drive, vc, frames, priors, T_true, method: str, scale: float, cfg, T_body_cam=None,
                prior_body=None, prior_cov=None) -> list[dict]:
     """Frontend records of one method over the frames (errors against the reference camera pose).  With the
     priors' body poses and covariances, model_edges searches as far as the prior is uncertain (as in a run)."""
-    from fusionloc.frontend import localize_frame
+    from fusionloc.frame_loop import GivenPriors, localize_frames
     from fusionloc.prior import search_for_prior
 
     T_bc = drive.T_body_cam if T_body_cam is None else T_body_cam
     cam = drive.camera.scaled(scale) if scale != 1.0 else drive.camera
+    cfg = cfg.model_copy(update={"run": cfg.run.model_copy(update={"method": method})})
+    matching = [search_for_prior(cfg, prior_body[k], prior_cov[k]) if prior_cov is not None else cfg.matching
+                for k in range(len(frames))]
+    records = localize_frames(frames, GivenPriors(priors, matching), vc, cam, cfg, lod=2, T_true_cam=T_true)[method]
     recs = []
-    for k, (frame, Tp, Tt) in enumerate(zip(frames, priors, T_true)):
-        img, mask, sky = _scaled_inputs(frame, cam)
-        matching = cfg.matching
-        if method == "model_edges" and prior_cov is not None:
-            matching = search_for_prior(cfg.model_copy(update={"run": cfg.run.model_copy(update={"method": method})}),
-                                         prior_body[k], prior_cov[k])
-        fix, rec = localize_frame(img, mask, vc, cam, Tp, t=frame.t, lod=2, method=method,
-                                  matching_cfg=matching, resection_cfg=cfg.resection, T_world_cam_true=Tt,
-                                  sky=sky)
-        rec = dict(rec.to_json(), frame=frame.index, t=frame.t)
+    for rec_, Tt in zip(records, T_true):
+        fix = rec_.fix()
+        rec = rec_.to_json()
         if fix.ok:
-            rec["T_world_cam"] = fix.T_world_cam.tolist()
-            rec["cov"] = np.asarray(fix.cov).tolist()
             # the fix's offset from the reference camera in the reference *body* frame (x fwd, y left, z up)
             T_body_ref = Tt @ np.linalg.inv(T_bc)
             rec["offset_body"] = (T_body_ref[:3, :3].T @ (fix.T_world_cam[:3, 3] - Tt[:3, 3])).tolist()
@@ -355,7 +334,7 @@ def _image_edge_dts(frame, cam, trunc: float):
     import cv2
 
     from fusionloc.datasets.drive import read_image
-    from fusionloc.pipeline import read_mask
+    from fusionloc.frame_loop import read_mask
 
     g = read_image(frame.image)
     g = cv2.cvtColor(g, cv2.COLOR_RGB2GRAY) if g.ndim == 3 else g
@@ -435,8 +414,8 @@ def outline_offset_scan(drive, vc, T_body_cam, shifts: np.ndarray, scale: float 
     edges, moved along the reference body's x.  Per frame: argmin, curvature (px/m^2, parabola over +-0.75 m)
     and contrast (median cost minus the minimum, px)."""
     from fusionloc.datasets.drive import read_image
+    from fusionloc.frame_loop import read_mask
     from fusionloc.matching.along_track import along_track_costs, image_vertical_edges, parabolic_minimum
-    from fusionloc.pipeline import read_mask
 
     cam = drive.camera.scaled(scale)
     frames = range(len(drive.frames)) if frames is None else frames
@@ -473,8 +452,8 @@ def sky_offset_scan(drive, vc, T_body_cam, shifts: np.ndarray, scale: float = 0.
     against the sky) of image and model, symmetric mean truncated distance (8 px), minimised over du."""
     import cv2
 
+    from fusionloc.frame_loop import read_sky
     from fusionloc.matching.model_edges import edge_normal_angle
-    from fusionloc.pipeline import read_sky
 
     cam = drive.camera.scaled(scale)
     H, W = cam.height, cam.width
@@ -543,10 +522,10 @@ def apply_along_track(drive, vc, frames, records: list[dict], T_true, T_bc, scal
     'cov' (the control): every fix stays where it is, only its along-track variance is set to sigma_m^2.
     Returns new records (errors against the reference camera); frames whose search is not ok keep the fix."""
     from fusionloc.datasets.drive import read_image
+    from fusionloc.frame_loop import frame_inputs, read_mask
     from fusionloc.frontend import localize_frame
     from fusionloc.geometry import pose_error
     from fusionloc.matching.along_track import along_track_search, image_vertical_edges, set_along_track_variance
-    from fusionloc.pipeline import read_mask
 
     cam = drive.camera.scaled(scale)
     me = cfg.matching.model_edges.model_copy(update={"search_m": 0.0, "region_search": False})
@@ -573,7 +552,7 @@ def apply_along_track(drive, vc, frames, records: list[dict], T_true, T_bc, scal
         if at is None or at.ok:
             T_new, cov = (Tf if at is None else at.T_world_cam), np.array(r["cov"], float)
             if mode == "rerun":
-                img, mask, sky = _scaled_inputs(frame, cam)
+                img, mask, sky = frame_inputs(frame, cam)
                 fix, _ = localize_frame(img, mask, vc, cam, T_new, t=frame.t, lod=2, method="model_edges",
                                            matching_cfg=tight, resection_cfg=cfg.resection,
                                            T_world_cam_true=T_true[k], sky=sky)

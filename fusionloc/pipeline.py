@@ -15,7 +15,7 @@ import json
 import logging
 import os
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -23,9 +23,9 @@ import numpy as np
 from fusionloc.config import FusionlocConfig, dump_config
 from fusionloc.datasets.drive import Drive, load_drive, read_image
 from fusionloc.datasets.tum import write_tum
-from fusionloc.errors import FusionlocError, InputError
+from fusionloc.errors import InputError
 from fusionloc.geometry import interpolate_poses
-from fusionloc.types import FrameRecord, GnssFix, MapFix, Reason, Trajectory, to_jsonable
+from fusionloc.types import FrameRecord, GnssFix, MapFix, Trajectory, to_jsonable
 
 log = logging.getLogger("fusionloc.pipeline")
 
@@ -183,29 +183,11 @@ def _reference_at(drive: Drive, times: np.ndarray) -> np.ndarray | None:
     return interpolate_poses(drive.reference.t, drive.reference.poses, times)
 
 
-def read_mask(path: Path | None):
-    if path is None or not path.is_file():
-        return None
-    from fusionloc.matching.masks import read_building_mask
-
-    return read_building_mask(path)
-
-
-def read_sky(path: Path | None):
-    """The sky of a Cityscapes-palette mask file (None for binary masks or none)."""
-    if path is None or not path.is_file():
-        return None
-    from fusionloc.matching.masks import read_sky_mask
-
-    return read_sky_mask(path)
-
-
 def frame_loop(drive: Drive, frames, gnss: list[GnssFix], lod: int, cfg: FusionlocConfig, lod_dir: Path,
                logger=None, progress: bool = True) -> LodResult:
     """Causal loop over the frames: prior -> frontend -> map fix; cached per frame."""
-    from tqdm import tqdm
-
-    from fusionloc.frontend import localize_frame, with_reference_errors
+    from fusionloc.frame_loop import localize_frames
+    from fusionloc.frontend import with_reference_errors
     from fusionloc.prior import CausalPrior
     from fusionloc.render import VirtualCamera
 
@@ -213,50 +195,32 @@ def frame_loop(drive: Drive, frames, gnss: list[GnssFix], lod: int, cfg: Fusionl
     cache.mkdir(parents=True, exist_ok=True)
     times = np.array([f.t for f in frames])
     T_ref_body = _reference_at(drive, times)
-    priors = CausalPrior(gnss, drive.T_body_cam, drive.lever_arm, cfg, lod)
-    vc = None
-    mesh = None
-    fixes, records = [], []
-    bar = tqdm(frames, desc=f"LoD{lod} frames", unit="frame", disable=not progress, leave=False)
-    for k, frame in enumerate(bar):
-        T_true_cam = None if T_ref_body is None else T_ref_body[k] @ drive.T_body_cam
-        prior = priors.at(frame.t, T_true_cam)
-        T_prior_cam, matching_cfg = prior.T_world_cam, prior.matching
-        cpath = cache / f"{frame.index:06d}.json"
-        image = None
-        record = read_cached_record(cpath)
-        if record is None:
-            if vc is None:
-                mesh = load_run_mesh(drive, lod, cfg)
-                vc = VirtualCamera(mesh)
-            try:
-                image = read_image(frame.image)
-                mask = read_mask(frame.mask)
-                sky = read_sky(frame.mask)
-                _, record = localize_frame(image, mask, vc, drive.camera, T_prior_cam, t=frame.t, lod=lod,
-                                           method=cfg.run.method, matching_cfg=matching_cfg,
-                                           resection_cfg=cfg.resection, T_world_cam_true=T_true_cam, sky=sky)
-            except FusionlocError as e:  # an unreadable frame is skipped with its reason
-                record = FrameRecord(t=frame.t, lod=lod, method=cfg.run.method, reason=str(e),
-                                     reason_code=Reason.BAD_IMAGE)
-            prior_error = None if T_true_cam is None else float(np.linalg.norm(T_prior_cam[:3, 3] - T_true_cam[:3, 3]))
-            record = replace(record, frame=frame.index, t=frame.t, lod=lod, prior_pos_error=prior_error)
-            _atomic_write(cpath, json.dumps({"record": record.to_json()}))
-            record = read_cached_record(cpath)  # identical to a resumed run's
-        fix = record.fix()
-        if not fix.ok:
-            log.debug("frame %d (LoD%d): no map fix: %s", frame.index, lod, fix.reason)
-        priors.add_map_fix(fix)
-        fixes.append(fix)
-        records.append(record)
+    T_true_cam = None if T_ref_body is None else T_ref_body @ drive.T_body_cam
+    state: dict = {"vc": None}
+
+    def make_vc():
+        state["vc"] = VirtualCamera(load_run_mesh(drive, lod, cfg))
+        return state["vc"]
+
+    def cached(frame):
+        return read_cached_record(cache / f"{frame.index:06d}.json")
+
+    def store(frame, record):
+        path = cache / f"{frame.index:06d}.json"
+        _atomic_write(path, json.dumps({"record": record.to_json()}))
+        return read_cached_record(path)  # identical to a resumed run's
+
+    def on_frame(frame, record, prior, image):
         if logger is not None:
-            _log_frame(logger, drive, frame, lod, fix, T_prior_cam, image, vc, cfg)
-        bar.set_postfix(ok=sum(f.ok for f in fixes))
-    bar.close()
-    if T_ref_body is not None:
-        records = with_reference_errors(records, Trajectory(times, T_ref_body @ drive.T_body_cam))
+            _log_frame(logger, drive, frame, lod, record.fix(), prior.T_world_cam, image, state["vc"], cfg)
+
+    priors = CausalPrior(gnss, drive.T_body_cam, drive.lever_arm, cfg, lod)
+    records = localize_frames(frames, priors, make_vc, drive.camera, cfg, lod=lod, T_true_cam=T_true_cam,
+                              cached=cached, store=store, on_frame=on_frame, progress=progress)[cfg.run.method]
+    if T_true_cam is not None:
+        records = with_reference_errors(records, Trajectory(times, T_true_cam))
     write_frames(lod_dir / "frames.jsonl", records)
-    return LodResult(lod=lod, fixes=fixes, records=records)
+    return LodResult(lod=lod, fixes=[r.fix() for r in records], records=records)
 
 
 def _log_frame(logger, drive, frame, lod, fix, T_prior_cam, image, vc, cfg) -> None:

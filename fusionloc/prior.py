@@ -219,8 +219,8 @@ class CausalPrior:
         self.predictor = CausalPredictor(self.T_body_cam, self.lever_arm, cfg.fusion)
         self._rng = np.random.default_rng(cfg.gnss_degrade.seed + 1000 * lod)
 
-    def at(self, t: float, T_true_cam: np.ndarray | None = None) -> Prior:
-        """The prior at frame time t (GNSS up to t is taken in first)."""
+    def at(self, t: float, T_true_cam: np.ndarray | None = None, index: int = -1) -> Prior:
+        """The prior at frame time t (GNSS up to t is taken in first); ``index``: the frame's place in the loop."""
         from fusionloc.geometry import perturb_pose
 
         run = self.cfg.run

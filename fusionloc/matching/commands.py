@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import logging
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -59,17 +58,11 @@ def compare_lod(drive, cfg, methods: list[str], lods=(2, 3), max_frames: int | N
     """Run every method with every LoD on the drive's frames; returns the JSON document of ``compare-lod``.
 
     scale < 1 works on downscaled images (and masks, and the camera) for speed."""
-    import cv2
-    from tqdm import tqdm
-
-    from fusionloc.datasets.drive import read_image
-    from fusionloc.errors import FusionlocError, InputError
-    from fusionloc.frontend import localize_frame
+    from fusionloc.errors import InputError
+    from fusionloc.frame_loop import GivenPriors, localize_frames
     from fusionloc.geometry import interpolate_poses, perturb_pose
-    from fusionloc.matching.masks import read_building_mask
     from fusionloc.pipeline import load_run_mesh
     from fusionloc.render import VirtualCamera
-    from fusionloc.types import FrameRecord, Reason
 
     if drive.reference is None or len(drive.reference) == 0:
         raise InputError(drive.root, "compare-lod needs a reference trajectory (the priors are the reference "
@@ -96,32 +89,11 @@ def compare_lod(drive, cfg, methods: list[str], lods=(2, 3), max_frames: int | N
         vc = VirtualCamera(load_run_mesh(drive, lod, cfg))
         out["lods"][f"LoD{lod}"] = {"model": str(drive.model_path(lod)), "triangles": vc.mesh.n_triangles,
                                     "load_seconds": time.perf_counter() - t0}
-        recs: dict[str, list[dict]] = {m: [] for m in methods}
-        bar = tqdm(list(zip(frames, priors, T_true)), desc=f"LoD{lod}", unit="frame", disable=not progress,
-                   leave=False)
-        for frame, T_prior, T_cam in bar:
-            try:
-                image = read_image(frame.image)
-                mask = read_building_mask(frame.mask, image.shape[:2]) if frame.mask is not None else None
-                if (image.shape[1], image.shape[0]) != (camera.width, camera.height):
-                    image = cv2.resize(image, (camera.width, camera.height), interpolation=cv2.INTER_AREA)
-                    if mask is not None:
-                        mask = cv2.resize(mask.astype(np.uint8), (camera.width, camera.height),
-                                          interpolation=cv2.INTER_NEAREST).astype(bool)
-            except FusionlocError as e:
-                for m in methods:
-                    recs[m].append(FrameRecord(t=frame.t, lod=lod, method=m, reason=str(e),
-                                               reason_code=Reason.BAD_IMAGE, frame=frame.index).to_json())
-                continue
-            for m in methods:
-                _, rec = localize_frame(image, mask, vc, camera, T_prior, t=frame.t, lod=lod, method=m,
-                                        matching_cfg=cfg.matching, resection_cfg=cfg.resection,
-                                        T_world_cam_true=T_cam)
-                recs[m].append(replace(rec, frame=frame.index).to_json())
-        bar.close()
+        recs = localize_frames(frames, GivenPriors(priors, cfg.matching, "reference perturbed"), vc, camera, cfg,
+                               lod=lod, methods=methods, T_true_cam=T_true, progress=progress, desc=f"LoD{lod}")
         for m in methods:
-            out["methods"][m][f"LoD{lod}"] = summarise(recs[m])
-            out["records"][m][f"LoD{lod}"] = recs[m]
+            out["methods"][m][f"LoD{lod}"] = summarise([r.to_json() for r in recs[m]])
+            out["records"][m][f"LoD{lod}"] = [r.to_json() for r in recs[m]]
     return out
 
 

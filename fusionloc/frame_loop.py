@@ -1,0 +1,150 @@
+"""The one loop over a drive's frames: inputs at the working size, the prior, the frontend, the record.
+
+``run`` (causal prior, cache, recording), ``compare-lod`` (every matcher from the same given priors) and the
+benchmarks (given priors) all go through ``localize_frames``; what differs is the prior source and the hooks.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Sequence
+from dataclasses import replace
+from pathlib import Path
+from typing import TYPE_CHECKING, Protocol
+
+import numpy as np
+
+from fusionloc.errors import FusionlocError
+from fusionloc.prior import Prior
+from fusionloc.types import CameraModel, FrameRecord, MapFix, Reason
+
+if TYPE_CHECKING:
+    from fusionloc.config import FusionlocConfig
+    from fusionloc.datasets.drive import Frame
+    from fusionloc.matching.config import MatchingConfig
+
+log = logging.getLogger("fusionloc.frame_loop")
+
+
+class PriorSource(Protocol):
+    """Where each frame's prior comes from; a causal source also learns from the frames before."""
+
+    def at(self, t: float, T_true_cam: np.ndarray | None = None, index: int = -1) -> Prior: ...
+
+    def add_map_fix(self, fix: MapFix) -> None: ...
+
+
+class GivenPriors:
+    """One prior per frame fixed in advance (the reference perturbed, a GNSS-only trajectory): the benchmarks'
+    and compare-lod's source.  T_world_cam: (N,4,4); matching: one config, or one per frame."""
+
+    def __init__(self, T_world_cam: Sequence[np.ndarray], matching: MatchingConfig | Sequence[MatchingConfig],
+                 source: str = "given"):
+        self.T = [np.asarray(T, float) for T in T_world_cam]
+        self.matching = list(matching) if isinstance(matching, (list, tuple)) else [matching] * len(self.T)
+        self.source = source
+
+    def at(self, t: float, T_true_cam: np.ndarray | None = None, index: int = -1) -> Prior:
+        return Prior(self.T[index], None, None, self.matching[index], self.source)  # type: ignore[arg-type]
+
+    def add_map_fix(self, fix: MapFix) -> None:
+        return None
+
+
+def read_mask(path: Path | None) -> np.ndarray | None:
+    """The building mask of a mask file (None without one)."""
+    if path is None or not Path(path).is_file():
+        return None
+    from fusionloc.matching.masks import read_building_mask
+
+    return read_building_mask(path)
+
+
+def read_sky(path: Path | None) -> np.ndarray | None:
+    """The sky of a Cityscapes-palette mask file (None for binary masks or none)."""
+    if path is None or not Path(path).is_file():
+        return None
+    from fusionloc.matching.masks import read_sky_mask
+
+    return read_sky_mask(path)
+
+
+def frame_inputs(frame: Frame, camera: CameraModel) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """(image (H,W,3) uint8 RGB, building mask, sky mask) of a frame at the camera's size: shrunk by area
+    averaging, enlarged bilinearly, masks by nearest neighbour.  Unreadable files raise InputError."""
+    import cv2
+
+    from fusionloc.datasets.drive import read_image
+
+    img = read_image(frame.image)
+    mask, sky = read_mask(frame.mask), read_sky(frame.mask)
+    size = (camera.width, camera.height)
+    if (img.shape[1], img.shape[0]) != size:
+        interp = cv2.INTER_AREA if img.shape[1] > camera.width else cv2.INTER_LINEAR
+        img = cv2.resize(img, size, interpolation=interp)
+        mask, sky = (None if m is None else cv2.resize(m.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
+                     for m in (mask, sky))
+    return img, mask, sky
+
+
+def localize_frames(frames: Sequence[Frame], priors: PriorSource, vc, camera: CameraModel, cfg: FusionlocConfig,
+                    *, lod: int, methods: Sequence[str] | None = None,
+                    T_true_cam: Sequence[np.ndarray] | None = None,
+                    cached: Callable[[Frame], FrameRecord | None] | None = None,
+                    store: Callable[[Frame, FrameRecord], FrameRecord] | None = None,
+                    on_frame: Callable[[Frame, FrameRecord, Prior, np.ndarray | None], None] | None = None,
+                    progress: bool = False, desc: str = "") -> dict[str, list[FrameRecord]]:
+    """Every frame through the frontend with every method, in time order; method -> records.
+
+    vc: a VirtualCamera, or a function that makes one (called once, only when a frame is not cached);
+    T_true_cam: (N,4,4) reference camera poses for the records' errors; cached(frame): a stored record of
+    the first method (then the frame is not computed); store(frame, record): keeps it and returns what a
+    later ``cached`` gives; on_frame(frame, record, prior, image or None): after each frame (the first
+    method's record).  The first method's fixes go to the prior source (a causal prior learns from them)."""
+    from tqdm import tqdm
+
+    from fusionloc.frontend import localize_frame
+
+    methods = list(methods or [cfg.run.method])
+    out: dict[str, list[FrameRecord]] = {m: [] for m in methods}
+    make_vc = vc if callable(vc) and not hasattr(vc, "render") else None
+    bar = tqdm(frames, desc=desc or f"LoD{lod} frames", unit="frame", disable=not progress, leave=False)
+    n_ok = 0
+    for k, frame in enumerate(bar):
+        T_true = None if T_true_cam is None else np.asarray(T_true_cam[k], float)
+        prior = priors.at(frame.t, T_true, index=k)
+        image = None
+        recs: dict[str, FrameRecord] = {}
+        first = cached(frame) if cached is not None else None
+        if first is not None:
+            recs[methods[0]] = first
+        else:
+            if make_vc is not None:
+                vc, make_vc = make_vc(), None
+            try:
+                image, mask, sky = frame_inputs(frame, camera)
+            except FusionlocError as e:  # an unreadable frame is skipped with its reason
+                for m in methods:
+                    recs[m] = FrameRecord(t=frame.t, lod=lod, method=m, reason=str(e), reason_code=Reason.BAD_IMAGE)
+            else:
+                for m in methods:
+                    matching = prior.matching if m == cfg.run.method else cfg.matching
+                    _, recs[m] = localize_frame(image, mask, vc, camera, prior.T_world_cam, t=frame.t, lod=lod,
+                                                method=m, matching_cfg=matching, resection_cfg=cfg.resection,
+                                                T_world_cam_true=T_true, sky=sky)
+            for m in methods:
+                recs[m] = replace(recs[m], frame=frame.index, t=frame.t, lod=lod)
+            if store is not None:
+                recs[methods[0]] = store(frame, recs[methods[0]])
+        fix = recs[methods[0]].fix()
+        if not fix.ok:
+            log.debug("frame %d (LoD%d): no map fix: %s", frame.index, lod, fix.reason)
+        priors.add_map_fix(fix)
+        for m in methods:
+            out[m].append(recs[m])
+        if on_frame is not None:
+            on_frame(frame, recs[methods[0]], prior, image)
+        n_ok += fix.ok
+        bar.set_postfix(ok=n_ok)
+    bar.close()
+    return out
