@@ -62,9 +62,26 @@ class RunConfig(_Strict):
     method: str = "model_edges"
     estimators: list[str] = list(ESTIMATORS)
     out: str = "logs"
-    prior: Literal["causal", "gnss", "reference_perturbed"] = "causal"
-    prior_offset_m: float = Field(5.0, ge=0, description="only for prior = reference_perturbed")
-    prior_offset_deg: float = Field(5.0, ge=0, description="only for prior = reference_perturbed")
+    platform: Literal["vehicle", "handheld"] = Field(
+        "vehicle", description="vehicle: a car's motion model, the heading from the GNSS track; handheld: photos "
+        "seconds to minutes apart, no car constraints, the attitude unknown unless given (fusionloc.prior.PLATFORMS)")
+    prior: Literal["causal", "gnss", "reference_perturbed"] = Field(
+        "causal", description="the prior's position: GNSS and the map fixes so far (causal), GNSS alone (gnss), "
+        "or the reference moved by prior_offset_m (reference_perturbed, for evaluation)")
+    prior_attitude: Literal["auto", "track", "given", "reference_perturbed", "unknown"] = Field(
+        "auto", description="the prior's attitude: the causal filter's (track: GNSS track and map fixes), "
+        "prior_heading_deg / prior_pitch_deg / prior_roll_deg (given), the reference turned by prior_offset_deg "
+        "(reference_perturbed), or unknown (the frontend tries heading_starts headings); auto: the reference's "
+        "with prior = reference_perturbed, else the platform's")
+    prior_offset_m: float = Field(5.0, ge=0, description="the position offset of prior = reference_perturbed")
+    prior_offset_deg: float = Field(5.0, ge=0, description="the rotation of a reference_perturbed attitude")
+    prior_heading_deg: float | None = Field(None, description="given attitude: compass heading of the body x axis "
+                                            "(degrees clockwise from grid north)")
+    prior_pitch_deg: float = Field(0.0, description="given attitude: body pitch, nose up positive")
+    prior_roll_deg: float = Field(0.0, description="given attitude: body roll, right side down positive")
+    prior_attitude_sigma_deg: float = Field(5.0, gt=0, description="how far off a given attitude may be")
+    heading_starts: int = Field(8, ge=1, le=72, description="unknown attitude: headings tried, evenly spaced; "
+                                "the frame's fix is the one with the most inliers")
     align_heading_window_s: float = Field(
         5.0, ge=0, description="while the causal prior's heading sigma is above align_heading_sigma_deg, take "
         "the heading from the GNSS track within this many seconds; 0: off")
@@ -183,6 +200,9 @@ def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None
         source = str(path)
     if overrides:
         data = _merge(data, overrides)
+    from fusionloc.prior import PLATFORMS
+
+    data = _merge(PLATFORMS.get((data.get("run") or {}).get("platform", "vehicle"), {}), data)
     try:
         return FusionlocConfig.model_validate(data)
     except ValidationError as e:

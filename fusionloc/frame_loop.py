@@ -87,6 +87,40 @@ def frame_inputs(frame: Frame, camera: CameraModel) -> tuple[np.ndarray, np.ndar
     return img, mask, sky
 
 
+def heading_starts(T_world_cam: np.ndarray, n: int) -> list[np.ndarray]:
+    """The camera turned about the world vertical through its centre to ``n`` evenly spaced headings."""
+    from scipy.spatial.transform import Rotation
+
+    out = []
+    for k in range(n):
+        T = np.array(T_world_cam, float, copy=True)
+        T[:3, :3] = Rotation.from_euler("z", 2 * np.pi * k / n).as_matrix() @ T[:3, :3]
+        out.append(T)
+    return out
+
+
+def wide_heading_search(matching: MatchingConfig, n: int) -> MatchingConfig:
+    """model_edges' region search spread to half the spacing of ``n`` heading starts, its rotation gate to
+    the whole spacing."""
+    me = matching.model_edges
+    spread = max(me.region_sigma_deg, 180.0 / n)
+    update = {"region_search": True, "region_sigma_deg": spread, "max_jump_deg": max(me.max_jump_deg, 2 * spread)}
+    return matching.model_copy(update={"model_edges": me.model_copy(update=update)})
+
+
+def best_of(records: list[FrameRecord]) -> FrameRecord:
+    """Of the records from several starts, the fix with the most inliers (then the smallest residual); a
+    failure names how many starts were tried."""
+    ok = [r for r in records if r.ok]
+    if not ok:
+        r = records[0]
+        return r if len(records) == 1 else replace(r, reason=f"{r.reason} (none of {len(records)} headings)")
+    best = max(ok, key=lambda r: (r.n_inliers, -(r.residual_rms_px or 0.0)))
+    if len(records) > 1:
+        best = replace(best, match_info=dict(best.match_info, heading_starts=len(records), heading_fixes=len(ok)))
+    return best
+
+
 def localize_frames(frames: Sequence[Frame], priors: PriorSource, vc, camera: CameraModel, cfg: FusionlocConfig,
                     *, lod: int, methods: Sequence[str] | None = None,
                     T_true_cam: Sequence[np.ndarray] | None = None,
@@ -129,9 +163,14 @@ def localize_frames(frames: Sequence[Frame], priors: PriorSource, vc, camera: Ca
             else:
                 for m in methods:
                     matching = prior.matching if m == cfg.run.method else cfg.matching
-                    _, recs[m] = localize_frame(image, mask, vc, camera, prior.T_world_cam, t=frame.t, lod=lod,
-                                                method=m, matching_cfg=matching, resection_cfg=cfg.resection,
-                                                T_world_cam_true=T_true, sky=sky)
+                    starts = [prior.T_world_cam] if prior.heading_known else heading_starts(prior.T_world_cam,
+                                                                                            cfg.run.heading_starts)
+                    if len(starts) > 1:
+                        matching = wide_heading_search(matching, cfg.run.heading_starts)
+                    tried = [localize_frame(image, mask, vc, camera, T, t=frame.t, lod=lod, method=m,
+                                            matching_cfg=matching, resection_cfg=cfg.resection,
+                                            T_world_cam_true=T_true, sky=sky)[1] for T in starts]
+                    recs[m] = best_of(tried)
             for m in methods:
                 recs[m] = replace(recs[m], frame=frame.index, t=frame.t, lod=lod)
             if store is not None:

@@ -73,6 +73,16 @@ def register(app: typer.Typer) -> None:
         run_dir: Path = typer.Option(None, "--run-dir", help="Write into exactly this folder (resumes it)."),
         fresh: bool = typer.Option(False, "--fresh", help="Do not resume an unfinished identical run."),
         max_frames: int = typer.Option(None, help="Use only the first N frames."),
+        platform: str = typer.Option(None, help="vehicle (a car: motion model, heading from the GNSS track) or "
+                                     "handheld (photos seconds to minutes apart: no car constraints, attitude "
+                                     "unknown unless given)."),
+        prior: str = typer.Option(None, help="The prior's position: causal (GNSS and the map fixes so far), gnss, "
+                                  "or reference_perturbed (the reference moved by run.prior_offset_m)."),
+        prior_attitude: str = typer.Option(None, help="The prior's attitude: track (the GNSS track), given (with "
+                                           "--prior-heading), reference_perturbed (the reference turned by "
+                                           "--prior-offset-deg), unknown (the frontend searches the heading)."),
+        prior_heading: float = typer.Option(None, help="Given attitude: compass heading, degrees from grid north."),
+        prior_offset_deg: float = typer.Option(None, min=0, help="Turn of a reference_perturbed attitude (deg)."),
         no_progress: bool = typer.Option(False, "--no-progress"),
         rerun_save: Path | None = rs, rerun_spawn: bool = rspawn, rerun_connect: str | None = rconn,
     ):
@@ -81,6 +91,7 @@ def register(app: typer.Typer) -> None:
         Examples:
           fusionloc run configs/demo.toml
           fusionloc run DRIVE --lod 3 --method model_edges --estimators ekf,batch --out logs
+          fusionloc run PHOTOS_DRIVE --platform handheld --prior-attitude reference_perturbed --prior-offset-deg 5
           fusionloc run configs/route3.toml
         """
         from fusionloc.config import load_config, target_config
@@ -99,6 +110,12 @@ def register(app: typer.Typer) -> None:
             r["out"] = str(out)
         if max_frames:
             over.setdefault("drive", {})["max_frames"] = max_frames
+        for key, value in (("platform", platform), ("prior", prior), ("prior_attitude", prior_attitude),
+                           ("prior_heading_deg", prior_heading), ("prior_offset_deg", prior_offset_deg)):
+            if value is not None:
+                r[key] = value
+        if prior_heading is not None and prior_attitude is None:
+            r["prior_attitude"] = "given"
         cfg = load_config(cfg_path, over)
         from fusionloc.matching import MATCHERS
 

@@ -23,6 +23,18 @@ if TYPE_CHECKING:
 #: residuals (in each fix's sigma) beyond which a fix does not count for a candidate track line (2-D, 99 %)
 INLIER_SIGMAS = 3.03
 
+#: what each platform changes in the defaults (a run's own settings win): a handheld camera has no car
+#: constraints (it slips sideways, tilts, turns on the spot), and its track says nothing about where it looks
+PLATFORMS: dict[str, dict] = {
+    "vehicle": {},
+    "handheld": {
+        "run": {"prior_attitude": "unknown"},
+        "fusion": {"motion": {"nonholonomic_sigma": 0.0, "upright_sigma_deg": [0.0, 0.0], "accel_sigma": 3.0,
+                              "accel_axis_scale": [1.0, 1.0, 1.0], "angular_accel_sigma_deg": 90.0,
+                              "angular_axis_scale": [1.0, 1.0, 1.0]}},
+    },
+}
+
 
 @dataclass(frozen=True)
 class TrackFit:
@@ -201,6 +213,28 @@ class Prior:
     cov: np.ndarray | None
     matching: MatchingConfig
     source: str
+    heading_known: bool = True
+
+
+def prior_attitude(cfg: FusionlocConfig) -> str:
+    """The attitude part of the configured prior ('auto' resolved: the reference's for a reference_perturbed
+    position, else the platform's)."""
+    a = cfg.run.prior_attitude
+    if a != "auto":
+        return a
+    if cfg.run.prior == "reference_perturbed":
+        return "reference_perturbed"
+    return str(PLATFORMS.get(cfg.run.platform, {}).get("run", {}).get("prior_attitude", "track"))
+
+
+def given_body_rotation(heading_deg: float, pitch_deg: float = 0.0, roll_deg: float = 0.0) -> np.ndarray:
+    """R_world_body from a compass heading (clockwise from grid north), pitch (nose up) and roll (right side
+    down) in degrees; body x forward, y left, z up."""
+    from fusionloc.geometry import body_pose_from_heading
+
+    yaw = np.deg2rad(90.0 - heading_deg)
+    # body_pose_from_heading's pitch is about the body y axis (left): nose up is a negative rotation
+    return body_pose_from_heading(np.zeros(3), yaw, -np.deg2rad(pitch_deg), np.deg2rad(roll_deg))[:3, :3]
 
 
 class CausalPrior:
@@ -227,19 +261,53 @@ class CausalPrior:
         while self._next < len(self.gnss) and self.gnss[self._next].t <= t + 1e-9:
             self.predictor.add_gnss(self.gnss[self._next])
             self._next += 1
-        if run.prior == "reference_perturbed" and T_true_cam is not None:
-            T = perturb_pose(T_true_cam, self._rng, run.prior_offset_m, run.prior_offset_deg)
-            return Prior(T, None, None, self.cfg.matching, "reference_perturbed")
         T_body, cov = self.predictor.predict(t)
         past = self.gnss[:self._next]
         source = "predictor"
-        if run.align_heading_window_s > 0 and np.sqrt(cov[2, 2]) > np.deg2rad(run.align_heading_sigma_deg):
-            T_body = align_heading(T_body, past, t, self.lever_arm, run.align_heading_window_s)
-            source = "predictor+track heading"
-        elif run.heading_guard_deg > 0:
-            T_body = guard_heading(T_body, past, t, self.lever_arm, run.align_heading_window_s,
-                                   run.heading_guard_deg, float(np.sqrt(max(cov[2, 2], 0.0))))
-        return Prior(T_body @ self.T_body_cam, T_body, cov, search_for_prior(self.cfg, T_body, cov), source)
+        attitude = prior_attitude(self.cfg)
+        needs_reference = run.prior == "reference_perturbed" or attitude == "reference_perturbed"
+        if needs_reference and T_true_cam is None:
+            from fusionloc.errors import ConfigError
+
+            raise ConfigError("run.prior / run.prior_attitude = reference_perturbed needs a drive with a reference")
+        T_ref = np.eye(4) if T_true_cam is None else np.asarray(T_true_cam, float)
+        if run.prior == "reference_perturbed":
+            T = perturb_pose(T_ref, self._rng, run.prior_offset_m, run.prior_offset_deg)
+            if attitude == "reference_perturbed":
+                return Prior(T, None, None, self.cfg.matching, "reference_perturbed")
+            T_body = T @ np.linalg.inv(self.T_body_cam)  # the position part; the attitude follows below
+            source = "reference_perturbed position"
+        if attitude == "track":
+            if run.align_heading_window_s > 0 and np.sqrt(cov[2, 2]) > np.deg2rad(run.align_heading_sigma_deg):
+                T_body = align_heading(T_body, past, t, self.lever_arm, run.align_heading_window_s)
+                source += "+track heading"
+            elif run.heading_guard_deg > 0:
+                T_body = guard_heading(T_body, past, t, self.lever_arm, run.align_heading_window_s,
+                                       run.heading_guard_deg, float(np.sqrt(max(cov[2, 2], 0.0))))
+            return Prior(T_body @ self.T_body_cam, T_body, cov, search_for_prior(self.cfg, T_body, cov), source)
+        antenna = T_body[:3, 3] + T_body[:3, :3] @ self.lever_arm  # what GNSS measured stays where it is
+        if attitude == "given":
+            if run.prior_heading_deg is None:
+                from fusionloc.errors import ConfigError
+
+                raise ConfigError("run.prior_attitude = given needs run.prior_heading_deg")
+            R = given_body_rotation(run.prior_heading_deg, run.prior_pitch_deg, run.prior_roll_deg)
+            sigma_rot = np.deg2rad(run.prior_attitude_sigma_deg)
+        elif attitude == "reference_perturbed":
+            R_cam = perturb_pose(T_ref, self._rng, 0.0, run.prior_offset_deg)[:3, :3]
+            R = R_cam @ self.T_body_cam[:3, :3].T
+            sigma_rot = np.deg2rad(max(run.prior_offset_deg, 0.5))
+        else:  # unknown: level, heading searched by the frontend
+            R = np.eye(3)
+            sigma_rot = np.pi
+        T_body = np.eye(4)
+        T_body[:3, :3] = R
+        T_body[:3, 3] = antenna - R @ self.lever_arm
+        cov = np.array(cov, float, copy=True)
+        cov[:3, :3] = np.eye(3) * sigma_rot ** 2
+        cov[:3, 3:] = cov[3:, :3] = 0.0
+        return Prior(T_body @ self.T_body_cam, T_body, cov, search_for_prior(self.cfg, T_body, cov),
+                     f"{source}+{attitude} attitude", heading_known=attitude != "unknown")
 
     def add_map_fix(self, fix: MapFix) -> None:
         """A frame's map fix, for the frames after it (only the causal prior takes them)."""

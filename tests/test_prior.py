@@ -123,3 +123,84 @@ def test_a_gnss_burst_does_not_throw_the_ekf_off(tmp_path):
                 assert r["h_error"] == pytest.approx(np.hypot(r["along_error"], r["cross_error"]), abs=1e-9)
     for key in ("h_median", "h_rmse"):
         assert errors["burst"][key] <= 2.0 * max(errors["clean"][key], 0.1), (key, errors)
+
+
+def _prior(run: dict, gnss=None, T_body_cam=None):
+    from fusionloc.config import load_config
+    from fusionloc.prior import CausalPrior
+
+    cfg = load_config(None, {"run": run})
+    T_bc = np.eye(4) if T_body_cam is None else T_body_cam
+    return CausalPrior(gnss or _straight_track(burst=(0, 0)), T_bc, np.array([0.0, 0.0, 1.5]), cfg, lod=3)
+
+
+def test_the_handheld_platform_drops_the_car_constraints_and_the_track_heading():
+    from fusionloc.config import load_config
+
+    cfg = load_config(None, {"run": {"platform": "handheld"}})
+    assert cfg.fusion.motion.nonholonomic_sigma == 0 and cfg.fusion.motion.upright_sigma_deg[0] == 0
+    assert cfg.run.prior_attitude == "unknown"
+    # the user's own settings win over the platform's
+    cfg = load_config(None, {"run": {"platform": "handheld", "prior_attitude": "given", "prior_heading_deg": 10.0}})
+    assert cfg.run.prior_attitude == "given"
+    assert load_config(None).fusion.motion.nonholonomic_sigma > 0  # vehicle: as before
+
+
+def test_a_given_heading_sets_the_attitude_and_keeps_the_gnss_position():
+    """Compass heading 0 = grid north: the body x axis points north; the antenna stays where GNSS put it."""
+    p = _prior({"prior_attitude": "given", "prior_heading_deg": 0.0}).at(5.0)
+    assert np.allclose(p.T_world_body[:3, 0], [0.0, 1.0, 0.0], atol=1e-9)
+    antenna = p.T_world_body[:3, 3] + p.T_world_body[:3, :3] @ np.array([0.0, 0.0, 1.5])
+    truth = np.array([np.cos(YAW_TRUE), np.sin(YAW_TRUE)]) * 8.0 * 5.0
+    assert np.linalg.norm(antenna[:2] - truth) < 3.0
+    assert p.heading_known and np.sqrt(p.cov[2, 2]) == pytest.approx(np.deg2rad(5.0))
+
+
+def test_the_reference_attitude_perturbed_by_n_degrees():
+    """prior_attitude = reference_perturbed turns the reference camera by exactly prior_offset_deg; the
+    position still comes from GNSS."""
+    from fusionloc.geometry import pose_error
+
+    T_true = np.eye(4)
+    T_true[:3, :3] = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])  # camera looking east
+    T_true[:3, 3] = [40 * np.cos(YAW_TRUE), 40 * np.sin(YAW_TRUE), 0.0]
+    p = _prior({"prior_attitude": "reference_perturbed", "prior_offset_deg": 5.0}).at(5.0, T_true)
+    _, rot = pose_error(p.T_world_cam, T_true)
+    assert np.rad2deg(rot) == pytest.approx(5.0, abs=1e-6)
+    assert np.linalg.norm(p.T_world_cam[:2, 3] - T_true[:2, 3]) < 3.0
+
+
+def test_an_unknown_attitude_asks_for_a_heading_search():
+    p = _prior({"prior_attitude": "unknown"}).at(5.0)
+    assert not p.heading_known and p.matching.model_edges.region_search
+
+
+@pytest.mark.slow
+def test_the_heading_search_finds_the_camera_from_a_heading_20_degrees_off(small_drive):
+    """Unknown heading: of 8 headings 45 deg apart, none within 20 deg of the truth, the fix with the most
+    inliers is decimetres from the reference camera."""
+    from scipy.spatial.transform import Rotation
+
+    from fusionloc.config import load_config
+    from fusionloc.datasets.drive import load_drive
+    from fusionloc.frame_loop import best_of, frame_inputs, heading_starts, wide_heading_search
+    from fusionloc.frontend import localize_frame
+    from fusionloc.geometry import interpolate_poses
+    from fusionloc.pipeline import load_run_mesh
+    from fusionloc.render import VirtualCamera
+
+    d = load_drive(small_drive)
+    cfg = load_config(None, {"drive": {"path": str(small_drive)}})
+    vc = VirtualCamera(load_run_mesh(d, 3, cfg))
+    fr = d.frames[3]
+    T = interpolate_poses(d.reference.t, d.reference.poses, np.array([fr.t]))[0] @ d.T_body_cam
+    T0 = T.copy()
+    T0[:3, :3] = Rotation.from_euler("z", np.radians(20)).as_matrix() @ T[:3, :3]
+    T0[:3, 3] += [1.0, -1.0, 0.0]
+    img, mask, sky = frame_inputs(fr, d.camera)
+    matching = wide_heading_search(cfg.matching, 8)
+    recs = [localize_frame(img, mask, vc, d.camera, Ts, t=fr.t, lod=3, method="model_edges", matching_cfg=matching,
+                           T_world_cam_true=T, sky=sky)[1] for Ts in heading_starts(T0, 8)]
+    best = best_of(recs)
+    assert best.ok and best.pos_error < 0.6 and best.rot_error_deg < 1.5, [(r.ok, r.pos_error) for r in recs]
+    assert best.match_info["heading_starts"] == 8
