@@ -124,17 +124,18 @@ def best_of(records: list[FrameRecord]) -> FrameRecord:
 def localize_frames(frames: Sequence[Frame], priors: PriorSource, vc, camera: CameraModel, cfg: FusionlocConfig,
                     *, lod: int, methods: Sequence[str] | None = None,
                     T_true_cam: Sequence[np.ndarray] | None = None,
-                    cached: Callable[[Frame], FrameRecord | None] | None = None,
-                    store: Callable[[Frame, FrameRecord], FrameRecord] | None = None,
+                    cached: Callable[[Frame, Prior], FrameRecord | None] | None = None,
+                    store: Callable[[Frame, Prior, FrameRecord], FrameRecord] | None = None,
                     on_frame: Callable[[Frame, FrameRecord, Prior, np.ndarray | None], None] | None = None,
                     progress: bool = False, desc: str = "") -> dict[str, list[FrameRecord]]:
     """Every frame through the frontend with every method, in time order; method -> records.
 
     vc: a VirtualCamera, or a function that makes one (called once, only when a frame is not cached);
-    T_true_cam: (N,4,4) reference camera poses for the records' errors; cached(frame): a stored record of
-    the first method (then the frame is not computed); store(frame, record): keeps it and returns what a
-    later ``cached`` gives; on_frame(frame, record, prior, image or None): after each frame (the first
-    method's record).  The first method's fixes go to the prior source (a causal prior learns from them)."""
+    T_true_cam: (N,4,4) reference camera poses for the records' errors; cached(frame, prior): a stored record
+    of the first method made from this prior (then the frame is not computed); store(frame, prior, record):
+    keeps it and returns what a later ``cached`` gives; on_frame(frame, record, prior, image or None): after
+    each frame (the first method's record).  The first method's fixes go to the prior source (a causal prior
+    learns from them)."""
     from tqdm import tqdm
 
     from fusionloc.frontend import localize_frame
@@ -149,7 +150,7 @@ def localize_frames(frames: Sequence[Frame], priors: PriorSource, vc, camera: Ca
         prior = priors.at(frame.t, T_true, index=k)
         image = None
         recs: dict[str, FrameRecord] = {}
-        first = cached(frame) if cached is not None else None
+        first = cached(frame, prior) if cached is not None else None
         if first is not None:
             recs[methods[0]] = first
         else:
@@ -174,7 +175,7 @@ def localize_frames(frames: Sequence[Frame], priors: PriorSource, vc, camera: Ca
             for m in methods:
                 recs[m] = replace(recs[m], frame=frame.index, t=frame.t, lod=lod)
             if store is not None:
-                recs[methods[0]] = store(frame, recs[methods[0]])
+                recs[methods[0]] = store(frame, prior, recs[methods[0]])
         fix = recs[methods[0]].fix()
         if not fix.ok:
             log.debug("frame %d (LoD%d): no map fix: %s", frame.index, lod, fix.reason)

@@ -202,10 +202,10 @@ def frame_loop(drive: Drive, frames, gnss: list[GnssFix], lod: int, cfg: Fusionl
         state["vc"] = VirtualCamera(load_run_mesh(drive, lod, cfg))
         return state["vc"]
 
-    def cached(frame):
+    def cached(frame, prior):
         return read_cached_record(cache / f"{frame.index:06d}.json")
 
-    def store(frame, record):
+    def store(frame, prior, record):
         path = cache / f"{frame.index:06d}.json"
         _atomic_write(path, json.dumps({"record": record.to_json()}))
         return read_cached_record(path)  # identical to a resumed run's
