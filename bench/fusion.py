@@ -52,7 +52,8 @@ def replay(run_dir: Path, cfg: FusionConfig) -> dict:
     from fusionloc.config import FusionlocConfig, load_config
     from fusionloc.datasets.tum import read_tum
     from fusionloc.evaluation import evaluate
-    from fusionloc.pipeline import prepare_drive, read_cached_record
+    from fusionloc.pipeline import prepare_drive
+    from fusionloc.runs import read_record_entry
     from fusionloc.types import GnssFix, Trajectory
 
     try:
@@ -68,10 +69,10 @@ def replay(run_dir: Path, cfg: FusionConfig) -> dict:
     out = {}
     for lod_dir in sorted(run_dir.glob("lod*")):
         files = sorted((lod_dir / "cache").glob("*.json"))
-        records = [read_cached_record(f) for f in files]
-        if any(r is None for r in records):
-            raise SystemExit(f"{lod_dir}: cache entries without a FrameRecord (a run of an older version): rerun it")
-        fixes = [r.fix() for r in records if r is not None]
+        try:
+            fixes = [read_record_entry(json.loads(f.read_text())).fix() for f in files]
+        except (KeyError, TypeError, ValueError):
+            raise SystemExit(f"{lod_dir}: cache entries of an older version (no FrameRecord): rerun it") from None
         ok = [f for f in fixes if f.ok]
         row = {}
         for name in ("gnss", "ekf", "isam2", "batch"):

@@ -18,16 +18,22 @@ def _rerun_opts():
 
 
 def _finish(res, title: str) -> None:
-    from fusionloc.pipeline import metrics_table
+    from fusionloc.runs import RunFolder
+    from fusionloc.viz.summary import metrics_table, summary_table
 
     typer.echo("")
     typer.echo(title)
-    typer.echo(metrics_table(res.metrics) if res.metrics else "(no reference trajectory: no metrics)")
+    if res.metrics:
+        typer.echo(metrics_table(res.metrics))
+    else:
+        typer.echo("(no reference trajectory: what the run can say without one)")
+        typer.echo(summary_table(res.summary))
     typer.echo("")
     typer.echo(f"results:   {res.run_dir}")
-    for name in ("metrics.json", "report.html", "run.rrd"):
-        if (res.run_dir / name).exists():
-            typer.echo(f"  {name:<12} {res.run_dir / name}")
+    run = RunFolder(res.run_dir)
+    for path in (run.metrics_path, run.summary_path, run.report_path, run.rrd_path):
+        if path.exists():
+            typer.echo(f"  {path.name:<12} {path}")
     typer.echo(f"took {res.seconds:.0f} s")
 
 
@@ -44,7 +50,7 @@ def register(app: typer.Typer) -> None:
     ):
         """Simulate a street canyon, localise against LoD2 and LoD3, fuse with every estimator, print the table.
 
-        Example: fusionloc demo            (about 2-4 minutes on 2 cores; results in logs/latest/)
+        Example: fusionloc demo            (results in logs/latest/)
         """
         from fusionloc.config import CONFIG_DIR, load_config
         from fusionloc.pipeline import run_pipeline
@@ -71,7 +77,7 @@ def register(app: typer.Typer) -> None:
         method: str = typer.Option(None, help="Matcher name (see `fusionloc compare-lod --help`)."),
         out: Path = typer.Option(None, "--out", help="Where run folders go (default logs/)."),
         run_dir: Path = typer.Option(None, "--run-dir", help="Write into exactly this folder (resumes it)."),
-        fresh: bool = typer.Option(False, "--fresh", help="Do not resume an unfinished identical run."),
+        fresh: bool = typer.Option(False, "--fresh", help="A new run folder, not the unfinished identical run."),
         max_frames: int = typer.Option(None, help="Use only the first N frames."),
         platform: str = typer.Option(None, help="vehicle (a car: motion model, heading from the GNSS track) or "
                                      "handheld (photos seconds to minutes apart: no car constraints, attitude "

@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, fields
 from enum import Enum, IntEnum
+from typing import Any
 
 import numpy as np
 
@@ -336,7 +337,7 @@ def _plain(x: object) -> object:
     return x
 
 
-def to_jsonable(x: object) -> object:
+def to_jsonable(x: Any) -> Any:
     """Any nest of dicts, lists, numpy arrays and scalars as strict-JSON values (NaN/inf -> null): the one
     cleaner every JSON writer of the package uses."""
     return _plain(x)
