@@ -152,7 +152,7 @@ def test_damaged_cache_entries_are_recomputed_with_a_counted_warning(full_run, t
         res = run_pipeline(cfg, run_dir=copy.root, progress=False)
     assert "2 cache entries unreadable, recomputed" in caplog.text
     assert res.metrics == runs.RunFolder(full_run.run_dir).read_metrics()
-    assert copy.done and all(json.loads(e.read_text())["fix"] for e in entries)
+    assert copy.done and all(json.loads(e.read_text())["record"] for e in entries)
 
 
 @pytest.mark.slow
