@@ -35,6 +35,9 @@ def _main(debug: bool = typer.Option(False, "--debug", help="Show full traceback
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
     for noisy in ("matplotlib", "PIL", "numexpr"):
         logging.getLogger(noisy).setLevel(logging.WARNING)
+    from fusionloc.counted import capture_library_warnings
+
+    capture_library_warnings()  # numpy / OpenCV / PIL warnings counted, not printed per frame
 
 
 def _register_all() -> None:
@@ -42,7 +45,7 @@ def _register_all() -> None:
 
     for mod in ("fusionloc.citymodel.commands", "fusionloc.render.commands", "fusionloc.datasets.commands",
                 "fusionloc.matching.commands", "fusionloc.viz.commands", "fusionloc.pipeline_commands",
-                "fusionloc.datasets.importers.commands"):
+                "fusionloc.datasets.importers.commands", "fusionloc.segmentation.commands"):
         try:
             m = importlib.import_module(mod)
         except ModuleNotFoundError as e:
@@ -56,8 +59,10 @@ _register_all()
 
 
 def main() -> None:
+    from fusionloc.counted import print_summary_at_exit
     from fusionloc.errors import FusionlocError
 
+    print_summary_at_exit()
     try:
         app(standalone_mode=False)
     except FusionlocError as e:

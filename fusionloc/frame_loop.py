@@ -7,6 +7,7 @@ benchmarks (given priors) all go through ``localize_frames``; what differs is th
 from __future__ import annotations
 
 import logging
+from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
@@ -139,7 +140,9 @@ def localize_frames(frames: Sequence[Frame], priors: PriorSource, vc, camera: Ca
     from tqdm import tqdm
 
     from fusionloc.frontend import localize_frame
+    from fusionloc.segmentation.frames import frame_masks, warn_unsegmented
 
+    mask_counts: Counter = Counter()
     methods = list(methods or [cfg.run.method])
     out: dict[str, list[FrameRecord]] = {m: [] for m in methods}
     make_vc = vc if callable(vc) and not hasattr(vc, "render") else None
@@ -158,6 +161,7 @@ def localize_frames(frames: Sequence[Frame], priors: PriorSource, vc, camera: Ca
                 vc, make_vc = make_vc(), None
             try:
                 image, mask, sky = frame_inputs(frame, camera)
+                mask, sky = frame_masks(image, mask, sky, prior.matching, mask_counts)
             except FusionlocError as e:  # an unreadable frame is skipped with its reason
                 for m in methods:
                     recs[m] = FrameRecord(t=frame.t, lod=lod, method=m, reason=str(e), reason_code=Reason.BAD_IMAGE)
@@ -187,4 +191,5 @@ def localize_frames(frames: Sequence[Frame], priors: PriorSource, vc, camera: Ca
         n_ok += fix.ok
         bar.set_postfix(ok=n_ok)
     bar.close()
+    warn_unsegmented(mask_counts, f"LoD{lod}")
     return out
