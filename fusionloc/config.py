@@ -67,9 +67,10 @@ class RunConfig(_Strict):
     platform: Literal["vehicle", "handheld"] = Field(
         "vehicle", description="vehicle: a car's motion model, the heading from the GNSS track; handheld: photos "
         "seconds to minutes apart, no car constraints, the attitude unknown unless given (fusionloc.prior.PLATFORMS)")
-    prior: Literal["causal", "gnss", "reference_perturbed"] = Field(
+    prior: Literal["causal", "gnss", "reference_perturbed", "offline"] = Field(
         "causal", description="the prior's position: GNSS and the map fixes so far (causal), GNSS alone (gnss), "
-        "or the reference moved by prior_offset_m (reference_perturbed, for evaluation)")
+        "the reference moved by prior_offset_m (reference_perturbed, for evaluation), or the GNSS-only smoother "
+        "over the whole drive (offline: frames independent, so `run --workers` localises them in parallel chunks)")
     prior_attitude: Literal["auto", "track", "given", "reference_perturbed", "unknown"] = Field(
         "auto", description="the prior's attitude: the causal filter's (track: GNSS track and map fixes), "
         "prior_heading_deg / prior_pitch_deg / prior_roll_deg (given), the reference turned by prior_offset_deg "

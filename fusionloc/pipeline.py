@@ -124,7 +124,7 @@ def frame_loop(drive: Drive, frames, gnss: list[GnssFix], lod: int, cfg: Fusionl
     continues exactly as a resumed one)."""
     from fusionloc.frame_loop import localize_frames
     from fusionloc.frontend import with_reference_errors
-    from fusionloc.prior import CausalPrior
+    from fusionloc.prior import make_prior
     from fusionloc.render import VirtualCamera
 
     times = np.array([f.t for f in frames])
@@ -153,7 +153,7 @@ def frame_loop(drive: Drive, frames, gnss: list[GnssFix], lod: int, cfg: Fusionl
         # a resumed run's recording shows the cached frames' renders too
         _log_frame(logger, drive, frame, lod, record.fix(), prior.T_world_cam, image, make_vc(), cfg)
 
-    priors = CausalPrior(gnss, drive.T_body_cam, drive.lever_arm, cfg, lod)
+    priors = make_prior(gnss, drive.T_body_cam, drive.lever_arm, cfg, lod, times)
     records = localize_frames(frames, priors, make_vc, drive.camera, cfg, lod=lod, T_true_cam=T_true_cam,
                               cached=cached, store=store, on_frame=on_frame, progress=progress)[cfg.run.method]
     if T_true_cam is not None:

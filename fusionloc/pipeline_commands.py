@@ -71,7 +71,7 @@ def register(app: typer.Typer) -> None:
 
     @app.command()
     def run(
-        target: Path = typer.Argument(..., help="A config file (.toml) or a drive folder."),
+        targets: list[Path] = typer.Argument(..., help="Config files (.toml) or drive folders (or a quoted glob)."),
         estimators: str = typer.Option(None, help="Comma list of gnss,ekf,isam2,batch."),
         lod: list[int] = typer.Option(None, "--lod", help="LoD to use (2 or 3); repeat for both."),
         method: str = typer.Option(None, help="Matcher name (see `fusionloc compare-lod --help`)."),
@@ -83,13 +83,16 @@ def register(app: typer.Typer) -> None:
                                      "handheld (photos seconds to minutes apart: no car constraints, attitude "
                                      "unknown unless given)."),
         prior: str = typer.Option(None, help="The prior's position: causal (GNSS and the map fixes so far), gnss, "
-                                  "or reference_perturbed (the reference moved by run.prior_offset_m)."),
+                                  "reference_perturbed (the reference moved by run.prior_offset_m), or offline "
+                                  "(the GNSS smoother)."),
         prior_attitude: str = typer.Option(None, help="The prior's attitude: track (the GNSS track), given (with "
                                            "--prior-heading), reference_perturbed (the reference turned by "
                                            "--prior-offset-deg), unknown (the frontend searches the heading)."),
         prior_heading: float = typer.Option(None, help="Given attitude: compass heading, degrees from grid north."),
         prior_offset_deg: float = typer.Option(None, min=0, help="Turn of a reference_perturbed attitude (deg)."),
         no_progress: bool = typer.Option(False, "--no-progress"),
+        workers: int = typer.Option(None, help="Run on N local Dask processes (drives, offline frame chunks)."),
+        scheduler: str = typer.Option(None, help="Run on the Dask cluster at this address (tcp://HOST:8786)."),
         rerun_save: Path | None = rs, rerun_spawn: bool = rspawn, rerun_connect: str | None = rconn,
     ):
         """Run the pipeline on a drive folder or a config file and write a run folder.
@@ -99,34 +102,42 @@ def register(app: typer.Typer) -> None:
           fusionloc run DRIVE --lod 3 --method model_edges --estimators ekf,batch --out logs
           fusionloc run PHOTOS_DRIVE --platform handheld --prior-attitude reference_perturbed --prior-offset-deg 5
           fusionloc run configs/route3.toml
+          fusionloc run drives/a drives/b --workers 2     (one run folder each, in parallel)
         """
         from fusionloc.config import load_config, target_config
+        from fusionloc.distributed import expand_targets
         from fusionloc.errors import FusionlocError
         from fusionloc.pipeline import run_pipeline
 
-        cfg_path, over = target_config(target)
-        r = over.setdefault("run", {})
-        if estimators:
-            r["estimators"] = [e.strip() for e in estimators.split(",") if e.strip()]
-        if lod:
-            r["lods"] = list(lod)
-        if method:
-            r["method"] = method
-        if out is not None:
-            r["out"] = str(out)
-        if max_frames:
-            over.setdefault("drive", {})["max_frames"] = max_frames
-        for key, value in (("platform", platform), ("prior", prior), ("prior_attitude", prior_attitude),
-                           ("prior_heading_deg", prior_heading), ("prior_offset_deg", prior_offset_deg)):
-            if value is not None:
-                r[key] = value
-        if prior_heading is not None and prior_attitude is None:
-            r["prior_attitude"] = "given"
-        cfg = load_config(cfg_path, over)
-        from fusionloc.matching import MATCHERS
+        cfgs = []
+        for target in expand_targets(targets):
+            cfg_path, over = target_config(target)
+            r = over.setdefault("run", {})
+            if estimators:
+                r["estimators"] = [e.strip() for e in estimators.split(",") if e.strip()]
+            if lod:
+                r["lods"] = list(lod)
+            if method:
+                r["method"] = method
+            if out is not None:
+                r["out"] = str(out)
+            if max_frames:
+                over.setdefault("drive", {})["max_frames"] = max_frames
+            for key, value in (("platform", platform), ("prior", prior), ("prior_attitude", prior_attitude),
+                               ("prior_heading_deg", prior_heading), ("prior_offset_deg", prior_offset_deg)):
+                if value is not None:
+                    r[key] = value
+            if prior_heading is not None and prior_attitude is None:
+                r["prior_attitude"] = "given"
+            cfgs.append(cfg := load_config(cfg_path, over))
+            from fusionloc.matching import MATCHERS
 
-        if cfg.run.method not in MATCHERS:
-            raise FusionlocError(f"run.method: unknown matcher '{cfg.run.method}' (allowed: {', '.join(MATCHERS)})")
+            if cfg.run.method not in MATCHERS:
+                raise FusionlocError(f"run.method: unknown matcher '{cfg.run.method}' (allowed: {', '.join(MATCHERS)})")
+        if workers or scheduler or len(cfgs) > 1:
+            from fusionloc.distributed import run_drives_cli
+
+            return run_drives_cli(cfgs, workers=workers, scheduler=scheduler, resume=not fresh, run_dir=run_dir)
         res = run_pipeline(cfg, run_dir=run_dir, resume=not fresh, progress=not no_progress,
                            rerun_save=rerun_save, rerun_spawn=rerun_spawn, rerun_connect=rerun_connect)
         _finish(res, f"fusionloc run: {res.drive.name}, matcher {cfg.run.method}")
