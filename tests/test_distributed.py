@@ -89,11 +89,11 @@ def test_offline_chunks_on_two_workers_equal_the_serial_offline_run(tiny_drives,
     _assert_same_metrics(_metrics(par.run_dir), _metrics(serial.run_dir))
     for a, b in zip(sorted((serial.run_dir / "lod2" / "cache").glob("*.json")),
                     sorted((par.run_dir / "lod2" / "cache").glob("*.json"))):
-        fa, fb = json.loads(a.read_text())["fix"], json.loads(b.read_text())["fix"]
+        fa, fb = json.loads(a.read_text())["record"], json.loads(b.read_text())["record"]
         assert fa["ok"] == fb["ok"]
         if fa["ok"]:
             assert np.allclose(fa["T_world_cam"], fb["T_world_cam"], atol=1e-3)
-    assert any(json.loads(p.read_text())["fix"]["ok"] for p in (par.run_dir / "lod2" / "cache").glob("*.json"))
+    assert any(json.loads(p.read_text())["record"]["ok"] for p in (par.run_dir / "lod2" / "cache").glob("*.json"))
     assert len((par.run_dir / "lod2" / "frames.jsonl").read_text().splitlines()) == 4
 
 
