@@ -94,7 +94,7 @@ def replay(run_dir: Path, cfg: FusionConfig) -> dict:
     from fusionloc.datasets.tum import read_tum
     from fusionloc.evaluation import evaluate
     from fusionloc.pipeline import prepare_drive
-    from fusionloc.runs import fix_from_json
+    from fusionloc.runs import read_record_entry
     from fusionloc.types import GnssFix, Trajectory
 
     try:
@@ -110,7 +110,10 @@ def replay(run_dir: Path, cfg: FusionConfig) -> dict:
     out = {}
     for lod_dir in sorted(run_dir.glob("lod*")):
         files = sorted((lod_dir / "cache").glob("*.json"))
-        fixes = [fix_from_json(json.loads(f.read_text())["fix"]) for f in files]
+        try:
+            fixes = [read_record_entry(json.loads(f.read_text())).fix() for f in files]
+        except (KeyError, TypeError, ValueError):
+            raise SystemExit(f"{lod_dir}: cache entries of an older version (no FrameRecord): rerun it") from None
         ok = [f for f in fixes if f.ok]
         row = {}
         for name in ("gnss", "ekf", "isam2", "batch"):

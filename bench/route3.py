@@ -121,46 +121,25 @@ def gnss_priors(drive, times: np.ndarray, gnss: list, fusion_cfg, T_body_cam=Non
     return traj.poses @ T_bc, traj.poses, traj.cov
 
 
-def _scaled_inputs(frame, cam):
-    import cv2
-
-    from fusionloc.datasets.drive import read_image
-    from fusionloc.pipeline import _read_mask, _read_sky
-
-    img = read_image(frame.image)
-    mask, sky = _read_mask(frame.mask), _read_sky(frame.mask)
-    if (img.shape[1], img.shape[0]) != (cam.width, cam.height):
-        img = cv2.resize(img, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
-        size = (cam.width, cam.height)
-        mask, sky = (None if m is None else cv2.resize(m.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
-                     for m in (mask, sky))
-    return img, mask, sky
-
-
 # ----------------------------------------------------------------------------------------------- runs
 def run_frames(drive, vc, frames, priors, T_true, method: str, scale: float, cfg, T_body_cam=None,
                prior_body=None, prior_cov=None) -> list[dict]:
     """Frontend records of one method over the frames (errors against the reference camera pose).  With the
     priors' body poses and covariances, model_edges searches as far as the prior is uncertain (as in a run)."""
-    from fusionloc.frontend import localize_frame
+    from fusionloc.frame_loop import GivenPriors, localize_frames
     from fusionloc.prior import search_for_prior
 
     T_bc = drive.T_body_cam if T_body_cam is None else T_body_cam
     cam = drive.camera.scaled(scale) if scale != 1.0 else drive.camera
+    cfg = cfg.model_copy(update={"run": cfg.run.model_copy(update={"method": method})})
+    matching = [search_for_prior(cfg, prior_body[k], prior_cov[k]) if prior_cov is not None else cfg.matching
+                for k in range(len(frames))]
+    records = localize_frames(frames, GivenPriors(priors, matching), vc, cam, cfg, lod=2, T_true_cam=T_true)[method]
     recs = []
-    for k, (frame, Tp, Tt) in enumerate(zip(frames, priors, T_true)):
-        img, mask, sky = _scaled_inputs(frame, cam)
-        matching = cfg.matching
-        if method == "model_edges" and prior_cov is not None:
-            matching = search_for_prior(cfg.model_copy(update={"run": cfg.run.model_copy(update={"method": method})}),
-                                         prior_body[k], prior_cov[k])
-        fix, rec = localize_frame(img, mask, vc, cam, Tp, t=frame.t, lod=2, method=method,
-                                  matching_cfg=matching, resection_cfg=cfg.resection, T_world_cam_true=Tt,
-                                  sky=sky)
-        rec = dict(rec, frame=frame.index, t=frame.t)
+    for rec_, Tt in zip(records, T_true):
+        fix = rec_.fix()
+        rec = rec_.to_json()
         if fix.ok:
-            rec["T_world_cam"] = fix.T_world_cam.tolist()
-            rec["cov"] = np.asarray(fix.cov).tolist()
             # the fix's offset from the reference camera in the reference *body* frame (x fwd, y left, z up)
             T_body_ref = Tt @ np.linalg.inv(T_bc)
             rec["offset_body"] = (T_body_ref[:3, :3].T @ (fix.T_world_cam[:3, 3] - Tt[:3, 3])).tolist()
@@ -355,12 +334,12 @@ def _image_edge_dts(frame, cam, trunc: float):
     import cv2
 
     from fusionloc.datasets.drive import read_image
-    from fusionloc.pipeline import _read_mask
+    from fusionloc.frame_loop import read_mask
 
     g = read_image(frame.image)
     g = cv2.cvtColor(g, cv2.COLOR_RGB2GRAY) if g.ndim == 3 else g
     g = cv2.resize(g, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
-    m = _read_mask(frame.mask)
+    m = read_mask(frame.mask)
     m = (np.ones(g.shape, bool) if m is None else
          cv2.resize(m.astype(np.uint8), (cam.width, cam.height), interpolation=cv2.INTER_NEAREST) > 0)
     m = cv2.dilate(m.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
@@ -435,15 +414,15 @@ def outline_offset_scan(drive, vc, T_body_cam, shifts: np.ndarray, scale: float 
     edges, moved along the reference body's x.  Per frame: argmin, curvature (px/m^2, parabola over +-0.75 m)
     and contrast (median cost minus the minimum, px)."""
     from fusionloc.datasets.drive import read_image
+    from fusionloc.frame_loop import read_mask
     from fusionloc.matching.along_track import along_track_costs, image_vertical_edges, parabolic_minimum
-    from fusionloc.pipeline import _read_mask
 
     cam = drive.camera.scaled(scale)
     frames = range(len(drive.frames)) if frames is None else frames
     per, curv, contrast, prof = [], [], [], []
     for k in frames:
         fr = drive.frames[k]
-        edges = image_vertical_edges(read_image(fr.image), cam, _read_mask(fr.mask), pad=max_du + 2)
+        edges = image_vertical_edges(read_image(fr.image), cam, read_mask(fr.mask), pad=max_du + 2)
         Tb = drive.reference.poses[k]
         c, _, _ = along_track_costs(vc, cam, Tb @ T_body_cam, edges, Tb[:3, 0], shifts, max_du_px=max_du,
                                     kinds=tuple(kinds))
@@ -473,8 +452,8 @@ def sky_offset_scan(drive, vc, T_body_cam, shifts: np.ndarray, scale: float = 0.
     against the sky) of image and model, symmetric mean truncated distance (8 px), minimised over du."""
     import cv2
 
+    from fusionloc.frame_loop import read_sky
     from fusionloc.matching.model_edges import edge_normal_angle
-    from fusionloc.pipeline import _read_sky
 
     cam = drive.camera.scaled(scale)
     H, W = cam.height, cam.width
@@ -497,7 +476,7 @@ def sky_offset_scan(drive, vc, T_body_cam, shifts: np.ndarray, scale: float = 0.
 
     per, prof = [], []
     for k in frames:
-        sky = cv2.resize(_read_sky(drive.frames[k].mask).astype(np.uint8), (W, H),
+        sky = cv2.resize(read_sky(drive.frames[k].mask).astype(np.uint8), (W, H),
                          interpolation=cv2.INTER_NEAREST) > 0
         s_img, v_img = skyline(~sky), np.nonzero(vertical_outline(sky))
         dt_img = dt_of(vertical_outline(sky))
@@ -543,10 +522,10 @@ def apply_along_track(drive, vc, frames, records: list[dict], T_true, T_bc, scal
     'cov' (the control): every fix stays where it is, only its along-track variance is set to sigma_m^2.
     Returns new records (errors against the reference camera); frames whose search is not ok keep the fix."""
     from fusionloc.datasets.drive import read_image
+    from fusionloc.frame_loop import frame_inputs, read_mask
     from fusionloc.frontend import localize_frame
     from fusionloc.geometry import pose_error
     from fusionloc.matching.along_track import along_track_search, image_vertical_edges, set_along_track_variance
-    from fusionloc.pipeline import _read_mask
 
     cam = drive.camera.scaled(scale)
     me = cfg.matching.model_edges.model_copy(update={"search_m": 0.0, "region_search": False})
@@ -564,7 +543,7 @@ def apply_along_track(drive, vc, frames, records: list[dict], T_true, T_bc, scal
         d /= np.linalg.norm(d)
         at = None
         if mode != "cov":  # the control needs no search
-            edges = image_vertical_edges(read_image(frame.image), cam, _read_mask(frame.mask))
+            edges = image_vertical_edges(read_image(frame.image), cam, read_mask(frame.mask))
             at = along_track_search(vc, cam, Tf, edges, direction=d, range_m=range_m)
             r["along_track"] = {"shift_m": at.shift_m, "ok": at.ok, "reason": at.reason, "curvature": at.curvature,
                                 "contrast_px": at.contrast, "du_px": at.du_px, "cost": at.cost.tolist()}
@@ -573,8 +552,8 @@ def apply_along_track(drive, vc, frames, records: list[dict], T_true, T_bc, scal
         if at is None or at.ok:
             T_new, cov = (Tf if at is None else at.T_world_cam), np.array(r["cov"], float)
             if mode == "rerun":
-                img, mask, sky = _scaled_inputs(frame, cam)
-                fix, rec2 = localize_frame(img, mask, vc, cam, T_new, t=frame.t, lod=2, method="model_edges",
+                img, mask, sky = frame_inputs(frame, cam)
+                fix, _ = localize_frame(img, mask, vc, cam, T_new, t=frame.t, lod=2, method="model_edges",
                                            matching_cfg=tight, resection_cfg=cfg.resection,
                                            T_world_cam_true=T_true[k], sky=sky)
                 if fix.ok:
@@ -811,10 +790,10 @@ def main(argv=None) -> dict:
                       f"({sc['cpu_s']:.0f} CPU s)", file=sys.stderr)
         if not methods:
             if a.json:
-                from fusionloc.runs import jsonable as _jsonable
+                from fusionloc.types import to_jsonable
 
                 a.json.parent.mkdir(parents=True, exist_ok=True)
-                a.json.write_text(json.dumps(_jsonable(res), indent=1))
+                a.json.write_text(json.dumps(to_jsonable(res), indent=1))
             return res
     old = json.loads(a.reuse.read_text())["records"] if a.reuse else {}
     prior_modes = [p for p in a.priors.split(",") if p]
@@ -907,10 +886,10 @@ def main(argv=None) -> dict:
         print("\nOBJ quantisation:", json.dumps(res["obj_quantisation"]))
         print("OBJ vs CityGML:", json.dumps(res["model_agreement"]))
     if a.json:
-        from fusionloc.runs import jsonable as _jsonable
+        from fusionloc.types import to_jsonable
 
         a.json.parent.mkdir(parents=True, exist_ok=True)
-        a.json.write_text(json.dumps(_jsonable(res), indent=1))
+        a.json.write_text(json.dumps(to_jsonable(res), indent=1))
     return res
 
 

@@ -11,7 +11,6 @@ import json
 import logging
 import os
 import time
-from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -19,20 +18,10 @@ import numpy as np
 
 from fusionloc.config import FusionlocConfig, dump_config
 from fusionloc.datasets.drive import Drive, Frame, load_drive, read_image
-from fusionloc.errors import FusionlocError, InputError
+from fusionloc.errors import InputError
 from fusionloc.geometry import interpolate_poses
-from fusionloc.runs import (
-    FrameCache,
-    RunFolder,
-    fix_entry,
-    fix_from_json,
-    fix_to_json,
-    jsonable,
-    open_run,
-    os_errors,
-    read_fix_entry,
-)
-from fusionloc.types import GnssFix, MapFix, Trajectory
+from fusionloc.runs import FrameCache, RunFolder, open_run, os_errors, read_record_entry, record_entry
+from fusionloc.types import FrameRecord, GnssFix, MapFix, Trajectory, to_jsonable
 
 log = logging.getLogger("fusionloc.pipeline")
 
@@ -117,7 +106,7 @@ def load_run_mesh(drive: Drive, lod: int, cfg: FusionlocConfig):
 class LodResult:
     lod: int
     fixes: list[MapFix]
-    records: list[dict]
+    records: list[FrameRecord]
     trajectories: dict[str, Trajectory] = field(default_factory=dict)
     metrics: dict[str, dict] = field(default_factory=dict)
 
@@ -128,85 +117,48 @@ def _reference_at(drive: Drive, times: np.ndarray) -> np.ndarray | None:
     return interpolate_poses(drive.reference.t, drive.reference.poses, times)
 
 
-def _read_mask(path: Path | None):
-    if path is None or not path.is_file():
-        return None
-    from fusionloc.matching.masks import read_building_mask
-
-    return read_building_mask(path)
-
-
-def _read_sky(path: Path | None):
-    """The sky of a Cityscapes-palette mask file (None for binary masks or none)."""
-    if path is None or not path.is_file():
-        return None
-    from fusionloc.matching.masks import read_sky_mask
-
-    return read_sky_mask(path)
-
-
 def frame_loop(drive: Drive, frames, gnss: list[GnssFix], lod: int, cfg: FusionlocConfig,
                cache: FrameCache | None = None, logger=None, progress: bool = True) -> LodResult:
-    """Causal loop over the frames: prior -> frontend -> map fix; each fix taken from ``cache`` when it holds
-    one made from the same inputs and prior, else computed (and stored there)."""
-    from tqdm import tqdm
-
-    from fusionloc.frontend import localize_frame
+    """Causal loop over the frames: prior -> frontend -> map fix; each record taken from ``cache`` when it holds
+    one made from the same inputs and prior, else computed (and stored there, and read back: a fresh run
+    continues exactly as a resumed one)."""
+    from fusionloc.frame_loop import localize_frames
+    from fusionloc.frontend import with_reference_errors
     from fusionloc.prior import make_prior
     from fusionloc.render import VirtualCamera
-    from fusionloc.segmentation.frames import frame_masks, warn_unsegmented
 
-    mask_counts: Counter = Counter()
     times = np.array([f.t for f in frames])
     T_ref_body = _reference_at(drive, times)
+    T_true_cam = None if T_ref_body is None else T_ref_body @ drive.T_body_cam
+    state: dict = {"vc": None}
+
+    def make_vc():
+        if state["vc"] is None:
+            state["vc"] = VirtualCamera(load_run_mesh(drive, lod, cfg))
+        return state["vc"]
+
+    def cached(frame, prior) -> FrameRecord | None:
+        if cache is None:
+            return None
+        return cache.get(frame.index, cache.key(frame, prior.T_world_cam), read_record_entry)
+
+    def store(frame, prior, record: FrameRecord) -> FrameRecord:
+        if cache is None:
+            return FrameRecord.from_json(json.loads(json.dumps(record.to_json())))
+        return cache.put(frame.index, cache.key(frame, prior.T_world_cam), record_entry(record), read_record_entry)
+
+    def on_frame(frame, record, prior, image):
+        if logger is None:
+            return
+        # a resumed run's recording shows the cached frames' renders too
+        _log_frame(logger, drive, frame, lod, record.fix(), prior.T_world_cam, image, make_vc(), cfg)
+
     priors = make_prior(gnss, drive.T_body_cam, drive.lever_arm, cfg, lod, times)
-    vc = None
-    mesh = None
-    fixes, records = [], []
-    bar = tqdm(frames, desc=f"LoD{lod} frames", unit="frame", disable=not progress, leave=False)
-    for k, frame in enumerate(bar):
-        T_true_cam = None if T_ref_body is None else T_ref_body[k] @ drive.T_body_cam
-        prior = priors.at(frame.t, T_true_cam)
-        T_prior_cam, matching_cfg = prior.T_world_cam, prior.matching
-        key = cache.key(frame, T_prior_cam) if cache is not None else ""
-        hit = cache.get(frame.index, key, read_fix_entry) if cache is not None else None
-        image = None
-        if hit is not None:
-            fix, record = hit
-        else:
-            if vc is None:
-                mesh = load_run_mesh(drive, lod, cfg)
-                vc = VirtualCamera(mesh)
-            try:
-                image = read_image(frame.image)
-                mask = _read_mask(frame.mask)
-                sky = _read_sky(frame.mask)
-                mask, sky = frame_masks(image, mask, sky, matching_cfg, mask_counts)
-                fix, record = localize_frame(image, mask, vc, drive.camera, T_prior_cam, t=frame.t, lod=lod,
-                                             method=cfg.run.method, matching_cfg=matching_cfg,
-                                             resection_cfg=cfg.resection, T_world_cam_true=T_true_cam, sky=sky)
-            except FusionlocError as e:  # an unreadable frame is skipped with its reason
-                fix, record = MapFix.failed(frame.t, str(e), cfg.run.method, lod), {"ok": False, "reason": str(e)}
-            record = jsonable(dict(record, frame=frame.index, t=frame.t, lod=lod, T_prior_cam=T_prior_cam,
-                                   prior_pos_error=None if T_true_cam is None else
-                                   float(np.linalg.norm(T_prior_cam[:3, 3] - T_true_cam[:3, 3]))))
-            if cache is not None:  # the fix as read back: a fresh run continues exactly as a resumed one
-                fix, record = cache.put(frame.index, key, fix_entry(fix, record), read_fix_entry)
-            else:
-                fix = fix_from_json(json.loads(json.dumps(fix_to_json(fix))))
-        if logger is not None and vc is None:  # a resumed run's recording shows the cached frames' renders too
-            vc = VirtualCamera(load_run_mesh(drive, lod, cfg))
-        if not fix.ok:
-            log.debug("frame %d (LoD%d): no map fix: %s", frame.index, lod, fix.reason)
-        priors.add_map_fix(fix)
-        fixes.append(fix)
-        records.append(record)
-        if logger is not None:
-            _log_frame(logger, drive, frame, lod, fix, T_prior_cam, image, vc, cfg)
-        bar.set_postfix(ok=sum(f.ok for f in fixes))
-    bar.close()
-    warn_unsegmented(mask_counts, f"LoD{lod}")
-    return LodResult(lod=lod, fixes=fixes, records=records)
+    records = localize_frames(frames, priors, make_vc, drive.camera, cfg, lod=lod, T_true_cam=T_true_cam,
+                              cached=cached, store=store, on_frame=on_frame, progress=progress)[cfg.run.method]
+    if T_true_cam is not None:
+        records = with_reference_errors(records, Trajectory(times, T_true_cam))
+    return LodResult(lod=lod, fixes=[r.fix() for r in records], records=records)
 
 
 def _log_frame(logger, drive, frame, lod, fix, T_prior_cam, image, vc, cfg) -> None:
@@ -325,7 +277,7 @@ def fuse(run: RunFolder, inputs: RunInputs, res: LodResult, cfg: FusionlocConfig
         run.write_trajectory(res.lod, name, traj)
         res.trajectories[name] = traj
         if ref is not None:
-            res.metrics[name] = jsonable(evaluate(traj, ref, availability=availability if name != "gnss" else 0.0))
+            res.metrics[name] = to_jsonable(evaluate(traj, ref, availability=availability if name != "gnss" else 0.0))
         if logger is not None:
             _log_estimate(logger, f"lod{res.lod}/{name}", traj, ref)
     run.write_metrics(res.metrics, res.lod)

@@ -79,6 +79,17 @@ def register(app: typer.Typer) -> None:
         run_dir: Path = typer.Option(None, "--run-dir", help="Write into exactly this folder (resumes it)."),
         fresh: bool = typer.Option(False, "--fresh", help="A new run folder, not the unfinished identical run."),
         max_frames: int = typer.Option(None, help="Use only the first N frames."),
+        platform: str = typer.Option(None, help="vehicle (a car: motion model, heading from the GNSS track) or "
+                                     "handheld (photos seconds to minutes apart: no car constraints, attitude "
+                                     "unknown unless given)."),
+        prior: str = typer.Option(None, help="The prior's position: causal (GNSS and the map fixes so far), gnss, "
+                                  "reference_perturbed (the reference moved by run.prior_offset_m), or offline "
+                                  "(the GNSS smoother)."),
+        prior_attitude: str = typer.Option(None, help="The prior's attitude: track (the GNSS track), given (with "
+                                           "--prior-heading), reference_perturbed (the reference turned by "
+                                           "--prior-offset-deg), unknown (the frontend searches the heading)."),
+        prior_heading: float = typer.Option(None, help="Given attitude: compass heading, degrees from grid north."),
+        prior_offset_deg: float = typer.Option(None, min=0, help="Turn of a reference_perturbed attitude (deg)."),
         no_progress: bool = typer.Option(False, "--no-progress"),
         workers: int = typer.Option(None, help="Run on N local Dask processes (drives, offline frame chunks)."),
         scheduler: str = typer.Option(None, help="Run on the Dask cluster at this address (tcp://HOST:8786)."),
@@ -89,6 +100,7 @@ def register(app: typer.Typer) -> None:
         Examples:
           fusionloc run configs/demo.toml
           fusionloc run DRIVE --lod 3 --method model_edges --estimators ekf,batch --out logs
+          fusionloc run PHOTOS_DRIVE --platform handheld --prior-attitude reference_perturbed --prior-offset-deg 5
           fusionloc run configs/route3.toml
           fusionloc run drives/a drives/b --workers 2     (one run folder each, in parallel)
         """
@@ -111,6 +123,12 @@ def register(app: typer.Typer) -> None:
                 r["out"] = str(out)
             if max_frames:
                 over.setdefault("drive", {})["max_frames"] = max_frames
+            for key, value in (("platform", platform), ("prior", prior), ("prior_attitude", prior_attitude),
+                               ("prior_heading_deg", prior_heading), ("prior_offset_deg", prior_offset_deg)):
+                if value is not None:
+                    r[key] = value
+            if prior_heading is not None and prior_attitude is None:
+                r["prior_attitude"] = "given"
             cfgs.append(cfg := load_config(cfg_path, over))
             from fusionloc.matching import MATCHERS
 

@@ -37,14 +37,15 @@ from fusionloc.datasets.tum import read_tum, write_tum
 from fusionloc.errors import InputError
 from fusionloc.run_lock import FolderLock, RunFolderError
 from fusionloc.run_lock import is_locked as is_locked
-from fusionloc.types import GnssFix, MapFix, Trajectory
+from fusionloc.types import FrameRecord, GnssFix, Trajectory
+from fusionloc.types import to_jsonable as jsonable
 
 log = logging.getLogger("fusionloc.runs")
 
 DONE_MARKER = "DONE"
 LATEST = "latest"
 #: bumped when a cache entry's content changes meaning; older entries are then recomputed
-CACHE_VERSION = 2
+CACHE_VERSION = 3
 GNSS_HEADER = "t,x,y,z,sigma_x,sigma_y,sigma_z"
 
 
@@ -66,51 +67,16 @@ def os_errors() -> Iterator[None]:
 
 
 # ---------------------------------------------------------------------------------------------- JSON helpers
-def jsonable(x: Any) -> Any:
-    """``x`` with numpy scalars and arrays as plain Python, non-finite floats as None (JSON has no NaN)."""
-    if isinstance(x, dict):
-        return {str(k): jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return jsonable(x.tolist())
-    if isinstance(x, (np.floating, float)):
-        return float(x) if np.isfinite(x) else None
-    if isinstance(x, np.integer):
-        return int(x)
-    if isinstance(x, np.bool_):
-        return bool(x)
-    return x
+def record_entry(record: FrameRecord) -> dict:
+    """A frame's cache entry: its FrameRecord (which holds the fix)."""
+    return {"record": record.to_json()}
 
 
-def fix_to_json(fix: MapFix) -> dict:
-    return jsonable({"t": fix.t, "T_world_cam": np.asarray(fix.T_world_cam), "cov": np.asarray(fix.cov),
-                     "ok": fix.ok, "reason": fix.reason, "method": fix.method, "lod": fix.lod,
-                     "n_correspondences": fix.n_correspondences, "n_inliers": fix.n_inliers,
-                     "residual_rms_px": fix.residual_rms_px, "sigma0": fix.sigma0, "iterations": fix.iterations})
-
-
-def fix_from_json(d: dict) -> MapFix:
-    """The inverse of fix_to_json; KeyError, TypeError or ValueError when the entry is malformed."""
-    T = np.asarray(d["T_world_cam"], float)
-    cov = np.asarray(d["cov"], float)  # None (a non-finite value) reads back as NaN
-    if T.shape != (4, 4) or cov.shape != (6, 6):
-        raise ValueError(f"pose {T.shape} / covariance {cov.shape}, wanted (4, 4) / (6, 6)")
-    return MapFix(t=d["t"], T_world_cam=T, cov=cov, ok=d["ok"], reason=d["reason"], method=d["method"],
-                  lod=d["lod"], n_correspondences=d["n_correspondences"], n_inliers=d["n_inliers"],
-                  residual_rms_px=d["residual_rms_px"], sigma0=d["sigma0"], iterations=d["iterations"])
-
-
-def fix_entry(fix: MapFix, record: dict) -> dict:
-    """A frame's cache entry: its map fix and its per-frame record."""
-    return {"fix": fix_to_json(fix), "record": jsonable(record)}
-
-
-def read_fix_entry(d: dict) -> tuple[MapFix, dict]:
-    """The inverse of fix_entry; KeyError, TypeError or ValueError when the entry is malformed."""
+def read_record_entry(d: dict) -> FrameRecord:
+    """The inverse of record_entry; KeyError, TypeError or ValueError when the entry is malformed."""
     if not isinstance(d["record"], dict):
         raise ValueError("record is not a JSON object")
-    return fix_from_json(d["fix"]), d["record"]
+    return FrameRecord.from_json(d["record"])
 
 
 # ------------------------------------------------------------------------------------------- atomic writes
@@ -229,8 +195,8 @@ class RunFolder:
         with atomic_path(self.reference_path) as tmp:
             write_tum(tmp, ref)
 
-    def write_frames(self, lod: int, records: list[dict]) -> None:
-        atomic_write_text(self.frames_path(lod), "".join(json.dumps(jsonable(r)) + "\n" for r in records))
+    def write_frames(self, lod: int, records: list[FrameRecord]) -> None:
+        atomic_write_text(self.frames_path(lod), "".join(json.dumps(r.to_json()) + "\n" for r in records))
 
     def write_trajectory(self, lod: int, name: str, traj: Trajectory) -> None:
         path = self.trajectory_path(lod, name)

@@ -34,7 +34,8 @@ def setup(route3, tmp_path_factory):
     vc = VirtualCamera(cull_near(mesh, drive.reference.positions, 250.0))
     # the matcher as configs/route3.toml sets it up for these photos; the rest (fusion) at the defaults
     cfg = load_config()
-    cfg = cfg.model_copy(update={"matching": load_config(Path(__file__).parents[1] / "configs" / "route3.toml").matching})
+    route3_cfg = load_config(Path(__file__).parents[1] / "configs" / "route3.toml")
+    cfg = cfg.model_copy(update={"matching": route3_cfg.matching})
     return drive, vc, cfg
 
 
@@ -133,7 +134,7 @@ def test_along_track_position_is_weakly_observed_by_the_lod2_model(setup):
                        interpolation=cv2.INTER_AREA) > 0.5
         Tb = drive.reference.poses[k]
 
-        def iou(axis, s):
+        def iou(axis, s, Tb=Tb, m=m):
             T = Tb.copy()
             T[:3, 3] += s * Tb[:3, axis]  # body axes: x along the track, y across
             bm = building_mask(vc.render(cam, T @ drive.T_body_cam))

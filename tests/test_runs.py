@@ -13,7 +13,7 @@ import pytest
 
 from fusionloc import runs
 from fusionloc.config import FusionlocConfig
-from fusionloc.types import GnssFix, MapFix
+from fusionloc.types import FrameRecord, GnssFix, MapFix
 
 
 def _fix(t: float = 1.0) -> MapFix:
@@ -76,17 +76,19 @@ def test_cache_entry_round_trip_and_damaged_entries_are_recomputed(tmp_path, cap
     cache = runs.FrameCache(tmp_path / "cache", "base")
     frame = SimpleNamespace(index=3, t=1.5, image=None, mask=None)
     key = cache.key(frame, np.eye(4))
-    entry = runs.fix_entry(_fix(), {"ok": True, "n_inliers": np.int64(30), "sigma": float("nan")})
-    fix, record = cache.put(3, key, entry, runs.read_fix_entry)
-    assert record == {"ok": True, "n_inliers": 30, "sigma": None}
-    hit = cache.get(3, key, runs.read_fix_entry)
-    assert hit is not None and np.array_equal(hit[0].T_world_cam, fix.T_world_cam) and hit[1] == record
-    assert cache.get(3, cache.key(frame, np.eye(4) + 1e-3), runs.read_fix_entry) is None  # another prior: stale
+    fix = _fix()
+    entry = runs.record_entry(FrameRecord(t=fix.t, lod=fix.lod, method=fix.method, ok=True, n_inliers=np.int64(30),
+                                          sigma0=float("nan"), T_world_cam=fix.T_world_cam, cov=fix.cov))
+    record = cache.put(3, key, entry, runs.read_record_entry)
+    assert record.n_inliers == 30 and record.sigma0 is None
+    hit = cache.get(3, key, runs.read_record_entry)
+    assert hit is not None and np.array_equal(hit.T_world_cam, fix.T_world_cam) and hit.to_json() == record.to_json()
+    assert cache.get(3, cache.key(frame, np.eye(4) + 1e-3), runs.read_record_entry) is None  # another prior: stale
     for damage in (b"", b"\x00garbage{", b'{"key": "x"}', b"[1, 2]"):
         cache.path(3).write_bytes(damage)
-        assert cache.get(3, key, runs.read_fix_entry) is None
-    cache.path(3).write_text(json.dumps({"key": key, "fix": {"t": 1}, "record": {}}))
-    assert cache.get(3, key, runs.read_fix_entry) is None
+        assert cache.get(3, key, runs.read_record_entry) is None
+    cache.path(3).write_text(json.dumps({"key": key, "record": {"t": 1}}))
+    assert cache.get(3, key, runs.read_record_entry) is None
     with caplog.at_level(logging.WARNING, logger="fusionloc.runs"):
         cache.report()
     # unreadable: empty, garbage, not an object, a fix without its fields; stale: another prior, another key
@@ -149,8 +151,10 @@ def test_tables_round_trip(tmp_path):
     trajs, notes = run.read_trajectories(3)
     assert not notes and np.allclose(trajs["batch"].positions[:, 0], [0, 1, 2])
     assert trajs["batch"].cov.shape == (3, 6, 6)
-    run.write_frames(3, [{"frame": 0, "ok": True}, {"frame": 1, "ok": False}])
-    assert run.read_frames(3) == ([{"frame": 0, "ok": True}, {"frame": 1, "ok": False}], 0)
+    run.write_frames(3, [FrameRecord(t=0.0, lod=3, method="m", frame=0, ok=True),
+                         FrameRecord(t=0.5, lod=3, method="m", frame=1)])
+    frames, bad = run.read_frames(3)
+    assert bad == 0 and [(r["frame"], r["ok"]) for r in frames] == [(0, True), (1, False)]
     run.write_metrics({"batch": {"h_median": 0.1}}, lod=3)
     assert run.lods() == [3] and run.read_metrics(3) == {"batch": {"h_median": 0.1}}
     assert not list(Path(tmp_path).rglob(".*tmp*"))  # no temporary files left behind

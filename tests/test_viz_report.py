@@ -14,7 +14,7 @@ import pytest
 from fusionloc.evaluation import evaluate
 from fusionloc.geometry import body_pose_from_heading, se3_exp
 from fusionloc.runs import RunFolder
-from fusionloc.types import SemanticMesh, SurfaceClass, Trajectory
+from fusionloc.types import FrameRecord, SemanticMesh, SurfaceClass, Trajectory
 
 #: horizontal noise per estimator (m) at LoD2; LoD3 halves it
 NOISE = {"gnss": 4.0, "ekf": 0.8, "isam2": 0.4, "batch": 0.25}
@@ -90,7 +90,7 @@ def make_run_folder(run_dir: Path, seed: int = 0) -> tuple[Path, dict]:
                             "pos_error": float(abs(rng.normal()) * 0.3 * scale) if ok[k] else None,
                             "rot_error_deg": float(abs(rng.normal()) * 0.2 * scale) if ok[k] else None,
                             "prior_pos_error": 1.5})
-        run.write_frames(lod, records)
+        run.write_frames(lod, [FrameRecord.from_json(r) for r in records])
         run.write_metrics(per, lod)
     run.write_metrics(metrics)
     return run_dir, metrics

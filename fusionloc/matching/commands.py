@@ -53,30 +53,14 @@ def summarise(records: list[dict]) -> dict:
     }
 
 
-def perturbed_prior(T: np.ndarray, rng: np.random.Generator, off_m: float, off_deg: float) -> np.ndarray:
-    """T moved by exactly ``off_m`` in a random direction and rotated by exactly ``off_deg`` about a random axis."""
-    from fusionloc.geometry import so3_exp
-
-    d, a = rng.normal(size=3), rng.normal(size=3)
-    out = np.array(T, float, copy=True)
-    out[:3, :3] = T[:3, :3] @ so3_exp(a / np.linalg.norm(a) * np.radians(off_deg))
-    out[:3, 3] = T[:3, 3] + d / np.linalg.norm(d) * off_m
-    return out
-
-
 def compare_lod(drive, cfg, methods: list[str], lods=(2, 3), max_frames: int | None = None, seed: int = 0,
                 progress: bool = True, scale: float = 1.0) -> dict:
     """Run every method with every LoD on the drive's frames; returns the JSON document of ``compare-lod``.
 
     scale < 1 works on downscaled images (and masks, and the camera) for speed."""
-    import cv2
-    from tqdm import tqdm
-
-    from fusionloc.datasets.drive import read_image
-    from fusionloc.errors import FusionlocError, InputError
-    from fusionloc.frontend import localize_frame
-    from fusionloc.geometry import interpolate_poses
-    from fusionloc.matching.masks import read_building_mask
+    from fusionloc.errors import InputError
+    from fusionloc.frame_loop import GivenPriors, localize_frames
+    from fusionloc.geometry import interpolate_poses, perturb_pose
     from fusionloc.pipeline import load_run_mesh
     from fusionloc.render import VirtualCamera
 
@@ -92,7 +76,7 @@ def compare_lod(drive, cfg, methods: list[str], lods=(2, 3), max_frames: int | N
     T_true = [T @ drive.T_body_cam for T in T_ref_body]
     off_m, off_deg = cfg.run.prior_offset_m, cfg.run.prior_offset_deg
     # one prior per frame, the same for every method and LoD
-    priors = [perturbed_prior(T, np.random.default_rng([seed, f.index]), off_m, off_deg)
+    priors = [perturb_pose(T, np.random.default_rng([seed, f.index]), off_m, off_deg)
               for T, f in zip(T_true, frames)]
     camera = drive.camera if scale == 1.0 else drive.camera.scaled(scale)
     out: dict = {"drive": str(drive.root), "frames": len(frames), "scale": scale,
@@ -105,32 +89,11 @@ def compare_lod(drive, cfg, methods: list[str], lods=(2, 3), max_frames: int | N
         vc = VirtualCamera(load_run_mesh(drive, lod, cfg))
         out["lods"][f"LoD{lod}"] = {"model": str(drive.model_path(lod)), "triangles": vc.mesh.n_triangles,
                                     "load_seconds": time.perf_counter() - t0}
-        recs: dict[str, list[dict]] = {m: [] for m in methods}
-        bar = tqdm(list(zip(frames, priors, T_true)), desc=f"LoD{lod}", unit="frame", disable=not progress,
-                   leave=False)
-        for frame, T_prior, T_cam in bar:
-            try:
-                image = read_image(frame.image)
-                mask = read_building_mask(frame.mask, image.shape[:2]) if frame.mask is not None else None
-                if (image.shape[1], image.shape[0]) != (camera.width, camera.height):
-                    image = cv2.resize(image, (camera.width, camera.height), interpolation=cv2.INTER_AREA)
-                    if mask is not None:
-                        mask = cv2.resize(mask.astype(np.uint8), (camera.width, camera.height),
-                                          interpolation=cv2.INTER_NEAREST).astype(bool)
-            except FusionlocError as e:
-                for m in methods:
-                    recs[m].append({"ok": False, "reason": str(e), "frame": frame.index})
-                continue
-            for m in methods:
-                _, rec = localize_frame(image, mask, vc, camera, T_prior, t=frame.t, lod=lod, method=m,
-                                        matching_cfg=cfg.matching, resection_cfg=cfg.resection,
-                                        T_world_cam_true=T_cam)
-                rec["frame"] = frame.index
-                recs[m].append(rec)
-        bar.close()
+        recs = localize_frames(frames, GivenPriors(priors, cfg.matching, "reference perturbed"), vc, camera, cfg,
+                               lod=lod, methods=methods, T_true_cam=T_true, progress=progress, desc=f"LoD{lod}")
         for m in methods:
-            out["methods"][m][f"LoD{lod}"] = summarise(recs[m])
-            out["records"][m][f"LoD{lod}"] = recs[m]
+            out["methods"][m][f"LoD{lod}"] = summarise([r.to_json() for r in recs[m]])
+            out["records"][m][f"LoD{lod}"] = [r.to_json() for r in recs[m]]
     return out
 
 
@@ -218,6 +181,7 @@ def register(app: typer.Typer) -> None:
         from fusionloc.config import load_config, target_config
         from fusionloc.errors import ConfigError
         from fusionloc.pipeline import prepare_drive
+        from fusionloc.types import to_jsonable
 
         cfg_path, over = target_config(target)
         r = over.setdefault("run", {})
@@ -242,20 +206,5 @@ def register(app: typer.Typer) -> None:
         typer.echo(format_table(res))
         if json_out is not None:
             json_out.parent.mkdir(parents=True, exist_ok=True)
-            json_out.write_text(json.dumps(_clean(res), indent=1, allow_nan=False))
+            json_out.write_text(json.dumps(to_jsonable(res), indent=1, allow_nan=False))
             typer.echo(f"wrote {json_out}")
-
-
-def _clean(x):
-    """Strict JSON: numpy scalars to Python, NaN/inf to null."""
-    if isinstance(x, dict):
-        return {str(k): _clean(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple, np.ndarray)):
-        return [_clean(v) for v in x]
-    if isinstance(x, (bool, np.bool_)):
-        return bool(x)
-    if isinstance(x, (int, np.integer)):
-        return int(x)
-    if isinstance(x, (float, np.floating)):
-        return float(x) if np.isfinite(x) else None
-    return x
