@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fusionloc.runs import RunFolder, read_fix_entry
+from fusionloc.runs import RunFolder
 
 log = logging.getLogger(__name__)
 
@@ -168,15 +168,8 @@ def _pose(value) -> np.ndarray | None:
 
 
 def _fix_pose(run: RunFolder, lod: int, rec: dict) -> np.ndarray | None:
-    """The fix's pose: from the frame's record where it carries one, else from the frame's cache entry."""
-    if rec.get("T_world_cam") is not None:
-        return _pose(rec["T_world_cam"]) if rec.get("ok") else None
-    path = run.cache_dir(lod) / f"{rec['frame']:06d}.json"
-    try:
-        fix, _ = read_fix_entry(json.loads(path.read_text()))
-    except (OSError, ValueError, KeyError, TypeError):
-        return None
-    return fix.T_world_cam if fix.ok else None
+    """The fix's pose from the frame's record (frames.jsonl holds it), None without a fix."""
+    return _pose(rec.get("T_world_cam")) if rec.get("ok") else None
 
 
 def write_gallery(run: RunFolder, lod: int, frames, camera, vc, matching_cfg, width: int = 640) -> list[Path]:
