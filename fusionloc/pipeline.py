@@ -100,6 +100,8 @@ def load_run_mesh(drive: Drive, lod: int, cfg: FusionlocConfig):
 
     generalize = cfg.run.generalize_lod3_to_lod2 and lod == 2 and 3 in drive.models
     path = drive.model_path(3 if generalize else lod)
+    if not generalize and lod not in drive.models:
+        log.warning("drive has no LoD%d model; LoD%d uses %s", lod, lod, path.name)
     track = drive.reference.positions if drive.reference is not None and len(drive.reference) else \
         np.array([g.position for g in drive.gnss]).reshape(-1, 3)
     mesh = load_model_near(path, track, cfg.run.cull_radius_m, lod=3 if generalize else lod,
