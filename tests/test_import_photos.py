@@ -157,6 +157,25 @@ def test_bad_photo_folders_end_in_one_line(tmp_path, capsys, monkeypatch):
         import_photos(far[0].parent, model, tmp_path / "d")
 
 
+def test_a_reference_in_another_crs_is_refused(tmp_path):
+    import datetime as dt
+
+    model = write_cube_model(tmp_path / "cube.city.json")
+    _photos_at(tmp_path / "photos", POINTS)
+    import_photos(tmp_path / "photos", model, tmp_path / "d")
+    drive = load_drive(tmp_path / "d")
+    t0 = dt.datetime.fromisoformat(drive.meta["t0_utc"]).timestamp()
+    xyz = np.array([g.position for g in drive.gnss]) + drive.origin
+    rows = [f"{t0 + f.t:.3f} {x} {y} {z} 0 0 0 1" for f, (x, y, z) in zip(drive.frames, xyz)]
+    (tmp_path / "ok.tum").write_text("\n".join(rows) + "\n")
+    import_photos(tmp_path / "photos", model, tmp_path / "d2", reference=tmp_path / "ok.tum")
+    # the same poses as a Gauss-Krueger zone 4 user would give them against this UTM model: 3777 km east
+    far = [f"{t0 + f.t:.3f} {x + 3_776_955.0} {y} {z} 0 0 0 1" for f, (x, y, z) in zip(drive.frames, xyz)]
+    (tmp_path / "gk.tum").write_text("\n".join(far) + "\n")
+    with pytest.raises(InputError, match=r"gk.tum: the reference lies 3777.0 km from the photos' GNSS positions"):
+        import_photos(tmp_path / "photos", model, tmp_path / "d3", reference=tmp_path / "gk.tum")
+
+
 @pytest.mark.slow
 def test_an_imported_photo_drive_runs(small_drive, tmp_path, monkeypatch, capsys):
     from fusionloc import cli

@@ -43,6 +43,8 @@ EYE_HEIGHT_M, GROUND_HEIGHT_SIGMA_M = 1.5, 1.0
 HEIGHT_DISAGREE_M = 10.0
 # Without a calibration the EXIF focal length is this uncertain (relative 1-sigma): phones round it.
 EXIF_FOCAL_SIGMA_REL = 0.05
+# a reference this far from the GNSS is in another CRS (a phone's GNSS error stays far below it)
+REFERENCE_MAX_OFFSET_M = 500.0
 
 
 @dataclass
@@ -98,7 +100,8 @@ def _displayed_camera(calib: CameraModel | None, e: PhotoExif) -> tuple[CameraMo
     return None if got is None else (oriented_camera(got[0], e.orientation), got[1])
 
 
-def _reference(path: Path, t0: float, origin: np.ndarray, frame_times: list[float]):
+def _reference(path: Path, t0: float, origin: np.ndarray, frame_times: list[float], gnss_xyz: np.ndarray,
+               crs: str | None):
     """The drive's reference body poses from a TUM file of camera poses in absolute model-CRS coordinates."""
     from fusionloc.datasets.tum import read_tum
     from fusionloc.geometry import inv_T
@@ -113,6 +116,11 @@ def _reference(path: Path, t0: float, origin: np.ndarray, frame_times: list[floa
                                f"photos' (UTC seconds from {t0:.3f}); they must be UTC seconds like the EXIF times")
     poses = cams.poses.copy()
     poses[:, :3, 3] -= origin
+    near = np.abs(t[None, :] - np.asarray(frame_times)[:, None]).argmin(axis=1)
+    off_m = float(np.median(np.hypot(*(poses[near, :2, 3] - gnss_xyz[:, :2]).T)))
+    if off_m > REFERENCE_MAX_OFFSET_M:
+        raise InputError(path, f"the reference lies {off_m / 1000:.1f} km from the photos' GNSS positions: give "
+                               f"its poses in the model's CRS ({crs})")
     poses = poses @ inv_T(T_BODY_CAM_VIEW)
     order = np.argsort(t)
     return Trajectory(t[order], poses[order], name="reference")
@@ -232,7 +240,7 @@ def import_photos(src_dir: str | Path, model: str | Path, out: str | Path, *, ca
 
     t0 = kept[0][0].t_unix
     ref = None if reference is None else _reference(Path(reference), t0, ctx.origin,
-                                                    [r[0].t_unix - t0 for r in kept])
+                                                    [r[0].t_unix - t0 for r in kept], xyz, ctx.crs)
     out.mkdir(parents=True, exist_ok=True)
     factor = scaled_size(camera_full.width, camera_full.height, max_side)
     frames, gnss, per_photo, camera = [], [], [], camera_full
