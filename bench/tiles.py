@@ -52,7 +52,8 @@ if mode == "corridor":
                load_s=time.perf_counter() - t, load_cpu_s=time.process_time() - cpu, load_peak_mb=hwm_mb())
     if len(sys.argv) > 6:
         from fusionloc.datasets.synthetic import default_camera
-        from fusionloc.datasets.synthetic.city import generate_city, lod2
+        from fusionloc.datasets.synthetic.city import generate_city
+        from fusionloc.datasets.synthetic.facades import lod2
         from fusionloc.datasets.synthetic.geom import buildings_to_mesh
         from fusionloc.render import VirtualCamera
 

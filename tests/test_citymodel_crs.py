@@ -97,7 +97,8 @@ def test_model_info_describes_a_model_without_crs(tmp_path):
 
     from fusionloc.citymodel.writers import write_cityjson
     from fusionloc.cli import app
-    from fusionloc.datasets.synthetic.city import generate_city, lod2
+    from fusionloc.datasets.synthetic.city import generate_city
+    from fusionloc.datasets.synthetic.facades import lod2
 
     p = write_cityjson(tmp_path / "nocrs.city.json", lod2(generate_city(seed=0, length=80.0))[:3], crs=None)
     r = CliRunner().invoke(app, ["model", "info", str(p), "--json"])

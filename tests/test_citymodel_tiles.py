@@ -66,7 +66,8 @@ def test_run_with_a_tile_folder_loads_the_corridor_only(tiled_drive, lod, kind):
 
 
 def test_tile_folder_without_index_or_corridor_is_one_line(tiled_drive, tmp_path):
-    from fusionloc.datasets.synthetic.city import generate_city, lod2
+    from fusionloc.datasets.synthetic.city import generate_city
+    from fusionloc.datasets.synthetic.facades import lod2
     from fusionloc.datasets.synthetic.tiles import write_tiles
 
     spec = generate_city(seed=0, length=60.0)

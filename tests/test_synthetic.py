@@ -15,7 +15,8 @@ from fusionloc.citymodel import load_city_model
 from fusionloc.citymodel.writers import write_citygml, write_cityjson
 from fusionloc.datasets.drive import load_drive
 from fusionloc.datasets.synthetic import default_camera, simulate_drive
-from fusionloc.datasets.synthetic.city import PRESETS, generate_city, lod2, lod3
+from fusionloc.datasets.synthetic.city import PRESETS, generate_city
+from fusionloc.datasets.synthetic.facades import lod2, lod3
 from fusionloc.datasets.synthetic.geom import buildings_to_mesh
 from fusionloc.datasets.synthetic.gnss import (
     GnssErrorModel,

@@ -29,9 +29,9 @@ _LAZY = {"PRESETS", "CityConfig", "CitySpec", "generate_city", "lod2", "lod3"}
 
 def __getattr__(name):  # keep `import fusionloc.datasets.synthetic` light for the CLI
     if name in _LAZY:
-        from fusionloc.datasets.synthetic import city
+        from fusionloc.datasets.synthetic import city, facades
 
-        return getattr(city, name)
+        return getattr(facades if name in ("lod2", "lod3") else city, name)
     raise AttributeError(name)
 
 #: seconds per stage of the last simulate_drive call (for bench/simulate.py)
@@ -65,7 +65,8 @@ def simulate_drive(out_dir, preset: str = "canyon", frames: int = 60, seed: int 
     from fusionloc.citymodel.writers import write_citygml
     from fusionloc.citymodel.writers import write_cityjson as _write_cityjson
     from fusionloc.datasets.drive import write_drive_tables
-    from fusionloc.datasets.synthetic.city import PRESETS, generate_city, lod2, lod3
+    from fusionloc.datasets.synthetic.city import PRESETS, generate_city
+    from fusionloc.datasets.synthetic.facades import lod2, lod3
     from fusionloc.datasets.synthetic.geom import buildings_to_mesh
     from fusionloc.datasets.synthetic.gnss import GnssErrorModel, antenna_positions, hidden_sky_fraction, simulate_gnss
     from fusionloc.datasets.synthetic.trajectory import camera_mount, plan_drive

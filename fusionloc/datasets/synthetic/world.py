@@ -13,7 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from fusionloc.datasets.synthetic import materials as M
-from fusionloc.datasets.synthetic.city import SIDEWALK_Z, Z_UP, CitySpec, _Facade, building_geometry, perturbed
+from fusionloc.datasets.synthetic.city import SIDEWALK_Z, Z_UP, CitySpec, perturbed
+from fusionloc.datasets.synthetic.facades import _Facade, building_geometry
 from fusionloc.datasets.synthetic.geom import MeshBuilder, box_rings, cylinder_rings, oriented
 from fusionloc.types import SemanticMesh
 from fusionloc.types import SurfaceClass as SC
