@@ -111,6 +111,7 @@ class LodResult:
     records: list[FrameRecord]
     trajectories: dict[str, Trajectory] = field(default_factory=dict)
     metrics: dict[str, dict] = field(default_factory=dict)
+    fix_metrics: dict = field(default_factory=dict)  # the single map fixes against the reference
 
 
 def _reference_at(drive: Drive, times: np.ndarray) -> np.ndarray | None:
@@ -273,6 +274,12 @@ def fuse(run: RunFolder, inputs: RunInputs, res: LodResult, cfg: FusionlocConfig
     ok_fixes = [f for f in res.fixes if f.ok]
     availability = len(ok_fixes) / len(inputs.frames)
     ref = inputs.reference
+    if ref is not None and ok_fixes:
+        from fusionloc.evaluation import evaluate_fixes
+
+        res.fix_metrics = to_jsonable(evaluate_fixes(
+            np.array([f.t for f in ok_fixes]), np.stack([f.T_world_cam for f in ok_fixes]),
+            np.stack([f.cov for f in ok_fixes]), ref, inputs.drive.T_body_cam, len(inputs.frames)))
     for name in cfg.run.estimators:
         traj = run_estimator(name, inputs.times, inputs.gnss, ok_fixes, inputs.drive.T_body_cam,
                              inputs.drive.lever_arm, cfg.fusion)

@@ -19,12 +19,14 @@ def _rerun_opts():
 
 def _finish(res, title: str) -> None:
     from fusionloc.runs import RunFolder
-    from fusionloc.viz.summary import metrics_table, summary_table
+    from fusionloc.viz.summary import fix_metrics_lines, metrics_table, summary_table
 
     typer.echo("")
     typer.echo(title)
     if res.metrics:
         typer.echo(metrics_table(res.metrics))
+        for line in fix_metrics_lines(res.summary or {}):
+            typer.echo(line)
     else:
         typer.echo("(no reference trajectory: what the run can say without one)")
         typer.echo(summary_table(res.summary))

@@ -62,6 +62,12 @@ def test_run_folder_holds_everything(full_run, small_drive):
         assert len(records) == n_frames and bad == 0
         assert all("ok" in r for r in records)
         assert run.cached_frames(lod) == n_frames
+        # the single fixes scored at the geospatial benchmarks' bins, recall over all frames of the drive
+        fm = run.read_summary()[f"lod{lod}"].get("fix_metrics")
+        n_ok = sum(r["ok"] for r in records)
+        if n_ok:
+            assert {"0.5m_2deg", "2m_5deg", "5m_10deg"} <= set(fm["recall"])
+            assert fm["recall"]["5m_10deg"] <= n_ok / n_frames + 1e-9
 
 
 @pytest.fixture(scope="module")

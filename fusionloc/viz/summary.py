@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 
+from fusionloc.evaluation import recall_label
 from fusionloc.types import GnssFix, MapFix, Trajectory
 
 
@@ -70,6 +71,8 @@ def run_summary(results: list[Any], gnss: list[GnssFix], n_frames: int,
         out[f"lod{res.lod}"] = {"frames": n_frames, "fixes_used": len(used), "fixes_refused": dict(refused),
                                 "availability": len(used) / max(n_frames, 1), "fix_sigma_h_median_m": sigma_h,
                                 "fix_sigma_rot_median_deg": sigma_deg, "estimators": estimators}
+        if getattr(res, "fix_metrics", None):  # the single fixes against the reference, where there is one
+            out[f"lod{res.lod}"]["fix_metrics"] = res.fix_metrics
     return out
 
 
@@ -90,6 +93,23 @@ def metrics_table(metrics: dict) -> str:
                          f"{f(m.get('rot_median_deg'), '8.2f')}°{f(None if rec is None else 100 * rec, '9.0f')}%"
                          f"{f(m.get('nees_mean'), '8.2f')}{f(None if avail is None else 100 * avail, '6.0f')}%")
     return "\n".join(lines)
+
+
+def fix_metrics_lines(summary: dict) -> list[str]:
+    """One line per LoD on the single map fixes against the reference (empty without a reference)."""
+    lines = []
+    for lod_key, s in summary.items():
+        fm = s.get("fix_metrics")
+        if not fm:
+            continue
+        rec = fm.get("recall") or {}
+        bins = ", ".join(f"{recall_label(k)} {100 * rec[k]:.0f}%" for k in ("0.5m_2deg", "2m_5deg", "5m_10deg")
+                         if k in rec)
+        h, nees = fm.get("h_median"), fm.get("nees_median")
+        lines.append(f"{lod_key.replace('lod', 'LoD')} single fixes: h median "
+                     f"{'—' if h is None else format(h, '.2f')} m, NEES median "
+                     f"{'—' if nees is None else format(nees, '.1f')}; recall over all frames: {bins}")
+    return lines
 
 
 def summary_table(summary: dict) -> str:
