@@ -14,8 +14,14 @@ def make_T(R: np.ndarray, t: np.ndarray) -> np.ndarray:
 
 
 def inv_T(T: np.ndarray) -> np.ndarray:
-    R, t = T[:3, :3], T[:3, 3]
-    return make_T(R.T, -R.T @ t)
+    """The inverse of rigid transforms (...,4,4)."""
+    T = np.asarray(T, float)
+    out = np.zeros_like(T)
+    Rt = np.swapaxes(T[..., :3, :3], -1, -2)
+    out[..., :3, :3] = Rt
+    out[..., :3, 3] = -(Rt @ T[..., :3, 3, None])[..., 0]
+    out[..., 3, 3] = 1.0
+    return out
 
 
 def skew(w: np.ndarray) -> np.ndarray:

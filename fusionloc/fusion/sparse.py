@@ -14,10 +14,10 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 from scipy.linalg.lapack import dposv
-from scipy.spatial.transform import Rotation
 
 from fusionloc.fusion.common import Timeline, convex_kernels, gnss_of, has_cauchy, initial_states, map_fixes_of
 from fusionloc.fusion.config import FusionConfig, RobustConfig
+from fusionloc.geometry import inv_T, se3_exp, se3_log, skew
 from fusionloc.measurements import (
     GNSS,
     MAP_FIX,
@@ -32,52 +32,8 @@ from fusionloc.measurements import (
 D = STATE_DIM
 
 
-# ---------------------------------------------------------------- batched SE(3) in GTSAM's [rot, trans] order
-def _hat(w):
-    z = np.zeros(w.shape[:-1])
-    return np.stack([np.stack([z, -w[..., 2], w[..., 1]], -1), np.stack([w[..., 2], z, -w[..., 0]], -1),
-                     np.stack([-w[..., 1], w[..., 0], z], -1)], -2)
-
-
-def _V(w, inverse=False):
-    th2 = np.sum(w * w, -1)[..., None, None]
-    th = np.sqrt(th2)
-    W = _hat(w)
-    W2 = W @ W
-    small = th2 < 1e-10
-    ths = np.where(small, 1.0, th)
-    I = np.eye(3)
-    if not inverse:
-        a = np.where(small, 0.5 - th2 / 24, (1 - np.cos(ths)) / ths ** 2)
-        b = np.where(small, 1 / 6 - th2 / 120, (ths - np.sin(ths)) / ths ** 3)
-        return I + a * W + b * W2
-    c = np.where(small, 1 / 12 + th2 / 720, (1 - ths * np.sin(ths) / (2 * (1 - np.cos(ths)))) / ths ** 2)
-    return I - 0.5 * W + c * W2
-
-
-def se3_exp(xi):
-    """(...,6) -> (...,4,4)."""
-    T = np.zeros(xi.shape[:-1] + (4, 4))
-    T[..., :3, :3] = Rotation.from_rotvec(xi[..., :3].reshape(-1, 3)).as_matrix().reshape(xi.shape[:-1] + (3, 3))
-    T[..., :3, 3] = np.einsum("...ij,...j->...i", _V(xi[..., :3]), xi[..., 3:])
-    T[..., 3, 3] = 1.0
-    return T
-
-
-def se3_log(T):
-    """(...,4,4) -> (...,6)."""
-    w = Rotation.from_matrix(T[..., :3, :3].reshape(-1, 3, 3)).as_rotvec().reshape(T.shape[:-2] + (3,))
-    rho = np.einsum("...ij,...j->...i", _V(w, inverse=True), T[..., :3, 3])
-    return np.concatenate([w, rho], -1)
-
-
-def inv_T(T):
-    out = np.zeros_like(T)
-    Rt = np.swapaxes(T[..., :3, :3], -1, -2)
-    out[..., :3, :3] = Rt
-    out[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, T[..., :3, 3])
-    out[..., 3, 3] = 1.0
-    return out
+# ------------------------------------------- batched SE(3) in GTSAM's [rot, trans] order (from fusionloc.geometry)
+_hat = skew
 
 
 def adjoint(T):
