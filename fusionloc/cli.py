@@ -59,10 +59,18 @@ _register_all()
 
 
 def main() -> None:
-    from fusionloc.counted import print_summary_at_exit
+    """The command line; the counted warnings' tally is printed as the command ends, also when it fails."""
+    from fusionloc.counted import print_summary
+
+    try:
+        _run_app()
+    finally:
+        print_summary()
+
+
+def _run_app() -> None:
     from fusionloc.errors import FusionlocError
 
-    print_summary_at_exit()
     try:
         app(standalone_mode=False)
     except FusionlocError as e:

@@ -41,19 +41,14 @@ def summary_line() -> str | None:
     return "warnings: " + "; ".join(f"{n} x {k}" for k, n in COUNTS.most_common())
 
 
-def print_summary_at_exit() -> None:
-    """Print the tally on stderr when the process ends (registered once)."""
-    if _INSTALLED.get("atexit"):
-        return
-    _INSTALLED["atexit"] = True
-    import atexit
-
-    def _print() -> None:
-        line = summary_line()
-        if line:
-            print(f"fusionloc: {line}", file=sys.stderr)
-
-    atexit.register(_print)
+def print_summary() -> None:
+    """Print the tally on stderr and start a new one (the CLI calls it as a command ends, so a process that runs
+    several commands, such as a test session, prints each command's own)."""
+    line = summary_line()
+    if line:
+        print(f"fusionloc: {line}", file=sys.stderr)
+    with _LOCK:
+        COUNTS.clear()
 
 
 def _kind_of(text: str) -> str:

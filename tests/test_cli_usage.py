@@ -12,6 +12,9 @@ from fusionloc import cli
 
 def _cli(capsys, monkeypatch, *args):
     """The installed entry point's behaviour in-process: exit code, stdout, stderr."""
+    from fusionloc.counted import COUNTS
+
+    COUNTS.clear()  # warnings other tests of this process counted are not this command's
     monkeypatch.setattr(sys, "argv", ["fusionloc", *args])
     with pytest.raises(SystemExit) as ex:
         cli.main()
