@@ -1,6 +1,8 @@
 """Benchmark: a city-wide tiled model (the simulator's grid city), loaded along a drive only.
 
-    .venv/bin/python bench/tiles.py [--out /tmp/fusionloc-city] [--extent 10000] [--tile 1000] [--json FILE]
+    .venv/bin/python bench/tiles.py [--out DIR] [--extent 10000] [--tile 1000] [--json FILE]
+
+--out defaults to fusionloc-city in the system's temporary folder.
 
 Writes (once, kept in --out) a grid city of --extent x --extent metres as --tile tiles, CityGML and gzipped
 CityJSON, and indexes both (`fusionloc model index`).  Then, each in a fresh process:
@@ -20,6 +22,7 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -128,7 +131,7 @@ def write_city(out: Path, extent: float, tile: float) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--out", type=Path, default=Path("/tmp/fusionloc-city"))
+    ap.add_argument("--out", type=Path, default=Path(tempfile.gettempdir()) / "fusionloc-city")
     ap.add_argument("--extent", type=float, default=10000.0)
     ap.add_argument("--tile", type=float, default=1000.0)
     ap.add_argument("--json", type=Path, default=None)
