@@ -180,7 +180,9 @@ def train(camvid: Path, out: Path, *, variants: int = 3, pixels: int = 1200, epo
     model = graph.build(stage1, stage2, n_classes=n)
     record = {"classes": list(CLASSES), "work_width": WORK_WIDTH, "normalize": "none",
               "data": f"CamVid train ({len(data)} frames: {data[0][2]} .. {data[-1][2]})",
-              "command": f"python -m fusionloc.segmentation.train --camvid {camvid} --variants {variants} "
+              # the data path relative to the folder it ran in, so the record names no machine's layout
+              "command": f"python -m fusionloc.segmentation.train --camvid {os.path.relpath(camvid)} "
+                         f"--variants {variants} "
                          f"--pixels {pixels} --epochs {epochs} --seed {seed} --hidden {hidden}",
               "train_seconds": round(time.perf_counter() - t0, 1)}
     for k, v in record.items():
