@@ -22,27 +22,31 @@ IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], np.float32)
 
 
+def open_session(path: Path, threads: int):
+    """An onnxruntime CPU session on ``path`` with ``threads`` intra-op threads; a file it cannot load ends in
+    one line naming it."""
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = threads
+    opts.inter_op_num_threads = 1
+    try:
+        return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    except Exception as e:  # onnxruntime raises its own exception types
+        raise InputError(path, f"cannot load the ONNX model ({e})") from None
+
+
 class OnnxSegmenter:
     """Callable: (H,W,3) uint8 RGB -> (H,W) bool building mask.  The session is made once per model."""
 
     def __init__(self, model_path: str | Path, building_class: int = 2,
                  input_size: tuple[int, int] | None = None, normalize: str = "imagenet", threads: int = 1):
-        try:
-            import onnxruntime as ort
-        except ImportError:  # pragma: no cover - onnxruntime is a dependency
-            raise ConfigError("segmentation_model is set but onnxruntime is not installed") from None
         self.path = Path(model_path)
         if not self.path.is_file():
             raise ConfigError(f"matching.segmentation_model: file not found: {self.path}")
         if normalize not in ("imagenet", "unit", "none"):
             raise ConfigError(f"matching.segmentation_normalize: {normalize!r} (allowed: imagenet, unit, none)")
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = threads
-        opts.inter_op_num_threads = 1
-        try:
-            self.session = ort.InferenceSession(str(self.path), opts, providers=["CPUExecutionProvider"])
-        except Exception as e:  # onnxruntime raises its own exception types
-            raise InputError(self.path, f"cannot load the ONNX model ({e})") from None
+        self.session = open_session(self.path, threads)
         self.input_name = self.session.get_inputs()[0].name
         self.building_class = int(building_class)
         self.input_size = tuple(input_size) if input_size else None

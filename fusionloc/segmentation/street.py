@@ -17,6 +17,7 @@ import numpy as np
 
 from fusionloc.errors import InputError
 from fusionloc.segmentation.labels import BUILDING, CLASSES, GROUND, OTHER, SKY, VEGETATION, VEHICLE, WORK_WIDTH
+from fusionloc.segmentation.onnx_model import open_session
 
 MODEL_PATH = Path(__file__).with_name("street.onnx")
 #: width (px) at which the labels are taken from the interpolated scores
@@ -67,19 +68,11 @@ class StreetSegmenter:
     run in parallel processes)."""
 
     def __init__(self, path: str | Path = MODEL_PATH, threads: int = 1):
-        import onnxruntime as ort
-
         self.path = Path(path)
         if not self.path.is_file():
             raise InputError(self.path, "the shipped segmentation model is missing (reinstall fusionloc or "
                              "retrain it: python -m fusionloc.segmentation.train)")
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = threads
-        opts.inter_op_num_threads = 1
-        try:
-            self.session = ort.InferenceSession(str(self.path), opts, providers=["CPUExecutionProvider"])
-        except Exception as e:  # onnxruntime raises its own exception types
-            raise InputError(self.path, f"cannot load the ONNX model ({e})") from None
+        self.session = open_session(self.path, threads)
         meta = self.session.get_modelmeta().custom_metadata_map
         self.work_width = int(meta.get("work_width", WORK_WIDTH))
         self.classes = tuple(json.loads(meta["classes"])) if "classes" in meta else CLASSES
