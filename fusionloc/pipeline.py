@@ -112,6 +112,7 @@ class LodResult:
     trajectories: dict[str, Trajectory] = field(default_factory=dict)
     metrics: dict[str, dict] = field(default_factory=dict)
     fix_metrics: dict = field(default_factory=dict)  # the single map fixes against the reference
+    fusion_left_out: dict = field(default_factory=dict)  # ok fixes the fusion did not use, per reason
 
 
 def _reference_at(drive: Drive, times: np.ndarray) -> np.ndarray | None:
@@ -280,6 +281,11 @@ def fuse(run: RunFolder, inputs: RunInputs, res: LodResult, cfg: FusionlocConfig
         res.fix_metrics = to_jsonable(evaluate_fixes(
             np.array([f.t for f in ok_fixes]), np.stack([f.T_world_cam for f in ok_fixes]),
             np.stack([f.cov for f in ok_fixes]), ref, inputs.drive.T_body_cam, len(inputs.frames)))
+    if inputs.gnss and any(n != "gnss" for n in cfg.run.estimators):
+        from fusionloc.fusion import map_fixes_left_out
+
+        res.fusion_left_out = {k: n for k, n in map_fixes_left_out(
+            inputs.gnss, ok_fixes, inputs.drive.T_body_cam, inputs.drive.lever_arm, cfg.fusion).items() if n}
     for name in cfg.run.estimators:
         traj = run_estimator(name, inputs.times, inputs.gnss, ok_fixes, inputs.drive.T_body_cam,
                              inputs.drive.lever_arm, cfg.fusion)

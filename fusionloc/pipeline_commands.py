@@ -19,7 +19,7 @@ def _rerun_opts():
 
 def _finish(res, title: str) -> None:
     from fusionloc.runs import RunFolder
-    from fusionloc.viz.summary import fix_metrics_lines, metrics_table, summary_table
+    from fusionloc.viz.summary import fix_metrics_lines, fusion_left_out_lines, metrics_table, summary_table
 
     typer.echo("")
     typer.echo(title)
@@ -30,6 +30,8 @@ def _finish(res, title: str) -> None:
     else:
         typer.echo("(no reference trajectory: what the run can say without one)")
         typer.echo(summary_table(res.summary))
+    for line in fusion_left_out_lines(res.summary or {}):
+        typer.echo(line)
     typer.echo("")
     typer.echo(f"results:   {res.run_dir}")
     run = RunFolder(res.run_dir)

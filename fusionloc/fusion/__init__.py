@@ -24,6 +24,7 @@ from fusionloc.fusion.common import (
     timeline_for,
 )
 from fusionloc.fusion.config import FusionConfig
+from fusionloc.fusion.corroboration import unconfirmed_fixes
 from fusionloc.fusion.ekf import CausalEkf, IteratedEKF, run_ekf
 from fusionloc.fusion.graph import GraphResult, solve_batch, solve_isam2
 from fusionloc.fusion.sparse import solve_batch_sparse
@@ -35,7 +36,7 @@ ESTIMATORS = ("gnss", "ekf", "isam2", "batch")
 __all__ = ["ESTIMATORS", "FusionConfig", "run_estimator", "CausalPredictor", "calibrate_mount", "IteratedEKF",
            "CausalEkf", "solve_batch", "solve_batch_sparse", "solve_isam2", "run_ekf", "GraphResult", "Timeline",
            "build_timeline", "build_measurements", "initial_states", "CausalInitializer",
-           "check_map_fix_against_gnss", "rescale_by_residuals", "timeline_for"]
+           "check_map_fix_against_gnss", "map_fixes_left_out", "rescale_by_residuals", "timeline_for"]
 
 
 def _track_yaw_sigma(times: np.ndarray, g: list[GnssMeasurement], window_s: float) -> np.ndarray:
@@ -99,7 +100,8 @@ def run_estimator(name: str, frame_times: np.ndarray, gnss: list[GnssFix], map_f
     if name not in ESTIMATORS:
         raise ConfigError(f"run.estimators: unknown estimator '{name}' (allowed: {', '.join(ESTIMATORS)})")
     frame_times = np.asarray(frame_times, float)
-    meas = build_measurements(gnss, [f for f in map_fixes if f.ok], T_body_cam, lever_arm, cfg)
+    meas = build_measurements(gnss, [f for f in map_fixes if f.ok], T_body_cam, lever_arm, cfg,
+                              offline=name == "batch" or (name == "isam2" and cfg.isam2.report == "final"))
     if name == "gnss":
         if not gnss_of(meas):
             raise InputError("gnss", "the 'gnss' estimator needs GNSS fixes")
@@ -138,6 +140,24 @@ def run_estimator(name: str, frame_times: np.ndarray, gnss: list[GnssFix], map_f
     idx = tl.frame_state
     poses = np.array([states[i].T for i in idx])
     return Trajectory(frame_times, poses, None if cov is None else np.asarray(cov)[idx], name=name)
+
+
+def map_fixes_left_out(gnss: list[GnssFix], map_fixes: list[MapFix], T_body_cam: np.ndarray,
+                       lever_arm: np.ndarray, cfg: FusionConfig | None = None) -> dict[str, int]:
+    """How many of the frontend's ok fixes the fusion leaves out, per reason (for the run's summary): those no
+    neighbour confirms, for the smoother (batch, which also asks later fixes) and for the causal estimators."""
+    cfg = cfg or FusionConfig()
+    ok = [f for f in map_fixes if f.ok]
+    off = cfg.model_copy(update={"map_fix": cfg.map_fix.model_copy(
+        update={"corroboration": cfg.map_fix.corroboration.model_copy(update={"enabled": False})})})
+
+    def n_fixes(c: FusionConfig, offline: bool) -> int:
+        return sum(m.kind == MAP_FIX for m in build_measurements(gnss, ok, T_body_cam, lever_arm, c, offline))
+
+    usable = n_fixes(off, True)
+    return {"non-finite or singular": len(ok) - usable,
+            "unconfirmed (batch)": usable - n_fixes(cfg, True),
+            "unconfirmed (causal: ekf, isam2)": usable - n_fixes(cfg, False)}
 
 
 def _correlation_factor(res: np.ndarray, max_lag: int = 50) -> float:
@@ -230,6 +250,7 @@ class CausalPredictor:
         self.lever_arm = np.asarray(lever_arm, float)
         self._f = CausalEkf(self.cfg)
         self._gnss: list[GnssMeasurement] = []
+        self._fixes: list[MapFixMeasurement] = []  # the recent ones, which may confirm the next
 
     def add_gnss(self, fix: GnssFix) -> None:
         if np.all(np.isfinite(fix.position)):
@@ -243,7 +264,10 @@ class CausalPredictor:
         if fix.ok and np.all(np.isfinite(fix.T_world_cam)) and np.all(np.isfinite(fix.cov)):
             m = MapFixMeasurement(fix, self.T_body_cam, self.cfg.map_fix)
             m = m.with_noise(check_map_fix_against_gnss(m, self._gnss, self.cfg))  # as run_estimator does
-            self._f.process(fix.t, [m])
+            window = self.cfg.map_fix.corroboration.window_s
+            self._fixes = [f for f in self._fixes if m.t - f.t <= window] + [m]
+            if not unconfirmed_fixes(self._fixes, self._gnss, self.cfg)[-1]:
+                self._f.process(fix.t, [m])
 
     def predict(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """(T_world_body (4,4), cov (6,6) [rot, trans]) at time t."""

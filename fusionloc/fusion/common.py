@@ -133,10 +133,15 @@ def timeline_for(frame_times: np.ndarray, measurements: list[Measurement], cfg: 
 
 
 def build_measurements(gnss: list[GnssFix], map_fixes: list[MapFix], T_body_cam: np.ndarray,
-                       lever_arm: np.ndarray, cfg: FusionConfig) -> list[Measurement]:
+                       lever_arm: np.ndarray, cfg: FusionConfig, offline: bool = False) -> list[Measurement]:
     """The plug-ins of the usable records; a record with non-finite values or a covariance that is not
-    positive definite (after the floors and model errors) is left out with a log line."""
+    positive definite (after the floors and model errors) is left out with a log line.  Each map fix is
+    checked against the GNSS track and against its neighbours (``corroboration_scales``; ``offline``: the
+    later fixes may confirm it too)."""
+    from fusionloc.fusion.corroboration import unconfirmed_fixes
+
     out: list[Measurement] = []
+    fixes: list[MapFixMeasurement] = []
     skipped = 0
     for g in gnss:
         if np.all(np.isfinite(g.position)) and np.all(np.isfinite(g.sigma)):
@@ -151,14 +156,19 @@ def build_measurements(gnss: list[GnssFix], map_fixes: list[MapFix], T_body_cam:
             m = MapFixMeasurement(f, T_body_cam, cfg.map_fix)
             try:
                 np.linalg.cholesky(m.R)
-                out.append(m.with_noise(check_map_fix_against_gnss(m, g_sorted, cfg)))
+                fixes.append(m.with_noise(check_map_fix_against_gnss(m, g_sorted, cfg)))
                 continue
             except np.linalg.LinAlgError:
                 pass
         skipped += 1
     if skipped:
         log.warning("fusion: %d GNSS/map-fix records left out (non-finite or singular covariance)", skipped)
-    return out
+    fixes.sort(key=lambda m: m.t)
+    unconfirmed = unconfirmed_fixes(fixes, g_sorted, cfg, two_sided=offline)
+    if unconfirmed.any():
+        log.info("fusion: %d of %d map fixes left out: no neighbouring fix confirms them",
+                 int(unconfirmed.sum()), len(fixes))
+    return out + [m for m, u in zip(fixes, unconfirmed) if not u]
 
 
 def build_timeline(frame_times: np.ndarray, measurements: list[Measurement], tol: float,

@@ -11,6 +11,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 from fusionloc.measurements.config import (
+    CorroborationConfig,
     GnssBiasConfig,
     GnssCheckConfig,
     GnssModelConfig,
@@ -20,8 +21,9 @@ from fusionloc.measurements.config import (
     RobustConfig,
 )
 
-__all__ = ["GnssBiasConfig", "GnssCheckConfig", "GnssModelConfig", "LodModelError", "MapFixModelConfig",
-           "MotionModelConfig", "RobustConfig", "Isam2Config", "LmConfig", "EkfConfig", "FusionConfig"]
+__all__ = ["CorroborationConfig", "GnssBiasConfig", "GnssCheckConfig", "GnssModelConfig", "LodModelError",
+           "MapFixModelConfig", "MotionModelConfig", "RobustConfig", "Isam2Config", "LmConfig", "EkfConfig",
+           "FusionConfig"]
 
 
 class _Strict(BaseModel):

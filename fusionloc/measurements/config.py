@@ -79,6 +79,18 @@ class GnssCheckConfig(_Strict):
     max_scale: float = Field(default=1e4, ge=1, description="the largest covariance inflation")
 
 
+class CorroborationConfig(_Strict):
+    """Each map fix against the fixes near it in time: two fixes that agree on the motion between them, as the
+    GNSS track measures it (its multipath bias cancels over seconds), are unlikely to be wrong the same way.  A
+    fix that no neighbour confirms has its covariance floored at the GNSS's horizontal one, so that one
+    confident wrong fix cannot outvote the GNSS (through the bias states it would move a whole stretch)."""
+
+    enabled: bool = True
+    window_s: float = Field(default=10.0, gt=0, description="neighbours within this many seconds may confirm a fix")
+    probability: float = Field(default=0.95, gt=0, lt=1, description="chi-square probability (horizontal) of "
+                               "the agreement test between two fixes")
+
+
 class MapFixModelConfig(_Strict):
     """How the map fixes (camera poses from resection) enter."""
 
@@ -93,6 +105,7 @@ class MapFixModelConfig(_Strict):
     cov_scale: float = Field(default=1.0, gt=0, description="multiplies MapFix.cov before the model error is added")
     robust: RobustConfig = RobustConfig(kernel="cauchy", parameter=2.385)
     gnss_check: GnssCheckConfig = GnssCheckConfig()
+    corroboration: CorroborationConfig = CorroborationConfig()
 
     def error_for(self, lod: int) -> LodModelError:
         return self.model_error.get(str(int(lod)), self.model_error.get("2", LodModelError()))

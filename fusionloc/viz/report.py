@@ -154,6 +154,9 @@ def summary_table_html(summary: dict) -> str:
     for lod_key, s in summary.items():
         refused = "; ".join(f"{html.escape(k)} ({n})" for k, n in
                             sorted(s.get("fixes_refused", {}).items(), key=lambda kv: -kv[1])) or "—"
+        left = "; ".join(f"{html.escape(k)} ({n})" for k, n in (s.get("fusion_left_out") or {}).items())
+        if left:
+            refused += f"; the fusion left out: {left}"
         head = (f"<tr><td>{html.escape(lod_key.replace('lod', 'LoD'))}</td><td>map fixes used</td>"
                 f"<td>{s.get('fixes_used')} / {s.get('frames')}</td><td>{_fmt(s.get('availability'), '.0f', 100)}%</td>"
                 f"<td>σ_h {_fmt(s.get('fix_sigma_h_median_m'), '.2f')} m, σ_rot "

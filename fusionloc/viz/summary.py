@@ -71,6 +71,7 @@ def run_summary(results: list[Any], gnss: list[GnssFix], n_frames: int,
         out[f"lod{res.lod}"] = {"frames": n_frames, "fixes_used": len(used), "fixes_refused": dict(refused),
                                 "availability": len(used) / max(n_frames, 1), "fix_sigma_h_median_m": sigma_h,
                                 "fix_sigma_rot_median_deg": sigma_deg, "estimators": estimators}
+        out[f"lod{res.lod}"]["fusion_left_out"] = dict(getattr(res, "fusion_left_out", {}) or {})
         if getattr(res, "fix_metrics", None):  # the single fixes against the reference, where there is one
             out[f"lod{res.lod}"]["fix_metrics"] = res.fix_metrics
     return out
@@ -109,6 +110,17 @@ def fix_metrics_lines(summary: dict) -> list[str]:
         lines.append(f"{lod_key.replace('lod', 'LoD')} single fixes: h median "
                      f"{'—' if h is None else format(h, '.2f')} m, NEES median "
                      f"{'—' if nees is None else format(nees, '.1f')}; recall over all frames: {bins}")
+    return lines
+
+
+def fusion_left_out_lines(summary: dict) -> list[str]:
+    """One line per LoD on the frontend's ok fixes the fusion did not use (empty where it used them all)."""
+    lines = []
+    for lod_key, s in summary.items():
+        out = s.get("fusion_left_out") or {}
+        if out:
+            why = ", ".join(f"{k} {n}" for k, n in out.items())
+            lines.append(f"{lod_key.replace('lod', 'LoD')}: of {s['fixes_used']} map fixes the fusion left out {why}")
     return lines
 
 

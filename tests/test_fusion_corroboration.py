@@ -1,0 +1,85 @@
+"""Map fixes are used only where a neighbouring fix confirms them (fusionloc.fusion.corroboration)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from fusionloc.fusion import FusionConfig, run_estimator
+from fusionloc.fusion.corroboration import unconfirmed_fixes
+from fusionloc.geometry import R_BODY_CAM_FORWARD, body_pose_from_heading, make_T
+from fusionloc.measurements import GnssMeasurement, MapFixMeasurement
+from fusionloc.types import GnssFix, MapFix
+
+T_BODY_CAM = make_T(R_BODY_CAM_FORWARD, np.zeros(3))
+LEVER = np.zeros(3)
+CFG = FusionConfig()
+
+
+def _truth(t: float) -> np.ndarray:
+    return body_pose_from_heading(np.array([10.0 * t, 0.0, 0.0]), 0.0)  # 10 m/s east
+
+
+def _gnss(sigma=3.0, bias=(0.0, 2.0), until=12.0):
+    """GNSS with a common multipath bias (it cancels between two fixes a few seconds apart)."""
+    return [GnssMeasurement(GnssFix(float(t), _truth(t)[:3, 3] + np.r_[bias, 0.0], np.full(3, sigma)), LEVER,
+                            CFG.gnss) for t in np.arange(0.0, until + 1e-9, 0.2)]
+
+
+def _fix(t: float, north_m: float, sigma_m=0.2) -> MapFixMeasurement:
+    T = _truth(t).copy()
+    T[1, 3] += north_m
+    cov = np.diag([1e-6] * 3 + [sigma_m ** 2] * 3)
+    return MapFixMeasurement(MapFix(t, T @ T_BODY_CAM, cov, lod=3), T_BODY_CAM, CFG.map_fix)
+
+
+def test_agreeing_neighbours_confirm_each_other():
+    fixes = [_fix(t, 0.1 * (-1) ** k) for k, t in enumerate(np.arange(2.0, 8.0, 0.5))]
+    assert not unconfirmed_fixes(fixes, _gnss(), CFG, two_sided=True).any()
+    causal = unconfirmed_fixes(fixes, _gnss(), CFG)
+    assert causal[0] and not causal[1:].any()  # the first has no earlier witness
+
+
+def test_a_lone_or_contradicted_fix_is_left_out():
+    g = _gnss(sigma=3.0)
+    assert unconfirmed_fixes([_fix(5.0, 8.0)], g, CFG, two_sided=True).all()
+    # two fixes 1 s apart that disagree by 8 m about where the car went: neither confirms the other, though
+    # each alone is within 3 sigma of the GNSS
+    assert unconfirmed_fixes([_fix(5.0, 0.0), _fix(6.0, 8.0)], g, CFG, two_sided=True).all()
+    # ... where 0.5 m apart they do, and so do two fixes sharing a 2 m error (the check is relative)
+    assert not unconfirmed_fixes([_fix(5.0, 0.0), _fix(6.0, 0.5)], g, CFG, two_sided=True).any()
+    assert not unconfirmed_fixes([_fix(5.0, 2.0), _fix(6.0, 2.0)], g, CFG, two_sided=True).any()
+    off = CFG.model_copy(update={"map_fix": CFG.map_fix.model_copy(
+        update={"corroboration": CFG.map_fix.corroboration.model_copy(update={"enabled": False})})})
+    assert not unconfirmed_fixes([_fix(5.0, 8.0)], g, off).any()
+    assert not unconfirmed_fixes([_fix(5.0, 8.0)], [], CFG).any()  # no GNSS: nothing to test it against
+
+
+def test_one_confident_wrong_fix_does_not_drag_the_drive_beyond_gnss():
+    """The held-out failure: 15 of 16 frames fail in the frontend and the one fix that passes is 8 m off with
+    a 0.2 m sigma.  Through the GNSS bias states it moved every pose of the batch; unconfirmed, it is left
+    out, and every estimator ends at the GNSS's accuracy."""
+    times = np.arange(0.0, 8.0, 0.5)
+    gnss_fixes = [GnssFix(m.t, m.z, np.sqrt(np.diag(m.R))) for m in _gnss(until=8.0)]
+    wrong = _fix(0.0, 8.0)
+    fix = MapFix(0.0, wrong.Z.matrix(), np.diag([1e-6] * 3 + [0.2 ** 2] * 3), lod=2)
+
+    def median_north_error(cfg, fixes):
+        out = {}
+        for name in ("gnss", "ekf", "batch"):
+            tr = run_estimator(name, times, gnss_fixes, fixes, T_BODY_CAM, LEVER, cfg)
+            out[name] = float(np.median(np.abs(tr.poses[:, 1, 3])))
+        return out
+
+    off = CFG.model_copy(update={"map_fix": CFG.map_fix.model_copy(
+        update={"corroboration": CFG.map_fix.corroboration.model_copy(update={"enabled": False})})})
+    unguarded = median_north_error(off, [fix])
+    guarded = median_north_error(CFG, [fix])
+    assert unguarded["batch"] > unguarded["gnss"] + 1.0, unguarded  # the failure this guards against
+    for name in ("ekf", "batch"):
+        assert guarded[name] <= guarded["gnss"] + 0.1, guarded
+    # a confirmed pair of good fixes still pulls the drive off the biased GNSS
+    good = [dataclasses.replace(fix, t=t, T_world_cam=_fix(t, 0.0).Z.matrix()) for t in (3.0, 3.5)]
+    helped = median_north_error(CFG, good)
+    assert helped["batch"] < helped["gnss"] - 0.5, helped
