@@ -31,7 +31,10 @@ PLATFORMS: dict[str, dict] = {
         "run": {"prior_attitude": "unknown"},
         "fusion": {"motion": {"nonholonomic_sigma": 0.0, "upright_sigma_deg": [0.0, 0.0], "accel_sigma": 3.0,
                               "accel_axis_scale": [1.0, 1.0, 1.0], "angular_accel_sigma_deg": 90.0,
-                              "angular_axis_scale": [1.0, 1.0, 1.0]}},
+                              "angular_axis_scale": [1.0, 1.0, 1.0]},
+                   # photos minutes apart still confirm each other: the GNSS bias has decorrelated by then,
+                   # and the test widens with it
+                   "map_fix": {"corroboration": {"window_s": 600.0}}},
     },
 }
 

@@ -83,3 +83,15 @@ def test_one_confident_wrong_fix_does_not_drag_the_drive_beyond_gnss():
     good = [dataclasses.replace(fix, t=t, T_world_cam=_fix(t, 0.0).Z.matrix()) for t in (3.0, 3.5)]
     helped = median_north_error(CFG, good)
     assert helped["batch"] < helped["gnss"] - 0.5, helped
+
+
+def test_handheld_photos_minutes_apart_may_confirm_each_other():
+    from fusionloc.config import load_config
+
+    cfg = load_config(overrides={"run": {"platform": "handheld"}}).fusion
+    assert cfg.map_fix.corroboration.window_s >= 300
+    g = [GnssMeasurement(GnssFix(float(t), _truth(t)[:3, 3], np.full(3, 3.0)), LEVER, cfg.gnss)
+         for t in (0.0, 0.5, 120.0, 120.5)]
+    far = [_fix(0.0, 1.0), _fix(120.0, -1.0)]  # two minutes apart, both within their GNSS sigma
+    assert not unconfirmed_fixes(far, g, cfg, two_sided=True).any()
+    assert unconfirmed_fixes(far, g, CFG, two_sided=True).all()  # a vehicle's 10 s window: none near
