@@ -23,6 +23,7 @@ from fusionloc.fusion.common import (
     map_fixes_of,
     timeline_for,
 )
+from fusionloc.fusion.compiled import CompiledBatch, solve_batch_compiled
 from fusionloc.fusion.config import FusionConfig
 from fusionloc.fusion.ekf import CausalEkf, IteratedEKF, run_ekf
 from fusionloc.fusion.graph import GraphResult, solve_batch, solve_isam2
@@ -33,8 +34,8 @@ from fusionloc.types import GnssFix, MapFix, Trajectory
 ESTIMATORS = ("gnss", "ekf", "isam2", "batch")
 
 __all__ = ["ESTIMATORS", "FusionConfig", "run_estimator", "CausalPredictor", "calibrate_mount", "IteratedEKF",
-           "CausalEkf", "solve_batch", "solve_batch_sparse", "solve_isam2", "run_ekf", "GraphResult", "Timeline",
-           "build_timeline", "build_measurements", "initial_states", "CausalInitializer",
+           "CausalEkf", "solve_batch", "solve_batch_compiled", "solve_batch_sparse", "solve_isam2", "run_ekf",
+           "GraphResult", "Timeline", "build_timeline", "build_measurements", "initial_states", "CausalInitializer",
            "check_map_fix_against_gnss", "rescale_by_residuals", "timeline_for"]
 
 
@@ -110,13 +111,18 @@ def run_estimator(name: str, frame_times: np.ndarray, gnss: list[GnssFix], map_f
     if name == "batch":
         solver = cfg.lm.solver
         if solver == "auto":
-            solver = "gtsam" if cfg.self_calibrate_mount or len(tl.times) <= cfg.lm.gtsam_max_states else "sparse"
-        if solver == "sparse" and cfg.self_calibrate_mount:
-            raise ConfigError("fusion.lm.solver = 'sparse' cannot self-calibrate the mount; use 'gtsam'")
+            solver = "gtsam" if cfg.self_calibrate_mount or len(tl.times) <= cfg.lm.gtsam_max_states else "compiled"
+        if solver in ("sparse", "compiled") and cfg.self_calibrate_mount:
+            raise ConfigError(f"fusion.lm.solver = '{solver}' cannot self-calibrate the mount; use 'gtsam'")
+        # sparse and compiled have no GNSS bias states
+        white_gnss = solver in ("sparse", "compiled") or "batch" not in cfg.gnss.bias.estimators
 
-        white_gnss = solver == "sparse" or "batch" not in cfg.gnss.bias.estimators  # sparse: no bias states
+        compiled = CompiledBatch(tl, cfg) if solver == "compiled" else None
 
         def solve(tl):
+            if compiled is not None:  # a re-solve starts from the previous estimate
+                res = compiled.solve(tl, covariance_of=tl.frame_state)
+                return res.states, res.cov
             if solver == "sparse":
                 states, cov, _ = solve_batch_sparse(tl, cfg)
                 return states, cov

@@ -44,11 +44,12 @@ class Isam2Config(_Strict):
 
 
 class LmConfig(_Strict):
-    solver: Literal["auto", "gtsam", "sparse"] = Field(
-        default="auto", description="gtsam: GTSAM's LevenbergMarquardtOptimizer over the factor graph; sparse: the "
-        "same model solved by fusion/sparse.py (vectorised, O(N)); auto: gtsam up to gtsam_max_states "
-        "states and whenever the mount is self-calibrated, sparse above, since GTSAM's Python custom "
-        "factors are slow on long drives")
+    solver: Literal["auto", "gtsam", "compiled", "sparse"] = Field(
+        default="auto", description="gtsam: GTSAM's LevenbergMarquardtOptimizer over the factor graph (Python "
+        "custom factors for motion, upright and the GNSS bias); compiled: GTSAM on its compiled factors only "
+        "(fusion/compiled.py: the WNOA motion prior, GNSS as white noise); sparse: the custom graph's model "
+        "solved by fusion/sparse.py (numpy, a cross-check); auto: gtsam up to gtsam_max_states states and "
+        "whenever the mount is self-calibrated, compiled above, since custom factors are slow on long drives")
     gtsam_max_states: int = Field(default=600, ge=1)
     max_iterations: int = Field(default=100, ge=1)
     relative_error_tol: float = Field(default=1e-5, gt=0)

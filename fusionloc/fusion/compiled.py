@@ -1,0 +1,162 @@
+"""The batch smoother on GTSAM's compiled factors only, for drives of any length.
+
+Per state: Pose3 ``X(k)`` = T_world_body and Vector6 ``V(k)`` = the body twist [w_body, v_body] (GTSAM's
+Pose3 tangent order).  The terms, each one compiled factor:
+
+- motion: ``WnoaMotionFactorPose3``, the white-noise-on-acceleration prior on SE(3) (Anderson & Barfoot):
+  pose error Log(T_i^-1 T_j) - dt twist_i as in ``measurements.ConstantVelocity``, the same covariance
+  (``motion_covariance``, spectral densities per body axis, inflated over long gaps); its twist error is
+  Jr^-1(xi) twist_j - twist_i where ours is twist_j - twist_i (equal when the twist is constant);
+- GNSS: ``GPSFactorArm`` (white noise: no bias states, as the sparse solver; ``lm.gnss_correlation``
+  scales it for the multipath's autocorrelation);
+- map fixes: ``PriorFactorPose3`` on the body pose (``MapFixMeasurement.factors``, the mount fixed);
+- no side slip: ``PriorFactorVector`` on the twist's v_y, v_z;
+- upright: ``AttitudeFactorPose3`` (body up = world up).  Its 2-d error lies in the world's horizontal
+  plane, so the body's roll and pitch sigmas are turned into world axes by each state's yaw in the
+  initial guess; its cost falls again past 90 degrees of tilt (the initial guess is level).
+
+Why: a Python ``CustomFactor`` costs 50-100x a compiled factor per linearisation and copies the Values on
+every call, which made the custom-factor graph grow with the square of the drive.
+"""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import V, W, X
+
+from fusionloc.errors import ConfigError
+from fusionloc.fusion.common import Timeline, convex_kernels, has_cauchy, initial_states
+from fusionloc.fusion.config import FusionConfig, MotionModelConfig
+from fusionloc.fusion.graph import GraphResult, _lm
+from fusionloc.measurements import GNSS, MAP_FIX, NonHolonomic, State, StateKeys, StatePrior, Upright
+from fusionloc.measurements.motion import _MIN_DT
+
+_UP = gtsam.Unit3(np.array([0.0, 0.0, 1.0]))
+# GTSAM's tangent basis of the Unit3 (0, 0, 1): the factor's error is _UP_BASIS' (R e_z)
+_UP_BASIS = _UP.basis()[:2]
+_FREE = 1e4  # sigma of a component a pseudo-measurement leaves free
+
+
+def wnoa_psd(dt: float, cfg: MotionModelConfig) -> np.ndarray:
+    """The 6 spectral densities [rot, trans] of the motion factor over dt: ``motion_covariance``'s,
+    with its inflation of long gaps."""
+    inflate = max(1.0, max(float(dt), _MIN_DT) / cfg.max_dt)
+    qa = (cfg.accel_sigma * np.asarray(cfg.accel_axis_scale)) ** 2
+    qw = (np.deg2rad(cfg.angular_accel_sigma_deg) * np.asarray(cfg.angular_axis_scale)) ** 2
+    return np.r_[qw, qa] * inflate
+
+
+def upright_noise(sigma: np.ndarray, yaw: float) -> gtsam.noiseModel.Base:
+    """The upright noise in the factor's tangent basis: R e_z ~ Rz(yaw) (pitch, -roll, 1), so the body's
+    (pitch, roll) covariance turns by the yaw into the world plane."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    Rz = np.array([[c, -s], [s, c]])
+    cov = _UP_BASIS.T @ Rz @ np.diag(np.asarray(sigma[:2], float) ** 2) @ Rz.T @ _UP_BASIS
+    return gtsam.noiseModel.Gaussian.Covariance(cov)
+
+
+def _twist(s: State) -> np.ndarray:
+    return np.r_[s.w, s.v]
+
+
+def _state_values(states: list[State]) -> gtsam.Values:
+    values = gtsam.Values()
+    for k, s in enumerate(states):
+        values.insert(X(k), s.pose)
+        values.insert(V(k), _twist(s))
+    return values
+
+
+def _states(values: gtsam.Values, M: int) -> list[State]:
+    out = []
+    for k in range(M):
+        tw = values.atVector(V(k))
+        out.append(State(values.atPose3(X(k)).matrix(), tw[3:].copy(), tw[:3].copy()))
+    return out
+
+
+class CompiledBatch:
+    """The batch smoother of one timeline's states: the chain (anchor, motion, pseudo-measurements) is built
+    once; ``solve`` adds the GNSS and map fixes of a timeline with the same states (e.g. the variance
+    components' rescaled one) and starts from the previous solve's estimate."""
+
+    def __init__(self, tl: Timeline, cfg: FusionConfig, init: list[State] | None = None):
+        self.cfg = cfg
+        self.times = tl.times
+        init = init or initial_states(tl, cfg)
+        self.chain = gtsam.NonlinearFactorGraph()
+        anchor = StatePrior.weak(tl.times[0], init[0], cfg.motion)
+        R = anchor.R
+        twist_cov = np.zeros((6, 6))
+        twist_cov[:3, :3], twist_cov[3:, 3:] = R[9:, 9:], R[6:9, 6:9]
+        self.chain.add(gtsam.PriorFactorPose3(X(0), anchor.state.pose, gtsam.noiseModel.Gaussian.Covariance(R[:6, :6])))
+        self.chain.add(gtsam.PriorFactorVector(V(0), _twist(anchor.state),
+                                               gtsam.noiseModel.Gaussian.Covariance(twist_cov)))
+        t = [float(x) for x in tl.times]
+        psd: dict[float, np.ndarray] = {}  # one per distinct dt
+        for k in range(1, len(t)):
+            dt = round(t[k] - t[k - 1], 9)
+            q = psd.get(dt)
+            if q is None:
+                q = psd[dt] = wnoa_psd(dt, cfg.motion)
+            self.chain.add(gtsam.WnoaMotionFactorPose3(gtsam.StateData(X(k - 1), V(k - 1), t[k - 1]),
+                                                       gtsam.StateData(X(k), V(k), t[k]), q))
+        yaw_deg = np.round(np.degrees([np.arctan2(s.T[1, 0], s.T[0, 0]) for s in init])).astype(int)
+        noises: dict = {}  # shared noise models: the upright's with the yaw rounded to a degree
+        for k, ms in enumerate(tl.measurements):
+            for m in ms:
+                if m.kind == NonHolonomic.kind:
+                    key = ("nhc", m.sigma)
+                    if key not in noises:
+                        noises[key] = gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(4, _FREE), m.sigma, m.sigma])
+                    self.chain.add(gtsam.PriorFactorVector(V(k), np.zeros(6), noises[key]))
+                elif m.kind == Upright.kind:
+                    key = ("up", tuple(m.sigma[:2]), int(yaw_deg[k]))
+                    if key not in noises:
+                        noises[key] = upright_noise(m.sigma, np.radians(yaw_deg[k]))
+                    self.chain.add(gtsam.AttitudeFactorPose3(X(k), _UP, noises[key], _UP))
+                elif m.kind not in (GNSS, MAP_FIX):
+                    raise ConfigError(f"fusion.lm.solver = 'compiled' has no compiled factor for measurements of "
+                                      f"kind '{m.kind}'; use 'gtsam'")
+        self.values = _state_values(init)
+
+    def graph(self, tl: Timeline, robust: bool = True) -> gtsam.NonlinearFactorGraph:
+        """The chain with ``tl``'s GNSS fixes and map fixes."""
+        if len(tl.times) != len(self.times):
+            raise ValueError("CompiledBatch.graph: the timeline has other states than the chain")
+        g = gtsam.NonlinearFactorGraph(self.chain)
+        for k, ms in enumerate(tl.measurements):
+            keys = StateKeys(X(k), V(k), W(k))  # W is never used: GNSS and map fixes act on the pose alone
+            for m in ms:
+                if m.kind in (GNSS, MAP_FIX):
+                    for f in m.factors(keys, robust=robust):
+                        g.add(f)
+        return g
+
+    def solve(self, tl: Timeline, covariance_of: np.ndarray | None = None) -> GraphResult:
+        """Levenberg-Marquardt over the whole drive (the mount fixed).  With a Cauchy kernel anywhere, a first
+        solve with Huber (convex) brings the estimate into the basin where Cauchy rejects outliers safely."""
+        cfg = self.cfg
+        M = len(self.times)
+        iters = 0
+        values = self.values
+        if has_cauchy(tl) and cfg.lm.huber_warm_start:
+            values, iters, _ = _lm(self.graph(convex_kernels(tl)), values, cfg, cfg.lm.warm_start_iterations)
+        graph = self.graph(tl)
+        result, it2, err = _lm(graph, values, cfg)
+        self.values = result
+        cov = None
+        if cfg.covariance:
+            which = np.arange(M) if covariance_of is None else np.asarray(covariance_of)
+            marg = gtsam.Marginals(graph, result)
+            cov = np.full((M, 6, 6), np.nan)
+            for k in np.unique(which):
+                cov[k] = marg.marginalCovariance(X(int(k)))
+        return GraphResult(_states(result, M), cov, None, None, iters + it2, err)
+
+
+def solve_batch_compiled(tl: Timeline, cfg: FusionConfig, init: list[State] | None = None,
+                         covariance_of: np.ndarray | None = None) -> GraphResult:
+    """One batch solve of ``tl`` from ``init`` (default: ``initial_states``)."""
+    return CompiledBatch(tl, cfg, init).solve(tl, covariance_of)
