@@ -32,20 +32,21 @@ from fusionloc.fusion import FusionConfig, run_estimator
 from fusionloc.fusion.simulate import errors, simulate_drive
 
 
-def bench(frames: int, solver: str, gnss_offset: float = 0.1) -> dict:
+def bench(frames: int, solver: str, gnss_offset: float = 0.1, traced: bool = True) -> dict:
     d = simulate_drive(frames=frames, seed=0, lod=2, gnss_time_offset=gnss_offset)
     cfg = FusionConfig(lm={"solver": solver})
     t0, c0 = time.perf_counter(), time.process_time()
     tr = run_estimator("batch", d.frame_times, d.gnss, d.map_fixes, d.T_body_cam, d.lever_arm, cfg)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-    # memory in a second solve: tracemalloc slows Python down several times, so it must not be timed
-    tracemalloc.start()
-    run_estimator("batch", d.frame_times, d.gnss, d.map_fixes, d.T_body_cam, d.lever_arm, cfg)
-    _, peak = tracemalloc.get_traced_memory()
-    tracemalloc.stop()
+    peak = None
+    if traced:  # memory in a second solve: tracemalloc slows Python down several times, so it must not be timed
+        tracemalloc.start()
+        run_estimator("batch", d.frame_times, d.gnss, d.map_fixes, d.T_body_cam, d.lever_arm, cfg)
+        _, peak = tracemalloc.get_traced_memory()
+        tracemalloc.stop()
     e = errors(tr, d.reference)
     return {"frames": frames, "states": frames * (2 if gnss_offset else 1), "wall_s": wall, "cpu_s": cpu,
-            "peak_traced_mb": peak / 2**20,
+            "peak_traced_mb": None if peak is None else peak / 2**20,
             "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
             "h_median_m": float(np.median(e["h"])), "nees6": float(np.mean(e["nees6"]))}
 
@@ -127,7 +128,8 @@ def replay(run_dir: Path, cfg: FusionConfig) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, nargs="+", default=[1000, 5000, 10000])
-    ap.add_argument("--solver", default="auto", choices=["auto", "gtsam", "sparse"])
+    ap.add_argument("--solver", default="auto", choices=["auto", "gtsam", "compiled", "sparse"])
+    ap.add_argument("--no-traced", action="store_true", help="skip the second, tracemalloc'd solve (long drives)")
     ap.add_argument("--gnss-offset", type=float, default=0.1,
                     help="GNSS fix time after each frame (s); 0 = GNSS on the frame times (one state per frame)")
     ap.add_argument("--replay", type=Path, nargs="+", help="pipeline run folders (see above)")
@@ -161,8 +163,9 @@ def main() -> None:
     print(f"{'frames':>7} {'states':>7} {'wall s':>8} {'cpu s':>8} {'traced MB':>10} {'maxRSS MB':>10} "
           f"{'h_med m':>8} {'NEES6':>6}")
     for n in a.frames:
-        r = bench(n, a.solver, a.gnss_offset)
-        print(f"{r['frames']:7d} {r['states']:7d} {r['wall_s']:8.2f} {r['cpu_s']:8.2f} {r['peak_traced_mb']:10.1f} "
+        r = bench(n, a.solver, a.gnss_offset, traced=not a.no_traced)
+        traced = r["peak_traced_mb"] or 0.0
+        print(f"{r['frames']:7d} {r['states']:7d} {r['wall_s']:8.2f} {r['cpu_s']:8.2f} {traced:10.1f} "
               f"{r['max_rss_mb']:10.1f} {r['h_median_m']:8.3f} {r['nees6']:6.2f}", flush=True)
 
 
