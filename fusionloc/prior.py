@@ -110,7 +110,9 @@ def fit_track(gnss: Sequence[GnssFix], t: float, t0: float, t1: float | None = N
     def resid(x):
         return ((z - A @ x.reshape(deg + 1, 2)) / sig[:, None]).ravel()
 
-    sol = least_squares(resid, x0.ravel(), loss="cauchy", f_scale=1.0)
+    J = -np.kron(A / sig[:, None], np.eye(2))  # resid is linear in x: its Jacobian is constant
+
+    sol = least_squares(resid, x0.ravel(), jac=lambda x: J, loss="cauchy", f_scale=1.0)
     coef = sol.x.reshape(deg + 1, 2)
     res = np.linalg.norm(z - A @ coef, axis=1)
     inl = res / sig < INLIER_SIGMAS

@@ -14,6 +14,7 @@ from fusionloc.errors import ConfigError, InputError
 from fusionloc.fusion.common import (
     CausalInitializer,
     Timeline,
+    _chi2_quantile,
     build_measurements,
     build_timeline,
     check_map_fix_against_gnss,
@@ -176,8 +177,6 @@ def rescale_by_residuals(tl: Timeline, states, cov: np.ndarray | None = None, co
     Why: the matcher's covariances are too small by a factor that varies with the scene, so the factor
     is estimated per drive rather than configured.  ``gnss=False``: the GNSS noise is left as it is (with
     bias states its residuals here, which lack the bias, say nothing about its white part)."""
-    from scipy.stats import chi2
-
     ratios: dict[str, list[float]] = {GNSS: [], MAP_FIX: []}
     white: list[np.ndarray] = []  # whitened GNSS residuals in time order
     fix_white: list[np.ndarray] = []  # map fixes: body-position residuals in body axes over their sigma
@@ -199,7 +198,7 @@ def rescale_by_residuals(tl: Timeline, states, cov: np.ndarray | None = None, co
             if cov is not None and np.all(np.isfinite(cov[k])):
                 Hp = H[:, :6]
                 red = max(red - float(np.trace(Ri @ Hp @ cov[k][:6, :6] @ Hp.T)), 0.1 * len(r))
-            ratios[kind].append(float(r @ Ri @ r) / red * len(r) / chi2.median(len(r)))
+            ratios[kind].append(float(r @ Ri @ r) / red * len(r) / _chi2_quantile(0.5, len(r)))
     scales = {kind: max(1.0, float(np.median(v))) for kind, v in ratios.items() if len(v) >= 5}
     if correlated_gnss and gnss and len(white) >= 10:
         scales[GNSS] = scales.get(GNSS, 1.0) * _correlation_factor(np.array(white))

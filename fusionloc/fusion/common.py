@@ -3,6 +3,7 @@ GNSS-only track and the initial guess."""
 
 from __future__ import annotations
 
+import functools
 import logging
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -93,6 +94,12 @@ def gnss_track_at(t: float, gnss: list[GnssMeasurement], window_s: float, max_ag
     return np.r_[fit.position, kept[-1].position[2]], np.mean([g.sigma for g in kept], axis=0)
 
 
+@functools.lru_cache(maxsize=64)
+def _chi2_quantile(probability: float, dof: int) -> float:
+    """scipy's quantile costs a millisecond a call, and each map fix asks for the same one."""
+    return float(chi2.ppf(probability, dof))
+
+
 def check_map_fix_against_gnss(m: MapFixMeasurement, gnss: list[GnssMeasurement], cfg: FusionConfig) -> float:
     """The noise scale (>= 1) that makes ``m``'s body position agree with the causal GNSS track at the
     configured chi-square probability (horizontal); 1: consistent or no recent GNSS.  Apply it with
@@ -108,7 +115,7 @@ def check_map_fix_against_gnss(m: MapFixMeasurement, gnss: list[GnssMeasurement]
     d = (T[:3, 3] + T[:3, :3] @ gnss[0].lever_arm - z)[:2]
     Sg = np.diag(sig[:2] ** 2 + gc.motion_sigma_m ** 2)
     Sf = m.body_position_cov()[:2, :2]
-    q = float(chi2.ppf(gc.probability, 2))
+    q = _chi2_quantile(gc.probability, 2)
 
     def d2(s):
         return float(d @ np.linalg.solve(Sg + s * Sf, d))
