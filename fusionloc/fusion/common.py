@@ -70,16 +70,17 @@ def convex_kernels(tl: Timeline) -> Timeline:
     return Timeline(tl.times, tl.frame_state, per)
 
 
-def gnss_track_at(t: float, gnss: list[GnssMeasurement], window_s: float, max_age_s: float
-                  ) -> tuple[np.ndarray, np.ndarray] | None:
+def gnss_track_at(t: float, gnss: list[GnssMeasurement], window_s: float, max_age_s: float,
+                  times: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray] | None:
     """Causal GNSS antenna position at t: the robust track fit (``fusionloc.prior.fit_track``) of the fixes in
     [t - window_s, t], evaluated at t; with its per-axis sigma (the mean reported sigma of the fixes it kept:
     the multipath bias does not average out over a second).  None when there is no recent fix, or when the
     fit keeps under 3/4 of them (an outlier run as long as the clean track: which one is right, GNSS cannot
-    say).  ``gnss`` sorted by time."""
+    say).  ``gnss`` sorted by time; ``times``: their times, when the caller has them (a drive's worth of
+    fixes is too long to list for every map fix)."""
     from fusionloc.prior import fit_track
 
-    ts = np.array([g.t for g in gnss])
+    ts = np.array([g.t for g in gnss]) if times is None else times
     hi = int(np.searchsorted(ts, t + 1e-9, side="right"))
     if hi == 0 or t - ts[hi - 1] > max_age_s:
         return None
@@ -100,14 +101,15 @@ def _chi2_quantile(probability: float, dof: int) -> float:
     return float(chi2.ppf(probability, dof))
 
 
-def check_map_fix_against_gnss(m: MapFixMeasurement, gnss: list[GnssMeasurement], cfg: FusionConfig) -> float:
+def check_map_fix_against_gnss(m: MapFixMeasurement, gnss: list[GnssMeasurement], cfg: FusionConfig,
+                               gnss_times: np.ndarray | None = None) -> float:
     """The noise scale (>= 1) that makes ``m``'s body position agree with the causal GNSS track at the
     configured chi-square probability (horizontal); 1: consistent or no recent GNSS.  Apply it with
     ``m.with_noise(scale)``."""
     gc = cfg.map_fix.gnss_check
     if not gc.enabled or not gnss:
         return 1.0
-    at = gnss_track_at(m.t, gnss, gc.window_s, gc.max_age_s)
+    at = gnss_track_at(m.t, gnss, gc.window_s, gc.max_age_s, gnss_times)
     if at is None:
         return 1.0
     z, sig = at
@@ -153,12 +155,13 @@ def build_measurements(gnss: list[GnssFix], map_fixes: list[MapFix], T_body_cam:
                 continue
         skipped += 1
     g_sorted = sorted(out, key=lambda m: m.t)
+    g_times = np.array([m.t for m in g_sorted])
     for f in map_fixes:
         if f.ok and np.all(np.isfinite(f.T_world_cam)) and np.all(np.isfinite(f.cov)):
             m = MapFixMeasurement(f, T_body_cam, cfg.map_fix)
             try:
                 np.linalg.cholesky(m.R)
-                out.append(m.with_noise(check_map_fix_against_gnss(m, g_sorted, cfg)))
+                out.append(m.with_noise(check_map_fix_against_gnss(m, g_sorted, cfg, g_times)))
                 continue
             except np.linalg.LinAlgError:
                 pass

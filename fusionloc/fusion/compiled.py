@@ -79,7 +79,8 @@ def _states(values: gtsam.Values, M: int) -> list[State]:
 class CompiledBatch:
     """The batch smoother of one timeline's states: the chain (anchor, motion, pseudo-measurements) is built
     once; ``solve`` adds the GNSS and map fixes of a timeline with the same states (e.g. the variance
-    components' rescaled one) and starts from the previous solve's estimate."""
+    components' rescaled one) and starts from the previous solve's estimate (without the Huber warm start:
+    that estimate is in the robust kernels' basin already)."""
 
     def __init__(self, tl: Timeline, cfg: FusionConfig, init: list[State] | None = None):
         self.cfg = cfg
@@ -120,6 +121,7 @@ class CompiledBatch:
                     raise ConfigError(f"fusion.lm.solver = 'compiled' has no compiled factor for measurements of "
                                       f"kind '{m.kind}'; use 'gtsam'")
         self.values = _state_values(init)
+        self.solved = False
 
     def graph(self, tl: Timeline, robust: bool = True) -> gtsam.NonlinearFactorGraph:
         """The chain with ``tl``'s GNSS fixes and map fixes."""
@@ -141,11 +143,11 @@ class CompiledBatch:
         M = len(self.times)
         iters = 0
         values = self.values
-        if has_cauchy(tl) and cfg.lm.huber_warm_start:
+        if has_cauchy(tl) and cfg.lm.huber_warm_start and not self.solved:
             values, iters, _ = _lm(self.graph(convex_kernels(tl)), values, cfg, cfg.lm.warm_start_iterations)
         graph = self.graph(tl)
         result, it2, err = _lm(graph, values, cfg)
-        self.values = result
+        self.values, self.solved = result, True
         cov = None
         if cfg.covariance:
             which = np.arange(M) if covariance_of is None else np.asarray(covariance_of)
