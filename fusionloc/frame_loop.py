@@ -171,6 +171,8 @@ def localize_frames(frames: Sequence[Frame], priors: PriorSource, vc, camera: Ca
         else:
             if make_vc is not None:
                 vc, make_vc = make_vc(), None
+            if hasattr(type(vc), "follow"):  # a tiled model's window moves with the drive
+                vc.follow(prior.T_world_cam[:3, 3])
             try:
                 image, mask, sky = frame_inputs(frame, camera)
                 mask, sky = frame_masks(image, mask, sky, prior.matching, mask_counts,

@@ -125,6 +125,7 @@ def frame_loop(drive: Drive, frames, gnss: list[GnssFix], lod: int, cfg: Fusionl
     """Causal loop over the frames: prior -> frontend -> map fix; each record taken from ``cache`` when it holds
     one made from the same inputs and prior, else computed (and stored there, and read back: a fresh run
     continues exactly as a resumed one)."""
+    from fusionloc.citymodel.tiles import WindowCamera
     from fusionloc.frame_loop import localize_frames
     from fusionloc.frontend import with_reference_errors
     from fusionloc.prior import make_prior
@@ -136,8 +137,12 @@ def frame_loop(drive: Drive, frames, gnss: list[GnssFix], lod: int, cfg: Fusionl
     state: dict = {"vc": None}
 
     def make_vc():
-        if state["vc"] is None:
-            state["vc"] = VirtualCamera(load_run_mesh(drive, lod, cfg))
+        if state["vc"] is None:  # a tile folder: the tiles near each frame, not the whole corridor at once
+            generalize = cfg.run.generalize_lod3_to_lod2 and lod == 2 and 3 in drive.models
+            tiled = None if generalize else WindowCamera.for_model(
+                drive.model_path(lod), cfg.run.cull_radius_m, lod=lod, project_crs=drive.crs, origin=drive.origin,
+                source_crs=drive.crs)
+            state["vc"] = tiled if tiled is not None else VirtualCamera(load_run_mesh(drive, lod, cfg))
         return state["vc"]
 
     def cached(frame, prior) -> FrameRecord | None:
@@ -159,6 +164,9 @@ def frame_loop(drive: Drive, frames, gnss: list[GnssFix], lod: int, cfg: Fusionl
     priors = make_prior(gnss, drive.T_body_cam, drive.lever_arm, cfg, lod, times)
     records = localize_frames(frames, priors, make_vc, drive.camera, cfg, lod=lod, T_true_cam=T_true_cam,
                               cached=cached, store=store, on_frame=on_frame, progress=progress)[cfg.run.method]
+    if isinstance(state["vc"], WindowCamera):
+        log.info("LoD%d: the tile window held at most %d tiles and let go of %d", lod, state["vc"].held,
+                 state["vc"].dropped)
     if T_true_cam is not None:
         records = with_reference_errors(records, Trajectory(times, T_true_cam))
     return LodResult(lod=lod, fixes=[r.fix() for r in records], records=records)

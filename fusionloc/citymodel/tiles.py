@@ -329,3 +329,45 @@ class TileWindow:
         if self._mesh is None:
             self._mesh = SemanticMesh.concatenate([self.loaded[f] for f in sorted(self.loaded)])
         return self._mesh
+
+
+class WindowCamera:
+    """A virtual camera over a ``TileWindow`` for the frame loop: ``follow(position)`` before a frame moves the
+    window and, when its tiles changed, makes a new camera of the tiles held; every other attribute is the
+    current camera's.  ``held`` / ``dropped`` count the tiles held at most and let go of."""
+
+    def __init__(self, window: TileWindow, make_camera=None):
+        if make_camera is None:
+            from fusionloc.render import VirtualCamera as make_camera
+        self.window = window
+        self._make_camera = make_camera
+        self._camera = None
+        self.held = 0
+        self.dropped = 0
+
+    def follow(self, position_local) -> None:
+        before = set(self.window.loaded)
+        changed = self.window.update(position_local)
+        self.dropped += len(before - set(self.window.loaded))
+        self.held = max(self.held, len(self.window.loaded))
+        if changed or self._camera is None:
+            mesh = self.window.mesh
+            if mesh.n_triangles == 0:
+                raise InputError(self.window.path, f"no tile within {self.window.radius_m:g} m of the drive at "
+                                 f"{np.round(np.asarray(position_local, float)[:2], 1).tolist()} (local frame)")
+            self._camera = self._make_camera(mesh)
+
+    def __getattr__(self, name):
+        camera = self.__dict__.get("_camera")
+        if camera is None:
+            raise AttributeError(f"WindowCamera.{name}: follow(position) first")
+        return getattr(camera, name)
+
+    @staticmethod
+    def for_model(path, radius_m: float, *, lod: int | None, project_crs, origin, source_crs=None
+                  ) -> WindowCamera | None:
+        """The window camera of a tile folder / index; None for a single model file (loaded whole)."""
+        if not is_tiled(path):
+            return None
+        return WindowCamera(TileWindow(path, radius_m, lod=lod, project_crs=project_crs, origin=origin,
+                                       source_crs=source_crs))
