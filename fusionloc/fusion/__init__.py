@@ -14,6 +14,7 @@ from fusionloc.errors import ConfigError, InputError
 from fusionloc.fusion.common import (
     CausalInitializer,
     Timeline,
+    _chi2_quantile,
     build_measurements,
     build_timeline,
     check_map_fix_against_gnss,
@@ -23,6 +24,7 @@ from fusionloc.fusion.common import (
     map_fixes_of,
     timeline_for,
 )
+from fusionloc.fusion.compiled import CompiledBatch, solve_batch_compiled
 from fusionloc.fusion.config import FusionConfig
 from fusionloc.fusion.corroboration import unconfirmed_fixes
 from fusionloc.fusion.ekf import CausalEkf, IteratedEKF, run_ekf
@@ -34,8 +36,8 @@ from fusionloc.types import GnssFix, MapFix, Trajectory
 ESTIMATORS = ("gnss", "ekf", "isam2", "batch")
 
 __all__ = ["ESTIMATORS", "FusionConfig", "run_estimator", "CausalPredictor", "calibrate_mount", "IteratedEKF",
-           "CausalEkf", "solve_batch", "solve_batch_sparse", "solve_isam2", "run_ekf", "GraphResult", "Timeline",
-           "build_timeline", "build_measurements", "initial_states", "CausalInitializer",
+           "CausalEkf", "solve_batch", "solve_batch_compiled", "solve_batch_sparse", "solve_isam2", "run_ekf",
+           "GraphResult", "Timeline", "build_timeline", "build_measurements", "initial_states", "CausalInitializer",
            "check_map_fix_against_gnss", "map_fixes_left_out", "rescale_by_residuals", "timeline_for"]
 
 
@@ -112,13 +114,18 @@ def run_estimator(name: str, frame_times: np.ndarray, gnss: list[GnssFix], map_f
     if name == "batch":
         solver = cfg.lm.solver
         if solver == "auto":
-            solver = "gtsam" if cfg.self_calibrate_mount or len(tl.times) <= cfg.lm.gtsam_max_states else "sparse"
-        if solver == "sparse" and cfg.self_calibrate_mount:
-            raise ConfigError("fusion.lm.solver = 'sparse' cannot self-calibrate the mount; use 'gtsam'")
+            solver = "gtsam" if cfg.self_calibrate_mount or len(tl.times) <= cfg.lm.gtsam_max_states else "compiled"
+        if solver in ("sparse", "compiled") and cfg.self_calibrate_mount:
+            raise ConfigError(f"fusion.lm.solver = '{solver}' cannot self-calibrate the mount; use 'gtsam'")
+        # sparse and compiled have no GNSS bias states
+        white_gnss = solver in ("sparse", "compiled") or "batch" not in cfg.gnss.bias.estimators
 
-        white_gnss = solver == "sparse" or "batch" not in cfg.gnss.bias.estimators  # sparse: no bias states
+        compiled = CompiledBatch(tl, cfg) if solver == "compiled" else None
 
         def solve(tl):
+            if compiled is not None:  # a re-solve starts from the previous estimate
+                res = compiled.solve(tl, covariance_of=tl.frame_state)
+                return res.states, res.cov
             if solver == "sparse":
                 states, cov, _ = solve_batch_sparse(tl, cfg)
                 return states, cov
@@ -190,8 +197,6 @@ def rescale_by_residuals(tl: Timeline, states, cov: np.ndarray | None = None, co
     Why: the matcher's covariances are too small by a factor that varies with the scene, so the factor
     is estimated per drive rather than configured.  ``gnss=False``: the GNSS noise is left as it is (with
     bias states its residuals here, which lack the bias, say nothing about its white part)."""
-    from scipy.stats import chi2
-
     ratios: dict[str, list[float]] = {GNSS: [], MAP_FIX: []}
     white: list[np.ndarray] = []  # whitened GNSS residuals in time order
     fix_white: list[np.ndarray] = []  # map fixes: body-position residuals in body axes over their sigma
@@ -213,7 +218,7 @@ def rescale_by_residuals(tl: Timeline, states, cov: np.ndarray | None = None, co
             if cov is not None and np.all(np.isfinite(cov[k])):
                 Hp = H[:, :6]
                 red = max(red - float(np.trace(Ri @ Hp @ cov[k][:6, :6] @ Hp.T)), 0.1 * len(r))
-            ratios[kind].append(float(r @ Ri @ r) / red * len(r) / chi2.median(len(r)))
+            ratios[kind].append(float(r @ Ri @ r) / red * len(r) / _chi2_quantile(0.5, len(r)))
     scales = {kind: max(1.0, float(np.median(v))) for kind, v in ratios.items() if len(v) >= 5}
     if correlated_gnss and gnss and len(white) >= 10:
         scales[GNSS] = scales.get(GNSS, 1.0) * _correlation_factor(np.array(white))

@@ -3,6 +3,7 @@ GNSS-only track and the initial guess."""
 
 from __future__ import annotations
 
+import functools
 import logging
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -69,16 +70,17 @@ def convex_kernels(tl: Timeline) -> Timeline:
     return Timeline(tl.times, tl.frame_state, per)
 
 
-def gnss_track_at(t: float, gnss: list[GnssMeasurement], window_s: float, max_age_s: float
-                  ) -> tuple[np.ndarray, np.ndarray] | None:
+def gnss_track_at(t: float, gnss: list[GnssMeasurement], window_s: float, max_age_s: float,
+                  times: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray] | None:
     """Causal GNSS antenna position at t: the robust track fit (``fusionloc.prior.fit_track``) of the fixes in
     [t - window_s, t], evaluated at t; with its per-axis sigma (the mean reported sigma of the fixes it kept:
     the multipath bias does not average out over a second).  None when there is no recent fix, or when the
     fit keeps under 3/4 of them (an outlier run as long as the clean track: which one is right, GNSS cannot
-    say).  ``gnss`` sorted by time."""
+    say).  ``gnss`` sorted by time; ``times``: their times, when the caller has them (a drive's worth of
+    fixes is too long to list for every map fix)."""
     from fusionloc.prior import fit_track
 
-    ts = np.array([g.t for g in gnss])
+    ts = np.array([g.t for g in gnss]) if times is None else times
     hi = int(np.searchsorted(ts, t + 1e-9, side="right"))
     if hi == 0 or t - ts[hi - 1] > max_age_s:
         return None
@@ -93,14 +95,21 @@ def gnss_track_at(t: float, gnss: list[GnssMeasurement], window_s: float, max_ag
     return np.r_[fit.position, kept[-1].position[2]], np.mean([g.sigma for g in kept], axis=0)
 
 
-def check_map_fix_against_gnss(m: MapFixMeasurement, gnss: list[GnssMeasurement], cfg: FusionConfig) -> float:
+@functools.lru_cache(maxsize=64)
+def _chi2_quantile(probability: float, dof: int) -> float:
+    """scipy's quantile costs a millisecond a call, and each map fix asks for the same one."""
+    return float(chi2.ppf(probability, dof))
+
+
+def check_map_fix_against_gnss(m: MapFixMeasurement, gnss: list[GnssMeasurement], cfg: FusionConfig,
+                               gnss_times: np.ndarray | None = None) -> float:
     """The noise scale (>= 1) that makes ``m``'s body position agree with the causal GNSS track at the
     configured chi-square probability (horizontal); 1: consistent or no recent GNSS.  Apply it with
     ``m.with_noise(scale)``."""
     gc = cfg.map_fix.gnss_check
     if not gc.enabled or not gnss:
         return 1.0
-    at = gnss_track_at(m.t, gnss, gc.window_s, gc.max_age_s)
+    at = gnss_track_at(m.t, gnss, gc.window_s, gc.max_age_s, gnss_times)
     if at is None:
         return 1.0
     z, sig = at
@@ -108,7 +117,7 @@ def check_map_fix_against_gnss(m: MapFixMeasurement, gnss: list[GnssMeasurement]
     d = (T[:3, 3] + T[:3, :3] @ gnss[0].lever_arm - z)[:2]
     Sg = np.diag(sig[:2] ** 2 + gc.motion_sigma_m ** 2)
     Sf = m.body_position_cov()[:2, :2]
-    q = float(chi2.ppf(gc.probability, 2))
+    q = _chi2_quantile(gc.probability, 2)
 
     def d2(s):
         return float(d @ np.linalg.solve(Sg + s * Sf, d))
@@ -151,12 +160,13 @@ def build_measurements(gnss: list[GnssFix], map_fixes: list[MapFix], T_body_cam:
                 continue
         skipped += 1
     g_sorted = sorted(out, key=lambda m: m.t)
+    g_times = np.array([m.t for m in g_sorted])
     for f in map_fixes:
         if f.ok and np.all(np.isfinite(f.T_world_cam)) and np.all(np.isfinite(f.cov)):
             m = MapFixMeasurement(f, T_body_cam, cfg.map_fix)
             try:
                 np.linalg.cholesky(m.R)
-                fixes.append(m.with_noise(check_map_fix_against_gnss(m, g_sorted, cfg)))
+                fixes.append(m.with_noise(check_map_fix_against_gnss(m, g_sorted, cfg, g_times)))
                 continue
             except np.linalg.LinAlgError:
                 pass
@@ -164,7 +174,7 @@ def build_measurements(gnss: list[GnssFix], map_fixes: list[MapFix], T_body_cam:
     if skipped:
         log.warning("fusion: %d GNSS/map-fix records left out (non-finite or singular covariance)", skipped)
     fixes.sort(key=lambda m: m.t)
-    unconfirmed = unconfirmed_fixes(fixes, g_sorted, cfg, two_sided=offline)
+    unconfirmed = unconfirmed_fixes(fixes, g_sorted, cfg, two_sided=offline, gnss_times=g_times)
     if unconfirmed.any():
         log.info("fusion: %d of %d map fixes left out: no neighbouring fix confirms them",
                  int(unconfirmed.sum()), len(fixes))

@@ -18,11 +18,11 @@ from fusionloc.measurements import GnssMeasurement, MapFixMeasurement
 
 
 def unconfirmed_fixes(fixes: list[MapFixMeasurement], gnss: list[GnssMeasurement], cfg: FusionConfig,
-                      two_sided: bool = False) -> np.ndarray:
+                      two_sided: bool = False, gnss_times: np.ndarray | None = None) -> np.ndarray:
     """(N,) bool: the fixes that no neighbour confirms.  ``fixes`` sorted by time, as they enter (after the
     GNSS check's scaling); ``gnss`` sorted by time.  Causal by default: a fix is confirmed only by an earlier
     one; ``two_sided`` also by later ones (offline smoothing).  A fix without recent GNSS cannot be tested and
-    is kept."""
+    is kept.  ``gnss_times``: the GNSS fixes' times, when the caller has them."""
     from fusionloc.fusion.common import gnss_track_at
 
     cc, gc, bias = cfg.map_fix.corroboration, cfg.map_fix.gnss_check, cfg.gnss.bias
@@ -37,7 +37,9 @@ def unconfirmed_fixes(fixes: list[MapFixMeasurement], gnss: list[GnssMeasurement
         T = m.body_pose()
         antenna.append((T[:3, 3] + T[:3, :3] @ lever)[:2])
         cov.append(m.body_position_cov()[:2, :2])
-    track = [gnss_track_at(ti, gnss, gc.window_s, gc.max_age_s) for ti in t]
+    if gnss_times is None:
+        gnss_times = np.array([g.t for g in gnss])
+    track = [gnss_track_at(ti, gnss, gc.window_s, gc.max_age_s, gnss_times) for ti in t]
     q = float(chi2.ppf(cc.probability, 2))
     for i in range(n):
         if track[i] is None:
