@@ -293,7 +293,8 @@ def fuse(run: RunFolder, inputs: RunInputs, res: LodResult, cfg: FusionlocConfig
         from fusionloc.fusion import map_fixes_left_out
 
         res.fusion_left_out = {k: n for k, n in map_fixes_left_out(
-            inputs.gnss, ok_fixes, inputs.drive.T_body_cam, inputs.drive.lever_arm, cfg.fusion).items() if n}
+            inputs.gnss, ok_fixes, inputs.drive.T_body_cam, inputs.drive.lever_arm, cfg.fusion,
+            tuple(cfg.run.estimators)).items() if n}
     for name in cfg.run.estimators:
         traj = run_estimator(name, inputs.times, inputs.gnss, ok_fixes, inputs.drive.T_body_cam,
                              inputs.drive.lever_arm, cfg.fusion)

@@ -36,20 +36,20 @@ def _fix(t: float, north_m: float, sigma_m=0.2) -> MapFixMeasurement:
 
 def test_agreeing_neighbours_confirm_each_other():
     fixes = [_fix(t, 0.1 * (-1) ** k) for k, t in enumerate(np.arange(2.0, 8.0, 0.5))]
-    assert not unconfirmed_fixes(fixes, _gnss(), CFG, two_sided=True).any()
+    assert not unconfirmed_fixes(fixes, _gnss(), CFG, lookahead_s=np.inf).any()
     causal = unconfirmed_fixes(fixes, _gnss(), CFG)
     assert causal[0] and not causal[1:].any()  # the first has no earlier witness
 
 
 def test_a_lone_or_contradicted_fix_is_left_out():
     g = _gnss(sigma=3.0)
-    assert unconfirmed_fixes([_fix(5.0, 8.0)], g, CFG, two_sided=True).all()
+    assert unconfirmed_fixes([_fix(5.0, 8.0)], g, CFG, lookahead_s=np.inf).all()
     # two fixes 1 s apart that disagree by 8 m about where the car went: neither confirms the other, though
     # each alone is within 3 sigma of the GNSS
-    assert unconfirmed_fixes([_fix(5.0, 0.0), _fix(6.0, 8.0)], g, CFG, two_sided=True).all()
+    assert unconfirmed_fixes([_fix(5.0, 0.0), _fix(6.0, 8.0)], g, CFG, lookahead_s=np.inf).all()
     # ... where 0.5 m apart they do, and so do two fixes sharing a 2 m error (the check is relative)
-    assert not unconfirmed_fixes([_fix(5.0, 0.0), _fix(6.0, 0.5)], g, CFG, two_sided=True).any()
-    assert not unconfirmed_fixes([_fix(5.0, 2.0), _fix(6.0, 2.0)], g, CFG, two_sided=True).any()
+    assert not unconfirmed_fixes([_fix(5.0, 0.0), _fix(6.0, 0.5)], g, CFG, lookahead_s=np.inf).any()
+    assert not unconfirmed_fixes([_fix(5.0, 2.0), _fix(6.0, 2.0)], g, CFG, lookahead_s=np.inf).any()
     off = CFG.model_copy(update={"map_fix": CFG.map_fix.model_copy(
         update={"corroboration": CFG.map_fix.corroboration.model_copy(update={"enabled": False})})})
     assert not unconfirmed_fixes([_fix(5.0, 8.0)], g, off).any()
@@ -93,5 +93,5 @@ def test_handheld_photos_minutes_apart_may_confirm_each_other():
     g = [GnssMeasurement(GnssFix(float(t), _truth(t)[:3, 3], np.full(3, 3.0)), LEVER, cfg.gnss)
          for t in (0.0, 0.5, 120.0, 120.5)]
     far = [_fix(0.0, 1.0), _fix(120.0, -1.0)]  # two minutes apart, both within their GNSS sigma
-    assert not unconfirmed_fixes(far, g, cfg, two_sided=True).any()
-    assert unconfirmed_fixes(far, g, CFG, two_sided=True).all()  # a vehicle's 10 s window: none near
+    assert not unconfirmed_fixes(far, g, cfg, lookahead_s=np.inf).any()
+    assert unconfirmed_fixes(far, g, CFG, lookahead_s=np.inf).all()  # a vehicle's 10 s window: none near

@@ -38,7 +38,7 @@ ESTIMATORS = ("gnss", "ekf", "isam2", "batch")
 __all__ = ["ESTIMATORS", "FusionConfig", "run_estimator", "CausalPredictor", "calibrate_mount", "IteratedEKF",
            "CausalEkf", "solve_batch", "solve_batch_compiled", "solve_batch_sparse", "solve_isam2", "run_ekf",
            "GraphResult", "Timeline", "build_timeline", "build_measurements", "initial_states", "CausalInitializer",
-           "check_map_fix_against_gnss", "map_fixes_left_out", "rescale_by_residuals", "timeline_for"]
+           "check_map_fix_against_gnss", "lookahead_for", "map_fixes_left_out", "rescale_by_residuals", "timeline_for"]
 
 
 def _track_yaw_sigma(times: np.ndarray, g: list[GnssMeasurement], window_s: float) -> np.ndarray:
@@ -103,7 +103,7 @@ def run_estimator(name: str, frame_times: np.ndarray, gnss: list[GnssFix], map_f
         raise ConfigError(f"run.estimators: unknown estimator '{name}' (allowed: {', '.join(ESTIMATORS)})")
     frame_times = np.asarray(frame_times, float)
     meas = build_measurements(gnss, [f for f in map_fixes if f.ok], T_body_cam, lever_arm, cfg,
-                              offline=name == "batch" or (name == "isam2" and cfg.isam2.report == "final"))
+                              lookahead_for(name, cfg))
     if name == "gnss":
         if not gnss_of(meas):
             raise InputError("gnss", "the 'gnss' estimator needs GNSS fixes")
@@ -149,22 +149,35 @@ def run_estimator(name: str, frame_times: np.ndarray, gnss: list[GnssFix], map_f
     return Trajectory(frame_times, poses, None if cov is None else np.asarray(cov)[idx], name=name)
 
 
+def lookahead_for(name: str, cfg: FusionConfig) -> float:
+    """Seconds after a map fix in which an estimator has seen the fixes that may confirm it: the batch all of
+    them, iSAM2 those within its lag (as the state leaves the window), the EKF none."""
+    if name == "batch" or (name == "isam2" and (cfg.isam2.report == "final" or cfg.isam2.lag_s is None)):
+        return float("inf")
+    if name == "isam2" and cfg.isam2.report == "lagged":
+        return float(cfg.isam2.lag_s)
+    return 0.0
+
+
 def map_fixes_left_out(gnss: list[GnssFix], map_fixes: list[MapFix], T_body_cam: np.ndarray,
-                       lever_arm: np.ndarray, cfg: FusionConfig | None = None) -> dict[str, int]:
-    """How many of the frontend's ok fixes the fusion leaves out, per reason (for the run's summary): those no
-    neighbour confirms, for the smoother (batch, which also asks later fixes) and for the causal estimators."""
+                       lever_arm: np.ndarray, cfg: FusionConfig | None = None,
+                       estimators: tuple[str, ...] = ("ekf", "isam2", "batch")) -> dict[str, int]:
+    """How many of the frontend's ok fixes the fusion leaves out, per reason and estimator (for the run's
+    summary): those no neighbour confirms (``lookahead_for``: the estimators see different neighbours)."""
     cfg = cfg or FusionConfig()
     ok = [f for f in map_fixes if f.ok]
     off = cfg.model_copy(update={"map_fix": cfg.map_fix.model_copy(
         update={"corroboration": cfg.map_fix.corroboration.model_copy(update={"enabled": False})})})
 
-    def n_fixes(c: FusionConfig, offline: bool) -> int:
-        return sum(m.kind == MAP_FIX for m in build_measurements(gnss, ok, T_body_cam, lever_arm, c, offline))
+    def n_fixes(c: FusionConfig, lookahead_s: float) -> int:
+        return sum(m.kind == MAP_FIX for m in build_measurements(gnss, ok, T_body_cam, lever_arm, c, lookahead_s))
 
-    usable = n_fixes(off, True)
-    return {"non-finite or singular": len(ok) - usable,
-            "unconfirmed (batch)": usable - n_fixes(cfg, True),
-            "unconfirmed (causal: ekf, isam2)": usable - n_fixes(cfg, False)}
+    usable = n_fixes(off, 0.0)
+    out = {"non-finite or singular": len(ok) - usable}
+    for name in estimators:
+        if name in ESTIMATORS and name != "gnss":
+            out[f"unconfirmed ({name})"] = usable - n_fixes(cfg, lookahead_for(name, cfg))
+    return out
 
 
 def _correlation_factor(res: np.ndarray, max_lag: int = 50) -> float:

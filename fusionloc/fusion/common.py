@@ -142,11 +142,11 @@ def timeline_for(frame_times: np.ndarray, measurements: list[Measurement], cfg: 
 
 
 def build_measurements(gnss: list[GnssFix], map_fixes: list[MapFix], T_body_cam: np.ndarray,
-                       lever_arm: np.ndarray, cfg: FusionConfig, offline: bool = False) -> list[Measurement]:
+                       lever_arm: np.ndarray, cfg: FusionConfig, lookahead_s: float = 0.0) -> list[Measurement]:
     """The plug-ins of the usable records; a record with non-finite values or a covariance that is not
     positive definite (after the floors and model errors) is left out with a log line.  Each map fix is
-    checked against the GNSS track and against its neighbours (``corroboration_scales``; ``offline``: the
-    later fixes may confirm it too)."""
+    checked against the GNSS track and against its neighbours (``unconfirmed_fixes``: by earlier fixes, and
+    by those up to ``lookahead_s`` later)."""
     from fusionloc.fusion.corroboration import unconfirmed_fixes
 
     out: list[Measurement] = []
@@ -174,7 +174,7 @@ def build_measurements(gnss: list[GnssFix], map_fixes: list[MapFix], T_body_cam:
     if skipped:
         log.warning("fusion: %d GNSS/map-fix records left out (non-finite or singular covariance)", skipped)
     fixes.sort(key=lambda m: m.t)
-    unconfirmed = unconfirmed_fixes(fixes, g_sorted, cfg, two_sided=offline, gnss_times=g_times)
+    unconfirmed = unconfirmed_fixes(fixes, g_sorted, cfg, lookahead_s, gnss_times=g_times)
     if unconfirmed.any():
         log.info("fusion: %d of %d map fixes left out: no neighbouring fix confirms them",
                  int(unconfirmed.sum()), len(fixes))

@@ -18,11 +18,12 @@ from fusionloc.measurements import GnssMeasurement, MapFixMeasurement
 
 
 def unconfirmed_fixes(fixes: list[MapFixMeasurement], gnss: list[GnssMeasurement], cfg: FusionConfig,
-                      two_sided: bool = False, gnss_times: np.ndarray | None = None) -> np.ndarray:
+                      lookahead_s: float = 0.0, gnss_times: np.ndarray | None = None) -> np.ndarray:
     """(N,) bool: the fixes that no neighbour confirms.  ``fixes`` sorted by time, as they enter (after the
     GNSS check's scaling); ``gnss`` sorted by time.  Causal by default: a fix is confirmed only by an earlier
-    one; ``two_sided`` also by later ones (offline smoothing).  A fix without recent GNSS cannot be tested and
-    is kept.  ``gnss_times``: the GNSS fixes' times, when the caller has them."""
+    one; with ``lookahead_s`` also by those up to that many seconds later (a smoother's lag; inf offline).
+    A fix without recent GNSS cannot be tested and is kept.  ``gnss_times``: the GNSS fixes' times, when the
+    caller has them."""
     from fusionloc.fusion.common import gnss_track_at
 
     cc, gc, bias = cfg.map_fix.corroboration, cfg.map_fix.gnss_check, cfg.gnss.bias
@@ -46,7 +47,7 @@ def unconfirmed_fixes(fixes: list[MapFixMeasurement], gnss: list[GnssMeasurement
             continue
         zi, si = track[i]
         lo = int(np.searchsorted(t, t[i] - cc.window_s, side="left"))
-        hi = int(np.searchsorted(t, t[i] + cc.window_s, side="right")) if two_sided else i
+        hi = int(np.searchsorted(t, t[i] + min(cc.window_s, lookahead_s), side="right"))
         confirmed = False
         for j in range(lo, hi):
             if j == i or track[j] is None:
