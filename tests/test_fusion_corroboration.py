@@ -38,18 +38,25 @@ def test_agreeing_neighbours_confirm_each_other():
     fixes = [_fix(t, 0.1 * (-1) ** k) for k, t in enumerate(np.arange(2.0, 8.0, 0.5))]
     assert not unconfirmed_fixes(fixes, _gnss(), CFG, lookahead_s=np.inf).any()
     causal = unconfirmed_fixes(fixes, _gnss(), CFG)
-    assert causal[0] and not causal[1:].any()  # the first has no earlier witness
+    assert causal[:2].all() and not causal[2:].any()  # the first two have too few earlier witnesses
 
 
-def test_a_lone_or_contradicted_fix_is_left_out():
+def test_a_lone_contradicted_or_barely_confirmed_fix_is_left_out():
     g = _gnss(sigma=3.0)
     assert unconfirmed_fixes([_fix(5.0, 8.0)], g, CFG, lookahead_s=np.inf).all()
-    # two fixes 1 s apart that disagree by 8 m about where the car went: neither confirms the other, though
-    # each alone is within 3 sigma of the GNSS
-    assert unconfirmed_fixes([_fix(5.0, 0.0), _fix(6.0, 8.0)], g, CFG, lookahead_s=np.inf).all()
-    # ... where 0.5 m apart they do, and so do two fixes sharing a 2 m error (the check is relative)
-    assert not unconfirmed_fixes([_fix(5.0, 0.0), _fix(6.0, 0.5)], g, CFG, lookahead_s=np.inf).any()
-    assert not unconfirmed_fixes([_fix(5.0, 2.0), _fix(6.0, 2.0)], g, CFG, lookahead_s=np.inf).any()
+    # three fixes a second apart, one 8 m off where the others agree: it is confirmed by neither, though it
+    # is within 3 sigma of the GNSS; the two that agree have only each other
+    three = [_fix(5.0, 0.0), _fix(6.0, 8.0), _fix(7.0, 0.3)]
+    assert unconfirmed_fixes(three, g, CFG, lookahead_s=np.inf).all()
+    # with a fourth that agrees, the three agreeing ones are used; the check is relative: a shared 2 m error
+    # passes it (the GNSS check and the robust kernels are the defences there)
+    four = three + [_fix(8.0, -0.2)]
+    assert list(unconfirmed_fixes(four, g, CFG, lookahead_s=np.inf)) == [False, True, False, False]
+    shared = [_fix(t, 2.0) for t in (5.0, 6.0, 7.0)]
+    assert not unconfirmed_fixes(shared, g, CFG, lookahead_s=np.inf).any()
+    one = CFG.model_copy(update={"map_fix": CFG.map_fix.model_copy(
+        update={"corroboration": CFG.map_fix.corroboration.model_copy(update={"min_confirmations": 1})})})
+    assert not unconfirmed_fixes([_fix(5.0, 0.0), _fix(6.0, 0.5)], g, one, lookahead_s=np.inf).any()
     off = CFG.model_copy(update={"map_fix": CFG.map_fix.model_copy(
         update={"corroboration": CFG.map_fix.corroboration.model_copy(update={"enabled": False})})})
     assert not unconfirmed_fixes([_fix(5.0, 8.0)], g, off).any()
@@ -79,8 +86,8 @@ def test_one_confident_wrong_fix_does_not_drag_the_drive_beyond_gnss():
     assert unguarded["batch"] > unguarded["gnss"] + 1.0, unguarded  # the failure this guards against
     for name in ("ekf", "batch"):
         assert guarded[name] <= guarded["gnss"] + 0.1, guarded
-    # a confirmed pair of good fixes still pulls the drive off the biased GNSS
-    good = [dataclasses.replace(fix, t=t, T_world_cam=_fix(t, 0.0).Z.matrix()) for t in (3.0, 3.5)]
+    # three good fixes that confirm each other still pull the drive off the biased GNSS
+    good = [dataclasses.replace(fix, t=t, T_world_cam=_fix(t, 0.0).Z.matrix()) for t in (3.0, 3.5, 4.0)]
     helped = median_north_error(CFG, good)
     assert helped["batch"] < helped["gnss"] - 0.5, helped
 
@@ -91,7 +98,7 @@ def test_handheld_photos_minutes_apart_may_confirm_each_other():
     cfg = load_config(overrides={"run": {"platform": "handheld"}}).fusion
     assert cfg.map_fix.corroboration.window_s >= 300
     g = [GnssMeasurement(GnssFix(float(t), _truth(t)[:3, 3], np.full(3, 3.0)), LEVER, cfg.gnss)
-         for t in (0.0, 0.5, 120.0, 120.5)]
-    far = [_fix(0.0, 1.0), _fix(120.0, -1.0)]  # two minutes apart, both within their GNSS sigma
+         for t in (0.0, 0.5, 120.0, 120.5, 240.0, 240.5)]
+    far = [_fix(0.0, 1.0), _fix(120.0, -1.0), _fix(240.0, 0.5)]  # minutes apart, each within its GNSS sigma
     assert not unconfirmed_fixes(far, g, cfg, lookahead_s=np.inf).any()
     assert unconfirmed_fixes(far, g, CFG, lookahead_s=np.inf).all()  # a vehicle's 10 s window: none near

@@ -1,11 +1,11 @@
-"""Map fixes are used only where a neighbouring fix confirms them.
+"""Map fixes are used only where neighbouring fixes confirm them.
 
 A confident wrong fix, taken alone, moves a whole stretch of the drive: the GNSS bias states absorb its error,
 and the GNSS cannot refuse it where its own sigma is metres.  Two fixes a few seconds apart, though, must agree
 on the motion between them as the GNSS track measures it (the multipath bias cancels in the difference over
 seconds; the white noise and the bias's decorrelation do not); fixes that land in different wrong basins rarely
-do.  A fix that no neighbour within the window confirms is left out: where no fix is confirmed the drive ends
-at GNSS alone.
+do, and three rarely.  A fix that fewer than ``min_confirmations`` neighbours within the window confirm is left
+out: where no fix is confirmed the drive ends at GNSS alone.
 """
 
 from __future__ import annotations
@@ -48,7 +48,7 @@ def unconfirmed_fixes(fixes: list[MapFixMeasurement], gnss: list[GnssMeasurement
         zi, si = track[i]
         lo = int(np.searchsorted(t, t[i] - cc.window_s, side="left"))
         hi = int(np.searchsorted(t, t[i] + min(cc.window_s, lookahead_s), side="right"))
-        confirmed = False
+        confirmations = 0
         for j in range(lo, hi):
             if j == i or track[j] is None:
                 continue
@@ -58,7 +58,8 @@ def unconfirmed_fixes(fixes: list[MapFixMeasurement], gnss: list[GnssMeasurement
             var_rel = white * (si[:2] ** 2 + sj[:2] ** 2) + 2 * gc.motion_sigma_m ** 2
             e = (antenna[i] - antenna[j]) - (zi[:2] - zj[:2])
             if float(e @ np.linalg.solve(cov[i] + cov[j] + np.diag(var_rel), e)) <= q:
-                confirmed = True
-                break
-        out[i] = not confirmed
+                confirmations += 1
+                if confirmations >= cc.min_confirmations:
+                    break
+        out[i] = confirmations < cc.min_confirmations
     return out

@@ -89,6 +89,8 @@ class CorroborationConfig(_Strict):
     window_s: float = Field(default=10.0, gt=0, description="neighbours within this many seconds may confirm a fix")
     probability: float = Field(default=0.95, gt=0, lt=1, description="chi-square probability (horizontal) of "
                                "the agreement test between two fixes")
+    min_confirmations: int = Field(default=2, ge=1, description="neighbours that must confirm a fix: two wrong "
+                                   "fixes may agree by chance, three rarely do")
 
 
 class MapFixModelConfig(_Strict):
