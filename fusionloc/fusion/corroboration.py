@@ -3,8 +3,8 @@
 A confident wrong fix, taken alone, moves a whole stretch of the drive: the GNSS bias states absorb its error,
 and the GNSS cannot refuse it where its own sigma is metres.  Two fixes a few seconds apart, though, must agree
 on the motion between them as the GNSS track measures it (the multipath bias cancels in the difference over
-seconds; the white noise and the bias's decorrelation do not); fixes that land in different wrong basins rarely
-do, and three rarely.  A fix that fewer than ``min_confirmations`` neighbours within the window confirm is left
+seconds; the white noise and the bias's decorrelation do not); two fixes in wrong basins rarely agree, three
+more rarely still.  A fix that fewer than ``min_confirmations`` neighbours within the window confirm is left
 out: where no fix is confirmed the drive ends at GNSS alone.
 """
 
