@@ -43,8 +43,14 @@ def _max_metric_difference(a: dict, b: dict) -> float:
     return max(diffs, default=0.0)
 
 
-def _one_run(drive: Path, out: Path, n: int) -> tuple[float, int, dict]:
-    """Seconds from the drive's submission to its metrics on a fresh LocalCluster of n workers."""
+def _worker_usage() -> tuple[float, int, str | None]:
+    """(CPU seconds of this process, its threads, its OMP_NUM_THREADS): run on each worker."""
+    return time.process_time(), len(os.listdir("/proc/self/task")), os.environ.get("OMP_NUM_THREADS")
+
+
+def _one_run(drive: Path, out: Path, n: int) -> tuple[float, int, dict, dict]:
+    """Seconds from the drive's submission to its metrics on a fresh LocalCluster of n workers, and the
+    workers' CPU seconds, threads and OMP_NUM_THREADS over the run."""
     from distributed import wait
 
     from fusionloc.config import load_config
@@ -56,22 +62,30 @@ def _one_run(drive: Path, out: Path, n: int) -> tuple[float, int, dict]:
     run_dir = choose_run_dir(cfg, resume=False)
     with dask_client(workers=n) as client:
         client.wait_for_workers(n)
+        before = client.run(_worker_usage)
         t0 = time.perf_counter()
         fut = submit_drive(client, cfg, run_dir)
         wait(fut)
         res = fut.result()
-        return time.perf_counter() - t0, res.frames, res.metrics
+        wall = time.perf_counter() - t0
+        after = client.run(_worker_usage)
+        usage = {"cpu_s": sum(after[w][0] - before[w][0] for w in after),
+                 "threads": max(a[1] for a in after.values()), "omp_num_threads": next(iter(after.values()))[2]}
+        return wall, res.frames, res.metrics, usage
 
 
 def worker_figures(drive: Path, out: Path, worker_counts: list[int], repeat: int) -> dict:
     """frames_per_s of the offline drive on each worker count (the fastest of ``repeat`` runs, the counts
     taking turns so that a change in the other load hits them alike), and how far their metrics differ."""
     fps, seconds, metrics, all_seconds = {}, {}, {}, {n: [] for n in worker_counts}
+    cpu, usage = {n: [] for n in worker_counts}, {}
     for r in range(repeat):
         for n in worker_counts:
-            s, frames, metrics[n] = _one_run(drive, out / f"workers{n}_{r}", n)
+            s, frames, metrics[n], usage[n] = _one_run(drive, out / f"workers{n}_{r}", n)
             all_seconds[n].append(s)
-            print(f"{n} worker(s): {frames} frames in {s:.1f} s = {frames / s:.2f} frames/s "
+            cpu[n].append(usage[n]["cpu_s"])
+            print(f"{n} worker(s): {frames} frames in {s:.1f} s = {frames / s:.2f} frames/s, "
+                  f"{usage[n]['cpu_s'] / frames:.2f} CPU s a frame, {usage[n]['threads']} threads a worker "
                   f"(load {os.getloadavg()[0]:.1f})", flush=True)
     for n in worker_counts:
         seconds[n] = min(all_seconds[n])
@@ -81,6 +95,10 @@ def worker_figures(drive: Path, out: Path, worker_counts: list[int], repeat: int
             "seconds": {str(n): seconds[n] for n in worker_counts},
             "all_seconds": {str(n): all_seconds[n] for n in worker_counts},
             "speedup": {str(n): fps[n] / fps[first] for n in worker_counts},
+            # CPU seconds a frame summed over the workers: what the scaling costs in work, whatever the load
+            "cpu_s_per_frame": {str(n): min(cpu[n]) / frames for n in worker_counts},
+            "worker_threads": {str(n): usage[n]["threads"] for n in worker_counts},
+            "worker_omp_num_threads": {str(n): usage[n]["omp_num_threads"] for n in worker_counts},
             "metrics_max_difference": max(_max_metric_difference(metrics[n], metrics[first])
                                           for n in worker_counts)}
 

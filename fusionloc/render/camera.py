@@ -6,6 +6,7 @@ local frame (never absolute CRS coordinates: 0.5 m steps in UTM northing at floa
 
 from __future__ import annotations
 
+import os
 import threading
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -117,6 +118,15 @@ def pixel_rays_cam(camera: CameraModel) -> np.ndarray:
     return d.reshape(camera.height, camera.width, 3)
 
 
+def ray_threads() -> int:
+    """Threads one ray cast may use: OMP_NUM_THREADS where it is set, since open3d's own thread pool ignores
+    it and Dask sets it to 1 in workers that each localise their own frames; else 0 (open3d: every core)."""
+    try:
+        return max(int(os.environ.get("OMP_NUM_THREADS", "0")), 0)
+    except ValueError:
+        return 0
+
+
 class VirtualCamera:
     """Ray caster over one SemanticMesh.  ``render`` is a pure function of (camera, pose).
 
@@ -133,7 +143,8 @@ class VirtualCamera:
 
             raise FusionlocError("cannot render an empty city model (0 triangles)")
         self.mesh = mesh
-        self.scene = o3d.t.geometry.RaycastingScene()
+        self.nthreads = ray_threads()
+        self.scene = o3d.t.geometry.RaycastingScene(nthreads=self.nthreads)
         self.scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(mesh.vertices, dtype=np.float32)),
                                  o3d.core.Tensor(np.ascontiguousarray(mesh.triangles, dtype=np.uint32)))
         self._ray_cache: dict[CameraModel, np.ndarray] = {}
@@ -148,7 +159,7 @@ class VirtualCamera:
     def cast(self, origins: np.ndarray, directions: np.ndarray) -> dict[str, np.ndarray]:
         """Cast (N,3) rays (local frame).  Returns t_hit (inf = miss), triangle_id (-1 = miss), uv, normal."""
         rays = np.concatenate([origins, directions], axis=-1).astype(np.float32)
-        out = self.scene.cast_rays(o3d.core.Tensor.from_numpy(rays))
+        out = self.scene.cast_rays(o3d.core.Tensor.from_numpy(rays), nthreads=self.nthreads)
         return {
             "t_hit": out["t_hit"].numpy(),
             # INVALID_ID is 2**32 - 1, which reads as -1 in int32
@@ -160,7 +171,8 @@ class VirtualCamera:
     def occluded(self, origins: np.ndarray, directions: np.ndarray, tfar: float = np.inf) -> np.ndarray:
         """(N,) bool: a ray from origin along direction hits something before ``tfar``."""
         rays = np.concatenate([origins, directions], axis=-1).astype(np.float32)
-        return self.scene.test_occlusions(o3d.core.Tensor(rays), tnear=0.0, tfar=float(tfar)).numpy().astype(bool)
+        return self.scene.test_occlusions(o3d.core.Tensor(rays), tnear=0.0, tfar=float(tfar),
+                                          nthreads=self.nthreads).numpy().astype(bool)
 
     def lift(self, triangle_id: np.ndarray, uv: np.ndarray) -> np.ndarray:
         """World points from open3d's barycentric (u, v): (1-u-v)*v0 + u*v1 + v*v2, in float64."""
@@ -210,7 +222,7 @@ class VirtualCamera:
             d += z * R[k, 2]
         for k in range(3):  # column by column: twice as fast as a broadcast fill of (n,3)
             buf[:, k] = t[k]
-        out = self.scene.cast_rays(o3d.core.Tensor.from_numpy(buf))
+        out = self.scene.cast_rays(o3d.core.Tensor.from_numpy(buf), nthreads=self.nthreads)
         tri = out["primitive_ids"].numpy().view(np.int32).reshape(H, W)  # INVALID_ID (2**32-1) reads as -1
         return Render(hit=tri >= 0, t_hit=out["t_hit"].numpy().reshape(H, W),  # t_hit is inf where nothing was hit
                       normal=out["primitive_normals"].numpy().reshape(H, W, 3),  # open3d gives 0 on a miss
