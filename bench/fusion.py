@@ -87,6 +87,16 @@ def factor_cost(n: int) -> dict:
     return out
 
 
+def _cached_fix(entry: dict, read_record_entry):
+    """The map fix of a frame-cache entry: its own "fix" where the entry keeps one, else the record's."""
+    from fusionloc.types import MapFix
+
+    f = entry.get("fix")
+    if isinstance(f, dict):
+        return MapFix(**{**f, "T_world_cam": np.asarray(f["T_world_cam"], float), "cov": np.asarray(f["cov"], float)})
+    return read_record_entry(entry).fix()
+
+
 def replay(run_dir: Path, cfg: FusionConfig) -> dict:
     """{lod: {estimator: (h_median, nees_mean)}} on a pipeline run's cached fixes."""
     import tomllib
@@ -112,7 +122,7 @@ def replay(run_dir: Path, cfg: FusionConfig) -> dict:
     for lod_dir in sorted(run_dir.glob("lod*")):
         files = sorted((lod_dir / "cache").glob("*.json"))
         try:
-            fixes = [read_record_entry(json.loads(f.read_text())).fix() for f in files]
+            fixes = [_cached_fix(json.loads(f.read_text()), read_record_entry) for f in files]
         except (KeyError, TypeError, ValueError):
             raise SystemExit(f"{lod_dir}: cache entries of an older version (no FrameRecord): rerun it") from None
         ok = [f for f in fixes if f.ok]
