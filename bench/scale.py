@@ -2,11 +2,12 @@
 
     .venv/bin/python bench/scale.py [--parts workers batch tiles render] [--json FILE]
         [--frames 16 --width 320 --height 256] [--workers 1 2] [--repeat 3]
-        [--batch-frames 1000 10000 100000] [--batch-timeout 900]
+        [--batch-frames 1000 10000 100000] [--batch-timeout 900] [--batch-solver auto]
 
-``batch``: bench/fusion.py's simulated drive (two states a frame) smoothed at each size in a fresh process:
-``batch_s`` (wall) and ``batch_rss_mb`` (the process's peak RSS); a size that runs past --batch-timeout is
-recorded as null with the reason.  ``tiles``: bench/tiles.py's tiled grid city, the 5 km drive's corridor:
+``batch``: bench/fusion.py's simulated drive (two states a frame) through ``run_estimator("batch")`` at each
+size in a fresh process: ``batch_s`` (wall, from the records to the trajectory: the map-fix check, the
+smoother and its variance-components re-solve), ``batch_cpu_s`` and ``batch_rss_mb`` (the process's peak
+RSS, the simulation included); a size that runs past --batch-timeout is recorded as null with the reason.  ``tiles``: bench/tiles.py's tiled grid city, the 5 km drive's corridor:
 ``tiles_load_s`` and ``tiles_rss_mb`` (CityGML and CityJSON).  ``render``: bench/render.py on Route 3 (needs
 ../shared): ``render_ratio_to_open3d`` per resolution.  ``workers``: as follows.
 
@@ -106,7 +107,7 @@ def worker_figures(drive: Path, out: Path, worker_counts: list[int], repeat: int
 _BATCH_CHILD = """
 import json, runpy, sys
 bench = runpy.run_path(sys.argv[1])["bench"]
-print(json.dumps(bench(int(sys.argv[2]), "auto")))
+print(json.dumps(bench(int(sys.argv[2]), sys.argv[3], traced=False)))
 """
 
 
@@ -125,15 +126,17 @@ def _python(args: list[str], timeout: float) -> tuple[dict | None, str]:
     return r.stdout, ""
 
 
-def batch_figures(sizes: list[int], timeout: float) -> dict:
-    """batch_s and batch_rss_mb per drive length, each in a fresh process (so the RSS is that size's)."""
-    out: dict = {"batch_s": {}, "batch_rss_mb": {}, "batch_h_median_m": {}, "batch_notes": {}}
+def batch_figures(sizes: list[int], timeout: float, solver: str = "auto") -> dict:
+    """batch_s (wall), batch_cpu_s and batch_rss_mb per drive length, each in a fresh process (so the RSS is
+    that size's), with the solver ``fusion.lm.solver`` picks."""
+    out: dict = {"batch_s": {}, "batch_cpu_s": {}, "batch_rss_mb": {}, "batch_h_median_m": {}, "batch_nees6": {},
+                 "batch_solver": solver, "batch_notes": {}}
     for n in sizes:
-        text, why = _python(["-c", _BATCH_CHILD, str(ROOT / "bench" / "fusion.py"), str(n)], timeout)
+        text, why = _python(["-c", _BATCH_CHILD, str(ROOT / "bench" / "fusion.py"), str(n), solver], timeout)
         r = json.loads(text.strip().splitlines()[-1]) if text else None
-        out["batch_s"][str(n)] = None if r is None else r["wall_s"]
-        out["batch_rss_mb"][str(n)] = None if r is None else r["max_rss_mb"]
-        out["batch_h_median_m"][str(n)] = None if r is None else r["h_median_m"]
+        for key, field in (("batch_s", "wall_s"), ("batch_cpu_s", "cpu_s"), ("batch_rss_mb", "max_rss_mb"),
+                           ("batch_h_median_m", "h_median_m"), ("batch_nees6", "nees6")):
+            out[key][str(n)] = None if r is None else r[field]
         if why:
             out["batch_notes"][str(n)] = why
         print(f"batch {n} frames: {out['batch_s'][str(n)]} s, {out['batch_rss_mb'][str(n)]} MB {why}", flush=True)
@@ -171,6 +174,8 @@ def main() -> None:
                     choices=["workers", "batch", "tiles", "render"])
     ap.add_argument("--batch-frames", type=int, nargs="+", default=[1000, 10000, 100000])
     ap.add_argument("--batch-timeout", type=float, default=900.0, help="seconds per batch size")
+    ap.add_argument("--batch-solver", default="auto", choices=["auto", "gtsam", "compiled", "sparse"],
+                    help="fusion.lm.solver of the batch figures")
     ap.add_argument("--drive", type=Path, help="a drive folder (default: simulate a canyon drive)")
     ap.add_argument("--frames", type=int, default=16)
     ap.add_argument("--width", type=int, default=320)
@@ -189,7 +194,7 @@ def main() -> None:
         if "tiles" in args.parts:
             out.update(tiles_figures(Path(tmp), 1800.0))
         if "batch" in args.parts:
-            out.update(batch_figures(args.batch_frames, args.batch_timeout))
+            out.update(batch_figures(args.batch_frames, args.batch_timeout, args.batch_solver))
         if "workers" in args.parts:
             drive = args.drive
             if drive is None:
