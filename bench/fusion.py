@@ -3,6 +3,8 @@
     .venv/bin/python bench/fusion.py [--frames 1000 5000 10000] [--solver auto|gtsam|sparse]
     .venv/bin/python bench/fusion.py --replay RUN_DIR... [--fusion JSON]
     .venv/bin/python bench/fusion.py --factor-cost 20000
+    .venv/bin/python bench/fusion.py --frames 300 --compare sparse compiled gtsam
+    .venv/bin/python bench/fusion.py --phases 10000
 
 ``--factor-cost N``: one linearisation of N motion factors, our Python CustomFactor against GTSAM's
 compiled ConstantVelocityFactor (NavState) and BetweenFactorPose3 on the same chain: what moving the hot
@@ -49,6 +51,61 @@ def bench(frames: int, solver: str, gnss_offset: float = 0.1, traced: bool = Tru
             "peak_traced_mb": None if peak is None else peak / 2**20,
             "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
             "h_median_m": float(np.median(e["h"])), "nees6": float(np.mean(e["nees6"]))}
+
+
+def compare_solvers(frames: int, solvers: list[str], seed: int = 0) -> list[dict]:
+    """Each batch solver on the same simulated drive: accuracy against the truth, CPU seconds, and the
+    largest and median position difference of each to the first."""
+    d = simulate_drive(frames=frames, seed=seed, lod=2, gnss_time_offset=0.1)
+    rows, first = [], None
+    for solver in solvers:
+        c0 = time.process_time()
+        tr = run_estimator("batch", d.frame_times, d.gnss, d.map_fixes, d.T_body_cam, d.lever_arm,
+                           FusionConfig(lm={"solver": solver}))
+        cpu = time.process_time() - c0
+        e = errors(tr, d.reference)
+        first = tr if first is None else first
+        dp = np.linalg.norm(tr.poses[:, :3, 3] - first.poses[:, :3, 3], axis=1)
+        rows.append({"solver": solver, "cpu_s": cpu, "h_median_m": float(np.median(e["h"])),
+                     "h_p95_m": float(np.percentile(e["h"], 95)), "rot_median_deg": float(np.median(e["rot_deg"])),
+                     "nees6": float(np.mean(e["nees6"])), "to_first_median_m": float(np.median(dp)),
+                     "to_first_max_m": float(dp.max())})
+    return rows
+
+
+def phases(frames: int) -> dict:
+    """CPU seconds of each phase of one ``run_estimator("batch")`` with the compiled solver (the functions
+    timed where they are called), and the process's RSS after each."""
+    import fusionloc.fusion as fusion
+    import fusionloc.fusion.compiled as compiled
+
+    d = simulate_drive(frames=frames, seed=0, lod=2, gnss_time_offset=0.1)
+    out: dict[str, float] = {}
+
+    def timed(owner, name, label):
+        f = getattr(owner, name)
+
+        def wrapper(*args, **kwargs):
+            c0 = time.process_time()
+            try:
+                return f(*args, **kwargs)
+            finally:
+                out[label] = out.get(label, 0.0) + time.process_time() - c0
+        setattr(owner, name, wrapper)
+
+    for owner, name, label in [(fusion, "build_measurements", "map-fix check and measurements"),
+                               (fusion, "timeline_for", "timeline"), (compiled, "initial_states", "initial guess"),
+                               (compiled.CompiledBatch, "__init__", "chain factors"),
+                               (compiled.CompiledBatch, "graph", "GNSS and map-fix factors"),
+                               (compiled, "_lm", "Levenberg-Marquardt"), (compiled.gtsam, "Marginals", "marginals"),
+                               (fusion, "rescale_by_residuals", "variance components")]:
+        timed(owner, name, label)
+    c0 = time.process_time()
+    run_estimator("batch", d.frame_times, d.gnss, d.map_fixes, d.T_body_cam, d.lever_arm,
+                  FusionConfig(lm={"solver": "compiled"}))
+    out["total"] = time.process_time() - c0
+    out["max_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return out
 
 
 def factor_cost(n: int) -> dict:
@@ -145,7 +202,21 @@ def main() -> None:
     ap.add_argument("--replay", type=Path, nargs="+", help="pipeline run folders (see above)")
     ap.add_argument("--fusion", default="{}", help="FusionConfig overrides as JSON (with --replay)")
     ap.add_argument("--factor-cost", type=int, metavar="N", help="time one linearisation of N motion factors")
+    ap.add_argument("--compare", nargs="+", metavar="SOLVER", help="these solvers on one drive of --frames[0]")
+    ap.add_argument("--phases", type=int, metavar="N", help="CPU seconds per phase of the compiled batch, N frames")
     a = ap.parse_args()
+    if a.phases:
+        for label, sec in phases(a.phases).items():
+            print(f"{label:<32} {sec:9.2f}", flush=True)
+        return
+    if a.compare:
+        print(f"{'solver':<9} {'cpu s':>7} {'h_med m':>8} {'h_p95 m':>8} {'rot deg':>8} {'NEES6':>6} "
+              f"{'to first: median / max m':>25}")
+        for r in compare_solvers(a.frames[0], a.compare):
+            print(f"{r['solver']:<9} {r['cpu_s']:7.1f} {r['h_median_m']:8.3f} {r['h_p95_m']:8.3f} "
+                  f"{r['rot_median_deg']:8.3f} {r['nees6']:6.2f} {r['to_first_median_m']:12.4f} / "
+                  f"{r['to_first_max_m']:.4f}", flush=True)
+        return
     if a.factor_cost:
         cost = factor_cost(a.factor_cost)
         for name, sec in cost.items():

@@ -7,21 +7,23 @@
 ``batch``: bench/fusion.py's simulated drive (two states a frame) through ``run_estimator("batch")`` at each
 size in a fresh process: ``batch_s`` (wall, from the records to the trajectory: the map-fix check, the
 smoother and its variance-components re-solve), ``batch_cpu_s`` and ``batch_rss_mb`` (the process's peak
-RSS, the simulation included); a size that runs past --batch-timeout is recorded as null with the reason.  ``tiles``: bench/tiles.py's tiled grid city, the 5 km drive's corridor:
-``tiles_load_s`` and ``tiles_rss_mb`` (CityGML and CityJSON).  ``render``: bench/render.py on Route 3 (needs
-../shared): ``render_ratio_to_open3d`` per resolution.  ``workers``: as follows.
+RSS, the simulation included); a size that runs past --batch-timeout is recorded as null with the reason.
+``tiles``: bench/tiles.py's tiled grid city, the 5 km drive's corridor: ``tiles_load_s`` and ``tiles_rss_mb``
+(CityGML and CityJSON).  ``render``: bench/render.py on Route 3 (needs ../shared): ``render_ratio_to_open3d``
+per resolution.  ``workers``: as follows.
 
 Workers:
 
 A canyon drive is simulated into a temporary folder (or --drive DIR is used) and run with ``run.prior =
 "offline"`` through ``fusionloc.distributed`` on a LocalCluster of N worker processes (one thread each),
 LoD 2, the GNSS estimator only, so the figure is the frames' localisation (the chunks) plus the drive's
-short final pass.  The cluster is started before the clock; the time is from the drive's submission to its
-metrics, the fastest of --repeat runs per worker count.  Every run has a fresh run folder (no cache is
-shared).  The JSON holds
-``frames_per_s`` per worker count, their ratio, the metrics' largest difference between worker counts, the
-load average (``os.getloadavg``) before and after, and the cores: on a shared machine the ratio is bounded
-by the cores the other load leaves free, so rerun it on idle cores to see the scaling itself.
+short final pass.  The cluster is started, and its workers have imported the pipeline, before the clock;
+the time is from the drive's submission to its metrics, the fastest of --repeat runs per worker count.
+Every run has a fresh run folder (no cache is shared).  The JSON holds ``frames_per_s`` per worker count,
+their ratio, the workers' CPU seconds a frame (``cpu_s_per_frame``, summed over the workers), the metrics'
+largest difference between worker counts, the load average (``os.getloadavg``) before and after, and the
+cores: on a shared machine the ratio is bounded by the cores the other load leaves free, so rerun it on
+idle cores to see the scaling itself.
 """
 
 from __future__ import annotations
@@ -49,6 +51,13 @@ def _worker_usage() -> tuple[float, int, str | None]:
     return time.process_time(), len(os.listdir("/proc/self/task")), os.environ.get("OMP_NUM_THREADS")
 
 
+def _import_the_pipeline() -> None:
+    """Run on each worker before the clock: a worker's first task would otherwise pay the imports (open3d,
+    GTSAM, OpenCV), a cost a long drive pays once per worker, not per frame."""
+    import fusionloc.pipeline  # noqa: F401
+    import fusionloc.render  # noqa: F401
+
+
 def _one_run(drive: Path, out: Path, n: int) -> tuple[float, int, dict, dict]:
     """Seconds from the drive's submission to its metrics on a fresh LocalCluster of n workers, and the
     workers' CPU seconds, threads and OMP_NUM_THREADS over the run."""
@@ -63,6 +72,7 @@ def _one_run(drive: Path, out: Path, n: int) -> tuple[float, int, dict, dict]:
     run_dir = choose_run_dir(cfg, resume=False)
     with dask_client(workers=n) as client:
         client.wait_for_workers(n)
+        client.run(_import_the_pipeline)
         before = client.run(_worker_usage)
         t0 = time.perf_counter()
         fut = submit_drive(client, cfg, run_dir)
