@@ -2,25 +2,28 @@
 
     .venv/bin/python bench/scale.py [--parts workers batch tiles render] [--json FILE]
         [--frames 16 --width 320 --height 256] [--workers 1 2] [--repeat 3]
-        [--batch-frames 1000 10000 100000] [--batch-timeout 900]
+        [--batch-frames 1000 10000 100000] [--batch-timeout 900] [--batch-solver auto]
 
-``batch``: bench/fusion.py's simulated drive (two states a frame) smoothed at each size in a fresh process:
-``batch_s`` (wall) and ``batch_rss_mb`` (the process's peak RSS); a size that runs past --batch-timeout is
-recorded as null with the reason.  ``tiles``: bench/tiles.py's tiled grid city, the 5 km drive's corridor:
-``tiles_load_s`` and ``tiles_rss_mb`` (CityGML and CityJSON).  ``render``: bench/render.py on Route 3 (needs
-../shared): ``render_ratio_to_open3d`` per resolution.  ``workers``: as follows.
+``batch``: bench/fusion.py's simulated drive (two states a frame) through ``run_estimator("batch")`` at each
+size in a fresh process: ``batch_s`` (wall, from the records to the trajectory: the map-fix check, the
+smoother and its variance-components re-solve), ``batch_cpu_s`` and ``batch_rss_mb`` (the process's peak
+RSS, the simulation included); a size that runs past --batch-timeout is recorded as null with the reason.
+``tiles``: bench/tiles.py's tiled grid city, the 5 km drive's corridor: ``tiles_load_s`` and ``tiles_rss_mb``
+(CityGML and CityJSON).  ``render``: bench/render.py on Route 3 (needs ../shared): ``render_ratio_to_open3d``
+per resolution.  ``workers``: as follows.
 
 Workers:
 
 A canyon drive is simulated into a temporary folder (or --drive DIR is used) and run with ``run.prior =
 "offline"`` through ``fusionloc.distributed`` on a LocalCluster of N worker processes (one thread each),
 LoD 2, the GNSS estimator only, so the figure is the frames' localisation (the chunks) plus the drive's
-short final pass.  The cluster is started before the clock; the time is from the drive's submission to its
-metrics, the fastest of --repeat runs per worker count.  Every run has a fresh run folder (no cache is
-shared).  The JSON holds
-``frames_per_s`` per worker count, their ratio, the metrics' largest difference between worker counts, the
-load average (``os.getloadavg``) before and after, and the cores: on a shared machine the ratio is bounded
-by the cores the other load leaves free, so rerun it on idle cores to see the scaling itself.
+short final pass.  The cluster is started, and its workers have imported the pipeline, before the clock;
+the time is from the drive's submission to its metrics, the fastest of --repeat runs per worker count.
+Every run has a fresh run folder (no cache is shared).  The JSON holds ``frames_per_s`` per worker count,
+their ratio, the workers' CPU seconds a frame (``cpu_s_per_frame``, summed over the workers), the metrics'
+largest difference between worker counts, the load average (``os.getloadavg``) before and after, and the
+cores: on a shared machine the ratio is bounded by the cores the other load leaves free, so rerun it on
+idle cores to see the scaling itself.
 """
 
 from __future__ import annotations
@@ -43,8 +46,21 @@ def _max_metric_difference(a: dict, b: dict) -> float:
     return max(diffs, default=0.0)
 
 
-def _one_run(drive: Path, out: Path, n: int) -> tuple[float, int, dict]:
-    """Seconds from the drive's submission to its metrics on a fresh LocalCluster of n workers."""
+def _worker_usage() -> tuple[float, int, str | None]:
+    """(CPU seconds of this process, its threads, its OMP_NUM_THREADS): run on each worker."""
+    return time.process_time(), len(os.listdir("/proc/self/task")), os.environ.get("OMP_NUM_THREADS")
+
+
+def _import_the_pipeline() -> None:
+    """Run on each worker before the clock: a worker's first task would otherwise pay the imports (open3d,
+    GTSAM, OpenCV), a cost a long drive pays once per worker, not per frame."""
+    import fusionloc.pipeline  # noqa: F401
+    import fusionloc.render  # noqa: F401
+
+
+def _one_run(drive: Path, out: Path, n: int) -> tuple[float, int, dict, dict]:
+    """Seconds from the drive's submission to its metrics on a fresh LocalCluster of n workers, and the
+    workers' CPU seconds, threads and OMP_NUM_THREADS over the run."""
     from distributed import wait
 
     from fusionloc.config import load_config
@@ -56,22 +72,31 @@ def _one_run(drive: Path, out: Path, n: int) -> tuple[float, int, dict]:
     run_dir = choose_run_dir(cfg, resume=False)
     with dask_client(workers=n) as client:
         client.wait_for_workers(n)
+        client.run(_import_the_pipeline)
+        before = client.run(_worker_usage)
         t0 = time.perf_counter()
         fut = submit_drive(client, cfg, run_dir)
         wait(fut)
         res = fut.result()
-        return time.perf_counter() - t0, res.frames, res.metrics
+        wall = time.perf_counter() - t0
+        after = client.run(_worker_usage)
+        usage = {"cpu_s": sum(after[w][0] - before[w][0] for w in after),
+                 "threads": max(a[1] for a in after.values()), "omp_num_threads": next(iter(after.values()))[2]}
+        return wall, res.frames, res.metrics, usage
 
 
 def worker_figures(drive: Path, out: Path, worker_counts: list[int], repeat: int) -> dict:
     """frames_per_s of the offline drive on each worker count (the fastest of ``repeat`` runs, the counts
     taking turns so that a change in the other load hits them alike), and how far their metrics differ."""
     fps, seconds, metrics, all_seconds = {}, {}, {}, {n: [] for n in worker_counts}
+    cpu, usage = {n: [] for n in worker_counts}, {}
     for r in range(repeat):
         for n in worker_counts:
-            s, frames, metrics[n] = _one_run(drive, out / f"workers{n}_{r}", n)
+            s, frames, metrics[n], usage[n] = _one_run(drive, out / f"workers{n}_{r}", n)
             all_seconds[n].append(s)
-            print(f"{n} worker(s): {frames} frames in {s:.1f} s = {frames / s:.2f} frames/s "
+            cpu[n].append(usage[n]["cpu_s"])
+            print(f"{n} worker(s): {frames} frames in {s:.1f} s = {frames / s:.2f} frames/s, "
+                  f"{usage[n]['cpu_s'] / frames:.2f} CPU s a frame, {usage[n]['threads']} threads a worker "
                   f"(load {os.getloadavg()[0]:.1f})", flush=True)
     for n in worker_counts:
         seconds[n] = min(all_seconds[n])
@@ -81,6 +106,10 @@ def worker_figures(drive: Path, out: Path, worker_counts: list[int], repeat: int
             "seconds": {str(n): seconds[n] for n in worker_counts},
             "all_seconds": {str(n): all_seconds[n] for n in worker_counts},
             "speedup": {str(n): fps[n] / fps[first] for n in worker_counts},
+            # CPU seconds a frame summed over the workers: what the scaling costs in work, whatever the load
+            "cpu_s_per_frame": {str(n): min(cpu[n]) / frames for n in worker_counts},
+            "worker_threads": {str(n): usage[n]["threads"] for n in worker_counts},
+            "worker_omp_num_threads": {str(n): usage[n]["omp_num_threads"] for n in worker_counts},
             "metrics_max_difference": max(_max_metric_difference(metrics[n], metrics[first])
                                           for n in worker_counts)}
 
@@ -88,7 +117,7 @@ def worker_figures(drive: Path, out: Path, worker_counts: list[int], repeat: int
 _BATCH_CHILD = """
 import json, runpy, sys
 bench = runpy.run_path(sys.argv[1])["bench"]
-print(json.dumps(bench(int(sys.argv[2]), "auto")))
+print(json.dumps(bench(int(sys.argv[2]), sys.argv[3], traced=False)))
 """
 
 
@@ -107,15 +136,17 @@ def _python(args: list[str], timeout: float) -> tuple[dict | None, str]:
     return r.stdout, ""
 
 
-def batch_figures(sizes: list[int], timeout: float) -> dict:
-    """batch_s and batch_rss_mb per drive length, each in a fresh process (so the RSS is that size's)."""
-    out: dict = {"batch_s": {}, "batch_rss_mb": {}, "batch_h_median_m": {}, "batch_notes": {}}
+def batch_figures(sizes: list[int], timeout: float, solver: str = "auto") -> dict:
+    """batch_s (wall), batch_cpu_s and batch_rss_mb per drive length, each in a fresh process (so the RSS is
+    that size's), with the solver ``fusion.lm.solver`` picks."""
+    out: dict = {"batch_s": {}, "batch_cpu_s": {}, "batch_rss_mb": {}, "batch_h_median_m": {}, "batch_nees6": {},
+                 "batch_solver": solver, "batch_notes": {}}
     for n in sizes:
-        text, why = _python(["-c", _BATCH_CHILD, str(ROOT / "bench" / "fusion.py"), str(n)], timeout)
+        text, why = _python(["-c", _BATCH_CHILD, str(ROOT / "bench" / "fusion.py"), str(n), solver], timeout)
         r = json.loads(text.strip().splitlines()[-1]) if text else None
-        out["batch_s"][str(n)] = None if r is None else r["wall_s"]
-        out["batch_rss_mb"][str(n)] = None if r is None else r["max_rss_mb"]
-        out["batch_h_median_m"][str(n)] = None if r is None else r["h_median_m"]
+        for key, field in (("batch_s", "wall_s"), ("batch_cpu_s", "cpu_s"), ("batch_rss_mb", "max_rss_mb"),
+                           ("batch_h_median_m", "h_median_m"), ("batch_nees6", "nees6")):
+            out[key][str(n)] = None if r is None else r[field]
         if why:
             out["batch_notes"][str(n)] = why
         print(f"batch {n} frames: {out['batch_s'][str(n)]} s, {out['batch_rss_mb'][str(n)]} MB {why}", flush=True)
@@ -153,6 +184,8 @@ def main() -> None:
                     choices=["workers", "batch", "tiles", "render"])
     ap.add_argument("--batch-frames", type=int, nargs="+", default=[1000, 10000, 100000])
     ap.add_argument("--batch-timeout", type=float, default=900.0, help="seconds per batch size")
+    ap.add_argument("--batch-solver", default="auto", choices=["auto", "gtsam", "compiled", "sparse"],
+                    help="fusion.lm.solver of the batch figures")
     ap.add_argument("--drive", type=Path, help="a drive folder (default: simulate a canyon drive)")
     ap.add_argument("--frames", type=int, default=16)
     ap.add_argument("--width", type=int, default=320)
@@ -171,7 +204,7 @@ def main() -> None:
         if "tiles" in args.parts:
             out.update(tiles_figures(Path(tmp), 1800.0))
         if "batch" in args.parts:
-            out.update(batch_figures(args.batch_frames, args.batch_timeout))
+            out.update(batch_figures(args.batch_frames, args.batch_timeout, args.batch_solver))
         if "workers" in args.parts:
             drive = args.drive
             if drive is None:
