@@ -20,8 +20,10 @@ from fusionloc.fusion.common import (
     check_map_fix_against_gnss,
     gnss_of,
     gnss_only_states,
+    gnss_track_at,
     initial_states,
     map_fixes_of,
+    screen_records,
     timeline_for,
 )
 from fusionloc.fusion.compiled import CompiledBatch, solve_batch_compiled
@@ -166,17 +168,12 @@ def map_fixes_left_out(gnss: list[GnssFix], map_fixes: list[MapFix], T_body_cam:
     summary): those no neighbour confirms (``lookahead_for``: the estimators see different neighbours)."""
     cfg = cfg or FusionConfig()
     ok = [f for f in map_fixes if f.ok]
-    off = cfg.model_copy(update={"map_fix": cfg.map_fix.model_copy(
-        update={"corroboration": cfg.map_fix.corroboration.model_copy(update={"enabled": False})})})
-
-    def n_fixes(c: FusionConfig, lookahead_s: float) -> int:
-        return sum(m.kind == MAP_FIX for m in build_measurements(gnss, ok, T_body_cam, lever_arm, c, lookahead_s))
-
-    usable = n_fixes(off, 0.0)
-    out = {"non-finite or singular": len(ok) - usable}
+    sc = screen_records(gnss, ok, T_body_cam, lever_arm, cfg)
+    out = {"non-finite or singular": len(ok) - len(sc.fixes)}
     for name in estimators:
         if name in ESTIMATORS and name != "gnss":
-            out[f"unconfirmed ({name})"] = usable - n_fixes(cfg, lookahead_for(name, cfg))
+            out[f"unconfirmed ({name})"] = int(unconfirmed_fixes(
+                sc.fixes, sc.gnss, cfg, lookahead_for(name, cfg), sc.gnss_times, sc.tracks).sum())
     return out
 
 
@@ -268,7 +265,7 @@ class CausalPredictor:
         self.lever_arm = np.asarray(lever_arm, float)
         self._f = CausalEkf(self.cfg)
         self._gnss: list[GnssMeasurement] = []
-        self._fixes: list[MapFixMeasurement] = []  # the recent ones, which may confirm the next
+        self._fixes: list[tuple] = []  # the recent ones with their GNSS track, which may confirm the next
 
     def add_gnss(self, fix: GnssFix) -> None:
         if np.all(np.isfinite(fix.position)):
@@ -281,10 +278,13 @@ class CausalPredictor:
     def add_map_fix(self, fix: MapFix) -> None:
         if fix.ok and np.all(np.isfinite(fix.T_world_cam)) and np.all(np.isfinite(fix.cov)):
             m = MapFixMeasurement(fix, self.T_body_cam, self.cfg.map_fix)
-            m = m.with_noise(check_map_fix_against_gnss(m, self._gnss, self.cfg))  # as run_estimator does
+            gc = self.cfg.map_fix.gnss_check
+            track = gnss_track_at(m.t, self._gnss, gc.window_s, gc.max_age_s) if self._gnss else None
+            m = m.with_noise(check_map_fix_against_gnss(m, self._gnss, self.cfg, track=track))  # as run_estimator
             window = self.cfg.map_fix.corroboration.window_s
-            self._fixes = [f for f in self._fixes if m.t - f.t <= window] + [m]
-            if not unconfirmed_fixes(self._fixes, self._gnss, self.cfg)[-1]:
+            self._fixes = [(f, tr) for f, tr in self._fixes if m.t - f.t <= window] + [(m, track)]
+            if not unconfirmed_fixes([f for f, _ in self._fixes], self._gnss, self.cfg,
+                                     tracks=[tr for _, tr in self._fixes], last_only=True)[-1]:
                 self._f.process(fix.t, [m])
 
     def predict(self, t: float) -> tuple[np.ndarray, np.ndarray]:

@@ -101,15 +101,19 @@ def _chi2_quantile(probability: float, dof: int) -> float:
     return float(chi2.ppf(probability, dof))
 
 
+_UNSET: object = object()
+
+
 def check_map_fix_against_gnss(m: MapFixMeasurement, gnss: list[GnssMeasurement], cfg: FusionConfig,
-                               gnss_times: np.ndarray | None = None) -> float:
+                               gnss_times: np.ndarray | None = None, track: object = _UNSET) -> float:
     """The noise scale (>= 1) that makes ``m``'s body position agree with the causal GNSS track at the
     configured chi-square probability (horizontal); 1: consistent or no recent GNSS.  Apply it with
-    ``m.with_noise(scale)``."""
+    ``m.with_noise(scale)``.  ``track``: ``gnss_track_at`` at m.t with the check's window, when the caller has
+    it."""
     gc = cfg.map_fix.gnss_check
     if not gc.enabled or not gnss:
         return 1.0
-    at = gnss_track_at(m.t, gnss, gc.window_s, gc.max_age_s, gnss_times)
+    at = gnss_track_at(m.t, gnss, gc.window_s, gc.max_age_s, gnss_times) if track is _UNSET else track
     if at is None:
         return 1.0
     z, sig = at
@@ -141,16 +145,24 @@ def timeline_for(frame_times: np.ndarray, measurements: list[Measurement], cfg: 
                           tuple(np.deg2rad(cfg.motion.upright_sigma_deg)))
 
 
-def build_measurements(gnss: list[GnssFix], map_fixes: list[MapFix], T_body_cam: np.ndarray,
-                       lever_arm: np.ndarray, cfg: FusionConfig, lookahead_s: float = 0.0) -> list[Measurement]:
-    """The plug-ins of the usable records; a record with non-finite values or a covariance that is not
-    positive definite (after the floors and model errors) is left out with a log line.  Each map fix is
-    checked against the GNSS track and against its neighbours (``unconfirmed_fixes``: by earlier fixes, and
-    by those up to ``lookahead_s`` later)."""
-    from fusionloc.fusion.corroboration import unconfirmed_fixes
+@dataclass
+class Screened:
+    """The usable records as plug-ins: GNSS sorted by time (and its times), the map fixes sorted by time after
+    the GNSS check's scaling, with the causal GNSS track at each fix (None where there is no recent GNSS)."""
 
-    out: list[Measurement] = []
-    fixes: list[MapFixMeasurement] = []
+    gnss: list[GnssMeasurement]
+    gnss_times: np.ndarray
+    fixes: list[MapFixMeasurement]
+    tracks: list
+    skipped: int
+
+
+def screen_records(gnss: list[GnssFix], map_fixes: list[MapFix], T_body_cam: np.ndarray, lever_arm: np.ndarray,
+                   cfg: FusionConfig) -> Screened:
+    """GNSS fixes and map fixes as plug-ins; a record with non-finite values or a covariance that is not
+    positive definite (after the floors and model errors) is skipped, a map fix that disagrees with the GNSS
+    track is inflated (``check_map_fix_against_gnss``)."""
+    out: list[GnssMeasurement] = []
     skipped = 0
     for g in gnss:
         if np.all(np.isfinite(g.position)) and np.all(np.isfinite(g.sigma)):
@@ -161,24 +173,40 @@ def build_measurements(gnss: list[GnssFix], map_fixes: list[MapFix], T_body_cam:
         skipped += 1
     g_sorted = sorted(out, key=lambda m: m.t)
     g_times = np.array([m.t for m in g_sorted])
+    gc = cfg.map_fix.gnss_check
+    pairs = []
     for f in map_fixes:
         if f.ok and np.all(np.isfinite(f.T_world_cam)) and np.all(np.isfinite(f.cov)):
             m = MapFixMeasurement(f, T_body_cam, cfg.map_fix)
             try:
                 np.linalg.cholesky(m.R)
-                fixes.append(m.with_noise(check_map_fix_against_gnss(m, g_sorted, cfg, g_times)))
-                continue
             except np.linalg.LinAlgError:
-                pass
+                skipped += 1
+                continue
+            track = gnss_track_at(m.t, g_sorted, gc.window_s, gc.max_age_s, g_times) if g_sorted else None
+            pairs.append((m.with_noise(check_map_fix_against_gnss(m, g_sorted, cfg, g_times, track)), track))
+            continue
         skipped += 1
-    if skipped:
-        log.warning("fusion: %d GNSS/map-fix records left out (non-finite or singular covariance)", skipped)
-    fixes.sort(key=lambda m: m.t)
-    unconfirmed = unconfirmed_fixes(fixes, g_sorted, cfg, lookahead_s, gnss_times=g_times)
+    pairs.sort(key=lambda p: p[0].t)
+    return Screened(g_sorted, g_times, [p[0] for p in pairs], [p[1] for p in pairs], skipped)
+
+
+def build_measurements(gnss: list[GnssFix], map_fixes: list[MapFix], T_body_cam: np.ndarray,
+                       lever_arm: np.ndarray, cfg: FusionConfig, lookahead_s: float = 0.0) -> list[Measurement]:
+    """The plug-ins of the usable records (``screen_records``: skipped ones with a log line); a map fix that
+    too few neighbours confirm is left out (``unconfirmed_fixes``: earlier fixes, and those up to
+    ``lookahead_s`` later)."""
+    from fusionloc.fusion.corroboration import unconfirmed_fixes
+
+    sc = screen_records(gnss, map_fixes, T_body_cam, lever_arm, cfg)
+    if sc.skipped:
+        log.warning("fusion: %d GNSS/map-fix records left out (non-finite or singular covariance)", sc.skipped)
+    unconfirmed = unconfirmed_fixes(sc.fixes, sc.gnss, cfg, lookahead_s, gnss_times=sc.gnss_times,
+                                    tracks=sc.tracks)
     if unconfirmed.any():
-        log.info("fusion: %d of %d map fixes left out: no neighbouring fix confirms them",
-                 int(unconfirmed.sum()), len(fixes))
-    return out + [m for m, u in zip(fixes, unconfirmed) if not u]
+        log.info("fusion: %d of %d map fixes left out: too few neighbouring fixes confirm them",
+                 int(unconfirmed.sum()), len(sc.fixes))
+    return [*sc.gnss, *(m for m, u in zip(sc.fixes, unconfirmed) if not u)]
 
 
 def build_timeline(frame_times: np.ndarray, measurements: list[Measurement], tol: float,

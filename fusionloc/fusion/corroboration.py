@@ -18,12 +18,14 @@ from fusionloc.measurements import GnssMeasurement, MapFixMeasurement
 
 
 def unconfirmed_fixes(fixes: list[MapFixMeasurement], gnss: list[GnssMeasurement], cfg: FusionConfig,
-                      lookahead_s: float = 0.0, gnss_times: np.ndarray | None = None) -> np.ndarray:
+                      lookahead_s: float = 0.0, gnss_times: np.ndarray | None = None,
+                      tracks: list | None = None, last_only: bool = False) -> np.ndarray:
     """(N,) bool: the fixes that no neighbour confirms.  ``fixes`` sorted by time, as they enter (after the
     GNSS check's scaling); ``gnss`` sorted by time.  Causal by default: a fix is confirmed only by an earlier
     one; with ``lookahead_s`` also by those up to that many seconds later (a smoother's lag; inf offline).
-    A fix without recent GNSS cannot be tested and is kept.  ``gnss_times``: the GNSS fixes' times, when the
-    caller has them."""
+    A fix without recent GNSS cannot be tested and is kept.  ``gnss_times``, ``tracks`` (``gnss_track_at`` at
+    each fix with the GNSS check's window): when the caller has them; ``last_only``: test the newest fix
+    only (a causal estimator taking one fix at a time)."""
     from fusionloc.fusion.common import gnss_track_at
 
     cc, gc, bias = cfg.map_fix.corroboration, cfg.map_fix.gnss_check, cfg.gnss.bias
@@ -38,11 +40,13 @@ def unconfirmed_fixes(fixes: list[MapFixMeasurement], gnss: list[GnssMeasurement
         T = m.body_pose()
         antenna.append((T[:3, 3] + T[:3, :3] @ lever)[:2])
         cov.append(m.body_position_cov()[:2, :2])
-    if gnss_times is None:
-        gnss_times = np.array([g.t for g in gnss])
-    track = [gnss_track_at(ti, gnss, gc.window_s, gc.max_age_s, gnss_times) for ti in t]
+    if tracks is None:
+        if gnss_times is None:
+            gnss_times = np.array([g.t for g in gnss])
+        tracks = [gnss_track_at(ti, gnss, gc.window_s, gc.max_age_s, gnss_times) for ti in t]
+    track = tracks
     q = float(chi2.ppf(cc.probability, 2))
-    for i in range(n):
+    for i in range(n - 1 if last_only else 0, n):
         if track[i] is None:
             continue
         zi, si = track[i]
