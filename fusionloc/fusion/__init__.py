@@ -20,7 +20,6 @@ from fusionloc.fusion.common import (
     check_map_fix_against_gnss,
     gnss_of,
     gnss_only_states,
-    gnss_track_at,
     initial_states,
     map_fixes_of,
     screen_records,
@@ -265,7 +264,6 @@ class CausalPredictor:
         self.lever_arm = np.asarray(lever_arm, float)
         self._f = CausalEkf(self.cfg)
         self._gnss: list[GnssMeasurement] = []
-        self._fixes: list[tuple] = []  # the recent ones with their GNSS track, which may confirm the next
 
     def add_gnss(self, fix: GnssFix) -> None:
         if np.all(np.isfinite(fix.position)):
@@ -278,14 +276,10 @@ class CausalPredictor:
     def add_map_fix(self, fix: MapFix) -> None:
         if fix.ok and np.all(np.isfinite(fix.T_world_cam)) and np.all(np.isfinite(fix.cov)):
             m = MapFixMeasurement(fix, self.T_body_cam, self.cfg.map_fix)
-            gc = self.cfg.map_fix.gnss_check
-            track = gnss_track_at(m.t, self._gnss, gc.window_s, gc.max_age_s) if self._gnss else None
-            m = m.with_noise(check_map_fix_against_gnss(m, self._gnss, self.cfg, track=track))  # as run_estimator
-            window = self.cfg.map_fix.corroboration.window_s
-            self._fixes = [(f, tr) for f, tr in self._fixes if m.t - f.t <= window] + [(m, track)]
-            if not unconfirmed_fixes([f for f, _ in self._fixes], self._gnss, self.cfg,
-                                     tracks=[tr for _, tr in self._fixes], last_only=True)[-1]:
-                self._f.process(fix.t, [m])
+            m = m.with_noise(check_map_fix_against_gnss(m, self._gnss, self.cfg))  # as run_estimator does
+            # no corroboration here: a fix held back until two more confirm it leaves the next frames' priors
+            # on the biased GNSS, and the frontend's gates already guard the search against a wrong prior
+            self._f.process(fix.t, [m])
 
     def predict(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """(T_world_body (4,4), cov (6,6) [rot, trans]) at time t."""

@@ -19,13 +19,12 @@ from fusionloc.measurements import GnssMeasurement, MapFixMeasurement
 
 def unconfirmed_fixes(fixes: list[MapFixMeasurement], gnss: list[GnssMeasurement], cfg: FusionConfig,
                       lookahead_s: float = 0.0, gnss_times: np.ndarray | None = None,
-                      tracks: list | None = None, last_only: bool = False) -> np.ndarray:
+                      tracks: list | None = None) -> np.ndarray:
     """(N,) bool: the fixes that no neighbour confirms.  ``fixes`` sorted by time, as they enter (after the
     GNSS check's scaling); ``gnss`` sorted by time.  Causal by default: a fix is confirmed only by an earlier
     one; with ``lookahead_s`` also by those up to that many seconds later (a smoother's lag; inf offline).
     A fix without recent GNSS cannot be tested and is kept.  ``gnss_times``, ``tracks`` (``gnss_track_at`` at
-    each fix with the GNSS check's window): when the caller has them; ``last_only``: test the newest fix
-    only (a causal estimator taking one fix at a time)."""
+    each fix with the GNSS check's window): when the caller has them."""
     from fusionloc.fusion.common import gnss_track_at
 
     cc, gc, bias = cfg.map_fix.corroboration, cfg.map_fix.gnss_check, cfg.gnss.bias
@@ -46,7 +45,7 @@ def unconfirmed_fixes(fixes: list[MapFixMeasurement], gnss: list[GnssMeasurement
         tracks = [gnss_track_at(ti, gnss, gc.window_s, gc.max_age_s, gnss_times) for ti in t]
     track = tracks
     q = float(chi2.ppf(cc.probability, 2))
-    for i in range(n - 1 if last_only else 0, n):
+    for i in range(n):
         if track[i] is None:
             continue
         zi, si = track[i]
