@@ -19,6 +19,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from fusionloc.errors import ConfigError
+from fusionloc.focal.config import FocalConfig
 from fusionloc.fusion.config import FusionConfig
 from fusionloc.matching.config import MatchingConfig
 from fusionloc.resection.config import ResectionConfig
@@ -136,6 +137,7 @@ class FusionlocConfig(_Strict):
     run: RunConfig = RunConfig()
     matching: MatchingConfig = MatchingConfig()
     resection: ResectionConfig = ResectionConfig()
+    focal: FocalConfig = FocalConfig()
     fusion: FusionConfig = FusionConfig()
     rerun: RerunConfig = RerunConfig()
     report: ReportConfig = ReportConfig()

@@ -308,13 +308,15 @@ def fuse(run: RunFolder, inputs: RunInputs, res: LodResult, cfg: FusionlocConfig
     return res
 
 
-def summarise(run: RunFolder, inputs: RunInputs, results: list[LodResult]) -> tuple[dict, dict]:
-    """metrics.json (against the reference, where there is one) and summary.json (what needs none)."""
+def summarise(run: RunFolder, inputs: RunInputs, results: list[LodResult],
+              focal: dict | None = None) -> tuple[dict, dict]:
+    """metrics.json (against the reference, where there is one) and summary.json (what needs none); focal: how
+    the focal length the fixes used was found (fusionloc.focal), in every LoD's entry."""
     from fusionloc.viz.summary import run_summary
 
     metrics = {f"lod{r.lod}": r.metrics for r in results if r.metrics}
     run.write_metrics(metrics)
-    summary = run_summary(results, inputs.gnss, len(inputs.frames), inputs.drive.lever_arm)
+    summary = run_summary(results, inputs.gnss, len(inputs.frames), inputs.drive.lever_arm, focal)
     run.write_summary(summary)
     return metrics, summary
 
@@ -360,13 +362,16 @@ def run_pipeline(cfg: FusionlocConfig, *, run_dir: Path | None = None, resume: b
             if inputs.reference is not None:
                 run.write_reference(inputs.reference)
             logger, mesh = open_recording(cfg, run, inputs, rerun_save, rerun_spawn, rerun_connect)
+            from fusionloc.focal import refine_run_focal  # inputs.drive gets the refined camera where it is refined
+
+            focal = refine_run_focal(run, inputs, cfg, progress)
             try:
                 results = [fuse(run, inputs, localise(run, inputs, lod, cfg, logger, progress), cfg, logger)
                            for lod in cfg.run.lods]
             finally:
                 if logger is not None:
                     logger.close()
-            metrics, summary = summarise(run, inputs, results)
+            metrics, summary = summarise(run, inputs, results, focal.to_json())
             write_report(run, inputs, cfg, mesh)
             seconds = time.time() - t_start
             run.finish(seconds, Path(cfg.run.out) if run_dir is None else None)

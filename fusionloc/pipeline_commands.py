@@ -19,7 +19,7 @@ def _rerun_opts():
 
 def _finish(res, title: str) -> None:
     from fusionloc.runs import RunFolder
-    from fusionloc.viz.summary import fix_metrics_lines, fusion_left_out_lines, metrics_table, summary_table
+    from fusionloc.viz.summary import fix_metrics_lines, focal_line, fusion_left_out_lines, metrics_table, summary_table
 
     typer.echo("")
     typer.echo(title)
@@ -32,6 +32,8 @@ def _finish(res, title: str) -> None:
         typer.echo(summary_table(res.summary))
     for line in fusion_left_out_lines(res.summary or {}):
         typer.echo(line)
+    if focal_line(res.summary or {}):
+        typer.echo(focal_line(res.summary or {}))
     typer.echo("")
     typer.echo(f"results:   {res.run_dir}")
     run = RunFolder(res.run_dir)

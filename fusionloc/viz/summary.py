@@ -50,7 +50,7 @@ def gnss_agreement(traj: Trajectory, gnss: list[GnssFix], lever_arm: np.ndarray)
 
 
 def run_summary(results: list[Any], gnss: list[GnssFix], n_frames: int,
-                lever_arm: np.ndarray = np.zeros(3)) -> dict[str, Any]:
+                lever_arm: np.ndarray = np.zeros(3), focal: dict | None = None) -> dict[str, Any]:
     """Per LoD (``results``: pipeline.LodResult): fixes used / refused by reason, their sigma, availability, and
     per estimator its agreement with the GNSS fixes and its median reported horizontal sigma."""
     from fusionloc.geometry import position_cov_world
@@ -74,6 +74,8 @@ def run_summary(results: list[Any], gnss: list[GnssFix], n_frames: int,
         out[f"lod{res.lod}"]["fusion_left_out"] = dict(getattr(res, "fusion_left_out", {}) or {})
         if getattr(res, "fix_metrics", None):  # the single fixes against the reference, where there is one
             out[f"lod{res.lod}"]["fix_metrics"] = res.fix_metrics
+        if focal is not None:  # the focal length every LoD's fixes were made with (fusionloc.focal.FocalResult)
+            out[f"lod{res.lod}"]["focal"] = focal
     return out
 
 
@@ -122,6 +124,14 @@ def fusion_left_out_lines(summary: dict) -> list[str]:
             why = ", ".join(f"{k} {n}" for k, n in out.items())
             lines.append(f"{lod_key.replace('lod', 'LoD')}: of {s['fixes_used']} map fixes the fusion left out {why}")
     return lines
+
+
+def focal_line(summary: dict) -> str | None:
+    """The line on the run's focal length printed after its table (None where the summary has none)."""
+    from fusionloc.focal.refine import FocalResult
+
+    focal = next((s["focal"] for s in summary.values() if isinstance(s, dict) and s.get("focal")), None)
+    return None if focal is None else FocalResult(**focal).line()
 
 
 def summary_table(summary: dict) -> str:
