@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import logging
+import time
 from collections import Counter
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any
@@ -59,6 +60,7 @@ class FocalResult:
     first_pass_frames: int = 0
     first_pass_fixes: int = 0
     lod: int | None = None
+    seconds: float = 0.0  # the first pass and the estimate together
     per_frame: list[dict] = field(default_factory=list)
 
     @classmethod
@@ -186,6 +188,7 @@ def refine_run_focal(run: Any, inputs: Any, cfg: Any, progress: bool = True) -> 
     frames = evenly(list(inputs.frames), fcfg.first_pass_frames)
     cache = FrameCache(run.cache_dir(lod).parent / "focal_cache", cache_base_key(cfg, drive, inputs.gnss, lod))
     log.info("focal: localising %d frames with fx %.1f px to refine it (LoD%d)", len(frames), drive.camera.fx, lod)
+    t0 = time.perf_counter()
     first = frame_loop(drive, frames, inputs.gnss, lod, cfg, cache=cache, progress=progress)
     n_fix = sum(r.ok for r in first.records)
     views, indices = views_of_fixes(drive, frames, first.records, lod, cfg)
@@ -195,6 +198,7 @@ def refine_run_focal(run: Any, inputs: Any, cfg: Any, progress: bool = True) -> 
     else:
         res = FocalResult.kept(drive.camera, source, "no map fix in the first pass", first_pass_frames=len(frames),
                                lod=lod)
+    res.seconds = time.perf_counter() - t0
     if res.refined:
         inputs.drive = replace(drive, camera=with_focal_scale(drive.camera, res.scale))
         log.info("%s", res.line())

@@ -158,3 +158,15 @@ def oriented_camera(camera: CameraModel, orientation: int) -> CameraModel:
     if flip_v:
         cy, p1 = H - 1 - cy, -p1
     return CameraModel(W, H, fx, fy, cx, cy, (k1, k2, p1, p2, k3))
+
+
+def mark_intrinsics_source(drive_dir: str | Path, source: str) -> None:
+    """Record in the drive's camera.json where its intrinsics come from ("exif", "calibration", "camera_info"):
+    a run refines an EXIF focal length against the city model (fusionloc.focal) and leaves a calibration alone."""
+    import json
+
+    path = Path(drive_dir) / "camera.json"
+    cam = json.loads(path.read_text())
+    cam["intrinsics_source"] = source
+    path.write_text(json.dumps(cam, indent=2))
+

@@ -21,6 +21,7 @@ from fusionloc.datasets.importers.common import (
     check_inside_model,
     load_model_context,
     log,
+    mark_intrinsics_source,
     oriented_camera,
     resize_rgb,
     scaled_size,
@@ -272,4 +273,5 @@ def import_photos(src_dir: str | Path, model: str | Path, out: str | Path, *, ca
     write_drive_tables(out, name=src_dir.name, crs=ctx.crs, origin=ctx.origin, camera=camera,
                        T_body_cam=T_BODY_CAM_VIEW, lever_arm=np.zeros(3), frames=frames, gnss=gnss, reference=ref,
                        models=ctx.drive_models(), meta=meta)
+    mark_intrinsics_source(out, "calibration" if calibration is not None else "exif")
     return ImportSummary(out, len(frames), len(files) - len(frames), warn.summary(), camera, focal_source, ctx.crs)

@@ -21,6 +21,7 @@ from fusionloc.datasets.importers.common import (
     check_inside_model,
     load_model_context,
     log,
+    mark_intrinsics_source,
     resize_rgb,
     scaled_size,
     write_rgb,
@@ -303,4 +304,5 @@ def import_rosbag(bag: str | Path, out: str | Path, *, model: str | Path | None 
             "warnings": dict(warn.counts)}
     write_drive_tables(out, name=bag.stem, crs=crs, origin=origin, camera=cam_out, T_body_cam=T_BODY_CAM_VIEW,
                        lever_arm=np.zeros(3), frames=frames, gnss=gnss, reference=None, models=models, meta=meta)
+    mark_intrinsics_source(out, "calibration" if calibration is not None else "camera_info")
     return RosbagSummary(out, len(frames), len(gnss), meta["topics"], warn.summary(), cam_out, crs)
