@@ -18,6 +18,10 @@ class FocalConfig(BaseModel):
         "length by a few per cent), on / off force it")
     first_pass_frames: int = Field(40, ge=2, description="frames (evenly spread) localised with the initial focal "
                                    "to find the fixes that calibrate it: each costs a frame of the run")
+    rounds: int = Field(2, ge=1, le=5, description="first pass and estimate repeated from the refined focal: a "
+                        "focal far off gives fewer and compensated fixes, a closer one better views")
+    rounds_tolerance_rel: float = Field(0.005, ge=0, description="no further round once a round moved the focal "
+                                        "by less than this (or than its sigma)")
     max_frames: int = Field(12, ge=1, description="at most this many of those fixes (most edge inliers, spread "
                             "over the drive) are self-calibrated")
     min_frames: int = Field(3, ge=1, description="fewer usable frames than this: the initial focal is kept, "

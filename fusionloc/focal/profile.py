@@ -5,9 +5,9 @@ A fix made with a wrong focal sits where the position compensates it (a longer f
 forward), in a basin of its own; a pose optimisation started there stays in it.  So each view's pose at scale
 e^s also starts where that compensation predicts it (moved back along the optical axis by (e^s - 1) times the
 median depth of its model edges, and a metre either side: the model's edges repeat along a street), and the best
-of those starts and the neighbouring grid point's pose is kept.  The drive's estimate is the minimum of the summed
-profile (a parabola through its lowest grid points); each view's own minimum screens the views (a fix in a wrong
-basin has its minimum elsewhere) and their scatter gives the sigma.
+of those starts and the neighbouring grid point's pose is kept.  Each view's own minimum (a parabola through its
+lowest grid points) screens the views (a fix in a wrong basin has its minimum elsewhere); the drive's estimate is
+the median of the remaining views' minima, its sigma from their scatter.
 """
 
 from __future__ import annotations
@@ -22,9 +22,9 @@ from fusionloc.matching.model_edges.config import ModelEdgesConfig
 
 @dataclass
 class FocalProfile:
-    """s: the drive's log focal scale; sigma its 1-sigma; view_s (V,) each view's own minimum (NaN where its
-    profile falls to an end of the grid); used (V,) the views in the estimate; grid (G,) and cost (V,G): the
-    profile; T_world_cam: the views' poses at the grid point nearest to s."""
+    """s: the drive's log focal scale (the median of the used views' minima); sigma its 1-sigma; view_s (V,)
+    each view's own minimum (NaN where its profile falls to an end of the grid); used (V,) the views in the
+    estimate; grid (G,) and cost (V,G): the profile; T_world_cam: the views' poses at the grid point nearest to s."""
 
     s: float
     sigma: float
@@ -33,6 +33,7 @@ class FocalProfile:
     grid: np.ndarray
     cost: np.ndarray
     T_world_cam: list[np.ndarray]
+    s_summed: float = float("nan")  # the minimum of the used views' summed profile, for comparison
 
     @property
     def scale(self) -> float:
@@ -95,8 +96,10 @@ def profile_focal(views: list[View], cfg: ModelEdgesConfig, max_change: float, s
         med = float(np.median(view_s[used]))
         mad = 1.4826 * float(np.median(np.abs(view_s[used] - med)))
         used &= np.abs(view_s - med) <= outlier_mad * max(mad, step / 2)
-    s = parabola_min(grid, np.sum(cost[used], axis=0)) if used.any() else float("nan")
     m = int(used.sum())
-    sigma = float(np.std(view_s[used], ddof=1) / np.sqrt(m)) if m >= 2 else float("inf")
+    # the median of the views' minima: the summed profile leans towards the few views with the steepest costs
+    s = float(np.median(view_s[used])) if m else float("nan")
+    sigma = float(1.2533 * np.std(view_s[used], ddof=1) / np.sqrt(m)) if m >= 2 else float("inf")
+    summed = parabola_min(grid, np.sum(cost[used], axis=0)) if m else float("nan")
     near = int(np.argmin(np.abs(grid - s))) if np.isfinite(s) else n
-    return FocalProfile(s, sigma, view_s, used, grid, cost, [p[near] for p in poses])
+    return FocalProfile(s, sigma, view_s, used, grid, cost, [p[near] for p in poses], summed)

@@ -60,7 +60,9 @@ class FocalResult:
     first_pass_frames: int = 0
     first_pass_fixes: int = 0
     lod: int | None = None
-    seconds: float = 0.0  # the first pass and the estimate together
+    seconds: float = 0.0  # the first passes and the estimates together
+    rounds: list[dict] = field(default_factory=list)  # each round's scale (of its start), sigma, views
+    summed_profile_scale: float | None = None  # profile: the last round's summed-profile minimum (of its start)
     per_frame: list[dict] = field(default_factory=list)
 
     @classmethod
@@ -75,7 +77,8 @@ class FocalResult:
         if self.refined:
             return (f"focal length: fx {self.initial_fx:.1f} -> {self.fx:.1f} px (x{self.scale:.4f} "
                     f"± {100 * (self.sigma_rel or 0):.2f} %) refined against the LoD{self.lod} model from "
-                    f"{self.frames_used} of {self.frames_calibrated} views (intrinsics from {self.intrinsics_source})")
+                    f"{self.frames_used} of {self.frames_calibrated} views in {len(self.rounds)} round"
+                    f"{'s' if len(self.rounds) != 1 else ''} (intrinsics from {self.intrinsics_source})")
         return f"focal length: fx {self.fx:.1f} px from {self.intrinsics_source}, not refined: {self.reason}"
 
 
@@ -102,6 +105,7 @@ def estimate(views: list[View], indices: list[int], camera: CameraModel, source:
             p.update(scale=float(np.exp(prof.view_s[k])) if ok else None, used=bool(prof.used[k]),
                      why="" if prof.used[k] else ("outlier among the views" if ok else "no minimum in the range"))
         s, sigma, n = prof.s, prof.sigma, int(prof.used.sum())
+        kw["summed_profile_scale"] = float(np.exp(prof.s_summed)) if np.isfinite(prof.s_summed) else None
     if n < cfg.min_frames:
         return FocalResult.kept(camera, source, f"{n} of {len(views)} views agree on the focal length "
                                 f"(focal.min_frames = {cfg.min_frames})", **kw)
@@ -175,8 +179,6 @@ def refine_run_focal(run: Any, inputs: Any, cfg: Any, progress: bool = True) -> 
     """The run's focal length: refined where ``cfg.focal.refine`` asks for it (auto: EXIF intrinsics), in which
     case ``inputs.drive`` gets the refined camera; the first pass's records are cached beside the LoD's cache."""
     from fusionloc.counted import count
-    from fusionloc.pipeline import frame_loop
-    from fusionloc.run_cache import FrameCache, cache_base_key
 
     fcfg: FocalConfig = cfg.focal
     drive = inputs.drive
@@ -186,22 +188,47 @@ def refine_run_focal(run: Any, inputs: Any, cfg: Any, progress: bool = True) -> 
         return FocalResult.kept(drive.camera, source, why)
     lod = max(cfg.run.lods)
     frames = evenly(list(inputs.frames), fcfg.first_pass_frames)
-    cache = FrameCache(run.cache_dir(lod).parent / "focal_cache", cache_base_key(cfg, drive, inputs.gnss, lod))
-    log.info("focal: localising %d frames with fx %.1f px to refine it (LoD%d)", len(frames), drive.camera.fx, lod)
     t0 = time.perf_counter()
-    first = frame_loop(drive, frames, inputs.gnss, lod, cfg, cache=cache, progress=progress)
-    n_fix = sum(r.ok for r in first.records)
-    views, indices = views_of_fixes(drive, frames, first.records, lod, cfg)
-    if views:
-        res = estimate(views, indices, drive.camera, source, fcfg, cfg.matching.model_edges,
-                       first_pass_frames=len(frames), first_pass_fixes=n_fix, lod=lod)
-    else:
-        res = FocalResult.kept(drive.camera, source, "no map fix in the first pass", first_pass_frames=len(frames),
-                               lod=lod)
+    camera, res, rounds = drive.camera, None, []
+    for r in range(fcfg.rounds):
+        res_r = _round(run, inputs, replace(drive, camera=camera), frames, lod, cfg, source, r, progress)
+        rounds.append({"scale": res_r.scale, "sigma_rel": res_r.sigma_rel, "frames_used": res_r.frames_used,
+                       "first_pass_fixes": res_r.first_pass_fixes, "summed_profile_scale": res_r.summed_profile_scale,
+                       "reason": res_r.reason})
+        if not res_r.refined:
+            break
+        camera, res = with_focal_scale(camera, res_r.scale), res_r
+        if abs(np.log(res_r.scale)) <= max(res_r.sigma_rel or 0.0, fcfg.rounds_tolerance_rel):
+            break  # a further round would move the focal by less than it is known
+    if res is None:  # not even the first round refined it
+        res = res_r
+    else:  # the rounds' scales compound; the sigma and the views are the last round's
+        res = replace(res, initial_fx=drive.camera.fx, initial_fy=drive.camera.fy, fx=camera.fx, fy=camera.fy,
+                      scale=camera.fx / drive.camera.fx)
+    res.rounds = rounds
     res.seconds = time.perf_counter() - t0
     if res.refined:
-        inputs.drive = replace(drive, camera=with_focal_scale(drive.camera, res.scale))
+        inputs.drive = replace(drive, camera=camera)
         log.info("%s", res.line())
     else:
         count("focal length not refined", res.reason)
     return res
+
+
+def _round(run: Any, inputs: Any, drive: Any, frames: list, lod: int, cfg: Any, source: str, r: int,
+           progress: bool) -> FocalResult:
+    """One round: the first pass with ``drive``'s camera (cached per round), its views, the estimate."""
+    from fusionloc.pipeline import frame_loop
+    from fusionloc.run_cache import FrameCache, cache_base_key
+
+    folder = run.cache_dir(lod).parent / ("focal_cache" if r == 0 else f"focal_cache_{r + 1}")
+    cache = FrameCache(folder, cache_base_key(cfg, drive, inputs.gnss, lod))
+    log.info("focal: localising %d frames with fx %.1f px to refine it (LoD%d)", len(frames), drive.camera.fx, lod)
+    first = frame_loop(drive, frames, inputs.gnss, lod, cfg, cache=cache, progress=progress)
+    n_fix = sum(rec.ok for rec in first.records)
+    views, indices = views_of_fixes(drive, frames, first.records, lod, cfg)
+    if not views:
+        return FocalResult.kept(drive.camera, source, "no map fix in the first pass", first_pass_frames=len(frames),
+                                first_pass_fixes=0, lod=lod)
+    return estimate(views, indices, drive.camera, source, cfg.focal, cfg.matching.model_edges,
+                    first_pass_frames=len(frames), first_pass_fixes=n_fix, lod=lod)
