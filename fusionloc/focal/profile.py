@@ -99,7 +99,9 @@ def profile_focal(views: list[View], cfg: ModelEdgesConfig, max_change: float, s
     m = int(used.sum())
     # the median of the views' minima: the summed profile leans towards the few views with the steepest costs
     s = float(np.median(view_s[used])) if m else float("nan")
-    sigma = float(1.2533 * np.std(view_s[used], ddof=1) / np.sqrt(m)) if m >= 2 else float("inf")
+    # the views share one scene and one first pass, so their scatter over sqrt(m) is not all of the error; a
+    # parabola through a grid resolves its minimum to about a quarter of the spacing
+    sigma = max(float(1.2533 * np.std(view_s[used], ddof=1) / np.sqrt(m)), step / 4) if m >= 2 else float("inf")
     summed = parabola_min(grid, np.sum(cost[used], axis=0)) if m else float("nan")
     near = int(np.argmin(np.abs(grid - s))) if np.isfinite(s) else n
     return FocalProfile(s, sigma, view_s, used, grid, cost, [p[near] for p in poses], summed)
