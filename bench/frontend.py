@@ -94,7 +94,10 @@ def run(drive_dir: Path, lods, scales, off_m, off_deg, max_frames, overlay_dir, 
                                err_cam=((Tf[:3, 3] - T[:3, 3]) @ T[:3, :3]).tolist(),
                                nees=float(xi @ np.linalg.solve(cov, xi)) if cov is not None else float("nan"),
                                sigma_pos=np.sqrt(np.diag(cov)[3:]).tolist() if cov is not None else None,
-                               residual_px=rec.match_info.get("final_residual_px"))
+                               residual_px=rec.match_info.get("final_residual_px"),
+                               probes=rec.match_info.get("probes"),
+                               **{k: rec.match_info.get(k) for k in ("inlier_fraction", "region_cost",
+                                                                      "region_cost_prior", "jump_m", "rivals")})
                 rows.append(row)
                 if overlay_dir is not None and i < 3 and scale == 1:
                     overlay_dir.mkdir(parents=True, exist_ok=True)

@@ -340,3 +340,48 @@ def test_probes_in_a_basin_of_their_own_widen_the_covariance_along_them():
     T_back[0, 3] = 0.1
     same, n = widen_towards_probes(cov, best, [Candidate(100.0, T_back)], cost_scale=50.0)
     assert n == 0 and np.array_equal(same, cov)
+
+
+def test_probes_along_one_flat_direction_share_the_mixture_weight():
+    """Four probes at the best's cost at -3, -1.5, 1.5 and 3 m along x are a mixture of five equal poses:
+    sigma_x^2 grows by (9 + 2.25 + 2.25 + 9) / 5; two probes that ended in one basin count once."""
+    from fusionloc.matching.model_edges.matcher import widen_towards_probes
+    from fusionloc.matching.model_edges.search import Candidate
+
+    cov = np.diag([1e-4] * 3 + [0.01] * 3)
+    best = Candidate(100.0, np.eye(4))
+
+    def at(x):
+        T = np.eye(4)
+        T[0, 3] = x
+        return Candidate(100.0, T)
+
+    wide, n = widen_towards_probes(cov, best, [at(-3.0), at(-1.5), at(1.5), at(3.0)], cost_scale=50.0)
+    assert n == 4
+    np.testing.assert_allclose(wide[3, 3], 0.01 + 22.5 / 5, rtol=1e-9)
+    twice, n = widen_towards_probes(cov, best, [at(3.0), at(3.1)], cost_scale=50.0)
+    assert n == 1
+    np.testing.assert_allclose(twice[3, 3], 0.01 + 9.0 / 2, rtol=1e-9)
+
+
+def test_probe_steps_reach_further_along_the_street(scene):
+    """probe_steps = 3 probes at about 1.5, 3 and 4.5 m each way: the pose does not change, the covariance
+    along the street does not shrink."""
+    from fusionloc.render import DeferredRender
+
+    cam = camera(320, 256)
+    T = true_pose(30.0, y=-1.0)
+    rw = scene["world"].render(cam, T)
+    img, mask = photo(rw, seed=1), rw.hit & (rw.building >= 0)
+    Tp = T @ se3_exp(np.r_[0.01, -0.01, 0.0, 0.3, 0.0, 0.5])
+    fixes = {}
+    for steps in (1, 3):
+        M = ModelEdgesMatcher(ModelEdgesConfig(probe_steps=steps))
+        fixes[steps] = M.match(img, mask, DeferredRender(scene[2], M.render_camera(cam), Tp), scene[2])
+        assert fixes[steps].T_world_cam is not None
+    assert len(fixes[1].info["probes"]) == 2 and len(fixes[3].info["probes"]) == 6
+    assert max(d for d, _ in fixes[3].info["probes"]) > 3.0  # each probe refined: about its offset
+    np.testing.assert_allclose(fixes[3].T_world_cam, fixes[1].T_world_cam, atol=1e-9)
+    fwd = T[:3, 2] * np.r_[1, 1, 0] / np.linalg.norm(T[:3, 2] * np.r_[1, 1, 0])
+    along = {k: float(fwd @ f.cov[3:, 3:] @ fwd) for k, f in fixes.items()}
+    assert along[3] >= along[1] * 0.999

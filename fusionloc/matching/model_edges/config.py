@@ -160,6 +160,8 @@ class ModelEdgesConfig(BaseModel):
     probe_m: float = Field(1.5, ge=0, description="after the search, the pose is tried this far ahead and "
                            "behind along the street (finest level): a probe that stays in a basin of its own at "
                            "a cost the covariance does not explain widens it along the street (0 = off)")
+    probe_steps: int = Field(1, ge=1, description="probes at 1..probe_steps times probe_m each way: a wrong "
+                             "basin further along the street than one probe reaches widens the covariance too")
     probe_iterations: int = Field(4, ge=1, description="LM iterations of each probe (it only has to show "
                                   "whether it returns to the best's basin)")
     rival_cost_ratio: float = Field(1.1, ge=1.0, description="a distinct final candidate whose cost is within "

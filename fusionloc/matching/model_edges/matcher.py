@@ -203,8 +203,11 @@ class ModelEdgesMatcher(MatcherBase):
         # cov = s * inflation * N^-1 with N = H_fwd / (sx sigma_px)^2, H_fwd the Hessian of the level cost's
         # model-to-image part; the image-to-model part adds reverse_weight times as much
         rw = cfg.reverse_weight if cfg.reverse_on_finest else 0.0
-        cov, info["weak_probes"] = widen_towards_probes(cov, best, probes,
-                                                        (1 + rw) * s * inflation * (sx * cfg.sigma_px) ** 2)
+        scale = (1 + rw) * s * inflation * (sx * cfg.sigma_px) ** 2
+        cov, info["weak_probes"] = widen_towards_probes(cov, best, probes, scale)
+        # each probe's distance from the fix (m) and its cost above the fix's in log-likelihood units
+        info["probes"] = [[float(np.linalg.norm(p.T[:3, 3] - T[:3, 3])), float((p.cost - best.cost) / scale)]
+                          for p in probes]
         cov = 0.5 * (cov + cov.T)
         info.update(sigma0=float(np.sqrt(sigma0_sq)), cov_inflation=inflation, spacing_px=me.spacing_px)
 
@@ -225,22 +228,27 @@ class ModelEdgesMatcher(MatcherBase):
 
 def widen_towards_probes(cov: np.ndarray, best: Candidate, probes: list[Candidate],
                          cost_scale: float) -> tuple[np.ndarray, int]:
-    """cov plus the second moment of each probe that stays in a basin of its own, weighted by how likely the
-    cost makes it against the best: cov = cost_scale * H^-1 (H the cost's Hessian) makes the cost a
-    log-likelihood, exp(-(c_probe - c_best) / cost_scale) the probe's odds.  A flat cost or a second minimum
-    along a direction gives a large sigma along it; a clearly worse one changes nothing.  Returns (cov, how
-    many probes widened it by more than a tenth of their offset)."""
-    n = 0
+    """cov plus the second moment about the best of a mixture of the best and the probes that stay in basins
+    of their own, each weighted by how likely the cost makes it against the best: cov = cost_scale * H^-1 (H
+    the cost's Hessian) makes the cost a log-likelihood, exp(-(c_probe - c_best) / cost_scale) a probe's odds,
+    normalised over the best (odds 1) and the probes (several probes along one flat direction share the
+    mixture's weight; two that ended in one basin count once).  A flat cost or a second minimum along a
+    direction gives a large sigma along it; a clearly worse one changes nothing.  Returns (cov, how many
+    probes widened it by more than a hundredth of their offset squared)."""
     T_inv = inv_T(best.T)
+    kept: list[Candidate] = []
     for p in probes:
         if not np.isfinite(p.cost) or np.linalg.norm(p.T[:3, 3] - best.T[:3, 3]) <= 0.2:
             continue  # back in the best's basin
-        odds = float(np.exp(-min(max((p.cost - best.cost) / cost_scale, 0.0), 700.0)))
-        w = odds / (1.0 + odds)  # the probe's weight in a two-point mixture with the best
+        if any(np.linalg.norm(p.T[:3, 3] - q.T[:3, 3]) <= 0.2 for q in kept):
+            continue  # a basin another probe found already
+        kept.append(p)
+    odds = np.array([np.exp(-min(max((p.cost - best.cost) / cost_scale, 0.0), 700.0)) for p in kept])
+    weights = odds / (1.0 + odds.sum())
+    for w, p in zip(weights, kept):
         xi = se3_log(T_inv @ p.T)
         cov = cov + w * np.outer(xi, xi)
-        n += int(w > 0.01)
-    return cov, n
+    return cov, int(np.sum(weights > 0.01))
 
 
 def _image_camera(render_cam: CameraModel, width: int, height: int) -> CameraModel:

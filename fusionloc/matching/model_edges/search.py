@@ -212,15 +212,16 @@ class EdgeSearch:
                 and np.linalg.norm(c.T[:3, 3] - best.T[:3, 3]) > 0.2]
 
     def probe(self, best: Candidate) -> list[Candidate]:
-        """The best pose shifted by +-probe_m along the camera's horizontal forward axis (the weakly observed
-        direction in a street), each refined on the finest level with the best's samples: where a probe
-        stays in a basin of its own, its cost says how much the image tells the two apart."""
+        """The best pose shifted by 1..probe_steps times probe_m ahead and behind along the camera's horizontal
+        forward axis (the weakly observed direction in a street), each refined on the finest level with the
+        best's samples: where a probe stays in a basin of its own, its cost says how much the image tells the
+        two apart."""
         cfg = self.cfg
         if cfg.probe_m <= 0 or best.sets is None:
             return []
         fwd = horizontal_axes(best.T)[0]
         out = []
-        for sgn in (-1.0, 1.0):
+        for sgn in np.r_[-np.arange(1, cfg.probe_steps + 1), np.arange(1, cfg.probe_steps + 1)]:
             T0 = best.T.copy()
             T0[:3, 3] += sgn * cfg.probe_m * fwd
             T, cost = self.refine(T0, self.order[-1:], best.sets, None, cfg.probe_iterations)
