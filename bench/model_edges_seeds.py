@@ -7,7 +7,8 @@ OUT/s<seed>_nomask without its masks folder (frames.csv without masks: the match
 bench/frontend.py then runs on both (5 m / 5 deg priors, LoD3 and LoD2, 616x514) into OUT/<tag>_s<seed>[_nomask].json,
 and the table of median position error, failures and NEES (mean / median) per seed is printed as markdown,
 with the median over all frames of all seeds.  --table-only prints the table of the JSON files already there;
---cfg passes ModelEdgesConfig overrides (JSON) and --tag names the variant.
+--cfg passes ModelEdgesConfig overrides (JSON) and --tag names the variant; --offset-m / --offset-deg set
+the priors' offsets, --only masks|nomask runs one of the two copies.
 """
 
 from __future__ import annotations
@@ -94,6 +95,9 @@ def main(argv=None) -> None:
     ap.add_argument("--out", type=Path, default=ROOT / "logs" / "bench" / "seeds")
     ap.add_argument("--tag", default="model_edges")
     ap.add_argument("--cfg", default="{}", help="ModelEdgesConfig overrides as JSON")
+    ap.add_argument("--offset-m", type=float, default=5.0, help="the priors' position offset")
+    ap.add_argument("--offset-deg", type=float, default=5.0, help="... and rotation")
+    ap.add_argument("--only", choices=["masks", "nomask"], default=None, help="run one of the two copies only")
     ap.add_argument("--table-only", action="store_true")
     a = ap.parse_args(argv)
     seeds = seed_list(a.seeds)
@@ -101,11 +105,14 @@ def main(argv=None) -> None:
     if not a.table_only:
         for s in seeds:
             for drive in drives(a.out, s, a.frames):
+                if a.only and (a.only == "nomask") != drive.name.endswith("_nomask"):
+                    continue
                 f = a.out / f"{a.tag}_{drive.name}.json"
                 if not f.exists():
                     subprocess.run([sys.executable, str(ROOT / "bench" / "frontend.py"), "--drive", str(drive),
                                     "--scales", "1", "--frames", str(a.frames), "--lods", "3", "2",
-                                    "--offset-m", "5", "--offset-deg", "5", "--cfg", a.cfg, "--json", str(f)],
+                                    "--offset-m", str(a.offset_m), "--offset-deg", str(a.offset_deg),
+                                    "--cfg", a.cfg, "--json", str(f)],
                                    check=True)
     print(table(a.out, a.tag, seeds))
 
