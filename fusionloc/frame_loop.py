@@ -109,6 +109,14 @@ def wide_heading_search(matching: MatchingConfig, n: int) -> MatchingConfig:
     return matching.model_copy(update={"model_edges": me.model_copy(update=update)})
 
 
+def without_given_masks(matching: MatchingConfig) -> MatchingConfig:
+    """The settings for a frame whose masks the segmentation computed: 'given_masks' choices off."""
+    me = matching.model_edges
+    if me.region_local_candidates != "given_masks":
+        return matching
+    return matching.model_copy(update={"model_edges": me.model_copy(update={"region_local_candidates": False})})
+
+
 def best_of(records: list[FrameRecord]) -> FrameRecord:
     """Of the records from several starts, the fix with the most inliers (then the smallest residual); a
     failure names how many starts were tried."""
@@ -175,6 +183,7 @@ def localize_frames(frames: Sequence[Frame], priors: PriorSource, vc, camera: Ca
                 vc.follow(prior.T_world_cam[:3, 3])
             try:
                 image, mask, sky = frame_inputs(frame, camera)
+                masks_given = mask is not None
                 mask, sky = frame_masks(image, mask, sky, prior.matching, mask_counts,
                                         prior_view=prior_view(vc, camera, prior, cfg))
             except FusionlocError as e:  # an unreadable frame is skipped with its reason
@@ -183,6 +192,8 @@ def localize_frames(frames: Sequence[Frame], priors: PriorSource, vc, camera: Ca
             else:
                 for m in methods:
                     matching = prior.matching if m == cfg.run.method else cfg.matching
+                    if not masks_given:
+                        matching = without_given_masks(matching)
                     starts = [prior.T_world_cam] if prior.heading_known else heading_starts(prior.T_world_cam,
                                                                                             cfg.run.heading_starts)
                     if len(starts) > 1:

@@ -164,3 +164,16 @@ def test_model_edges_frame_defers_the_prior_render(scene):
     assert isinstance(rec.prior_render_cast, bool)
     assert localize_frame(s["img"], s["mask"], s["vc"], s["cam"], s["T_prior"], t=0.0,
                           lod=3, method="sobel")[1].prior_render_cast is None
+
+
+def test_computed_masks_leave_the_given_masks_choices_off():
+    """region_local_candidates = 'given_masks' holds for drives that bring masks; frames the segmentation
+    masked run without it, and an explicit choice is kept."""
+    from fusionloc.frame_loop import without_given_masks
+    from fusionloc.matching.config import MatchingConfig
+
+    m = MatchingConfig()
+    assert m.model_edges.region_local_candidates == "given_masks"
+    assert without_given_masks(m).model_edges.region_local_candidates is False
+    forced = m.model_copy(update={"model_edges": m.model_edges.model_copy(update={"region_local_candidates": True})})
+    assert without_given_masks(forced).model_edges.region_local_candidates is True

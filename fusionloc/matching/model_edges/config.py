@@ -119,10 +119,11 @@ class ModelEdgesConfig(BaseModel):
                                   "search moved away: a model that lacks buildings the photo shows pulls it "
                                   "off) on the finest level alone and keep it if its cost is the lowest; part "
                                   "of the wide search (see region_local_candidates)")
-    region_local_candidates: bool = Field(True, description="after a region search too, the local "
-                                          "candidates (its pose and the prior, each refined on the finest level "
-                                          "alone) compete by cost: where a segmentation misleads the region "
-                                          "search, a good prior keeps its chance")
+    region_local_candidates: bool | Literal["given_masks"] = Field(
+        "given_masks", description="after a region search too, the local candidates (its pose and the prior, each "
+        "refined on the finest level alone) compete by cost, so that a good prior keeps its chance; "
+        "'given_masks': only where the drive brings its masks (with computed ones the prior's local basin "
+        "then wins too often, and the fixes inherit the GNSS prior's error with a small covariance)")
     hop_m: float = Field(1.0, ge=0, description="basin hopping: the finest level restarts from the best pose "
                          "shifted by this along each camera axis (6 restarts); a lower cost wins (0 = off)")
     hop_pivot_m: float = Field(20.0, ge=0, description="... sideways/vertical hops rotate to keep the point "

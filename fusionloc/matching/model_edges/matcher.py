@@ -131,7 +131,7 @@ class ModelEdgesMatcher(MatcherBase):
         t2 = time.perf_counter()
         starts = along_street_starts(T_start, cfg) if wide else [T_start]
         cands = search.coarse_to_fine(starts, T_start, sets_start)
-        if cfg.local_candidate and len(search.order) > 1 and (wide or cfg.region_local_candidates):
+        if cfg.local_candidate and len(search.order) > 1 and (wide or cfg.region_local_candidates is not False):
             # the start (and the prior, where the region search moved away from it) refined on the finest
             # level only: wins when it is already good (the coarse levels can be pulled away by occluders
             # that a photo has and the model lacks, the region search by buildings the model lacks)
