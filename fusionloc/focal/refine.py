@@ -79,7 +79,8 @@ class FocalResult:
                     f"± {100 * (self.sigma_rel or 0):.2f} %) refined against the LoD{self.lod} model from "
                     f"{self.frames_used} of {self.frames_calibrated} views in {len(self.rounds)} round"
                     f"{'s' if len(self.rounds) != 1 else ''} (intrinsics from {self.intrinsics_source})")
-        return f"focal length: fx {self.fx:.1f} px from {self.intrinsics_source}, not refined: {self.reason}"
+        src = "camera.json" if self.intrinsics_source == "unknown" else self.intrinsics_source
+        return f"focal length: fx {self.fx:.1f} px from {src}, not refined: {self.reason}"
 
 
 def estimate(views: list[View], indices: list[int], camera: CameraModel, source: str, cfg: FocalConfig,
@@ -184,7 +185,9 @@ def refine_run_focal(run: Any, inputs: Any, cfg: Any, progress: bool = True) -> 
     drive = inputs.drive
     source = intrinsics_source(drive)
     if fcfg.refine == "off" or (fcfg.refine == "auto" and source != "exif"):
-        why = "focal.refine = off" if fcfg.refine == "off" else f"intrinsics from {source}"
+        why = "focal.refine = off" if fcfg.refine == "off" else (
+            "camera.json does not say where its intrinsics come from (intrinsics_source)" if source == "unknown"
+            else f"intrinsics from {source}")
         return FocalResult.kept(drive.camera, source, why)
     lod = max(cfg.run.lods)
     frames = evenly(list(inputs.frames), fcfg.first_pass_frames)
