@@ -204,7 +204,7 @@ def build_measurements(gnss: list[GnssFix], map_fixes: list[MapFix], T_body_cam:
     unconfirmed = unconfirmed_fixes(sc.fixes, sc.gnss, cfg, lookahead_s, gnss_times=sc.gnss_times,
                                     tracks=sc.tracks)
     if unconfirmed.any():
-        log.info("fusion: %d of %d map fixes left out: too few neighbouring fixes confirm them",
+        log.debug("fusion: %d of %d map fixes left out: too few neighbouring fixes confirm them",
                  int(unconfirmed.sum()), len(sc.fixes))
     return [*sc.gnss, *(m for m, u in zip(sc.fixes, unconfirmed) if not u)]
 
