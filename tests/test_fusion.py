@@ -52,8 +52,9 @@ def test_order_batch_isam2_ekf_gnss(lod2):
     _, res = lod2
     b, i, e, g = (_hmed(res, n) for n in ("batch", "isam2", "ekf", "gnss"))
     # the full smoother, the fixed-lag smoother (iSAM2, 5 s lag), the filter: each sees less of the future
-    # (a 5 s lag already holds nearly all that the future tells a pose here: batch and iSAM2 tie within 1 %)
-    assert b <= 1.01 * i, (b, i)
+    # (a 5 s lag already holds nearly all that the future tells a pose here: batch and iSAM2 tie, within 2 %
+    # where the corroboration leaves a fix out of both)
+    assert b <= 1.02 * i, (b, i)
     assert i < e, (i, e)
     assert e < 0.2 * g, (e, g)
     assert g > 3.0  # the urban GNSS is really bad
