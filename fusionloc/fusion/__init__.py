@@ -152,12 +152,13 @@ def run_estimator(name: str, frame_times: np.ndarray, gnss: list[GnssFix], map_f
 
 def lookahead_for(name: str, cfg: FusionConfig) -> float:
     """Seconds after a map fix in which an estimator has seen the fixes that may confirm it: the batch all of
-    them, iSAM2 those within its lag (as the state leaves the window), the EKF none."""
+    them, iSAM2 those within its lag (as the state leaves the window), the EKF those within its decision
+    delay (``map_fix.corroboration.ekf_lookahead_s``)."""
     if name == "batch" or (name == "isam2" and (cfg.isam2.report == "final" or cfg.isam2.lag_s is None)):
         return float("inf")
     if name == "isam2" and cfg.isam2.report == "lagged":
         return float(cfg.isam2.lag_s)
-    return 0.0
+    return float(cfg.map_fix.corroboration.ekf_lookahead_s)
 
 
 def map_fixes_left_out(gnss: list[GnssFix], map_fixes: list[MapFix], T_body_cam: np.ndarray,

@@ -91,6 +91,9 @@ class CorroborationConfig(_Strict):
                                "the agreement test between two fixes")
     min_confirmations: int = Field(default=2, ge=1, description="neighbours that must confirm a fix: two wrong "
                                    "fixes may agree by chance, three rarely do")
+    ekf_lookahead_s: float = Field(default=1.0, ge=0, description="the EKF takes a fix once the fixes up to this "
+                                   "many seconds later may confirm it (a decision delay): with earlier ones only, "
+                                   "a drive's first fixes never count, and a GNSS burst at its start wins")
 
 
 class MapFixModelConfig(_Strict):
