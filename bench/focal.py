@@ -2,7 +2,7 @@
 phone's EXIF focal would be off), run with and without the refinement; per run the focal found and the fixes'
 errors against the simulator's truth.  Commands and figures: docs/focal.md.
 
-    python bench/focal.py --out /tmp/focal-bench [--frames 16 --seed 3 --scales 0.95,1.05]
+    python bench/focal.py --out logs/bench/focal [--frames 16 --seed 3 --scales 0.95,1.05]
         [--priors reference_perturbed,causal] [--methods profile,joint] [--json FILE]
 """
 
