@@ -5,33 +5,24 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+from _straight_drive import LEVER, T_BODY_CAM, map_fix, truth
 
 from fusionloc.fusion import FusionConfig, run_estimator
 from fusionloc.fusion.corroboration import unconfirmed_fixes
-from fusionloc.geometry import R_BODY_CAM_FORWARD, body_pose_from_heading, make_T
 from fusionloc.measurements import GnssMeasurement, MapFixMeasurement
 from fusionloc.types import GnssFix, MapFix
 
-T_BODY_CAM = make_T(R_BODY_CAM_FORWARD, np.zeros(3))
-LEVER = np.zeros(3)
 CFG = FusionConfig()
-
-
-def _truth(t: float) -> np.ndarray:
-    return body_pose_from_heading(np.array([10.0 * t, 0.0, 0.0]), 0.0)  # 10 m/s east
 
 
 def _gnss(sigma=3.0, bias=(0.0, 2.0), until=12.0):
     """GNSS with a common multipath bias (it cancels between two fixes a few seconds apart)."""
-    return [GnssMeasurement(GnssFix(float(t), _truth(t)[:3, 3] + np.r_[bias, 0.0], np.full(3, sigma)), LEVER,
+    return [GnssMeasurement(GnssFix(float(t), truth(t)[:3, 3] + np.r_[bias, 0.0], np.full(3, sigma)), LEVER,
                             CFG.gnss) for t in np.arange(0.0, until + 1e-9, 0.2)]
 
 
 def _fix(t: float, north_m: float, sigma_m=0.2) -> MapFixMeasurement:
-    T = _truth(t).copy()
-    T[1, 3] += north_m
-    cov = np.diag([1e-6] * 3 + [sigma_m ** 2] * 3)
-    return MapFixMeasurement(MapFix(t, T @ T_BODY_CAM, cov, lod=3), T_BODY_CAM, CFG.map_fix)
+    return map_fix(t, north_m, sigma_m, CFG)
 
 
 def test_agreeing_neighbours_confirm_each_other():
@@ -97,7 +88,7 @@ def test_handheld_photos_minutes_apart_may_confirm_each_other():
 
     cfg = load_config(overrides={"run": {"platform": "handheld"}}).fusion
     assert cfg.map_fix.corroboration.window_s >= 300
-    g = [GnssMeasurement(GnssFix(float(t), _truth(t)[:3, 3], np.full(3, 3.0)), LEVER, cfg.gnss)
+    g = [GnssMeasurement(GnssFix(float(t), truth(t)[:3, 3], np.full(3, 3.0)), LEVER, cfg.gnss)
          for t in (0.0, 0.5, 120.0, 120.5, 240.0, 240.5)]
     far = [_fix(0.0, 1.0), _fix(120.0, -1.0), _fix(240.0, 0.5)]  # minutes apart, each within its GNSS sigma
     assert not unconfirmed_fixes(far, g, cfg, lookahead_s=np.inf).any()

@@ -4,34 +4,25 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from _straight_drive import LEVER, map_fix, truth
 from scipy.stats import chi2
 
 from fusionloc.fusion import FusionConfig
 from fusionloc.fusion.common import check_map_fix_against_gnss
 from fusionloc.fusion.ekf import IteratedEKF
-from fusionloc.geometry import R_BODY_CAM_FORWARD, body_pose_from_heading, make_T
 from fusionloc.measurements import GnssMeasurement, MapFixMeasurement, State
-from fusionloc.types import GnssFix, MapFix
+from fusionloc.types import GnssFix
 
-T_BODY_CAM = make_T(R_BODY_CAM_FORWARD, np.zeros(3))
-LEVER = np.zeros(3)
 CFG = FusionConfig()
 
 
-def _truth(t: float) -> np.ndarray:
-    return body_pose_from_heading(np.array([10.0 * t, 0.0, 0.0]), 0.0)  # 10 m/s east
-
-
 def _gnss(sigma=2.0, until=5.0):
-    return [GnssMeasurement(GnssFix(float(t), _truth(t)[:3, 3], np.full(3, sigma)), LEVER, CFG.gnss)
+    return [GnssMeasurement(GnssFix(float(t), truth(t)[:3, 3], np.full(3, sigma)), LEVER, CFG.gnss)
             for t in np.arange(0.0, until + 1e-9, 0.2)]
 
 
 def _fix(t: float, north_m: float, sigma_m=0.05) -> MapFixMeasurement:
-    T = _truth(t).copy()
-    T[1, 3] += north_m
-    cov = np.diag([1e-6] * 3 + [sigma_m ** 2] * 3)
-    return MapFixMeasurement(MapFix(t, T @ T_BODY_CAM, cov, lod=3), T_BODY_CAM, CFG.map_fix)
+    return map_fix(t, north_m, sigma_m, CFG)
 
 
 def test_inconsistent_fix_is_inflated_until_it_agrees_with_gnss():
@@ -72,7 +63,7 @@ def test_robust_update_takes_a_far_fix_with_less_weight():
     def step(north, robust):
         cfg = FusionConfig.model_validate({"ekf": {"robust": robust, "gate_map_fix": False}})
         P = np.diag([1e-4] * 3 + [1.0] * 3 + [1.0] * 6)
-        f = IteratedEKF(State(_truth(1.0), np.array([10.0, 0, 0])), P, 1.0, cfg)
+        f = IteratedEKF(State(truth(1.0), np.array([10.0, 0, 0])), P, 1.0, cfg)
         m = _fix(1.0, north, sigma_m=0.5).with_noise(robust=cfg.map_fix.robust)
         f.update_iterated(m)
         return f.nominal.T[1, 3]

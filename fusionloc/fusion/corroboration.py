@@ -43,19 +43,18 @@ def unconfirmed_fixes(fixes: list[MapFixMeasurement], gnss: list[GnssMeasurement
         if gnss_times is None:
             gnss_times = np.array([g.t for g in gnss])
         tracks = [gnss_track_at(ti, gnss, gc.window_s, gc.max_age_s, gnss_times) for ti in t]
-    track = tracks
     q = float(chi2.ppf(cc.probability, 2))
     for i in range(n):
-        if track[i] is None:
+        if tracks[i] is None:
             continue
-        zi, si = track[i]
+        zi, si = tracks[i]
         lo = int(np.searchsorted(t, t[i] - cc.window_s, side="left"))
         hi = int(np.searchsorted(t, t[i] + min(cc.window_s, lookahead_s), side="right"))
         confirmations = 0
         for j in range(lo, hi):
-            if j == i or track[j] is None:
+            if j == i or tracks[j] is None:
                 continue
-            zj, sj = track[j]
+            zj, sj = tracks[j]
             decorrelated = 1.0 - np.exp(-abs(t[i] - t[j]) / bias.tau_s)
             white = (1 - bias.fraction) + bias.fraction * decorrelated  # the share that does not cancel
             var_rel = white * (si[:2] ** 2 + sj[:2] ** 2) + 2 * gc.motion_sigma_m ** 2
