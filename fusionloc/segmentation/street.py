@@ -18,6 +18,7 @@ import numpy as np
 from fusionloc.errors import InputError
 from fusionloc.segmentation.labels import BUILDING, CLASSES, GROUND, OTHER, SKY, VEGETATION, VEHICLE, WORK_WIDTH
 from fusionloc.segmentation.onnx_model import open_session
+from fusionloc.segmentation.sky import grow_sky
 
 MODEL_PATH = Path(__file__).with_name("street.onnx")
 #: width (px) at which the labels are taken from the interpolated scores
@@ -67,8 +68,9 @@ class StreetSegmenter:
     """The shipped model in one onnxruntime session (made once per process; single-threaded so that frames can
     run in parallel processes)."""
 
-    def __init__(self, path: str | Path = MODEL_PATH, threads: int = 1):
+    def __init__(self, path: str | Path = MODEL_PATH, threads: int = 1, grow_sky: bool = True):
         self.path = Path(path)
+        self.grow_sky = grow_sky
         if not self.path.is_file():
             raise InputError(self.path, "the shipped segmentation model is missing (reinstall fusionloc or "
                              "retrain it: python -m fusionloc.segmentation.train)")
@@ -95,6 +97,8 @@ class StreetSegmenter:
         rh = max(8, round(H * rw / W))
         up = cv2.resize(s, (rw, rh), interpolation=cv2.INTER_LINEAR)
         labels = np.argmax(up, axis=2).astype(np.uint8)
+        if self.grow_sky:
+            _apply_grown_sky(img, s, up, labels)
         if (rh, rw) != (H, W):
             labels = cv2.resize(labels, (W, H), interpolation=cv2.INTER_NEAREST)
         return Segmentation(labels, self.path.name)
@@ -111,6 +115,24 @@ def _close_isolated_sky(scores: np.ndarray) -> None:
     keep[1:] = (stats[1:, cv2.CC_STAT_TOP] == 0) | (stats[1:, cv2.CC_STAT_AREA] >= ISOLATED_SKY_MIN_SHARE * sky.size)
     drop = (comp > 0) & ~keep[comp]
     scores[drop, SKY] = -1e9
+
+
+def _apply_grown_sky(image: np.ndarray, scores: np.ndarray, up: np.ndarray, labels: np.ndarray) -> None:
+    """Replace the sky of ``labels`` (at the size of ``up``, the upsampled (h,w,C) logits) in place by the sky
+    grown from the network's confident sky (fusionloc.segmentation.sky); a pixel that loses the sky takes its
+    next best class."""
+    e = np.exp(scores - scores.max(axis=2, keepdims=True))
+    grown = grow_sky(image, e[..., SKY] / e.sum(axis=2))
+    if grown is None:
+        return
+    rh, rw = labels.shape
+    sky = cv2.resize(grown.astype(np.float32), (rw, rh), interpolation=cv2.INTER_LINEAR) > 0.5
+    lost = (labels == SKY) & ~sky
+    if lost.any():
+        rest = up[lost].copy()
+        rest[:, SKY] = -np.inf
+        labels[lost] = np.argmax(rest, axis=1)
+    labels[sky] = SKY
 
 
 _SEGMENTER: dict[str, StreetSegmenter] = {}
