@@ -33,6 +33,10 @@ COLOUR_FLOOR = (24.0, 8.0, 10.0)
 OPEN_TOP_PROBABILITY = 0.1
 #: px (at the working size) of the sky's outline that the smoothness test's blur and 3x3 window leave out
 EDGE_PX = 2
+#: a pixel is in open sky where at most this share of the pixels in its CLUTTER_WINDOW_PX box are not
+#: smooth (a window grid, foliage or a tiled roof fill far more of it; an outline crossing the box less)
+CLUTTER_SHARE = 0.2
+CLUTTER_WINDOW_PX = 9
 #: seeds needed to fit the sky's colour (px at the working size)
 MIN_SEEDS = 200
 
@@ -62,19 +66,24 @@ def grow_sky(image: np.ndarray, p_sky: np.ndarray) -> np.ndarray | None:
     h = max(8, round(H * w / W))
     small = cv2.resize(image[..., :3], (w, h), interpolation=cv2.INTER_AREA)
     p = cv2.resize(p_sky.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
-    seeds = p > SEED_PROBABILITY
-    if seeds.sum() < MIN_SEEDS:
-        return None
     lab = cv2.cvtColor(small, cv2.COLOR_RGB2LAB).astype(np.float32)
     L = cv2.GaussianBlur(lab[..., 0], (0, 0), 1.0)
     grad = np.hypot(cv2.Sobel(L, cv2.CV_32F, 1, 0), cv2.Sobel(L, cv2.CV_32F, 0, 1)) / 8.0
     smooth = cv2.dilate(grad, np.ones((3, 3), np.uint8)) < SMOOTH_GRADIENT
-    coef, sigma = sky_colour_model(lab, seeds & smooth if (seeds & smooth).sum() >= MIN_SEEDS else seeds)
+    # open sky: smooth all around (a facade's wall between its windows is smooth only in strips)
+    k = CLUTTER_WINDOW_PX
+    open_sky = cv2.blur((~smooth).astype(np.float32), (k, k)) <= CLUTTER_SHARE
+    confident = p > SEED_PROBABILITY
+    if (confident & open_sky).sum() < MIN_SEEDS:
+        return None
+    coef, sigma = sky_colour_model(lab, confident & open_sky)
     rows = np.arange(h, dtype=np.float32)[:, None] / h
     tol = np.maximum(COLOUR_SIGMAS * sigma, COLOUR_FLOOR)
     close = np.ones((h, w), bool)
     for c in range(3):
         close &= np.abs(lab[..., c] - (coef[c][0] + coef[c][1] * rows)) <= tol[c]
+    # the confident sky seeds where it is open, or of the open sky's colour (sky between branches)
+    seeds = confident & (open_sky | close)
     candidate = (smooth & close & (p > REJECT_PROBABILITY)) | seeds
     n, comp = cv2.connectedComponents(candidate.astype(np.uint8), connectivity=4)
     keep = np.zeros(n, bool)
@@ -82,7 +91,10 @@ def grow_sky(image: np.ndarray, p_sky: np.ndarray) -> np.ndarray | None:
     # sky cut off from the seeds by a building that reaches the top of the frame: open upwards, and the
     # network does not rule it out
     mean_p = np.bincount(comp.ravel(), p.ravel(), n) / np.maximum(np.bincount(comp.ravel(), minlength=n), 1)
-    keep[np.unique(comp[0])] |= mean_p[np.unique(comp[0])] >= OPEN_TOP_PROBABILITY
+    share_open = np.bincount(comp.ravel(), open_sky.ravel().astype(np.float64), n) / \
+        np.maximum(np.bincount(comp.ravel(), minlength=n), 1)
+    top = np.unique(comp[0])
+    keep[top] |= (mean_p[top] >= OPEN_TOP_PROBABILITY) & (share_open[top] >= 0.5)
     keep[0] = False
     sky = keep[comp] & candidate
     # the edge pixels the smoothness test left out: those next to the sky that have its colour
