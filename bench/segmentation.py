@@ -144,9 +144,12 @@ def score(name: str, frames, overlays: Path | None, priors: ModelPriors | None =
             "refine_ms": 1000 * float(np.median(secs_refine)) if secs_refine else float("nan")}
 
 
-def time_full_frame(n: int = 10) -> float:
-    """Median seconds of one 1232x1028 segmentation (a Route 3 sized frame of noise after a warm-up)."""
-    rgb = np.random.default_rng(0).integers(0, 255, (1028, 1232, 3), dtype=np.uint8)
+def time_full_frame(rgb: np.ndarray | None, n: int = 10) -> float:
+    """Median seconds of one segmentation of ``rgb`` resized to 1232x1028 (a frame of noise, which has no sky
+    to grow, without one) after a warm-up."""
+    if rgb is None:
+        rgb = np.random.default_rng(0).integers(0, 255, (1028, 1232, 3), dtype=np.uint8)
+    rgb = cv2.resize(rgb, ROUTE3_SIZE, interpolation=cv2.INTER_LINEAR)
     segment_image(rgb)
     ts = []
     for _ in range(n):
@@ -195,7 +198,10 @@ def main() -> None:
     lines += [f"| {r['set']} | {r['frames']} | {r['size']} | {r['sky']:.3f} | {r['building']:.3f} | "
               f"{r['sky_p10']:.3f} | {r['building_p10']:.3f} | {r['ms']:.0f} | "
               f"{'' if np.isnan(r['refine_ms']) else round(r['refine_ms'])} |" for r in rows]
-    lines.append(f"\nOne 1232x1028 frame: {1000 * time_full_frame():.0f} ms (median of 10, 1 thread).")
+    first = next(route3_frames(a.shared), None) if (a.shared / "data" / "route3-munich").is_dir() else \
+        next(synthetic_frames(a.synthetic[0]), None) if a.synthetic else None
+    lines.append(f"\nOne 1232x1028 frame ({'noise' if first is None else first[0]}): "
+                 f"{1000 * time_full_frame(None if first is None else first[1]):.0f} ms (median of 10, 1 thread).")
     text = "\n".join(lines)
     print(text)
     if a.out:

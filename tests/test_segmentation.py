@@ -51,10 +51,34 @@ def test_synthetic_canyon(small_drive):
         seg = segment_image(_rgb(next((small_drive / "images").glob(f"{mask.stem}.*"))))
         sky.append(_iou(seg.sky, _is(truth, CITYSCAPES_SKY)))
         bld.append(_iou(seg.building, _is(truth, CITYSCAPES_BUILDING)))
-    # regression floors below the measured values; the targets (0.9 / 0.8) are not reached yet, see
-    # docs/segmentation.md
-    assert np.median(sky) >= 0.75, sky
+    assert np.median(sky) >= 0.9, sky  # the target for the synthetic canyon
+    # a regression floor below the measured value: without the city model the target (0.8) is not reached,
+    # see docs/segmentation.md
     assert np.median(bld) >= 0.55, bld
+
+
+@pytest.mark.slow
+def test_synthetic_canyon_refined_by_the_city_model_at_a_1m_1deg_prior(small_drive):
+    from fusionloc.config import FusionlocConfig
+    from fusionloc.datasets.drive import load_drive
+    from fusionloc.geometry import perturb_pose
+    from fusionloc.pipeline import _reference_at, load_run_mesh
+    from fusionloc.render import VirtualCamera
+    from fusionloc.segmentation.refine import band_from_prior, refine_with_model, render_prior
+
+    drive = load_drive(small_drive)
+    vc = VirtualCamera(load_run_mesh(drive, 2, FusionlocConfig()))
+    T_ref = _reference_at(drive, np.array([f.t for f in drive.frames])) @ drive.T_body_cam
+    rng = np.random.default_rng(0)
+    sky, bld = [], []
+    for f, T in zip(drive.frames, T_ref):
+        truth = _rgb(small_drive / "masks" / f"{Path(f.image).stem}.png")
+        rgb = _rgb(small_drive / f.image)  # an absolute path stays as it is
+        r = render_prior(vc, drive.camera, perturb_pose(T, rng, 1.0, 1.0))
+        seg = refine_with_model(rgb, segment_image(rgb), r, band_from_prior(r, 1.0, np.deg2rad(1.0)))
+        sky.append(_iou(seg.sky, _is(truth, CITYSCAPES_SKY)))
+        bld.append(_iou(seg.building, _is(truth, CITYSCAPES_BUILDING)))
+    assert np.median(sky) >= 0.9 and np.median(bld) >= 0.8, (sky, bld)  # the synthetic canyon's targets
 
 
 @pytest.mark.shared

@@ -97,6 +97,8 @@ def grow_sky(image: np.ndarray, p_sky: np.ndarray) -> np.ndarray | None:
     keep[top] |= (mean_p[top] >= OPEN_TOP_PROBABILITY) & (share_open[top] >= 0.5)
     keep[0] = False
     sky = keep[comp] & candidate
+    # pinholes where the sensor's grain crossed the smoothness test, a pixel or two wide
+    sky = cv2.morphologyEx(sky.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8)) > 0
     # the edge pixels the smoothness test left out: those next to the sky that have its colour
     ring = cv2.dilate(sky.astype(np.uint8), np.ones((3, 3), np.uint8), iterations=EDGE_PX) > 0
     return sky | (ring & close & (p > REJECT_PROBABILITY))
