@@ -133,8 +133,8 @@ def refine_with_model(image: np.ndarray, seg: Segmentation, render, band_px) -> 
     inside it.  band_px: (h,w) bool at the render's size (``band_from_prior``) or a width in px there.
 
     Outside the band: a modelled wall hides the sky (sky: sure background); the render's open sky is probably
-    sky (unmodelled things may stand in it: the colours decide), surely so where the labels agree, a tree the
-    labels see there probably not; near the horizon, where unmodelled things stand beyond the model's reach,
+    sky (unmodelled things may stand in it: the colours decide), surely so where the labels agree, a tree or a
+    wall the labels see there probably not; near the horizon, where unmodelled things stand beyond the model's reach,
     the labels stand; below the horizon a miss is no sky.  The render's wall is probably building (trees in
     front: the colours decide) unless the labels see a vehicle or the ground there, surely so where the labels
     agree; elsewhere the labels' building is probable only (a city model mostly lacks the ground, and its
@@ -156,7 +156,10 @@ def refine_with_model(image: np.ndarray, seg: Segmentation, render, band_px) -> 
     l_sky, l_bld = labels == SKY, labels == BUILDING
     l_not_city = (labels == VEHICLE) | (labels == GROUND)  # what no city model holds
 
-    sky_gc = _seeds(band, l_sky, [(r_sky, cv2.GC_PR_FGD), (r_sky & (labels == VEGETATION), cv2.GC_PR_BGD),
+    # the labels' sky is grown to its own edges (fusionloc.segmentation.sky): a tree or a wall they see in the
+    # render's open sky is an unmodelled one, probably
+    l_unmodelled = (labels == VEGETATION) | l_bld
+    sky_gc = _seeds(band, l_sky, [(r_sky, cv2.GC_PR_FGD), (r_sky & l_unmodelled, cv2.GC_PR_BGD),
                                   ((r_sky | r_far) & l_sky, cv2.GC_FGD)])
     sky = _grabcut(small, sky_gc)
     bld_gc = _seeds(band, l_bld, [(r_sky | r_far | r_below, cv2.GC_PR_BGD), (r_below & l_not_city, cv2.GC_BGD),
