@@ -118,11 +118,12 @@ def overlay_with_truth(rgb: np.ndarray, labels: np.ndarray, truth: np.ndarray) -
     return np.hstack([overlay(rgb, labels), t.astype(np.uint8)])
 
 
-def score(name: str, frames, overlays: Path | None, priors: ModelPriors | None = None) -> dict:
+def score(name: str, frames, overlays: Path | None, priors: ModelPriors | None = None,
+          model: Path | None = None) -> dict:
     sky, bld, secs, secs_refine = [], [], [], []
     for stem, rgb, truth in frames:
         t0 = time.perf_counter()
-        seg = segment_image(rgb)
+        seg = segment_image(rgb, model=model)
         secs.append(time.perf_counter() - t0)
         if priors is not None:
             t0 = time.perf_counter()
@@ -144,17 +145,17 @@ def score(name: str, frames, overlays: Path | None, priors: ModelPriors | None =
             "refine_ms": 1000 * float(np.median(secs_refine)) if secs_refine else float("nan")}
 
 
-def time_full_frame(rgb: np.ndarray | None, n: int = 10) -> float:
+def time_full_frame(rgb: np.ndarray | None, n: int = 10, model: Path | None = None) -> float:
     """Median seconds of one segmentation of ``rgb`` resized to 1232x1028 (a frame of noise, which has no sky
     to grow, without one) after a warm-up."""
     if rgb is None:
         rgb = np.random.default_rng(0).integers(0, 255, (1028, 1232, 3), dtype=np.uint8)
     rgb = cv2.resize(rgb, ROUTE3_SIZE, interpolation=cv2.INTER_LINEAR)
-    segment_image(rgb)
+    segment_image(rgb, model=model)
     ts = []
     for _ in range(n):
         t0 = time.perf_counter()
-        segment_image(rgb)
+        segment_image(rgb, model=model)
         ts.append(time.perf_counter() - t0)
     return float(np.median(ts))
 
@@ -169,6 +170,7 @@ def main() -> None:
     ap.add_argument("--overlays", type=Path, help="write overlay PNGs under this folder")
     ap.add_argument("--prior", choices=("none", "truth", "perturbed"), default="none",
                     help="refine with the city model at the reference pose, or at it moved by 1 m / 1 deg")
+    ap.add_argument("--model", type=Path, help="another model file trained by fusionloc.segmentation.train")
     ap.add_argument("--lod", type=int, default=2, help="the city model's LoD a synthetic drive's prior renders")
     a = ap.parse_args()
     rows = []
@@ -182,9 +184,9 @@ def main() -> None:
 
             drive = route3_drive(a.shared / "data" / "route3-munich", Path(tempfile.mkdtemp(prefix="segbench")))
             priors = ModelPriors(drive, 2, a.prior, 0.05, np.deg2rad(1.0))  # track attitude: roll taken as 0
-        rows.append(score("route3" + tag, route3_frames(a.shared), a.overlays, priors))
+        rows.append(score("route3" + tag, route3_frames(a.shared), a.overlays, priors, a.model))
     if "camvid" in a.sets and (a.shared / "data" / "camvid" / "val").is_dir():
-        rows.append(score("camvid-val", camvid_frames(a.shared), a.overlays))
+        rows.append(score("camvid-val", camvid_frames(a.shared), a.overlays, model=a.model))
     for d in a.synthetic:
         priors = None
         if a.prior != "none":
@@ -192,7 +194,7 @@ def main() -> None:
 
             priors = ModelPriors(load_drive(d), a.lod, a.prior, 0.05, np.deg2rad(0.2))
         rows.append(score(f"synthetic:{d.name}" + (tag and f" +LoD{a.lod} ({a.prior})"), synthetic_frames(d),
-                          a.overlays, priors))
+                          a.overlays, priors, a.model))
     lines = ["| set | frames | size | sky IoU median | building IoU median | sky p10 | building p10 | ms / image "
              "| refine ms |", "| --- | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
     lines += [f"| {r['set']} | {r['frames']} | {r['size']} | {r['sky']:.3f} | {r['building']:.3f} | "
@@ -200,8 +202,9 @@ def main() -> None:
               f"{'' if np.isnan(r['refine_ms']) else round(r['refine_ms'])} |" for r in rows]
     first = next(route3_frames(a.shared), None) if (a.shared / "data" / "route3-munich").is_dir() else \
         next(synthetic_frames(a.synthetic[0]), None) if a.synthetic else None
-    lines.append(f"\nOne 1232x1028 frame ({'noise' if first is None else first[0]}): "
-                 f"{1000 * time_full_frame(None if first is None else first[1]):.0f} ms (median of 10, 1 thread).")
+    ms = 1000 * time_full_frame(None if first is None else first[1], model=a.model)
+    lines.append(f"\nOne 1232x1028 frame ({'noise' if first is None else first[0]}): {ms:.0f} ms (median of 10, "
+                 "1 thread).")
     text = "\n".join(lines)
     print(text)
     if a.out:

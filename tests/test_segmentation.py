@@ -109,8 +109,9 @@ def test_real_route3_frames(route3):
     assert np.median(bld) >= ROUTE3_BUILDING_FLOOR, bld
 
 
-#: floors a regression must not cross, below the targets (0.85 / 0.75; measured values in docs/segmentation.md)
-ROUTE3_SKY_FLOOR, ROUTE3_BUILDING_FLOOR = 0.75, 0.3
+#: the sky's target; a floor a regression must not cross for the building, whose target (0.75) the model alone
+#: does not reach (measured values in docs/segmentation.md)
+ROUTE3_SKY_FLOOR, ROUTE3_BUILDING_FLOOR = 0.85, 0.45
 
 
 def test_training_learns_a_separable_problem():

@@ -128,12 +128,30 @@ def pixel_features(g: GraphBuilder, image: str) -> tuple[str, int]:
     for k in POOL_SIZES[1:]:
         ea, ed = g.box(energy_axis, k), g.box(energy_diag, k)
         aligned.append(g.op("Div", g.op("Sub", ea, ed), g.op("Add", g.op("Add", ea, ed), g.const(0.01))))
+    # a facade's edges keep one or two orientations over a window even in perspective (its verticals, its
+    # receding rows), foliage's are all directions: how dominant one orientation (doubled angle) and one pair
+    # of perpendicular ones (quadrupled angle) are, over two box sizes
+    gxy = g.conv(lum, sobel, pads=[1, 1, 1, 1])
+    gx = g.op("Slice", gxy, g.const([0], np.int64), g.const([1], np.int64), g.const([1], np.int64))
+    gy = g.op("Slice", gxy, g.const([1], np.int64), g.const([2], np.int64), g.const([1], np.int64))
+    c2 = g.op("Sub", g.op("Mul", gx, gx), g.op("Mul", gy, gy))
+    s2 = g.op("Mul", g.op("Mul", gx, gy), g.const(2.0))
+    e2 = g.op("Add", g.op("Mul", gx, gx), g.op("Mul", gy, gy))
+    c4 = g.op("Sub", g.op("Mul", c2, c2), g.op("Mul", s2, s2))
+    s4 = g.op("Mul", g.op("Mul", c2, s2), g.const(2.0))
+    e4 = g.op("Mul", e2, e2)
+    oriented = []
+    for k in POOL_SIZES[1:]:
+        for c, s, e in ((c2, s2, e2), (c4, s4, e4)):
+            bc, bs = g.box(c, k), g.box(s, k)
+            mag = g.op("Sqrt", g.op("Add", g.op("Add", g.op("Mul", bc, bc), g.op("Mul", bs, bs)), g.const(1e-12)))
+            oriented.append(g.op("Div", mag, g.op("Add", g.box(e, k), g.const(1e-6))))
     m5 = g.box(lum, 5)
     var = g.op("Sub", g.box(g.op("Mul", lum, lum), 5), g.op("Mul", m5, m5))
     contrast = g.op("Sqrt", g.op("Add", g.op("Relu", var), g.const(1e-6)))
     row, col, _, _ = _grids(g, lum)
-    feats = g.concat(c6, rel, lum_rel, chroma, grad, grad2, *pooled, *aligned, contrast, row, col)
-    return feats, 6 + 6 + 1 + 3 + 2 + 2 + 7 * len(POOL_SIZES) + len(aligned) + 1 + 2
+    feats = g.concat(c6, rel, lum_rel, chroma, grad, grad2, *pooled, *aligned, *oriented, contrast, row, col)
+    return feats, 6 + 6 + 1 + 3 + 2 + 2 + 7 * len(POOL_SIZES) + len(aligned) + len(oriented) + 1 + 2
 
 
 def mlp(g: GraphBuilder, x: str, layers: list[tuple[np.ndarray, np.ndarray]], *, keep_hidden: bool = False):

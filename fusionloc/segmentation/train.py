@@ -65,7 +65,8 @@ def augment(rgb: np.ndarray, lab: np.ndarray, rng: np.random.Generator) -> tuple
     x = x @ mix.T.astype(np.float32)
     grey = x.mean(2, keepdims=True)
     x = grey + (x - grey) * rng.uniform(0.5, 1.4)  # saturation
-    x = np.clip(x * rng.uniform(0.75, 1.3), 0, 1) ** rng.uniform(0.7, 1.4)
+    # the gamma log-uniform and wide: CamVid's winter frames are darker than most cameras' exposure
+    x = np.clip(x * rng.uniform(0.75, 1.3), 0, 1) ** np.exp(rng.uniform(np.log(0.55), np.log(1.6)))
     return to_work(x * 255.0, lab)
 
 
