@@ -11,6 +11,7 @@ photo with its labels painted over (left) beside the truth (right).
 --prior truth|perturbed refines the labels with the city model rendered at the prior pose (Route 3: its
 GNSS/INS track poses; a synthetic drive: its reference) exactly (σ 5 cm / 1° on Route 3, 5 cm / 0.2° on a
 synthetic drive) or moved by 1 m / 1° in a random direction per frame (σ 1 m / 1°).  CamVid has no model.
+--model FILE scores another file written by fusionloc.segmentation.train (another recipe or seed).
 """
 
 from __future__ import annotations

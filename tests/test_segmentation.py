@@ -36,6 +36,10 @@ def test_shipped_model_loads_and_is_small():
     assert MODEL_PATH.stat().st_size < 1 << 20  # the repository warns on files over 1 MiB
     out = seg(np.full((100, 120, 3), 128, np.uint8))
     assert out.labels.shape == (100, 120) and out.labels.dtype == np.uint8 and out.labels.max() < len(CLASSES)
+    meta = seg.session.get_modelmeta().custom_metadata_map  # how to retrain it, and on what
+    assert meta["command"].startswith("python -m fusionloc.segmentation.train --camvid ")
+    assert "--seed 0" in meta["command"]
+    assert meta["data"].startswith("CamVid train (367 frames")
 
 
 def test_rejects_a_grey_image():
