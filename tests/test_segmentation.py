@@ -130,6 +130,32 @@ def test_training_learns_a_separable_problem():
     assert np.mean(pred == y) > 0.95  # the folded-in standardisation works on raw features
 
 
+def test_orientation_features_tell_a_window_grid_from_foliage():
+    """The first stage's orientation coherence: high on a facade's grid of windows seen in perspective (its rows
+    slanted), low on isotropic texture."""
+    import onnxruntime as ort
+
+    from fusionloc.segmentation import graph
+
+    g = graph.build()
+    sess = ort.InferenceSession(g.SerializeToString(), providers=["CPUExecutionProvider"])
+    rng = np.random.default_rng(0)
+    yy, xx = np.mgrid[0:96, 0:96]
+    rows = ((yy + 0.3 * xx) % 8 < 3) | (xx % 10 < 3)  # receding window rows and the verticals between them
+    grid = np.where(rows, 60.0, 200.0)
+    foliage = cv2.GaussianBlur(rng.uniform(0, 255, (96, 96)), (0, 0), 1.0)
+    out = []
+    for img in (grid, foliage):
+        x = np.repeat(img[None, None].astype(np.float32), 3, axis=1)
+        f = sess.run(None, {"image": x})[0][0]
+        n = f.shape[0]
+        out.append(f[n - 7:n - 3, 32:64, 32:64].mean(axis=(1, 2)))  # the 4 orientation features, centre
+    grid_f, foliage_f = out
+    # per box size (13, 31 px): the doubled angle's coherence, the quadrupled angle's
+    assert np.all(grid_f > foliage_f), (grid_f, foliage_f)
+    assert grid_f[[1, 3]].min() > 2 * foliage_f[[1, 3]].max(), (grid_f, foliage_f)  # a perpendicular pair
+
+
 def test_cli_writes_palette_pngs(tmp_path):
     img = np.zeros((120, 160, 3), np.uint8)
     img[:40] = (150, 190, 235)  # a sky-blue band over grey
