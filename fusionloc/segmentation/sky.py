@@ -31,6 +31,8 @@ COLOUR_FLOOR = (24.0, 8.0, 10.0)
 #: a smooth sky-coloured region on the top border is sky where the network's mean sky probability over it
 #: reaches this (it only has to not rule the sky out: the colour and smoothness decide)
 OPEN_TOP_PROBABILITY = 0.1
+#: and where at least this share of it is open sky (a facade between its windows is open in patches only)
+OPEN_TOP_SHARE = 0.5
 #: px (at the working size) of the sky's outline that the smoothness test's blur and 3x3 window leave out
 EDGE_PX = 2
 #: a pixel is in open sky where at most this share of the pixels in its CLUTTER_WINDOW_PX box are not
@@ -88,13 +90,13 @@ def grow_sky(image: np.ndarray, p_sky: np.ndarray) -> np.ndarray | None:
     n, comp = cv2.connectedComponents(candidate.astype(np.uint8), connectivity=4)
     keep = np.zeros(n, bool)
     keep[np.unique(comp[seeds])] = True
-    # sky cut off from the seeds by a building that reaches the top of the frame: open upwards, and the
-    # network does not rule it out
+    # sky cut off from the seeds by a building that reaches the top of the frame: open upwards, mostly open
+    # sky, and the network does not rule it out
     mean_p = np.bincount(comp.ravel(), p.ravel(), n) / np.maximum(np.bincount(comp.ravel(), minlength=n), 1)
     share_open = np.bincount(comp.ravel(), open_sky.ravel().astype(np.float64), n) / \
         np.maximum(np.bincount(comp.ravel(), minlength=n), 1)
     top = np.unique(comp[0])
-    keep[top] |= (mean_p[top] >= OPEN_TOP_PROBABILITY) & (share_open[top] >= 0.5)
+    keep[top] |= (mean_p[top] >= OPEN_TOP_PROBABILITY) & (share_open[top] >= OPEN_TOP_SHARE)
     keep[0] = False
     sky = keep[comp] & candidate
     # pinholes where the sensor's grain crossed the smoothness test, a pixel or two wide
