@@ -11,6 +11,7 @@ photo with its labels painted over (left) beside the truth (right).
 --prior truth|perturbed refines the labels with the city model rendered at the prior pose (Route 3: its
 GNSS/INS track poses; a synthetic drive: its reference) exactly (σ 5 cm / 1° on Route 3, 5 cm / 0.2° on a
 synthetic drive) or moved by 1 m / 1° in a random direction per frame (σ 1 m / 1°).  CamVid has no model.
+--model FILE scores another file written by fusionloc.segmentation.train (another recipe or seed).
 """
 
 from __future__ import annotations
@@ -118,11 +119,12 @@ def overlay_with_truth(rgb: np.ndarray, labels: np.ndarray, truth: np.ndarray) -
     return np.hstack([overlay(rgb, labels), t.astype(np.uint8)])
 
 
-def score(name: str, frames, overlays: Path | None, priors: ModelPriors | None = None) -> dict:
+def score(name: str, frames, overlays: Path | None, priors: ModelPriors | None = None,
+          model: Path | None = None) -> dict:
     sky, bld, secs, secs_refine = [], [], [], []
     for stem, rgb, truth in frames:
         t0 = time.perf_counter()
-        seg = segment_image(rgb)
+        seg = segment_image(rgb, model=model)
         secs.append(time.perf_counter() - t0)
         if priors is not None:
             t0 = time.perf_counter()
@@ -144,14 +146,17 @@ def score(name: str, frames, overlays: Path | None, priors: ModelPriors | None =
             "refine_ms": 1000 * float(np.median(secs_refine)) if secs_refine else float("nan")}
 
 
-def time_full_frame(n: int = 10) -> float:
-    """Median seconds of one 1232x1028 segmentation (a Route 3 sized frame of noise after a warm-up)."""
-    rgb = np.random.default_rng(0).integers(0, 255, (1028, 1232, 3), dtype=np.uint8)
-    segment_image(rgb)
+def time_full_frame(rgb: np.ndarray | None, n: int = 10, model: Path | None = None) -> float:
+    """Median seconds of one segmentation of ``rgb`` resized to 1232x1028 (a frame of noise, which has no sky
+    to grow, without one) after a warm-up."""
+    if rgb is None:
+        rgb = np.random.default_rng(0).integers(0, 255, (1028, 1232, 3), dtype=np.uint8)
+    rgb = cv2.resize(rgb, ROUTE3_SIZE, interpolation=cv2.INTER_LINEAR)
+    segment_image(rgb, model=model)
     ts = []
     for _ in range(n):
         t0 = time.perf_counter()
-        segment_image(rgb)
+        segment_image(rgb, model=model)
         ts.append(time.perf_counter() - t0)
     return float(np.median(ts))
 
@@ -166,6 +171,7 @@ def main() -> None:
     ap.add_argument("--overlays", type=Path, help="write overlay PNGs under this folder")
     ap.add_argument("--prior", choices=("none", "truth", "perturbed"), default="none",
                     help="refine with the city model at the reference pose, or at it moved by 1 m / 1 deg")
+    ap.add_argument("--model", type=Path, help="another model file trained by fusionloc.segmentation.train")
     ap.add_argument("--lod", type=int, default=2, help="the city model's LoD a synthetic drive's prior renders")
     a = ap.parse_args()
     rows = []
@@ -179,9 +185,9 @@ def main() -> None:
 
             drive = route3_drive(a.shared / "data" / "route3-munich", Path(tempfile.mkdtemp(prefix="segbench")))
             priors = ModelPriors(drive, 2, a.prior, 0.05, np.deg2rad(1.0))  # track attitude: roll taken as 0
-        rows.append(score("route3" + tag, route3_frames(a.shared), a.overlays, priors))
+        rows.append(score("route3" + tag, route3_frames(a.shared), a.overlays, priors, a.model))
     if "camvid" in a.sets and (a.shared / "data" / "camvid" / "val").is_dir():
-        rows.append(score("camvid-val", camvid_frames(a.shared), a.overlays))
+        rows.append(score("camvid-val", camvid_frames(a.shared), a.overlays, model=a.model))
     for d in a.synthetic:
         priors = None
         if a.prior != "none":
@@ -189,13 +195,17 @@ def main() -> None:
 
             priors = ModelPriors(load_drive(d), a.lod, a.prior, 0.05, np.deg2rad(0.2))
         rows.append(score(f"synthetic:{d.name}" + (tag and f" +LoD{a.lod} ({a.prior})"), synthetic_frames(d),
-                          a.overlays, priors))
+                          a.overlays, priors, a.model))
     lines = ["| set | frames | size | sky IoU median | building IoU median | sky p10 | building p10 | ms / image "
              "| refine ms |", "| --- | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
     lines += [f"| {r['set']} | {r['frames']} | {r['size']} | {r['sky']:.3f} | {r['building']:.3f} | "
               f"{r['sky_p10']:.3f} | {r['building_p10']:.3f} | {r['ms']:.0f} | "
               f"{'' if np.isnan(r['refine_ms']) else round(r['refine_ms'])} |" for r in rows]
-    lines.append(f"\nOne 1232x1028 frame: {1000 * time_full_frame():.0f} ms (median of 10, 1 thread).")
+    first = next(route3_frames(a.shared), None) if (a.shared / "data" / "route3-munich").is_dir() else \
+        next(synthetic_frames(a.synthetic[0]), None) if a.synthetic else None
+    ms = 1000 * time_full_frame(None if first is None else first[1], model=a.model)
+    lines.append(f"\nOne 1232x1028 frame ({'noise' if first is None else first[0]}): {ms:.0f} ms (median of 10, "
+                 "1 thread).")
     text = "\n".join(lines)
     print(text)
     if a.out:

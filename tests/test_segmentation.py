@@ -36,6 +36,10 @@ def test_shipped_model_loads_and_is_small():
     assert MODEL_PATH.stat().st_size < 1 << 20  # the repository warns on files over 1 MiB
     out = seg(np.full((100, 120, 3), 128, np.uint8))
     assert out.labels.shape == (100, 120) and out.labels.dtype == np.uint8 and out.labels.max() < len(CLASSES)
+    meta = seg.session.get_modelmeta().custom_metadata_map  # how to retrain it, and on what
+    assert meta["command"].startswith("python -m fusionloc.segmentation.train --camvid ")
+    assert "--seed 0" in meta["command"]
+    assert meta["data"].startswith("CamVid train (367 frames")
 
 
 def test_rejects_a_grey_image():
@@ -51,10 +55,34 @@ def test_synthetic_canyon(small_drive):
         seg = segment_image(_rgb(next((small_drive / "images").glob(f"{mask.stem}.*"))))
         sky.append(_iou(seg.sky, _is(truth, CITYSCAPES_SKY)))
         bld.append(_iou(seg.building, _is(truth, CITYSCAPES_BUILDING)))
-    # regression floors below the measured values; the targets (0.9 / 0.8) are not reached yet, see
-    # docs/segmentation.md
-    assert np.median(sky) >= 0.75, sky
+    assert np.median(sky) >= 0.9, sky  # the target for the synthetic canyon
+    # a regression floor below the measured value: without the city model the target (0.8) is not reached,
+    # see docs/segmentation.md
     assert np.median(bld) >= 0.55, bld
+
+
+@pytest.mark.slow
+def test_synthetic_canyon_refined_by_the_city_model_at_a_1m_1deg_prior(small_drive):
+    from fusionloc.config import FusionlocConfig
+    from fusionloc.datasets.drive import load_drive
+    from fusionloc.geometry import perturb_pose
+    from fusionloc.pipeline import _reference_at, load_run_mesh
+    from fusionloc.render import VirtualCamera
+    from fusionloc.segmentation.refine import band_from_prior, refine_with_model, render_prior
+
+    drive = load_drive(small_drive)
+    vc = VirtualCamera(load_run_mesh(drive, 2, FusionlocConfig()))
+    T_ref = _reference_at(drive, np.array([f.t for f in drive.frames])) @ drive.T_body_cam
+    rng = np.random.default_rng(0)
+    sky, bld = [], []
+    for f, T in zip(drive.frames, T_ref):
+        truth = _rgb(small_drive / "masks" / f"{Path(f.image).stem}.png")
+        rgb = _rgb(small_drive / f.image)  # an absolute path stays as it is
+        r = render_prior(vc, drive.camera, perturb_pose(T, rng, 1.0, 1.0))
+        seg = refine_with_model(rgb, segment_image(rgb), r, band_from_prior(r, 1.0, np.deg2rad(1.0)))
+        sky.append(_iou(seg.sky, _is(truth, CITYSCAPES_SKY)))
+        bld.append(_iou(seg.building, _is(truth, CITYSCAPES_BUILDING)))
+    assert np.median(sky) >= 0.9 and np.median(bld) >= 0.8, (sky, bld)  # the synthetic canyon's targets
 
 
 @pytest.mark.shared
@@ -85,8 +113,9 @@ def test_real_route3_frames(route3):
     assert np.median(bld) >= ROUTE3_BUILDING_FLOOR, bld
 
 
-#: floors a regression must not cross, below the targets (0.85 / 0.75; measured values in docs/segmentation.md)
-ROUTE3_SKY_FLOOR, ROUTE3_BUILDING_FLOOR = 0.75, 0.3
+#: the sky's target; a floor a regression must not cross for the building, whose target (0.75) the model alone
+#: does not reach (measured values in docs/segmentation.md)
+ROUTE3_SKY_FLOOR, ROUTE3_BUILDING_FLOOR = 0.85, 0.45
 
 
 def test_training_learns_a_separable_problem():
@@ -99,6 +128,32 @@ def test_training_learns_a_separable_problem():
     h = np.maximum(X @ layers[0][0].T + layers[0][1], 0)
     pred = np.argmax(h @ layers[1][0].T + layers[1][1], axis=1)
     assert np.mean(pred == y) > 0.95  # the folded-in standardisation works on raw features
+
+
+def test_orientation_features_tell_a_window_grid_from_foliage():
+    """The first stage's orientation coherence: high on a facade's grid of windows seen in perspective (its rows
+    slanted), low on isotropic texture."""
+    import onnxruntime as ort
+
+    from fusionloc.segmentation import graph
+
+    g = graph.build()
+    sess = ort.InferenceSession(g.SerializeToString(), providers=["CPUExecutionProvider"])
+    rng = np.random.default_rng(0)
+    yy, xx = np.mgrid[0:96, 0:96]
+    rows = ((yy + 0.3 * xx) % 8 < 3) | (xx % 10 < 3)  # receding window rows and the verticals between them
+    grid = np.where(rows, 60.0, 200.0)
+    foliage = cv2.GaussianBlur(rng.uniform(0, 255, (96, 96)), (0, 0), 1.0)
+    out = []
+    for img in (grid, foliage):
+        x = np.repeat(img[None, None].astype(np.float32), 3, axis=1)
+        f = sess.run(None, {"image": x})[0][0]
+        n = f.shape[0]
+        out.append(f[n - 7:n - 3, 32:64, 32:64].mean(axis=(1, 2)))  # the 4 orientation features, centre
+    grid_f, foliage_f = out
+    # per box size (13, 31 px): the doubled angle's coherence, the quadrupled angle's
+    assert np.all(grid_f > foliage_f), (grid_f, foliage_f)
+    assert grid_f[[1, 3]].min() > 2 * foliage_f[[1, 3]].max(), (grid_f, foliage_f)  # a perpendicular pair
 
 
 def test_cli_writes_palette_pngs(tmp_path):
