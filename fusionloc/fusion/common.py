@@ -173,8 +173,10 @@ def screen_records(gnss: list[GnssFix], map_fixes: list[MapFix], T_body_cam: np.
         skipped += 1
     g_sorted = sorted(out, key=lambda m: m.t)
     g_times = np.array([m.t for m in g_sorted])
+    from fusionloc.fusion.corroboration import gnss_tracks_at, map_fix_noise_scales
+
     gc = cfg.map_fix.gnss_check
-    pairs = []
+    usable = []
     for f in map_fixes:
         if f.ok and np.all(np.isfinite(f.T_world_cam)) and np.all(np.isfinite(f.cov)):
             m = MapFixMeasurement(f, T_body_cam, cfg.map_fix)
@@ -183,10 +185,13 @@ def screen_records(gnss: list[GnssFix], map_fixes: list[MapFix], T_body_cam: np.
             except np.linalg.LinAlgError:
                 skipped += 1
                 continue
-            track = gnss_track_at(m.t, g_sorted, gc.window_s, gc.max_age_s, g_times) if g_sorted else None
-            pairs.append((m.with_noise(check_map_fix_against_gnss(m, g_sorted, cfg, g_times, track)), track))
+            usable.append(m)
             continue
         skipped += 1
+    # all fixes at once (check_map_fix_against_gnss's answer): one fit a fix costs more than the smoother
+    tracks = gnss_tracks_at(np.array([m.t for m in usable]), g_sorted, gc.window_s, gc.max_age_s, g_times)
+    scales = map_fix_noise_scales(usable, tracks, lever_arm, cfg) if g_sorted else np.ones(len(usable))
+    pairs = [(m.with_noise(float(s)), tr) for m, s, tr in zip(usable, scales, tracks)]
     pairs.sort(key=lambda p: p[0].t)
     return Screened(g_sorted, g_times, [p[0] for p in pairs], [p[1] for p in pairs], skipped)
 

@@ -25,8 +25,6 @@ def unconfirmed_fixes(fixes: list[MapFixMeasurement], gnss: list[GnssMeasurement
     one; with ``lookahead_s`` also by those up to that many seconds later (a smoother's lag; inf offline).
     A fix without recent GNSS cannot be tested and is kept.  ``gnss_times``, ``tracks`` (``gnss_track_at`` at
     each fix with the GNSS check's window): when the caller has them."""
-    from fusionloc.fusion.common import gnss_track_at
-
     cc, gc, bias = cfg.map_fix.corroboration, cfg.map_fix.gnss_check, cfg.gnss.bias
     n = len(fixes)
     out = np.zeros(n, bool)
@@ -42,7 +40,7 @@ def unconfirmed_fixes(fixes: list[MapFixMeasurement], gnss: list[GnssMeasurement
     if tracks is None:
         if gnss_times is None:
             gnss_times = np.array([g.t for g in gnss])
-        tracks = [gnss_track_at(ti, gnss, gc.window_s, gc.max_age_s, gnss_times) for ti in t]
+        tracks = gnss_tracks_at(t, gnss, gc.window_s, gc.max_age_s, gnss_times)
     q = float(chi2.ppf(cc.probability, 2))
     for i in range(n):
         if tracks[i] is None:
@@ -65,3 +63,116 @@ def unconfirmed_fixes(fixes: list[MapFixMeasurement], gnss: list[GnssMeasurement
                     break
         out[i] = confirmations < cc.min_confirmations
     return out
+
+
+_PAIRS_MAX = 400  # fit_track samples a subset above this many candidate pairs: those fixes take its own path
+
+
+def gnss_tracks_at(times: np.ndarray, gnss: list[GnssMeasurement], window_s: float, max_age_s: float,
+                   gnss_times: np.ndarray | None = None, chunk: int = 4096) -> list:
+    """``gnss_track_at`` at each of ``times``, the robust line fits of all of them at once: the same MSAC
+    start among the pairs of fixes, then the same Cauchy loss (each axis on its own, as scipy's least_squares
+    sums it) minimised by reweighted least squares to its stationary point.  Why: one scipy fit a map fix
+    costs milliseconds, which on a day-long drive outweighs the smoother itself."""
+    from fusionloc.fusion.common import gnss_track_at
+    from fusionloc.prior import INLIER_SIGMAS
+
+    times = np.asarray(times, float)
+    out: list = [None] * len(times)
+    if not gnss or len(times) == 0:
+        return out
+    ts = np.array([g.t for g in gnss]) if gnss_times is None else np.asarray(gnss_times, float)
+    z_all = np.array([g.z for g in gnss], float)
+    sigma_all = np.sqrt(np.array([np.diag(g.R) for g in gnss], float))
+    sig_h = np.maximum(np.sqrt(np.mean(sigma_all[:, :2] ** 2, axis=1)), 0.05)  # prior._horizontal_sigma, floored
+    hi = np.searchsorted(ts, times + 1e-9, side="right")
+    lo = np.searchsorted(ts, times - window_s, side="left")
+    recent = (hi > 0) & (times - ts[np.maximum(hi - 1, 0)] <= max_age_s)
+    count = np.where(recent, hi - lo, 0)
+    for i in np.flatnonzero(recent & (count < 3)):
+        out[i] = (z_all[hi[i] - 1], sigma_all[hi[i] - 1])
+    for i in np.flatnonzero(recent & (count * (count - 1) // 2 > _PAIRS_MAX)):
+        out[i] = gnss_track_at(float(times[i]), gnss, window_s, max_age_s, ts)
+    for n in np.unique(count[recent & (count >= 3) & (count * (count - 1) // 2 <= _PAIRS_MAX)]):
+        group = np.flatnonzero(recent & (count == n))
+        for start in range(0, len(group), chunk):
+            rows = group[start:start + chunk]
+            idx = lo[rows, None] + np.arange(n)
+            _fit_lines(out, rows, times[rows], ts[idx], z_all[idx], sigma_all[idx], sig_h[idx], INLIER_SIGMAS)
+    return out
+
+
+def _fit_lines(out: list, rows: np.ndarray, t: np.ndarray, tg: np.ndarray, z3: np.ndarray, sigma: np.ndarray,
+               sig: np.ndarray, inlier_sigmas: float, max_iterations: int = 500) -> None:
+    """``fit_track`` (a line) of B windows of n fixes each: tg (B, n) times, z3 (B, n, 3), sigma (B, n, 3) the
+    fixes' sigmas, sig (B, n) their floored horizontal sigma; writes ``gnss_track_at``'s answer to out[rows]."""
+    tau = tg - t[:, None]
+    z = z3[..., :2]
+    n = tau.shape[1]
+    pi, pj = np.triu_indices(n, 1)
+    dt = tau[:, pj] - tau[:, pi]
+    usable = np.abs(dt) > 1e-6
+    v = (z[:, pj] - z[:, pi]) / np.where(usable, dt, 1.0)[..., None]  # (B, P, 2)
+    a = z[:, pi] - v * tau[:, pi, None]
+    r = np.linalg.norm(z[:, None] - a[:, :, None] - v[:, :, None] * tau[:, None, :, None], axis=3) / sig[:, None]
+    cost = np.where(usable, (np.minimum(r, inlier_sigmas) ** 2).sum(axis=2), np.inf)
+    best = np.argmin(cost, axis=1)
+    B = np.arange(len(t))
+    coef_a, coef_v = a[B, best], v[B, best]  # (B, 2): position at t and velocity, per axis
+    w0 = 1.0 / sig ** 2
+    for _ in range(max_iterations):  # each step lowers the Cauchy cost; its fixed point is the loss's minimum
+        e = (z - coef_a[:, None] - coef_v[:, None] * tau[..., None]) / sig[..., None]
+        w = w0[..., None] / (1.0 + e ** 2)  # (B, n, 2)
+        s0, s1, s2 = w.sum(1), (w * tau[..., None]).sum(1), (w * tau[..., None] ** 2).sum(1)
+        b0, b1 = (w * z).sum(1), (w * z * tau[..., None]).sum(1)
+        det = s0 * s2 - s1 ** 2
+        det = np.where(det > 0, det, 1.0)  # a window without two distinct times has no fit (no_pair below)
+        new_a, new_v = (s2 * b0 - s1 * b1) / det, (s0 * b1 - s1 * b0) / det
+        step = max(float(np.max(np.abs(new_a - coef_a))), float(np.max(np.abs(new_v - coef_v))))
+        coef_a, coef_v = new_a, new_v
+        if step < 1e-10:
+            break
+    res = np.linalg.norm(z - coef_a[:, None] - coef_v[:, None] * tau[..., None], axis=2)
+    inl = res / sig < inlier_sigmas
+    no_pair = ~usable.any(axis=1)
+    for b, row in enumerate(rows):
+        if no_pair[b] or inl[b].sum() < 2:  # fit_track has no fit: the latest fix
+            out[row] = (z3[b, -1], sigma[b, -1])
+        elif inl[b].mean() >= 0.75:
+            kept = np.flatnonzero(inl[b])
+            out[row] = (np.r_[coef_a[b], z3[b, kept[-1], 2]], sigma[b, kept].mean(axis=0))
+
+
+def map_fix_noise_scales(fixes: list[MapFixMeasurement], tracks: list, lever_arm: np.ndarray,
+                         cfg: FusionConfig) -> np.ndarray:
+    """``check_map_fix_against_gnss`` of every fix at once (the same bisection of log s, each step for all
+    fixes), given ``tracks`` (``gnss_track_at`` at each fix, None: no recent GNSS, scale 1)."""
+    gc = cfg.map_fix.gnss_check
+    scales = np.ones(len(fixes))
+    have = [i for i, tr in enumerate(tracks) if tr is not None]
+    if not gc.enabled or not have:
+        return scales
+    poses = np.array([fixes[i].body_pose() for i in have])
+    d = (poses[:, :3, 3] + poses[:, :3, :3] @ np.asarray(lever_arm, float) - np.array([tracks[i][0] for i in have]))
+    d = d[:, :2]
+    Sg = np.array([np.diag(tracks[i][1][:2] ** 2 + gc.motion_sigma_m ** 2) for i in have])
+    Sf = np.array([fixes[i].body_position_cov()[:2, :2] for i in have])
+    q = float(chi2.ppf(gc.probability, 2))
+
+    def d2(s):  # d' (Sg + s Sf)^-1 d for each fix, s (H,)
+        A = Sg + s[:, None, None] * Sf
+        return (np.linalg.solve(A, d[..., None])[..., 0] * d).sum(axis=1)
+
+    one = np.ones(len(have))
+    out = np.ones(len(have))
+    bad = d2(one) > q
+    if bad.any():
+        top = d2(np.full(len(have), gc.max_scale)) > q
+        lo, hi = np.zeros(len(have)), np.full(len(have), np.log(gc.max_scale))
+        for _ in range(40):  # d2 falls with s
+            mid = 0.5 * (lo + hi)
+            above = d2(np.exp(mid)) > q
+            lo, hi = np.where(above, mid, lo), np.where(above, hi, mid)
+        out = np.where(bad, np.where(top, gc.max_scale, np.exp(hi)), 1.0)
+    scales[have] = out
+    return scales
