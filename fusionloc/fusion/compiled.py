@@ -36,6 +36,9 @@ _UP = gtsam.Unit3(np.array([0.0, 0.0, 1.0]))
 # GTSAM's tangent basis of the Unit3 (0, 0, 1): the factor's error is _UP_BASIS' (R e_z)
 _UP_BASIS = _UP.basis()[:2]
 _FREE = 1e4  # sigma of a component a pseudo-measurement leaves free
+# the Huber warm start only has to bring the estimate into Cauchy's basin: it stops once an iteration gains
+# under this share of the cost, where each further one costs as much as a Cauchy iteration and moves nothing
+_WARM_START_TOL = 1e-3
 
 
 def wnoa_psd(dt: float, cfg: MotionModelConfig) -> np.ndarray:
@@ -144,7 +147,8 @@ class CompiledBatch:
         iters = 0
         values = self.values
         if has_cauchy(tl) and cfg.lm.huber_warm_start and not self.solved:
-            values, iters, _ = _lm(self.graph(convex_kernels(tl)), values, cfg, cfg.lm.warm_start_iterations)
+            values, iters, _ = _lm(self.graph(convex_kernels(tl)), values, cfg, cfg.lm.warm_start_iterations,
+                                   max(cfg.lm.relative_error_tol, _WARM_START_TOL))
         graph = self.graph(tl)
         result, it2, err = _lm(graph, values, cfg)
         self.values, self.solved = result, True

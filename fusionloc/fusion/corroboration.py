@@ -19,7 +19,7 @@ from fusionloc.measurements import GnssMeasurement, MapFixMeasurement
 
 def unconfirmed_fixes(fixes: list[MapFixMeasurement], gnss: list[GnssMeasurement], cfg: FusionConfig,
                       lookahead_s: float = 0.0, gnss_times: np.ndarray | None = None,
-                      tracks: list | None = None) -> np.ndarray:
+                      tracks: list | None = None, chunk: int = 8192) -> np.ndarray:
     """(N,) bool: the fixes that no neighbour confirms.  ``fixes`` sorted by time, as they enter (after the
     GNSS check's scaling); ``gnss`` sorted by time.  Causal by default: a fix is confirmed only by an earlier
     one; with ``lookahead_s`` also by those up to that many seconds later (a smoother's lag; inf offline).
@@ -42,26 +42,29 @@ def unconfirmed_fixes(fixes: list[MapFixMeasurement], gnss: list[GnssMeasurement
             gnss_times = np.array([g.t for g in gnss])
         tracks = gnss_tracks_at(t, gnss, gc.window_s, gc.max_age_s, gnss_times)
     q = float(chi2.ppf(cc.probability, 2))
-    for i in range(n):
-        if tracks[i] is None:
-            continue
-        zi, si = tracks[i]
-        lo = int(np.searchsorted(t, t[i] - cc.window_s, side="left"))
-        hi = int(np.searchsorted(t, t[i] + min(cc.window_s, lookahead_s), side="right"))
-        confirmations = 0
-        for j in range(lo, hi):
-            if j == i or tracks[j] is None:
-                continue
-            zj, sj = tracks[j]
-            decorrelated = 1.0 - np.exp(-abs(t[i] - t[j]) / bias.tau_s)
-            white = (1 - bias.fraction) + bias.fraction * decorrelated  # the share that does not cancel
-            var_rel = white * (si[:2] ** 2 + sj[:2] ** 2) + 2 * gc.motion_sigma_m ** 2
-            e = (antenna[i] - antenna[j]) - (zi[:2] - zj[:2])
-            if float(e @ np.linalg.solve(cov[i] + cov[j] + np.diag(var_rel), e)) <= q:
-                confirmations += 1
-                if confirmations >= cc.min_confirmations:
-                    break
-        out[i] = confirmations < cc.min_confirmations
+    have = np.array([tr is not None for tr in tracks])
+    z = np.array([tr[0][:2] if tr is not None else np.zeros(2) for tr in tracks], float)
+    var = np.array([tr[1][:2] ** 2 if tr is not None else np.zeros(2) for tr in tracks], float)
+    antenna, cov = np.array(antenna), np.array(cov)
+    lo = np.searchsorted(t, t - cc.window_s, side="left")
+    hi = np.searchsorted(t, t + min(cc.window_s, lookahead_s), side="right")
+    confirmations = np.zeros(n, int)
+    for first in range(0, n, chunk):  # every (fix, neighbour) pair at once, a chunk of fixes at a time
+        rows = np.arange(first, min(first + chunk, n))
+        counts = hi[rows] - lo[rows]
+        i = np.repeat(rows, counts)
+        j = lo[i] + np.arange(len(i)) - np.repeat(np.cumsum(counts) - counts, counts)
+        pair = (i != j) & have[i] & have[j]
+        i, j = i[pair], j[pair]
+        decorrelated = 1.0 - np.exp(-np.abs(t[i] - t[j]) / bias.tau_s)
+        white = (1 - bias.fraction) + bias.fraction * decorrelated  # the share that does not cancel
+        var_rel = white[:, None] * (var[i] + var[j]) + 2 * gc.motion_sigma_m ** 2
+        e = (antenna[i] - antenna[j]) - (z[i] - z[j])
+        S = cov[i] + cov[j]
+        a, b, c = S[:, 0, 0] + var_rel[:, 0], S[:, 0, 1], S[:, 1, 1] + var_rel[:, 1]
+        d2 = (c * e[:, 0] ** 2 - 2 * b * e[:, 0] * e[:, 1] + a * e[:, 1] ** 2) / (a * c - b * b)  # 2x2 inverse
+        confirmations += np.bincount(i[d2 <= q], minlength=n)
+    out[:] = have & (confirmations < cc.min_confirmations)
     return out
 
 
