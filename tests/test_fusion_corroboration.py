@@ -93,3 +93,40 @@ def test_handheld_photos_minutes_apart_may_confirm_each_other():
     far = [_fix(0.0, 1.0), _fix(120.0, -1.0), _fix(240.0, 0.5)]  # minutes apart, each within its GNSS sigma
     assert not unconfirmed_fixes(far, g, cfg, lookahead_s=np.inf).any()
     assert unconfirmed_fixes(far, g, CFG, lookahead_s=np.inf).all()  # a vehicle's 10 s window: none near
+
+
+def _noisy_gnss(times, rng, sigma=1.5, outliers=0.15):
+    """GNSS along the straight drive with white noise and a share of fixes metres off (multipath)."""
+    out = []
+    for t in times:
+        err = rng.normal(0.0, sigma, 3) + (rng.normal(0.0, 12.0, 3) if rng.random() < outliers else 0.0)
+        out.append(GnssMeasurement(GnssFix(float(t), truth(t)[:3, 3] + err, np.full(3, sigma)), LEVER, CFG.gnss))
+    return out
+
+
+def test_all_tracks_at_once_are_the_fit_of_each_fix():
+    """gnss_tracks_at (all fixes in one go) gives gnss_track_at's answer at every fix: with outliers, a
+    stretch with no GNSS, repeated times, and a window dense enough for fit_track's sampled path; the GNSS
+    check's noise scales are check_map_fix_against_gnss's."""
+    from fusionloc.fusion.common import check_map_fix_against_gnss, gnss_track_at
+    from fusionloc.fusion.corroboration import gnss_tracks_at, map_fix_noise_scales
+
+    rng = np.random.default_rng(3)
+    times = np.r_[np.arange(0.0, 20.0, 0.5), np.arange(30.0, 40.0, 0.05), 41.0, 41.0, 41.0, 41.5, 41.5]
+    gnss = _noisy_gnss(times, rng)
+    gt = np.array([g.t for g in gnss])
+    gc = CFG.map_fix.gnss_check
+    fixes = [_fix(float(t), rng.normal(0.0, 3.0)) for t in np.arange(0.3, 42.0, 0.37)]
+    ft = np.array([m.t for m in fixes])
+    one = [gnss_track_at(t, gnss, gc.window_s, gc.max_age_s, gt) for t in ft]
+    many = gnss_tracks_at(ft, gnss, gc.window_s, gc.max_age_s, gt)
+    assert [a is None for a in one] == [b is None for b in many]
+    assert sum(a is None for a in one) > 5 and sum(a is not None for a in one) > 50
+    for a, b in zip(one, many):
+        if a is not None:
+            np.testing.assert_allclose(b[0], a[0], atol=1e-3)  # scipy stops at its tolerance
+            np.testing.assert_allclose(b[1], a[1], rtol=1e-12)
+    scales = map_fix_noise_scales(fixes, one, LEVER, CFG)
+    expected = [check_map_fix_against_gnss(m, gnss, CFG, gt, tr) for m, tr in zip(fixes, one)]
+    assert sum(s > 1.0 for s in expected) > 5
+    np.testing.assert_allclose(scales, expected, rtol=1e-9)

@@ -105,3 +105,17 @@ def test_compiled_batch_refuses_mount_calibration():
     with pytest.raises(ConfigError, match="compiled"):
         run_estimator("batch", d.frame_times, d.gnss, d.map_fixes, d.T_body_cam, d.lever_arm,
                       FusionConfig(lm={"solver": "compiled"}, self_calibrate_mount=True))
+
+
+def test_compiled_batch_run_equals_the_sparse_cross_check():
+    """What a user runs (run_estimator, default settings: the map-fix check, corroboration, warm start, the
+    variance-components re-solve and its stopping tolerances) on the compiled graph lands where the numpy
+    cross-check does: millimetres apart, the same median error to a few millimetres."""
+    d = simulate_drive(frames=300, seed=4, lod=2, gnss_outliers=0.05, fix_outliers=0.05)
+    args = (d.frame_times, d.gnss, d.map_fixes, d.T_body_cam, d.lever_arm)
+    compiled = run_estimator("batch", *args, FusionConfig(lm={"solver": "compiled"}))
+    sparse = run_estimator("batch", *args, FusionConfig(lm={"solver": "sparse"}))
+    dp = np.linalg.norm(compiled.poses[:, :3, 3] - sparse.poses[:, :3, 3], axis=1)
+    assert np.median(dp) < 0.01 and dp.max() < 0.1, (np.median(dp), dp.max())
+    h_compiled, h_sparse = np.median(errors(compiled, d.reference)["h"]), np.median(errors(sparse, d.reference)["h"])
+    assert abs(h_compiled - h_sparse) < 0.005, (h_compiled, h_sparse)

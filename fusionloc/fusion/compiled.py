@@ -36,9 +36,10 @@ _UP = gtsam.Unit3(np.array([0.0, 0.0, 1.0]))
 # GTSAM's tangent basis of the Unit3 (0, 0, 1): the factor's error is _UP_BASIS' (R e_z)
 _UP_BASIS = _UP.basis()[:2]
 _FREE = 1e4  # sigma of a component a pseudo-measurement leaves free
-# the Huber warm start only has to bring the estimate into Cauchy's basin: it stops once an iteration gains
-# under this share of the cost, where each further one costs as much as a Cauchy iteration and moves nothing
-_WARM_START_TOL = 1e-3
+# the Huber warm start only has to bring the estimate well inside Cauchy's basin (a fraction of a map fix's
+# sigma): it stops once no position moves by more than this in an iteration (a local test, since the cost's
+# relative change hides one stretch still moving)
+_WARM_START_MOVE_M = 0.05
 
 
 def wnoa_psd(dt: float, cfg: MotionModelConfig) -> np.ndarray:
@@ -60,23 +61,48 @@ def upright_noise(sigma: np.ndarray, yaw: float) -> gtsam.noiseModel.Base:
 
 
 def _twist(s: State) -> np.ndarray:
-    return np.r_[s.w, s.v]
+    return np.concatenate([s.w, s.v])
 
 
 def _state_values(states: list[State]) -> gtsam.Values:
     values = gtsam.Values()
     for k, s in enumerate(states):
-        values.insert(X(k), s.pose)
+        values.insert(X(k), gtsam.Pose3(s.T))
         values.insert(V(k), _twist(s))
     return values
 
 
 def _states(values: gtsam.Values, M: int) -> list[State]:
-    out = []
-    for k in range(M):
-        tw = values.atVector(V(k))
-        out.append(State(values.atPose3(X(k)).matrix(), tw[3:].copy(), tw[:3].copy()))
-    return out
+    """The M states of ``values``, read in bulk (``gtsam.utilities``: one call for all poses, one for all twists,
+    each in key order)."""
+    rows = gtsam.utilities.extractPose3(values)  # (M, 12): the rotation's rows, then the translation
+    twists = gtsam.utilities.extractVectors(values, "v")
+    if len(rows) != M or len(twists) != M:
+        raise ValueError(f"CompiledBatch: expected {M} states, the values hold {len(rows)} poses, {len(twists)} twists")
+    T = np.zeros((M, 4, 4))
+    T[:, :3, :3] = rows[:, :9].reshape(M, 3, 3)
+    T[:, :3, 3] = rows[:, 9:]
+    T[:, 3, 3] = 1.0
+    if M and not np.allclose(T[0], values.atPose3(X(0)).matrix()):  # guards the layout of extractPose3's rows
+        raise ValueError("CompiledBatch: gtsam.utilities.extractPose3 has another row layout")
+    return [State(T[k], twists[k, 3:].copy(), twists[k, :3].copy()) for k in range(M)]
+
+
+def _warm_start(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, cfg: FusionConfig
+                ) -> tuple[gtsam.Values, int]:
+    """Levenberg-Marquardt iterations (at most ``lm.warm_start_iterations``) until no position moves by more
+    than _WARM_START_MOVE_M in one: each iteration on a long drive costs a linearisation and an elimination."""
+    p = gtsam.LevenbergMarquardtParams()
+    p.setlambdaInitial(cfg.lm.lambda_initial)
+    opt = gtsam.LevenbergMarquardtOptimizer(graph, values, p)
+    before = gtsam.utilities.extractPose3(values)[:, 9:]
+    for _ in range(cfg.lm.warm_start_iterations):
+        opt.iterate()
+        now = gtsam.utilities.extractPose3(opt.values())[:, 9:]
+        if np.max(np.linalg.norm(now - before, axis=1), initial=0.0) < _WARM_START_MOVE_M:
+            break
+        before = now
+    return opt.values(), int(opt.iterations())
 
 
 class CompiledBatch:
@@ -147,8 +173,7 @@ class CompiledBatch:
         iters = 0
         values = self.values
         if has_cauchy(tl) and cfg.lm.huber_warm_start and not self.solved:
-            values, iters, _ = _lm(self.graph(convex_kernels(tl)), values, cfg, cfg.lm.warm_start_iterations,
-                                   max(cfg.lm.relative_error_tol, _WARM_START_TOL))
+            values, iters = _warm_start(self.graph(convex_kernels(tl)), values, cfg)
         graph = self.graph(tl)
         result, it2, err = _lm(graph, values, cfg)
         self.values, self.solved = result, True

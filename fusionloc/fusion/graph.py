@@ -127,11 +127,10 @@ def build_graph(tl: Timeline, init: list[State], T_body_cam: np.ndarray, cfg: Fu
     return graph, values
 
 
-def _lm(graph, values, cfg: FusionConfig, max_iterations: int | None = None,
-        relative_error_tol: float | None = None) -> tuple[gtsam.Values, int, float]:
+def _lm(graph, values, cfg: FusionConfig, max_iterations: int | None = None) -> tuple[gtsam.Values, int, float]:
     p = gtsam.LevenbergMarquardtParams()
     p.setMaxIterations(max_iterations or cfg.lm.max_iterations)
-    p.setRelativeErrorTol(relative_error_tol or cfg.lm.relative_error_tol)
+    p.setRelativeErrorTol(cfg.lm.relative_error_tol)
     p.setAbsoluteErrorTol(cfg.lm.absolute_error_tol)
     p.setlambdaInitial(cfg.lm.lambda_initial)
     opt = gtsam.LevenbergMarquardtOptimizer(graph, values, p)
