@@ -21,6 +21,8 @@ every call, which made the custom-factor graph grow with the square of the drive
 
 from __future__ import annotations
 
+import threading
+
 import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import V, W, X
@@ -40,6 +42,9 @@ _FREE = 1e4  # sigma of a component a pseudo-measurement leaves free
 # sigma): it stops once no position moves by more than this in an iteration (a local test, since the cost's
 # relative change hides one stretch still moving)
 _WARM_START_MOVE_M = 0.05
+# GTSAM's elimination and its Bayes tree recurse once per variable along a chain: a day-long drive overflows
+# the main thread's stack (a segmentation fault), so the solve runs in a thread with room for millions of states
+_STACK_BYTES = 1 << 30
 
 
 def wnoa_psd(dt: float, cfg: MotionModelConfig) -> np.ndarray:
@@ -86,6 +91,28 @@ def _states(values: gtsam.Values, M: int) -> list[State]:
     if M and not np.allclose(T[0], values.atPose3(X(0)).matrix()):  # guards the layout of extractPose3's rows
         raise ValueError("CompiledBatch: gtsam.utilities.extractPose3 has another row layout")
     return [State(T[k], twists[k, 3:].copy(), twists[k, :3].copy()) for k in range(M)]
+
+
+def _with_deep_stack(fn, *args):
+    """``fn(*args)`` in a thread with a _STACK_BYTES stack, its exception raised here."""
+    out: dict = {}
+
+    def run():
+        try:
+            out["value"] = fn(*args)
+        except BaseException as e:  # handed to the caller as it is
+            out["error"] = e
+
+    previous = threading.stack_size(_STACK_BYTES)
+    try:
+        thread = threading.Thread(target=run, name="fusionloc-compiled-batch")
+        thread.start()
+    finally:
+        threading.stack_size(previous)
+    thread.join()
+    if "error" in out:
+        raise out["error"]
+    return out["value"]
 
 
 def _warm_start(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, cfg: FusionConfig
@@ -168,6 +195,9 @@ class CompiledBatch:
     def solve(self, tl: Timeline, covariance_of: np.ndarray | None = None) -> GraphResult:
         """Levenberg-Marquardt over the whole drive (the mount fixed).  With a Cauchy kernel anywhere, a first
         solve with Huber (convex) brings the estimate into the basin where Cauchy rejects outliers safely."""
+        return _with_deep_stack(self._solve, tl, covariance_of)
+
+    def _solve(self, tl: Timeline, covariance_of: np.ndarray | None) -> GraphResult:
         cfg = self.cfg
         M = len(self.times)
         iters = 0
