@@ -95,7 +95,7 @@ def run(drive_dir: Path, lods, scales, off_m, off_deg, max_frames, overlay_dir, 
                                nees=float(xi @ np.linalg.solve(cov, xi)) if cov is not None else float("nan"),
                                sigma_pos=np.sqrt(np.diag(cov)[3:]).tolist() if cov is not None else None,
                                residual_px=rec.match_info.get("final_residual_px"),
-                               probes=rec.match_info.get("probes"),
+                               probes=rec.match_info.get("probes"), rival_sigmas=rec.match_info.get("rival_sigmas"),
                                **{k: rec.match_info.get(k) for k in ("inlier_fraction", "region_cost",
                                                                       "region_cost_prior", "jump_m", "rivals")})
                 rows.append(row)

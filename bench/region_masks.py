@@ -9,7 +9,8 @@ prior (band from the same offsets, as a run without a predictor's covariance doe
 ``region_align`` runs from the prior on each mask set.  Printed per LoD and mask set: the median position
 error of the search's pose (total and in the true camera frame: right, down, forward), the share under 2 m,
 and the median region cost at the search's pose and at the true pose (a cost lower at the truth than at the
-search's pose would be a search failure; higher, a cost whose minimum the masks moved).
+search's pose would be a search failure; higher, a cost whose minimum the masks moved).  The sets "shipped sky"
+and "refined sky" score the computed masks by the skyline alone (``region_align(cost="sky")``).
 """
 
 from __future__ import annotations
@@ -22,9 +23,13 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+#: mask set and cost: the truth masks, the shipped segmentation and its refinement by building and sky
+#: ("regions"), and the computed ones by the skyline alone ("sky")
+MASK_SETS = ("truth", "shipped", "refined", "truth sky", "shipped sky", "refined sky")
 
 
-def run(drives: list[Path], lods: list[int], n_frames: int, off_m: float, off_deg: float, seed: int) -> dict:
+def run(drives: list[Path], lods: list[int], n_frames: int, off_m: float, off_deg: float, seed: int,
+        wanted: tuple[str, ...] = MASK_SETS) -> dict:
     from fusionloc.citymodel import load_city_model
     from fusionloc.datasets.drive import load_drive
     from fusionloc.frame_loop import frame_inputs
@@ -59,12 +64,17 @@ def run(drives: list[Path], lods: list[int], n_frames: int, off_m: float, off_de
                 seg = segment_image(image)
                 render = render_prior(vc, cam, priors[i])
                 refined = refine_with_model(image, seg, render, band_from_prior(render, off_m, np.deg2rad(off_deg)))
-                sets = {"truth": (building, sky), "shipped": (seg.building, seg.sky),
-                        "refined": (refined.building, refined.sky)}
-                for name, (b, s) in sets.items():
-                    ra = region_align(vc, cam, b, s, priors[i], **kw)
-                    at_truth = region_align(vc, cam, b, s, T_cam[i], **dict(kw, sigma_m=1e-4, sigma_deg=1e-4,
-                                                                             iterations=1), polish_rounds=0)
+                sets = {"truth": (building, sky, "regions"), "shipped": (seg.building, seg.sky, "regions"),
+                        "refined": (refined.building, refined.sky, "regions"),
+                        "truth sky": (building, sky, "sky"), "shipped sky": (seg.building, seg.sky, "sky"),
+                        "refined sky": (refined.building, refined.sky, "sky")}
+                for name, (b, s, cost) in sets.items():
+                    if name not in wanted:
+                        continue
+                    ra = region_align(vc, cam, b, s, priors[i], cost=cost, **kw)
+                    at_truth = region_align(vc, cam, b, s, T_cam[i], cost=cost,
+                                            **dict(kw, sigma_m=1e-4, sigma_deg=1e-4, iterations=1),
+                                            polish_rounds=0)
                     e = (ra.T_world_cam[:3, 3] - T_cam[i][:3, 3]) @ T_cam[i][:3, :3]
                     out.setdefault((lod, name), []).append(np.r_[np.linalg.norm(e), np.abs(e), ra.cost,
                                                                  at_truth.cost])
@@ -90,8 +100,9 @@ def main(argv=None) -> None:
     ap.add_argument("--offset-m", type=float, default=5.0)
     ap.add_argument("--offset-deg", type=float, default=5.0)
     ap.add_argument("--seed", type=int, default=3, help="the priors' seed (bench/frontend.py's default)")
+    ap.add_argument("--sets", nargs="+", default=list(MASK_SETS), choices=MASK_SETS, help="mask sets and costs")
     a = ap.parse_args(argv)
-    print(table(run(a.drives, a.lods, a.frames, a.offset_m, a.offset_deg, a.seed)))
+    print(table(run(a.drives, a.lods, a.frames, a.offset_m, a.offset_deg, a.seed, tuple(a.sets))))
 
 
 if __name__ == "__main__":

@@ -112,9 +112,8 @@ def wide_heading_search(matching: MatchingConfig, n: int) -> MatchingConfig:
 def without_given_masks(matching: MatchingConfig) -> MatchingConfig:
     """The settings for a frame whose masks the segmentation computed: 'given_masks' choices off."""
     me = matching.model_edges
-    if me.region_local_candidates != "given_masks":
-        return matching
-    return matching.model_copy(update={"model_edges": me.model_copy(update={"region_local_candidates": False})})
+    computed = me.for_computed_masks()
+    return matching if computed is me else matching.model_copy(update={"model_edges": computed})
 
 
 def best_of(records: list[FrameRecord]) -> FrameRecord:

@@ -9,6 +9,11 @@ building, so covering them costs only ``occluder_weight``.
 The cost of a pose is evaluated by ray casting the model in a tiny image (``width`` pixels wide, a few
 thousand rays); a cross-entropy search (sample poses around the prior, keep the best, refit, repeat) casts
 all hypotheses of an iteration in one batch.  The result is only a starting pose for the edge alignment.
+
+Computed masks (the shipped segmentation) label pavement and cars as building and brick as vegetation, but
+their sky is reliable: ``cost="sky"`` scores only the model's silhouette against the sky (a skyline match,
+as in Ramalingam et al.'s Skyline2GPS): sky pixels the model covers, plus the not-sky pixels above the
+model's top in their column and above the horizon (a roof line the model puts too low).
 """
 
 from __future__ import annotations
@@ -60,6 +65,19 @@ def hit_costs(hit: np.ndarray, building: np.ndarray, sky: np.ndarray | None, occ
     return missed + hit @ sky + occluder_weight * (hit @ other)
 
 
+def sky_costs(hit: np.ndarray, sky: np.ndarray, height: int, width: int, up: np.ndarray | None = None,
+              miss_weight: float = 0.5) -> np.ndarray:
+    """(K,) skyline cost of K poses from their (K,P) hits on a (height, width) row-major grid: sky pixels
+    the model covers + miss_weight x the not-sky pixels above the model's top in each column that look
+    above the horizon (up: (K,P) bool, None = all; below it the road is no building the model lacks; trees
+    and poles rise above roofs too: the lower weight).  The building/other split of a mask is not used."""
+    hit = hit.astype(np.float32)
+    clear = 1.0 - np.maximum.accumulate(hit.reshape(len(hit), height, width), axis=1).reshape(len(hit), -1)
+    if up is not None:
+        clear *= up
+    return hit @ sky + miss_weight * (clear @ (1.0 - sky))
+
+
 def region_costs(scene, rays_cam: np.ndarray, R_world_cam: np.ndarray, t_world_cam: np.ndarray,
                  building: np.ndarray, sky: np.ndarray | None, occluder_weight: float,
                  nonbuilding_weight: float = 0.5) -> np.ndarray:
@@ -73,7 +91,7 @@ def region_align(vc, camera: CameraModel, building: np.ndarray, sky: np.ndarray 
                  iterations: int = 16, occluder_weight: float = 0.1, nonbuilding_weight: float = 0.5,
                  polish_rounds: int = 10, seed: int = 0, smoothing: float = 0.7,
                  bound_sigmas: float = 3.0, settled_margin_px: int | None = 2,
-                 full_every: int = 8) -> RegionAlignment:
+                 full_every: int = 8, cost: str = "regions", sky_miss_weight: float = 0.5) -> RegionAlignment:
     """Cross-entropy search of the pose around ``T_prior`` (rotation: right perturbation in the camera frame,
     spread sigma_deg; position: world axes, spread sigma_m) minimising ``region_costs`` in an image ``width``
     pixels wide (one pixel is about a degree), then a pattern-search polish.  Deterministic.
@@ -82,7 +100,13 @@ def region_align(vc, camera: CameraModel, building: np.ndarray, sky: np.ndarray 
     same cost to every pose near them, so the next batch casts only the other pixels and those within
     ``settled_margin_px`` of them (the distribution moves).  Costs are compared only within one batch, which
     always holds the best pose so far; every ``full_every``-th batch casts all pixels, and the returned costs
-    are full ones.  ``settled_margin_px=None`` casts every pixel every time."""
+    are full ones.  ``settled_margin_px=None`` casts every pixel every time.
+
+    cost: "regions" (``hit_costs``: building and sky) or "sky" (``sky_costs``: the skyline alone, which
+    needs the sky; a settled pixel keeps the hit its batch agreed on, since a column's top needs them all)."""
+    if cost not in ("regions", "sky"):
+        raise ValueError(f"unknown region cost {cost!r}: 'regions' or 'sky'")
+    skyline = cost == "sky" and sky is not None
     rng = np.random.default_rng(seed)
     elites = max(2, min(elites, samples))  # a covariance needs two
     R0, t0 = T_prior[:3, :3], T_prior[:3, 3]
@@ -97,6 +121,7 @@ def region_align(vc, camera: CameraModel, building: np.ndarray, sky: np.ndarray 
     bound = bound_sigmas * sd0
     floor = np.r_[np.full(3, np.deg2rad(0.05)), np.full(3, 0.02)]
     every = np.ones(len(rays), bool)
+    settled_hit = np.zeros(len(rays), bool)  # what every pose of the last batch agreed on (skyline cost)
     n_rays = [0]
 
     def costs(X, cast=every):  # X (K,6) = [rotation vector, translation] offsets from the prior, clipped
@@ -104,7 +129,13 @@ def region_align(vc, camera: CameraModel, building: np.ndarray, sky: np.ndarray 
         R = R0[None] @ so3_exp(X[:, :3])
         hit = region_hits(vc.scene, rays[cast], R, t0[None] + X[:, 3:])
         n_rays[0] += hit.size
-        c = hit_costs(hit, b[cast], None if s is None else s[cast], occluder_weight, nonbuilding_weight)
+        if skyline:
+            full = np.broadcast_to(settled_hit, (len(X), len(rays))).copy()
+            full[:, cast] = hit
+            up = (R[:, 2, :] @ rays.T) > 0  # the world's z of each ray: above the horizon
+            c = sky_costs(full, s, small.height, small.width, up, sky_miss_weight)
+        else:
+            c = hit_costs(hit, b[cast], None if s is None else s[cast], occluder_weight, nonbuilding_weight)
         return X, c, hit
 
     def unsettled(cast, hit):  # the pixels the next batch casts
@@ -112,6 +143,7 @@ def region_align(vc, camera: CameraModel, building: np.ndarray, sky: np.ndarray 
             return every
         open_ = np.zeros(len(rays), np.uint8)
         open_[np.flatnonzero(cast)[hit.any(axis=0) & ~hit.all(axis=0)]] = 1
+        settled_hit[np.flatnonzero(cast)] = hit.all(axis=0)
         k = np.ones((2 * settled_margin_px + 1,) * 2, np.uint8)
         nxt = cv2.dilate(open_.reshape(small.height, small.width), k).ravel() > 0
         return nxt if nxt.any() else every

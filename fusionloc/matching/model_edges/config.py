@@ -43,6 +43,12 @@ class ModelEdgesConfig(BaseModel):
                                           "to covering sky or missing a building pixel")
     region_nonbuilding_weight: float = Field(0.5, ge=0, le=1, description="... without a sky mask (binary "
                                              "building masks): cost of covering any non-building pixel")
+    region_cost: Literal["regions", "sky"] = Field(
+        "regions", description="what the region search scores: 'regions' building and sky, 'sky' the model's "
+        "silhouette against the sky alone (a skyline match: needs no building label; docs/skyline.md)")
+    region_sky_miss_weight: float = Field(0.5, ge=0, le=1, description="skyline cost of a not-sky pixel above "
+                                          "the model's top in its column, relative to the model covering sky "
+                                          "(trees and poles rise above roofs too)")
 
     # --- image edges
     edge_detector: Literal["canny", "gradient"] = "canny"
@@ -119,11 +125,12 @@ class ModelEdgesConfig(BaseModel):
                                   "search moved away: a model that lacks buildings the photo shows pulls it "
                                   "off) on the finest level alone and keep it if its cost is the lowest; part "
                                   "of the wide search (see region_local_candidates)")
-    region_local_candidates: bool | Literal["given_masks"] = Field(
+    region_local_candidates: bool | Literal["given_masks", "rivals"] = Field(
         "given_masks", description="after a region search too, the local candidates (its pose and the prior, each "
         "refined on the finest level alone) compete by cost, so that a good prior keeps its chance; "
-        "'given_masks': only where the drive brings its masks (with computed ones the prior's local basin "
-        "then wins too often, and the fixes inherit the GNSS prior's error with a small covariance)")
+        "'given_masks': only where the drive brings its masks, else as rivals only (with computed masks the "
+        "prior's local basin wins too often, and the fixes inherit the GNSS prior's error with a small "
+        "covariance); 'rivals': they never win, but a close one widens or refuses the fix (ambiguous_fix)")
     hop_m: float = Field(1.0, ge=0, description="basin hopping: the finest level restarts from the best pose "
                          "shifted by this along each camera axis (6 restarts); a lower cost wins (0 = off)")
     hop_pivot_m: float = Field(20.0, ge=0, description="... sideways/vertical hops rotate to keep the point "
@@ -168,6 +175,26 @@ class ModelEdgesConfig(BaseModel):
     rival_cost_ratio: float = Field(1.1, ge=1.0, description="a distinct final candidate whose cost is within "
                                     "this factor of the best one is a rival: the pose difference is added to "
                                     "the covariance (ambiguity made visible instead of a confident wrong fix)")
+    ambiguous_fix: Literal["inflate", "refuse", "given_masks"] = Field(
+        "given_masks", description="a weak fix (a rival farther than ambiguity_sigmas of the fix's own "
+        "covariance, or a probe in a basin of its own that costs less than flat_probe_units more): 'inflate' "
+        "widens the covariance by the rivals and probes, 'refuse' fails the frame (the image does not tell "
+        "the poses apart, and a mixture's covariance is no Gaussian); 'given_masks': inflate where the drive "
+        "gives masks, refuse where the segmentation computed them (their fixes are off beyond any such sigma)")
+    ambiguity_sigmas: float = Field(4.0, gt=0, description="... the Mahalanobis distance of a rival beyond "
+                                    "which the fix is weak")
+    flat_probe_units: float = Field(2.0, ge=0, description="... a probe whose cost exceeds the fix's by less "
+                                    "than this (log-likelihood units) shows a flat cost along the street")
+
+    def for_computed_masks(self) -> ModelEdgesConfig:
+        """These settings for a frame whose masks the segmentation computed: 'given_masks' choices resolved
+        (self where there is none)."""
+        update: dict = {}
+        if self.region_local_candidates == "given_masks":
+            update["region_local_candidates"] = "rivals"
+        if self.ambiguous_fix == "given_masks":
+            update["ambiguous_fix"] = "refuse"
+        return self.model_copy(update=update) if update else self
 
     @field_validator("edge_kinds", "coarse_edge_kinds")
     @classmethod

@@ -100,7 +100,9 @@ class ModelEdgesMatcher(MatcherBase):
                           samples=cfg.region_samples, iterations=cfg.region_iterations,
                           elites=min(cfg.region_elites, cfg.region_samples), smoothing=cfg.region_smoothing,
                           occluder_weight=cfg.region_occluder_weight,
-                          nonbuilding_weight=cfg.region_nonbuilding_weight)
+                          nonbuilding_weight=cfg.region_nonbuilding_weight,
+                          cost=cfg.region_cost,
+                          sky_miss_weight=cfg.region_sky_miss_weight)
         info.update(region_cost=ra.cost, region_cost_prior=ra.cost_prior, region_hypotheses=ra.hypotheses)
         out: tuple[np.ndarray, RenderEdges | None, bool] = (T_prior, None, False)
         if ra.cost < ra.cost_prior:
@@ -131,6 +133,7 @@ class ModelEdgesMatcher(MatcherBase):
         t2 = time.perf_counter()
         starts = along_street_starts(T_start, cfg) if wide else [T_start]
         cands = search.coarse_to_fine(starts, T_start, sets_start)
+        local_rivals: list[Candidate] = []
         if cfg.local_candidate and len(search.order) > 1 and (wide or cfg.region_local_candidates is not False):
             # the start (and the prior, where the region search moved away from it) refined on the finest
             # level only: wins when it is already good (the coarse levels can be pulled away by occluders
@@ -138,11 +141,14 @@ class ModelEdgesMatcher(MatcherBase):
             local = [(T_start, sets_start)]
             if region_moved:
                 local.append((search.T_prior, RenderEdges(render, cfg, search.full_width).sets(self._coarse_kinds())))
-            cands = search.add_local(cands, local)
+            if cfg.region_local_candidates == "rivals" and not wide:
+                local_rivals = search.add_local([], local)  # refined, but never the fix
+            else:
+                cands = search.add_local(cands, local)
         info["start_renders"] = search.n_start_renders
         best, cands = search.hop(cands[0], cands, enabled=wide)
         info["hops"] = search.n_hops
-        rivals = search.rivals(best, cands)
+        rivals = search.rivals(best, cands + local_rivals)
         info["rivals"] = len(rivals)
         best, me_fine = search.refine_at_fresh_render(best)
         probes = search.probe(best)
@@ -198,8 +204,6 @@ class ModelEdgesMatcher(MatcherBase):
         s = {"aposteriori": sigma0_sq, "apriori": 1.0, "max": max(1.0, sigma0_sq)}[cfg.covariance_scale]
         inflation = max(1.0, cfg.correlation_length_px / max(me.spacing_px * sx, 1e-9))
         cov = s * inflation * Qxx
-        for xi in rivals:  # a two-point mixture around the solution: its second moment
-            cov = cov + np.outer(xi, xi)
         # cov = s * inflation * N^-1 with N = H_fwd / (sx sigma_px)^2, H_fwd the Hessian of the level cost's
         # model-to-image part; the image-to-model part adds reverse_weight times as much
         rw = cfg.reverse_weight if cfg.reverse_on_finest else 0.0
@@ -208,6 +212,12 @@ class ModelEdgesMatcher(MatcherBase):
         # each probe's distance from the fix (m) and its cost above the fix's in log-likelihood units
         info["probes"] = [[float(np.linalg.norm(p.T[:3, 3] - T[:3, 3])), float((p.cost - best.cost) / scale)]
                           for p in probes]
+        info["rival_sigmas"] = rival_sigmas(cov, rivals)
+        weak = weakness(info["rival_sigmas"], info["probes"], cfg)
+        if weak and cfg.ambiguous_fix == "refuse":
+            raise _Failed(weak)
+        for xi in rivals:  # a two-point mixture around the solution: its second moment
+            cov = cov + np.outer(xi, xi)
         cov = 0.5 * (cov + cov.T)
         info.update(sigma0=float(np.sqrt(sigma0_sq)), cov_inflation=inflation, spacing_px=me.spacing_px)
 
@@ -224,6 +234,27 @@ class ModelEdgesMatcher(MatcherBase):
         empty = Correspondences(uv=np.zeros((0, 2)), xyz=np.zeros((0, 3)), surface_class=np.zeros(0, np.uint8),
                                 method=self.name, n_features=int(info.get("n_model_edge_px", 0)))
         return MatchResult(correspondences=empty, reason=reason, info=info)
+
+
+def rival_sigmas(cov: np.ndarray, rivals: list[np.ndarray]) -> list[float]:
+    """The Mahalanobis distance of each rival's tangent offset under the fix's covariance (before the rivals
+    widen it): how many sigmas apart the image leaves two poses it scores alike."""
+    try:
+        info_matrix = np.linalg.inv(cov)
+    except np.linalg.LinAlgError:
+        return [float("inf")] * len(rivals)
+    return [float(np.sqrt(max(xi @ info_matrix @ xi, 0.0))) for xi in rivals]
+
+
+def weakness(rival_sigmas: list[float], probes: list[list[float]], cfg: ModelEdgesConfig) -> str | None:
+    """Why a fix is weak (a reason for the frame's record), or None: a rival beyond cfg.ambiguity_sigmas, or
+    a probe ([distance m, cost above the fix's in log-likelihood units]) in a basin of its own (farther than
+    0.2 m) that costs less than cfg.flat_probe_units more."""
+    if rival_sigmas and max(rival_sigmas) > cfg.ambiguity_sigmas:
+        return "ambiguous fix (a rival pose beyond the fix's sigma)"
+    if any(d > 0.2 and du < cfg.flat_probe_units for d, du in probes):
+        return "ambiguous fix (flat cost along the street)"
+    return None
 
 
 def widen_towards_probes(cov: np.ndarray, best: Candidate, probes: list[Candidate],
