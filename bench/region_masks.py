@@ -25,7 +25,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 #: mask set and cost: the truth masks, the shipped segmentation and its refinement by building and sky
 #: ("regions"), and the computed ones by the skyline alone ("sky")
-MASK_SETS = ("truth", "shipped", "refined", "truth sky", "shipped sky", "refined sky")
+MASK_SETS = ("truth", "shipped", "refined", "truth sky", "shipped sky", "refined sky", "truth horizon",
+             "shipped horizon", "refined horizon")
 
 
 def run(drives: list[Path], lods: list[int], n_frames: int, off_m: float, off_deg: float, seed: int,
@@ -67,7 +68,10 @@ def run(drives: list[Path], lods: list[int], n_frames: int, off_m: float, off_de
                 sets = {"truth": (building, sky, "regions"), "shipped": (seg.building, seg.sky, "regions"),
                         "refined": (refined.building, refined.sky, "regions"),
                         "truth sky": (building, sky, "sky"), "shipped sky": (seg.building, seg.sky, "sky"),
-                        "refined sky": (refined.building, refined.sky, "sky")}
+                        "refined sky": (refined.building, refined.sky, "sky"),
+                        "truth horizon": (building, sky, "horizon"),
+                        "shipped horizon": (seg.building, seg.sky, "horizon"),
+                        "refined horizon": (refined.building, refined.sky, "horizon")}
                 for name, (b, s, cost) in sets.items():
                     if name not in wanted:
                         continue

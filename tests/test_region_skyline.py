@@ -69,7 +69,9 @@ def test_weak_fixes_are_named_and_refused_only_on_computed_masks():
     np.testing.assert_allclose(sig, [10.0, 1.0])
     assert "rival" in weakness(sig, [], cfg)
     assert weakness([1.0], [[1.5, 30.0]], cfg) is None
-    assert "flat" in weakness([], [[1.5, 0.5]], cfg)
-    assert weakness([], [[0.1, 0.0]], cfg) is None  # back in the fix's own basin
+    assert weakness([], [[1.5, 0.5]], cfg) is None  # a flat probe widens the covariance ...
+    flat = cfg.model_copy(update={"flat_probe_units": 2.0})
+    assert "flat" in weakness([], [[1.5, 0.5]], flat)  # ... or, asked to, refuses the fix
+    assert weakness([], [[0.1, 0.0]], flat) is None  # back in the fix's own basin
     assert cfg.ambiguous_fix == "given_masks" and cfg.for_computed_masks().ambiguous_fix == "refuse"
     assert cfg.for_computed_masks().region_local_candidates == "rivals"

@@ -104,7 +104,7 @@ def region_align(vc, camera: CameraModel, building: np.ndarray, sky: np.ndarray 
 
     cost: "regions" (``hit_costs``: building and sky) or "sky" (``sky_costs``: the skyline alone, which
     needs the sky; a settled pixel keeps the hit its batch agreed on, since a column's top needs them all)."""
-    if cost not in ("regions", "sky"):
+    if cost not in ("regions", "sky", "horizon"):
         raise ValueError(f"unknown region cost {cost!r}: 'regions' or 'sky'")
     skyline = cost == "sky" and sky is not None
     rng = np.random.default_rng(seed)
@@ -134,6 +134,11 @@ def region_align(vc, camera: CameraModel, building: np.ndarray, sky: np.ndarray 
             full[:, cast] = hit
             up = (R[:, 2, :] @ rays.T) > 0  # the world's z of each ray: above the horizon
             c = sky_costs(full, s, small.height, small.width, up, sky_miss_weight)
+        elif cost == "horizon" and s is not None:
+            up = ((R[:, 2, :] @ rays[cast].T) > 0).astype(np.float32)
+            h = hit.astype(np.float32)
+            bc, sc = b[cast], s[cast]
+            c = ((1.0 - h) * up) @ bc + h @ sc + occluder_weight * (h @ np.clip(1.0 - bc - sc, 0.0, 1.0))
         else:
             c = hit_costs(hit, b[cast], None if s is None else s[cast], occluder_weight, nonbuilding_weight)
         return X, c, hit

@@ -177,14 +177,16 @@ class ModelEdgesConfig(BaseModel):
                                     "the covariance (ambiguity made visible instead of a confident wrong fix)")
     ambiguous_fix: Literal["inflate", "refuse", "given_masks"] = Field(
         "given_masks", description="a weak fix (a rival farther than ambiguity_sigmas of the fix's own "
-        "covariance, or a probe in a basin of its own that costs less than flat_probe_units more): 'inflate' "
-        "widens the covariance by the rivals and probes, 'refuse' fails the frame (the image does not tell "
-        "the poses apart, and a mixture's covariance is no Gaussian); 'given_masks': inflate where the drive "
-        "gives masks, refuse where the segmentation computed them (their fixes are off beyond any such sigma)")
-    ambiguity_sigmas: float = Field(4.0, gt=0, description="... the Mahalanobis distance of a rival beyond "
+        "covariance, or with flat_probe_units > 0 a probe in a basin of its own that costs less than that "
+        "more): 'inflate' widens the covariance by the rivals, 'refuse' fails the frame (the image does not "
+        "tell the poses apart, and such a mixture is no Gaussian); 'given_masks': inflate where the drive "
+        "gives masks, refuse where the segmentation computed them (docs/skyline.md)")
+    ambiguity_sigmas: float = Field(5.0, gt=0, description="... the Mahalanobis distance of a rival beyond "
                                     "which the fix is weak")
-    flat_probe_units: float = Field(2.0, ge=0, description="... a probe whose cost exceeds the fix's by less "
-                                    "than this (log-likelihood units) shows a flat cost along the street")
+    flat_probe_units: float = Field(0.0, ge=0, description="... a probe whose cost exceeds the fix's by less "
+                                    "than this (log-likelihood units) shows a flat cost along the street "
+                                    "(0 = off: a LoD2 street is flat along itself, and its probes widen the "
+                                    "covariance instead)")
 
     def for_computed_masks(self) -> ModelEdgesConfig:
         """These settings for a frame whose masks the segmentation computed: 'given_masks' choices resolved

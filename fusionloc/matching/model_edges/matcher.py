@@ -248,11 +248,11 @@ def rival_sigmas(cov: np.ndarray, rivals: list[np.ndarray]) -> list[float]:
 
 def weakness(rival_sigmas: list[float], probes: list[list[float]], cfg: ModelEdgesConfig) -> str | None:
     """Why a fix is weak (a reason for the frame's record), or None: a rival beyond cfg.ambiguity_sigmas, or
-    a probe ([distance m, cost above the fix's in log-likelihood units]) in a basin of its own (farther than
-    0.2 m) that costs less than cfg.flat_probe_units more."""
+    (with cfg.flat_probe_units > 0) a probe ([distance m, cost above the fix's in log-likelihood units]) in a
+    basin of its own (farther than 0.2 m) that costs less than that more."""
     if rival_sigmas and max(rival_sigmas) > cfg.ambiguity_sigmas:
         return "ambiguous fix (a rival pose beyond the fix's sigma)"
-    if any(d > 0.2 and du < cfg.flat_probe_units for d, du in probes):
+    if cfg.flat_probe_units > 0 and any(d > 0.2 and du < cfg.flat_probe_units for d, du in probes):
         return "ambiguous fix (flat cost along the street)"
     return None
 
