@@ -168,12 +168,13 @@ def test_model_edges_frame_defers_the_prior_render(scene):
 
 def test_computed_masks_leave_the_given_masks_choices_off():
     """region_local_candidates = 'given_masks' holds for drives that bring masks; frames the segmentation
-    masked run without it, and an explicit choice is kept."""
+    masked keep them as rivals only and refuse ambiguous fixes, and an explicit choice is kept."""
     from fusionloc.frame_loop import without_given_masks
     from fusionloc.matching.config import MatchingConfig
 
     m = MatchingConfig()
     assert m.model_edges.region_local_candidates == "given_masks"
-    assert without_given_masks(m).model_edges.region_local_candidates is False
+    assert without_given_masks(m).model_edges.region_local_candidates == "rivals"
+    assert without_given_masks(m).model_edges.ambiguous_fix == "refuse"
     forced = m.model_copy(update={"model_edges": m.model_edges.model_copy(update={"region_local_candidates": True})})
     assert without_given_masks(forced).model_edges.region_local_candidates is True
