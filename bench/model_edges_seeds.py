@@ -6,7 +6,8 @@ For every seed a canyon drive is simulated into OUT/s<seed> (kept; an existing o
 OUT/s<seed>_nomask without its masks folder (frames.csv without masks: the matcher sees the image alone).
 bench/frontend.py then runs on both (5 m / 5 deg priors, LoD3 and LoD2, 616x514) into OUT/<tag>_s<seed>[_nomask].json,
 and the table of median position error, failures and NEES (mean / median) per seed is printed as markdown,
-with the median over all frames of all seeds.  --table-only prints the table of the JSON files already there;
+with the median over all frames of all seeds, and a table of the fixes kept (their error and NEES) and the
+reasons of the refused ones.  --table-only prints the table of the JSON files already there;
 --cfg passes ModelEdgesConfig overrides (JSON) and --tag names the variant; --offset-m / --offset-deg set
 the priors' offsets, --only masks|nomask runs one of the two copies.
 """
@@ -19,6 +20,7 @@ import json
 import shutil
 import subprocess
 import sys
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -69,9 +71,10 @@ def table(out: Path, tag: str, seeds: list[int]) -> str:
                     continue
                 rows, summ = res[key]["rows"], res[key]["summary"]
                 pe = [r["pos_error"] if r["ok"] else np.inf for r in rows]
-                pooled.setdefault((masks, lod), {"pe": [], "nees": []})
+                pooled.setdefault((masks, lod), {"pe": [], "nees": [], "reasons": Counter()})
                 pooled[(masks, lod)]["pe"] += pe
                 pooled[(masks, lod)]["nees"] += [r["nees"] for r in rows if r["ok"]]
+                pooled[(masks, lod)]["reasons"].update(r["reason"] for r in rows if not r["ok"])
                 cells += [f"{summ['pos_error_median']:.2f}", f"{summ['failures']}/{summ['frames']}",
                           f"{summ['nees_mean']:.1f} / {summ['nees_median']:.1f}"]
             lines.append(f"| {s} | {masks} | " + " | ".join(cells) + " |")
@@ -85,6 +88,15 @@ def table(out: Path, tag: str, seeds: list[int]) -> str:
             cells += [f"**{np.median(p['pe']):.2f}**", f"{int(np.sum(np.isinf(p['pe'])))}/{len(p['pe'])}",
                       f"{np.mean(p['nees']):.1f} / {np.median(p['nees']):.1f}" if p["nees"] else "-"]
         lines.append(f"| all frames | {masks} | " + " | ".join(cells) + " |")
+    lines += ["", "| masks | LoD | kept | kept error median / p90 m | kept under 1 m | kept NEES median / mean "
+              "| refused |", "| --- | --- | --- | --- | --- | --- | --- |"]
+    for (masks, lod), p in sorted(pooled.items(), key=lambda kv: (kv[0][0] == "no", -kv[0][1])):
+        kept = np.array([e for e in p["pe"] if np.isfinite(e)])
+        why = ", ".join(f"{n} {r}" for r, n in p["reasons"].most_common())
+        err = f"{np.median(kept):.2f} / {np.percentile(kept, 90):.2f}" if len(kept) else "-"
+        share = f"{np.mean(kept < 1.0):.0%}" if len(kept) else "-"
+        nees = f"{np.median(p['nees']):.1f} / {np.mean(p['nees']):.1f}" if p["nees"] else "-"
+        lines.append(f"| {masks} | {lod} | {len(kept)}/{len(p['pe'])} | {err} | {share} | {nees} | {why or '-'} |")
     return "\n".join(lines)
 
 
