@@ -102,10 +102,12 @@ def region_align(vc, camera: CameraModel, building: np.ndarray, sky: np.ndarray 
     always holds the best pose so far; every ``full_every``-th batch casts all pixels, and the returned costs
     are full ones.  ``settled_margin_px=None`` casts every pixel every time.
 
-    cost: "regions" (``hit_costs``: building and sky) or "sky" (``sky_costs``: the skyline alone, which
-    needs the sky; a settled pixel keeps the hit its batch agreed on, since a column's top needs them all)."""
+    cost: "regions" (``hit_costs``: building and sky), "sky" (``sky_costs``: the skyline alone, which needs
+    the sky; a settled pixel keeps the hit its batch agreed on, since a column's top needs them all) or
+    "horizon" (as "regions" with building evidence above the horizon only: pavement and cars lie below it).
+    "sky" and "horizon" without a sky mask are "regions"."""
     if cost not in ("regions", "sky", "horizon"):
-        raise ValueError(f"unknown region cost {cost!r}: 'regions' or 'sky'")
+        raise ValueError(f"unknown region cost {cost!r}: 'regions', 'sky' or 'horizon'")
     skyline = cost == "sky" and sky is not None
     rng = np.random.default_rng(seed)
     elites = max(2, min(elites, samples))  # a covariance needs two

@@ -43,9 +43,10 @@ class ModelEdgesConfig(BaseModel):
                                           "to covering sky or missing a building pixel")
     region_nonbuilding_weight: float = Field(0.5, ge=0, le=1, description="... without a sky mask (binary "
                                              "building masks): cost of covering any non-building pixel")
-    region_cost: Literal["regions", "sky"] = Field(
+    region_cost: Literal["regions", "sky", "horizon"] = Field(
         "regions", description="what the region search scores: 'regions' building and sky, 'sky' the model's "
-        "silhouette against the sky alone (a skyline match: needs no building label; docs/skyline.md)")
+        "silhouette against the sky alone (a skyline match: needs no building label), 'horizon' building "
+        "evidence above the horizon only (region_align; docs/skyline.md)")
     region_sky_miss_weight: float = Field(0.5, ge=0, le=1, description="skyline cost of a not-sky pixel above "
                                           "the model's top in its column, relative to the model covering sky "
                                           "(trees and poles rise above roofs too)")
