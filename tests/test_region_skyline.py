@@ -75,3 +75,29 @@ def test_weak_fixes_are_named_and_refused_only_on_computed_masks():
     assert weakness([], [[0.1, 0.0]], flat) is None  # back in the fix's own basin
     assert cfg.ambiguous_fix == "given_masks" and cfg.for_computed_masks().ambiguous_fix == "refuse"
     assert cfg.for_computed_masks().region_local_candidates == "rivals"
+
+
+@pytest.mark.slow
+def test_a_fix_with_a_distant_rival_is_refused_with_its_reason_or_inflated(scene):
+    """Through the matcher: the prior's local candidate, kept as a rival (computed-mask settings), beyond
+    ambiguity_sigmas refuses the fix with the 'ambiguous fix' reason; with 'inflate' the same frame is a fix
+    whose covariance the rivals widened."""
+    from _scene import perturb, photo
+
+    from fusionloc.matching.model_edges import ModelEdgesMatcher
+
+    cam = camera(480, 400)
+    T = true_pose(30.0, y=-1.5)
+    rw = scene["world"].render(cam, T)
+    img, mask = photo(rw, seed=1), rw.hit & (rw.building >= 0)
+    Tp = perturb(T, np.random.default_rng(4), 3.0, 3.0)
+    # every distinct candidate is a rival, and any rival is too far: the refusal must fire
+    base = ModelEdgesConfig(rival_cost_ratio=100.0, ambiguity_sigmas=1e-3).for_computed_masks()
+    M = ModelEdgesMatcher(base)
+    res = M.match(img, mask, scene["model"].render(M.render_camera(cam), Tp), scene["model"])
+    assert res.T_world_cam is None and res.reason.startswith("ambiguous fix"), (res.reason, res.info)
+    assert res.info["rival_sigmas"] and max(res.info["rival_sigmas"]) > 1e-3
+    M = ModelEdgesMatcher(base.model_copy(update={"ambiguous_fix": "inflate"}))
+    res = M.match(img, mask, scene["model"].render(M.render_camera(cam), Tp), scene["model"])
+    assert res.T_world_cam is not None, res.info
+    assert res.info["rival_sigmas"] and np.all(np.linalg.eigvalsh(res.cov) > 0)
