@@ -10,10 +10,11 @@ The cost of a pose is evaluated by ray casting the model in a tiny image (``widt
 thousand rays); a cross-entropy search (sample poses around the prior, keep the best, refit, repeat) casts
 all hypotheses of an iteration in one batch.  The result is only a starting pose for the edge alignment.
 
-Computed masks (the shipped segmentation) label pavement and cars as building and brick as vegetation, but
-their sky is reliable: ``cost="sky"`` scores only the model's silhouette against the sky (a skyline match,
-as in Ramalingam et al.'s Skyline2GPS): sky pixels the model covers, plus the not-sky pixels above the
-model's top in their column and above the horizon (a roof line the model puts too low).
+Computed masks (the shipped segmentation) label pavement and cars as building and brick as vegetation; their
+sky is the label they get right most often: ``cost="sky"`` scores only the model's silhouette against the sky
+(a skyline match, as in Ramalingam et al.'s Skyline2GPS): sky pixels the model covers, plus the not-sky pixels
+above the model's top in their column and above the horizon (a roof line the model puts too low); ``cost="horizon"``
+keeps building and sky but counts missed building only above the horizon.
 """
 
 from __future__ import annotations
