@@ -159,7 +159,7 @@ def localize_frames(frames: Sequence[Frame], priors: PriorSource, vc, camera: Ca
     from tqdm import tqdm
 
     from fusionloc.frontend import localize_frame
-    from fusionloc.segmentation.frames import frame_masks, warn_unsegmented
+    from fusionloc.segmentation.frames import frame_masks, frame_masks_refined_later, warn_unsegmented
 
     mask_counts: Counter = Counter()
     methods = list(methods or [cfg.run.method])
@@ -183,8 +183,15 @@ def localize_frames(frames: Sequence[Frame], priors: PriorSource, vc, camera: Ca
             try:
                 image, mask, sky = frame_inputs(frame, camera)
                 masks_given = mask is not None
-                mask, sky = frame_masks(image, mask, sky, prior.matching, mask_counts,
-                                        prior_view=prior_view(vc, camera, prior, cfg))
+                me = prior.matching.model_edges
+                refine = None
+                if me.computed_masks_refined_at == "region_pose" and me.region_search:
+                    mask, sky, refine = frame_masks_refined_later(
+                        image, mask, sky, prior.matching, mask_counts, prior_view(vc, camera, prior, cfg),
+                        me.region_pose_sigma_m, float(np.deg2rad(me.region_pose_sigma_deg)))
+                else:
+                    mask, sky = frame_masks(image, mask, sky, prior.matching, mask_counts,
+                                            prior_view=prior_view(vc, camera, prior, cfg))
             except FusionlocError as e:  # an unreadable frame is skipped with its reason
                 for m in methods:
                     recs[m] = FrameRecord(t=frame.t, lod=lod, method=m, reason=str(e), reason_code=Reason.BAD_IMAGE)
@@ -199,7 +206,9 @@ def localize_frames(frames: Sequence[Frame], priors: PriorSource, vc, camera: Ca
                         matching = wide_heading_search(matching, cfg.run.heading_starts)
                     tried = [localize_frame(image, mask, vc, camera, T, t=frame.t, lod=lod, method=m,
                                             matching_cfg=matching, resection_cfg=cfg.resection,
-                                            T_world_cam_true=T_true, sky=sky)[1] for T in starts]
+                                            T_world_cam_true=T_true, sky=sky,
+                                            refine_masks=refine if m == "model_edges" else None)[1]
+                             for T in starts]
                     recs[m] = best_of(tried)
             for m in methods:
                 recs[m] = replace(recs[m], frame=frame.index, t=frame.t, lod=lod, T_prior_cam=prior.T_world_cam)

@@ -77,14 +77,15 @@ def _check_image(image, camera: CameraModel) -> tuple[np.ndarray | None, str]:
 def localize_frame(image: np.ndarray, mask: np.ndarray | None, vc, camera: CameraModel, T_prior_cam: np.ndarray, *,
                    t: float, lod: int, method: str, matching_cfg: MatchingConfig | None = None,
                    resection_cfg=None, T_world_cam_true: np.ndarray | None = None,
-                   sky: np.ndarray | None = None) -> tuple[MapFix, FrameRecord]:
+                   sky: np.ndarray | None = None, refine_masks=None) -> tuple[MapFix, FrameRecord]:
     """The map fix of one image.
 
     image: (H,W,3) uint8 RGB; mask: (H,W) bool building mask or None (then the ONNX model of
     ``matching_cfg.segmentation_model`` makes one, if set); sky: (H,W) bool sky mask or None (from a
     Cityscapes mask; model_edges' region search uses it); vc: VirtualCamera of the city model (local frame);
     T_prior_cam: (4,4) prior T_world_cam where the model is rendered and the resection starts;
-    T_world_cam_true: the reference camera pose, for the error fields of the record.
+    T_world_cam_true: the reference camera pose, for the error fields of the record;
+    refine_masks: model_edges' hook that refines computed masks at its region search's pose (frame_loop).
     Returns (MapFix, FrameRecord).
     """
     cfg = matching_cfg if matching_cfg is not None else MatchingConfig()
@@ -157,7 +158,8 @@ def localize_frame(image: np.ndarray, mask: np.ndarray | None, vc, camera: Camer
             break
         try:
             sky_ok = sky is not None and sky.shape == img.shape[:2]
-            res = matcher.match(img, mask, render, vc, sky=np.asarray(sky, bool) if sky_ok else None)
+            later = {"refine_masks": refine_masks} if refine_masks is not None and rnd == 0 else {}
+            res = matcher.match(img, mask, render, vc, sky=np.asarray(sky, bool) if sky_ok else None, **later)
         except Exception as e:
             sec["match"] += time.perf_counter() - t1
             log.debug("matcher %s raised", method, exc_info=True)

@@ -73,6 +73,41 @@ def frame_masks(image: np.ndarray, mask: np.ndarray | None, sky: np.ndarray | No
     return seg.building, seg.sky
 
 
+def frame_masks_refined_later(image: np.ndarray, mask: np.ndarray | None, sky: np.ndarray | None, matching_cfg,
+                              counts: Counter, prior_view: PriorView, sigma_pos_m: float, sigma_rot_rad: float):
+    """(building, sky, refine or None): as ``frame_masks``, but the shipped segmentation unrefined, with
+    refine(T_world_cam) -> (building, sky) that refines it by the city model rendered at that pose (a band of
+    sigma_pos_m / sigma_rot_rad, never wider than the prior's).  Given masks, a user's model or none: refine
+    None.  counts gains 'shipped, refined later' for a frame with refine."""
+    if mask is not None or matching_cfg.segmentation_model or not matching_cfg.shipped_segmentation:
+        return (*frame_masks(image, mask, sky, matching_cfg, counts), None)
+    from fusionloc.segmentation.street import segment_image
+
+    try:
+        seg = segment_image(image)
+    except ValueError as e:  # as frame_masks
+        log.debug("no segmentation: %s", e)
+        counts["none"] += 1
+        return None, sky, None
+    counts["shipped, refined later"] += 1
+    band_pos, band_rot = min(sigma_pos_m, prior_view.sigma_pos_m), min(sigma_rot_rad, prior_view.sigma_rot_rad)
+
+    def refine(T_world_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        import cv2
+
+        from fusionloc.segmentation.refine import band_from_prior, refine_with_model, render_prior
+
+        try:
+            r = render_prior(prior_view.vc, prior_view.camera, T_world_cam)
+            out = refine_with_model(image, seg, r, band_from_prior(r, band_pos, band_rot))
+        except cv2.error as e:  # as frame_masks: the frame keeps the model's labels
+            log.debug("no model-guided refinement: %s", e)
+            return seg.building, seg.sky
+        return out.building, out.sky
+
+    return seg.building, seg.sky, refine
+
+
 def warn_unsegmented(counts: Counter, what: str) -> None:
     """One warning when frames went without a building mask (the mask matchers and the region search need
     one), one info line on where the masks came from."""

@@ -50,6 +50,18 @@ class ModelEdgesConfig(BaseModel):
     region_sky_miss_weight: float = Field(0.5, ge=0, le=1, description="skyline cost of a not-sky pixel above "
                                           "the model's top in its column, relative to the model covering sky "
                                           "(trees and poles rise above roofs too)")
+    computed_masks_refined_at: Literal["prior", "region_pose"] = Field(
+        "prior", description="where the city model is rendered to refine computed masks (GrabCut): 'prior' "
+        "before the region search; 'region_pose' after a region search on the unrefined masks "
+        "(region_first_cost), whose pose then starts the edges: a cut drawn at the prior follows the prior "
+        "(docs/skyline.md)")
+    region_first_cost: Literal["regions", "sky", "horizon"] = Field(
+        "horizon", description="the region search's cost on the unrefined masks ('region_pose'): they label "
+        "pavement and cars building, which lie below the horizon")
+    region_pose_sigma_m: float = Field(2.0, gt=0, description="the region search's own position error: the "
+                                       "band the refinement at its pose leaves to the photo (never wider "
+                                       "than the prior's)")
+    region_pose_sigma_deg: float = Field(2.0, gt=0, description="... and its rotation error (deg)")
 
     # --- image edges
     edge_detector: Literal["canny", "gradient"] = "canny"

@@ -48,18 +48,30 @@ class ModelEdgesMatcher(MatcherBase):
 
     # -------------------------------------------------------------------------------------------- match
     def match(self, image: np.ndarray, mask: np.ndarray | None, render, vc,
-              sky: np.ndarray | None = None) -> MatchResult:
+              sky: np.ndarray | None = None, refine_masks=None) -> MatchResult:
         """Align the model edges of ``render`` (the model at the prior pose) to ``image``.  mask: (H,W) bool
         building mask or None; sky: (H,W) bool sky mask or None (from a Cityscapes mask: the region search
-        then knows where the model must not be); vc: the VirtualCamera (re-renders; None = no re-render)."""
+        then knows where the model must not be); vc: the VirtualCamera (re-renders; None = no re-render).
+        refine_masks(T_world_cam) -> (mask, sky): unrefined computed masks refined by the model at a pose;
+        given, the region search runs on the unrefined ones (region_first_cost) and the edges on the masks
+        refined at its pose."""
         t0 = time.perf_counter()
         sec: dict[str, float] = {}
         info: dict = {"seconds": sec}
         full_cam = _image_camera(render.camera, image.shape[1], image.shape[0])
         T_prior = np.asarray(render.T_world_cam, float)
         try:
-            levels = self._image_edges(image, mask, sky, full_cam, info)
-            T_start, start_edges, region_moved = self._region_start(vc, full_cam, mask, sky, render, info)
+            if refine_masks is not None:
+                T_start, start_edges, region_moved = self._region_start(vc, full_cam, mask, sky, render, info,
+                                                                        self.cfg.region_first_cost)
+                t1 = time.perf_counter()
+                mask, sky = refine_masks(T_start)
+                info["seconds"]["refine_masks"] = time.perf_counter() - t1
+                info["masks_refined_offset_m"] = float(np.linalg.norm(T_start[:3, 3] - T_prior[:3, 3]))
+                levels = self._image_edges(image, mask, sky, full_cam, info)
+            else:
+                levels = self._image_edges(image, mask, sky, full_cam, info)
+                T_start, start_edges, region_moved = self._region_start(vc, full_cam, mask, sky, render, info)
             sets_start = self._model_edges(start_edges, render, full_cam.width, info)
             search = EdgeSearch(self.cfg, levels, T_prior, vc, self.render_camera(full_cam), full_cam.width,
                                 mask is not None, self._coarse_kinds())
@@ -84,11 +96,12 @@ class ModelEdgesMatcher(MatcherBase):
             raise _Failed("too few image edges")
         return levels
 
-    def _region_start(self, vc, full_cam: CameraModel, mask, sky, render,
-                      info: dict) -> tuple[np.ndarray, RenderEdges | None, bool]:
+    def _region_start(self, vc, full_cam: CameraModel, mask, sky, render, info: dict,
+                      cost: str | None = None) -> tuple[np.ndarray, RenderEdges | None, bool]:
         """Step 2: the start pose, inside the edges' basin: the region search's pose where it beats the
-        prior's cost (and its render has enough edges), else the prior.  Returns (T_start, its render's
-        edges or None for the prior's render, whether the start moved)."""
+        prior's cost (and its render has enough edges), else the prior.  cost: the region cost (None:
+        cfg.region_cost).  Returns (T_start, its render's edges or None for the prior's render, whether the
+        start moved)."""
         cfg = self.cfg
         T_prior = np.asarray(render.T_world_cam, float)
         info["region_ran"] = region_ran = cfg.region_search and mask is not None and vc is not None
@@ -101,7 +114,7 @@ class ModelEdgesMatcher(MatcherBase):
                           elites=min(cfg.region_elites, cfg.region_samples), smoothing=cfg.region_smoothing,
                           occluder_weight=cfg.region_occluder_weight,
                           nonbuilding_weight=cfg.region_nonbuilding_weight,
-                          cost=cfg.region_cost,
+                          cost=cost or cfg.region_cost,
                           sky_miss_weight=cfg.region_sky_miss_weight)
         info.update(region_cost=ra.cost, region_cost_prior=ra.cost_prior, region_hypotheses=ra.hypotheses)
         out: tuple[np.ndarray, RenderEdges | None, bool] = (T_prior, None, False)
