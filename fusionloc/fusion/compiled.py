@@ -77,6 +77,65 @@ def _state_values(states: list[State]) -> gtsam.Values:
     return values
 
 
+def prior_factors(k: int, prior: StatePrior) -> list[gtsam.NonlinearFactor]:
+    """A state prior on X(k) and the twist V(k) (its pose-twist cross terms dropped)."""
+    R = prior.R
+    twist_cov = np.zeros((6, 6))
+    twist_cov[:3, :3], twist_cov[3:, 3:] = R[9:, 9:], R[6:9, 6:9]
+    return [gtsam.PriorFactorPose3(X(k), prior.state.pose, gtsam.noiseModel.Gaussian.Covariance(R[:6, :6])),
+            gtsam.PriorFactorVector(V(k), _twist(prior.state), gtsam.noiseModel.Gaussian.Covariance(twist_cov))]
+
+
+class MotionFactors:
+    """``WnoaMotionFactorPose3`` between states k-1 and k, one spectral density per distinct dt."""
+
+    def __init__(self, cfg: MotionModelConfig):
+        self.cfg = cfg
+        self.psd: dict[float, np.ndarray] = {}
+
+    def factor(self, k: int, t_prev: float, t: float) -> gtsam.NonlinearFactor:
+        dt = round(t - t_prev, 9)
+        q = self.psd.get(dt)
+        if q is None:
+            q = self.psd[dt] = wnoa_psd(dt, self.cfg)
+        return gtsam.WnoaMotionFactorPose3(gtsam.StateData(X(k - 1), V(k - 1), t_prev),
+                                           gtsam.StateData(X(k), V(k), t), q)
+
+
+class PseudoFactors:
+    """The compiled factors of a state's pseudo-measurements (no side slip, upright), their noise models
+    shared (the upright's with the yaw of the state's guess rounded to a degree); GNSS and map fixes are
+    left to the caller."""
+
+    def __init__(self):
+        self.noises: dict = {}
+
+    def factors(self, k: int, ms: list, guess: State) -> list[gtsam.NonlinearFactor]:
+        out = []
+        for m in ms:
+            if m.kind == NonHolonomic.kind:
+                key = ("nhc", m.sigma)
+                if key not in self.noises:
+                    self.noises[key] = gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(4, _FREE), m.sigma, m.sigma])
+                out.append(gtsam.PriorFactorVector(V(k), np.zeros(6), self.noises[key]))
+            elif m.kind == Upright.kind:
+                yaw_deg = int(np.round(np.degrees(np.arctan2(guess.T[1, 0], guess.T[0, 0]))))
+                key = ("up", tuple(m.sigma[:2]), yaw_deg)
+                if key not in self.noises:
+                    self.noises[key] = upright_noise(m.sigma, np.radians(yaw_deg))
+                out.append(gtsam.AttitudeFactorPose3(X(k), _UP, self.noises[key], _UP))
+            elif m.kind not in (GNSS, MAP_FIX):
+                raise ConfigError(f"the compiled solvers have no compiled factor for measurements of kind "
+                                  f"'{m.kind}'; use fusion.lm.solver = 'gtsam' / fusion.isam2.solver = 'custom'")
+        return out
+
+
+def fix_factors(k: int, ms: list, robust: bool = True) -> list[gtsam.NonlinearFactor]:
+    """The compiled factors of state k's GNSS fixes (white noise) and map fixes (the mount fixed)."""
+    keys = StateKeys(X(k), V(k), W(k))  # W is never used: GNSS and map fixes act on the pose alone
+    return [f for m in ms if m.kind in (GNSS, MAP_FIX) for f in m.factors(keys, robust=robust)]
+
+
 def _states(values: gtsam.Values, M: int) -> list[State]:
     """The M states of ``values``, read in bulk (``gtsam.utilities``: one call for all poses, one for all twists,
     each in key order)."""
@@ -143,39 +202,16 @@ class CompiledBatch:
         self.times = tl.times
         init = init or initial_states(tl, cfg)
         self.chain = gtsam.NonlinearFactorGraph()
-        anchor = StatePrior.weak(tl.times[0], init[0], cfg.motion)
-        R = anchor.R
-        twist_cov = np.zeros((6, 6))
-        twist_cov[:3, :3], twist_cov[3:, 3:] = R[9:, 9:], R[6:9, 6:9]
-        self.chain.add(gtsam.PriorFactorPose3(X(0), anchor.state.pose, gtsam.noiseModel.Gaussian.Covariance(R[:6, :6])))
-        self.chain.add(gtsam.PriorFactorVector(V(0), _twist(anchor.state),
-                                               gtsam.noiseModel.Gaussian.Covariance(twist_cov)))
+        for f in prior_factors(0, StatePrior.weak(tl.times[0], init[0], cfg.motion)):
+            self.chain.add(f)
         t = [float(x) for x in tl.times]
-        psd: dict[float, np.ndarray] = {}  # one per distinct dt
+        motion = MotionFactors(cfg.motion)
+        pseudo = PseudoFactors()
         for k in range(1, len(t)):
-            dt = round(t[k] - t[k - 1], 9)
-            q = psd.get(dt)
-            if q is None:
-                q = psd[dt] = wnoa_psd(dt, cfg.motion)
-            self.chain.add(gtsam.WnoaMotionFactorPose3(gtsam.StateData(X(k - 1), V(k - 1), t[k - 1]),
-                                                       gtsam.StateData(X(k), V(k), t[k]), q))
-        yaw_deg = np.round(np.degrees([np.arctan2(s.T[1, 0], s.T[0, 0]) for s in init])).astype(int)
-        noises: dict = {}  # shared noise models: the upright's with the yaw rounded to a degree
+            self.chain.add(motion.factor(k, t[k - 1], t[k]))
         for k, ms in enumerate(tl.measurements):
-            for m in ms:
-                if m.kind == NonHolonomic.kind:
-                    key = ("nhc", m.sigma)
-                    if key not in noises:
-                        noises[key] = gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(4, _FREE), m.sigma, m.sigma])
-                    self.chain.add(gtsam.PriorFactorVector(V(k), np.zeros(6), noises[key]))
-                elif m.kind == Upright.kind:
-                    key = ("up", tuple(m.sigma[:2]), int(yaw_deg[k]))
-                    if key not in noises:
-                        noises[key] = upright_noise(m.sigma, np.radians(yaw_deg[k]))
-                    self.chain.add(gtsam.AttitudeFactorPose3(X(k), _UP, noises[key], _UP))
-                elif m.kind not in (GNSS, MAP_FIX):
-                    raise ConfigError(f"fusion.lm.solver = 'compiled' has no compiled factor for measurements of "
-                                      f"kind '{m.kind}'; use 'gtsam'")
+            for f in pseudo.factors(k, ms, init[k]):
+                self.chain.add(f)
         self.values = _state_values(init)
         self.solved = False
 
@@ -185,11 +221,8 @@ class CompiledBatch:
             raise ValueError("CompiledBatch.graph: the timeline has other states than the chain")
         g = gtsam.NonlinearFactorGraph(self.chain)
         for k, ms in enumerate(tl.measurements):
-            keys = StateKeys(X(k), V(k), W(k))  # W is never used: GNSS and map fixes act on the pose alone
-            for m in ms:
-                if m.kind in (GNSS, MAP_FIX):
-                    for f in m.factors(keys, robust=robust):
-                        g.add(f)
+            for f in fix_factors(k, ms, robust):
+                g.add(f)
         return g
 
     def solve(self, tl: Timeline, covariance_of: np.ndarray | None = None) -> GraphResult:
