@@ -31,6 +31,10 @@ class _Strict(BaseModel):
 
 
 class Isam2Config(_Strict):
+    solver: Literal["custom", "compiled"] = Field(
+        default="custom", description="custom: Python custom factors (motion, upright, the GNSS bias chain); "
+        "compiled: the compiled batch's factors (fusion/compiled.py), faster per update, GNSS as white noise "
+        "without bias states, the mount fixed")
     relinearize_threshold: float = Field(default=0.01, gt=0)
     relinearize_skip: int = Field(default=1, ge=1)
     extra_updates: int = Field(default=1, ge=0, description="extra ISAM2.update() calls per frame (re-linearisation)")

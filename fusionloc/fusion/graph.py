@@ -16,6 +16,7 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, C, V, W, X
 
+from fusionloc.errors import ConfigError
 from fusionloc.fusion.common import Timeline, convex_kernels, gnss_of, has_cauchy, initial_states, map_fixes_of
 from fusionloc.fusion.config import FusionConfig
 from fusionloc.measurements import (
@@ -184,7 +185,13 @@ def solve_isam2(tl: Timeline, T_body_cam: np.ndarray, cfg: FusionConfig, causal_
     """Incremental smoothing, one update per state in time order.  Which estimate of a state is reported
     follows ``cfg.isam2.report`` (see the module doc).  ``causal_init`` (a CausalInitializer) decides when
     there is enough information to start and what the first state is; before that the GNSS-only estimate
-    is reported."""
+    is reported.  ``isam2.solver = "compiled"`` runs ``compiled.solve_isam2_compiled`` instead."""
+    if cfg.isam2.solver == "compiled":
+        if _calibrates_mount(tl, cfg):
+            raise ConfigError("fusion.isam2.solver = 'compiled' cannot self-calibrate the mount; use 'custom'")
+        from fusionloc.fusion.compiled import solve_isam2_compiled  # compiled imports this module
+
+        return solve_isam2_compiled(tl, cfg, causal_init)
     params = gtsam.ISAM2Params()
     params.setRelinearizeThreshold(cfg.isam2.relinearize_threshold)
     params.relinearizeSkip = cfg.isam2.relinearize_skip
