@@ -5,10 +5,15 @@
     .venv/bin/python bench/fusion.py --factor-cost 20000
     .venv/bin/python bench/fusion.py --frames 300 --compare sparse compiled gtsam
     .venv/bin/python bench/fusion.py --phases 10000
+    .venv/bin/python bench/fusion.py --isam2 300 1000
 
 ``--factor-cost N``: one linearisation of N motion factors, our Python CustomFactor against GTSAM's
 compiled ConstantVelocityFactor (NavState) and BetweenFactorPose3 on the same chain: what moving the hot
 path onto compiled factors would gain per Gauss-Newton step.
+
+``--isam2 N...``: iSAM2 on Python custom factors (with the GNSS bias chain, the default, and without it)
+against iSAM2 on the compiled factors (``isam2.solver = "compiled"``, white GNSS), the compiled batch beside
+them, on one simulated drive of each length: CPU seconds, h median, NEES.
 
 ``--replay``: the estimators again on the map fixes a pipeline run cached (``lodN/cache/*.json``), with its
 GNSS (gnss.csv) and reference (reference.tum), so a fusion change is measured on a real frontend's fixes in
@@ -70,6 +75,27 @@ def compare_solvers(frames: int, solvers: list[str], seed: int = 0) -> list[dict
                      "h_p95_m": float(np.percentile(e["h"], 95)), "rot_median_deg": float(np.median(e["rot_deg"])),
                      "nees6": float(np.mean(e["nees6"])), "to_first_median_m": float(np.median(dp)),
                      "to_first_max_m": float(dp.max())})
+    return rows
+
+
+ISAM2_VARIANTS = [("isam2 custom", "isam2", {}),
+                  ("isam2 custom white", "isam2", {"gnss": {"bias": {"estimators": ["batch"]}}}),
+                  ("isam2 compiled", "isam2", {"isam2": {"solver": "compiled"}}),
+                  ("batch compiled", "batch", {"lm": {"solver": "compiled"}})]
+
+
+def compare_isam2(frames: int, seed: int = 0) -> list[dict]:
+    """The ISAM2_VARIANTS on one simulated drive: CPU seconds, h median and the 6-dof NEES."""
+    d = simulate_drive(frames=frames, seed=seed, lod=2, gnss_time_offset=0.1)
+    rows = []
+    for label, estimator, fields in ISAM2_VARIANTS:
+        c0 = time.process_time()
+        tr = run_estimator(estimator, d.frame_times, d.gnss, d.map_fixes, d.T_body_cam, d.lever_arm,
+                           FusionConfig.model_validate(fields))
+        cpu = time.process_time() - c0
+        e = errors(tr, d.reference)
+        rows.append({"variant": label, "cpu_s": cpu, "h_median_m": float(np.median(e["h"])),
+                     "nees6": float(np.mean(e["nees6"]))})
     return rows
 
 
@@ -204,7 +230,15 @@ def main() -> None:
     ap.add_argument("--factor-cost", type=int, metavar="N", help="time one linearisation of N motion factors")
     ap.add_argument("--compare", nargs="+", metavar="SOLVER", help="these solvers on one drive of --frames[0]")
     ap.add_argument("--phases", type=int, metavar="N", help="CPU seconds per phase of the compiled batch, N frames")
+    ap.add_argument("--isam2", type=int, nargs="+", metavar="N", help="iSAM2 custom vs compiled on N-frame drives")
     a = ap.parse_args()
+    if a.isam2:
+        print(f"{'frames':>7} {'variant':<20} {'cpu s':>7} {'h_med m':>8} {'NEES6':>6}")
+        for n in a.isam2:
+            for r in compare_isam2(n):
+                print(f"{n:7d} {r['variant']:<20} {r['cpu_s']:7.2f} {r['h_median_m']:8.3f} {r['nees6']:6.2f}",
+                      flush=True)
+        return
     if a.phases:
         for label, sec in phases(a.phases).items():
             print(f"{label:<32} {sec:9.2f}", flush=True)
