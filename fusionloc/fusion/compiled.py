@@ -28,10 +28,19 @@ import numpy as np
 from gtsam.symbol_shorthand import V, W, X
 
 from fusionloc.errors import ConfigError
-from fusionloc.fusion.common import Timeline, convex_kernels, has_cauchy, initial_states
+from fusionloc.fusion.common import Timeline, convex_kernels, has_cauchy, initial_states, map_fixes_of
 from fusionloc.fusion.config import FusionConfig, MotionModelConfig
 from fusionloc.fusion.graph import GraphResult, _lm
-from fusionloc.measurements import GNSS, MAP_FIX, NonHolonomic, State, StateKeys, StatePrior, Upright
+from fusionloc.measurements import (
+    GNSS,
+    MAP_FIX,
+    ConstantVelocity,
+    NonHolonomic,
+    State,
+    StateKeys,
+    StatePrior,
+    Upright,
+)
 from fusionloc.measurements.motion import _MIN_DT
 
 _UP = gtsam.Unit3(np.array([0.0, 0.0, 1.0]))
@@ -75,6 +84,65 @@ def _state_values(states: list[State]) -> gtsam.Values:
         values.insert(X(k), gtsam.Pose3(s.T))
         values.insert(V(k), _twist(s))
     return values
+
+
+def prior_factors(k: int, prior: StatePrior) -> list[gtsam.NonlinearFactor]:
+    """A state prior on X(k) and the twist V(k) (its pose-twist cross terms dropped)."""
+    R = prior.R
+    twist_cov = np.zeros((6, 6))
+    twist_cov[:3, :3], twist_cov[3:, 3:] = R[9:, 9:], R[6:9, 6:9]
+    return [gtsam.PriorFactorPose3(X(k), prior.state.pose, gtsam.noiseModel.Gaussian.Covariance(R[:6, :6])),
+            gtsam.PriorFactorVector(V(k), _twist(prior.state), gtsam.noiseModel.Gaussian.Covariance(twist_cov))]
+
+
+class MotionFactors:
+    """``WnoaMotionFactorPose3`` between states k-1 and k, one spectral density per distinct dt."""
+
+    def __init__(self, cfg: MotionModelConfig):
+        self.cfg = cfg
+        self.psd: dict[float, np.ndarray] = {}
+
+    def factor(self, k: int, t_prev: float, t: float) -> gtsam.NonlinearFactor:
+        dt = round(t - t_prev, 9)
+        q = self.psd.get(dt)
+        if q is None:
+            q = self.psd[dt] = wnoa_psd(dt, self.cfg)
+        return gtsam.WnoaMotionFactorPose3(gtsam.StateData(X(k - 1), V(k - 1), t_prev),
+                                           gtsam.StateData(X(k), V(k), t), q)
+
+
+class PseudoFactors:
+    """The compiled factors of a state's pseudo-measurements (no side slip, upright), their noise models
+    shared (the upright's with the yaw of the state's guess rounded to a degree); GNSS and map fixes are
+    left to the caller."""
+
+    def __init__(self):
+        self.noises: dict = {}
+
+    def factors(self, k: int, ms: list, guess: State) -> list[gtsam.NonlinearFactor]:
+        out = []
+        for m in ms:
+            if m.kind == NonHolonomic.kind:
+                key = ("nhc", m.sigma)
+                if key not in self.noises:
+                    self.noises[key] = gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(4, _FREE), m.sigma, m.sigma])
+                out.append(gtsam.PriorFactorVector(V(k), np.zeros(6), self.noises[key]))
+            elif m.kind == Upright.kind:
+                yaw_deg = int(np.round(np.degrees(np.arctan2(guess.T[1, 0], guess.T[0, 0]))))
+                key = ("up", tuple(m.sigma[:2]), yaw_deg)
+                if key not in self.noises:
+                    self.noises[key] = upright_noise(m.sigma, np.radians(yaw_deg))
+                out.append(gtsam.AttitudeFactorPose3(X(k), _UP, self.noises[key], _UP))
+            elif m.kind not in (GNSS, MAP_FIX):
+                raise ConfigError(f"the compiled solvers have no compiled factor for measurements of kind "
+                                  f"'{m.kind}'; use fusion.lm.solver = 'gtsam' / fusion.isam2.solver = 'custom'")
+        return out
+
+
+def fix_factors(k: int, ms: list, robust: bool = True) -> list[gtsam.NonlinearFactor]:
+    """The compiled factors of state k's GNSS fixes (white noise) and map fixes (the mount fixed)."""
+    keys = StateKeys(X(k), V(k), W(k))  # W is never used: GNSS and map fixes act on the pose alone
+    return [f for m in ms if m.kind in (GNSS, MAP_FIX) for f in m.factors(keys, robust=robust)]
 
 
 def _states(values: gtsam.Values, M: int) -> list[State]:
@@ -143,39 +211,16 @@ class CompiledBatch:
         self.times = tl.times
         init = init or initial_states(tl, cfg)
         self.chain = gtsam.NonlinearFactorGraph()
-        anchor = StatePrior.weak(tl.times[0], init[0], cfg.motion)
-        R = anchor.R
-        twist_cov = np.zeros((6, 6))
-        twist_cov[:3, :3], twist_cov[3:, 3:] = R[9:, 9:], R[6:9, 6:9]
-        self.chain.add(gtsam.PriorFactorPose3(X(0), anchor.state.pose, gtsam.noiseModel.Gaussian.Covariance(R[:6, :6])))
-        self.chain.add(gtsam.PriorFactorVector(V(0), _twist(anchor.state),
-                                               gtsam.noiseModel.Gaussian.Covariance(twist_cov)))
+        for f in prior_factors(0, StatePrior.weak(tl.times[0], init[0], cfg.motion)):
+            self.chain.add(f)
         t = [float(x) for x in tl.times]
-        psd: dict[float, np.ndarray] = {}  # one per distinct dt
+        motion = MotionFactors(cfg.motion)
+        pseudo = PseudoFactors()
         for k in range(1, len(t)):
-            dt = round(t[k] - t[k - 1], 9)
-            q = psd.get(dt)
-            if q is None:
-                q = psd[dt] = wnoa_psd(dt, cfg.motion)
-            self.chain.add(gtsam.WnoaMotionFactorPose3(gtsam.StateData(X(k - 1), V(k - 1), t[k - 1]),
-                                                       gtsam.StateData(X(k), V(k), t[k]), q))
-        yaw_deg = np.round(np.degrees([np.arctan2(s.T[1, 0], s.T[0, 0]) for s in init])).astype(int)
-        noises: dict = {}  # shared noise models: the upright's with the yaw rounded to a degree
+            self.chain.add(motion.factor(k, t[k - 1], t[k]))
         for k, ms in enumerate(tl.measurements):
-            for m in ms:
-                if m.kind == NonHolonomic.kind:
-                    key = ("nhc", m.sigma)
-                    if key not in noises:
-                        noises[key] = gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(4, _FREE), m.sigma, m.sigma])
-                    self.chain.add(gtsam.PriorFactorVector(V(k), np.zeros(6), noises[key]))
-                elif m.kind == Upright.kind:
-                    key = ("up", tuple(m.sigma[:2]), int(yaw_deg[k]))
-                    if key not in noises:
-                        noises[key] = upright_noise(m.sigma, np.radians(yaw_deg[k]))
-                    self.chain.add(gtsam.AttitudeFactorPose3(X(k), _UP, noises[key], _UP))
-                elif m.kind not in (GNSS, MAP_FIX):
-                    raise ConfigError(f"fusion.lm.solver = 'compiled' has no compiled factor for measurements of "
-                                      f"kind '{m.kind}'; use 'gtsam'")
+            for f in pseudo.factors(k, ms, init[k]):
+                self.chain.add(f)
         self.values = _state_values(init)
         self.solved = False
 
@@ -185,11 +230,8 @@ class CompiledBatch:
             raise ValueError("CompiledBatch.graph: the timeline has other states than the chain")
         g = gtsam.NonlinearFactorGraph(self.chain)
         for k, ms in enumerate(tl.measurements):
-            keys = StateKeys(X(k), V(k), W(k))  # W is never used: GNSS and map fixes act on the pose alone
-            for m in ms:
-                if m.kind in (GNSS, MAP_FIX):
-                    for f in m.factors(keys, robust=robust):
-                        g.add(f)
+            for f in fix_factors(k, ms, robust):
+                g.add(f)
         return g
 
     def solve(self, tl: Timeline, covariance_of: np.ndarray | None = None) -> GraphResult:
@@ -221,3 +263,80 @@ def solve_batch_compiled(tl: Timeline, cfg: FusionConfig, init: list[State] | No
                          covariance_of: np.ndarray | None = None) -> GraphResult:
     """One batch solve of ``tl`` from ``init`` (default: ``initial_states``)."""
     return CompiledBatch(tl, cfg, init).solve(tl, covariance_of)
+
+
+def solve_isam2_compiled(tl: Timeline, cfg: FusionConfig, causal_init) -> GraphResult:
+    """iSAM2 on the compiled factors of ``CompiledBatch`` (``isam2.solver = "compiled"``): the same start,
+    lag and report as ``graph.solve_isam2``; GNSS as white noise (no bias states), the mount fixed."""
+    return _with_deep_stack(_isam2_compiled, tl, cfg, causal_init)
+
+
+def _isam2_compiled(tl: Timeline, cfg: FusionConfig, causal_init) -> GraphResult:
+    params = gtsam.ISAM2Params()
+    params.setRelinearizeThreshold(cfg.isam2.relinearize_threshold)
+    params.relinearizeSkip = cfg.isam2.relinearize_skip
+    M = len(tl.times)
+    t = [float(x) for x in tl.times]
+    states: list[State] = [None] * M
+    cov = np.full((M, 6, 6), np.nan)
+    report, lag = cfg.isam2.report, cfg.isam2.lag_s
+    lagged = lag is not None and report != "final"
+    if report == "lagged" and not lagged:
+        report = "final"
+    isam = gtsam.IncrementalFixedLagSmoother(lag, params) if lagged else gtsam.ISAM2(params)
+    want_cov = np.zeros(M, bool)
+    want_cov[tl.frame_state] = True
+    motion, pseudo = MotionFactors(cfg.motion), PseudoFactors()
+    started, prev = False, None
+    pending: list[int] = []
+
+    def estimate(j: int) -> State:
+        twist = isam.calculateEstimateVector(V(j))
+        return State(isam.calculateEstimatePose3(X(j)).matrix(), twist[3:].copy(), twist[:3].copy())
+
+    def take(j: int) -> None:
+        states[j] = estimate(j)
+        if cfg.covariance and want_cov[j]:
+            cov[j] = isam.marginalCovariance(X(j))
+
+    for k in range(M):
+        ms = tl.measurements[k]
+        if not started:
+            s0 = causal_init.feed(tl.times[k], ms)
+            if s0 is None:
+                states[k], cov[k] = causal_init.fallback(tl.times[k])
+                continue
+            started, guess = True, s0
+            factors = prior_factors(k, StatePrior(tl.times[k], s0, causal_init.prior_cov()))
+        else:
+            guess, _, _ = ConstantVelocity(t[k] - t[k - 1], cfg.motion).predict(prev)
+            fix = next(iter(map_fixes_of(ms)), None)
+            if fix is not None:  # a map fix is a far better starting point than the prediction
+                guess = State(fix.body_pose(), guess.v, guess.w)
+            factors = [motion.factor(k, t[k - 1], t[k])]
+        graph = gtsam.NonlinearFactorGraph()
+        for f in factors + pseudo.factors(k, ms, guess) + fix_factors(k, ms):
+            graph.add(f)
+        values = gtsam.Values()
+        values.insert(X(k), guess.pose)
+        values.insert(V(k), _twist(guess))
+        if lagged:
+            isam.update(graph, values, {X(k): t[k], V(k): t[k]})
+        else:
+            isam.update(graph, values)
+        for _ in range(cfg.isam2.extra_updates):
+            isam.update()
+        prev = estimate(k)
+        if report == "causal":
+            states[k] = prev
+            if cfg.covariance and want_cov[k]:
+                cov[k] = isam.marginalCovariance(X(k))
+            continue
+        pending.append(k)
+        if report == "lagged":  # report the states the next update marginalises (see graph.solve_isam2)
+            t_next = t[k + 1] if k + 1 < M else np.inf
+            while pending and t[pending[0]] < t_next - lag:
+                take(pending.pop(0))
+    for j in pending:
+        take(j)
+    return GraphResult(states, cov if cfg.covariance else None, None)
