@@ -201,6 +201,14 @@ class ModelEdgesConfig(BaseModel):
                                     "(0 = off: a LoD2 street is flat along itself, and its probes widen the "
                                     "covariance instead)")
 
+    probe_secant_floor: bool | Literal["computed_masks"] = Field(
+        "computed_masks", description="the variance along each probe in a basin of its own is at least the "
+        "secant's, d^2 / (2 * its cost above the fix in log-likelihood units): the mixture's odds fall off "
+        "where the cost's curvature along the street is not a Gaussian's; 'computed_masks': only where the "
+        "segmentation computed the masks")
+    probe_floor_units: float = Field(0.5, gt=0, description="... a probe costing less than this above the fix "
+                                     "counts as this much (0.5 puts it at one sigma: the cost beyond it unknown)")
+
     def for_computed_masks(self) -> ModelEdgesConfig:
         """These settings for a frame whose masks the segmentation computed: 'given_masks' choices resolved
         (self where there is none)."""
@@ -209,6 +217,8 @@ class ModelEdgesConfig(BaseModel):
             update["region_local_candidates"] = "rivals"
         if self.ambiguous_fix == "given_masks":
             update["ambiguous_fix"] = "refuse"
+        if self.probe_secant_floor == "computed_masks":
+            update["probe_secant_floor"] = True
         return self.model_copy(update=update) if update else self
 
     @field_validator("edge_kinds", "coarse_edge_kinds")

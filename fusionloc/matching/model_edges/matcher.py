@@ -222,6 +222,8 @@ class ModelEdgesMatcher(MatcherBase):
         rw = cfg.reverse_weight if cfg.reverse_on_finest else 0.0
         scale = (1 + rw) * s * inflation * (sx * cfg.sigma_px) ** 2
         cov, info["weak_probes"] = widen_towards_probes(cov, best, probes, scale)
+        if cfg.probe_secant_floor is True:  # 'computed_masks' unresolved: the drive gave its masks
+            cov = secant_floor(cov, best, probes, scale, cfg.probe_floor_units)
         # each probe's distance from the fix (m) and its cost above the fix's in log-likelihood units
         info["probes"] = [[float(np.linalg.norm(p.T[:3, 3] - T[:3, 3])), float((p.cost - best.cost) / scale)]
                           for p in probes]
@@ -270,6 +272,36 @@ def weakness(rival_sigmas: list[float], probes: list[list[float]], cfg: ModelEdg
     return None
 
 
+def _own_basins(best: Candidate, probes: list[Candidate]) -> list[Candidate]:
+    """The probes that stay in basins of their own (one per basin)."""
+    kept: list[Candidate] = []
+    for p in probes:
+        if not np.isfinite(p.cost) or np.linalg.norm(p.T[:3, 3] - best.T[:3, 3]) <= 0.2:
+            continue  # back in the best's basin
+        if any(np.linalg.norm(p.T[:3, 3] - q.T[:3, 3]) <= 0.2 for q in kept):
+            continue  # a basin another probe found already
+        kept.append(p)
+    return kept
+
+
+def secant_floor(cov: np.ndarray, best: Candidate, probes: list[Candidate], cost_scale: float,
+                 floor_units: float) -> np.ndarray:
+    """cov with its variance along each probe in a basin of its own raised to at least the secant's: a cost
+    c_probe - c_best = du * cost_scale at a tangent offset xi is what a Gaussian with variance |xi|^2 / (2 du)
+    along xi gives there; du below floor_units counts as floor_units (a cost flat up to the probe says nothing
+    of how far it stays flat).  A rank-one raise along xi, nothing across it."""
+    T_inv = inv_T(best.T)
+    for p in _own_basins(best, probes):
+        xi = se3_log(T_inv @ p.T)
+        d2 = float(xi @ xi)
+        n = xi / np.sqrt(d2)
+        du = max((p.cost - best.cost) / cost_scale, floor_units)
+        short = d2 / (2.0 * du) - float(n @ cov @ n)
+        if short > 0:
+            cov = cov + short * np.outer(n, n)
+    return cov
+
+
 def widen_towards_probes(cov: np.ndarray, best: Candidate, probes: list[Candidate],
                          cost_scale: float) -> tuple[np.ndarray, int]:
     """cov plus the second moment about the best of a mixture of the best and the probes that stay in basins
@@ -280,13 +312,7 @@ def widen_towards_probes(cov: np.ndarray, best: Candidate, probes: list[Candidat
     direction gives a large sigma along it; a clearly worse one changes nothing.  Returns (cov, how many
     probes widened it by more than a hundredth of their offset squared)."""
     T_inv = inv_T(best.T)
-    kept: list[Candidate] = []
-    for p in probes:
-        if not np.isfinite(p.cost) or np.linalg.norm(p.T[:3, 3] - best.T[:3, 3]) <= 0.2:
-            continue  # back in the best's basin
-        if any(np.linalg.norm(p.T[:3, 3] - q.T[:3, 3]) <= 0.2 for q in kept):
-            continue  # a basin another probe found already
-        kept.append(p)
+    kept = _own_basins(best, probes)
     odds = np.array([np.exp(-min(max((p.cost - best.cost) / cost_scale, 0.0), 700.0)) for p in kept])
     weights = odds / (1.0 + odds.sum())
     for w, p in zip(weights, kept):
