@@ -37,9 +37,11 @@ def test_a_flat_probe_puts_itself_at_one_sigma_and_a_steep_one_changes_nothing()
     assert np.array_equal(steep, cov) and np.array_equal(back, cov) and wide[3, 3] == 9.0
 
 
-def test_the_floor_is_for_computed_masks_only():
-    """Default: off where the drive gives its masks, on where the segmentation computed them."""
-    cfg = ModelEdgesConfig()
+def test_the_floor_is_opt_in_and_can_be_for_computed_masks_only():
+    """Default off; 'computed_masks': off where the drive gives its masks, on where the segmentation computed
+    them."""
+    assert ModelEdgesConfig().for_computed_masks().probe_secant_floor is False
+    cfg = ModelEdgesConfig(probe_secant_floor="computed_masks")
     assert cfg.probe_secant_floor == "computed_masks" and cfg.for_computed_masks().probe_secant_floor is True
     assert ModelEdgesConfig(probe_secant_floor=False).for_computed_masks().probe_secant_floor is False
 

@@ -202,10 +202,10 @@ class ModelEdgesConfig(BaseModel):
                                     "covariance instead)")
 
     probe_secant_floor: bool | Literal["computed_masks"] = Field(
-        "computed_masks", description="the variance along each probe in a basin of its own is at least the "
+        False, description="the variance along each probe in a basin of its own is at least the "
         "secant's, d^2 / (2 * its cost above the fix in log-likelihood units): the mixture's odds fall off "
         "where the cost's curvature along the street is not a Gaussian's; 'computed_masks': only where the "
-        "segmentation computed the masks")
+        "segmentation computed the masks (off: it widens honest LoD3 fixes too, docs/skyline.md)")
     probe_floor_units: float = Field(0.5, gt=0, description="... a probe costing less than this above the fix "
                                      "counts as this much (0.5 puts it at one sigma: the cost beyond it unknown)")
 
