@@ -46,9 +46,12 @@ def _max_metric_difference(a: dict, b: dict) -> float:
     return max(diffs, default=0.0)
 
 
-def _worker_usage() -> tuple[float, int, str | None]:
-    """(CPU seconds of this process, its threads, its OMP_NUM_THREADS): run on each worker."""
-    return time.process_time(), len(os.listdir("/proc/self/task")), os.environ.get("OMP_NUM_THREADS")
+def _worker_usage() -> tuple[float, int, str | None, int]:
+    """(CPU seconds of this process, its threads, its OMP_NUM_THREADS, OpenCV's threads): run on each worker."""
+    import cv2
+
+    return (time.process_time(), len(os.listdir("/proc/self/task")), os.environ.get("OMP_NUM_THREADS"),
+            cv2.getNumThreads())
 
 
 def _import_the_pipeline() -> None:
@@ -81,7 +84,8 @@ def _one_run(drive: Path, out: Path, n: int) -> tuple[float, int, dict, dict]:
         wall = time.perf_counter() - t0
         after = client.run(_worker_usage)
         usage = {"cpu_s": sum(after[w][0] - before[w][0] for w in after),
-                 "threads": max(a[1] for a in after.values()), "omp_num_threads": next(iter(after.values()))[2]}
+                 "threads": max(a[1] for a in after.values()), "omp_num_threads": next(iter(after.values()))[2],
+                 "cv2_threads": next(iter(after.values()))[3]}
         return wall, res.frames, res.metrics, usage
 
 
@@ -110,6 +114,7 @@ def worker_figures(drive: Path, out: Path, worker_counts: list[int], repeat: int
             "cpu_s_per_frame": {str(n): min(cpu[n]) / frames for n in worker_counts},
             "worker_threads": {str(n): usage[n]["threads"] for n in worker_counts},
             "worker_omp_num_threads": {str(n): usage[n]["omp_num_threads"] for n in worker_counts},
+            "worker_cv2_threads": {str(n): usage[n]["cv2_threads"] for n in worker_counts},
             "metrics_max_difference": max(_max_metric_difference(metrics[n], metrics[first])
                                           for n in worker_counts)}
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import glob
 import logging
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -105,11 +106,22 @@ def _plain_errors():
         raise FusionlocError(str(e)) from None
 
 
+def follow_worker_threads() -> None:
+    """OpenCV's thread pool as wide as OMP_NUM_THREADS (the threads Dask's nanny gives a worker): OpenCV
+    ignores that variable, and N worker processes with a pool over every core would oversubscribe them."""
+    n = os.environ.get("OMP_NUM_THREADS", "")
+    if n.isdigit() and int(n) > 0:
+        import cv2
+
+        cv2.setNumThreads(int(n))
+
+
 def run_drive_task(config_text: str, run_dir: str, *chunks_done) -> DriveRun:
     """One drive through ``pipeline.run_pipeline`` into ``run_dir`` (frames already cached are replayed)."""
     from fusionloc.pipeline import run_pipeline
     from fusionloc.runs import RunFolder
 
+    follow_worker_threads()
     with _plain_errors():
         res = run_pipeline(_config_of(config_text), run_dir=Path(run_dir), progress=False)
     folder = RunFolder(Path(run_dir))
@@ -125,6 +137,7 @@ def localise_chunk_task(config_text: str, run_dir: str, start: int, stop: int) -
     from fusionloc.runs import RunFolder
 
     cfg = _config_of(config_text)
+    follow_worker_threads()
     with _plain_errors():
         inputs = prepare_inputs(cfg, progress=False)
         folder = RunFolder(Path(run_dir))
