@@ -61,17 +61,46 @@ def _import_the_pipeline() -> None:
     import fusionloc.render  # noqa: F401
 
 
+def _offline_config(drive: Path, out: Path):
+    from fusionloc.config import load_config
+
+    return load_config(None, {"drive": {"path": str(drive)},
+                              "run": {"prior": "offline", "lods": [2], "estimators": ["gnss"], "out": str(out)},
+                              "rerun": {"save": False}, "report": {"enabled": False}})
+
+
+def fixed_costs(drive: Path, out: Path) -> dict:
+    """Seconds of what a run pays apart from its frames, in this process: a chunk's setup (the drive read,
+    the offline prior, the corridor mesh and its scene) and the final pass over a run folder whose frames are
+    all cached (the fusion); ``out`` holds a finished run of the drive."""
+    from fusionloc.pipeline import load_run_mesh, prepare_inputs, run_pipeline
+    from fusionloc.prior import make_prior
+    from fusionloc.render import VirtualCamera
+
+    cfg = _offline_config(drive, out)
+    load_run_mesh(prepare_inputs(cfg, progress=False).drive, 2, cfg)  # the imports, which a worker pays once
+    t0 = time.perf_counter()
+    inputs = prepare_inputs(cfg, progress=False)
+    t1 = time.perf_counter()
+    make_prior(inputs.gnss, inputs.drive.T_body_cam, inputs.drive.lever_arm, cfg, 2, inputs.times)
+    t2 = time.perf_counter()
+    VirtualCamera(load_run_mesh(inputs.drive, 2, cfg))
+    t3 = time.perf_counter()
+    run_dir = next(p.parent for p in sorted(out.rglob("config.toml")) if "drives" not in p.parts)
+    run_pipeline(cfg, run_dir=run_dir, progress=False)
+    t4 = time.perf_counter()
+    return {"read_drive_s": t1 - t0, "offline_prior_s": t2 - t1, "mesh_and_scene_s": t3 - t2,
+            "final_pass_s": t4 - t3}
+
+
 def _one_run(drive: Path, out: Path, n: int) -> tuple[float, int, dict, dict]:
     """Seconds from the drive's submission to its metrics on a fresh LocalCluster of n workers, and the
     workers' CPU seconds, threads and OMP_NUM_THREADS over the run."""
     from distributed import wait
 
-    from fusionloc.config import load_config
     from fusionloc.distributed import choose_run_dir, dask_client, submit_drive
 
-    cfg = load_config(None, {"drive": {"path": str(drive)},
-                             "run": {"prior": "offline", "lods": [2], "estimators": ["gnss"], "out": str(out)},
-                             "rerun": {"save": False}, "report": {"enabled": False}})
+    cfg = _offline_config(drive, out)
     run_dir = choose_run_dir(cfg, resume=False)
     with dask_client(workers=n) as client:
         client.wait_for_workers(n)
@@ -106,7 +135,9 @@ def worker_figures(drive: Path, out: Path, worker_counts: list[int], repeat: int
         seconds[n] = min(all_seconds[n])
         fps[n] = frames / seconds[n]
     first = worker_counts[0]
-    return {"frames_per_s": {str(n): fps[n] for n in worker_counts},
+    fixed = fixed_costs(drive, out / f"workers{first}_0")
+    print("fixed costs (s): " + ", ".join(f"{k} {v:.2f}" for k, v in fixed.items()), flush=True)
+    return {"fixed_costs_s": fixed, "frames_per_s": {str(n): fps[n] for n in worker_counts},
             "seconds": {str(n): seconds[n] for n in worker_counts},
             "all_seconds": {str(n): all_seconds[n] for n in worker_counts},
             "speedup": {str(n): fps[n] / fps[first] for n in worker_counts},
