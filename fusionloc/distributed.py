@@ -70,8 +70,13 @@ def dask_client(workers: int | None = None, scheduler: str | None = None):
         return
     # one thread a process: open3d's ray casting and numpy's BLAS start their own threads, and N processes
     # with several threads each would oversubscribe the cores
-    with LocalCluster(n_workers=max(int(workers or 1), 1), threads_per_worker=1, processes=True,
-                      dashboard_address=":0", silence_logs=logging.ERROR) as cluster, Client(cluster) as client:
+    # and the workers' statistical profiler (a sample every 10 ms on the worker's event loop) is off: it
+    # costs the frames CPU that a local run's dashboard seldom shows anyone
+    import dask
+
+    with dask.config.set({"distributed.worker.profile.enabled": False}), \
+            LocalCluster(n_workers=max(int(workers or 1), 1), threads_per_worker=1, processes=True,
+                         dashboard_address=":0", silence_logs=logging.ERROR) as cluster, Client(cluster) as client:
         yield client
 
 

@@ -26,6 +26,7 @@ import numpy as np
 import open3d as o3d
 
 from fusionloc.geometry import so3_exp
+from fusionloc.render.camera import ray_threads
 from fusionloc.types import CameraModel
 
 
@@ -48,8 +49,10 @@ def region_hits(scene, rays_cam: np.ndarray, R_world_cam: np.ndarray, t_world_ca
     # R_k @ ray_p for all k, p: one batched (3,3)x(3,P) product, then into the strided half of the buffer
     buf[..., 3:] = np.matmul(R_world_cam.astype(np.float32), np.ascontiguousarray(rays_cam.T)).transpose(0, 2, 1)
     buf[..., :3] = t_world_cam[:, None, :].astype(np.float32)
-    # any-hit queries: only whether the model covers a pixel matters (about twice as fast as cast_rays)
-    return scene.test_occlusions(o3d.core.Tensor.from_numpy(buf.reshape(-1, 6))).numpy().reshape(K, P)
+    # any-hit queries: only whether the model covers a pixel matters (about twice as fast as cast_rays);
+    # as wide as the frame's ray casts, so that Dask workers do not each take every core
+    return scene.test_occlusions(o3d.core.Tensor.from_numpy(buf.reshape(-1, 6)),
+                                 nthreads=ray_threads()).numpy().reshape(K, P)
 
 
 def hit_costs(hit: np.ndarray, building: np.ndarray, sky: np.ndarray | None, occluder_weight: float,
