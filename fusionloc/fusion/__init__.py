@@ -30,6 +30,7 @@ from fusionloc.fusion.config import FusionConfig
 from fusionloc.fusion.corroboration import unconfirmed_fixes
 from fusionloc.fusion.ekf import CausalEkf, IteratedEKF, run_ekf
 from fusionloc.fusion.graph import GraphResult, solve_batch, solve_isam2
+from fusionloc.fusion.screening import gnss_accepted_by_filter, inputs_digest, remember_refusals
 from fusionloc.fusion.sparse import solve_batch_sparse
 from fusionloc.measurements import GNSS, MAP_FIX, GnssMeasurement, MapFixMeasurement, Measurement
 from fusionloc.types import GnssFix, MapFix, Trajectory
@@ -39,7 +40,8 @@ ESTIMATORS = ("gnss", "ekf", "isam2", "batch")
 __all__ = ["ESTIMATORS", "FusionConfig", "run_estimator", "CausalPredictor", "calibrate_mount", "IteratedEKF",
            "CausalEkf", "solve_batch", "solve_batch_compiled", "solve_batch_sparse", "solve_isam2", "run_ekf",
            "GraphResult", "Timeline", "build_timeline", "build_measurements", "initial_states", "CausalInitializer",
-           "check_map_fix_against_gnss", "lookahead_for", "map_fixes_left_out", "rescale_by_residuals", "timeline_for"]
+           "check_map_fix_against_gnss", "gnss_accepted_by_filter", "lookahead_for", "map_fixes_left_out",
+           "rescale_by_residuals", "timeline_for"]
 
 
 def _track_yaw_sigma(times: np.ndarray, g: list[GnssMeasurement], window_s: float) -> np.ndarray:
@@ -103,6 +105,11 @@ def run_estimator(name: str, frame_times: np.ndarray, gnss: list[GnssFix], map_f
     if name not in ESTIMATORS:
         raise ConfigError(f"run.estimators: unknown estimator '{name}' (allowed: {', '.join(ESTIMATORS)})")
     frame_times = np.asarray(frame_times, float)
+    digest = None
+    if name == "ekf":
+        digest = inputs_digest(frame_times, gnss, map_fixes, T_body_cam, lever_arm, cfg)
+    elif name in ("batch", "isam2") and cfg.smoothers_gate_gnss and cfg.ekf.gate_gnss and gnss:
+        gnss = gnss_accepted_by_filter(frame_times, gnss, map_fixes, T_body_cam, lever_arm, cfg)
     meas = build_measurements(gnss, [f for f in map_fixes if f.ok], T_body_cam, lever_arm, cfg,
                               lookahead_for(name, cfg))
     if name == "gnss":
@@ -144,7 +151,9 @@ def run_estimator(name: str, frame_times: np.ndarray, gnss: list[GnssFix], map_f
         res = solve_isam2(tl, T_body_cam, cfg, CausalInitializer(cfg))
         states, cov = res.states, res.cov
     else:
-        states, cov = run_ekf(tl, cfg)
+        refused: list[Measurement] = []
+        states, cov = run_ekf(tl, cfg, refused)
+        remember_refusals(digest, refused)  # the smoothers leave out the GNSS it refused
     idx = tl.frame_state
     poses = np.array([states[i].T for i in idx])
     return Trajectory(frame_times, poses, None if cov is None else np.asarray(cov)[idx], name=name)

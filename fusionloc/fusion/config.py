@@ -116,3 +116,7 @@ class FusionConfig(_Strict):
     time_tolerance: float = Field(default=0.05, ge=0, description="a measurement within this many seconds of a "
                                   "frame time attaches to that frame's state; others get their own state")
     covariance: bool = Field(default=True, description="compute marginal covariances per pose (batch, iSAM2)")
+    smoothers_gate_gnss: bool = Field(default=True, description="batch and iSAM2 leave out the GNSS fixes that the "
+                                      "causal filter's innovation gate refuses (ekf.gate_probability): their "
+                                      "kernels weigh fixes against each other, so a long NLOS run outvotes the "
+                                      "map fixes, which a state confirmed by earlier fixes tests it against")

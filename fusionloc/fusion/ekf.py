@@ -142,6 +142,7 @@ class CausalEkf:
         self.cfg = cfg
         self.init = CausalInitializer(cfg)
         self.ekf: IteratedEKF | None = None
+        self.rejected: list[Measurement] = []  # what the innovation gate refused, in time order
 
     def process(self, t: float, ms: list[Measurement]) -> None:
         # map fixes first: they fix the attitude the GNSS lever arm needs
@@ -158,7 +159,8 @@ class CausalEkf:
         else:
             self.ekf.predict_to(t)
         for m in ms:
-            self.ekf.update_iterated(m)
+            if not self.ekf.update_iterated(m):
+                self.rejected.append(m)
 
     def estimate(self, t: float) -> tuple[State, np.ndarray]:
         """(state, pose cov 6x6 [rot, trans]) predicted to t (no measurement after the last one is used)."""
@@ -171,8 +173,10 @@ class CausalEkf:
         return f.nominal, f.P[:6, :6].copy()
 
 
-def run_ekf(tl: Timeline, cfg: FusionConfig) -> tuple[list[State], np.ndarray]:
-    """The causal filter over a timeline: the estimate of each state right after its measurements."""
+def run_ekf(tl: Timeline, cfg: FusionConfig, rejected: list[Measurement] | None = None
+            ) -> tuple[list[State], np.ndarray]:
+    """The causal filter over a timeline: the estimate of each state right after its measurements;
+    ``rejected``, when given, receives the measurements its innovation gate refused."""
     f = CausalEkf(cfg)
     states, cov = [], []
     for t, ms in zip(tl.times, tl.measurements):
@@ -180,4 +184,6 @@ def run_ekf(tl: Timeline, cfg: FusionConfig) -> tuple[list[State], np.ndarray]:
         s, c = f.estimate(t)
         states.append(s)
         cov.append(c)
+    if rejected is not None:
+        rejected.extend(f.rejected)
     return states, np.array(cov)
