@@ -55,3 +55,14 @@ def test_a_drive_without_nlos_keeps_every_gnss_fix():
     d = simulate_drive(frames=60, seed=2, lod=2)
     kept = gnss_accepted_by_filter(d.frame_times, d.gnss, d.map_fixes, d.T_body_cam, d.lever_arm, FusionConfig())
     assert len(kept) == len(d.gnss)
+
+
+def test_isam2_takes_gnss_again_after_a_refused_run_longer_than_its_lag():
+    """The filter refuses 10 s of a 40 m run and then, reset, takes the rest: iSAM2's bias chain restarts where
+    its last bias has left the window (it used to ask for a marginalised bias and fail)."""
+    d = simulate_drive(frames=120, seed=0, lod=2)
+    mid = d.frame_times[60]
+    gnss = [GnssFix(g.t, g.position - np.array([0.0, 40.0, 0.0]) if g.t > mid else g.position, g.sigma)
+            for g in d.gnss]
+    h = errors(run_estimator("isam2", d.frame_times, gnss, d.map_fixes, d.T_body_cam, d.lever_arm), d.reference)["h"]
+    assert np.median(h) < 1.0

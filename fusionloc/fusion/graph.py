@@ -58,25 +58,30 @@ def _mount_prior(T_body_cam: np.ndarray, cfg: FusionConfig) -> gtsam.NonlinearFa
 class _BiasChain:
     """The GNSS bias variables B(j), one per fix in time order, chained by Gauss-Markov factors."""
 
-    def __init__(self, cfg: FusionConfig):
+    def __init__(self, cfg: FusionConfig, horizon_s: float | None = None):
         self.tau = cfg.gnss.bias.tau_s
         self.robust = cfg.gnss.bias.robust
+        self.horizon = horizon_s  # iSAM2's lag: a bias whose state is older has left the smoother
         self.j = 0
         self.prev: GnssMeasurement | None = None
+        self.prev_state_t = -np.inf
         self.last = np.zeros(3)  # the latest bias estimate (iSAM2's guess for the next one)
 
-    def add(self, k: int, m: GnssMeasurement, robust: bool, values: gtsam.Values) -> list:
+    def add(self, k: int, t_state: float, m: GnssMeasurement, robust: bool, values: gtsam.Values) -> list:
         key = B(self.j)
-        if self.prev is None:
-            out = [GaussMarkovBias.prior(key, m.bias_sigma(), self.robust if robust else None)]
-            guess = np.zeros(3)
+        gone = self.horizon is not None and t_state - self.prev_state_t >= self.horizon
+        if self.prev is None or gone:
+            # after a GNSS gap longer than the lag the chain restarts from the decayed estimate, with the
+            # stationary sigma: it claims no more than the process allows
+            guess = np.zeros(3) if self.prev is None else np.exp(-(m.t - self.prev.t) / self.tau) * self.last
+            out = [GaussMarkovBias.prior(key, m.bias_sigma(), self.robust if robust else None, guess)]
         else:
             gm = GaussMarkovBias(m.t - self.prev.t, self.tau, m.bias_sigma(), self.robust if robust else None)
             out = [gm.factor(B(self.j - 1), key)]
             guess = gm.phi * self.last
         values.insert(key, guess)
         out.append(m.biased_factor(_keys(k), key, robust))
-        self.prev, self.j = m, self.j + 1
+        self.prev, self.prev_state_t, self.j = m, t_state, self.j + 1
         return out
 
     def keys_added(self, n: int) -> list[int]:
@@ -90,7 +95,7 @@ def _unary_factors(tl: Timeline, k: int, calib: bool, robust: bool, bias: _BiasC
     out = []
     for m in tl.measurements[k]:
         if bias is not None and m.kind == GNSS:
-            out += bias.add(k, gnss_of([m])[0], robust, values)
+            out += bias.add(k, float(tl.times[k]), gnss_of([m])[0], robust, values)
             continue
         out += m.factors(_keys(k), calib_key=MOUNT_KEY if calib and m.uses_mount else None, robust=robust)
     return out
@@ -210,7 +215,7 @@ def solve_isam2(tl: Timeline, T_body_cam: np.ndarray, cfg: FusionConfig, causal_
     want_cov[tl.frame_state] = True
     started = False
     prev = None
-    bias = _BiasChain(cfg) if "isam2" in cfg.gnss.bias.estimators else None
+    bias = _BiasChain(cfg, lag if lagged else None) if "isam2" in cfg.gnss.bias.estimators else None
     pending: list[int] = []  # states in the smoother not reported yet (lagged / final)
 
     def take(j: int) -> None:

@@ -102,7 +102,8 @@ class GaussMarkovBias:
         return custom_factor(with_kernel(gtsam.noiseModel.Diagonal.Variances(self.q), self.robust), [ki, kj], fn)
 
     @staticmethod
-    def prior(key: int, sigma: np.ndarray, robust: RobustConfig | None = None) -> gtsam.NonlinearFactor:
-        """The stationary prior b ~ N(0, sigma^2) of the first bias."""
+    def prior(key: int, sigma: np.ndarray, robust: RobustConfig | None = None,
+              mean: np.ndarray | None = None) -> gtsam.NonlinearFactor:
+        """The stationary prior b ~ N(mean, sigma^2) of the first bias (mean 0 unless given)."""
         noise = with_kernel(gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigma, float)), robust)
-        return gtsam.PriorFactorVector(key, np.zeros(3), noise)
+        return gtsam.PriorFactorVector(key, np.zeros(3) if mean is None else np.asarray(mean, float), noise)
