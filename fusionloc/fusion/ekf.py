@@ -12,6 +12,7 @@ the tolerance; an innovation whose NIS exceeds the chi-square quantile is reject
 from __future__ import annotations
 
 import copy
+import functools
 
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
@@ -30,6 +31,12 @@ from fusionloc.measurements import (
     Upright,
 )
 from fusionloc.measurements.base import robust_weight
+
+
+@functools.lru_cache(maxsize=64)
+def _gate(probability: float, dof: int) -> float:
+    """The chi-square innovation gate (scipy's ppf costs more than an update; the pairs are few)."""
+    return float(chi2.ppf(probability, dof))
 
 
 class IteratedEKF(ExtendedKalmanFilter):
@@ -86,7 +93,7 @@ class IteratedEKF(ExtendedKalmanFilter):
             if it == 0:
                 self.last_nis = float(r @ np.linalg.solve(S, r))
                 kind = m.kind if m.kind in self.rejected_in_row else None
-                if self._gated(m) and self.last_nis > chi2.ppf(self.cfg.ekf.gate_probability, len(r)):
+                if self._gated(m) and self.last_nis > _gate(self.cfg.ekf.gate_probability, len(r)):
                     if kind is None or (kind == MAP_FIX and not self.cfg.ekf.gate_reset_map_fix):
                         self.n_rejected += 1
                         return False

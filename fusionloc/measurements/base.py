@@ -24,6 +24,7 @@ import copy
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import ClassVar, Final, NamedTuple, Self
 
 import gtsam
@@ -47,8 +48,8 @@ class State:
     v: np.ndarray
     w: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
-    @property
-    def pose(self) -> gtsam.Pose3:
+    @cached_property
+    def pose(self) -> gtsam.Pose3:  # built once: the filter asks a state for it many times an update
         return gtsam.Pose3(self.T)
 
     def retract(self, delta: np.ndarray) -> State:
