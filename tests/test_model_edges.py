@@ -118,6 +118,19 @@ def test_without_mask_still_converges_from_a_moderate_prior(scene):
     assert pose_error(res.T_world_cam, T)[0] < 0.3
 
 
+def test_a_refused_frame_says_where_its_search_ended(scene):
+    """A gate that refuses a right pose must be visible: the record keeps the pose the gates judged."""
+    cam = camera(480, 400)
+    M = ModelEdgesMatcher(ModelEdgesConfig(max_jump_m=0.05))
+    T, img, _ = _frame(scene, cam, 40.0, seed=3)
+    Tp = T @ se3_exp(np.r_[np.deg2rad([1.0, -1.5, 0.5]), 0.8, 0.3, -1.0])
+    res = M.match(img, None, scene[3].render(cam, Tp), scene[3])
+    assert res.T_world_cam is None and res.reason == "jump beyond the gates"
+    T_candidate = np.array(res.info["T_candidate"])
+    assert pose_error(T_candidate, T)[0] < 0.3
+    assert res.info["jump_m"] == pytest.approx(np.linalg.norm(T_candidate[:3, 3] - Tp[:3, 3]))
+
+
 def test_blank_image_fails_with_a_reason(scene):
     cam = camera(320, 267)
     M = ModelEdgesMatcher()

@@ -116,7 +116,9 @@ class ModelEdgesMatcher(MatcherBase):
                           nonbuilding_weight=cfg.region_nonbuilding_weight,
                           cost=cost or cfg.region_cost,
                           sky_miss_weight=cfg.region_sky_miss_weight)
-        info.update(region_cost=ra.cost, region_cost_prior=ra.cost_prior, region_hypotheses=ra.hypotheses)
+        info.update(region_cost=ra.cost, region_cost_prior=ra.cost_prior, region_hypotheses=ra.hypotheses,
+                    region_sigma_m=cfg.region_sigma_m, region_sigma_deg=cfg.region_sigma_deg,
+                    T_region=np.asarray(ra.T_world_cam, float).tolist())
         out: tuple[np.ndarray, RenderEdges | None, bool] = (T_prior, None, False)
         if ra.cost < ra.cost_prior:
             re_start = RenderEdges(vc.render(self.render_camera(full_cam), ra.T_world_cam), cfg, full_cam.width)
@@ -196,6 +198,9 @@ class ModelEdgesMatcher(MatcherBase):
         jump_m = float(np.linalg.norm(T[:3, 3] - T_prior[:3, 3]))
         jump_deg = float(np.rad2deg(np.linalg.norm(se3_log(inv_T(T_prior) @ T)[:3])))
         info["jump_m"], info["jump_deg"] = jump_m, jump_deg
+        # where the search ended, kept for a refused frame too: whether a gate refused a right pose is
+        # judged from it against a reference
+        info["T_candidate"] = np.asarray(T, float).tolist()
         if n_in < cfg.min_points:
             raise _Failed("too few edge inliers")
         if jump_m > cfg.max_jump_m or jump_deg > cfg.max_jump_deg:
