@@ -134,11 +134,16 @@ def prior_view(vc, camera: CameraModel, prior: Prior, cfg: FusionlocConfig):
     the prior's sigma: the predictor's covariance, or the configured offsets of a perturbed reference)."""
     from fusionloc.segmentation.frames import PriorView, sigmas_from_cov
 
+    cov_rot_world = None
     if prior.cov is not None and np.all(np.isfinite(prior.cov)):
         sigma_pos, sigma_rot = sigmas_from_cov(prior.cov)
+        if prior.T_world_body is not None and prior.matching.refine_band == "per_axis":
+            # the body's rotation covariance turned into world axes
+            R = np.asarray(prior.T_world_body, float)[:3, :3]
+            cov_rot_world = R @ np.asarray(prior.cov, float)[:3, :3] @ R.T
     else:
         sigma_pos, sigma_rot = cfg.run.prior_offset_m, float(np.deg2rad(cfg.run.prior_offset_deg))
-    return PriorView(vc, camera, prior.T_world_cam, sigma_pos, sigma_rot)
+    return PriorView(vc, camera, prior.T_world_cam, sigma_pos, sigma_rot, cov_rot_world)
 
 
 def localize_frames(frames: Sequence[Frame], priors: PriorSource, vc, camera: CameraModel, cfg: FusionlocConfig,

@@ -97,3 +97,44 @@ def test_frame_masks_refines_with_the_prior_view():
     plain, _ = frame_masks(img, None, None, MatchingConfig(), counts)
     assert counts == Counter({"shipped+model": 1, "shipped": 1})
     assert _iou(building, truth == BUILDING) > max(0.8, _iou(plain, truth == BUILDING))
+
+
+def test_band_follows_each_axis_of_the_prior_rotation():
+    """A yaw error slides the wall's vertical edge sideways but leaves the horizon; a pitch error moves the
+    horizon and barely the vertical edge (the band from the per-axis covariance, world axes)."""
+    vc = VirtualCamera(box_mesh([(20.0, 30.0, -5.0, 5.0, 30.0)]))
+    cam = CameraModel(240, 240, 200.0, 200.0, 119.5, 119.5)
+    T = look_at(np.array([0.0, 0.0, 1.5]), np.array([20.0, 0.0, 1.5]))
+    r = render_prior(vc, cam, T)
+    wall = np.nonzero(render_regions(r)[60] == 0)[0]
+    sigma = np.deg2rad(2.0)
+    pos_px = 200.0 * np.hypot(0.2, 0.5) / 20.0
+    x = (wall[0] - 119.5) / 200.0
+    for axis, edge_expected, horizon_half in ((2, pos_px + 200.0 * sigma * (1 + x * x), 0.0),
+                                              (1, pos_px, 200.0 * np.tan(sigma))):
+        cov = np.zeros((3, 3))
+        cov[axis, axis] = sigma**2
+        band = band_from_prior(r, 0.2, 0.0, cov_rot_world=cov)
+        inside = np.nonzero(band[60])[0]
+        left = wall[0] - inside[inside <= wall[0]].min()
+        assert abs(left - edge_expected) <= 1.5, (axis, left, edge_expected)
+        column = np.nonzero(band[:, 5])[0]  # open sky and ground left of the wall: only the horizon's band
+        assert abs((column.max() - column.min()) / 2 - horizon_half) <= 1.5, (axis, column)
+
+
+def test_the_frame_loop_hands_the_per_axis_covariance_only_when_asked():
+    from fusionloc.config import FusionlocConfig
+    from fusionloc.frame_loop import prior_view
+    from fusionloc.matching.config import MatchingConfig
+    from fusionloc.prior import Prior
+
+    T_body = look_at(np.zeros(3), np.array([0.0, 1.0, 0.0]))  # any rotation
+    cov = np.diag(np.r_[np.deg2rad([1.0, 2.0, 10.0]) ** 2, [1.0] * 3])
+    for band, expected in (("largest_axis", None), ("per_axis", T_body[:3, :3] @ cov[:3, :3] @ T_body[:3, :3].T)):
+        prior = Prior(T_body, T_body, cov, MatchingConfig(refine_band=band), "test")
+        view = prior_view(None, None, prior, FusionlocConfig())
+        assert np.isclose(view.sigma_rot_rad, np.deg2rad(10.0))
+        if expected is None:
+            assert view.cov_rot_world is None
+        else:
+            np.testing.assert_allclose(view.cov_rot_world, expected)

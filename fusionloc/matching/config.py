@@ -106,6 +106,10 @@ class MatchingConfig(_Strict):
                                     "empty: masks from files / the drive, else the shipped segmentation")
     shipped_segmentation: bool = Field(True, description="frames without mask files or segmentation_model get "
                                        "their building and sky masks from fusionloc's own street segmentation")
+    refine_band: Literal["largest_axis", "per_axis"] = Field(
+        "largest_axis", description="the uncertain band of the model-guided refinement of computed masks: from "
+        "the prior's largest rotation sigma, or from its rotation covariance per axis (a yaw error leaves the "
+        "horizon and level outlines in place; docs/route3_nomask.md)")
     segmentation_building_class: int = Field(2, ge=0, description="output channel of the building class "
                                              "(2 in the Cityscapes label order)")
     segmentation_input_size: tuple[int, int] | None = Field(

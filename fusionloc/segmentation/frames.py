@@ -16,13 +16,16 @@ log = logging.getLogger("fusionloc.segmentation")
 @dataclass(frozen=True)
 class PriorView:
     """The city model seen from a frame's prior: vc a VirtualCamera of the run's mesh, the camera, the prior's
-    T_world_cam and its 1-sigma position (m) and rotation (rad) uncertainty (``sigmas_from_cov``)."""
+    T_world_cam and its 1-sigma position (m) and rotation (rad) uncertainty (``sigmas_from_cov``); where the
+    prior's covariance is known per axis, its (3,3) rotation covariance in world axes (rad², ``cov_rot_world``:
+    the band then follows each axis, refine.band_from_prior)."""
 
     vc: object
     camera: object
     T_world_cam: np.ndarray
     sigma_pos_m: float
     sigma_rot_rad: float
+    cov_rot_world: np.ndarray | None = None
 
 
 def sigmas_from_cov(cov6: np.ndarray) -> tuple[float, float]:
@@ -62,8 +65,8 @@ def frame_masks(image: np.ndarray, mask: np.ndarray | None, sky: np.ndarray | No
 
         try:
             r = render_prior(prior_view.vc, prior_view.camera, prior_view.T_world_cam)
-            seg = refine_with_model(image, seg, r, band_from_prior(r, prior_view.sigma_pos_m,
-                                                                   prior_view.sigma_rot_rad))
+            seg = refine_with_model(image, seg, r, band_from_prior(r, prior_view.sigma_pos_m, prior_view.sigma_rot_rad,
+                                                                   cov_rot_world=prior_view.cov_rot_world))
         except cv2.error as e:  # GrabCut on a degenerate crop: the frame keeps the model's labels
             log.debug("no model-guided refinement: %s", e)
         else:

@@ -70,16 +70,28 @@ def render_regions(render, model_radius_m: float = MODEL_RADIUS_M) -> np.ndarray
 
 
 def band_from_prior(render, sigma_pos_m: float, sigma_rot_rad: float, *, sigmas: float = BAND_SIGMAS,
-                    model_sigma_m: float = MODEL_SIGMA_M) -> np.ndarray:
+                    model_sigma_m: float = MODEL_SIGMA_M, cov_rot_world: np.ndarray | None = None) -> np.ndarray:
     """(H,W) bool at the render's size: the pixels whose class the render cannot vouch for, within
-    f·σ_pos/depth + f·σ_rot (times ``sigmas``) of the silhouette's building edge or of the horizon."""
+    f·σ_pos/depth + f·σ_rot (times ``sigmas``) of the silhouette's building edge or of the horizon.
+
+    cov_rot_world: the prior's (3,3) rotation covariance (rad², world axes) where it is known per axis; the
+    rotation part is then each edge pixel's own displacement across its edge (a yaw error slides the image
+    sideways and barely moves a level outline) and the horizon's from the tilt about the horizontal axes
+    alone (a yaw error does not move the horizon); sigma_rot_rad is then not used."""
     f = float(np.hypot(render.camera.fx, render.camera.fy) / np.sqrt(2.0))
     regions = render_regions(render)
     bld = (regions == _R_BUILDING).astype(np.uint8)
     edge = (bld > 0) & (cv2.erode(bld, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_REPLICATE) == 0)
     sig_pos = float(np.hypot(sigma_pos_m, model_sigma_m))
     depth = np.where(edge, render.depth, np.inf)
-    radius = np.maximum(sigmas * f * (sig_pos / np.maximum(depth, 0.5) + sigma_rot_rad), MIN_BAND_PX)
+    if cov_rot_world is None:
+        rot_px = f * sigma_rot_rad
+        tilt = sigma_rot_rad
+    else:
+        cov_w = np.asarray(cov_rot_world, float)
+        rot_px = _rotation_shift_px(render, edge, bld, cov_w)
+        tilt = float(np.sqrt(max(np.linalg.eigvalsh(cov_w[:2, :2]).max(), 0.0)))
+    radius = np.maximum(sigmas * (f * sig_pos / np.maximum(depth, 0.5) + rot_px), MIN_BAND_PX)
     band = np.zeros(bld.shape, bool)
     if edge.any():  # each pixel within the radius of its nearest edge pixel
         dist, nearest = cv2.distanceTransformWithLabels((~edge).astype(np.uint8), cv2.DIST_L2, 5,
@@ -88,8 +100,40 @@ def band_from_prior(render, sigma_pos_m: float, sigma_rot_rad: float, *, sigmas:
         # labels number the edge pixels 1.. in scan order, the order np.nonzero gives them
         r_of_label = np.r_[0.0, radius[ys, xs]]
         band = dist <= r_of_label[nearest]
-    band |= np.abs(_world_up_elevation(render)) <= max(sigmas * sigma_rot_rad, MIN_BAND_PX / f)
+    band |= np.abs(_world_up_elevation(render)) <= max(sigmas * tilt, MIN_BAND_PX / f)
     return band
+
+
+def _rotation_shift_px(render, edge: np.ndarray, bld: np.ndarray, cov_rot_world: np.ndarray) -> np.ndarray:
+    """(H,W) px: the 1-sigma shift of each edge pixel across its edge (along the silhouette's normal) when
+    the camera turns by a rotation of covariance ``cov_rot_world``; 0 off the edge.  A pixel's ray d (camera
+    axes) turns by d x w for a camera rotation w (camera axes), and the pinhole maps that to the image."""
+    H, W = edge.shape
+    out = np.zeros((H, W))
+    ys, xs = np.nonzero(edge)
+    if not len(ys):
+        return out
+    cam = render.camera
+    R_cam_world = np.asarray(render.T_world_cam, float)[:3, :3].T
+    cov_c = R_cam_world @ cov_rot_world @ R_cam_world.T
+    d = render.rays_cam.reshape(H, W, 3)[ys, xs].astype(np.float64)
+    d = d / d[:, 2:3]  # (x, y, 1): the pinhole's Jacobian is then [[fx, 0, -fx x], [0, fy, -fy y]]
+    P = np.zeros((len(d), 2, 3))
+    P[:, 0, 0], P[:, 0, 2] = cam.fx, -cam.fx * d[:, 0]
+    P[:, 1, 1], P[:, 1, 2] = cam.fy, -cam.fy * d[:, 1]
+    skew = np.zeros((len(d), 3, 3))  # [d]x: d x w = [d]x w
+    skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -d[:, 2], d[:, 1], -d[:, 0]
+    skew = skew - skew.transpose(0, 2, 1)
+    J = P @ skew  # (n,2,3): pixel shift per camera rotation
+    C = J @ cov_c @ J.transpose(0, 2, 1)
+    bf = cv2.GaussianBlur(bld.astype(np.float32), (0, 0), 1.0)
+    n = np.stack([cv2.Sobel(bf, cv2.CV_32F, 1, 0, ksize=3)[ys, xs],
+                  cv2.Sobel(bf, cv2.CV_32F, 0, 1, ksize=3)[ys, xs]], axis=1).astype(np.float64)
+    norm = np.linalg.norm(n, axis=1)
+    across = np.einsum("ni,nij,nj->n", n, C, n) / np.maximum(norm, 1e-12) ** 2
+    worst = np.linalg.eigvalsh(C)[:, -1]  # a pixel without a clear normal (a corner): its largest shift
+    out[ys, xs] = np.sqrt(np.maximum(np.where(norm > 1e-3, across, worst), 0.0))
+    return out
 
 
 def _grabcut(image: np.ndarray, gc: np.ndarray) -> np.ndarray:
