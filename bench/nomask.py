@@ -70,16 +70,18 @@ def config_for(which: str, drive: Path, seed: int, run_dir: Path) -> Path:
     return path
 
 
-def run(which: str, seeds: list[int], out: Path) -> None:
+def run(which: str, seeds: list[int], out: Path, only: str | None = None, extra_toml: str = "") -> None:
     out.mkdir(parents=True, exist_ok=True)
     for seed in seeds:
         base = route3_drive(out) if which == "route3" else canyon_drive(out, seed)
         bare = without_masks(base, out / f"{base.name}-nomask")
         for masks, drive in (("masks", base), ("nomask", bare)):
             run_dir = out / f"{which}_{masks}_s{seed}"
-            if (run_dir / "DONE").exists():
+            if (run_dir / "DONE").exists() or (only and masks != only):
                 continue
             cfg = config_for(which, drive.resolve(), seed, run_dir)
+            if extra_toml:
+                cfg.write_text(cfg.read_text() + "\n" + extra_toml.replace("\\n", "\n") + "\n")
             subprocess.run([sys.executable, "-m", "fusionloc.cli", "run", str(cfg), "--run-dir", str(run_dir),
                             "--no-progress"], check=True)
 
@@ -115,10 +117,14 @@ def main() -> None:
     ap.add_argument("--seeds", default="0")
     ap.add_argument("--out", type=Path, default=ROOT / "logs" / "bench" / "nomask")
     ap.add_argument("--table-only", action="store_true")
+    ap.add_argument("--only", choices=("masks", "nomask"), default=None, help="run only the drive with / without "
+                    "its masks")
+    ap.add_argument("--extra-toml", default="", help="TOML appended to every run's config (\\n for a new line), "
+                    "e.g. '[matching]\\nrefine_band = \"per_axis\"'; use its own --out")
     a = ap.parse_args()
     seeds = [int(s) for s in a.seeds.split(",")]
     if not a.table_only:
-        run(a.which, seeds, a.out.resolve())
+        run(a.which, seeds, a.out.resolve(), a.only, a.extra_toml)
     print(table(a.which, seeds, a.out.resolve()))
 
 
