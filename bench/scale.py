@@ -7,7 +7,8 @@
 ``batch``: bench/fusion.py's simulated drive (two states a frame) through ``run_estimator("batch")`` at each
 size in a fresh process: ``batch_s`` (wall, from the records to the trajectory: the map-fix check, the
 smoother and its variance-components re-solve), ``batch_cpu_s`` and ``batch_rss_mb`` (the process's peak
-RSS, the simulation included); a size that runs past --batch-timeout is recorded as null with the reason.
+RSS, the simulation included) and ``batch_load`` (the load average before and after); a size that runs past
+--batch-timeout is recorded as null with the reason.
 ``tiles``: bench/tiles.py's tiled grid city, the 5 km drive's corridor: ``tiles_load_s`` and ``tiles_rss_mb``
 (CityGML and CityJSON).  ``render``: bench/render.py on Route 3 (needs ../shared): ``render_ratio_to_open3d``
 per resolution.  ``workers``: as follows.
@@ -176,8 +177,9 @@ def batch_figures(sizes: list[int], timeout: float, solver: str = "auto") -> dic
     """batch_s (wall), batch_cpu_s and batch_rss_mb per drive length, each in a fresh process (so the RSS is
     that size's), with the solver ``fusion.lm.solver`` picks."""
     out: dict = {"batch_s": {}, "batch_cpu_s": {}, "batch_rss_mb": {}, "batch_h_median_m": {}, "batch_nees6": {},
-                 "batch_solver": solver, "batch_notes": {}}
+                 "batch_solver": solver, "batch_notes": {}, "batch_load": {}}
     for n in sizes:
+        load_before = os.getloadavg()[0]
         text, why = _python(["-c", _BATCH_CHILD, str(ROOT / "bench" / "fusion.py"), str(n), solver], timeout)
         r = json.loads(text.strip().splitlines()[-1]) if text else None
         for key, field in (("batch_s", "wall_s"), ("batch_cpu_s", "cpu_s"), ("batch_rss_mb", "max_rss_mb"),
@@ -185,7 +187,11 @@ def batch_figures(sizes: list[int], timeout: float, solver: str = "auto") -> dic
             out[key][str(n)] = None if r is None else r[field]
         if why:
             out["batch_notes"][str(n)] = why
-        print(f"batch {n} frames: {out['batch_s'][str(n)]} s, {out['batch_rss_mb'][str(n)]} MB {why}", flush=True)
+        # the 1-minute load average before and after the size: on shared cores it says how loaded the run was
+        out["batch_load"][str(n)] = [load_before, os.getloadavg()[0]]
+        print(f"batch {n} frames: {out['batch_s'][str(n)]} s, {out['batch_cpu_s'][str(n)]} CPU s, "
+              f"{out['batch_rss_mb'][str(n)]} MB (load {load_before:.1f} to {os.getloadavg()[0]:.1f}) {why}",
+              flush=True)
     return out
 
 

@@ -30,11 +30,13 @@ from gtsam.symbol_shorthand import V, W, X
 from fusionloc.errors import ConfigError
 from fusionloc.fusion.common import Timeline, convex_kernels, has_cauchy, initial_states, map_fixes_of
 from fusionloc.fusion.config import FusionConfig, MotionModelConfig
-from fusionloc.fusion.graph import GraphResult, _lm
+from fusionloc.fusion.graph import GraphResult
 from fusionloc.measurements import (
     GNSS,
     MAP_FIX,
     ConstantVelocity,
+    GnssMeasurement,
+    MapFixMeasurement,
     NonHolonomic,
     State,
     StateKeys,
@@ -119,7 +121,9 @@ class PseudoFactors:
     def __init__(self):
         self.noises: dict = {}
 
-    def factors(self, k: int, ms: list, guess: State) -> list[gtsam.NonlinearFactor]:
+    def factors(self, k: int, ms: list, guess: State | None = None, yaw_deg: int | None = None
+                ) -> list[gtsam.NonlinearFactor]:
+        """``guess``: the state's initial guess, or ``yaw_deg`` its yaw rounded to a degree."""
         out = []
         for m in ms:
             if m.kind == NonHolonomic.kind:
@@ -128,7 +132,8 @@ class PseudoFactors:
                     self.noises[key] = gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(4, _FREE), m.sigma, m.sigma])
                 out.append(gtsam.PriorFactorVector(V(k), np.zeros(6), self.noises[key]))
             elif m.kind == Upright.kind:
-                yaw_deg = int(np.round(np.degrees(np.arctan2(guess.T[1, 0], guess.T[0, 0]))))
+                if yaw_deg is None:
+                    yaw_deg = int(np.round(np.degrees(np.arctan2(guess.T[1, 0], guess.T[0, 0]))))
                 key = ("up", tuple(m.sigma[:2]), yaw_deg)
                 if key not in self.noises:
                     self.noises[key] = upright_noise(m.sigma, np.radians(yaw_deg))
@@ -143,6 +148,73 @@ def fix_factors(k: int, ms: list, robust: bool = True) -> list[gtsam.NonlinearFa
     """The compiled factors of state k's GNSS fixes (white noise) and map fixes (the mount fixed)."""
     keys = StateKeys(X(k), V(k), W(k))  # W is never used: GNSS and map fixes act on the pose alone
     return [f for m in ms if m.kind in (GNSS, MAP_FIX) for f in m.factors(keys, robust=robust)]
+
+
+class FixFactors:
+    """The compiled factors of GNSS fixes and map fixes as ``fix_factors`` builds them, for a whole drive:
+    the M-estimators and the GNSS noise models shared, the mount's inverse and adjoint computed once, since a
+    drive's graph holds a GNSS fix and a map fix for nearly every state."""
+
+    def __init__(self):
+        self.kernels: dict = {}
+        self.gnss_noises: dict = {}
+        self.mounts: dict = {}
+
+    def _kernel(self, robust) -> gtsam.noiseModel.mEstimator.Base | None:
+        if robust is None or robust.kernel == "none":
+            return None
+        key = (robust.kernel, float(robust.parameter))
+        if key not in self.kernels:
+            mest = gtsam.noiseModel.mEstimator
+            self.kernels[key] = (mest.Huber if robust.kernel == "huber" else mest.Cauchy).Create(robust.parameter)
+        return self.kernels[key]
+
+    def _noise(self, cov: np.ndarray, robust) -> gtsam.noiseModel.Base:
+        base = gtsam.noiseModel.Gaussian.Covariance(cov)
+        est = self._kernel(robust)
+        return base if est is None else gtsam.noiseModel.Robust.Create(est, base)
+
+    def factor(self, k: int, m, robust: bool = True) -> gtsam.NonlinearFactor:
+        kernel = m.robust if robust else None
+        if type(m) is GnssMeasurement:
+            key = (m.R.tobytes(), None if kernel is None else (kernel.kernel, float(kernel.parameter)))
+            noise = self.gnss_noises.get(key)
+            if noise is None:
+                noise = self.gnss_noises[key] = self._noise(m.R, kernel)
+            return gtsam.GPSFactorArm(X(k), m.z, m.lever_arm, noise)
+        if type(m) is MapFixMeasurement:  # MapFixMeasurement.factors' prior on the body pose, the mount fixed
+            mount = self.mounts.get(id(m.C))
+            if mount is None or mount[0] is not m.C:
+                mount = self.mounts[id(m.C)] = (m.C, m.C.inverse(), m.C.AdjointMap())
+            _, C_inv, Ad = mount
+            return gtsam.PriorFactorPose3(X(k), m.Z.compose(C_inv), self._noise(Ad @ m.R @ Ad.T, kernel))
+        (f,) = fix_factors(k, [m], robust)
+        return f
+
+
+def chain_ordering(M: int) -> gtsam.Ordering:
+    """The elimination order along the drive, X(k) then V(k) for k = 0..M-1: the graph is a chain, so this
+    order has no fill beyond the neighbouring state, and no ordering needs computing per solve."""
+    order = gtsam.Ordering()
+    for k in range(M):
+        order.push_back(X(k))
+        order.push_back(V(k))
+    return order
+
+
+def lm_params(cfg: FusionConfig, ordering: gtsam.Ordering | None = None,
+              max_iterations: int | None = None) -> gtsam.LevenbergMarquardtParams:
+    """``graph._lm``'s Levenberg-Marquardt settings; with ``ordering``, sequential Cholesky in that order
+    (along a chain its Bayes net is as sparse as the multifrontal Bayes tree, and cheaper to build)."""
+    p = gtsam.LevenbergMarquardtParams()
+    p.setMaxIterations(max_iterations or cfg.lm.max_iterations)
+    p.setRelativeErrorTol(cfg.lm.relative_error_tol)
+    p.setAbsoluteErrorTol(cfg.lm.absolute_error_tol)
+    p.setlambdaInitial(cfg.lm.lambda_initial)
+    if ordering is not None:
+        p.setOrdering(ordering)
+        p.setLinearSolverType("SEQUENTIAL_CHOLESKY")
+    return p
 
 
 def _states(values: gtsam.Values, M: int) -> list[State]:
@@ -183,13 +255,11 @@ def _with_deep_stack(fn, *args):
     return out["value"]
 
 
-def _warm_start(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, cfg: FusionConfig
-                ) -> tuple[gtsam.Values, int]:
+def _warm_start(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, cfg: FusionConfig,
+                ordering: gtsam.Ordering | None = None) -> tuple[gtsam.Values, int]:
     """Levenberg-Marquardt iterations (at most ``lm.warm_start_iterations``) until no position moves by more
     than _WARM_START_MOVE_M in one: each iteration on a long drive costs a linearisation and an elimination."""
-    p = gtsam.LevenbergMarquardtParams()
-    p.setlambdaInitial(cfg.lm.lambda_initial)
-    opt = gtsam.LevenbergMarquardtOptimizer(graph, values, p)
+    opt = gtsam.LevenbergMarquardtOptimizer(graph, values, lm_params(cfg, ordering))
     before = gtsam.utilities.extractPose3(values)[:, 9:]
     for _ in range(cfg.lm.warm_start_iterations):
         opt.iterate()
@@ -198,6 +268,14 @@ def _warm_start(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, cfg: Fu
             break
         before = now
     return opt.values(), int(opt.iterations())
+
+
+def _lm(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, cfg: FusionConfig, ordering: gtsam.Ordering
+        ) -> tuple[gtsam.Values, int, float]:
+    """Levenberg-Marquardt to convergence in ``ordering``: (the estimate, its iterations, its error)."""
+    opt = gtsam.LevenbergMarquardtOptimizer(graph, values, lm_params(cfg, ordering))
+    result = opt.optimize()
+    return result, int(opt.iterations()), float(graph.error(result))
 
 
 class CompiledBatch:
@@ -210,18 +288,23 @@ class CompiledBatch:
         self.cfg = cfg
         self.times = tl.times
         init = init or initial_states(tl, cfg)
+        M = len(init)
         self.chain = gtsam.NonlinearFactorGraph()
         for f in prior_factors(0, StatePrior.weak(tl.times[0], init[0], cfg.motion)):
             self.chain.add(f)
-        t = [float(x) for x in tl.times]
+        t = np.asarray(tl.times, float)
         motion = MotionFactors(cfg.motion)
+        for k, (t_prev, t_k) in enumerate(zip(t[:-1].tolist(), t[1:].tolist()), start=1):
+            self.chain.add(motion.factor(k, t_prev, t_k))
+        poses = np.array([s.T for s in init])
+        yaw_deg = np.round(np.degrees(np.arctan2(poses[:, 1, 0], poses[:, 0, 0]))).astype(int).tolist()
         pseudo = PseudoFactors()
-        for k in range(1, len(t)):
-            self.chain.add(motion.factor(k, t[k - 1], t[k]))
         for k, ms in enumerate(tl.measurements):
-            for f in pseudo.factors(k, ms, init[k]):
+            for f in pseudo.factors(k, ms, yaw_deg=yaw_deg[k]):
                 self.chain.add(f)
         self.values = _state_values(init)
+        self.ordering = chain_ordering(M)
+        self.fixes = FixFactors()
         self.solved = False
 
     def graph(self, tl: Timeline, robust: bool = True) -> gtsam.NonlinearFactorGraph:
@@ -230,8 +313,9 @@ class CompiledBatch:
             raise ValueError("CompiledBatch.graph: the timeline has other states than the chain")
         g = gtsam.NonlinearFactorGraph(self.chain)
         for k, ms in enumerate(tl.measurements):
-            for f in fix_factors(k, ms, robust):
-                g.add(f)
+            for m in ms:
+                if m.kind in (GNSS, MAP_FIX):
+                    g.add(self.fixes.factor(k, m, robust))
         return g
 
     def solve(self, tl: Timeline, covariance_of: np.ndarray | None = None) -> GraphResult:
@@ -245,17 +329,19 @@ class CompiledBatch:
         iters = 0
         values = self.values
         if has_cauchy(tl) and cfg.lm.huber_warm_start and not self.solved:
-            values, iters = _warm_start(self.graph(convex_kernels(tl)), values, cfg)
+            values, iters = _warm_start(self.graph(convex_kernels(tl)), values, cfg, self.ordering)
         graph = self.graph(tl)
-        result, it2, err = _lm(graph, values, cfg)
+        result, it2, err = _lm(graph, values, cfg, self.ordering)
+        del values
         self.values, self.solved = result, True
         cov = None
         if cfg.covariance:
             which = np.arange(M) if covariance_of is None else np.asarray(covariance_of)
             marg = gtsam.Marginals(graph, result)
             cov = np.full((M, 6, 6), np.nan)
-            for k in np.unique(which):
-                cov[k] = marg.marginalCovariance(X(int(k)))
+            for k in np.unique(which).tolist():
+                cov[k] = marg.marginalCovariance(X(k))
+            del marg  # its Bayes tree: as large as the graph's linearisation
         return GraphResult(_states(result, M), cov, None, None, iters + it2, err)
 
 
