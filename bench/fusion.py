@@ -101,36 +101,47 @@ def compare_isam2(frames: int, seed: int = 0) -> list[dict]:
 
 def phases(frames: int) -> dict:
     """CPU seconds of each phase of one ``run_estimator("batch")`` with the compiled solver (the functions
-    timed where they are called), and the process's RSS after each."""
+    timed where they are called), summed per phase; each call is also printed as it ends, with the process's
+    peak RSS then and, for the solves, their Levenberg-Marquardt iterations."""
     import fusionloc.fusion as fusion
     import fusionloc.fusion.compiled as compiled
 
     d = simulate_drive(frames=frames, seed=0, lod=2, gnss_time_offset=0.1)
     out: dict[str, float] = {}
 
-    def timed(owner, name, label):
+    def rss_mb() -> float:
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+    def timed(owner, name, label, note=None):
         f = getattr(owner, name)
 
         def wrapper(*args, **kwargs):
             c0 = time.process_time()
-            try:
-                return f(*args, **kwargs)
-            finally:
-                out[label] = out.get(label, 0.0) + time.process_time() - c0
+            r = f(*args, **kwargs)
+            sec = time.process_time() - c0
+            out[label] = out.get(label, 0.0) + sec
+            print(f"  {label:<32} {sec:9.2f}  max RSS {rss_mb():6.0f} MB {note(r) if note else ''}", flush=True)
+            return r
         setattr(owner, name, wrapper)
 
-    for owner, name, label in [(fusion, "build_measurements", "map-fix check and measurements"),
-                               (fusion, "timeline_for", "timeline"), (compiled, "initial_states", "initial guess"),
-                               (compiled.CompiledBatch, "__init__", "chain factors"),
-                               (compiled.CompiledBatch, "graph", "GNSS and map-fix factors"),
-                               (compiled, "_lm", "Levenberg-Marquardt"), (compiled.gtsam, "Marginals", "marginals"),
-                               (fusion, "rescale_by_residuals", "variance components")]:
-        timed(owner, name, label)
+    def iters(r):
+        return f"iterations {r[1]}"
+
+    for owner, name, label, note in [
+            (fusion, "build_measurements", "map-fix check and measurements", None),
+            (fusion, "timeline_for", "timeline", None), (compiled, "initial_states", "initial guess", None),
+            (compiled.CompiledBatch, "__init__", "chain factors (with the guess)", None),
+            (compiled.CompiledBatch, "graph", "GNSS and map-fix factors", None),
+            (compiled, "_warm_start", "LM: Huber warm start", iters), (compiled, "_lm", "LM: Cauchy solves", iters),
+            (compiled.gtsam, "Marginals", "marginals (the Bayes tree)", None),
+            (compiled, "_states", "reading the states", None),
+            (fusion, "rescale_by_residuals", "variance components", None)]:
+        timed(owner, name, label, note)
     c0 = time.process_time()
     run_estimator("batch", d.frame_times, d.gnss, d.map_fixes, d.T_body_cam, d.lever_arm,
                   FusionConfig(lm={"solver": "compiled"}))
     out["total"] = time.process_time() - c0
-    out["max_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    out["max_rss_mb"] = rss_mb()
     return out
 
 
