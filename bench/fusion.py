@@ -39,9 +39,10 @@ from fusionloc.fusion import FusionConfig, run_estimator
 from fusionloc.fusion.simulate import errors, simulate_drive
 
 
-def bench(frames: int, solver: str, gnss_offset: float = 0.1, traced: bool = True) -> dict:
+def bench(frames: int, solver: str, gnss_offset: float = 0.1, traced: bool = True, gate_gnss: bool = True) -> dict:
+    """``gate_gnss``: fusion.smoothers_gate_gnss (with it, the batch runs the causal filter first)."""
     d = simulate_drive(frames=frames, seed=0, lod=2, gnss_time_offset=gnss_offset)
-    cfg = FusionConfig(lm={"solver": solver})
+    cfg = FusionConfig(lm={"solver": solver}, smoothers_gate_gnss=gate_gnss)
     t0, c0 = time.perf_counter(), time.process_time()
     tr = run_estimator("batch", d.frame_times, d.gnss, d.map_fixes, d.T_body_cam, d.lever_arm, cfg)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0

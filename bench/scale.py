@@ -3,6 +3,7 @@
     .venv/bin/python bench/scale.py [--parts workers batch tiles render] [--json FILE]
         [--frames 16 --width 320 --height 256] [--workers 1 2] [--repeat 3]
         [--batch-frames 1000 10000 100000] [--batch-timeout 900] [--batch-solver auto]
+        [--batch-no-gnss-screen]
 
 ``batch``: bench/fusion.py's simulated drive (two states a frame) through ``run_estimator("batch")`` at each
 size in a fresh process: ``batch_s`` (wall, from the records to the trajectory: the map-fix check, the
@@ -154,7 +155,7 @@ def worker_figures(drive: Path, out: Path, worker_counts: list[int], repeat: int
 _BATCH_CHILD = """
 import json, runpy, sys
 bench = runpy.run_path(sys.argv[1])["bench"]
-print(json.dumps(bench(int(sys.argv[2]), sys.argv[3], traced=False)))
+print(json.dumps(bench(int(sys.argv[2]), sys.argv[3], traced=False, gate_gnss=sys.argv[4] == "1")))
 """
 
 
@@ -173,14 +174,15 @@ def _python(args: list[str], timeout: float) -> tuple[dict | None, str]:
     return r.stdout, ""
 
 
-def batch_figures(sizes: list[int], timeout: float, solver: str = "auto") -> dict:
+def batch_figures(sizes: list[int], timeout: float, solver: str = "auto", gate_gnss: bool = True) -> dict:
     """batch_s (wall), batch_cpu_s and batch_rss_mb per drive length, each in a fresh process (so the RSS is
-    that size's), with the solver ``fusion.lm.solver`` picks."""
+    that size's), with the solver ``fusion.lm.solver`` picks; ``gate_gnss``: fusion.smoothers_gate_gnss."""
     out: dict = {"batch_s": {}, "batch_cpu_s": {}, "batch_rss_mb": {}, "batch_h_median_m": {}, "batch_nees6": {},
-                 "batch_solver": solver, "batch_notes": {}, "batch_load": {}}
+                 "batch_solver": solver, "batch_gate_gnss": gate_gnss, "batch_notes": {}, "batch_load": {}}
     for n in sizes:
         load_before = os.getloadavg()[0]
-        text, why = _python(["-c", _BATCH_CHILD, str(ROOT / "bench" / "fusion.py"), str(n), solver], timeout)
+        text, why = _python(["-c", _BATCH_CHILD, str(ROOT / "bench" / "fusion.py"), str(n), solver,
+                                 "1" if gate_gnss else "0"], timeout)
         r = json.loads(text.strip().splitlines()[-1]) if text else None
         for key, field in (("batch_s", "wall_s"), ("batch_cpu_s", "cpu_s"), ("batch_rss_mb", "max_rss_mb"),
                            ("batch_h_median_m", "h_median_m"), ("batch_nees6", "nees6")):
@@ -228,6 +230,8 @@ def main() -> None:
     ap.add_argument("--batch-timeout", type=float, default=900.0, help="seconds per batch size")
     ap.add_argument("--batch-solver", default="auto", choices=["auto", "gtsam", "compiled", "sparse"],
                     help="fusion.lm.solver of the batch figures")
+    ap.add_argument("--batch-no-gnss-screen", action="store_true",
+                    help="fusion.smoothers_gate_gnss = false: the batch alone, without the filter's GNSS screen")
     ap.add_argument("--drive", type=Path, help="a drive folder (default: simulate a canyon drive)")
     ap.add_argument("--frames", type=int, default=16)
     ap.add_argument("--width", type=int, default=320)
@@ -246,7 +250,8 @@ def main() -> None:
         if "tiles" in args.parts:
             out.update(tiles_figures(Path(tmp), 1800.0))
         if "batch" in args.parts:
-            out.update(batch_figures(args.batch_frames, args.batch_timeout, args.batch_solver))
+            out.update(batch_figures(args.batch_frames, args.batch_timeout, args.batch_solver,
+                                     not args.batch_no_gnss_screen))
         if "workers" in args.parts:
             drive = args.drive
             if drive is None:
