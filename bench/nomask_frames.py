@@ -12,7 +12,10 @@ the gates judge, ``match_info.T_candidate``) the same way, the jump from the pri
 PNGs (--png): the photo with the computed masks tinted (sky blue, building red), the model's outline at the
 prior (orange), at the reference (white) and at the matcher's pose (cyan); the masks are those refined at the
 prior (``frame_masks``).  --truth-drive scores them against a drive's mask files (IoU per frame in
-frames.json, medians printed); --cfg and --band change the settings of this run only.  docs/route3_nomask.md.
+frames.json, medians printed); --cfg and --band change the settings of this run only.  --masks-only skips the
+matcher: each frame's masks at its prior (the prior learning from no fix), scored against --truth-drive beside
+the network's alone (masks.json); --refine-options JSON: keyword arguments of refine_with_model for this run
+(e.g. '{"max_band_share": 1.0}': the refinement whatever the band covers).  docs/route3_nomask.md.
 """
 
 from __future__ import annotations
@@ -97,7 +100,16 @@ def main() -> None:
                     help="[matching] refine_band for the run (default: the config's)")
     ap.add_argument("--truth-drive", type=Path, default=None, help="the drive folder with the masks (its "
                     "frames.csv in the same order): each frame's computed masks are scored against them")
+    ap.add_argument("--masks-only", action="store_true", help="no matcher: score the masks at each prior, the "
+                    "network's alone beside them (needs --truth-drive)")
+    ap.add_argument("--refine-options", type=json.loads, default={}, help="JSON of refine_with_model's keywords")
     a = ap.parse_args()
+    if a.refine_options:  # frame_masks looks refine_with_model up in its module on each call
+        import functools
+
+        import fusionloc.segmentation.refine as refine
+
+        refine.refine_with_model = functools.partial(refine.refine_with_model, **a.refine_options)
 
     import fusionloc.frame_loop as loop
     from fusionloc.config import load_config
@@ -146,6 +158,9 @@ def main() -> None:
                  T_true_cam[k], None if cand is None else np.array(cand))
 
     priors = make_prior(inputs.gnss, drive.T_body_cam, drive.lever_arm, cfg, a.lod, times)
+    if a.masks_only:
+        _masks_only(a, inputs.frames, priors, vc, drive.camera, cfg, T_true_cam, truth_masks, want)
+        return
     recs = localize_frames(inputs.frames, priors, vc, drive.camera, cfg, lod=a.lod, T_true_cam=T_true_cam,
                            on_frame=on_frame)[cfg.run.method]
     infos = [r.match_info or {} for r in recs]
@@ -186,6 +201,53 @@ def main() -> None:
                     f"(p10 {np.nanpercentile(k, 10):.3f})")
     print("\n".join(rows))
     (a.out / "frames.json").write_text(json.dumps(out, indent=1, default=float))
+
+
+def _masks_only(a, frames, priors, vc, camera, cfg, T_true_cam, truth_masks, want) -> None:
+    """Per frame: the prior's error and sigmas, the network's masks alone and refined at the prior, scored
+    against the truth drive's masks; medians of both."""
+    import fusionloc.frame_loop as loop
+    from fusionloc.frame_loop import frame_inputs
+    from fusionloc.geometry import pose_error
+    from fusionloc.segmentation.frames import frame_masks
+    from fusionloc.segmentation.refine import band_from_prior, render_prior
+    from fusionloc.types import MapFix
+
+    rows = ["| frame | prior err m / deg | sigma_h m / sigma_rot deg | band share | "
+            "network building / sky IoU | refined building / sky IoU | masks |",
+            "| --- | --- | --- | --- | --- | --- | --- |"]
+    both, out = [], []
+    for k, frame in enumerate(frames):
+        prior = priors.at(frame.t, T_true_cam[k], index=k)
+        priors.add_map_fix(MapFix(frame.t, np.full((4, 4), np.nan), np.full((6, 6), np.nan), ok=False,
+                                  reason="masks only"))
+        if not truth_masks or truth_masks[k] is None:
+            continue
+        image, _, _ = frame_inputs(frame, camera)
+        counts: Counter = Counter()
+        m0, s0 = frame_masks(image, None, None, prior.matching, Counter())
+        view = loop.prior_view(vc, camera, prior, cfg)
+        m1, s1 = frame_masks(image, None, None, prior.matching, counts, prior_view=view)
+        r = render_prior(vc, camera, prior.T_world_cam)
+        share = float(band_from_prior(r, view.sigma_pos_m, view.sigma_rot_rad,
+                                      cov_rot_world=view.cov_rot_world).mean())
+        i0, i1 = _ious(truth_masks[k], m0, s0), _ious(truth_masks[k], m1, s1)
+        both.append((*i0, *i1))
+        dp, dr = pose_error(prior.T_world_cam, T_true_cam[k])
+        rows.append(f"| {k} | {dp:.2f} / {np.degrees(dr):.1f} | {_sigma_h(prior):.2f} / {_sigma_rot_deg(prior):.1f} "
+                    f"| {share:.2f} | {i0[0]:.3f} / {i0[1]:.3f} | {i1[0]:.3f} / {i1[1]:.3f} | {', '.join(counts)} |")
+        out.append({"frame": k, "network": i0, "refined": i1, "band_share": share, "masks": list(counts)})
+        if k in want:
+            _png(a.out / f"frame{k:02d}.png", image, m1, s1, vc, camera, prior.T_world_cam, T_true_cam[k],
+                 prior.T_world_cam)
+    if not both:
+        raise SystemExit("--masks-only: no frame with a truth mask (give --truth-drive)")
+    b0, k0, b1, k1 = np.array(both).T
+    for name, b, k in (("network alone", b0, k0), ("refined at the prior", b1, k1)):
+        rows.append(f"{name}: building IoU median {np.nanmedian(b):.3f} (p10 {np.nanpercentile(b, 10):.3f}), "
+                    f"sky {np.nanmedian(k):.3f} (p10 {np.nanpercentile(k, 10):.3f})")
+    print("\n".join(rows))
+    (a.out / "masks.json").write_text(json.dumps(out, indent=1, default=float))
 
 
 if __name__ == "__main__":

@@ -12,11 +12,14 @@ photo with its labels painted over (left) beside the truth (right).
 GNSS/INS track poses; a synthetic drive: its reference) exactly (σ 5 cm / 1° on Route 3, 5 cm / 0.2° on a
 synthetic drive) or moved by 1 m / 1° in a random direction per frame (σ 1 m / 1°).  CamVid has no model.
 --model FILE scores another file written by fusionloc.segmentation.train (another recipe or seed).
+--refine-options JSON: keyword arguments of refine_with_model, e.g. '{"keep_sure_labels": true}' or
+'{"max_band_share": 1.0}' (the refinement whatever the band covers).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import time
@@ -61,7 +64,8 @@ def route3_frames(shared: Path):
 class ModelPriors:
     """Per image stem: the prior's render of a drive's city model (LoD ``lod``) and its uncertain band."""
 
-    def __init__(self, drive, lod: int, mode: str, sigma_pos_m: float, sigma_rot_rad: float, seed: int = 0):
+    def __init__(self, drive, lod: int, mode: str, sigma_pos_m: float, sigma_rot_rad: float, seed: int = 0,
+                 options: dict | None = None):
         from scipy.spatial.transform import Rotation
 
         from fusionloc.config import FusionlocConfig
@@ -69,6 +73,7 @@ class ModelPriors:
         from fusionloc.pipeline import _reference_at, load_run_mesh
         from fusionloc.render import VirtualCamera
 
+        self.options = options or {}
         self.vc = VirtualCamera(load_run_mesh(drive, lod, FusionlocConfig()))
         self.camera = drive.camera
         rng = np.random.default_rng(seed)
@@ -88,7 +93,8 @@ class ModelPriors:
         from fusionloc.segmentation.refine import band_from_prior, refine_with_model, render_prior
 
         r = render_prior(self.vc, self.camera, self.T[stem])
-        return refine_with_model(rgb, seg, r, band_from_prior(r, self.sigma_pos_m, self.sigma_rot_rad))
+        return refine_with_model(rgb, seg, r, band_from_prior(r, self.sigma_pos_m, self.sigma_rot_rad),
+                                 **self.options)
 
 
 def camvid_frames(shared: Path):
@@ -173,6 +179,7 @@ def main() -> None:
                     help="refine with the city model at the reference pose, or at it moved by 1 m / 1 deg")
     ap.add_argument("--model", type=Path, help="another model file trained by fusionloc.segmentation.train")
     ap.add_argument("--lod", type=int, default=2, help="the city model's LoD a synthetic drive's prior renders")
+    ap.add_argument("--refine-options", type=json.loads, default={}, help="JSON of refine_with_model's keywords")
     a = ap.parse_args()
     rows = []
     tag = "" if a.prior == "none" else f" +model ({a.prior})"
@@ -184,7 +191,8 @@ def main() -> None:
             from fusionloc.datasets.route3 import route3_drive
 
             drive = route3_drive(a.shared / "data" / "route3-munich", Path(tempfile.mkdtemp(prefix="segbench")))
-            priors = ModelPriors(drive, 2, a.prior, 0.05, np.deg2rad(1.0))  # track attitude: roll taken as 0
+            priors = ModelPriors(drive, 2, a.prior, 0.05, np.deg2rad(1.0),
+                                 options=a.refine_options)  # track attitude: roll taken as 0
         rows.append(score("route3" + tag, route3_frames(a.shared), a.overlays, priors, a.model))
     if "camvid" in a.sets and (a.shared / "data" / "camvid" / "val").is_dir():
         rows.append(score("camvid-val", camvid_frames(a.shared), a.overlays, model=a.model))
@@ -193,7 +201,7 @@ def main() -> None:
         if a.prior != "none":
             from fusionloc.datasets.drive import load_drive
 
-            priors = ModelPriors(load_drive(d), a.lod, a.prior, 0.05, np.deg2rad(0.2))
+            priors = ModelPriors(load_drive(d), a.lod, a.prior, 0.05, np.deg2rad(0.2), options=a.refine_options)
         rows.append(score(f"synthetic:{d.name}" + (tag and f" +LoD{a.lod} ({a.prior})"), synthetic_frames(d),
                           a.overlays, priors, a.model))
     lines = ["| set | frames | size | sky IoU median | building IoU median | sky p10 | building p10 | ms / image "

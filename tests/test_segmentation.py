@@ -47,6 +47,18 @@ def test_rejects_a_grey_image():
         segment_image(np.zeros((50, 60), np.uint8))
 
 
+
+def test_label_prob_is_the_networks_probability_of_each_label(small_drive):
+    """label_prob: one probability per label (at the labels' aspect), at least the argmax's 1/C share where
+    the network's own choice stands (the grown sky may take less likely pixels)."""
+    rgb = _rgb(sorted((small_drive / "images").iterdir())[0])
+    seg = segment_image(rgb)
+    p = seg.label_prob
+    assert p is not None and p.ndim == 2
+    assert abs(p.shape[1] / p.shape[0] - seg.labels.shape[1] / seg.labels.shape[0]) < 0.02
+    assert np.all((p >= 0) & (p <= 1))
+    assert np.mean(p >= 1.0 / len(CLASSES)) > 0.95 and np.median(p) > 0.5
+
 @pytest.mark.slow
 def test_synthetic_canyon(small_drive):
     sky, bld = [], []

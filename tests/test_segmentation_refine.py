@@ -138,3 +138,50 @@ def test_the_frame_loop_hands_the_per_axis_covariance_only_when_asked():
             assert view.cov_rot_world is None
         else:
             np.testing.assert_allclose(view.cov_rot_world, expected)
+
+
+def test_a_prior_too_poor_for_the_model_leaves_the_labels_as_they_are():
+    """A band covering most of the image (σ 3 m / 15°): the render vouches for too little, the labels come back
+    unchanged and frame_masks counts the frame as the network's alone."""
+    from fusionloc.matching.config import MatchingConfig
+    from fusionloc.segmentation.frames import PriorView, frame_masks
+    from fusionloc.segmentation.refine import MAX_BAND_SHARE
+
+    img, truth, vc, cam, T = _scene()
+    bad = Segmentation(_corrupted(truth))
+    r = render_prior(vc, cam, T)
+    wide, narrow = band_from_prior(r, 3.0, np.deg2rad(15.0)), band_from_prior(r, 1.0, np.deg2rad(1.0))
+    assert wide.mean() > MAX_BAND_SHARE > narrow.mean()
+    seg = refine_with_model(img, bad, r, wide)
+    assert seg is bad and not seg.method.endswith("+model")
+    assert refine_with_model(img, bad, r, narrow).method.endswith("+model")
+    counts: Counter = Counter()
+    building, sky = frame_masks(img, None, None, MatchingConfig(), counts,
+                                prior_view=PriorView(vc, cam, T, 3.0, np.deg2rad(15.0)))
+    plain_building, plain_sky = frame_masks(img, None, None, MatchingConfig(), Counter())
+    assert counts == Counter({"shipped (band too wide)": 1})
+    assert np.array_equal(building, plain_building) and np.array_equal(sky, plain_sky)
+
+
+def test_sure_labels_inside_the_band_stay_when_asked():
+    """keep_sure_labels: where the network is sure (label_prob >= SURE_PROBABILITY) inside the band, its sky
+    or not-sky stands; without it the colours may change them."""
+    import cv2
+
+    from fusionloc.segmentation.refine import SURE_PROBABILITY
+
+    img, truth, vc, cam, T = _scene()
+    labels = _corrupted(truth)
+    prob = np.where(np.arange(truth.shape[1])[None, :] % 2 == 0, 0.99, 0.5) * np.ones(truth.shape)
+    bad = Segmentation(labels, label_prob=prob.astype(np.float32))
+    r = render_prior(vc, cam, perturb_pose(T, np.random.default_rng(3), 1.0, 1.0))
+    band = band_from_prior(r, 1.0, np.deg2rad(1.0))
+    band_full = cv2.resize(band.astype(np.uint8), truth.shape[::-1], interpolation=cv2.INTER_NEAREST) > 0
+    sure = band_full & (prob >= SURE_PROBABILITY)
+    kept = refine_with_model(img, bad, r, band, keep_sure_labels=True)
+    free = refine_with_model(img, bad, r, band)
+    # the band's edge pixels at the render's size stand for a few full-size ones: away from them, exact
+    core = sure & (cv2.erode(band_full.astype(np.uint8), np.ones((9, 9), np.uint8)) > 0)
+    assert core.sum() > 1000
+    assert np.mean(kept.sky[core] == bad.sky[core]) > 0.99
+    assert np.mean(free.sky[core] == bad.sky[core]) < np.mean(kept.sky[core] == bad.sky[core])

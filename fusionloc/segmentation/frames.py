@@ -70,7 +70,8 @@ def frame_masks(image: np.ndarray, mask: np.ndarray | None, sky: np.ndarray | No
         except cv2.error as e:  # GrabCut on a degenerate crop: the frame keeps the model's labels
             log.debug("no model-guided refinement: %s", e)
         else:
-            counts["shipped+model"] += 1
+            # refine_with_model hands the network's labels back where the band leaves the render too little
+            counts["shipped+model" if seg.method.endswith("+model") else "shipped (band too wide)"] += 1
             return seg.building, seg.sky
     counts["shipped"] += 1
     return seg.building, seg.sky

@@ -1,7 +1,8 @@
 """Model-guided refinement of a segmentation: the city model rendered at the prior pose says where sky and
 building must be, except in a band along its silhouette as wide as the prior's uncertainty projected into
 the image; OpenCV's GrabCut, seeded from the render outside the band and from the per-pixel labels inside it,
-draws the outlines from the photo's colours.
+draws the outlines from the photo's colours.  Where the band covers most of the image the render vouches for
+too little, and the network's labels are kept as they are.
 
     render = render_prior(vc, camera, T_world_cam)            # at REFINE_WORK_WIDTH px
     band = band_from_prior(render, sigma_pos_m, sigma_rot_rad)  # px at the render's size, per pixel
@@ -14,6 +15,7 @@ import cv2
 import numpy as np
 
 from fusionloc.segmentation.labels import BUILDING, GROUND, OTHER, SKY, VEGETATION, VEHICLE
+from fusionloc.segmentation.sky import SEED_PROBABILITY
 from fusionloc.segmentation.street import Segmentation
 from fusionloc.types import SurfaceClass
 
@@ -41,6 +43,13 @@ UNMODELLED_HEIGHT_M = 20.0
 MODEL_RADIUS_M = 250.0
 
 _CROP_MARGIN_PX = 8
+
+#: the network's label is sure at this probability (the grown sky's seeds use the same): GrabCut's colour models
+#: may not overrule it
+SURE_PROBABILITY = SEED_PROBABILITY
+#: the render is not used where the band covers more of the image than this: it then vouches for fewer pixels
+#: than the labels seed, and GrabCut's colour models would only re-cluster the network's own labels
+MAX_BAND_SHARE = 0.5
 
 # what the render says of a pixel: a building, open sky, a miss near the horizon, a miss below it
 _R_BUILDING, _R_SKY, _R_FAR, _R_BELOW = 0, 1, 2, 3
@@ -171,7 +180,8 @@ def _seeds(band: np.ndarray, label_fg: np.ndarray, rules: list[tuple[np.ndarray,
     return gc
 
 
-def refine_with_model(image: np.ndarray, seg: Segmentation, render, band_px) -> Segmentation:
+def refine_with_model(image: np.ndarray, seg: Segmentation, render, band_px, *, keep_sure_labels: bool = False,
+                      max_band_share: float = MAX_BAND_SHARE) -> Segmentation:
     """``seg`` ((H,W) labels of ``image``, (H,W,3) uint8 RGB) with its sky and building redrawn by GrabCut
     seeded from ``render`` (the city model at the prior pose) outside the uncertain band and from ``seg``
     inside it.  band_px: (h,w) bool at the render's size (``band_from_prior``) or a width in px there.
@@ -184,6 +194,11 @@ def refine_with_model(image: np.ndarray, seg: Segmentation, render, band_px) -> 
     agree; elsewhere the labels' building is probable only (a city model mostly lacks the ground, and its
     walls' foot may end above the real one: a miss below the horizon says little of buildings), their vehicle
     or ground there surely none.
+
+    Where the band covers more than ``max_band_share`` of the image (a poor prior) the render is not used:
+    ``seg`` comes back as it is (its method without "+model").  keep_sure_labels (with ``seg.label_prob``):
+    inside the band the network's sure labels (probability >= SURE_PROBABILITY) stay: its sure sky is sure sky,
+    its sure other classes sure background of the sky cut, its sure building sure building.
     """
     H, W = image.shape[:2]
     h, w = render.hit.shape
@@ -194,22 +209,29 @@ def refine_with_model(image: np.ndarray, seg: Segmentation, render, band_px) -> 
         band = cv2.distanceTransform(1 - edge, cv2.DIST_L2, 3) <= max(float(band_px), MIN_BAND_PX)
     else:
         band = np.asarray(band_px, bool)
+    if band.mean() > max_band_share:
+        return seg
     small = np.ascontiguousarray(cv2.resize(image[..., :3], (w, h), interpolation=cv2.INTER_AREA)[..., ::-1])
     labels = cv2.resize(seg.labels, (w, h), interpolation=cv2.INTER_NEAREST)
     r_bld, r_sky, r_far, r_below = (regions == k for k in (_R_BUILDING, _R_SKY, _R_FAR, _R_BELOW))
     l_sky, l_bld = labels == SKY, labels == BUILDING
     l_not_city = (labels == VEHICLE) | (labels == GROUND)  # what no city model holds
+    sure = np.zeros((h, w), bool)
+    if keep_sure_labels and seg.label_prob is not None:
+        sure = band & (cv2.resize(seg.label_prob, (w, h), interpolation=cv2.INTER_NEAREST) >= SURE_PROBABILITY)
 
     # the labels' sky is grown to its own edges (fusionloc.segmentation.sky): a tree or a wall they see in the
     # render's open sky is an unmodelled one, probably
     l_unmodelled = (labels == VEGETATION) | l_bld
     sky_gc = _seeds(band, l_sky, [(r_sky, cv2.GC_PR_FGD), (r_sky & l_unmodelled, cv2.GC_PR_BGD),
                                   ((r_sky | r_far) & l_sky, cv2.GC_FGD)])
+    sky_gc[sure] = np.where(l_sky[sure], cv2.GC_FGD, cv2.GC_BGD)
     sky = _grabcut(small, sky_gc)
     bld_gc = _seeds(band, l_bld, [(r_sky | r_far | r_below, cv2.GC_PR_BGD), (r_below & l_not_city, cv2.GC_BGD),
                                   (r_bld, cv2.GC_PR_FGD), (r_bld & l_not_city, cv2.GC_PR_BGD),
                                   (l_bld, cv2.GC_PR_FGD), (r_bld & l_bld, cv2.GC_FGD)])
     bld_gc[sky] = cv2.GC_BGD
+    bld_gc[sure & l_bld] = cv2.GC_FGD
     building = _grabcut(small, bld_gc) & ~sky
 
     def up(m: np.ndarray) -> np.ndarray:

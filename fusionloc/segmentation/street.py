@@ -31,10 +31,13 @@ ISOLATED_SKY_MIN_SHARE = 0.01
 @dataclass(frozen=True)
 class Segmentation:
     """labels: (H,W) uint8 class index into CLASSES (sky 0, building 1, ground 2, vegetation 3, vehicle 4,
-    other 5); method: what made it ("street.onnx", "onnx:<file>", "masks")."""
+    other 5); method: what made it ("street.onnx", "onnx:<file>", "masks"); label_prob: the network's
+    probability of each pixel's label (float, at the size the labels were taken, which may be smaller than
+    theirs), None where no network gave one."""
 
     labels: np.ndarray
     method: str = "street.onnx"
+    label_prob: np.ndarray | None = None
 
     def mask(self, cls: int) -> np.ndarray:
         return self.labels == cls
@@ -99,9 +102,11 @@ class StreetSegmenter:
         labels = np.argmax(up, axis=2).astype(np.uint8)
         if self.grow_sky:
             _apply_grown_sky(img, s, up, labels)
+        e = np.exp(up - up.max(axis=2, keepdims=True))
+        prob = (np.take_along_axis(e, labels[..., None].astype(np.intp), axis=2)[..., 0] / e.sum(axis=2))
         if (rh, rw) != (H, W):
             labels = cv2.resize(labels, (W, H), interpolation=cv2.INTER_NEAREST)
-        return Segmentation(labels, self.path.name)
+        return Segmentation(labels, self.path.name, prob.astype(np.float32))
 
 
 def _close_isolated_sky(scores: np.ndarray) -> None:
