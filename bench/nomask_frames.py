@@ -140,7 +140,7 @@ def main() -> None:
     if a.truth_drive is not None:
         import csv
 
-        truth_masks = [Path(r["mask"]) if r.get("mask") else None
+        truth_masks = [a.truth_drive / r["mask"] if r.get("mask") else None
                        for r in csv.DictReader(open(a.truth_drive / "frames.csv"))]
     ious: dict[int, tuple[float, float]] = {}
 

@@ -185,3 +185,27 @@ def test_sure_labels_inside_the_band_stay_when_asked():
     assert core.sum() > 1000
     assert np.mean(kept.sky[core] == bad.sky[core]) > 0.99
     assert np.mean(free.sky[core] == bad.sky[core]) < np.mean(kept.sky[core] == bad.sky[core])
+
+
+def test_only_open_sky_adds_no_sky_where_the_photo_is_cluttered():
+    """only_open_sky: inside the band the cut adds sky only where the photo is smooth all around (as the sky
+    is); a window grid painted over the corrupted 'building' sky stays out of the sky."""
+    import cv2
+
+    from fusionloc.segmentation.sky import open_sky_at
+
+    img, truth, vc, cam, T = _scene()
+    labels = _corrupted(truth)
+    grid = (labels == BUILDING) & (truth == SKY) & ((np.arange(truth.shape[1])[None, :] // 4) % 2 == 0)
+    img = img.copy()
+    img[grid] = (40, 40, 40)  # dark window columns in what the labels call building
+    r = render_prior(vc, cam, perturb_pose(T, np.random.default_rng(3), 1.0, 1.0))
+    band = band_from_prior(r, 1.0, np.deg2rad(1.0))
+    out = refine_with_model(img, Segmentation(labels), r, band, only_open_sky=True)
+    h, w = band.shape
+    cluttered = band & ~open_sky_at(img, (w, h))
+    cluttered_full = cv2.resize(cv2.erode(cluttered.astype(np.uint8), np.ones((3, 3), np.uint8)),
+                                truth.shape[::-1], interpolation=cv2.INTER_NEAREST) > 0
+    assert cluttered_full.sum() > 500
+    added = out.sky & ~(labels == SKY)
+    assert added[cluttered_full].mean() < 0.01

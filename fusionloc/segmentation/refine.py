@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 
 from fusionloc.segmentation.labels import BUILDING, GROUND, OTHER, SKY, VEGETATION, VEHICLE
-from fusionloc.segmentation.sky import SEED_PROBABILITY
+from fusionloc.segmentation.sky import SEED_PROBABILITY, open_sky_at
 from fusionloc.segmentation.street import Segmentation
 from fusionloc.types import SurfaceClass
 
@@ -181,7 +181,7 @@ def _seeds(band: np.ndarray, label_fg: np.ndarray, rules: list[tuple[np.ndarray,
 
 
 def refine_with_model(image: np.ndarray, seg: Segmentation, render, band_px, *, keep_sure_labels: bool = False,
-                      max_band_share: float = MAX_BAND_SHARE) -> Segmentation:
+                      max_band_share: float = MAX_BAND_SHARE, only_open_sky: bool = False) -> Segmentation:
     """``seg`` ((H,W) labels of ``image``, (H,W,3) uint8 RGB) with its sky and building redrawn by GrabCut
     seeded from ``render`` (the city model at the prior pose) outside the uncertain band and from ``seg``
     inside it.  band_px: (h,w) bool at the render's size (``band_from_prior``) or a width in px there.
@@ -198,7 +198,9 @@ def refine_with_model(image: np.ndarray, seg: Segmentation, render, band_px, *, 
     Where the band covers more than ``max_band_share`` of the image (a poor prior) the render is not used:
     ``seg`` comes back as it is (its method without "+model").  keep_sure_labels (with ``seg.label_prob``):
     inside the band the network's sure labels (probability >= SURE_PROBABILITY) stay: its sure sky is sure sky,
-    its sure other classes sure background of the sky cut, its sure building sure building.
+    its sure other classes sure background of the sky cut, its sure building sure building.  only_open_sky:
+    inside the band a pixel the labels do not call sky becomes sky only where the photo is smooth all around
+    (``sky.open_sky_at``): a facade's window grid or a far street's clutter stays out of the sky.
     """
     H, W = image.shape[:2]
     h, w = render.hit.shape
@@ -226,6 +228,8 @@ def refine_with_model(image: np.ndarray, seg: Segmentation, render, band_px, *, 
     sky_gc = _seeds(band, l_sky, [(r_sky, cv2.GC_PR_FGD), (r_sky & l_unmodelled, cv2.GC_PR_BGD),
                                   ((r_sky | r_far) & l_sky, cv2.GC_FGD)])
     sky_gc[sure] = np.where(l_sky[sure], cv2.GC_FGD, cv2.GC_BGD)
+    if only_open_sky:  # the sky is smooth all around: a pixel that is not is sky only where the labels say so
+        sky_gc[band & ~l_sky & ~open_sky_at(image, (w, h))] = cv2.GC_BGD
     sky = _grabcut(small, sky_gc)
     bld_gc = _seeds(band, l_bld, [(r_sky | r_far | r_below, cv2.GC_PR_BGD), (r_below & l_not_city, cv2.GC_BGD),
                                   (r_bld, cv2.GC_PR_FGD), (r_bld & l_not_city, cv2.GC_PR_BGD),

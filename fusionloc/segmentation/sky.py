@@ -59,6 +59,27 @@ def sky_colour_model(lab: np.ndarray, seeds: np.ndarray):
     return np.array(coef), np.array(sigma)
 
 
+def smooth_and_open(lab: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(smooth, open sky) (h,w) bool of ``lab`` ((h,w,3) float Lab at the working size): smooth where the
+    luminance gradient stays under SMOOTH_GRADIENT in the 3x3 neighbourhood, open where at most CLUTTER_SHARE
+    of the CLUTTER_WINDOW_PX box is not smooth."""
+    L = cv2.GaussianBlur(lab[..., 0], (0, 0), 1.0)
+    grad = np.hypot(cv2.Sobel(L, cv2.CV_32F, 1, 0), cv2.Sobel(L, cv2.CV_32F, 0, 1)) / 8.0
+    smooth = cv2.dilate(grad, np.ones((3, 3), np.uint8)) < SMOOTH_GRADIENT
+    k = CLUTTER_WINDOW_PX
+    return smooth, cv2.blur((~smooth).astype(np.float32), (k, k)) <= CLUTTER_SHARE
+
+
+def open_sky_at(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """(h,w) bool at ``size`` (w, h): the pixels of ``image`` ((H,W,3) uint8 RGB) that are smooth all around,
+    as the sky is (taken at SKY_WORK_WIDTH px)."""
+    H, W = image.shape[:2]
+    w = min(W, SKY_WORK_WIDTH)
+    small = cv2.resize(image[..., :3], (w, max(8, round(H * w / W))), interpolation=cv2.INTER_AREA)
+    _, open_sky = smooth_and_open(cv2.cvtColor(small, cv2.COLOR_RGB2LAB).astype(np.float32))
+    return cv2.resize(open_sky.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
+
+
 def grow_sky(image: np.ndarray, p_sky: np.ndarray) -> np.ndarray | None:
     """(h,w) bool sky at SKY_WORK_WIDTH px of ``image`` ((H,W,3) uint8 RGB) from ``p_sky`` (the network's
     sky probability at any size): the connected smooth pixels of the sky's colour that hold a seed, and the
@@ -69,12 +90,8 @@ def grow_sky(image: np.ndarray, p_sky: np.ndarray) -> np.ndarray | None:
     small = cv2.resize(image[..., :3], (w, h), interpolation=cv2.INTER_AREA)
     p = cv2.resize(p_sky.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
     lab = cv2.cvtColor(small, cv2.COLOR_RGB2LAB).astype(np.float32)
-    L = cv2.GaussianBlur(lab[..., 0], (0, 0), 1.0)
-    grad = np.hypot(cv2.Sobel(L, cv2.CV_32F, 1, 0), cv2.Sobel(L, cv2.CV_32F, 0, 1)) / 8.0
-    smooth = cv2.dilate(grad, np.ones((3, 3), np.uint8)) < SMOOTH_GRADIENT
     # open sky: smooth all around (a facade's wall between its windows is smooth only in strips)
-    k = CLUTTER_WINDOW_PX
-    open_sky = cv2.blur((~smooth).astype(np.float32), (k, k)) <= CLUTTER_SHARE
+    smooth, open_sky = smooth_and_open(lab)
     confident = p > SEED_PROBABILITY
     if (confident & open_sky).sum() < MIN_SEEDS:
         return None
