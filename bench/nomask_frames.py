@@ -15,7 +15,8 @@ prior (``frame_masks``).  --truth-drive scores them against a drive's mask files
 frames.json, medians printed); --cfg and --band change the settings of this run only.  --masks-only skips the
 matcher: each frame's masks at its prior (the prior learning from no fix), scored against --truth-drive beside
 the network's alone (masks.json); --refine-options JSON: keyword arguments of refine_with_model for this run
-(e.g. '{"max_band_share": 1.0}': the refinement whatever the band covers).  docs/route3_nomask.md.
+(e.g. '{"max_band_share": 0.5}': no refinement where the band covers more than half the image, as
+matching.refine_max_band_share).  docs/route3_nomask.md.
 """
 
 from __future__ import annotations
@@ -104,6 +105,8 @@ def main() -> None:
                     "network's alone beside them (needs --truth-drive)")
     ap.add_argument("--refine-options", type=json.loads, default={}, help="JSON of refine_with_model's keywords")
     a = ap.parse_args()
+    # the band gate is a setting of the run (frame_masks passes it to refine_with_model)
+    band_share = a.refine_options.pop("max_band_share", None)
     if a.refine_options:  # frame_masks looks refine_with_model up in its module on each call
         import functools
 
@@ -122,6 +125,8 @@ def main() -> None:
     from fusionloc.types import Trajectory
 
     matching: dict = {"model_edges": json.loads(a.cfg)} if a.cfg else {}
+    if band_share is not None:
+        matching["refine_max_band_share"] = band_share
     if a.band:
         matching["refine_band"] = a.band
     overrides = {"matching": matching} if matching else None

@@ -13,7 +13,8 @@ GNSS/INS track poses; a synthetic drive: its reference) exactly (σ 5 cm / 1° o
 synthetic drive) or moved by 1 m / 1° in a random direction per frame (σ 1 m / 1°).  CamVid has no model.
 --model FILE scores another file written by fusionloc.segmentation.train (another recipe or seed).
 --refine-options JSON: keyword arguments of refine_with_model, e.g. '{"keep_sure_labels": true}' or
-'{"max_band_share": 1.0}' (the refinement whatever the band covers).
+'{"max_band_share": 0.5}' (no refinement where the band covers more than half the image; the default 1.0
+refines whatever the band covers, as matching.refine_max_band_share does).
 """
 
 from __future__ import annotations

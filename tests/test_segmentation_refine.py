@@ -141,22 +141,25 @@ def test_the_frame_loop_hands_the_per_axis_covariance_only_when_asked():
 
 
 def test_a_prior_too_poor_for_the_model_leaves_the_labels_as_they_are():
-    """A band covering most of the image (σ 3 m / 15°): the render vouches for too little, the labels come back
-    unchanged and frame_masks counts the frame as the network's alone."""
+    """With matching.refine_max_band_share below 1, a band covering most of the image (σ 3 m / 15°): the render
+    vouches for too little, the labels come back unchanged and frame_masks counts the frame as the network's
+    alone."""
     from fusionloc.matching.config import MatchingConfig
     from fusionloc.segmentation.frames import PriorView, frame_masks
-    from fusionloc.segmentation.refine import MAX_BAND_SHARE
+
+    MAX_BAND_SHARE = 0.5
 
     img, truth, vc, cam, T = _scene()
     bad = Segmentation(_corrupted(truth))
     r = render_prior(vc, cam, T)
     wide, narrow = band_from_prior(r, 3.0, np.deg2rad(15.0)), band_from_prior(r, 1.0, np.deg2rad(1.0))
     assert wide.mean() > MAX_BAND_SHARE > narrow.mean()
-    seg = refine_with_model(img, bad, r, wide)
+    seg = refine_with_model(img, bad, r, wide, max_band_share=MAX_BAND_SHARE)
     assert seg is bad and not seg.method.endswith("+model")
-    assert refine_with_model(img, bad, r, narrow).method.endswith("+model")
+    assert refine_with_model(img, bad, r, narrow, max_band_share=MAX_BAND_SHARE).method.endswith("+model")
+    assert refine_with_model(img, bad, r, wide).method.endswith("+model")  # the default refines at any band
     counts: Counter = Counter()
-    building, sky = frame_masks(img, None, None, MatchingConfig(), counts,
+    building, sky = frame_masks(img, None, None, MatchingConfig(refine_max_band_share=MAX_BAND_SHARE), counts,
                                 prior_view=PriorView(vc, cam, T, 3.0, np.deg2rad(15.0)))
     plain_building, plain_sky = frame_masks(img, None, None, MatchingConfig(), Counter())
     assert counts == Counter({"shipped (band too wide)": 1})

@@ -110,6 +110,11 @@ class MatchingConfig(_Strict):
         "largest_axis", description="the uncertain band of the model-guided refinement of computed masks: from "
         "the prior's largest rotation sigma, or from its rotation covariance per axis (a yaw error leaves the "
         "horizon and level outlines in place; docs/route3_nomask.md)")
+    refine_max_band_share: float = Field(
+        1.0, gt=0, le=1, description="no model-guided refinement where its uncertain band covers more of the "
+        "image than this (1: refine whatever the band): at a poor prior the render vouches for fewer pixels than "
+        "the labels seed; the masks are then the network's, which helped Route 3's and hurt the canyon's fixes "
+        "(docs/segmentation.md)")
     segmentation_building_class: int = Field(2, ge=0, description="output channel of the building class "
                                              "(2 in the Cityscapes label order)")
     segmentation_input_size: tuple[int, int] | None = Field(

@@ -47,9 +47,6 @@ _CROP_MARGIN_PX = 8
 #: the network's label is sure at this probability (the grown sky's seeds use the same): GrabCut's colour models
 #: may not overrule it
 SURE_PROBABILITY = SEED_PROBABILITY
-#: the render is not used where the band covers more of the image than this: it then vouches for fewer pixels
-#: than the labels seed, and GrabCut's colour models would only re-cluster the network's own labels
-MAX_BAND_SHARE = 0.5
 
 # what the render says of a pixel: a building, open sky, a miss near the horizon, a miss below it
 _R_BUILDING, _R_SKY, _R_FAR, _R_BELOW = 0, 1, 2, 3
@@ -181,7 +178,7 @@ def _seeds(band: np.ndarray, label_fg: np.ndarray, rules: list[tuple[np.ndarray,
 
 
 def refine_with_model(image: np.ndarray, seg: Segmentation, render, band_px, *, keep_sure_labels: bool = False,
-                      max_band_share: float = MAX_BAND_SHARE, only_open_sky: bool = False) -> Segmentation:
+                      max_band_share: float = 1.0, only_open_sky: bool = False) -> Segmentation:
     """``seg`` ((H,W) labels of ``image``, (H,W,3) uint8 RGB) with its sky and building redrawn by GrabCut
     seeded from ``render`` (the city model at the prior pose) outside the uncertain band and from ``seg``
     inside it.  band_px: (h,w) bool at the render's size (``band_from_prior``) or a width in px there.
