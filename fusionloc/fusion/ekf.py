@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import copy
 import functools
+import math
 
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
@@ -31,6 +32,25 @@ from fusionloc.measurements import (
     Upright,
 )
 from fusionloc.measurements.base import robust_weight
+
+try:  # numpy's own LAPACK solver without its wrapper, which costs several times the 3x3 to 12x12 solve
+    from numpy.linalg import _umath_linalg
+
+    _SOLVE1, _SOLVE = _umath_linalg.solve1, _umath_linalg.solve
+except (ImportError, AttributeError):  # pragma: no cover - a numpy without the private module
+    _SOLVE1 = _SOLVE = None
+
+_I12 = np.eye(STATE_DIM)
+_I3 = np.eye(3)
+
+
+def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """np.linalg.solve(a, b) for float arrays, the same LAPACK call; a singular ``a`` still raises."""
+    if _SOLVE is not None:
+        x = (_SOLVE1 if b.ndim == 1 else _SOLVE)(a, b, signature="dd->d")
+        if np.isfinite(x).all():
+            return x
+    return np.linalg.solve(a, b)
 
 
 @functools.lru_cache(maxsize=64)
@@ -91,7 +111,7 @@ class IteratedEKF(ExtendedKalmanFilter):
             S = H @ PHt + R
             nu = -r + H @ e  # the iterated innovation (= -r at the first iteration)
             if it == 0:
-                self.last_nis = float(r @ np.linalg.solve(S, r))
+                self.last_nis = float(r @ _solve(S, r))
                 kind = m.kind if m.kind in self.rejected_in_row else None
                 if self._gated(m) and self.last_nis > _gate(self.cfg.ekf.gate_probability, len(r)):
                     if kind is None or (kind == MAP_FIX and not self.cfg.ekf.gate_reset_map_fix):
@@ -106,10 +126,10 @@ class IteratedEKF(ExtendedKalmanFilter):
                     # taken as white noise): widen it to the innovation and take the measurement
                     P0 = P0.copy()
                     if kind == GNSS:
-                        P0[3:6, 3:6] += float(r @ r) * np.eye(3)
+                        P0[3:6, 3:6] += float(r @ r) * _I3
                     else:
-                        P0[:3, :3] += float(r[:3] @ r[:3]) * np.eye(3)
-                        P0[3:6, 3:6] += float(r[3:] @ r[3:]) * np.eye(3)
+                        P0[:3, :3] += float(r[:3] @ r[:3]) * _I3
+                        P0[3:6, 3:6] += float(r[3:] @ r[3:]) * _I3
                     self.n_gate_resets += 1
                     PHt = P0 @ H.T
                     S = H @ PHt + R
@@ -122,17 +142,17 @@ class IteratedEKF(ExtendedKalmanFilter):
                     self.rejected_in_row[GNSS] = 0
                 self.y, self.S = -r, S
             if rc is not None:
-                w = robust_weight(np.sqrt(max(float(nu @ np.linalg.solve(S, nu)), 0.0)), rc)
+                w = robust_weight(np.sqrt(max(float(nu @ _solve(S, nu)), 0.0)), rc)
                 R = R / max(w, 1e-12)
                 S = H @ PHt + R
-            K = np.linalg.solve(S.T, PHt.T).T
+            K = _solve(S.T, PHt.T).T
             dx = K @ nu
             x_new = x_hat.retract(dx)
             step = xi.local(x_new)
             xi = x_new
-            if np.linalg.norm(step) < self.cfg.ekf.tolerance:
+            if math.sqrt(step @ step) < self.cfg.ekf.tolerance:  # np.linalg.norm's own sum
                 break
-        I_KH = np.eye(STATE_DIM) - K @ H
+        I_KH = _I12 - K @ H
         self.P = I_KH @ P0 @ I_KH.T + K @ R @ K.T  # Joseph form
         self.P = 0.5 * (self.P + self.P.T)
         self.K = K

@@ -54,7 +54,10 @@ class State:
 
     def retract(self, delta: np.ndarray) -> State:
         delta = np.asarray(delta, float)
-        return State(self.pose.retract(delta[:6]).matrix(), self.v + delta[6:9], self.w + delta[9:12])
+        pose = self.pose.retract(delta[:6])
+        out = State(pose.matrix(), self.v + delta[6:9], self.w + delta[9:12])
+        out.__dict__["pose"] = pose  # the cached property, without building it again from the matrix
+        return out
 
     def local(self, other: State) -> np.ndarray:
         """The error state d with other = self.retract(d)."""
