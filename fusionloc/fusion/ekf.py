@@ -150,7 +150,7 @@ class IteratedEKF(ExtendedKalmanFilter):
             x_new = x_hat.retract(dx)
             step = xi.local(x_new)
             xi = x_new
-            if math.sqrt(step @ step) < self.cfg.ekf.tolerance:  # np.linalg.norm's own sum
+            if m.linear or math.sqrt(step @ step) < self.cfg.ekf.tolerance:  # np.linalg.norm's own sum
                 break
         I_KH = _I12 - K @ H
         self.P = I_KH @ P0 @ I_KH.T + K @ R @ K.T  # Joseph form

@@ -114,6 +114,8 @@ class Measurement(ABC):
     kind: ClassVar[str]
     #: whether the filter may reject it by the innovation gate (pseudo-measurements: no)
     gate: ClassVar[bool] = True
+    #: whether r is affine in the error state with a constant H (one Gauss-Newton step is then exact)
+    linear: ClassVar[bool] = False
     #: whether ``factors`` uses the shared camera mount variable when it is given
     uses_mount: ClassVar[bool] = False
     #: noise covariance (dim, dim)

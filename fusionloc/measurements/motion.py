@@ -9,6 +9,8 @@ pose error with its rate error: Q_axis = q [[dt^3/3, dt^2/2], [dt^2/2, dt]].
 
 from __future__ import annotations
 
+import functools
+
 import gtsam
 import numpy as np
 
@@ -25,15 +27,24 @@ from fusionloc.measurements.base import (
 from fusionloc.measurements.config import MotionModelConfig
 
 _MIN_DT = 1e-3
+_I3 = np.eye(3)
+_I6 = np.eye(6)
 
 
 def motion_covariance(dt: float, cfg: MotionModelConfig) -> np.ndarray:
     """12x12 [rot, trans, vel, rate] covariance of the constant-twist error over dt."""
-    dt_eff = max(float(dt), _MIN_DT)
-    inflate = max(1.0, dt_eff / cfg.max_dt)
+    return _motion_covariance(float(dt), cfg.max_dt, cfg.accel_sigma, tuple(cfg.accel_axis_scale),
+                              cfg.angular_accel_sigma_deg, tuple(cfg.angular_axis_scale)).copy()
+
+
+@functools.lru_cache(maxsize=256)  # a drive has few distinct intervals; the filter asks at every state
+def _motion_covariance(dt: float, max_dt: float, accel_sigma: float, accel_axis_scale: tuple,
+                       angular_accel_sigma_deg: float, angular_axis_scale: tuple) -> np.ndarray:
+    dt_eff = max(dt, _MIN_DT)
+    inflate = max(1.0, dt_eff / max_dt)
     Q = np.zeros((12, 12))
-    qa = (cfg.accel_sigma * np.asarray(cfg.accel_axis_scale)) ** 2
-    qw = (np.deg2rad(cfg.angular_accel_sigma_deg) * np.asarray(cfg.angular_axis_scale)) ** 2
+    qa = (accel_sigma * np.asarray(accel_axis_scale)) ** 2
+    qw = (np.deg2rad(angular_accel_sigma_deg) * np.asarray(angular_axis_scale)) ** 2
     for q, pose_row, rate_row in ((qw, 0, 9), (qa, 3, 6)):
         for i in range(3):
             a, b = pose_row + i, rate_row + i
@@ -58,15 +69,15 @@ class ConstantVelocity:
         Hi, Hj, Hl = (np.zeros((6, 6), order="F") for _ in range(3))
         d = Ti.between(Tj, Hi, Hj)
         xi = gtsam.Pose3.Logmap(d, Hl)
-        e = np.concatenate([xi - np.r_[wi, vi] * self.dt, vj - vi, wj - wi])
+        e = np.concatenate((xi - np.concatenate((wi, vi)) * self.dt, vj - vi, wj - wi))
         A = np.zeros((12, 12))
         B = np.zeros((12, 12))
         A[:6, :6] = Hl @ Hi
-        A[0:3, 9:12] = -self.dt * np.eye(3)
-        A[3:6, 6:9] = -self.dt * np.eye(3)
-        A[6:12, 6:12] = -np.eye(6)
+        A[0:3, 9:12] = -self.dt * _I3
+        A[3:6, 6:9] = -self.dt * _I3
+        A[6:12, 6:12] = -_I6
         B[:6, :6] = Hl @ Hj
-        B[6:12, 6:12] = np.eye(6)
+        B[6:12, 6:12] = _I6
         return e, A, B
 
     def factors(self, ki: StateKeys, kj: StateKeys, robust: bool = True) -> list[gtsam.NonlinearFactor]:
@@ -80,8 +91,9 @@ class ConstantVelocity:
 
     def predict(self, state: State) -> tuple[State, np.ndarray, np.ndarray]:
         """(predicted state, F, Q) with d_j = F d_i + w, w ~ N(0, Q), from this model's own Jacobians."""
-        pose = state.pose.compose(gtsam.Pose3.Expmap(np.r_[state.w, state.v] * self.dt))
+        pose = state.pose.compose(gtsam.Pose3.Expmap(np.concatenate((state.w, state.v)) * self.dt))
         pred = State(pose.matrix(), state.v.copy(), state.w.copy())
+        pred.__dict__["pose"] = pose  # the cached property, without building it again from the matrix
         _, A, B = self.error(state.pose, state.v, state.w, pose, pred.v, pred.w)
         Binv = np.linalg.inv(B)
         return pred, -Binv @ A, Binv @ self.Q @ Binv.T
@@ -132,6 +144,7 @@ class NonHolonomic(Measurement):
     dim = 2
     kind = "nonholonomic"
     gate = False
+    linear = True
 
     def __init__(self, t: float, sigma: float):
         self.t = float(t)
