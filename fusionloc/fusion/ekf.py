@@ -32,25 +32,10 @@ from fusionloc.measurements import (
     Upright,
 )
 from fusionloc.measurements.base import robust_weight
-
-try:  # numpy's own LAPACK solver without its wrapper, which costs several times the 3x3 to 12x12 solve
-    from numpy.linalg import _umath_linalg
-
-    _SOLVE1, _SOLVE = _umath_linalg.solve1, _umath_linalg.solve
-except (ImportError, AttributeError):  # pragma: no cover - a numpy without the private module
-    _SOLVE1 = _SOLVE = None
+from fusionloc.measurements.linalg import solve as _solve
 
 _I12 = np.eye(STATE_DIM)
 _I3 = np.eye(3)
-
-
-def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """np.linalg.solve(a, b) for float arrays, the same LAPACK call; a singular ``a`` still raises."""
-    if _SOLVE is not None:
-        x = (_SOLVE1 if b.ndim == 1 else _SOLVE)(a, b, signature="dd->d")
-        if np.isfinite(x).all():
-            return x
-    return np.linalg.solve(a, b)
 
 
 @functools.lru_cache(maxsize=64)

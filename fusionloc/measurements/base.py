@@ -61,7 +61,7 @@ class State:
 
     def local(self, other: State) -> np.ndarray:
         """The error state d with other = self.retract(d)."""
-        return np.concatenate([self.pose.localCoordinates(other.pose), other.v - self.v, other.w - self.w])
+        return np.concatenate((self.pose.localCoordinates(other.pose), other.v - self.v, other.w - self.w))
 
 
 class StateKeys(NamedTuple):

@@ -42,6 +42,7 @@ class GnssMeasurement(Measurement):
         self.t = float(fix.t)
         self.z = np.asarray(fix.position, float)
         self.lever_arm = np.asarray(lever_arm, float)
+        self._skew_lever = skew(self.lever_arm)  # the filter linearises each fix a few times
         self.R = np.diag(gnss_sigma(fix, cfg) ** 2)
         self.robust = cfg.robust
         # the bias share comes from the sigma as stated; what the floor adds on top is white: a receiver that
@@ -72,7 +73,7 @@ class GnssMeasurement(Measurement):
         Rwb, p = state.T[:3, :3], state.T[:3, 3]
         r = p + Rwb @ self.lever_arm - self.z
         H = np.zeros((3, 12))
-        H[:, :3] = -Rwb @ skew(self.lever_arm)
+        H[:, :3] = -Rwb @ self._skew_lever
         H[:, 3:6] = Rwb
         return Linearization(r, H, self.R)
 

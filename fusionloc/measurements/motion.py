@@ -25,6 +25,7 @@ from fusionloc.measurements.base import (
     noise_model,
 )
 from fusionloc.measurements.config import MotionModelConfig
+from fusionloc.measurements.linalg import inv
 
 _MIN_DT = 1e-3
 _I3 = np.eye(3)
@@ -95,7 +96,7 @@ class ConstantVelocity:
         pred = State(pose.matrix(), state.v.copy(), state.w.copy())
         pred.__dict__["pose"] = pose  # the cached property, without building it again from the matrix
         _, A, B = self.error(state.pose, state.v, state.w, pose, pred.v, pred.w)
-        Binv = np.linalg.inv(B)
+        Binv = inv(B)
         return pred, -Binv @ A, Binv @ self.Q @ Binv.T
 
 
