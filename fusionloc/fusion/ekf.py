@@ -86,19 +86,20 @@ class IteratedEKF(ExtendedKalmanFilter):
         x_hat, P0 = self.nominal, self.P
         xi = x_hat
         K = H = R = None
-        rc = m.robust if self.cfg.ekf.robust else None
+        ekf = self.cfg.ekf
+        rc = m.robust if ekf.robust else None
         if rc is not None and rc.kernel == "none":
             rc = None
-        for it in range(self.cfg.ekf.max_iterations):
+        for it in range(ekf.max_iterations):
             r, H, R = m.linearize(xi)
             e = x_hat.local(xi)
             PHt = P0 @ H.T
             S = H @ PHt + R
-            nu = -r + H @ e  # the iterated innovation (= -r at the first iteration)
+            nu = H @ e - r  # the iterated innovation (= -r at the first iteration)
             if it == 0:
                 self.last_nis = float(r @ _solve(S, r))
                 kind = m.kind if m.kind in self.rejected_in_row else None
-                if self._gated(m) and self.last_nis > _gate(self.cfg.ekf.gate_probability, len(r)):
+                if self._gated(m) and self.last_nis > _gate(ekf.gate_probability, len(r)):
                     if kind is None or (kind == MAP_FIX and not self.cfg.ekf.gate_reset_map_fix):
                         self.n_rejected += 1
                         return False
@@ -133,9 +134,12 @@ class IteratedEKF(ExtendedKalmanFilter):
             K = _solve(S.T, PHt.T).T
             dx = K @ nu
             x_new = x_hat.retract(dx)
+            if m.linear:  # the next step would repeat this one
+                xi = x_new
+                break
             step = xi.local(x_new)
             xi = x_new
-            if m.linear or math.sqrt(step @ step) < self.cfg.ekf.tolerance:  # np.linalg.norm's own sum
+            if math.sqrt(step @ step) < ekf.tolerance:  # np.linalg.norm's own sum
                 break
         I_KH = _I12 - K @ H
         self.P = I_KH @ P0 @ I_KH.T + K @ R @ K.T  # Joseph form

@@ -60,15 +60,17 @@ class MapFixMeasurement(Measurement):
         C = self.C if T_body_cam is None else gtsam.Pose3(T_body_cam)
         return self.Z.compose(C.inverse()).matrix()
 
-    def error(self, T: gtsam.Pose3, C: gtsam.Pose3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """e and its Jacobians with respect to T_world_body and T_body_cam (each 6x6)."""
+    def error(self, T: gtsam.Pose3, C: gtsam.Pose3, mount_jacobian: bool = True
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """e and its Jacobians with respect to T_world_body and T_body_cam (each 6x6; the latter None
+        unless ``mount_jacobian``)."""
         HT, HC, HZ, HL = (np.zeros((6, 6), order="F") for _ in range(4))
         TC = T.compose(C, HT, HC)
         E = self.Z.between(TC, HZ, HL)
         Hlog = np.zeros((6, 6), order="F")
         e = gtsam.Pose3.Logmap(E, Hlog)
         J = Hlog @ HL
-        return e, J @ HT, J @ HC
+        return e, J @ HT, J @ HC if mount_jacobian else None
 
     def factors(self, keys: StateKeys, calib_key: int | None = None, robust: bool = True
                 ) -> list[gtsam.NonlinearFactor]:
@@ -86,7 +88,7 @@ class MapFixMeasurement(Measurement):
         return [custom_factor(self.noise(robust), [keys.pose, mount], fn)]
 
     def linearize(self, state: State) -> Linearization:
-        e, HT, _ = self.error(state.pose, self.C)
+        e, HT, _ = self.error(state.pose, self.C, mount_jacobian=False)  # the filter has no mount state
         H = np.zeros((6, 12))
         H[:, :6] = HT
         return Linearization(e, H, self.R)
