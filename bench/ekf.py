@@ -2,12 +2,14 @@
 
     .venv/bin/python bench/ekf.py [--frames 1000 10000] [--save out/ekf_ref] [--check out/ekf_ref]
     .venv/bin/python bench/ekf.py --frames 1000 --profile 25
+    .venv/bin/python bench/ekf.py --frames 1000 --repeat 5
 
 On the simulated drive of bench/fusion.py (2 Hz frames, map fixes on 80 % of them, a GNSS fix 0.1 s after
 each frame: two states a frame), ``run_ekf`` over the prepared timeline (the measurements and the timeline
 are built outside the timing).  ``--save DIR`` writes every state (T, v, w), the 6x6 pose covariances and
 the times of the refused measurements; ``--check DIR`` compares against them: the largest absolute
-difference of each, and whether the refusals are the same.  ``--profile N``: cProfile's top N by own time.
+difference of each, and whether the refusals are the same.  ``--profile N``: cProfile's top N by own
+time.  ``--repeat N``: the least CPU time of N runs (the machine's other load only ever adds).
 """
 
 from __future__ import annotations
@@ -45,19 +47,22 @@ def main() -> None:
     ap.add_argument("--save", type=Path, help="write the outputs here (one .npz per length)")
     ap.add_argument("--check", type=Path, help="compare the outputs with those saved here")
     ap.add_argument("--profile", type=int, default=0, help="print cProfile's top N (own time)")
+    ap.add_argument("--repeat", type=int, default=1, help="report the least CPU time of this many runs")
     args = ap.parse_args()
     cfg = FusionConfig()
     for n in args.frames:
         tl = _timeline(n, cfg)
-        refused: list = []
         prof = cProfile.Profile() if args.profile else None
-        t0 = time.process_time()
-        if prof:
-            prof.enable()
-        states, cov = run_ekf(tl, cfg, refused)
-        if prof:
-            prof.disable()
-        cpu = time.process_time() - t0
+        cpu = np.inf
+        for _ in range(max(args.repeat, 1)):
+            refused: list = []
+            t0 = time.process_time()
+            if prof:
+                prof.enable()
+            states, cov = run_ekf(tl, cfg, refused)
+            if prof:
+                prof.disable()
+            cpu = min(cpu, time.process_time() - t0)
         print(f"{n} frames, {len(tl.times)} states: {cpu:.2f} s CPU, {1e3 * cpu / n:.3f} ms a frame, "
               f"{len(refused)} refused")
         out = _arrays(states, cov, refused)
