@@ -54,11 +54,14 @@ class State:
 
     def retract(self, delta: np.ndarray) -> State:
         delta = np.asarray(delta, float)
-        return State(self.pose.retract(delta[:6]).matrix(), self.v + delta[6:9], self.w + delta[9:12])
+        pose = self.pose.retract(delta[:6])
+        out = State(pose.matrix(), self.v + delta[6:9], self.w + delta[9:12])
+        out.__dict__["pose"] = pose  # the cached property, without building it again from the matrix
+        return out
 
     def local(self, other: State) -> np.ndarray:
         """The error state d with other = self.retract(d)."""
-        return np.concatenate([self.pose.localCoordinates(other.pose), other.v - self.v, other.w - self.w])
+        return np.concatenate((self.pose.localCoordinates(other.pose), other.v - self.v, other.w - self.w))
 
 
 class StateKeys(NamedTuple):
@@ -111,6 +114,8 @@ class Measurement(ABC):
     kind: ClassVar[str]
     #: whether the filter may reject it by the innovation gate (pseudo-measurements: no)
     gate: ClassVar[bool] = True
+    #: whether r is affine in the error state with a constant H (one Gauss-Newton step is then exact)
+    linear: ClassVar[bool] = False
     #: whether ``factors`` uses the shared camera mount variable when it is given
     uses_mount: ClassVar[bool] = False
     #: noise covariance (dim, dim)
