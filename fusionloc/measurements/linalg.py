@@ -4,15 +4,19 @@ gufuncs without numpy's wrapper, which costs several times the solve itself at t
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 
+_SOLVE1: Any = None
+_SOLVE: Any = None
+_INV: Any = None
 try:
     from numpy.linalg import _umath_linalg
 
     _SOLVE1, _SOLVE, _INV = _umath_linalg.solve1, _umath_linalg.solve, _umath_linalg.inv
 except (ImportError, AttributeError):  # pragma: no cover - a numpy without the private module
-    _SOLVE1 = _SOLVE = _INV = None
+    pass
 
 
 def solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -83,6 +83,7 @@ class MapFixMeasurement(Measurement):
 
         def fn(values: gtsam.Values) -> tuple[np.ndarray, list[np.ndarray]]:
             e, HT, HC = self.error(values.atPose3(keys.pose), values.atPose3(mount))
+            assert HC is not None  # asked for: mount_jacobian defaults to True
             return e, [HT, HC]
 
         return [custom_factor(self.noise(robust), [keys.pose, mount], fn)]
