@@ -30,7 +30,7 @@ from gtsam.symbol_shorthand import V, W, X
 from fusionloc.errors import ConfigError
 from fusionloc.fusion.common import Timeline, convex_kernels, has_cauchy, initial_states, map_fixes_of
 from fusionloc.fusion.config import FusionConfig, MotionModelConfig
-from fusionloc.fusion.graph import GraphResult
+from fusionloc.fusion.graph import GraphResult, _lm, lm_params
 from fusionloc.measurements import (
     GNSS,
     MAP_FIX,
@@ -202,21 +202,6 @@ def chain_ordering(M: int) -> gtsam.Ordering:
     return order
 
 
-def lm_params(cfg: FusionConfig, ordering: gtsam.Ordering | None = None,
-              max_iterations: int | None = None) -> gtsam.LevenbergMarquardtParams:
-    """``graph._lm``'s Levenberg-Marquardt settings; with ``ordering``, sequential Cholesky in that order
-    (along a chain its Bayes net is as sparse as the multifrontal Bayes tree, and cheaper to build)."""
-    p = gtsam.LevenbergMarquardtParams()
-    p.setMaxIterations(max_iterations or cfg.lm.max_iterations)
-    p.setRelativeErrorTol(cfg.lm.relative_error_tol)
-    p.setAbsoluteErrorTol(cfg.lm.absolute_error_tol)
-    p.setlambdaInitial(cfg.lm.lambda_initial)
-    if ordering is not None:
-        p.setOrdering(ordering)
-        p.setLinearSolverType("SEQUENTIAL_CHOLESKY")
-    return p
-
-
 def _states(values: gtsam.Values, M: int) -> list[State]:
     """The M states of ``values``, read in bulk (``gtsam.utilities``: one call for all poses, one for all twists,
     each in key order)."""
@@ -268,14 +253,6 @@ def _warm_start(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, cfg: Fu
             break
         before = now
     return opt.values(), int(opt.iterations())
-
-
-def _lm(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, cfg: FusionConfig, ordering: gtsam.Ordering
-        ) -> tuple[gtsam.Values, int, float]:
-    """Levenberg-Marquardt to convergence in ``ordering``: (the estimate, its iterations, its error)."""
-    opt = gtsam.LevenbergMarquardtOptimizer(graph, values, lm_params(cfg, ordering))
-    result = opt.optimize()
-    return result, int(opt.iterations()), float(graph.error(result))
 
 
 class CompiledBatch:
@@ -331,7 +308,7 @@ class CompiledBatch:
         if has_cauchy(tl) and cfg.lm.huber_warm_start and not self.solved:
             values, iters = _warm_start(self.graph(convex_kernels(tl)), values, cfg, self.ordering)
         graph = self.graph(tl)
-        result, it2, err = _lm(graph, values, cfg, self.ordering)
+        result, it2, err = _lm(graph, values, cfg, ordering=self.ordering)
         del values
         self.values, self.solved = result, True
         cov = None

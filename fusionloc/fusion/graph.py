@@ -133,13 +133,25 @@ def build_graph(tl: Timeline, init: list[State], T_body_cam: np.ndarray, cfg: Fu
     return graph, values
 
 
-def _lm(graph, values, cfg: FusionConfig, max_iterations: int | None = None) -> tuple[gtsam.Values, int, float]:
+def lm_params(cfg: FusionConfig, ordering: gtsam.Ordering | None = None,
+              max_iterations: int | None = None) -> gtsam.LevenbergMarquardtParams:
+    """The configured Levenberg-Marquardt settings; with ``ordering``, sequential Cholesky in that order
+    (along a chain its Bayes net is as sparse as the multifrontal Bayes tree, and cheaper to build)."""
     p = gtsam.LevenbergMarquardtParams()
     p.setMaxIterations(max_iterations or cfg.lm.max_iterations)
     p.setRelativeErrorTol(cfg.lm.relative_error_tol)
     p.setAbsoluteErrorTol(cfg.lm.absolute_error_tol)
     p.setlambdaInitial(cfg.lm.lambda_initial)
-    opt = gtsam.LevenbergMarquardtOptimizer(graph, values, p)
+    if ordering is not None:
+        p.setOrdering(ordering)
+        p.setLinearSolverType("SEQUENTIAL_CHOLESKY")
+    return p
+
+
+def _lm(graph, values, cfg: FusionConfig, max_iterations: int | None = None,
+        ordering: gtsam.Ordering | None = None) -> tuple[gtsam.Values, int, float]:
+    """Levenberg-Marquardt to convergence: (the estimate, its iterations, its error)."""
+    opt = gtsam.LevenbergMarquardtOptimizer(graph, values, lm_params(cfg, ordering, max_iterations))
     result = opt.optimize()
     return result, int(opt.iterations()), float(graph.error(result))
 
