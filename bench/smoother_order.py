@@ -1,12 +1,13 @@
-"""Batch <= iSAM2 <= EKF, with and without the smoothers' GNSS gate (``fusion.smoothers_gate_gnss``).
+"""Batch <= iSAM2 <= EKF, with and without one of the fusion's checks (``--off``): the smoothers' GNSS gate
+(``fusion.smoothers_gate_gnss``, the default) or the map fixes' course check (``fusion.map_fix.course_check``).
 
-    .venv/bin/python bench/smoother_order.py --runs RUN_DIR...          # pipeline runs' cached fixes (replay)
-    .venv/bin/python bench/smoother_order.py --sim 0 1 2 3 4 [--frames 120]
+    .venv/bin/python bench/smoother_order.py --runs RUN_DIR... [--off course]   # pipeline runs' cached fixes
+    .venv/bin/python bench/smoother_order.py --sim 0 1 2 3 4 [--frames 120] [--off course]
 
 ``--runs``: bench/fusion.py's replay of each run (its GNSS, reference and cached map fixes) with the gate off
 and on.  ``--sim``: simulated fusion inputs (fusionloc.fusion.simulate, LoD2, 2 Hz) per seed, as drawn
 ('clean'), with 5 % GNSS outliers ('outliers'), and with the second half of the GNSS moved 40 m (an NLOS run
-claiming its usual sigma, 'nlos').  Each row: the horizontal median (m) of every estimator, gate off -> on, and
+claiming its usual sigma, 'nlos').  Each row: the horizontal median (m) of every estimator, check off -> on, and
 how many GNSS fixes the filter refused.
 """
 
@@ -28,7 +29,10 @@ from fusionloc.fusion.simulate import errors, simulate_drive  # noqa: E402
 from fusionloc.types import GnssFix  # noqa: E402
 
 NAMES = ("ekf", "isam2", "batch")
-ON, OFF = FusionConfig(), FusionConfig(smoothers_gate_gnss=False)
+ON = FusionConfig()
+OFF_OF = {"gnss_gate": FusionConfig(smoothers_gate_gnss=False),
+          "course": FusionConfig.model_validate({"map_fix": {"course_check": {"enabled": False}}})}
+OFF = OFF_OF["gnss_gate"]
 
 
 def _row(label: str, off: dict, on: dict, refused: str = "") -> str:
@@ -73,7 +77,10 @@ def main() -> None:
     ap.add_argument("--runs", type=Path, nargs="*", default=[])
     ap.add_argument("--sim", type=int, nargs="*", default=[])
     ap.add_argument("--frames", type=int, default=120)
+    ap.add_argument("--off", choices=sorted(OFF_OF), default="gnss_gate", help="the check compared off -> on")
     a = ap.parse_args()
+    global OFF
+    OFF = OFF_OF[a.off]
     print("| drive | GNSS | EKF off → on | iSAM2 off → on | batch off → on | GNSS refused |")
     print("| --- | --- | --- | --- | --- | --- |")
     for line in runs(a.runs):

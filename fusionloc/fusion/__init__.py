@@ -15,6 +15,7 @@ from fusionloc.fusion.common import (
     CausalInitializer,
     Timeline,
     _chi2_quantile,
+    against_course,
     build_measurements,
     build_timeline,
     check_map_fix_against_gnss,
@@ -108,10 +109,11 @@ def run_estimator(name: str, frame_times: np.ndarray, gnss: list[GnssFix], map_f
     digest = None
     if name == "ekf":
         digest = inputs_digest(frame_times, gnss, map_fixes, T_body_cam, lever_arm, cfg)
-    elif name in ("batch", "isam2") and cfg.smoothers_gate_gnss and cfg.ekf.gate_gnss and gnss:
+    course_gnss = gnss  # every fix: the course survives the NLOS shifts the smoothers' gate refuses
+    if name in ("batch", "isam2") and cfg.smoothers_gate_gnss and cfg.ekf.gate_gnss and gnss:
         gnss = gnss_accepted_by_filter(frame_times, gnss, map_fixes, T_body_cam, lever_arm, cfg)
     meas = build_measurements(gnss, [f for f in map_fixes if f.ok], T_body_cam, lever_arm, cfg,
-                              lookahead_for(name, cfg))
+                              lookahead_for(name, cfg), course_gnss)
     if name == "gnss":
         if not gnss_of(meas):
             raise InputError("gnss", "the 'gnss' estimator needs GNSS fixes")
@@ -181,8 +183,10 @@ def map_fixes_left_out(gnss: list[GnssFix], map_fixes: list[MapFix], T_body_cam:
     out = {"non-finite or singular": len(ok) - len(sc.fixes)}
     for name in estimators:
         if name in ESTIMATORS and name != "gnss":
+            fixes, inflated = against_course(sc, None, lever_arm, cfg, lookahead_for(name, cfg))
             out[f"unconfirmed ({name})"] = int(unconfirmed_fixes(
-                sc.fixes, sc.gnss, cfg, lookahead_for(name, cfg), sc.gnss_times, sc.tracks).sum())
+                fixes, sc.gnss, cfg, lookahead_for(name, cfg), sc.gnss_times, sc.tracks).sum())
+            out[f"inflated: yaw against the GNSS course ({name})"] = inflated
     return out
 
 

@@ -197,21 +197,40 @@ def screen_records(gnss: list[GnssFix], map_fixes: list[MapFix], T_body_cam: np.
 
 
 def build_measurements(gnss: list[GnssFix], map_fixes: list[MapFix], T_body_cam: np.ndarray,
-                       lever_arm: np.ndarray, cfg: FusionConfig, lookahead_s: float = 0.0) -> list[Measurement]:
-    """The plug-ins of the usable records (``screen_records``: skipped ones with a log line); a map fix that
-    too few neighbours confirm is left out (``unconfirmed_fixes``: earlier fixes, and those up to
+                       lever_arm: np.ndarray, cfg: FusionConfig, lookahead_s: float = 0.0,
+                       course_gnss: list[GnssFix] | None = None) -> list[Measurement]:
+    """The plug-ins of the usable records (``screen_records``: skipped ones with a log line); a fix whose yaw
+    contradicts the GNSS course is inflated (``course_noise_scales`` on ``course_gnss``, default ``gnss``); a
+    map fix that too few neighbours confirm is left out (``unconfirmed_fixes``: earlier fixes, and those up to
     ``lookahead_s`` later)."""
     from fusionloc.fusion.corroboration import unconfirmed_fixes
 
     sc = screen_records(gnss, map_fixes, T_body_cam, lever_arm, cfg)
     if sc.skipped:
         log.warning("fusion: %d GNSS/map-fix records left out (non-finite or singular covariance)", sc.skipped)
-    unconfirmed = unconfirmed_fixes(sc.fixes, sc.gnss, cfg, lookahead_s, gnss_times=sc.gnss_times,
-                                    tracks=sc.tracks)
+    fixes, inflated = against_course(sc, course_gnss, lever_arm, cfg, lookahead_s)
+    if inflated:
+        log.debug("fusion: %d of %d map fixes inflated: their yaw contradicts the GNSS course", inflated, len(fixes))
+    unconfirmed = unconfirmed_fixes(fixes, sc.gnss, cfg, lookahead_s, gnss_times=sc.gnss_times, tracks=sc.tracks)
     if unconfirmed.any():
         log.debug("fusion: %d of %d map fixes left out: too few neighbouring fixes confirm them",
-                 int(unconfirmed.sum()), len(sc.fixes))
-    return [*sc.gnss, *(m for m, u in zip(sc.fixes, unconfirmed) if not u)]
+                 int(unconfirmed.sum()), len(fixes))
+    return [*sc.gnss, *(m for m, u in zip(fixes, unconfirmed) if not u)]
+
+
+def against_course(sc: Screened, course_gnss: list[GnssFix] | None, lever_arm: np.ndarray, cfg: FusionConfig,
+                   lookahead_s: float) -> tuple[list[MapFixMeasurement], int]:
+    """``sc``'s fixes with ``course_noise_scales`` applied (the course from ``course_gnss``, None: ``sc``'s
+    GNSS), and how many it inflated."""
+    from fusionloc.fusion.corroboration import course_noise_scales
+
+    g, g_times = sc.gnss, sc.gnss_times
+    if course_gnss is not None:
+        g = sorted((GnssMeasurement(f, lever_arm, cfg.gnss) for f in course_gnss
+                    if np.all(np.isfinite(f.position)) and np.all(np.isfinite(f.sigma))), key=lambda m: m.t)
+        g_times = np.array([m.t for m in g])
+    scales = course_noise_scales(sc.fixes, g, cfg, lookahead_s, g_times)
+    return [m.with_noise(float(s)) if s > 1 else m for m, s in zip(sc.fixes, scales)], int((scales > 1).sum())
 
 
 def build_timeline(frame_times: np.ndarray, measurements: list[Measurement], tol: float,

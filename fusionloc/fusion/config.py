@@ -12,6 +12,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from fusionloc.measurements.config import (
     CorroborationConfig,
+    CourseCheckConfig,
     GnssBiasConfig,
     GnssCheckConfig,
     GnssModelConfig,
@@ -21,9 +22,9 @@ from fusionloc.measurements.config import (
     RobustConfig,
 )
 
-__all__ = ["CorroborationConfig", "GnssBiasConfig", "GnssCheckConfig", "GnssModelConfig", "LodModelError",
-           "MapFixModelConfig", "MotionModelConfig", "RobustConfig", "Isam2Config", "LmConfig", "EkfConfig",
-           "FusionConfig"]
+__all__ = ["CorroborationConfig", "CourseCheckConfig", "GnssBiasConfig", "GnssCheckConfig", "GnssModelConfig",
+           "LodModelError", "MapFixModelConfig", "MotionModelConfig", "RobustConfig", "Isam2Config", "LmConfig",
+           "EkfConfig", "FusionConfig"]
 
 
 class _Strict(BaseModel):

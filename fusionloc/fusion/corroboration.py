@@ -106,11 +106,25 @@ def gnss_tracks_at(times: np.ndarray, gnss: list[GnssMeasurement], window_s: flo
 
 
 def _fit_lines(out: list, rows: np.ndarray, t: np.ndarray, tg: np.ndarray, z3: np.ndarray, sigma: np.ndarray,
-               sig: np.ndarray, inlier_sigmas: float, max_iterations: int = 500) -> None:
+               sig: np.ndarray, inlier_sigmas: float) -> None:
     """``fit_track`` (a line) of B windows of n fixes each: tg (B, n) times, z3 (B, n, 3), sigma (B, n, 3) the
     fixes' sigmas, sig (B, n) their floored horizontal sigma; writes ``gnss_track_at``'s answer to out[rows]."""
+    coef_a, _, res, no_pair = _robust_lines(t, tg, z3[..., :2], sig, inlier_sigmas)
+    inl = res / sig < inlier_sigmas
+    for b, row in enumerate(rows):
+        if no_pair[b] or inl[b].sum() < 2:  # fit_track has no fit: the latest fix
+            out[row] = (z3[b, -1], sigma[b, -1])
+        elif inl[b].mean() >= 0.75:
+            kept = np.flatnonzero(inl[b])
+            out[row] = (np.r_[coef_a[b], z3[b, kept[-1], 2]], sigma[b, kept].mean(axis=0))
+
+
+def _robust_lines(t: np.ndarray, tg: np.ndarray, z: np.ndarray, sig: np.ndarray, inlier_sigmas: float,
+                  max_iterations: int = 500) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The robust line (MSAC start, Cauchy IRLS) through each of B windows of n fixes: tg (B, n), z (B, n, 2),
+    sig (B, n).  Returns the position at t (B, 2), the velocity (B, 2), the residual norms (B, n) and (B,)
+    whether a window lacks two distinct times (no fit)."""
     tau = tg - t[:, None]
-    z = z3[..., :2]
     n = tau.shape[1]
     pi, pj = np.triu_indices(n, 1)
     dt = tau[:, pj] - tau[:, pi]
@@ -136,14 +150,7 @@ def _fit_lines(out: list, rows: np.ndarray, t: np.ndarray, tg: np.ndarray, z3: n
         if step < 1e-10:
             break
     res = np.linalg.norm(z - coef_a[:, None] - coef_v[:, None] * tau[..., None], axis=2)
-    inl = res / sig < inlier_sigmas
-    no_pair = ~usable.any(axis=1)
-    for b, row in enumerate(rows):
-        if no_pair[b] or inl[b].sum() < 2:  # fit_track has no fit: the latest fix
-            out[row] = (z3[b, -1], sigma[b, -1])
-        elif inl[b].mean() >= 0.75:
-            kept = np.flatnonzero(inl[b])
-            out[row] = (np.r_[coef_a[b], z3[b, kept[-1], 2]], sigma[b, kept].mean(axis=0))
+    return coef_a, coef_v, res, ~usable.any(axis=1)
 
 
 def map_fix_noise_scales(fixes: list[MapFixMeasurement], tracks: list, lever_arm: np.ndarray,
@@ -178,4 +185,89 @@ def map_fix_noise_scales(fixes: list[MapFixMeasurement], tracks: list, lever_arm
             lo, hi = np.where(above, mid, lo), np.where(above, hi, mid)
         out = np.where(bad, np.where(top, gc.max_scale, np.exp(hi)), 1.0)
     scales[have] = out
+    return scales
+
+
+_COURSE_FIXES = 24  # a course window's fixes are thinned to this many, evenly: the candidate pairs grow as n^2
+
+
+def gnss_courses_at(times: np.ndarray, gnss: list[GnssMeasurement], before_s: float, after_s: float,
+                    gnss_times: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The course over ground (rad, from east counter-clockwise) at each of ``times`` and its variance (rad^2;
+    inf where the GNSS cannot say): the robust line through the fixes in [t - before_s, t + after_s], whose
+    direction's sigma is the fixes' scatter over their time spread and the speed (as ``fit_track``'s), plus a
+    quarter of the squared turn between the window's halves (the line points along the arc's middle, which a
+    window off centre puts up to half its turn from t).  ``gnss`` sorted by time."""
+    times = np.asarray(times, float)
+    if not gnss or len(times) == 0:
+        return np.zeros(len(times)), np.full(len(times), np.inf)
+    ts = np.array([g.t for g in gnss]) if gnss_times is None else np.asarray(gnss_times, float)
+    z = np.array([g.z[:2] for g in gnss], float)
+    sig = np.maximum(np.sqrt(np.array([np.diag(g.R)[:2].mean() for g in gnss])), 0.05)
+    lo = np.searchsorted(ts, times - before_s, side="left")
+    hi = np.searchsorted(ts, times + after_s + 1e-9, side="right")
+    mid = (lo + hi + 1) // 2  # halves of equal count, where the drive's ends cut the window short
+    yaw, var = _line_courses(times, ts, z, sig, lo, hi)
+    yaw1, var1 = _line_courses(times, ts, z, sig, lo, mid)
+    yaw2, var2 = _line_courses(times, ts, z, sig, mid, hi)
+    turn = np.angle(np.exp(1j * (yaw2 - yaw1)))
+    var = var + np.maximum(turn ** 2 - var1 - var2, 0.0) / 4.0  # less the halves' own noise
+    var[~np.isfinite(var1 + var2)] = np.inf  # halves too short to see a turn: no course
+    return yaw, var
+
+
+def _line_courses(times: np.ndarray, ts: np.ndarray, z: np.ndarray, sig: np.ndarray, lo: np.ndarray,
+                  hi: np.ndarray, chunk: int = 256) -> tuple[np.ndarray, np.ndarray]:
+    """Direction (rad) and its variance (inf: fewer than 3 fixes) of the robust line through fixes lo:hi."""
+    from fusionloc.prior import INLIER_SIGMAS
+
+    yaw, var = np.zeros(len(times)), np.full(len(times), np.inf)
+    count = hi - lo
+    m_of = np.minimum(count, _COURSE_FIXES)
+    for m in np.unique(m_of[count >= 3]):
+        group = np.flatnonzero((count >= 3) & (m_of == m))
+        for start in range(0, len(group), chunk):
+            rows = group[start:start + chunk]
+            idx = lo[rows, None] + np.rint(np.linspace(0.0, 1.0, m) * (count[rows, None] - 1)).astype(int)
+            _, vel, res, no_pair = _robust_lines(times[rows], ts[idx], z[idx], sig[idx], INLIER_SIGMAS)
+            # the scatter from the median residual (a 2-d normal's norm has median 1.1774 sigma), less the
+            # line's 2 parameters an axis: robust to a few outliers, and honest where a run is incoherent
+            scatter = np.median(res, axis=1) / 1.1774 * np.sqrt(m / max(m - 2, 1))
+            s_eff = np.maximum(np.median(sig[idx], axis=1), scatter)
+            tt = ts[idx] - ts[idx].mean(axis=1, keepdims=True)
+            stt = np.maximum((tt ** 2).sum(axis=1), 1e-12)
+            speed, speed_sigma = np.hypot(vel[:, 0], vel[:, 1]), s_eff / np.sqrt(stt)
+            yaw[rows] = np.arctan2(vel[:, 1], vel[:, 0])
+            # slower than 3 sigma of its own speed the car may stand: a direction drawn from the noise
+            known = ~no_pair & (speed > 3.0 * speed_sigma)
+            var[rows] = np.where(known, np.arctan2(speed_sigma, speed) ** 2, np.inf)
+    return yaw, var
+
+
+def course_noise_scales(fixes: list[MapFixMeasurement], gnss: list[GnssMeasurement], cfg: FusionConfig,
+                        lookahead_s: float = 0.0, gnss_times: np.ndarray | None = None) -> np.ndarray:
+    """(N,) the noise scale (>= 1) of each fix against the GNSS course around it (``gnss_courses_at`` over
+    the check's window before the fix and up to ``lookahead_s`` after it): 1 where the yaw agrees at the
+    configured chi-square probability or the course is unknown; else the scale that makes the fix's yaw
+    variance cover its disagreement d (d^2 = course variance + scaled yaw variance).  Why not just to the
+    gate: a fix in a wrong basin is not a noisy measurement of the truth, and inflated only to the quantile
+    it still pulls a stretch where nothing else observes the heading.  A car reversing points against its
+    course: the nearer of the two directions counts."""
+    cc = cfg.map_fix.course_check
+    scales = np.ones(len(fixes))
+    if not cc.enabled or not gnss or not fixes:
+        return scales
+    t = np.array([m.t for m in fixes])
+    course, var_c = gnss_courses_at(t, gnss, cc.window_s, min(cc.window_s, lookahead_s), gnss_times)
+    var_c = var_c + np.deg2rad(cc.sigma_deg) ** 2
+    psi, var_f = np.zeros(len(fixes)), np.zeros(len(fixes))
+    for k, m in enumerate(fixes):
+        R = m.body_pose()[:3, :3]
+        Ad = m.C.AdjointMap()
+        rot = R @ (Ad @ m.R @ Ad.T)[:3, :3] @ R.T  # the body rotation's covariance in world axes
+        psi[k], var_f[k] = np.arctan2(R[1, 0], R[0, 0]), rot[2, 2]
+    d = np.abs(np.angle(np.exp(1j * (psi - course))))
+    d = np.minimum(d, np.pi - d)
+    bad = np.isfinite(var_c) & (d ** 2 > float(chi2.ppf(cc.probability, 1)) * (var_c + var_f))
+    scales[bad] = np.clip((d[bad] ** 2 - var_c[bad]) / var_f[bad], 1.0, cc.max_scale)
     return scales

@@ -79,6 +79,22 @@ class GnssCheckConfig(_Strict):
     max_scale: float = Field(default=1e4, ge=1, description="the largest covariance inflation")
 
 
+class CourseCheckConfig(_Strict):
+    """Each map fix's heading against the course over ground of the GNSS track around it: a car moves where it
+    points, so a fix whose yaw contradicts the course beyond the chi-square of both sigmas sits in a wrong basin
+    (its position is then wrong too) and gets its whole covariance inflated until it agrees.  The course comes
+    from every GNSS fix, those the smoothers refuse included: an NLOS shift moves the track, not its direction."""
+
+    enabled: bool = True
+    window_s: float = Field(default=3.0, gt=0, description="GNSS fixes within this many seconds before the fix (and "
+                            "after it, up to the estimator's lookahead) fit the line whose direction is the course")
+    probability: float = Field(default=0.999, gt=0, lt=1, description="chi-square probability (1 dof) of the "
+                               "heading test")
+    sigma_deg: float = Field(default=3.0, ge=0, description="added to the course's sigma: side slip, the mount's "
+                             "yaw and a GNSS track's slow drift (NLOS), which the fit's scatter does not show")
+    max_scale: float = Field(default=1e4, ge=1, description="the largest covariance inflation")
+
+
 class CorroborationConfig(_Strict):
     """Each map fix against the fixes near it in time: two fixes that agree on the motion between them, as the
     GNSS track measures it (its multipath bias cancels over seconds), are unlikely to be wrong the same way.  A
@@ -110,6 +126,7 @@ class MapFixModelConfig(_Strict):
     cov_scale: float = Field(default=1.0, gt=0, description="multiplies MapFix.cov before the model error is added")
     robust: RobustConfig = RobustConfig(kernel="cauchy", parameter=2.385)
     gnss_check: GnssCheckConfig = GnssCheckConfig()
+    course_check: CourseCheckConfig = CourseCheckConfig()
     corroboration: CorroborationConfig = CorroborationConfig()
 
     def error_for(self, lod: int) -> LodModelError:
