@@ -113,7 +113,7 @@ def run_estimator(name: str, frame_times: np.ndarray, gnss: list[GnssFix], map_f
     if name in ("batch", "isam2") and cfg.smoothers_gate_gnss and cfg.ekf.gate_gnss and gnss:
         gnss = gnss_accepted_by_filter(frame_times, gnss, map_fixes, T_body_cam, lever_arm, cfg)
     meas = build_measurements(gnss, [f for f in map_fixes if f.ok], T_body_cam, lever_arm, cfg,
-                              lookahead_for(name, cfg), course_gnss)
+                              lookahead_for(name, cfg), course_gnss, course_lookahead_for(name, cfg))
     if name == "gnss":
         if not gnss_of(meas):
             raise InputError("gnss", "the 'gnss' estimator needs GNSS fixes")
@@ -172,6 +172,14 @@ def lookahead_for(name: str, cfg: FusionConfig) -> float:
     return float(cfg.map_fix.corroboration.ekf_lookahead_s)
 
 
+def course_lookahead_for(name: str, cfg: FusionConfig) -> float:
+    """Seconds of GNSS after a map fix that its course check may use: as ``lookahead_for``, but none for the
+    lagged iSAM2, which takes a fix at its own time and whose estimate of a state must not see past the lag."""
+    if name == "isam2" and cfg.isam2.report == "lagged" and cfg.isam2.lag_s is not None:
+        return 0.0
+    return lookahead_for(name, cfg)
+
+
 def map_fixes_left_out(gnss: list[GnssFix], map_fixes: list[MapFix], T_body_cam: np.ndarray,
                        lever_arm: np.ndarray, cfg: FusionConfig | None = None,
                        estimators: tuple[str, ...] = ("ekf", "isam2", "batch")) -> dict[str, int]:
@@ -183,7 +191,7 @@ def map_fixes_left_out(gnss: list[GnssFix], map_fixes: list[MapFix], T_body_cam:
     out = {"non-finite or singular": len(ok) - len(sc.fixes)}
     for name in estimators:
         if name in ESTIMATORS and name != "gnss":
-            fixes, inflated = against_course(sc, None, lever_arm, cfg, lookahead_for(name, cfg))
+            fixes, inflated = against_course(sc, None, lever_arm, cfg, course_lookahead_for(name, cfg))
             out[f"unconfirmed ({name})"] = int(unconfirmed_fixes(
                 fixes, sc.gnss, cfg, lookahead_for(name, cfg), sc.gnss_times, sc.tracks).sum())
             out[f"inflated: yaw against the GNSS course ({name})"] = inflated

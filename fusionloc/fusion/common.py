@@ -198,17 +198,19 @@ def screen_records(gnss: list[GnssFix], map_fixes: list[MapFix], T_body_cam: np.
 
 def build_measurements(gnss: list[GnssFix], map_fixes: list[MapFix], T_body_cam: np.ndarray,
                        lever_arm: np.ndarray, cfg: FusionConfig, lookahead_s: float = 0.0,
-                       course_gnss: list[GnssFix] | None = None) -> list[Measurement]:
+                       course_gnss: list[GnssFix] | None = None, course_lookahead_s: float | None = None
+                       ) -> list[Measurement]:
     """The plug-ins of the usable records (``screen_records``: skipped ones with a log line); a fix whose yaw
-    contradicts the GNSS course is inflated (``course_noise_scales`` on ``course_gnss``, default ``gnss``); a
-    map fix that too few neighbours confirm is left out (``unconfirmed_fixes``: earlier fixes, and those up to
-    ``lookahead_s`` later)."""
+    contradicts the GNSS course is inflated (``course_noise_scales`` on ``course_gnss``, default ``gnss``, up
+    to ``course_lookahead_s`` after it, default ``lookahead_s``); a map fix that too few neighbours confirm is
+    left out (``unconfirmed_fixes``: earlier fixes, and those up to ``lookahead_s`` later)."""
     from fusionloc.fusion.corroboration import unconfirmed_fixes
 
     sc = screen_records(gnss, map_fixes, T_body_cam, lever_arm, cfg)
     if sc.skipped:
         log.warning("fusion: %d GNSS/map-fix records left out (non-finite or singular covariance)", sc.skipped)
-    fixes, inflated = against_course(sc, course_gnss, lever_arm, cfg, lookahead_s)
+    fixes, inflated = against_course(sc, course_gnss, lever_arm, cfg,
+                                     lookahead_s if course_lookahead_s is None else course_lookahead_s)
     if inflated:
         log.debug("fusion: %d of %d map fixes inflated: their yaw contradicts the GNSS course", inflated, len(fixes))
     unconfirmed = unconfirmed_fixes(fixes, sc.gnss, cfg, lookahead_s, gnss_times=sc.gnss_times, tracks=sc.tracks)
