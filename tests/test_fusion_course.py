@@ -68,11 +68,11 @@ def test_fix_against_the_course_is_inflated_to_its_disagreement():
 
 
 def _drive_with_wrong_basin(yaw_deg=35.0):
-    """A simulated drive of 30 s (1.5 m GNSS) whose last 7 s hold only three fixes, each 35 deg off in yaw
-    (and 2 m off sideways, as a wrong basin moves the position) while stating 0.5 deg and 0.3 m."""
+    """A simulated drive of 30 s (1.5 m GNSS) whose last 7 s hold only three fixes (26-28 s), each 35 deg off
+    in yaw (and 2 m off sideways, as a wrong basin moves the position) while stating 0.5 deg and 0.3 m."""
     d = simulate_drive(frames=60, seed=0, lod=2)
     d.gnss = simulate_gnss(d.reference, d.lever_arm, seed=0, sigma_h=1.5, sigma_v=3.0)
-    wrong = [54, 56, 58]
+    wrong = [52, 54, 56]
     fixes = [f for f in d.map_fixes if f.t < d.frame_times[46]]
     cov = np.diag([np.deg2rad(0.5) ** 2] * 3 + [0.3 ** 2] * 3)
     for k in wrong:
@@ -93,7 +93,7 @@ def test_batch_does_not_follow_fixes_in_a_wrong_yaw_basin():
     for tag, cfg in (("off", OFF), ("on", CFG)):
         tr = run_estimator("batch", d.frame_times, d.gnss, fixes, d.T_body_cam, d.lever_arm, cfg)
         err[tag] = _yaw_errors_deg(tr.poses[wrong], d.reference.poses[wrong])
-    assert err["off"].max() > 25.0  # without the check the smoother takes the stated 0.5 deg at its word
-    assert err["on"].max() < 8.0
+    assert err["off"].max() > 25.0, err  # without the check the smoother takes the stated 0.5 deg at its word
+    assert err["on"].max() < 8.0, err
     left = map_fixes_left_out(d.gnss, fixes, d.T_body_cam, d.lever_arm, CFG, ("batch",))
     assert left["inflated: yaw against the GNSS course (batch)"] == 3

@@ -194,10 +194,12 @@ _COURSE_FIXES = 24  # a course window's fixes are thinned to this many, evenly: 
 def gnss_courses_at(times: np.ndarray, gnss: list[GnssMeasurement], before_s: float, after_s: float,
                     gnss_times: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The course over ground (rad, from east counter-clockwise) at each of ``times`` and its variance (rad^2;
-    inf where the GNSS cannot say): the robust line through the fixes in [t - before_s, t + after_s], whose
-    direction's sigma is the fixes' scatter over their time spread and the speed (as ``fit_track``'s), plus a
-    quarter of the squared turn between the window's halves (the line points along the arc's middle, which a
-    window off centre puts up to half its turn from t).  ``gnss`` sorted by time."""
+    inf where the GNSS cannot say): the robust line through the fixes in [t - before_s, t + after_s] points
+    along the track at the fixes' mean time; the turn rate between the window's two halves carries it to t
+    (a window cut short at one side lags in a turn).  Its variance: the line's direction's (the fixes'
+    scatter over their time spread and the speed, as ``fit_track``'s), the rate's carried to t, and a
+    quarter of what the squared turn exceeds the halves' noise (an unsteady turn bends the line).  ``gnss``
+    sorted by time."""
     times = np.asarray(times, float)
     if not gnss or len(times) == 0:
         return np.zeros(len(times)), np.full(len(times), np.inf)
@@ -207,21 +209,25 @@ def gnss_courses_at(times: np.ndarray, gnss: list[GnssMeasurement], before_s: fl
     lo = np.searchsorted(ts, times - before_s, side="left")
     hi = np.searchsorted(ts, times + after_s + 1e-9, side="right")
     mid = (lo + hi + 1) // 2  # halves of equal count, where the drive's ends cut the window short
-    yaw, var = _line_courses(times, ts, z, sig, lo, hi)
-    yaw1, var1 = _line_courses(times, ts, z, sig, lo, mid)
-    yaw2, var2 = _line_courses(times, ts, z, sig, mid, hi)
+    yaw, var, t_mean = _line_courses(times, ts, z, sig, lo, hi)
+    yaw1, var1, t1 = _line_courses(times, ts, z, sig, lo, mid)
+    yaw2, var2, t2 = _line_courses(times, ts, z, sig, mid, hi)
     turn = np.angle(np.exp(1j * (yaw2 - yaw1)))
-    var = var + np.maximum(turn ** 2 - var1 - var2, 0.0) / 4.0  # less the halves' own noise
-    var[~np.isfinite(var1 + var2)] = np.inf  # halves too short to see a turn: no course
+    known = np.isfinite(var1 + var2) & (t2 > t1)  # halves too short to see a turn: no course
+    lever = np.where(known, (times - t_mean) / np.where(known, t2 - t1, 1.0), 0.0)  # t from the mean, in spans
+    yaw = yaw + turn * lever
+    halves = np.where(known, var1 + var2, 0.0)
+    var = np.where(known, var + halves * lever ** 2 + np.maximum(turn ** 2 - halves, 0.0) / 4.0, np.inf)
     return yaw, var
 
 
 def _line_courses(times: np.ndarray, ts: np.ndarray, z: np.ndarray, sig: np.ndarray, lo: np.ndarray,
-                  hi: np.ndarray, chunk: int = 256) -> tuple[np.ndarray, np.ndarray]:
-    """Direction (rad) and its variance (inf: fewer than 3 fixes) of the robust line through fixes lo:hi."""
+                  hi: np.ndarray, chunk: int = 256) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Direction (rad), its variance (inf: fewer than 3 fixes) and the fixes' mean time of the robust line
+    through fixes lo:hi."""
     from fusionloc.prior import INLIER_SIGMAS
 
-    yaw, var = np.zeros(len(times)), np.full(len(times), np.inf)
+    yaw, var, t_mean = np.zeros(len(times)), np.full(len(times), np.inf), np.asarray(times, float).copy()
     count = hi - lo
     m_of = np.minimum(count, _COURSE_FIXES)
     for m in np.unique(m_of[count >= 3]):
@@ -234,14 +240,14 @@ def _line_courses(times: np.ndarray, ts: np.ndarray, z: np.ndarray, sig: np.ndar
             # line's 2 parameters an axis: robust to a few outliers, and honest where a run is incoherent
             scatter = np.median(res, axis=1) / 1.1774 * np.sqrt(m / max(m - 2, 1))
             s_eff = np.maximum(np.median(sig[idx], axis=1), scatter)
-            tt = ts[idx] - ts[idx].mean(axis=1, keepdims=True)
-            stt = np.maximum((tt ** 2).sum(axis=1), 1e-12)
+            t_mean[rows] = ts[idx].mean(axis=1)
+            stt = np.maximum(((ts[idx] - t_mean[rows, None]) ** 2).sum(axis=1), 1e-12)
             speed, speed_sigma = np.hypot(vel[:, 0], vel[:, 1]), s_eff / np.sqrt(stt)
             yaw[rows] = np.arctan2(vel[:, 1], vel[:, 0])
             # slower than 3 sigma of its own speed the car may stand: a direction drawn from the noise
             known = ~no_pair & (speed > 3.0 * speed_sigma)
             var[rows] = np.where(known, np.arctan2(speed_sigma, speed) ** 2, np.inf)
-    return yaw, var
+    return yaw, var, t_mean
 
 
 def course_noise_scales(fixes: list[MapFixMeasurement], gnss: list[GnssMeasurement], cfg: FusionConfig,
