@@ -90,6 +90,10 @@ class RunConfig(_Strict):
         5.0, ge=0, description="while the causal prior's heading sigma is above align_heading_sigma_deg, take "
         "the heading from the GNSS track within this many seconds; 0: off")
     align_heading_sigma_deg: float = Field(15.0, gt=0)
+    honest_aligned_cov: bool = Field(
+        False, description="after the heading alignment the prior's rotation sigma is the track fit's (yaw) and "
+        "the upright sigmas (roll, pitch), not the predictor's for the attitude it replaced; opt-in, as it "
+        "moves which canyon fixes pass without a net gain (docs/route3_nomask.md)")
     heading_guard_deg: float = Field(
         0.0, ge=0, description="turn the causal prior to the past GNSS track's heading when they disagree by "
         "more than this and 3 sigma; 0: off, since the past track lags in turns (docs/benchmarks.md)")

@@ -155,17 +155,42 @@ def turn_to_heading(T_world_body: np.ndarray, yaw: float, lever_arm: np.ndarray,
 
 
 def align_heading(T_world_body: np.ndarray, gnss: Sequence[GnssFix], t: float, lever_arm: np.ndarray,
-                  window_s: float) -> np.ndarray:
+                  window_s: float, *, with_sigma: bool = False, level: bool = True
+                  ) -> np.ndarray | tuple[np.ndarray, float | None]:
     """Initial alignment: the heading of the past GNSS track (``window_s`` before ``t``), the antenna position
-    kept.  Used only while the causal prior cannot know the heading yet (the first seconds); a track shorter
-    than its noise leaves the prior as it is."""
+    kept, the attitude level (``level``) or the prior's roll and pitch kept.  Used only while the causal prior
+    cannot know the heading yet (the first seconds); a track shorter than its noise leaves the prior as it
+    is.  ``with_sigma``: (pose, the fitted heading's sigma in rad, None where the prior was left as it is)."""
     fit = fit_track(gnss, t, t - window_s)
     if fit is None:
-        return T_world_body
+        return (T_world_body, None) if with_sigma else T_world_body
     sigma = float(np.median([_horizontal_sigma(g) for g in gnss if fit.times[0] <= g.t <= t + 1e-9]))
     if fit.span_m < max(2.0, 2.0 * sigma):  # standing still or too noisy: no better heading than the prior's
-        return T_world_body
-    return turn_to_heading(T_world_body, fit.yaw, lever_arm, level=True)
+        return (T_world_body, None) if with_sigma else T_world_body
+    T = turn_to_heading(T_world_body, fit.yaw, lever_arm, level=level)
+    return (T, fit.yaw_sigma) if with_sigma else T
+
+
+def level_attitude_known(cov6: np.ndarray, upright_sigma_deg: Sequence[float]) -> bool:
+    """Whether the prior knows its roll and pitch better than a level body would (the motion model's upright
+    sigmas); without upright sigmas (a platform that tilts) a level body says nothing, so it is always kept."""
+    upright = np.deg2rad(np.asarray(upright_sigma_deg, float)[:2])
+    return bool(np.any(upright <= 0) or np.all(np.sqrt(np.clip(np.diag(cov6)[:2], 0, None)) < upright))
+
+
+def aligned_covariance(cov6: np.ndarray, yaw_sigma: float, upright_sigma_deg: Sequence[float], level: bool
+                       ) -> np.ndarray:
+    """The prior's covariance after ``align_heading``: its heading is the track fit's (that fit's sigma), so
+    the predictor's yaw row, which described the heading it replaced, goes; a ``level`` attitude's roll and
+    pitch take the motion model's upright sigmas (a car's attitude is near level); the position block stays."""
+    cov = np.array(cov6, float, copy=True)
+    if level:
+        cov[:3, :] = cov[:, :3] = 0.0
+        cov[0, 0], cov[1, 1] = np.deg2rad(np.asarray(upright_sigma_deg, float)[:2]) ** 2
+    else:
+        cov[2, :] = cov[:, 2] = 0.0
+    cov[2, 2] = yaw_sigma ** 2
+    return cov
 
 
 def guard_heading(T_world_body: np.ndarray, gnss: Sequence[GnssFix], t: float, lever_arm: np.ndarray,
@@ -284,8 +309,15 @@ class CausalPrior:
             source = "reference_perturbed position"
         if attitude == "track":
             if run.align_heading_window_s > 0 and np.sqrt(cov[2, 2]) > np.deg2rad(run.align_heading_sigma_deg):
-                T_body = align_heading(T_body, past, t, self.lever_arm, run.align_heading_window_s)
-                source += "+track heading"
+                upright = self.cfg.fusion.motion.upright_sigma_deg
+                # the predictor's roll and pitch stay where it knows them (the honest covariance describes them)
+                level = not (run.honest_aligned_cov and level_attitude_known(cov, upright))
+                T_body, yaw_sigma = align_heading(T_body, past, t, self.lever_arm, run.align_heading_window_s,
+                                                  with_sigma=True, level=level)
+                if yaw_sigma is not None:
+                    source += "+track heading"
+                    if run.honest_aligned_cov:
+                        cov = aligned_covariance(cov, yaw_sigma, upright, level)
             elif run.heading_guard_deg > 0:
                 T_body = guard_heading(T_body, past, t, self.lever_arm, run.align_heading_window_s,
                                        run.heading_guard_deg, float(np.sqrt(max(cov[2, 2], 0.0))))

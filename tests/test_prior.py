@@ -63,6 +63,25 @@ def test_initial_alignment_before_the_burst_is_not_turned_by_it():
     assert np.rad2deg(_angle(np.arctan2(T[1, 0], T[0, 0]), YAW_TRUE)) < 20.0
 
 
+@pytest.mark.parametrize("t", [0.4, 1.0, 2.0])
+def test_the_aligned_heading_states_the_track_fits_sigma(t):
+    """Before the predictor knows its heading the prior takes the track's: its yaw sigma is then the fit's
+    (no longer the 180 deg of the heading it replaced), the true heading within 3 of it, roll and pitch the
+    upright sigmas of the level attitude; with honest_aligned_cov off (the default) the old 180 deg stays."""
+    from fusionloc.config import load_config
+
+    p = _prior({"honest_aligned_cov": True}).at(t)
+    sigma_deg = np.rad2deg(np.sqrt(np.diag(p.cov)[:3]))
+    yaw = np.arctan2(p.T_world_body[1, 0], p.T_world_body[0, 0])
+    assert "track heading" in p.source
+    assert sigma_deg[2] < 30.0 and _angle(yaw, YAW_TRUE) < 3.0 * np.deg2rad(sigma_deg[2])
+    assert sigma_deg[:2] == pytest.approx(load_config(None).fusion.motion.upright_sigma_deg)
+    assert np.all(np.linalg.eigvalsh(p.cov) > 0)
+    old = _prior({}).at(t)
+    assert np.allclose(old.T_world_body, p.T_world_body)
+    assert np.rad2deg(np.sqrt(old.cov[2, 2])) == pytest.approx(180.0)
+
+
 def test_the_region_search_is_sized_from_the_prior_with_a_floor():
     """model_edges' search follows the causal prior's sigma: the region search spreads twice the horizontal
     sigma, never less than run.region_sigma_floor_m nor more than its configured spread; a confident prior
