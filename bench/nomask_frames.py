@@ -16,7 +16,8 @@ frames.json, medians printed); --cfg and --band change the settings of this run 
 matcher: each frame's masks at its prior (the prior learning from no fix), scored against --truth-drive beside
 the network's alone (masks.json); --refine-options JSON: keyword arguments of refine_with_model for this run
 (e.g. '{"max_band_share": 0.5}': no refinement where the band covers more than half the image, as
-matching.refine_max_band_share).  docs/route3_nomask.md.
+matching.refine_max_band_share; '{"vegetation_on_wall": true}' as matching.refine_vegetation_on_wall).
+docs/route3_nomask.md.
 """
 
 from __future__ import annotations
@@ -107,6 +108,7 @@ def main() -> None:
     a = ap.parse_args()
     # the band gate is a setting of the run (frame_masks passes it to refine_with_model)
     band_share = a.refine_options.pop("max_band_share", None)
+    on_wall = a.refine_options.pop("vegetation_on_wall", None)  # as matching.refine_vegetation_on_wall
     if a.refine_options:  # frame_masks looks refine_with_model up in its module on each call
         import functools
 
@@ -127,6 +129,8 @@ def main() -> None:
     matching: dict = {"model_edges": json.loads(a.cfg)} if a.cfg else {}
     if band_share is not None:
         matching["refine_max_band_share"] = band_share
+    if on_wall is not None:
+        matching["refine_vegetation_on_wall"] = bool(on_wall)
     if a.band:
         matching["refine_band"] = a.band
     overrides = {"matching": matching} if matching else None

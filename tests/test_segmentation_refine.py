@@ -212,3 +212,25 @@ def test_only_open_sky_adds_no_sky_where_the_photo_is_cluttered():
     assert cluttered_full.sum() > 500
     added = out.sky & ~(labels == SKY)
     assert added[cluttered_full].mean() < 0.01
+
+
+def test_vegetation_on_a_rendered_wall_becomes_building_at_a_wide_band():
+    """refine_vegetation_on_wall: at a band covering most of the image (σ 3 m / 15°) the labels' vegetation
+    where the render shows a wall is probable building, so the facades the labels call foliage come back;
+    without it the labels' vote keeps them out."""
+    from fusionloc.matching.config import MatchingConfig
+    from fusionloc.segmentation.frames import PriorView, frame_masks
+
+    img, truth, vc, cam, T = _scene()
+    bad = Segmentation(_corrupted(truth))
+    Tp = perturb_pose(T, np.random.default_rng(3), 1.0, 1.0)
+    r = render_prior(vc, cam, Tp)
+    wide = band_from_prior(r, 3.0, np.deg2rad(15.0))
+    assert wide.mean() > 0.9
+    plain = _iou(refine_with_model(img, bad, r, wide).building, truth == BUILDING)
+    on_wall = _iou(refine_with_model(img, bad, r, wide, vegetation_on_wall=True).building, truth == BUILDING)
+    assert plain < 0.7 < on_wall
+    view = PriorView(vc, cam, Tp, 3.0, np.deg2rad(15.0))
+    building, _ = frame_masks(img, None, None, MatchingConfig(refine_vegetation_on_wall=True), Counter(),
+                              prior_view=view)
+    assert _iou(building, truth == BUILDING) > 0.7

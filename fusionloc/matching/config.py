@@ -115,6 +115,9 @@ class MatchingConfig(_Strict):
         "image than this (1: refine whatever the band): at a poor prior the render vouches for fewer pixels than "
         "the labels seed; the masks are then the network's, which helped Route 3's and hurt the canyon's fixes "
         "(docs/segmentation.md)")
+    refine_vegetation_on_wall: bool = Field(
+        False, description="in the refinement's uncertain band the labels' vegetation where the render shows a "
+        "wall is probable building (the shipped network calls grey stone facades foliage; docs/route3_nomask.md)")
     segmentation_building_class: int = Field(2, ge=0, description="output channel of the building class "
                                              "(2 in the Cityscapes label order)")
     segmentation_input_size: tuple[int, int] | None = Field(

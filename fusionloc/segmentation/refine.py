@@ -178,7 +178,8 @@ def _seeds(band: np.ndarray, label_fg: np.ndarray, rules: list[tuple[np.ndarray,
 
 
 def refine_with_model(image: np.ndarray, seg: Segmentation, render, band_px, *, keep_sure_labels: bool = False,
-                      max_band_share: float = 1.0, only_open_sky: bool = False) -> Segmentation:
+                      max_band_share: float = 1.0, only_open_sky: bool = False,
+                      vegetation_on_wall: bool = False) -> Segmentation:
     """``seg`` ((H,W) labels of ``image``, (H,W,3) uint8 RGB) with its sky and building redrawn by GrabCut
     seeded from ``render`` (the city model at the prior pose) outside the uncertain band and from ``seg``
     inside it.  band_px: (h,w) bool at the render's size (``band_from_prior``) or a width in px there.
@@ -198,6 +199,8 @@ def refine_with_model(image: np.ndarray, seg: Segmentation, render, band_px, *, 
     its sure other classes sure background of the sky cut, its sure building sure building.  only_open_sky:
     inside the band a pixel the labels do not call sky becomes sky only where the photo is smooth all around
     (``sky.open_sky_at``): a facade's window grid or a far street's clutter stays out of the sky.
+    vegetation_on_wall: inside the band the labels' vegetation where the render shows a wall is probable
+    building (a facade the network mistakes for foliage, or a tree in front of it: the colours decide).
     """
     H, W = image.shape[:2]
     h, w = render.hit.shape
@@ -231,6 +234,8 @@ def refine_with_model(image: np.ndarray, seg: Segmentation, render, band_px, *, 
     bld_gc = _seeds(band, l_bld, [(r_sky | r_far | r_below, cv2.GC_PR_BGD), (r_below & l_not_city, cv2.GC_BGD),
                                   (r_bld, cv2.GC_PR_FGD), (r_bld & l_not_city, cv2.GC_PR_BGD),
                                   (l_bld, cv2.GC_PR_FGD), (r_bld & l_bld, cv2.GC_FGD)])
+    if vegetation_on_wall:
+        bld_gc[band & r_bld & (labels == VEGETATION)] = cv2.GC_PR_FGD
     bld_gc[sky] = cv2.GC_BGD
     bld_gc[sure & l_bld] = cv2.GC_FGD
     building = _grabcut(small, bld_gc) & ~sky
