@@ -109,6 +109,7 @@ def main() -> None:
     # the band gate is a setting of the run (frame_masks passes it to refine_with_model)
     band_share = a.refine_options.pop("max_band_share", None)
     on_wall = a.refine_options.pop("vegetation_on_wall", None)  # as matching.refine_vegetation_on_wall
+    open_sky = a.refine_options.pop("open_sky_above_share", None)  # as matching.refine_open_sky_band_share
     if a.refine_options:  # frame_masks looks refine_with_model up in its module on each call
         import functools
 
@@ -131,6 +132,8 @@ def main() -> None:
         matching["refine_max_band_share"] = band_share
     if on_wall is not None:
         matching["refine_vegetation_on_wall"] = bool(on_wall)
+    if open_sky is not None:
+        matching["refine_open_sky_band_share"] = float(open_sky)
     if a.band:
         matching["refine_band"] = a.band
     overrides = {"matching": matching} if matching else None

@@ -234,3 +234,18 @@ def test_vegetation_on_a_rendered_wall_becomes_building_at_a_wide_band():
     building, _ = frame_masks(img, None, None, MatchingConfig(refine_vegetation_on_wall=True), Counter(),
                               prior_view=view)
     assert _iou(building, truth == BUILDING) > 0.7
+
+
+def test_open_sky_only_applies_where_the_band_is_wide():
+    """refine_open_sky_band_share: only_open_sky where the band covers more of the image than the share (a
+    poor prior), the plain refinement below it."""
+    img, truth, vc, cam, T = _scene()
+    bad = Segmentation(_corrupted(truth))
+    r = render_prior(vc, cam, perturb_pose(T, np.random.default_rng(3), 1.0, 1.0))
+    wide, narrow = band_from_prior(r, 3.0, np.deg2rad(15.0)), band_from_prior(r, 1.0, np.deg2rad(1.0))
+    assert wide.mean() > 0.5 > narrow.mean()
+    for band, like in ((wide, {"only_open_sky": True}), (narrow, {})):
+        got = refine_with_model(img, bad, r, band, open_sky_above_share=0.5)
+        assert np.array_equal(got.labels, refine_with_model(img, bad, r, band, **like).labels)
+    assert not np.array_equal(refine_with_model(img, bad, r, wide, only_open_sky=True).labels,
+                              refine_with_model(img, bad, r, wide).labels)

@@ -118,6 +118,10 @@ class MatchingConfig(_Strict):
     refine_vegetation_on_wall: bool = Field(
         False, description="in the refinement's uncertain band the labels' vegetation where the render shows a "
         "wall is probable building (the shipped network calls grey stone facades foliage; docs/route3_nomask.md)")
+    refine_open_sky_band_share: float = Field(
+        1.0, gt=0, le=1, description="where the refinement's band covers more of the image than this, it adds "
+        "sky only where the photo is smooth all around (1: never): a poor prior's walls stand off the photo's, "
+        "and GrabCut takes pale facades for sky (docs/route3_nomask.md)")
     segmentation_building_class: int = Field(2, ge=0, description="output channel of the building class "
                                              "(2 in the Cityscapes label order)")
     segmentation_input_size: tuple[int, int] | None = Field(

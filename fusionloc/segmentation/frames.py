@@ -68,7 +68,8 @@ def frame_masks(image: np.ndarray, mask: np.ndarray | None, sky: np.ndarray | No
             seg = refine_with_model(image, seg, r, band_from_prior(r, prior_view.sigma_pos_m, prior_view.sigma_rot_rad,
                                                                    cov_rot_world=prior_view.cov_rot_world),
                                     max_band_share=matching_cfg.refine_max_band_share,
-                                    vegetation_on_wall=matching_cfg.refine_vegetation_on_wall)
+                                    vegetation_on_wall=matching_cfg.refine_vegetation_on_wall,
+                                    open_sky_above_share=matching_cfg.refine_open_sky_band_share)
         except cv2.error as e:  # GrabCut on a degenerate crop: the frame keeps the model's labels
             log.debug("no model-guided refinement: %s", e)
         else:
@@ -106,7 +107,8 @@ def frame_masks_refined_later(image: np.ndarray, mask: np.ndarray | None, sky: n
         try:
             r = render_prior(prior_view.vc, prior_view.camera, T_world_cam)
             out = refine_with_model(image, seg, r, band_from_prior(r, band_pos, band_rot),
-                                    vegetation_on_wall=matching_cfg.refine_vegetation_on_wall)
+                                    vegetation_on_wall=matching_cfg.refine_vegetation_on_wall,
+                                    open_sky_above_share=matching_cfg.refine_open_sky_band_share)
         except cv2.error as e:  # as frame_masks: the frame keeps the model's labels
             log.debug("no model-guided refinement: %s", e)
             return seg.building, seg.sky

@@ -179,7 +179,7 @@ def _seeds(band: np.ndarray, label_fg: np.ndarray, rules: list[tuple[np.ndarray,
 
 def refine_with_model(image: np.ndarray, seg: Segmentation, render, band_px, *, keep_sure_labels: bool = False,
                       max_band_share: float = 1.0, only_open_sky: bool = False,
-                      vegetation_on_wall: bool = False) -> Segmentation:
+                      vegetation_on_wall: bool = False, open_sky_above_share: float = 1.0) -> Segmentation:
     """``seg`` ((H,W) labels of ``image``, (H,W,3) uint8 RGB) with its sky and building redrawn by GrabCut
     seeded from ``render`` (the city model at the prior pose) outside the uncertain band and from ``seg``
     inside it.  band_px: (h,w) bool at the render's size (``band_from_prior``) or a width in px there.
@@ -201,6 +201,8 @@ def refine_with_model(image: np.ndarray, seg: Segmentation, render, band_px, *, 
     (``sky.open_sky_at``): a facade's window grid or a far street's clutter stays out of the sky.
     vegetation_on_wall: inside the band the labels' vegetation where the render shows a wall is probable
     building (a facade the network mistakes for foliage, or a tree in front of it: the colours decide).
+    open_sky_above_share: only_open_sky where the band covers more of the image than this (a poor prior, whose
+    walls stand off the photo's).
     """
     H, W = image.shape[:2]
     h, w = render.hit.shape
@@ -213,6 +215,7 @@ def refine_with_model(image: np.ndarray, seg: Segmentation, render, band_px, *, 
         band = np.asarray(band_px, bool)
     if band.mean() > max_band_share:
         return seg
+    only_open_sky = only_open_sky or band.mean() > open_sky_above_share
     small = np.ascontiguousarray(cv2.resize(image[..., :3], (w, h), interpolation=cv2.INTER_AREA)[..., ::-1])
     labels = cv2.resize(seg.labels, (w, h), interpolation=cv2.INTER_NEAREST)
     r_bld, r_sky, r_far, r_below = (regions == k for k in (_R_BUILDING, _R_SKY, _R_FAR, _R_BELOW))
