@@ -115,6 +115,13 @@ class MatchingConfig(_Strict):
         "image than this (1: refine whatever the band): at a poor prior the render vouches for fewer pixels than "
         "the labels seed; the masks are then the network's, which helped Route 3's and hurt the canyon's fixes "
         "(docs/segmentation.md)")
+    refine_vegetation_on_wall: bool = Field(
+        False, description="in the refinement's uncertain band the labels' vegetation where the render shows a "
+        "wall is probable building (the shipped network calls grey stone facades foliage; docs/route3_nomask.md)")
+    refine_open_sky_band_share: float = Field(
+        1.0, gt=0, le=1, description="where the refinement's band covers more of the image than this, it adds "
+        "sky only where the photo is smooth all around (1: never): a poor prior's walls stand off the photo's, "
+        "and GrabCut takes pale facades for sky (docs/route3_nomask.md)")
     segmentation_building_class: int = Field(2, ge=0, description="output channel of the building class "
                                              "(2 in the Cityscapes label order)")
     segmentation_input_size: tuple[int, int] | None = Field(
