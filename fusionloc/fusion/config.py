@@ -47,7 +47,8 @@ class Isam2Config(_Strict):
         default="lagged", description="which estimate of each state is reported: 'lagged', as it leaves the lag window "
         "(the fixed-lag smoother: measurements up to lag_s after it; without a lag, as 'final'); 'causal', "
         "right after its own measurements (the filtering estimate, as the EKF's); 'final', at the end of the "
-        "drive (every state is kept: lag_s is not applied, and iSAM2 then solves the batch smoother's graph)")
+        "drive (every state is kept: lag_s is not applied; the graph is the batch smoother's from the state its "
+        "causal start-up sets on, not before it)")
 
 
 class LmConfig(_Strict):

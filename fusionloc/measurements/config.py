@@ -29,7 +29,8 @@ class GnssBiasConfig(_Strict):
     of bad ones.  Taken as white noise instead, a few seconds of correlated fixes outvote every map fix.
 
     ``estimators``: the graph estimators that carry the bias states (both by default, so that iSAM2 with
-    ``report = "final"`` solves the batch smoother's graph); the EKF takes GNSS as white noise."""
+    ``report = "final"`` holds the batch smoother's factors from its causal start on); the EKF takes GNSS as
+    white noise."""
 
     estimators: list[Literal["isam2", "batch"]] = ["isam2", "batch"]
     fraction: float = Field(default=0.8, ge=0, lt=1, description="share of each fix's stated variance that is "
