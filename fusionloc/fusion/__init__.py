@@ -14,7 +14,6 @@ from fusionloc.errors import ConfigError, InputError
 from fusionloc.fusion.common import (
     CausalInitializer,
     Timeline,
-    _chi2_quantile,
     against_course,
     build_measurements,
     build_timeline,
@@ -33,7 +32,9 @@ from fusionloc.fusion.ekf import CausalEkf, IteratedEKF, run_ekf
 from fusionloc.fusion.graph import GraphResult, solve_batch, solve_isam2
 from fusionloc.fusion.screening import gnss_accepted_by_filter, inputs_digest, remember_refusals
 from fusionloc.fusion.sparse import solve_batch_sparse
-from fusionloc.measurements import GNSS, MAP_FIX, GnssMeasurement, MapFixMeasurement, Measurement
+from fusionloc.fusion.variance import _correlation_factor as _correlation_factor  # the tests' import
+from fusionloc.fusion.variance import rescale_by_residuals
+from fusionloc.measurements import GnssMeasurement, MapFixMeasurement, Measurement
 from fusionloc.types import GnssFix, MapFix, Trajectory
 
 ESTIMATORS = ("gnss", "ekf", "isam2", "batch")
@@ -196,68 +197,6 @@ def map_fixes_left_out(gnss: list[GnssFix], map_fixes: list[MapFix], T_body_cam:
                 fixes, sc.gnss, cfg, lookahead_for(name, cfg), sc.gnss_times, sc.tracks).sum())
             out[f"inflated: yaw against the GNSS course ({name})"] = inflated
     return out
-
-
-def _correlation_factor(res: np.ndarray, max_lag: int = 50) -> float:
-    """1 + 2 sum of the autocorrelation (per axis, up to its first drop below 0.05, mean over axes): how many
-    correlated fixes carry the information of one independent fix (the integrated autocorrelation)."""
-    res = res - res.mean(axis=0)
-    out = []
-    for x in res.T:
-        v = float(x @ x)
-        if v <= 0:
-            continue
-        f = 1.0
-        for lag in range(1, min(max_lag, len(x) // 2)):
-            rho = float(x[:-lag] @ x[lag:]) / v
-            if rho < 0.05:
-                break
-            f += 2.0 * rho
-        out.append(f)
-    return float(np.clip(np.mean(out), 1.0, 25.0)) if out else 1.0
-
-
-def rescale_by_residuals(tl: Timeline, states, cov: np.ndarray | None = None, correlated_gnss: bool = False,
-                         gnss: bool = True, correlated_fixes: bool = False) -> tuple[Timeline, dict[str, float]]:
-    """Variance components: per sensor (GNSS, map fixes) a noise scale (>= 1: never shrinking a sensor's
-    noise) from the residuals of a solve, and the timeline with scaled copies of the plug-ins.
-
-    Each measurement's whitened residual is compared with what it should be: its redundancy
-    dim - tr(R^-1 H P H'), with P the pose covariance of the solve (a smoother fits part of every
-    measurement), or dim where P is unknown.  The median ratio ignores the outliers the kernels handle.
-    Why: the matcher's covariances are too small by a factor that varies with the scene, so the factor
-    is estimated per drive rather than configured.  ``gnss=False``: the GNSS noise is left as it is (with
-    bias states its residuals here, which lack the bias, say nothing about its white part)."""
-    ratios: dict[str, list[float]] = {GNSS: [], MAP_FIX: []}
-    white: list[np.ndarray] = []  # whitened GNSS residuals in time order
-    fix_white: list[np.ndarray] = []  # map fixes: body-position residuals in body axes over their sigma
-    for k, ms in enumerate(tl.measurements):
-        for m in ms:
-            kind = m.kind
-            if kind not in ratios or (kind == GNSS and not gnss):
-                continue
-            r, H, R = m.linearize(states[k])
-            Ri = np.linalg.inv(R)
-            if kind == GNSS:
-                white.append(np.linalg.cholesky(Ri).T @ r)
-            else:
-                (fx,) = map_fixes_of([m])
-                Rb = states[k].T[:3, :3]
-                d = Rb.T @ (fx.body_pose()[:3, 3] - states[k].T[:3, 3])
-                fix_white.append(np.clip(d / np.sqrt(np.diag(Rb.T @ fx.body_position_cov() @ Rb)), -3.0, 3.0))
-            red = float(len(r))
-            if cov is not None and np.all(np.isfinite(cov[k])):
-                Hp = H[:, :6]
-                red = max(red - float(np.trace(Ri @ Hp @ cov[k][:6, :6] @ Hp.T)), 0.1 * len(r))
-            ratios[kind].append(float(r @ Ri @ r) / red * len(r) / _chi2_quantile(0.5, len(r)))
-    scales = {kind: max(1.0, float(np.median(v))) for kind, v in ratios.items() if len(v) >= 5}
-    if correlated_gnss and gnss and len(white) >= 10:
-        scales[GNSS] = scales.get(GNSS, 1.0) * _correlation_factor(np.array(white))
-    if correlated_fixes and len(fix_white) >= 10:
-        scales[MAP_FIX] = scales.get(MAP_FIX, 1.0) * _correlation_factor(np.array(fix_white))
-    per: list[list[Measurement]] = [[m.with_noise(scales[m.kind]) if scales.get(m.kind, 1.0) > 1.0 else m
-                                     for m in ms] for ms in tl.measurements]
-    return Timeline(tl.times, tl.frame_state, per), scales
 
 
 def calibrate_mount(frame_times: np.ndarray, gnss: list[GnssFix], map_fixes: list[MapFix], T_body_cam: np.ndarray,

@@ -133,6 +133,14 @@ class Measurement(ABC):
     def linearize(self, state: State) -> Linearization:
         """Residual, Jacobian with respect to the 12-dim error state, and noise at ``state``."""
 
+    @classmethod
+    def linearize_many(cls, ms: Sequence[Measurement], states: Sequence[State]
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``linearize`` of measurements of this class (one residual dimension) each at its state, stacked:
+        r (n,m), H (n,m,12), R (n,m,m)."""
+        lin = [m.linearize(s) for m, s in zip(ms, states)]
+        return np.array([x.r for x in lin]), np.array([x.H for x in lin]), np.array([x.R for x in lin])
+
     def with_noise(self, scale: float = 1.0, robust: RobustConfig | None = None) -> Self:
         """A copy with the noise covariance multiplied by ``scale`` and, when given, the M-estimator
         ``robust`` instead of its own."""

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from typing import cast
+
 import gtsam
 import numpy as np
 
@@ -76,6 +79,20 @@ class GnssMeasurement(Measurement):
         H[:, :3] = -Rwb @ self._skew_lever
         H[:, 3:6] = Rwb
         return Linearization(r, H, self.R)
+
+    @classmethod
+    def linearize_many(cls, ms: Sequence[Measurement], states: Sequence[State]
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``linearize`` of many fixes at once (a drive's variance components read every fix)."""
+        gs = cast(Sequence[GnssMeasurement], ms)
+        T = np.array([s.T for s in states])
+        Rwb = T[:, :3, :3]
+        lever = np.array([m.lever_arm for m in gs])
+        r = T[:, :3, 3] + np.einsum("nij,nj->ni", Rwb, lever) - np.array([m.z for m in gs])
+        H = np.zeros((len(gs), 3, 12))
+        H[:, :, :3] = -Rwb @ np.array([m._skew_lever for m in gs])
+        H[:, :, 3:6] = Rwb
+        return r, H, np.array([m.R for m in gs])
 
     def body_position(self, R_world_body: np.ndarray) -> np.ndarray:
         """The body origin implied by this fix for a given attitude."""
