@@ -106,6 +106,7 @@ def phases(frames: int) -> dict:
     peak RSS then and, for the solves, their Levenberg-Marquardt iterations."""
     import fusionloc.fusion as fusion
     import fusionloc.fusion.compiled as compiled
+    import fusionloc.fusion.screening as screening
 
     d = simulate_drive(frames=frames, seed=0, lod=2, gnss_time_offset=0.1)
     out: dict[str, float] = {}
@@ -129,6 +130,8 @@ def phases(frames: int) -> dict:
         return f"iterations {r[1]}"
 
     for owner, name, label, note in [
+            (fusion, "gnss_accepted_by_filter", "GNSS screen (all of it)", None),
+            (screening, "run_ekf", "GNSS screen: the causal filter", None),
             (fusion, "build_measurements", "map-fix check and measurements", None),
             (fusion, "timeline_for", "timeline", None), (compiled, "initial_states", "initial guess", None),
             (compiled.CompiledBatch, "__init__", "chain factors (with the guess)", None),

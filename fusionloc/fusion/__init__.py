@@ -131,7 +131,9 @@ def run_estimator(name: str, frame_times: np.ndarray, gnss: list[GnssFix], map_f
         # sparse and compiled have no GNSS bias states
         white_gnss = solver in ("sparse", "compiled") or "batch" not in cfg.gnss.bias.estimators
 
-        compiled = CompiledBatch(tl, cfg) if solver == "compiled" else None
+        compiled = None
+        if solver == "compiled":  # the variance components may start from the warm start's estimate
+            compiled = CompiledBatch(tl, cfg, warm_estimate=cfg.lm.variance_components > 0)
 
         def solve(tl):
             if compiled is not None:  # a re-solve starts from the previous estimate
@@ -145,10 +147,13 @@ def run_estimator(name: str, frame_times: np.ndarray, gnss: list[GnssFix], map_f
 
         states, cov = solve(tl)
         for _ in range(cfg.lm.variance_components):
-            tl, scales = rescale_by_residuals(tl, states, cov, cfg.lm.gnss_correlation, gnss=white_gnss,
-                                              correlated_fixes=cfg.lm.map_fix_correlation)
+            rescaled, scales = rescale_by_residuals(tl, states, cov, cfg.lm.gnss_correlation, gnss=white_gnss,
+                                                    correlated_fixes=cfg.lm.map_fix_correlation)
             if max(scales.values(), default=1.0) <= 1.05:
                 break
+            tl = rescaled
+            states, cov = solve(tl)
+        if compiled is not None and not compiled.converged:  # its first estimate was the warm start's
             states, cov = solve(tl)
     elif name == "isam2":
         res = solve_isam2(tl, T_body_cam, cfg, CausalInitializer(cfg))

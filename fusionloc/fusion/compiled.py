@@ -48,6 +48,7 @@ from fusionloc.measurements.motion import _MIN_DT
 _UP = gtsam.Unit3(np.array([0.0, 0.0, 1.0]))
 # GTSAM's tangent basis of the Unit3 (0, 0, 1): the factor's error is _UP_BASIS' (R e_z)
 _UP_BASIS = _UP.basis()[:2]
+_ZERO6 = np.zeros(6)
 _FREE = 1e4  # sigma of a component a pseudo-measurement leaves free
 # the Huber warm start only has to bring the estimate well inside Cauchy's basin (a fraction of a map fix's
 # sigma): it stops once no position moves by more than this in an iteration (a local test, since the cost's
@@ -104,13 +105,17 @@ class MotionFactors:
         self.cfg = cfg
         self.psd: dict[float, np.ndarray] = {}
 
-    def factor(self, k: int, t_prev: float, t: float) -> gtsam.NonlinearFactor:
-        dt = round(t - t_prev, 9)
+    def psd_of(self, dt: float) -> np.ndarray:
+        """The spectral densities over dt (s), computed once per dt rounded to a nanosecond."""
+        dt = round(dt, 9)
         q = self.psd.get(dt)
         if q is None:
             q = self.psd[dt] = wnoa_psd(dt, self.cfg)
+        return q
+
+    def factor(self, k: int, t_prev: float, t: float) -> gtsam.NonlinearFactor:
         return gtsam.WnoaMotionFactorPose3(gtsam.StateData(X(k - 1), V(k - 1), t_prev),
-                                           gtsam.StateData(X(k), V(k), t), q)
+                                           gtsam.StateData(X(k), V(k), t), self.psd_of(t - t_prev))
 
 
 class PseudoFactors:
@@ -130,7 +135,7 @@ class PseudoFactors:
                 key = ("nhc", m.sigma)
                 if key not in self.noises:
                     self.noises[key] = gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(4, _FREE), m.sigma, m.sigma])
-                out.append(gtsam.PriorFactorVector(V(k), np.zeros(6), self.noises[key]))
+                out.append(gtsam.PriorFactorVector(V(k), _ZERO6, self.noises[key]))
             elif m.kind == Upright.kind:
                 if yaw_deg is None:
                     yaw_deg = int(np.round(np.degrees(np.arctan2(guess.T[1, 0], guess.T[0, 0]))))
@@ -259,9 +264,15 @@ class CompiledBatch:
     """The batch smoother of one timeline's states: the chain (anchor, motion, pseudo-measurements) is built
     once; ``solve`` adds the GNSS and map fixes of a timeline with the same states (e.g. the variance
     components' rescaled one) and starts from the previous solve's estimate (without the Huber warm start:
-    that estimate is in the robust kernels' basin already)."""
+    that estimate is in the robust kernels' basin already).
 
-    def __init__(self, tl: Timeline, cfg: FusionConfig, init: list[State] | None = None):
+    ``warm_estimate``: the first solve stops after the Huber warm start and gives its estimate and marginals
+    (``converged`` stays False), for the variance components to scale the noise before the one Cauchy solve:
+    the median residual ratios they take ignore the outliers where Huber and Cauchy differ, and each
+    Levenberg-Marquardt iteration on a long drive costs a linearisation and an elimination of all of it."""
+
+    def __init__(self, tl: Timeline, cfg: FusionConfig, init: list[State] | None = None,
+                 warm_estimate: bool = False):
         self.cfg = cfg
         self.times = tl.times
         init = init or initial_states(tl, cfg)
@@ -269,10 +280,13 @@ class CompiledBatch:
         self.chain = gtsam.NonlinearFactorGraph()
         for f in prior_factors(0, StatePrior.weak(tl.times[0], init[0], cfg.motion)):
             self.chain.add(f)
-        t = np.asarray(tl.times, float)
+        t = np.asarray(tl.times, float).tolist()
         motion = MotionFactors(cfg.motion)
-        for k, (t_prev, t_k) in enumerate(zip(t[:-1].tolist(), t[1:].tolist()), start=1):
-            self.chain.add(motion.factor(k, t_prev, t_k))
+        # each state's StateData serves the motion factors on both sides of it
+        ends = [gtsam.StateData(X(k), V(k), t_k) for k, t_k in enumerate(t)]
+        add = self.chain.add
+        for k, dt in enumerate(np.diff(t).tolist(), start=1):
+            add(gtsam.WnoaMotionFactorPose3(ends[k - 1], ends[k], motion.psd_of(dt)))
         poses = np.array([s.T for s in init])
         yaw_deg = np.round(np.degrees(np.arctan2(poses[:, 1, 0], poses[:, 0, 0]))).astype(int).tolist()
         pseudo = PseudoFactors()
@@ -283,6 +297,8 @@ class CompiledBatch:
         self.ordering = chain_ordering(M)
         self.fixes = FixFactors()
         self.solved = False
+        self.warm_estimate = warm_estimate
+        self.converged = False  # whether the latest solve ran Levenberg-Marquardt to convergence
 
     def graph(self, tl: Timeline, robust: bool = True) -> gtsam.NonlinearFactorGraph:
         """The chain with ``tl``'s GNSS fixes and map fixes."""
@@ -306,20 +322,32 @@ class CompiledBatch:
         iters = 0
         values = self.values
         if has_cauchy(tl) and cfg.lm.huber_warm_start and not self.solved:
-            values, iters = _warm_start(self.graph(convex_kernels(tl)), values, cfg, self.ordering)
+            warm_graph = self.graph(convex_kernels(tl))
+            values, iters = _warm_start(warm_graph, values, cfg, self.ordering)
+            if self.warm_estimate:
+                self.values, self.solved = values, True
+                return GraphResult(_states(values, M), self._marginals(warm_graph, values, covariance_of), None, None,
+                                   iters, float("nan"))
         graph = self.graph(tl)
         result, it2, err = _lm(graph, values, cfg, ordering=self.ordering)
         del values
-        self.values, self.solved = result, True
-        cov = None
-        if cfg.covariance:
-            which = np.arange(M) if covariance_of is None else np.asarray(covariance_of)
-            marg = gtsam.Marginals(graph, result)
-            cov = np.full((M, 6, 6), np.nan)
-            for k in np.unique(which).tolist():
-                cov[k] = marg.marginalCovariance(X(k))
-            del marg  # its Bayes tree: as large as the graph's linearisation
-        return GraphResult(_states(result, M), cov, None, None, iters + it2, err)
+        self.values, self.solved, self.converged = result, True, True
+        return GraphResult(_states(result, M), self._marginals(graph, result, covariance_of), None, None,
+                           iters + it2, err)
+
+    def _marginals(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
+                   covariance_of: np.ndarray | None) -> np.ndarray | None:
+        """The pose covariances of the states ``covariance_of`` (default all; NaN elsewhere)."""
+        if not self.cfg.covariance:
+            return None
+        M = len(self.times)
+        which = np.arange(M) if covariance_of is None else np.asarray(covariance_of)
+        marg = gtsam.Marginals(graph, values)
+        cov = np.full((M, 6, 6), np.nan)
+        for k in np.unique(which).tolist():
+            cov[k] = marg.marginalCovariance(X(k))
+        del marg  # its Bayes tree: as large as the graph's linearisation
+        return cov
 
 
 def solve_batch_compiled(tl: Timeline, cfg: FusionConfig, init: list[State] | None = None,
