@@ -138,6 +138,7 @@ def phases(frames: int) -> dict:
             (compiled.CompiledBatch, "graph", "GNSS and map-fix factors", None),
             (compiled, "_warm_start", "LM: Huber warm start", iters), (compiled, "_lm", "LM: Cauchy solves", iters),
             (compiled.gtsam, "Marginals", "marginals (the Bayes tree)", None),
+            (compiled.CompiledBatch, "_marginals", "marginals and the per-state covariances", None),
             (compiled, "_states", "reading the states", None),
             (fusion, "rescale_by_residuals", "variance components", None)]:
         timed(owner, name, label, note)
