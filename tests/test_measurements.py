@@ -105,6 +105,23 @@ def test_gnss_linearize_and_factor_jacobians(seed):
     np.testing.assert_allclose(Hf, H[:, :6], atol=1e-6)
 
 
+def test_linearize_many_is_linearize_of_each():
+    """The stacked linearisation (the variance components read every fix at once) equals each fix's own:
+    GNSS fixes with different lever arms and sigmas, and map fixes through the per-fix default."""
+    rng = np.random.default_rng(7)
+    states = [_random_state(rng) for _ in range(5)]
+    cases = [[GnssMeasurement(GnssFix(float(i), rng.normal(0, 10, 3), rng.uniform(0.5, 6.0, 3)), rng.normal(0, 1, 3))
+              for i in range(5)],
+             [MapFixMeasurement(_mapfix(rng), _mount(rng)) for _ in range(5)]]
+    for ms in cases:
+        r, H, R = type(ms[0]).linearize_many(ms, states)
+        for i, (m, x) in enumerate(zip(ms, states)):
+            ri, Hi, Rri = m.linearize(x)
+            np.testing.assert_allclose(r[i], ri, rtol=1e-12, atol=1e-12)
+            np.testing.assert_allclose(H[i], Hi, rtol=1e-12, atol=1e-12)
+            np.testing.assert_array_equal(R[i], Rri)
+
+
 def test_gnss_sigma_floor_and_override():
     cfg = FusionConfig().gnss
     fix = GnssFix(0.0, np.zeros(3), np.array([0.1, 0.2, 8.0]))

@@ -119,3 +119,32 @@ def test_compiled_batch_run_equals_the_sparse_cross_check():
     assert np.median(dp) < 0.01 and dp.max() < 0.1, (np.median(dp), dp.max())
     h_compiled, h_sparse = np.median(errors(compiled, d.reference)["h"]), np.median(errors(sparse, d.reference)["h"])
     assert abs(h_compiled - h_sparse) < 0.005, (h_compiled, h_sparse)
+
+
+def test_variance_components_from_the_warm_start_land_where_two_solves_do():
+    """run_estimator's compiled batch scales the noise from the Huber warm start's estimate and solves with
+    Cauchy once; the two-solve path (Cauchy, scales from its estimate, Cauchy again) on a drive with outliers
+    in both sensors lands millimetres away (under 2 cm at most: Levenberg-Marquardt's own
+    stopping tolerance), as accurate and as consistent."""
+    from fusionloc.fusion import lookahead_for, rescale_by_residuals
+    from fusionloc.fusion.compiled import CompiledBatch
+
+    d = simulate_drive(frames=400, seed=4, lod=2, gnss_outliers=0.05, fix_outliers=0.05)
+    cfg = FusionConfig(lm={"solver": "compiled"}, smoothers_gate_gnss=False)
+    args = (d.frame_times, d.gnss, d.map_fixes, d.T_body_cam, d.lever_arm)
+    one = run_estimator("batch", *args, cfg)
+    meas = build_measurements(d.gnss, [f for f in d.map_fixes if f.ok], d.T_body_cam, d.lever_arm, cfg,
+                              lookahead_for("batch", cfg))
+    tl = timeline_for(d.frame_times, meas, cfg)
+    two = CompiledBatch(tl, cfg)
+    first = two.solve(tl, covariance_of=tl.frame_state)
+    scaled, scales = rescale_by_residuals(tl, first.states, first.cov, cfg.lm.gnss_correlation)
+    assert max(scales.values()) > 1.05  # the re-solve runs
+    res = two.solve(scaled, covariance_of=tl.frame_state)
+    poses = np.array([res.states[i].T for i in tl.frame_state])
+    dp = np.linalg.norm(one.poses[:, :3, 3] - poses[:, :3, 3], axis=1)
+    assert np.median(dp) < 0.002 and dp.max() < 0.02, (np.median(dp), dp.max())
+    e_one = errors(one, d.reference)
+    e_two = errors(type(one)(d.frame_times, poses, res.cov[tl.frame_state], name="batch"), d.reference)
+    assert abs(np.median(e_one["h"]) - np.median(e_two["h"])) < 0.001
+    assert abs(np.mean(e_one["nees6"]) - np.mean(e_two["nees6"])) < 0.05 * np.mean(e_two["nees6"])
