@@ -251,17 +251,18 @@ def build_timeline(frame_times: np.ndarray, measurements: list[Measurement], tol
             times.append(t)
     times = np.array(times)
 
-    def nearest(t):
-        i = int(np.clip(np.searchsorted(times, t), 1, len(times) - 1)) if len(times) > 1 else 0
-        if len(times) > 1 and abs(times[i - 1] - t) <= abs(times[i] - t):
-            i -= 1
-        return i
+    def nearest(t: np.ndarray) -> np.ndarray:  # every t at once: a day-long drive has 10^5 of them
+        if len(times) == 1:
+            return np.zeros(len(t), int)
+        i = np.clip(np.searchsorted(times, t), 1, len(times) - 1)
+        return i - (np.abs(times[i - 1] - t) <= np.abs(times[i] - t))
 
     # measurements snap to the nearest state; prefer a frame's state when within tol of it
-    frame_state = np.array([nearest(t) for t in frame_times], int)
+    frame_state = nearest(frame_times).astype(int)
     per = [[] for _ in times]
-    for m in sorted(measurements, key=lambda m: m.t):
-        per[nearest(m.t)].append(m)
+    in_order = sorted(measurements, key=lambda m: m.t)
+    for m, i in zip(in_order, nearest(np.array([m.t for m in in_order], float)).tolist()):
+        per[i].append(m)
     for t, ms in zip(times, per):
         if nonholonomic_sigma > 0:
             ms.append(NonHolonomic(t, nonholonomic_sigma))

@@ -23,13 +23,16 @@ from fusionloc.measurements.base import (
 from fusionloc.measurements.config import MapFixModelConfig
 from fusionloc.types import MapFix
 
+_DIAG6 = np.diag_indices(6)
+
 
 def mapfix_covariance(fix: MapFix, cfg: MapFixModelConfig) -> np.ndarray:
     me = cfg.error_for(fix.lod)
     cov = np.asarray(fix.cov, float) * cfg.cov_scale
     cov = 0.5 * (cov + cov.T)
-    add = np.r_[np.full(3, np.deg2rad(me.rotation_deg) ** 2), np.full(3, me.position_m ** 2)]
-    return cov + np.diag(add)
+    rot, pos = np.deg2rad(me.rotation_deg) ** 2, me.position_m ** 2
+    cov[_DIAG6] += (rot, rot, rot, pos, pos, pos)  # = cov + np.diag(...): a drive has a fix a frame
+    return cov
 
 
 class MapFixMeasurement(Measurement):
