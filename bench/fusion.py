@@ -6,6 +6,8 @@
     .venv/bin/python bench/fusion.py --frames 300 --compare sparse compiled gtsam
     .venv/bin/python bench/fusion.py --phases 10000
     .venv/bin/python bench/fusion.py --isam2 300 1000
+    .venv/bin/python bench/fusion.py --frames 1000 --seed 4 --outliers 0.05 --no-traced --save-trajectory DIR
+    .venv/bin/python bench/fusion.py --frames 1000 --seed 4 --outliers 0.05 --no-traced --against DIR
 
 ``--factor-cost N``: one linearisation of N motion factors, our Python CustomFactor against GTSAM's
 compiled ConstantVelocityFactor (NavState) and BetweenFactorPose3 on the same chain: what moving the hot
@@ -29,6 +31,7 @@ from __future__ import annotations
 import argparse
 import json
 import resource
+import tempfile
 import time
 import tracemalloc
 from pathlib import Path
@@ -39,9 +42,13 @@ from fusionloc.fusion import FusionConfig, run_estimator
 from fusionloc.fusion.simulate import errors, simulate_drive
 
 
-def bench(frames: int, solver: str, gnss_offset: float = 0.1, traced: bool = True, gate_gnss: bool = True) -> dict:
-    """``gate_gnss``: fusion.smoothers_gate_gnss (with it, the batch runs the causal filter first)."""
-    d = simulate_drive(frames=frames, seed=0, lod=2, gnss_time_offset=gnss_offset)
+def bench(frames: int, solver: str, gnss_offset: float = 0.1, traced: bool = True, gate_gnss: bool = True,
+          seed: int = 0, outliers: float = 0.0, trajectory_out: Path | None = None) -> dict:
+    """``gate_gnss``: fusion.smoothers_gate_gnss (with it, the batch runs the causal filter first);
+    ``outliers``: the share of outliers in both sensors; ``trajectory_out``: the poses and covariances go
+    there (.npz)."""
+    d = simulate_drive(frames=frames, seed=seed, lod=2, gnss_time_offset=gnss_offset, gnss_outliers=outliers,
+                       fix_outliers=outliers)
     cfg = FusionConfig(lm={"solver": solver}, smoothers_gate_gnss=gate_gnss)
     t0, c0 = time.perf_counter(), time.process_time()
     tr = run_estimator("batch", d.frame_times, d.gnss, d.map_fixes, d.T_body_cam, d.lever_arm, cfg)
@@ -53,6 +60,8 @@ def bench(frames: int, solver: str, gnss_offset: float = 0.1, traced: bool = Tru
         _, peak = tracemalloc.get_traced_memory()
         tracemalloc.stop()
     e = errors(tr, d.reference)
+    if trajectory_out is not None:
+        np.savez(trajectory_out, poses=tr.poses, cov=tr.cov)
     return {"frames": frames, "states": frames * (2 if gnss_offset else 1), "wall_s": wall, "cpu_s": cpu,
             "peak_traced_mb": None if peak is None else peak / 2**20,
             "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
@@ -241,6 +250,12 @@ def main() -> None:
     ap.add_argument("--no-traced", action="store_true", help="skip the second, tracemalloc'd solve (long drives)")
     ap.add_argument("--gnss-offset", type=float, default=0.1,
                     help="GNSS fix time after each frame (s); 0 = GNSS on the frame times (one state per frame)")
+    ap.add_argument("--seed", type=int, default=0, help="the simulated drive's seed")
+    ap.add_argument("--outliers", type=float, default=0.0, help="share of outliers in GNSS and in the map fixes")
+    ap.add_argument("--no-gnss-screen", action="store_true", help="fusion.smoothers_gate_gnss = false")
+    ap.add_argument("--save-trajectory", type=Path, metavar="DIR", help="write each drive's trajectory here")
+    ap.add_argument("--against", type=Path, metavar="DIR",
+                    help="the position difference to the trajectories --save-trajectory wrote there")
     ap.add_argument("--replay", type=Path, nargs="+", help="pipeline run folders (see above)")
     ap.add_argument("--fusion", default="{}", help="FusionConfig overrides as JSON (with --replay)")
     ap.add_argument("--factor-cost", type=int, metavar="N", help="time one linearisation of N motion factors")
@@ -294,10 +309,21 @@ def main() -> None:
     print(f"{'frames':>7} {'states':>7} {'wall s':>8} {'cpu s':>8} {'traced MB':>10} {'maxRSS MB':>10} "
           f"{'h_med m':>8} {'NEES6':>6}")
     for n in a.frames:
-        r = bench(n, a.solver, a.gnss_offset, traced=not a.no_traced)
+        name = f"batch_{n}_seed{a.seed}_outliers{a.outliers:g}.npz"
+        out = None
+        if a.save_trajectory or a.against:
+            out = (a.save_trajectory or Path(tempfile.mkdtemp())) / name
+            out.parent.mkdir(parents=True, exist_ok=True)
+        r = bench(n, a.solver, a.gnss_offset, traced=not a.no_traced, gate_gnss=not a.no_gnss_screen, seed=a.seed,
+                  outliers=a.outliers, trajectory_out=out)
         traced = r["peak_traced_mb"] or 0.0
-        print(f"{r['frames']:7d} {r['states']:7d} {r['wall_s']:8.2f} {r['cpu_s']:8.2f} {traced:10.1f} "
-              f"{r['max_rss_mb']:10.1f} {r['h_median_m']:8.3f} {r['nees6']:6.2f}", flush=True)
+        line = (f"{r['frames']:7d} {r['states']:7d} {r['wall_s']:8.2f} {r['cpu_s']:8.2f} {traced:10.1f} "
+                f"{r['max_rss_mb']:10.1f} {r['h_median_m']:8.4f} {r['nees6']:6.3f}")
+        if a.against and out is not None:
+            ref, now = np.load(a.against / name), np.load(out)
+            dp = np.linalg.norm(ref["poses"][:, :3, 3] - now["poses"][:, :3, 3], axis=1)
+            line += f"  to {a.against}: median {1e3 * np.median(dp):.3f} mm, max {1e3 * dp.max():.3f} mm"
+        print(line, flush=True)
 
 
 if __name__ == "__main__":
