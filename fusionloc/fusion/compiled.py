@@ -326,8 +326,11 @@ class CompiledBatch:
             values, iters = _warm_start(warm_graph, values, cfg, self.ordering)
             if self.warm_estimate:
                 self.values, self.solved = values, True
-                return GraphResult(_states(values, M), self._marginals(warm_graph, values, covariance_of), None, None,
-                                   iters, float("nan"))
+                # the variance components read the covariance of the states that hold a GNSS fix or a map fix
+                wanted = np.arange(M) if covariance_of is None else np.unique(covariance_of)
+                wanted = [k for k in wanted.tolist() if any(m.kind in (GNSS, MAP_FIX) for m in tl.measurements[k])]
+                return GraphResult(_states(values, M), self._marginals(warm_graph, values, np.array(wanted, int)),
+                                   None, None, iters, float("nan"))
         graph = self.graph(tl)
         result, it2, err = _lm(graph, values, cfg, ordering=self.ordering)
         del values
