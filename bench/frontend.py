@@ -97,7 +97,11 @@ def run(drive_dir: Path, lods, scales, off_m, off_deg, max_frames, overlay_dir, 
                                residual_px=rec.match_info.get("final_residual_px"),
                                probes=rec.match_info.get("probes"), rival_sigmas=rec.match_info.get("rival_sigmas"),
                                **{k: rec.match_info.get(k) for k in ("inlier_fraction", "region_cost",
-                                                                      "region_cost_prior", "jump_m", "rivals")})
+                                                                      "region_cost_prior", "jump_m", "rivals",
+                                                                      "cov_before_rivals", "rival_offsets",
+                                                                      "T_local", "local_cost_ratios")},
+                               xi_true=xi.tolist(), T_fix=np.asarray(Tf).tolist(), T_true=np.asarray(T).tolist(),
+                               T_region=rec.match_info.get("T_region"))
                 rows.append(row)
                 if overlay_dir is not None and i < 3 and scale == 1:
                     overlay_dir.mkdir(parents=True, exist_ok=True)

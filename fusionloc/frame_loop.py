@@ -190,7 +190,7 @@ def localize_frames(frames: Sequence[Frame], priors: PriorSource, vc, camera: Ca
                 masks_given = mask is not None
                 me = prior.matching.model_edges
                 refine = None
-                if me.computed_masks_refined_at == "region_pose" and me.region_search:
+                if me.computed_masks_refined_at != "prior" and me.region_search:
                     mask, sky, refine = frame_masks_refined_later(
                         image, mask, sky, prior.matching, mask_counts, prior_view(vc, camera, prior, cfg),
                         me.region_pose_sigma_m, float(np.deg2rad(me.region_pose_sigma_deg)))

@@ -84,7 +84,8 @@ def frame_masks_refined_later(image: np.ndarray, mask: np.ndarray | None, sky: n
                               counts: Counter, prior_view: PriorView, sigma_pos_m: float, sigma_rot_rad: float):
     """(building, sky, refine or None): as ``frame_masks``, but the shipped segmentation unrefined, with
     refine(T_world_cam) -> (building, sky) that refines it by the city model rendered at that pose (a band of
-    sigma_pos_m / sigma_rot_rad, never wider than the prior's).  Given masks, a user's model or none: refine
+    sigma_pos_m / sigma_rot_rad, never wider than the prior's; prior_band=True: the prior's own band, as
+    frame_masks).  Given masks, a user's model or none: refine
     None.  counts gains 'shipped, refined later' for a frame with refine."""
     if mask is not None or matching_cfg.segmentation_model or not matching_cfg.shipped_segmentation:
         return (*frame_masks(image, mask, sky, matching_cfg, counts), None)
@@ -99,13 +100,21 @@ def frame_masks_refined_later(image: np.ndarray, mask: np.ndarray | None, sky: n
     counts["shipped, refined later"] += 1
     band_pos, band_rot = min(sigma_pos_m, prior_view.sigma_pos_m), min(sigma_rot_rad, prior_view.sigma_rot_rad)
 
-    def refine(T_world_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def refine(T_world_cam: np.ndarray, prior_band: bool = False) -> tuple[np.ndarray, np.ndarray]:
         import cv2
 
         from fusionloc.segmentation.refine import band_from_prior, refine_with_model, render_prior
 
         try:
             r = render_prior(prior_view.vc, prior_view.camera, T_world_cam)
+            if prior_band:  # the prior's own band, as frame_masks refines at the prior
+                out = refine_with_model(image, seg, r, band_from_prior(r, prior_view.sigma_pos_m,
+                                                                       prior_view.sigma_rot_rad,
+                                                                       cov_rot_world=prior_view.cov_rot_world),
+                                        max_band_share=matching_cfg.refine_max_band_share,
+                                        vegetation_on_wall=matching_cfg.refine_vegetation_on_wall,
+                                        open_sky_above_share=matching_cfg.refine_open_sky_band_share)
+                return out.building, out.sky
             out = refine_with_model(image, seg, r, band_from_prior(r, band_pos, band_rot),
                                     vegetation_on_wall=matching_cfg.refine_vegetation_on_wall,
                                     open_sky_above_share=matching_cfg.refine_open_sky_band_share)

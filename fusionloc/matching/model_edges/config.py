@@ -50,11 +50,16 @@ class ModelEdgesConfig(BaseModel):
     region_sky_miss_weight: float = Field(0.5, ge=0, le=1, description="skyline cost of a not-sky pixel above "
                                           "the model's top in its column, relative to the model covering sky "
                                           "(trees and poles rise above roofs too)")
-    computed_masks_refined_at: Literal["prior", "region_pose"] = Field(
+    computed_masks_refined_at: Literal["prior", "region_pose", "both"] = Field(
         "prior", description="where the city model is rendered to refine computed masks (GrabCut): 'prior' "
         "before the region search; 'region_pose' after a region search on the unrefined masks "
-        "(region_first_cost), whose pose then starts the edges: a cut drawn at the prior follows the prior "
-        "(docs/skyline.md)")
+        "(region_first_cost), whose pose then starts the edges: a cut drawn at the prior follows the prior; "
+        "'both': the prior's order, and where it gives no fix the region pose's fix if the two agree "
+        "(orders_agree_sigmas; twice the search time, docs/skyline.md)")
+    orders_agree_sigmas: float = Field(3.0, gt=0, description="'both': the region pose's fix is kept only "
+                                       "within this many sigmas (position, both covariances) of the prior "
+                                       "order's candidate: a wrong basin reached from a cut drawn at a "
+                                       "wrong region pose rarely matches the prior order's")
     region_first_cost: Literal["regions", "sky", "horizon"] = Field(
         "horizon", description="the region search's cost on the unrefined masks ('region_pose'): they label "
         "pavement and cars building, which lie below the horizon")

@@ -56,33 +56,68 @@ class ModelEdgesMatcher(MatcherBase):
         given, the region search runs on the unrefined ones (region_first_cost) and the edges on the masks
         refined at its pose."""
         t0 = time.perf_counter()
-        sec: dict[str, float] = {}
-        info: dict = {"seconds": sec}
-        full_cam = _image_camera(render.camera, image.shape[1], image.shape[0])
-        T_prior = np.asarray(render.T_world_cam, float)
+        if refine_masks is not None and self.cfg.computed_masks_refined_at == "both":
+            return self._match_both(image, mask, sky, render, vc, refine_masks, t0)
+        info: dict = {"seconds": {}}
         try:
-            if refine_masks is not None:
-                T_start, start_edges, region_moved = self._region_start(vc, full_cam, mask, sky, render, info,
-                                                                        self.cfg.region_first_cost)
-                t1 = time.perf_counter()
-                mask, sky = refine_masks(T_start)
-                info["seconds"]["refine_masks"] = time.perf_counter() - t1
-                info["masks_refined_offset_m"] = float(np.linalg.norm(T_start[:3, 3] - T_prior[:3, 3]))
-                levels = self._image_edges(image, mask, sky, full_cam, info)
-            else:
-                levels = self._image_edges(image, mask, sky, full_cam, info)
-                T_start, start_edges, region_moved = self._region_start(vc, full_cam, mask, sky, render, info)
-            sets_start = self._model_edges(start_edges, render, full_cam.width, info)
-            search = EdgeSearch(self.cfg, levels, T_prior, vc, self.render_camera(full_cam), full_cam.width,
-                                mask is not None, self._coarse_kinds())
-            # the along-street multi-start and the basin hops are the search without a region search
-            wide = not info["region_ran"] or self.cfg.search_after_region
-            best, me_fine, rivals, probes = self._search(search, T_start, sets_start, render, region_moved, wide,
-                                                         info)
-            fix, corr = self._fix(best, me_fine, rivals, probes, levels[0], full_cam, T_prior, info)
+            fix, corr = self._match_once(image, mask, sky, render, vc, refine_masks, info)
         except _Failed as e:
             return self._fail(str(e), info, t0)
-        sec["total"] = time.perf_counter() - t0
+        info["seconds"]["total"] = time.perf_counter() - t0
+        return MatchResult(correspondences=corr, fix=fix, info=info)
+
+    def _match_once(self, image, mask, sky, render, vc, refine_masks, info: dict) -> tuple[MatcherFix, Correspondences]:
+        """The steps of one frame on one set of masks (refine_masks: as match); raises _Failed."""
+        full_cam = _image_camera(render.camera, image.shape[1], image.shape[0])
+        T_prior = np.asarray(render.T_world_cam, float)
+        if refine_masks is not None:
+            T_start, start_edges, region_moved = self._region_start(vc, full_cam, mask, sky, render, info,
+                                                                    self.cfg.region_first_cost)
+            t1 = time.perf_counter()
+            mask, sky = refine_masks(T_start)
+            info["seconds"]["refine_masks"] = time.perf_counter() - t1
+            info["masks_refined_offset_m"] = float(np.linalg.norm(T_start[:3, 3] - T_prior[:3, 3]))
+            levels = self._image_edges(image, mask, sky, full_cam, info)
+        else:
+            levels = self._image_edges(image, mask, sky, full_cam, info)
+            T_start, start_edges, region_moved = self._region_start(vc, full_cam, mask, sky, render, info)
+        sets_start = self._model_edges(start_edges, render, full_cam.width, info)
+        search = EdgeSearch(self.cfg, levels, T_prior, vc, self.render_camera(full_cam), full_cam.width,
+                            mask is not None, self._coarse_kinds())
+        # the along-street multi-start and the basin hops are the search without a region search
+        wide = not info["region_ran"] or self.cfg.search_after_region
+        best, me_fine, rivals, probes = self._search(search, T_start, sets_start, render, region_moved, wide, info)
+        return self._fix(best, me_fine, rivals, probes, levels[0], full_cam, T_prior, info)
+
+    def _match_both(self, image, mask, sky, render, vc, refine_masks, t0: float) -> MatchResult:
+        """computed_masks_refined_at 'both': the search on the masks refined at the prior, and where it finds
+        no fix, the region-pose order's fix if it lies within orders_agree_sigmas of the prior order's
+        candidate (two cuts drawn from different poses that end at one pose are no circular pull of
+        either); the record says which order gave the fix (mask_order) and why the other refused."""
+        info_r: dict = {"seconds": {}}
+        try:
+            got_r, why_r = self._match_once(image, mask, sky, render, vc, refine_masks, info_r), ""
+        except _Failed as e:
+            got_r, why_r = None, str(e)
+        info: dict = {"seconds": {}}
+        t1 = time.perf_counter()
+        mask_p, sky_p = refine_masks(np.asarray(render.T_world_cam, float), prior_band=True)
+        info["seconds"]["refine_masks"] = time.perf_counter() - t1
+        other = {"reason": why_r, "T_candidate": info_r.get("T_candidate"), "seconds": info_r["seconds"]}
+        try:
+            fix, corr = self._match_once(image, mask_p, sky_p, render, vc, None, info)
+            info.update(mask_order="prior", other_order=other)
+        except _Failed as e:
+            d = orders_sigma(info, info_r, got_r[0].cov) if got_r is not None else None
+            other["sigmas_apart"] = d
+            if d is None or d > self.cfg.orders_agree_sigmas:
+                why = str(e) if got_r is None or d is None else "the two mask orders disagree"
+                return self._fail(why, dict(info, other_order=other), t0)
+            fix, corr = got_r
+            info = dict(info_r, mask_order="region_pose", other_order={"reason": str(e), "sigmas_apart": d,
+                                                                         "T_candidate": info.get("T_candidate"),
+                                                                         "seconds": info["seconds"]})
+        info["seconds"]["total"] = time.perf_counter() - t0
         return MatchResult(correspondences=corr, fix=fix, info=info)
 
     # -------------------------------------------------------------------------------------------- steps
@@ -165,6 +200,9 @@ class ModelEdgesMatcher(MatcherBase):
         info["hops"] = search.n_hops
         rivals = search.rivals(best, cands + local_rivals)
         info["rivals"] = len(rivals)
+        # the start and the prior refined alone, kept for judging a rule on rivals against a reference
+        info["T_local"] = [np.asarray(c.T, float).tolist() for c in local_rivals]
+        info["local_cost_ratios"] = [float(c.cost / best.cost) if best.cost > 0 else 1.0 for c in local_rivals]
         best, me_fine = search.refine_at_fresh_render(best)
         probes = search.probe(best)
         self.trace = best.trace
@@ -233,6 +271,8 @@ class ModelEdgesMatcher(MatcherBase):
         info["probes"] = [[float(np.linalg.norm(p.T[:3, 3] - T[:3, 3])), float((p.cost - best.cost) / scale)]
                           for p in probes]
         info["rival_sigmas"] = rival_sigmas(cov, rivals)
+        info["cov_before_rivals"] = np.asarray(cov, float).tolist()
+        info["rival_offsets"] = [np.asarray(xi, float).tolist() for xi in rivals]
         weak = weakness(info["rival_sigmas"], info["probes"], cfg)
         if weak and cfg.ambiguous_fix == "refuse":
             raise _Failed(weak)
@@ -254,6 +294,26 @@ class ModelEdgesMatcher(MatcherBase):
         empty = Correspondences(uv=np.zeros((0, 2)), xyz=np.zeros((0, 3)), surface_class=np.zeros(0, np.uint8),
                                 method=self.name, n_features=int(info.get("n_model_edge_px", 0)))
         return MatchResult(correspondences=empty, reason=reason, info=info)
+
+
+def orders_sigma(info_prior: dict, info_region: dict, cov_region: np.ndarray) -> float | None:
+    """How many sigmas apart the two mask orders' poses lie: the position difference of the prior order's
+    candidate (T_candidate, its covariance widened by all its rivals, cov_before_rivals + rival_offsets) and
+    the region order's fix (cov_region), under the sum of both covariances in world axes; None where the
+    prior order ended before its covariance (a gate refused it)."""
+    if "cov_before_rivals" not in info_prior or "T_candidate" not in info_region:
+        return None
+    T_p, T_r = np.asarray(info_prior["T_candidate"], float), np.asarray(info_region["T_candidate"], float)
+    cov_p = np.asarray(info_prior["cov_before_rivals"], float)
+    for xi in info_prior.get("rival_offsets", []):
+        cov_p = cov_p + np.outer(xi, xi)
+    R_p, R_r = T_p[:3, :3], T_r[:3, :3]
+    cov_w = R_p @ cov_p[3:, 3:] @ R_p.T + R_r @ np.asarray(cov_region, float)[3:, 3:] @ R_r.T
+    d = T_r[:3, 3] - T_p[:3, 3]
+    try:
+        return float(np.sqrt(max(d @ np.linalg.solve(cov_w, d), 0.0)))
+    except np.linalg.LinAlgError:
+        return None
 
 
 def rival_sigmas(cov: np.ndarray, rivals: list[np.ndarray]) -> list[float]:
