@@ -69,6 +69,27 @@ class Render:
             xyz[:, k] += t[k]
         return xyz.reshape(*self.t_hit.shape, 3)
 
+    def xyz_at(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        """(n,3) ``xyz[rows, cols]`` (NaN on a miss) without lifting the whole image: the same operations on
+        the chosen pixels alone (edge samplers read a few thousand of the render's pixels)."""
+        if "xyz" in self.__dict__:
+            return self.xyz[rows, cols]
+        idx = np.ravel_multi_index((np.asarray(rows), np.asarray(cols)), self.t_hit.shape)
+        t = self.T_world_cam[:3, 3]
+        R = self.T_world_cam[:3, :3].astype(np.float32)
+        t_nan = np.where(self.hit.reshape(-1)[idx], self.t_hit.reshape(-1)[idx], np.float32(np.nan))
+        rays = self.rays_cam[idx]
+        x, y, z = rays[:, 0], rays[:, 1], rays[:, 2]
+        xyz = np.empty(idx.shape + (3,), np.float64)
+        d = np.empty(idx.shape, np.float32)
+        for k in range(3):
+            np.multiply(x, R[k, 0], out=d)
+            d += y * R[k, 1]
+            d += z * R[k, 2]
+            np.multiply(d, t_nan, out=xyz[..., k])
+            xyz[..., k] += t[k]
+        return xyz
+
     @cached_property
     def building(self) -> np.ndarray:
         return self.lut_building[self.triangle_id]  # a miss (-1) picks the sentinel at the end

@@ -61,9 +61,28 @@ def _robust_cost(r: np.ndarray, loss: str, k: float) -> np.ndarray:
 
 
 class Association:
-    """Residuals of edge samples against one pyramid level at a pose (point-to-image-edge-line)."""
+    """Residuals of edge samples against one pyramid level at a pose (point-to-image-edge-line).  J, the
+    residuals' (N,6) pose Jacobian, is formed on first use: a rejected LM step never reads it."""
 
-    __slots__ = ("valid", "r", "u", "foot", "J", "dist", "X_cam", "w", "n_fwd")
+    __slots__ = ("valid", "r", "u", "foot", "dist", "X_cam", "w", "n_fwd", "_J", "_J_parts")
+
+    @property
+    def J(self) -> np.ndarray:
+        if self._J is None:
+            if self._J_parts is None:
+                raise AttributeError("J: the association was made without want_J")
+            Xc, z_ok, cam, nx, ny, rev = self._J_parts
+            Ju, Jv = jacobian_uv(np.where(z_ok[:, None], Xc, 1.0), cam)
+            J = nx[:, None] * Ju + ny[:, None] * Jv
+            if rev is not None:
+                j, nxr, nyr = rev
+                J = np.vstack([J, nxr[:, None] * Ju[j] + nyr[:, None] * Jv[j]])
+            self._J, self._J_parts = J, None
+        return self._J
+
+    @J.setter
+    def J(self, value: np.ndarray) -> None:
+        self._J, self._J_parts = value, None
 
 
 def associate(T_world_cam: np.ndarray, me: ModelEdges, lvl: EdgeLevel, trunc: float, bins: np.ndarray,
@@ -92,18 +111,18 @@ def associate(T_world_cam: np.ndarray, me: ModelEdges, lvl: EdgeLevel, trunc: fl
     out.foot = np.column_stack([uv[:, 0] - r * nx, uv[:, 1] - r * ny])
     out.w = np.ones(len(r))
     out.n_fwd = len(r)
-    Ju = Jv = None
-    if want_J:
-        Ju, Jv = jacobian_uv(np.where(z_ok[:, None], Xc, 1.0), cam)
-        out.J = nx[:, None] * Ju + ny[:, None] * Jv
+    out._J = None
+    rev = None
     if reverse_weight > 0 and inside.any() and len(lvl.edge_idx):
-        _add_reverse(out, uv, inside, ui, vi, Ju, Jv, me.theta, lvl, trunc, reverse_weight)
+        rev = _add_reverse(out, uv, inside, ui, vi, me.theta, lvl, trunc, reverse_weight)
+    out._J_parts = (Xc, z_ok, cam, nx, ny, rev) if want_J else None
     return out
 
 
-def _add_reverse(out: Association, uv, inside, ui, vi, Ju, Jv, theta_pts, lvl: EdgeLevel, trunc: float,
-                 weight: float) -> None:
-    """Append image-to-model terms: each image edge pixel to its nearest projected model sample.
+def _add_reverse(out: Association, uv, inside, ui, vi, theta_pts, lvl: EdgeLevel, trunc: float,
+                 weight: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Append image-to-model terms: each image edge pixel to its nearest projected model sample; returns
+    (sample index, normal x, normal y) of each term, for their Jacobian rows.
 
     Why: the model-to-image distance alone is smallest when the projected model shrinks into a cluster of
     image edges (moving the camera back along the street); the reverse term penalises image edges that the
@@ -129,11 +148,10 @@ def _add_reverse(out: Association, uv, inside, ui, vi, Ju, Jv, theta_pts, lvl: E
     dth = np.abs(np.mod(theta_pts[j] - lvl.theta[e] + np.pi / 2, np.pi) - np.pi / 2)
     valid = (d <= trunc) & (dth <= np.pi / 4)
     wr = weight * out.n_fwd / len(e)
-    out.valid = np.r_[out.valid, valid]
-    out.r = np.r_[out.r, np.where(valid, r, 0.0)]
-    out.w = np.r_[out.w, np.full(len(e), wr)]
-    if Ju is not None:
-        out.J = np.vstack([out.J, nx[:, None] * Ju[j] + ny[:, None] * Jv[j]])
+    out.valid = np.concatenate([out.valid, valid])
+    out.r = np.concatenate([out.r, np.where(valid, r, 0.0)])
+    out.w = np.concatenate([out.w, np.full(len(e), wr)])
+    return j, nx, ny
 
 
 def bins_for(theta: np.ndarray, B: int) -> np.ndarray:
@@ -146,9 +164,24 @@ def level_cost(assoc: Association, cfg: ModelEdgesConfig, k: float, trunc: float
     return float(np.sum(assoc.w * np.where(assoc.valid, np.minimum(c, c_out), c_out)))
 
 
+#: the last few prior_terms results by their inputs: LM asks for a pose's terms when it scores the step and
+#: again when it solves from the pose it accepted
+_PRIOR_TERMS: dict[bytes, tuple[np.ndarray, np.ndarray, float]] = {}
+
+
 def prior_terms(T: np.ndarray, T_prior: np.ndarray, cfg: ModelEdgesConfig) -> tuple[np.ndarray, np.ndarray, float]:
-    """Weak Gaussian prior on the pose relative to the prior pose: (H_p, g_p, cost)."""
+    """Weak Gaussian prior on the pose relative to the prior pose: (H_p, g_p, cost); H_p and g_p read-only."""
+    T, T_prior = np.asarray(T, np.float64), np.asarray(T_prior, np.float64)
+    key = T.tobytes() + T_prior.tobytes() + np.array([cfg.prior_sigma_deg, cfg.prior_sigma_m], np.float64).tobytes()
+    hit = _PRIOR_TERMS.get(key)
+    if hit is not None:
+        return hit
     xi = se3_log(inv_T(T_prior) @ T)
     s = np.r_[np.full(3, np.deg2rad(cfg.prior_sigma_deg)), np.full(3, cfg.prior_sigma_m)]
     Hp = np.diag(1.0 / s**2)
-    return Hp, Hp @ xi, 0.5 * float(xi @ Hp @ xi)
+    gp = Hp @ xi
+    Hp.flags.writeable = gp.flags.writeable = False
+    if len(_PRIOR_TERMS) >= 8:
+        _PRIOR_TERMS.clear()
+    out = _PRIOR_TERMS[key] = (Hp, gp, 0.5 * float(xi @ Hp @ xi))
+    return out

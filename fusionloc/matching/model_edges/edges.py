@@ -66,7 +66,7 @@ def model_edge_maps(render, cfg: ModelEdgesConfig) -> np.ndarray:
         if len(ja[0]):
             ia = (ja[0], ja[1])
             ib = (ja[0] + (axis == 0), ja[1] + (axis == 1))
-            dX = render.xyz[ib] - render.xyz[ia]
+            dX = render.xyz_at(*ib) - render.xyz_at(*ia)
             off_a = np.abs(np.sum(render.normal[ia] * dX, axis=-1))
             off_b = np.abs(np.sum(render.normal[ib] * dX, axis=-1))
             keep = np.minimum(off_a, off_b) > 0.5 * cfg.depth_jump_rel * dmin[ia]
@@ -129,7 +129,7 @@ class RenderEdges:
                 sel = np.sort(np.random.default_rng(1).choice(sel, max_points, replace=False))
             u, v = u[sel], v[sel]
         r = self.render
-        return ModelEdges(xyz=r.xyz[v, u].astype(np.float64), theta=self.theta[v, u].astype(np.float64),
+        return ModelEdges(xyz=r.xyz_at(v, u).astype(np.float64), theta=self.theta[v, u].astype(np.float64),
                           kind=kind[v, u].astype(np.int8), cls=r.surface_class[v, u].astype(np.uint8),
                           uv=(np.column_stack([u, v]) + 0.5) * self.scale - 0.5,
                           spacing_px=float(cell * self.scale), n_edge_px=int(n_edge))
