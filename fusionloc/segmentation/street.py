@@ -9,7 +9,7 @@ pixel of the refine resolution).
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from collections.abc import Callable
 from pathlib import Path
 
 import cv2
@@ -28,16 +28,24 @@ REFINE_WIDTH = 640
 ISOLATED_SKY_MIN_SHARE = 0.01
 
 
-@dataclass(frozen=True)
 class Segmentation:
     """labels: (H,W) uint8 class index into CLASSES (sky 0, building 1, ground 2, vegetation 3, vehicle 4,
     other 5); method: what made it ("street.onnx", "onnx:<file>", "masks"); label_prob: the network's
     probability of each pixel's label (float, at the size the labels were taken, which may be smaller than
-    theirs), None where no network gave one."""
+    theirs), None where no network gave one; given as a function of no arguments, it is computed when first
+    read (a run's frames mostly never read it)."""
 
-    labels: np.ndarray
-    method: str = "street.onnx"
-    label_prob: np.ndarray | None = None
+    __slots__ = ("labels", "method", "_label_prob")
+
+    def __init__(self, labels: np.ndarray, method: str = "street.onnx",
+                 label_prob: np.ndarray | Callable[[], np.ndarray] | None = None):
+        self.labels, self.method, self._label_prob = labels, method, label_prob
+
+    @property
+    def label_prob(self) -> np.ndarray | None:
+        if callable(self._label_prob):
+            self._label_prob = self._label_prob()
+        return self._label_prob
 
     def mask(self, cls: int) -> np.ndarray:
         return self.labels == cls
@@ -102,11 +110,16 @@ class StreetSegmenter:
         labels = np.argmax(up, axis=2).astype(np.uint8)
         if self.grow_sky:
             _apply_grown_sky(img, s, up, labels)
-        e = np.exp(up - up.max(axis=2, keepdims=True))
-        prob = (np.take_along_axis(e, labels[..., None].astype(np.intp), axis=2)[..., 0] / e.sum(axis=2))
+        taken = labels
+
+        def label_prob() -> np.ndarray:
+            e = np.exp(up - up.max(axis=2, keepdims=True))
+            prob = np.take_along_axis(e, taken[..., None].astype(np.intp), axis=2)[..., 0] / e.sum(axis=2)
+            return prob.astype(np.float32)
+
         if (rh, rw) != (H, W):
             labels = cv2.resize(labels, (W, H), interpolation=cv2.INTER_NEAREST)
-        return Segmentation(labels, self.path.name, prob.astype(np.float32))
+        return Segmentation(labels, self.path.name, label_prob)
 
 
 def _close_isolated_sky(scores: np.ndarray) -> None:

@@ -134,6 +134,9 @@ def image_pyramid(image: np.ndarray, mask: np.ndarray | None, sky: np.ndarray | 
     grey_full = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
     f0 = min(1.0, cfg.work_width / image.shape[1])
     levels: list[EdgeLevel] = []
+    # bool -> uint8 once for every level (a view: the same bytes)
+    mask_u8 = None if mask is None else np.ascontiguousarray(mask, bool).view(np.uint8)
+    sky_u8 = None if sky is None or not cfg.use_sky_mask else np.ascontiguousarray(sky, bool).view(np.uint8)
     for lv in range(cfg.pyramid_levels):
         cam_l = full_cam.scaled(f0 / 2**lv)
         if cam_l.width < 32:
@@ -141,9 +144,9 @@ def image_pyramid(image: np.ndarray, mask: np.ndarray | None, sky: np.ndarray | 
         size = (cam_l.width, cam_l.height)
         g = cv2.resize(grey_full, size, interpolation=cv2.INTER_AREA)
         m = s_l = None
-        if mask is not None:
-            m = cv2.resize(mask.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
-        if sky is not None and cfg.use_sky_mask:
-            s_l = cv2.resize(sky.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
+        if mask_u8 is not None:
+            m = cv2.resize(mask_u8, size, interpolation=cv2.INTER_NEAREST) > 0
+        if sky_u8 is not None:
+            s_l = cv2.resize(sky_u8, size, interpolation=cv2.INTER_NEAREST) > 0
         levels.append(image_edge_level(g, m, cam_l, cfg, is_mask_only_level(lv, cfg, mask is not None), s_l))
     return levels

@@ -1,0 +1,101 @@
+"""Process CPU and wall per frame of a run's frame loop, segmentation included, by stage.
+
+    .venv/bin/python bench/nomask.py route3 --seeds 0 --only nomask --out OUT          # writes the run's toml
+    .venv/bin/python bench/frame_cpu.py OUT/route3_nomask_s0.toml --out poses.json
+    PYTHONPATH=/path/to/other/tree .venv/bin/python bench/frame_cpu.py ...             # the same on another tree
+
+The frame loop runs as ``fusionloc run`` runs it (the causal prior, the computed masks, model_edges), without
+the fusion and the report.  Per frame: process CPU (every thread of the process, so the two cores' ray casts
+count twice) and wall from one frame's end to the next (the first frame, which loads the segmentation and
+the ray-casting scene, is left out of the medians), the frame record's ``seconds.total`` (the frontend alone),
+and process CPU in the segmentation (``segment_image``) and its model-guided refinement
+(``refine_with_model``, GrabCut included).  --out: every frame's poses and stage seconds as JSON, for
+bench/compare_frames.py-style checks.  The 1-minute load average is printed before and after.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _timed(module, name: str, acc: dict) -> None:
+    """Wrap module.name so that its process CPU adds to acc[name] (the callers look it up at each call)."""
+    fn = getattr(module, name)
+
+    @functools.wraps(fn)
+    def wrapper(*a, **k):
+        t0 = time.process_time()
+        try:
+            return fn(*a, **k)
+        finally:
+            acc[name] = acc.get(name, 0.0) + time.process_time() - t0
+
+    setattr(module, name, wrapper)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("config", type=Path)
+    ap.add_argument("--lod", type=int, default=2)
+    ap.add_argument("--out", type=Path, default=None)
+    a = ap.parse_args()
+
+    import fusionloc.segmentation.refine as refine
+    import fusionloc.segmentation.street as street
+    from fusionloc.config import load_config
+    from fusionloc.frame_loop import localize_frames
+    from fusionloc.pipeline import _reference_at, load_run_mesh, prepare_inputs
+    from fusionloc.prior import make_prior
+    from fusionloc.render import VirtualCamera
+
+    cfg = load_config(a.config)
+    inputs = prepare_inputs(cfg, progress=False)
+    drive, times = inputs.drive, inputs.times
+    T_true_cam = _reference_at(drive, times) @ drive.T_body_cam
+    vc = VirtualCamera(load_run_mesh(drive, a.lod, cfg))
+    stage: dict[str, float] = {}
+    _timed(street, "segment_image", stage)
+    _timed(refine, "refine_with_model", stage)
+    rows: list[dict] = []
+    load0 = os.getloadavg()[0]
+    last = [time.process_time(), time.perf_counter()]
+
+    def on_frame(frame, record, prior, image):
+        c, w = time.process_time(), time.perf_counter()
+        info = record.match_info or {}
+        rows.append({"cpu": c - last[0], "wall": w - last[1], "total": record.seconds.get("total"),
+                     "stages": dict(stage), "match": info.get("seconds", {}), "ok": record.ok,
+                     "T_world_cam": None if record.T_world_cam is None else np.asarray(record.T_world_cam).tolist(),
+                     "T_candidate": info.get("T_candidate"), "T_region": info.get("T_region")})
+        stage.clear()
+        last[:] = [time.process_time(), time.perf_counter()]
+
+    priors = make_prior(inputs.gnss, drive.T_body_cam, drive.lever_arm, cfg, a.lod, times)
+    localize_frames(inputs.frames, priors, vc, drive.camera, cfg, lod=a.lod, T_true_cam=T_true_cam,
+                    on_frame=on_frame)
+    load1 = os.getloadavg()[0]
+    rest = rows[1:] or rows
+
+    def med(f):
+        return float(np.median([f(r) for r in rest]))
+
+    print(f"{len(rows)} frames ({a.config}), load average {load0:.1f} -> {load1:.1f}; medians over frames 1..:")
+    print(f"  process CPU {med(lambda r: r['cpu']):.3f} s/frame, wall {med(lambda r: r['wall']):.3f} s/frame, "
+          f"seconds.total {med(lambda r: r['total'] or 0.0):.3f} s")
+    print(f"  CPU in segment_image {med(lambda r: r['stages'].get('segment_image', 0.0)):.3f} s, "
+          f"refine_with_model {med(lambda r: r['stages'].get('refine_with_model', 0.0)):.3f} s")
+    keys = sorted({k for r in rest for k in r["match"]})
+    print("  matcher wall: " + ", ".join(f"{k} {med(lambda r, k=k: r['match'].get(k, 0.0)):.3f}" for k in keys))
+    if a.out is not None:
+        a.out.write_text(json.dumps(rows))
+
+
+if __name__ == "__main__":
+    main()
