@@ -142,7 +142,7 @@ def _rotation_shift_px(render, edge: np.ndarray, bld: np.ndarray, cov_rot_world:
     return out
 
 
-def _grabcut(image: np.ndarray, gc: np.ndarray) -> np.ndarray:
+def _grabcut(image: np.ndarray, gc: np.ndarray, iterations: int = GRABCUT_ITERATIONS) -> np.ndarray:
     """GrabCut from a GC_* seed mask; the seeds' foreground where it cannot run (one side without pixels)."""
     fg = (gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD)
     if fg.all() or not fg.any():
@@ -161,8 +161,7 @@ def _grabcut(image: np.ndarray, gc: np.ndarray) -> np.ndarray:
         return fg
     bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
     cv2.setRNGSeed(0)  # GrabCut's k-means starts from OpenCV's global RNG: the same frame, the same cut
-    cv2.grabCut(np.ascontiguousarray(image[y0:y1, x0:x1]), sub, None, bgd, fgd, GRABCUT_ITERATIONS,
-                cv2.GC_INIT_WITH_MASK)
+    cv2.grabCut(np.ascontiguousarray(image[y0:y1, x0:x1]), sub, None, bgd, fgd, iterations, cv2.GC_INIT_WITH_MASK)
     fg[y0:y1, x0:x1] = (sub == cv2.GC_FGD) | (sub == cv2.GC_PR_FGD)
     return fg
 
@@ -179,7 +178,8 @@ def _seeds(band: np.ndarray, label_fg: np.ndarray, rules: list[tuple[np.ndarray,
 
 def refine_with_model(image: np.ndarray, seg: Segmentation, render, band_px, *, keep_sure_labels: bool = False,
                       max_band_share: float = 1.0, only_open_sky: bool = False,
-                      vegetation_on_wall: bool = False, open_sky_above_share: float = 1.0) -> Segmentation:
+                      vegetation_on_wall: bool = False, open_sky_above_share: float = 1.0,
+                      grabcut_iterations: int = GRABCUT_ITERATIONS) -> Segmentation:
     """``seg`` ((H,W) labels of ``image``, (H,W,3) uint8 RGB) with its sky and building redrawn by GrabCut
     seeded from ``render`` (the city model at the prior pose) outside the uncertain band and from ``seg``
     inside it.  band_px: (h,w) bool at the render's size (``band_from_prior``) or a width in px there.
@@ -202,7 +202,7 @@ def refine_with_model(image: np.ndarray, seg: Segmentation, render, band_px, *, 
     vegetation_on_wall: inside the band the labels' vegetation where the render shows a wall is probable
     building (a facade the network mistakes for foliage, or a tree in front of it: the colours decide).
     open_sky_above_share: only_open_sky where the band covers more of the image than this (a poor prior, whose
-    walls stand off the photo's).
+    walls stand off the photo's).  grabcut_iterations: of each of the two cuts (docs/benchmarks.md).
     """
     H, W = image.shape[:2]
     h, w = render.hit.shape
@@ -233,7 +233,7 @@ def refine_with_model(image: np.ndarray, seg: Segmentation, render, band_px, *, 
     sky_gc[sure] = np.where(l_sky[sure], cv2.GC_FGD, cv2.GC_BGD)
     if only_open_sky:  # the sky is smooth all around: a pixel that is not is sky only where the labels say so
         sky_gc[band & ~l_sky & ~open_sky_at(image, (w, h))] = cv2.GC_BGD
-    sky = _grabcut(small, sky_gc)
+    sky = _grabcut(small, sky_gc, grabcut_iterations)
     bld_gc = _seeds(band, l_bld, [(r_sky | r_far | r_below, cv2.GC_PR_BGD), (r_below & l_not_city, cv2.GC_BGD),
                                   (r_bld, cv2.GC_PR_FGD), (r_bld & l_not_city, cv2.GC_PR_BGD),
                                   (l_bld, cv2.GC_PR_FGD), (r_bld & l_bld, cv2.GC_FGD)])
@@ -241,7 +241,7 @@ def refine_with_model(image: np.ndarray, seg: Segmentation, render, band_px, *, 
         bld_gc[band & r_bld & (labels == VEGETATION)] = cv2.GC_PR_FGD
     bld_gc[sky] = cv2.GC_BGD
     bld_gc[sure & l_bld] = cv2.GC_FGD
-    building = _grabcut(small, bld_gc) & ~sky
+    building = _grabcut(small, bld_gc, grabcut_iterations) & ~sky
 
     def up(m: np.ndarray) -> np.ndarray:
         return cv2.resize(m.astype(np.float32), (W, H), interpolation=cv2.INTER_LINEAR) > 0.5
