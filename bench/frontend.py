@@ -31,6 +31,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from _settings import add_set_option, bench_config  # noqa: E402
+
+from fusionloc.errors import ConfigError  # noqa: E402
 from fusionloc.geometry import interpolate_poses, inv_T, perturb_pose, pose_error, se3_log  # noqa: E402
 
 
@@ -47,21 +50,17 @@ def draw_overlay(path: Path, image, vc, camera, cfg, poses_colours):
     cv2.imwrite(str(path), out[..., ::-1])
 
 
-def run(drive_dir: Path, lods, scales, off_m, off_deg, max_frames, overlay_dir, seed, cfg_over) -> dict:
+def run(drive_dir: Path, lods, scales, off_m, off_deg, max_frames, overlay_dir, seed, run_cfg) -> dict:
     from fusionloc.citymodel import load_city_model
-    from fusionloc.config import FusionlocConfig
     from fusionloc.datasets.drive import load_drive
     from fusionloc.frame_loop import GivenPriors, frame_inputs, localize_frames
-    from fusionloc.matching.model_edges import ModelEdgesConfig
     from fusionloc.render import VirtualCamera, cull_near
 
     drive = load_drive(drive_dir)
     frames = drive.frames[:max_frames] if max_frames else drive.frames
     ref = drive.reference
     T_cam = interpolate_poses(ref.t, ref.poses, np.array([f.t for f in frames])) @ drive.T_body_cam
-    cfg = ModelEdgesConfig(**cfg_over)
-    run_cfg = FusionlocConfig.model_validate({"run": {"method": "model_edges"}})
-    run_cfg = run_cfg.model_copy(update={"matching": run_cfg.matching.model_copy(update={"model_edges": cfg})})
+    cfg = run_cfg.matching.model_edges
     results: dict = {}
     for lod in lods:
         mesh = load_city_model(drive.model_path(lod), lod=lod, origin=drive.origin)
@@ -111,19 +110,19 @@ def run(drive_dir: Path, lods, scales, off_m, off_deg, max_frames, overlay_dir, 
     return results
 
 
-def run_street(lods, scales, n, off_m, off_deg, overlay_dir, seed, cfg_over) -> dict:
+def run_street(lods, scales, n, off_m, off_deg, overlay_dir, seed, run_cfg) -> dict:
     """The same on the tests' synthetic street (tests/_scene.py): exact LoD3 geometry, a
     shaded photo with road, texture and noise, the building mask from the true render."""
     sys.path.insert(0, str(ROOT / "tests"))
     from _scene import camera, photo, street, with_road
     from _scene import car_pose as true_pose
 
-    from fusionloc.matching.model_edges import ModelEdgesConfig, ModelEdgesMatcher
+    from fusionloc.matching.model_edges import ModelEdgesMatcher
     from fusionloc.render import DeferredRender, VirtualCamera
 
     lod3 = street(True, seed=0)
     vcw = VirtualCamera(with_road(lod3))
-    cfg = ModelEdgesConfig(**cfg_over)
+    cfg = run_cfg.matching.model_edges
     M = ModelEdgesMatcher(cfg)
     results = {}
     for lod in lods:
@@ -212,12 +211,18 @@ def main(argv=None):
     ap.add_argument("--offset-deg", type=float, default=5.0)
     ap.add_argument("--overlay", type=Path, default=None, help="write overlay PNGs of the first frames here")
     ap.add_argument("--cfg", type=str, default="{}", help="ModelEdgesConfig overrides as JSON")
+    add_set_option(ap)
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--street", action="store_true", help="use the tests' synthetic street instead of a drive")
     a = ap.parse_args(argv)
     scales = [int(s) if float(s).is_integer() else s for s in a.scales]
+    try:  # --cfg's model_edges keys, then --set's settings; the method stays model_edges
+        run_cfg = bench_config(a.settings, {"matching": {"model_edges": json.loads(a.cfg)}})
+        run_cfg = run_cfg.model_copy(update={"run": run_cfg.run.model_copy(update={"method": "model_edges"})})
+    except (ConfigError, json.JSONDecodeError) as e:
+        ap.error(f"--cfg / --set: {e}")
     if a.street:
-        res = run_street(a.lods, scales, a.frames, a.offset_m, a.offset_deg, a.overlay, a.seed, json.loads(a.cfg))
+        res = run_street(a.lods, scales, a.frames, a.offset_m, a.offset_deg, a.overlay, a.seed, run_cfg)
         if a.json:
             a.json.write_text(json.dumps(res, indent=1, default=float))
         return
@@ -229,7 +234,7 @@ def main(argv=None):
             drive = simulate_drive(Path(tmp) / "canyon", preset="canyon", frames=a.frames, seed=a.seed,
                                    width=616, height=514, rate_hz=1.0, workers=1)
         res = run(drive, a.lods, scales, a.offset_m,
-                  a.offset_deg, a.frames, a.overlay, a.seed, json.loads(a.cfg))
+                  a.offset_deg, a.frames, a.overlay, a.seed, run_cfg)
     if a.json:
         a.json.write_text(json.dumps(res, indent=1, default=float))
 

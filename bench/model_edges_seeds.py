@@ -8,7 +8,8 @@ bench/frontend.py then runs on both (5 m / 5 deg priors, LoD3 and LoD2, 616x514)
 and the table of median position error, failures and NEES (mean / median) per seed is printed as markdown,
 with the median over all frames of all seeds, and a table of the fixes kept (their error and NEES) and the
 reasons of the refused ones.  --table-only prints the table of the JSON files already there;
---cfg passes ModelEdgesConfig overrides (JSON) and --tag names the variant; --offset-m / --offset-deg set
+--cfg passes ModelEdgesConfig overrides (JSON), --set SECTION.KEY=VALUE (repeatable) any other setting of the
+run's config (bench/_settings.py), and --tag names the variant; --offset-m / --offset-deg set
 the priors' offsets, --only masks|nomask runs one of the two copies.
 """
 
@@ -24,6 +25,9 @@ from collections import Counter
 from pathlib import Path
 
 import numpy as np
+from _settings import add_set_option, bench_config
+
+from fusionloc.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -107,11 +111,16 @@ def main(argv=None) -> None:
     ap.add_argument("--out", type=Path, default=ROOT / "logs" / "bench" / "seeds")
     ap.add_argument("--tag", default="model_edges")
     ap.add_argument("--cfg", default="{}", help="ModelEdgesConfig overrides as JSON")
+    add_set_option(ap)
     ap.add_argument("--offset-m", type=float, default=5.0, help="the priors' position offset")
     ap.add_argument("--offset-deg", type=float, default=5.0, help="... and rotation")
     ap.add_argument("--only", choices=["masks", "nomask"], default=None, help="run one of the two copies only")
     ap.add_argument("--table-only", action="store_true")
     a = ap.parse_args(argv)
+    try:  # checked here, before any seed is simulated
+        bench_config(a.settings, {"matching": {"model_edges": json.loads(a.cfg)}})
+    except (ConfigError, json.JSONDecodeError) as e:
+        ap.error(f"--cfg / --set: {e}")
     seeds = seed_list(a.seeds)
     a.out.mkdir(parents=True, exist_ok=True)
     if not a.table_only:
@@ -124,7 +133,7 @@ def main(argv=None) -> None:
                     subprocess.run([sys.executable, str(ROOT / "bench" / "frontend.py"), "--drive", str(drive),
                                     "--scales", "1", "--frames", str(a.frames), "--lods", "3", "2",
                                     "--offset-m", str(a.offset_m), "--offset-deg", str(a.offset_deg),
-                                    "--cfg", a.cfg, "--json", str(f)],
+                                    "--cfg", a.cfg, *(f"--set={x}" for x in a.settings), "--json", str(f)],
                                    check=True)
     print(table(a.out, a.tag, seeds))
 
