@@ -28,13 +28,12 @@ import numpy as np
 from gtsam.symbol_shorthand import V, W, X
 
 from fusionloc.errors import ConfigError
-from fusionloc.fusion.common import Timeline, convex_kernels, has_cauchy, initial_states, map_fixes_of
+from fusionloc.fusion.common import Timeline, convex_kernels, has_cauchy, initial_states
 from fusionloc.fusion.config import FusionConfig, MotionModelConfig
-from fusionloc.fusion.graph import GraphResult, _lm, lm_params
+from fusionloc.fusion.graph import GraphResult, _lm, lm_params, run_isam2
 from fusionloc.measurements import (
     GNSS,
     MAP_FIX,
-    ConstantVelocity,
     GnssMeasurement,
     MapFixMeasurement,
     NonHolonomic,
@@ -366,71 +365,22 @@ def solve_isam2_compiled(tl: Timeline, cfg: FusionConfig, causal_init) -> GraphR
 
 
 def _isam2_compiled(tl: Timeline, cfg: FusionConfig, causal_init) -> GraphResult:
-    params = gtsam.ISAM2Params()
-    params.setRelinearizeThreshold(cfg.isam2.relinearize_threshold)
-    params.relinearizeSkip = cfg.isam2.relinearize_skip
-    M = len(tl.times)
     t = [float(x) for x in tl.times]
-    states: list[State] = [None] * M
-    cov = np.full((M, 6, 6), np.nan)
-    report, lag = cfg.isam2.report, cfg.isam2.lag_s
-    lagged = lag is not None and report != "final"
-    if report == "lagged" and not lagged:
-        report = "final"
-    isam = gtsam.IncrementalFixedLagSmoother(lag, params) if lagged else gtsam.ISAM2(params)
-    want_cov = np.zeros(M, bool)
-    want_cov[tl.frame_state] = True
     motion, pseudo = MotionFactors(cfg.motion), PseudoFactors()
-    started, prev = False, None
-    pending: list[int] = []
 
-    def estimate(j: int) -> State:
-        twist = isam.calculateEstimateVector(V(j))
-        return State(isam.calculateEstimatePose3(X(j)).matrix(), twist[3:].copy(), twist[:3].copy())
-
-    def take(j: int) -> None:
-        states[j] = estimate(j)
-        if cfg.covariance and want_cov[j]:
-            cov[j] = isam.marginalCovariance(X(j))
-
-    for k in range(M):
-        ms = tl.measurements[k]
-        if not started:
-            s0 = causal_init.feed(tl.times[k], ms)
-            if s0 is None:
-                states[k], cov[k] = causal_init.fallback(tl.times[k])
-                continue
-            started, guess = True, s0
-            factors = prior_factors(k, StatePrior(tl.times[k], s0, causal_init.prior_cov()))
-        else:
-            guess, _, _ = ConstantVelocity(t[k] - t[k - 1], cfg.motion).predict(prev)
-            fix = next(iter(map_fixes_of(ms)), None)
-            if fix is not None:  # a map fix is a far better starting point than the prediction
-                guess = State(fix.body_pose(), guess.v, guess.w)
-            factors = [motion.factor(k, t[k - 1], t[k])]
+    def step(k: int, ms: list, guess: State, prior: StatePrior | None):
+        factors = prior_factors(k, prior) if prior is not None else [motion.factor(k, t[k - 1], t[k])]
         graph = gtsam.NonlinearFactorGraph()
         for f in factors + pseudo.factors(k, ms, guess) + fix_factors(k, ms):
             graph.add(f)
         values = gtsam.Values()
         values.insert(X(k), guess.pose)
         values.insert(V(k), _twist(guess))
-        if lagged:
-            isam.update(graph, values, {X(k): t[k], V(k): t[k]})
-        else:
-            isam.update(graph, values)
-        for _ in range(cfg.isam2.extra_updates):
-            isam.update()
-        prev = estimate(k)
-        if report == "causal":
-            states[k] = prev
-            if cfg.covariance and want_cov[k]:
-                cov[k] = isam.marginalCovariance(X(k))
-            continue
-        pending.append(k)
-        if report == "lagged":  # report the states the next update marginalises (see graph.solve_isam2)
-            t_next = t[k + 1] if k + 1 < M else np.inf
-            while pending and t[pending[0]] < t_next - lag:
-                take(pending.pop(0))
-    for j in pending:
-        take(j)
+        return graph, values, [X(k), V(k)]
+
+    def estimate(isam, j: int) -> State:
+        twist = isam.calculateEstimateVector(V(j))
+        return State(isam.calculateEstimatePose3(X(j)).matrix(), twist[3:].copy(), twist[:3].copy())
+
+    states, cov, _, _ = run_isam2(tl, cfg, causal_init, step, estimate)
     return GraphResult(states, cov if cfg.covariance else None, None)

@@ -198,28 +198,30 @@ def solve_batch(tl: Timeline, T_body_cam: np.ndarray, cfg: FusionConfig,
     return GraphResult(states, cov, mount, mount_cov, iters + it2, err)
 
 
-def solve_isam2(tl: Timeline, T_body_cam: np.ndarray, cfg: FusionConfig, causal_init) -> GraphResult:
-    """Incremental smoothing, one update per state in time order.  Which estimate of a state is reported
-    follows ``cfg.isam2.report`` (see the module doc).  ``causal_init`` (a CausalInitializer) decides when
-    there is enough information to start and what the first state is; before that the GNSS-only estimate
-    is reported.  ``isam2.solver = "compiled"`` runs ``compiled.solve_isam2_compiled`` instead."""
-    if cfg.isam2.solver == "compiled":
-        if _calibrates_mount(tl, cfg):
-            raise ConfigError("fusion.isam2.solver = 'compiled' cannot self-calibrate the mount; use 'custom'")
-        from fusionloc.fusion.compiled import solve_isam2_compiled  # compiled imports this module
+def run_isam2(tl: Timeline, cfg: FusionConfig, causal_init, step, estimate, can_marginalise: bool = True,
+              updated=None) -> tuple[list[State], np.ndarray, object, bool]:
+    """The incremental smoother's loop, shared by both iSAM2 solvers: one update per state in time order,
+    from the state ``causal_init`` (a CausalInitializer) starts at (before it, its GNSS-only fallback), each
+    state's guess the motion model's prediction or its map fix; what is reported follows ``cfg.isam2.report``
+    (see the module doc).  The solver supplies the graph:
 
-        return solve_isam2_compiled(tl, cfg, causal_init)
+    - ``step(k, ms, guess, prior)``: (graph, values, keys) of state k's new factors and variables, where
+      ``prior`` is the StatePrior of the first state (None later) and ``keys`` the variables to time-stamp;
+    - ``estimate(isam, j)``: state j's current estimate;
+    - ``updated(isam)``: called after each state's updates (e.g. to read back a new variable);
+    - ``can_marginalise``: False where the smoother must keep every state (a variable shared by all).
+
+    Returns (states, pose covariances (M,6,6), the smoother, whether it started)."""
     params = gtsam.ISAM2Params()
     params.setRelinearizeThreshold(cfg.isam2.relinearize_threshold)
     params.relinearizeSkip = cfg.isam2.relinearize_skip
     M = len(tl.times)
     states: list[State] = [None] * M
     cov = np.full((M, 6, 6), np.nan)
-    calib = _calibrates_mount(tl, cfg)
     report = cfg.isam2.report
     lag = cfg.isam2.lag_s
     # 'final' needs every state at the end of the drive, so nothing may be marginalised on the way
-    lagged = lag is not None and not calib and report != "final"
+    lagged = lag is not None and can_marginalise and report != "final"
     if report == "lagged" and not lagged:
         report = "final"  # the whole drive stays in the smoother: the lag is the drive
     isam = gtsam.IncrementalFixedLagSmoother(lag, params) if lagged else gtsam.ISAM2(params)
@@ -227,12 +229,10 @@ def solve_isam2(tl: Timeline, T_body_cam: np.ndarray, cfg: FusionConfig, causal_
     want_cov[tl.frame_state] = True
     started = False
     prev = None
-    bias = _BiasChain(cfg, lag if lagged else None) if "isam2" in cfg.gnss.bias.estimators else None
     pending: list[int] = []  # states in the smoother not reported yet (lagged / final)
 
     def take(j: int) -> None:
-        states[j] = State(isam.calculateEstimatePose3(X(j)).matrix(), isam.calculateEstimateVector(V(j)),
-                          isam.calculateEstimateVector(W(j)))
+        states[j] = estimate(isam, j)
         if cfg.covariance and want_cov[j]:
             cov[j] = isam.marginalCovariance(X(j))
 
@@ -244,43 +244,23 @@ def solve_isam2(tl: Timeline, T_body_cam: np.ndarray, cfg: FusionConfig, causal_
                 states[k], cov[k] = causal_init.fallback(tl.times[k])
                 continue
             started = True
-            graph = gtsam.NonlinearFactorGraph()
-            values = gtsam.Values()
-            for f in StatePrior(tl.times[k], s0, causal_init.prior_cov()).factors(_keys(k)):
-                graph.add(f)
-            guess = s0
-            if calib:
-                values.insert(MOUNT_KEY, gtsam.Pose3(T_body_cam))
-                graph.add(_mount_prior(T_body_cam, cfg))
+            prior, guess = StatePrior(tl.times[k], s0, causal_init.prior_cov()), s0
         else:
-            graph = gtsam.NonlinearFactorGraph()
-            values = gtsam.Values()
-            mm = ConstantVelocity(tl.times[k] - tl.times[k - 1], cfg.motion)
-            for f in mm.factors(_keys(k - 1), _keys(k)):
-                graph.add(f)
-            guess, _, _ = mm.predict(prev)
+            prior = None
+            guess, _, _ = ConstantVelocity(tl.times[k] - tl.times[k - 1], cfg.motion).predict(prev)
             fix = next(iter(map_fixes_of(ms)), None)
             if fix is not None:  # a map fix is a far better starting point than the prediction
                 guess = State(fix.body_pose(), guess.v, guess.w)
-        j0 = bias.j if bias is not None else 0
-        for f in _unary_factors(tl, k, calib, True, bias, values):
-            graph.add(f)
-        values.insert(X(k), guess.pose)
-        values.insert(V(k), guess.v)
-        values.insert(W(k), guess.w)
-        new_bias = bias.keys_added(bias.j - j0) if bias is not None else []
+        graph, values, keys = step(k, ms, guess, prior)
         if lagged:
-            stamps = {X(k): tl.times[k], V(k): tl.times[k], W(k): tl.times[k]}
-            stamps.update({key: tl.times[k] for key in new_bias})
-            isam.update(graph, values, stamps)
+            isam.update(graph, values, {key: tl.times[k] for key in keys})
         else:
             isam.update(graph, values)
         for _ in range(cfg.isam2.extra_updates):
             isam.update()
-        if new_bias:
-            bias.last = isam.calculateEstimateVector(new_bias[-1])
-        prev = State(isam.calculateEstimatePose3(X(k)).matrix(), isam.calculateEstimateVector(V(k)),
-                     isam.calculateEstimateVector(W(k)))
+        if updated is not None:
+            updated(isam)
+        prev = estimate(isam, k)
         if report == "causal":
             states[k] = prev
             if cfg.covariance and want_cov[k]:
@@ -295,5 +275,54 @@ def solve_isam2(tl: Timeline, T_body_cam: np.ndarray, cfg: FusionConfig, causal_
                 take(pending.pop(0))
     for j in pending:  # the end of the drive (or every state, for "final")
         take(j)
+    return states, cov, isam, started
+
+
+def solve_isam2(tl: Timeline, T_body_cam: np.ndarray, cfg: FusionConfig, causal_init) -> GraphResult:
+    """Incremental smoothing on the custom factors (``run_isam2``'s loop), with the GNSS bias chain where
+    gnss.bias.estimators has 'isam2' and the mount variable where it is calibrated.
+    ``isam2.solver = "compiled"`` runs ``compiled.solve_isam2_compiled`` instead."""
+    if cfg.isam2.solver == "compiled":
+        if _calibrates_mount(tl, cfg):
+            raise ConfigError("fusion.isam2.solver = 'compiled' cannot self-calibrate the mount; use 'custom'")
+        from fusionloc.fusion.compiled import solve_isam2_compiled  # compiled imports this module
+
+        return solve_isam2_compiled(tl, cfg, causal_init)
+    calib = _calibrates_mount(tl, cfg)
+    lag = cfg.isam2.lag_s
+    lagged = lag is not None and not calib and cfg.isam2.report != "final"
+    bias = _BiasChain(cfg, lag if lagged else None) if "isam2" in cfg.gnss.bias.estimators else None
+    new_bias: list[int] = []
+
+    def step(k: int, ms: list, guess: State, prior: StatePrior | None):
+        graph = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        if prior is not None:
+            for f in prior.factors(_keys(k)):
+                graph.add(f)
+            if calib:
+                values.insert(MOUNT_KEY, gtsam.Pose3(T_body_cam))
+                graph.add(_mount_prior(T_body_cam, cfg))
+        else:
+            for f in ConstantVelocity(tl.times[k] - tl.times[k - 1], cfg.motion).factors(_keys(k - 1), _keys(k)):
+                graph.add(f)
+        j0 = bias.j if bias is not None else 0
+        for f in _unary_factors(tl, k, calib, True, bias, values):
+            graph.add(f)
+        values.insert(X(k), guess.pose)
+        values.insert(V(k), guess.v)
+        values.insert(W(k), guess.w)
+        new_bias[:] = bias.keys_added(bias.j - j0) if bias is not None else []
+        return graph, values, [X(k), V(k), W(k), *new_bias]
+
+    def updated(isam) -> None:
+        if new_bias:
+            bias.last = isam.calculateEstimateVector(new_bias[-1])
+
+    def estimate(isam, j: int) -> State:
+        return State(isam.calculateEstimatePose3(X(j)).matrix(), isam.calculateEstimateVector(V(j)),
+                     isam.calculateEstimateVector(W(j)))
+
+    states, cov, isam, started = run_isam2(tl, cfg, causal_init, step, estimate, not calib, updated)
     mount = isam.calculateEstimatePose3(MOUNT_KEY).matrix() if calib and started else None
     return GraphResult(states, cov if cfg.covariance else None, mount)
