@@ -57,19 +57,25 @@ def check_origin(origin, path: Path) -> np.ndarray:
     return o
 
 
+def _check_finite_positions(a: np.ndarray, cols: list[str], path: Path, row_word: str, first_row: int) -> None:
+    """Every value finite, and columns 1-3 (a position) within the local frame's bounds; the first offending
+    value named by its row (``row_word`` and number, rows counted from ``first_row``) and column."""
+    bad = ~np.isfinite(a)
+    if bad.any():
+        r, c = np.argwhere(bad)[0]
+        raise InputError(path, f"{row_word} {r + first_row}: '{cols[c]}' = {a[r, c]} is not a finite number")
+    big = np.abs(a[:, 1:4]) > MAX_LOCAL_COORDINATE_M
+    if big.any():
+        r, c = np.argwhere(big)[0]
+        raise InputError(path, f"{row_word} {r + first_row}: '{cols[c + 1]}' = {a[r, c + 1]:g} m is no position "
+                               f"in the drive's local frame (|value| <= {MAX_LOCAL_COORDINATE_M:g} m)")
+
+
 def check_gnss(a: np.ndarray, path: Path) -> np.ndarray:
     """Rows t,x,y,z,sx,sy,sz: finite, positions plausible, sigma > 0 (0 is counted and left to the floor),
     identical duplicate times dropped (counted), conflicting ones refused; returned sorted by time."""
     cols = ["t", "x", "y", "z", "sigma_x", "sigma_y", "sigma_z"]
-    bad = ~np.isfinite(a)
-    if bad.any():
-        r, c = np.argwhere(bad)[0]
-        raise InputError(path, f"row {r + 2}: '{cols[c]}' = {a[r, c]} is not a finite number")
-    big = np.abs(a[:, 1:4]) > MAX_LOCAL_COORDINATE_M
-    if big.any():
-        r, c = np.argwhere(big)[0]
-        raise InputError(path, f"row {r + 2}: '{cols[c + 1]}' = {a[r, c + 1]:g} m is no position in the drive's "
-                               f"local frame (|value| <= {MAX_LOCAL_COORDINATE_M:g} m)")
+    _check_finite_positions(a, cols, path, "row", 2)
     neg = a[:, 4:7] < 0
     if neg.any():
         r, c = np.argwhere(neg)[0]
@@ -94,15 +100,7 @@ def check_gnss(a: np.ndarray, path: Path) -> np.ndarray:
 def check_tum(a: np.ndarray, path: Path) -> np.ndarray:
     """Rows t tx ty tz qx qy qz qw: finite, times strictly increasing, quaternions of non-zero norm."""
     cols = ["t", "tx", "ty", "tz", "qx", "qy", "qz", "qw"]
-    bad = ~np.isfinite(a)
-    if bad.any():
-        r, c = np.argwhere(bad)[0]
-        raise InputError(path, f"pose {r + 1}: '{cols[c]}' = {a[r, c]} is not a finite number")
-    big = np.abs(a[:, 1:4]) > MAX_LOCAL_COORDINATE_M
-    if big.any():
-        r, c = np.argwhere(big)[0]
-        raise InputError(path, f"pose {r + 1}: '{cols[c + 1]}' = {a[r, c + 1]:g} m is no position in the local "
-                               f"frame")
+    _check_finite_positions(a, cols, path, "pose", 1)
     dt = np.diff(a[:, 0])
     if np.any(dt <= 0):
         k = int(np.argmax(dt <= 0))
