@@ -9,7 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from fusionloc.citymodel.raw import ModelStats, RawModel, build_mesh, summarize_mesh
-from fusionloc.errors import InputError
+from fusionloc.errors import ConfigError, InputError
 from fusionloc.types import SemanticMesh
 
 __all__ = ["load_city_model", "model_stats", "read_raw", "summarize_mesh", "ModelStats"]
@@ -65,12 +65,32 @@ def read_raw(path, lod_hint: int | None = None) -> RawModel:
     return read_mesh_file(path, lod_hint=lod_hint)
 
 
+def check_given_crs(source_crs=None, project_crs=None, metres: bool = True) -> None:
+    """ConfigError for a given source or project CRS that pyproj does not know, or with ``metres`` a geographic
+    project CRS (the ray caster and the fusion work in metres), before a large file is read."""
+    from pyproj.exceptions import CRSError
+
+    from fusionloc import geo
+
+    for what, name in (("source CRS", source_crs), ("project CRS", project_crs)):
+        if name is None:
+            continue
+        try:
+            crs = geo.parse_srs(name)
+        except (InputError, CRSError):
+            raise ConfigError(f"the {what} {name!r} is not a CRS pyproj knows; give e.g. EPSG:25832") from None
+        if metres and what == "project CRS" and geo.is_geographic(crs):
+            raise ConfigError(f"the {what} {name!r} is geographic (degrees); give a projected CRS in metres, "
+                              f"e.g. the UTM zone of the area (EPSG:326NN) or the model's own CRS")
+
+
 def model_stats(path, lod: int | None = None, *, generalize_to_lod2: bool = False, source_crs=None,
                 project_crs=None, origin=None, describe_without_crs: bool = False) -> tuple[SemanticMesh, ModelStats]:
     """The mesh and its summary (buildings, triangles per class, openings, LoDs, CRS, bbox).
 
     describe_without_crs: a file that names no CRS (and no source_crs given) is described in its own
     coordinates with crs None instead of refused."""
+    check_given_crs(source_crs, project_crs, metres=False)  # a mesh may be in degrees; a render or run may not
     raw = read_raw(path, lod_hint=lod)
     return build_mesh(raw, lod, generalize_to_lod2=generalize_to_lod2, source_crs=source_crs,
                       project_crs=project_crs, origin=origin, describe_without_crs=describe_without_crs)

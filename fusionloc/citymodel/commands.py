@@ -47,7 +47,10 @@ def info(
     generalize: bool = typer.Option(False, "--generalize-to-lod2",
                                     help="Drop LoD3 openings/installations and close their holes."),
 ) -> None:
-    """Buildings, triangles, surfaces by class, windows and doors, LoDs, CRS and bounding box."""
+    """Buildings, triangles, surfaces by class, windows and doors, LoDs, CRS and bounding box.
+
+    Example: fusionloc model info city.gml --lod 2
+    """
     from fusionloc.citymodel import model_stats
 
     _, s = model_stats(file, lod, generalize_to_lod2=generalize, source_crs=source_crs, project_crs=project_crs,
@@ -67,7 +70,10 @@ def index(
     out: Path | None = typer.Option(None, "--out", help="Index file to write (default FOLDER/tiles.json)."),
 ) -> None:
     """Write a tile index (per tile: bbox in the common CRS, CRS, LoDs, counts); a run whose model is the folder
-    or the index loads only the tiles near the drive."""
+    or the index loads only the tiles near the drive.
+
+    Example: fusionloc model index tiles/    (writes tiles/tiles.json; name tiles/ as the drive's model)
+    """
     from fusionloc.citymodel.tiles import INDEX_NAME, index_tiles
 
     idx = index_tiles(folder, crs=crs, source_crs=source_crs, out=out, progress=True)

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from fusionloc.counted import count
-from fusionloc.errors import InputError
+from fusionloc.errors import ConfigError, InputError
 
 #: positions in a drive's local frame beyond this are not positions (a local frame spans a city, not a planet)
 MAX_LOCAL_COORDINATE_M = 1.0e7
@@ -69,6 +69,18 @@ def _check_finite_positions(a: np.ndarray, cols: list[str], path: Path, row_word
         r, c = np.argwhere(big)[0]
         raise InputError(path, f"{row_word} {r + first_row}: '{cols[c + 1]}' = {a[r, c + 1]:g} m is no position "
                                f"in the drive's local frame (|value| <= {MAX_LOCAL_COORDINATE_M:g} m)")
+
+
+def check_crs(crs, path: Path) -> None:
+    """A manifest's 'crs' (None: a drive in its own coordinates) names a projected CRS pyproj knows."""
+    if crs is None:
+        return
+    from fusionloc.citymodel import check_given_crs
+
+    try:
+        check_given_crs(project_crs=crs)
+    except ConfigError as e:
+        raise InputError(path, f"'crs': {e}") from None
 
 
 def check_gnss(a: np.ndarray, path: Path) -> np.ndarray:

@@ -73,6 +73,9 @@ def camera_to_json(camera: CameraModel, T_body_cam: np.ndarray, lever_arm: np.nd
 
 
 def camera_from_json(d: dict, path: Path) -> tuple[CameraModel, np.ndarray, np.ndarray]:
+    missing = [k for k in ("width", "height", "fx", "fy", "cx", "cy") if k not in d]
+    if missing:
+        raise InputError(path, f"a camera needs width, height, fx, fy, cx, cy; missing: {', '.join(missing)}")
     try:
         dist = tuple(float(x) for x in d.get("dist", [0, 0, 0, 0, 0]))
         dist = (dist + (0.0,) * 5)[:5]
@@ -120,7 +123,10 @@ def load_drive(root: str | Path) -> Drive:
     from fusionloc.datasets import checks
 
     origin = checks.check_origin(man.get("origin", [0, 0, 0]), mpath)
+    checks.check_crs(man.get("crs"), mpath)
     cpath = root / man.get("camera", "camera.json")
+    if not cpath.is_file():
+        raise InputError(cpath, "file not found (the drive's camera: width, height, fx, fy, cx, cy, dist, T_body_cam)")
     try:
         cam_json = json.loads(cpath.read_text())
     except (OSError, json.JSONDecodeError) as e:
@@ -129,6 +135,8 @@ def load_drive(root: str | Path) -> Drive:
 
     frames = []
     fpath = root / man.get("frames", "frames.csv")
+    if not fpath.is_file():
+        raise InputError(fpath, "file not found (the drive's frame table: columns t,image,mask)")
     try:
         with open(fpath, newline="") as f:
             for i, row in enumerate(csv.DictReader(f)):

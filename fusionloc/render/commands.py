@@ -90,8 +90,11 @@ def render_command(
     overlay: Path | None = typer.Option(None, "--overlay", help="A real image to draw the model edges on "
                                            "(overlay.png; resized to the camera)."),
 ) -> None:
-    """Ray-cast one virtual image: normal, semantic and edge PNGs and the per-pixel arrays (render.npz)."""
-    from fusionloc.citymodel import load_city_model
+    """Ray-cast one virtual image: normal, semantic and edge PNGs and the per-pixel arrays (render.npz).
+
+    Example: fusionloc render city.gml --camera drives/walk/camera.json --pose "691000 5336000 520 90 5 0" --out r
+    """
+    from fusionloc.citymodel import check_given_crs, load_city_model
     from fusionloc.datasets.drive import camera_from_json
     from fusionloc.render import VirtualCamera, building_mask, edge_image, normal_image, semantic_image
 
@@ -105,10 +108,19 @@ def render_command(
     if scale != 1.0:
         cam = cam.scaled(scale)
     T_abs = parse_pose(pose)
+    check_given_crs(source_crs, project_crs)  # the ray caster works in metres
     mesh = load_city_model(file, lod, source_crs=source_crs, project_crs=project_crs)
     T = T_abs.copy()
     T[:3, 3] -= mesh.origin
     r = VirtualCamera(mesh).render(cam, T)
+    if not r.hit.any():  # blank images help no one: most often the pose is in another CRS than the model
+        lo, hi = mesh.vertices.min(axis=0), mesh.vertices.max(axis=0)
+        gap = float(np.linalg.norm(np.maximum(0.0, np.maximum(lo - T[:3, 3], T[:3, 3] - hi))))
+        where = " ".join(f"{x:.1f}" for x in T_abs[:3, 3])
+        box = " ".join(f"{x:.0f}" for x in lo + mesh.origin) + " .. " + " ".join(f"{x:.0f}" for x in hi + mesh.origin)
+        raise InputError("--pose", f"no pixel sees the model: the camera at {where} is {gap:.0f} m from the model's "
+                                   f"bounding box ({box}, {mesh.crs or 'its own coordinates'}); check the pose's CRS "
+                                   f"(--crs) and its yaw and pitch")
     out.mkdir(parents=True, exist_ok=True)
     _save_png(out / "normal.png", normal_image(r))
     _save_png(out / "semantic.png", semantic_image(r))

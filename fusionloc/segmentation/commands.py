@@ -26,6 +26,23 @@ def read_rgb(path: Path):
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".webp")
+
+
+def expand_images(paths: list[Path]) -> list[Path]:
+    """The images named, a folder standing for the images in it (sorted by name)."""
+    out: list[Path] = []
+    for p in paths:
+        if p.is_dir():
+            found = sorted(q for q in p.iterdir() if q.suffix.lower() in IMAGE_SUFFIXES and q.is_file())
+            if not found:
+                raise InputError(p, f"a folder without images ({', '.join(IMAGE_SUFFIXES)})")
+            out += found
+        else:
+            out.append(p)
+    return out
+
+
 def write_palette_png(path: Path, labels) -> None:
     """(H,W) class indices -> an RGB PNG in the Cityscapes palette."""
     import cv2
@@ -37,7 +54,7 @@ def write_palette_png(path: Path, labels) -> None:
 
 
 def segment_command(
-    images: list[Path] = typer.Argument(..., help="Photos (PNG / JPEG) to segment."),
+    images: list[Path] = typer.Argument(..., help="Photos (PNG / JPEG) to segment, or folders of them."),
     out: Path = typer.Option(..., "--out", help="Folder for <stem>_seg.png (created)."),
     overlay: bool = typer.Option(False, "--overlay", help="Also write <stem>_overlay.png (classes over the photo)."),
     model: Path | None = typer.Option(None, "--model", help="A model file from `python -m "
@@ -54,9 +71,12 @@ def segment_command(
     from tqdm import tqdm
 
     from fusionloc.segmentation import segment_image
-    from fusionloc.segmentation.labels import overlay
+    from fusionloc.segmentation.labels import overlay as blend  # the name 'overlay' is the option
 
     log = logging.getLogger("fusionloc")
+    if model is not None and not model.is_file():
+        raise InputError(model, "segmentation model not found (a .onnx file of python -m fusionloc.segmentation.train)")
+    images = expand_images(images)
     out.mkdir(parents=True, exist_ok=True)
     shares = []
     for path in tqdm(images, desc="segment", unit="image", disable=len(images) < 3):
@@ -64,7 +84,7 @@ def segment_command(
         seg = segment_image(rgb, model=model)
         write_palette_png(out / f"{path.stem}_seg.png", seg.labels)
         if overlay:
-            cv2.imwrite(str(out / f"{path.stem}_overlay.png"), cv2.cvtColor(overlay(rgb, seg.labels),
+            cv2.imwrite(str(out / f"{path.stem}_overlay.png"), cv2.cvtColor(blend(rgb, seg.labels),
                                                                             cv2.COLOR_RGB2BGR))
         shares.append((seg.sky.mean(), seg.building.mean()))
     s = np.asarray(shares)

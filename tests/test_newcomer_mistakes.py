@@ -1,0 +1,159 @@
+"""What a newcomer gets wrong with the README's commands ends in one line naming the file or the option and what
+to do, never in a traceback or in silently blank output."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from _import_data import BUILDING_LO, write_cube_model
+from _scene import write_box_drive
+
+from fusionloc import cli
+
+CAMERA = {"width": 64, "height": 48, "fx": 50.0, "fy": 50.0, "cx": 31.5, "cy": 23.5, "dist": [0, 0, 0, 0, 0]}
+# 20 m west of the cube, 2 m above its ground, looking east at its west wall
+POSE_AT_CUBE = f"{BUILDING_LO[0] - 20} {BUILDING_LO[1] + 5} {BUILDING_LO[2] + 2} 0 0 0"
+
+
+def _cli(capsys, monkeypatch, *args):
+    from fusionloc.counted import COUNTS
+
+    COUNTS.clear()
+    monkeypatch.setattr(sys, "argv", ["fusionloc", *map(str, args)])
+    code = 0
+    try:
+        cli.main()
+    except SystemExit as e:
+        code = e.code or 0
+    out = capsys.readouterr()
+    return SimpleNamespace(returncode=code, stdout=out.out, stderr=out.err)
+
+
+def _one_error_line(r) -> str:
+    assert r.returncode == 2, (r.stdout, r.stderr)
+    assert "Traceback" not in r.stderr
+    lines = [x for x in r.stderr.strip().splitlines() if x.startswith("fusionloc: error: ")]
+    assert len(lines) == 1, r.stderr
+    return lines[0]
+
+
+@pytest.fixture
+def model_and_camera(tmp_path):
+    model = write_cube_model(tmp_path / "city.json")
+    camera = tmp_path / "camera.json"
+    camera.write_text(json.dumps(CAMERA))
+    return model, camera
+
+
+def test_render_at_the_cube_sees_it(model_and_camera, tmp_path, capsys, monkeypatch):
+    model, camera = model_and_camera
+    r = _cli(capsys, monkeypatch, "render", model, "--camera", camera, "--pose", POSE_AT_CUBE, "--out", tmp_path / "r")
+    assert r.returncode == 0, r.stderr
+    assert np.load(tmp_path / "r" / "render.npz")["hit"].mean() > 0.05
+
+
+def test_render_with_a_pose_in_another_crs_says_how_far_off_it_is(model_and_camera, tmp_path, capsys,
+                                                                  monkeypatch):
+    model, camera = model_and_camera
+    # the cube's position in degrees (a GPS reading) where the model is in UTM metres
+    r = _cli(capsys, monkeypatch, "render", model, "--camera", camera, "--pose", "11.57 48.15 520 0 0 0",
+             "--out", tmp_path / "r")
+    line = _one_error_line(r)
+    assert "--pose: no pixel sees the model" in line and "m from the model's bounding box" in line
+    assert "EPSG:25832" in line and not (tmp_path / "r" / "render.npz").exists()
+
+
+def test_render_refuses_a_geographic_project_crs(model_and_camera, tmp_path, capsys, monkeypatch):
+    model, camera = model_and_camera
+    r = _cli(capsys, monkeypatch, "render", model, "--camera", camera, "--pose", POSE_AT_CUBE, "--crs", "EPSG:4326",
+             "--out", tmp_path / "r")
+    assert "the project CRS 'EPSG:4326' is geographic (degrees)" in _one_error_line(r)
+
+
+def test_model_info_names_a_wrong_source_crs_as_given(model_and_camera, capsys, monkeypatch):
+    r = _cli(capsys, monkeypatch, "model", "info", model_and_camera[0], "--source-crs", "EPGS:25832")
+    assert "the source CRS 'EPGS:25832' is not a CRS pyproj knows" in _one_error_line(r)
+
+
+def test_model_info_may_report_in_degrees(model_and_camera, capsys, monkeypatch):
+    r = _cli(capsys, monkeypatch, "model", "info", model_and_camera[0], "--crs", "EPSG:4326", "--json")
+    assert r.returncode == 0, r.stderr
+    lon, lat = json.loads(r.stdout)["bbox"][0][:2]
+    assert 11 < lon < 12.5 and 48 < lat < 48.5
+
+
+@pytest.fixture(scope="module")
+def box_drive(tmp_path_factory):
+    return write_box_drive(tmp_path_factory.mktemp("drive") / "d", frames=2, width=64, height=48)
+
+
+def _broken_copy(box_drive, tmp_path):
+    d = tmp_path / "d"
+    shutil.copytree(box_drive, d)
+    return d
+
+
+def test_a_drive_in_degrees_is_refused_by_its_manifest(box_drive, tmp_path, capsys, monkeypatch):
+    d = _broken_copy(box_drive, tmp_path)
+    man = json.loads((d / "manifest.json").read_text())
+    man["crs"] = "EPSG:4326"
+    (d / "manifest.json").write_text(json.dumps(man))
+    line = _one_error_line(_cli(capsys, monkeypatch, "run", d, "--out", tmp_path / "runs", "--no-progress"))
+    assert "manifest.json: 'crs': the project CRS 'EPSG:4326' is geographic" in line
+
+
+@pytest.mark.parametrize("remove,message", [
+    ("frames.csv", "frames.csv: file not found (the drive's frame table: columns t,image,mask)"),
+    ("camera.json", "camera.json: file not found (the drive's camera"),
+])
+def test_a_drive_without_a_table_names_it(remove, message, box_drive, tmp_path, capsys, monkeypatch):
+    d = _broken_copy(box_drive, tmp_path)
+    (d / remove).unlink()
+    assert message in _one_error_line(_cli(capsys, monkeypatch, "run", d, "--out", tmp_path / "runs"))
+
+
+def test_a_camera_without_its_size_names_the_missing_keys(model_and_camera, tmp_path, capsys, monkeypatch):
+    model, camera = model_and_camera
+    camera.write_text(json.dumps({k: v for k, v in CAMERA.items() if k not in ("width", "cy")}))
+    r = _cli(capsys, monkeypatch, "render", model, "--camera", camera, "--pose", POSE_AT_CUBE)
+    assert "camera.json: a camera needs width, height, fx, fy, cx, cy; missing: width, cy" in _one_error_line(r)
+
+
+def test_segment_takes_a_folder_of_photos(tmp_path, capsys, monkeypatch):
+    import cv2
+
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    rng = np.random.default_rng(0)
+    for name in ("a.jpg", "b.png"):
+        cv2.imwrite(str(photos / name), rng.integers(0, 255, (48, 64, 3), dtype=np.uint8))
+    (photos / "notes.txt").write_text("not a photo")
+    r = _cli(capsys, monkeypatch, "segment", photos, "--out", tmp_path / "masks")
+    assert r.returncode == 0, r.stderr
+    assert sorted(p.name for p in (tmp_path / "masks").iterdir()) == ["a_seg.png", "b_seg.png"]  # no overlays
+    r = _cli(capsys, monkeypatch, "segment", photos / "a.jpg", "--out", tmp_path / "both", "--overlay")
+    assert sorted(p.name for p in (tmp_path / "both").iterdir()) == ["a_overlay.png", "a_seg.png"]
+
+
+def test_segment_with_a_missing_model_file_says_so(tmp_path, capsys, monkeypatch):
+    import cv2
+
+    cv2.imwrite(str(tmp_path / "a.png"), np.zeros((48, 64, 3), np.uint8))
+    r = _cli(capsys, monkeypatch, "segment", tmp_path / "a.png", "--out", tmp_path / "m", "--model",
+             tmp_path / "mine.onnx")
+    line = _one_error_line(r)
+    assert "mine.onnx: segmentation model not found" in line and "shipped" not in line
+
+
+@pytest.mark.parametrize("command", [["demo"], ["run"], ["simulate"], ["import", "photos"], ["import", "rosbag"],
+                                     ["model", "info"], ["model", "index"], ["render"], ["segment"],
+                                     ["compare-lod"], ["report"], ["evaluate"], ["config", "dump"]])
+def test_every_command_the_readme_lists_has_an_example(command, capsys, monkeypatch):
+    r = _cli(capsys, monkeypatch, *command, "--help")
+    assert r.returncode == 0
+    assert "Example" in r.stdout, f"fusionloc {' '.join(command)} --help shows no example"
