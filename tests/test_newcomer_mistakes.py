@@ -157,3 +157,29 @@ def test_every_command_the_readme_lists_has_an_example(command, capsys, monkeypa
     r = _cli(capsys, monkeypatch, *command, "--help")
     assert r.returncode == 0
     assert "Example" in r.stdout, f"fusionloc {' '.join(command)} --help shows no example"
+
+
+def test_an_index_written_beside_a_read_only_tile_folder_finds_its_tiles(tmp_path, capsys, monkeypatch):
+    from fusionloc.citymodel.tiles import load_tiles_near
+
+    tiles = tmp_path / "state" / "tiles"
+    tiles.mkdir(parents=True)
+    for k in range(2):
+        write_cube_model(tiles / f"t{k}.city.json", lo=BUILDING_LO + [30.0 * k, 0, 0])
+    index = tmp_path / "mine" / "tiles.json"
+    index.parent.mkdir()
+    r = _cli(capsys, monkeypatch, "model", "index", tiles, "--out", index)
+    assert r.returncode == 0, r.stderr
+    origin = BUILDING_LO.copy()
+    mesh, files = load_tiles_near(index, np.array([[5.0, -10.0], [40.0, -10.0]]), 50.0, lod=2,
+                                  project_crs="EPSG:25832", origin=origin)
+    assert sorted(map(lambda f: f.split("/")[-1], files)) == ["t0.city.json", "t1.city.json"]
+    assert np.allclose(mesh.vertices.min(axis=0), [0, 0, 0], atol=1e-6)
+
+
+def test_an_index_that_cannot_be_written_says_where(tmp_path, capsys, monkeypatch):
+    tiles = tmp_path / "tiles"
+    tiles.mkdir()
+    write_cube_model(tiles / "t0.city.json")
+    r = _cli(capsys, monkeypatch, "model", "index", tiles, "--out", tmp_path / "no" / "such" / "tiles.json")
+    assert "tiles.json: cannot write the tile index" in _one_error_line(r)

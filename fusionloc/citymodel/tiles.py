@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 from pathlib import Path
 
 import numpy as np
@@ -154,10 +155,16 @@ def index_tiles(folder, *, crs: str | None = None, source_crs: str | None = None
         tiles.append(entry)
     if empty:
         log.warning("%s: %d tiles without building surfaces left out of the index", folder, len(empty))
+    out = Path(out) if out is not None else folder / INDEX_NAME
+    if out.parent.resolve() != folder.resolve():  # an index beside a read-only folder: its files relative to it
+        for t in tiles:
+            t["file"] = Path(os.path.relpath((folder / t["file"]).resolve(), out.parent.resolve())).as_posix()
     index = {"format": INDEX_FORMAT, "version": INDEX_VERSION, "crs": crs, "tiles": tiles,
              "buildings": sum(t["buildings"] for t in tiles), "without_buildings": empty}
-    out = Path(out) if out is not None else folder / INDEX_NAME
-    out.write_text(json.dumps(index))
+    try:
+        out.write_text(json.dumps(index))
+    except OSError as e:
+        raise InputError(out, f"cannot write the tile index ({e.strerror}); give --out a writable place") from None
     return index
 
 
