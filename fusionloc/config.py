@@ -202,7 +202,7 @@ def target_config(target: Path) -> tuple[Path | None, dict]:
 def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> FusionlocConfig:
     """Defaults <- preset chain <- file <- overrides (a nested dict, e.g. {"run": {"lods": [3]}})."""
     data: dict = {}
-    source = "defaults"
+    source = "the options" if overrides else "defaults"  # without a file, a wrong value came from the options
     if path is not None:
         path = Path(path)
         data = _read_toml(path)

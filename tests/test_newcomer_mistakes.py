@@ -183,3 +183,9 @@ def test_an_index_that_cannot_be_written_says_where(tmp_path, capsys, monkeypatc
     write_cube_model(tiles / "t0.city.json")
     r = _cli(capsys, monkeypatch, "model", "index", tiles, "--out", tmp_path / "no" / "such" / "tiles.json")
     assert "tiles.json: cannot write the tile index" in _one_error_line(r)
+
+
+def test_a_wrong_option_value_is_not_blamed_on_the_defaults(box_drive, tmp_path, capsys, monkeypatch):
+    line = _one_error_line(_cli(capsys, monkeypatch, "run", box_drive, "--estimators", "ekf,kalman",
+                                "--out", tmp_path / "runs"))
+    assert "the options: run.estimators" in line and "defaults" not in line and "kalman" in line
