@@ -189,3 +189,17 @@ def test_a_wrong_option_value_is_not_blamed_on_the_defaults(box_drive, tmp_path,
     line = _one_error_line(_cli(capsys, monkeypatch, "run", box_drive, "--estimators", "ekf,kalman",
                                 "--out", tmp_path / "runs"))
     assert "the options: run.estimators" in line and "defaults" not in line and "kalman" in line
+
+
+def test_a_hand_made_manifest_finds_its_reference_by_its_default_name(box_drive, tmp_path):
+    from fusionloc.datasets.drive import load_drive
+
+    d = _broken_copy(box_drive, tmp_path)
+    man = json.loads((d / "manifest.json").read_text())
+    assert (d / "reference.tum").is_file()
+    man.pop("reference")
+    (d / "manifest.json").write_text(json.dumps(man))
+    assert load_drive(d).reference is not None  # as camera.json, frames.csv and gnss.csv are found
+    man["reference"] = None
+    (d / "manifest.json").write_text(json.dumps(man))
+    assert load_drive(d).reference is None  # null: the drive has none

@@ -160,10 +160,12 @@ def load_drive(root: str | Path) -> Drive:
         gnss = [GnssFix(float(r[0]), r[1:4].copy(), r[4:7].copy()) for r in a]
 
     ref = None
-    if man.get("reference"):
+    # like the other tables, a manifest that does not name it has it at its default name; null: none
+    ref_name = man.get("reference", "reference.tum" if (root / "reference.tum").is_file() else None)
+    if ref_name:
         from fusionloc.datasets.tum import read_tum
 
-        ref = read_tum(root / man["reference"], name="reference")
+        ref = read_tum(root / ref_name, name="reference")
     try:
         models = {int(k): root / v for k, v in (man.get("models") or {}).items()}
     except (AttributeError, TypeError, ValueError):
