@@ -203,3 +203,16 @@ def test_a_hand_made_manifest_finds_its_reference_by_its_default_name(box_drive,
     man["reference"] = None
     (d / "manifest.json").write_text(json.dumps(man))
     assert load_drive(d).reference is None  # null: the drive has none
+
+
+@pytest.mark.parametrize("option,value,message", [
+    ("--crs", "EPSG:4326", "the project CRS 'EPSG:4326' is geographic (degrees)"),
+    ("--crs", "UTM32", "the project CRS 'UTM32' is not a CRS pyproj knows"),
+    ("--source-crs", "EPSG:99999", "the source CRS 'EPSG:99999' is not a CRS pyproj knows"),
+])
+def test_model_index_checks_the_crs_it_is_given(option, value, message, tmp_path, capsys, monkeypatch):
+    tiles = tmp_path / "tiles"
+    tiles.mkdir()
+    write_cube_model(tiles / "t0.city.json")
+    r = _cli(capsys, monkeypatch, "model", "index", tiles, option, value)
+    assert message in _one_error_line(r) and not (tiles / "tiles.json").exists()

@@ -133,6 +133,9 @@ def index_tiles(folder, *, crs: str | None = None, source_crs: str | None = None
     crs: the index's common CRS (default: the first tile's, or its UTM zone when that is geographic).
     source_crs: the CRS of tiles that name none.
     """
+    from fusionloc.citymodel import check_given_crs
+
+    check_given_crs(source_crs, crs)  # the index's bboxes are searched within a radius in metres
     folder = Path(folder)
     if not folder.is_dir():
         raise InputError(folder, "not a folder of tiles")
