@@ -216,3 +216,27 @@ def test_model_index_checks_the_crs_it_is_given(option, value, message, tmp_path
     write_cube_model(tiles / "t0.city.json")
     r = _cli(capsys, monkeypatch, "model", "index", tiles, option, value)
     assert message in _one_error_line(r) and not (tiles / "tiles.json").exists()
+
+
+def test_photos_for_a_model_that_names_no_crs_take_source_crs(tmp_path, capsys, monkeypatch):
+    from _import_data import POINTS, TO_LATLON, noise_image, write_photo
+
+    from fusionloc.datasets.drive import load_drive
+
+    model = write_cube_model(tmp_path / "cube.city.json")
+    cj = json.loads(model.read_text())
+    del cj["metadata"]  # as many published CityJSON files: the CRS is known to the user, not named
+    model.write_text(json.dumps(cj))
+    for i, (x, y, z) in enumerate(POINTS):
+        lon, lat = TO_LATLON.transform(x, y)
+        write_photo(tmp_path / "p" / f"IMG_{i}.jpg", noise_image(seed=i), lat=lat, lon=lon, alt=z,
+                    when=f"2024:05:01 14:00:{10 * i:02d}", f35=26)
+    line = _one_error_line(_cli(capsys, monkeypatch, "import", "photos", tmp_path / "p", "--model", model,
+                                "--out", tmp_path / "d"))
+    assert "names no CRS" in line and "--source-crs" in line  # the option the message names exists
+    r = _cli(capsys, monkeypatch, "import", "photos", tmp_path / "p", "--model", model, "--out", tmp_path / "d",
+             "--source-crs", "EPSG:25832")
+    assert r.returncode == 0, r.stderr
+    drive = load_drive(tmp_path / "d")
+    assert drive.crs == "EPSG:25832" and len(drive.frames) == 3
+    assert np.allclose(drive.gnss[0].position[:2] + drive.origin[:2], POINTS[0, :2], atol=0.05)

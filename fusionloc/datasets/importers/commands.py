@@ -8,6 +8,8 @@ import typer
 
 from fusionloc.datasets.importers.common import DEFAULT_MAX_SIDE_PX
 
+SOURCE_CRS_HELP = "The model's CRS where the file names none or an unknown one (e.g. EPSG:28992); the drive's CRS."
+
 
 def register(app: typer.Typer) -> None:
     imp = typer.Typer(help="Make a drive folder from geotagged photos or a ROS bag (then `fusionloc run DRIVE`).",
@@ -30,6 +32,7 @@ def register(app: typer.Typer) -> None:
         force: bool = typer.Option(False, "--force", help="Overwrite a drive folder already at --out."),
         reference: Path = typer.Option(None, "--reference", help="TUM file of true camera poses T_world_cam in the "
                                                                  "model's CRS, timed in UTC seconds (for evaluation)."),
+        source_crs: str = typer.Option(None, "--source-crs", help=SOURCE_CRS_HELP),
     ):
         """A drive folder from geotagged photos: each photo a frame with its own GNSS fix, handheld platform.
 
@@ -38,7 +41,7 @@ def register(app: typer.Typer) -> None:
         from fusionloc.datasets.importers.photos import import_photos
 
         res = import_photos(src, model, out, calibration=calibration, max_side=max_side or None, height=height,
-                            force=force, reference=reference)
+                            force=force, reference=reference, source_crs=source_crs)
         typer.echo(res.text())
 
     @imp.command()
@@ -61,6 +64,7 @@ def register(app: typer.Typer) -> None:
         platform: str = typer.Option("vehicle", "--platform", help="What carried the camera: vehicle or handheld "
                                                                    "(written to the drive for `fusionloc run`)."),
         force: bool = typer.Option(False, "--force", help="Overwrite a drive folder already at --out."),
+        source_crs: str = typer.Option(None, "--source-crs", help=SOURCE_CRS_HELP),
     ):
         """A drive folder from a ROS 1 or ROS 2 bag: images, NavSatFix GNSS with its covariance, CameraInfo.
 
@@ -70,5 +74,6 @@ def register(app: typer.Typer) -> None:
 
         res = import_rosbag(bag, out, model=model, image_topic=image_topic, gnss_topic=gnss_topic,
                             camera_info_topic=camera_info_topic, calibration=calibration,
-                            max_side=max_side or None, every=every, platform=platform, force=force)
+                            max_side=max_side or None, every=every, platform=platform, force=force,
+                            source_crs=source_crs)
         typer.echo(res.text())

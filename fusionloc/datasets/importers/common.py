@@ -73,11 +73,12 @@ class ModelContext:
         return {lod: str(self.path.resolve()) for lod in self.lods}
 
 
-def load_model_context(path: str | Path) -> ModelContext:
+def load_model_context(path: str | Path, source_crs: str | None = None) -> ModelContext:
+    """The model's CRS, origin, LoDs, ground and extent; ``source_crs`` for a model that names no CRS."""
     from fusionloc.citymodel import load_city_model
 
     path = Path(path)
-    mesh = load_city_model(path)
+    mesh = load_city_model(path, source_crs=source_crs)
     if mesh.crs is None:
         raise InputError(path, "the city model names no CRS; GNSS positions cannot be placed in it")
     lods = sorted({int(x) for x in np.unique(mesh.tri_lod)} & {1, 2, 3, 4}) or [2]

@@ -133,7 +133,7 @@ def _camera_key(c: CameraModel) -> tuple:
 
 def import_photos(src_dir: str | Path, model: str | Path, out: str | Path, *, calibration: str | Path | None = None,
                   max_side: int | None = DEFAULT_MAX_SIDE_PX, height: str = "auto", force: bool = False,
-                  reference: str | Path | None = None) -> ImportSummary:
+                  reference: str | Path | None = None, source_crs: str | None = None) -> ImportSummary:
     """Write a drive folder at ``out`` from the photos in ``src_dir`` for the city model ``model``.
 
     reference: a TUM file of camera poses T_world_cam in the model's CRS (absolute coordinates, axes x right,
@@ -161,7 +161,7 @@ def import_photos(src_dir: str | Path, model: str | Path, out: str | Path, *, ca
         raise InputError(src_dir, f"no photos ({', '.join(PHOTO_SUFFIXES)})"
                                   + ("; HEIC photos: convert them to JPEG first" if heic else ""))
     calib = read_calibration(calibration) if calibration else None
-    ctx = load_model_context(model)
+    ctx = load_model_context(model, source_crs)
     to_model = transformer(parse_srs(EXIF_CRS), parse_srs(ctx.crs, model))
     warn = WarningCounter()
 

@@ -196,13 +196,13 @@ def _first_pass(reader, conns, t_gnss: str, t_info: str | None, warn: WarningCou
     return fixes, camera, kind, D
 
 
-def _fixes_in_crs(fixes, model, bag: Path):
+def _fixes_in_crs(fixes, model, bag: Path, source_crs: str | None = None):
     """(N,3) local-frame fix positions, the CRS name, origin, model context (or None) and manifest models."""
     from fusionloc.geo import crs_name, parse_srs, transformer, utm_crs_for
 
     ll = np.array([f[1:4] for f in fixes], float)
     if model is not None:
-        ctx = load_model_context(model)
+        ctx = load_model_context(model, source_crs)
         dst, origin, models = parse_srs(ctx.crs, model), ctx.origin, ctx.drive_models()
     else:
         ctx, dst, models = None, utm_crs_for(ll[0, 0], ll[0, 1]), {}
@@ -226,7 +226,7 @@ def _fixes_in_crs(fixes, model, bag: Path):
 def import_rosbag(bag: str | Path, out: str | Path, *, model: str | Path | None = None, image_topic: str | None = None,
                   gnss_topic: str | None = None, camera_info_topic: str | None = None,
                   calibration: str | Path | None = None, max_side: int | None = DEFAULT_MAX_SIDE_PX, every: int = 1,
-                  platform: str = "vehicle", force: bool = False) -> RosbagSummary:
+                  platform: str = "vehicle", force: bool = False, source_crs: str | None = None) -> RosbagSummary:
     """Write a drive folder at ``out`` from a ROS bag; the camera from CameraInfo or ``calibration``.
 
     Two passes over the bag (GNSS and camera first, then the images, written as they are read), so that a bag of
@@ -258,7 +258,7 @@ def import_rosbag(bag: str | Path, out: str | Path, *, model: str | Path | None 
             raise InputError(bag, f"topic {t_gnss} holds no GNSS fix with a position")
         if camera is None:
             raise InputError(bag, f"topic {t_info} holds no CameraInfo message")
-        xyz, crs, origin, models = _fixes_in_crs(fixes, model, bag)
+        xyz, crs, origin, models = _fixes_in_crs(fixes, model, bag, source_crs)
 
         undistort = _undistorter(camera, kind, D)
         factor = scaled_size(camera.width, camera.height, max_side)
