@@ -360,7 +360,8 @@ def solve_batch_compiled(tl: Timeline, cfg: FusionConfig, init: list[State] | No
 
 def solve_isam2_compiled(tl: Timeline, cfg: FusionConfig, causal_init) -> GraphResult:
     """iSAM2 on the compiled factors of ``CompiledBatch`` (``isam2.solver = "compiled"``): the same start,
-    lag and report as ``graph.solve_isam2``; GNSS as white noise (no bias states), the mount fixed."""
+    lag and report as ``graph.solve_isam2`` (both run ``graph.run_isam2``'s loop); GNSS as white noise (no bias
+    states), the mount fixed."""
     return _with_deep_stack(_isam2_compiled, tl, cfg, causal_init)
 
 
