@@ -43,6 +43,21 @@ def _finish(res, title: str) -> None:
     typer.echo(f"took {res.seconds:.0f} s")
 
 
+def _check_reference(cfg) -> None:
+    """A reference-perturbed prior on a drive folder without a reference: refused before any frame is localised
+    (the prior would otherwise ask for it at the first frame, after the focal length's first pass)."""
+    from fusionloc.datasets.drive import has_reference
+    from fusionloc.errors import ConfigError
+    from fusionloc.pipeline import resolve_data_path
+    from fusionloc.prior import prior_attitude
+
+    needs = cfg.run.prior == "reference_perturbed" or prior_attitude(cfg) == "reference_perturbed"
+    if needs and cfg.drive.path and cfg.drive.adapter == "folder" and not has_reference(
+            resolve_data_path(cfg.drive.path)):
+        raise ConfigError(f"{cfg.drive.path}: run.prior / run.prior_attitude = reference_perturbed needs a drive "
+                          f"with a reference (reference.tum; for photos: import photos --reference POSES.tum)")
+
+
 def register(app: typer.Typer) -> None:
     rs, rspawn, rconn = _rerun_opts()
 
@@ -140,6 +155,7 @@ def register(app: typer.Typer) -> None:
 
             if cfg.run.method not in MATCHERS:
                 raise FusionlocError(f"run.method: unknown matcher '{cfg.run.method}' (allowed: {', '.join(MATCHERS)})")
+            _check_reference(cfg)
         if workers or scheduler or len(cfgs) > 1:
             from fusionloc.distributed import run_drives_cli
 

@@ -240,3 +240,15 @@ def test_photos_for_a_model_that_names_no_crs_take_source_crs(tmp_path, capsys, 
     drive = load_drive(tmp_path / "d")
     assert drive.crs == "EPSG:25832" and len(drive.frames) == 3
     assert np.allclose(drive.gnss[0].position[:2] + drive.origin[:2], POINTS[0, :2], atol=0.05)
+
+
+def test_a_reference_perturbed_prior_without_a_reference_stops_before_any_frame(box_drive, tmp_path, capsys,
+                                                                               monkeypatch):
+    d = _broken_copy(box_drive, tmp_path)
+    man = json.loads((d / "manifest.json").read_text())
+    man["reference"] = None  # as a photo drive imported without --reference
+    (d / "manifest.json").write_text(json.dumps(man))
+    line = _one_error_line(_cli(capsys, monkeypatch, "run", d, "--platform", "handheld", "--prior", "gnss",
+                                "--prior-attitude", "reference_perturbed", "--out", tmp_path / "runs"))
+    assert "reference_perturbed needs a drive with a reference" in line and "--reference" in line
+    assert not (tmp_path / "runs").exists()  # refused before a run folder was made

@@ -72,6 +72,24 @@ def camera_to_json(camera: CameraModel, T_body_cam: np.ndarray, lever_arm: np.nd
             "T_body_cam": np.asarray(T_body_cam, float).tolist(), "lever_arm": list(map(float, lever_arm))}
 
 
+def reference_path(root: Path, man: dict) -> Path | None:
+    """The reference a manifest names; like the other tables, at its default name where the manifest does not
+    name it; null: none."""
+    name = man.get("reference", "reference.tum" if (root / "reference.tum").is_file() else None)
+    return root / name if name else None
+
+
+def has_reference(root: str | Path) -> bool:
+    """Whether the drive folder at ``root`` has a reference (True where its manifest cannot be read: loading the
+    drive says what is wrong with it)."""
+    root = Path(root)
+    try:
+        man = json.loads((root / "manifest.json").read_text())
+    except (OSError, json.JSONDecodeError):
+        return True
+    return not isinstance(man, dict) or reference_path(root, man) is not None
+
+
 def camera_from_json(d: dict, path: Path) -> tuple[CameraModel, np.ndarray, np.ndarray]:
     missing = [k for k in ("width", "height", "fx", "fy", "cx", "cy") if k not in d]
     if missing:
@@ -160,12 +178,11 @@ def load_drive(root: str | Path) -> Drive:
         gnss = [GnssFix(float(r[0]), r[1:4].copy(), r[4:7].copy()) for r in a]
 
     ref = None
-    # like the other tables, a manifest that does not name it has it at its default name; null: none
-    ref_name = man.get("reference", "reference.tum" if (root / "reference.tum").is_file() else None)
-    if ref_name:
+    ref_path = reference_path(root, man)
+    if ref_path is not None:
         from fusionloc.datasets.tum import read_tum
 
-        ref = read_tum(root / ref_name, name="reference")
+        ref = read_tum(ref_path, name="reference")
     try:
         models = {int(k): root / v for k, v in (man.get("models") or {}).items()}
     except (AttributeError, TypeError, ValueError):
