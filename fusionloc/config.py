@@ -61,7 +61,8 @@ class GnssDegradeConfig(_Strict):
 
 
 class RunConfig(_Strict):
-    lods: list[int] = [2, 3]
+    lods: list[int] = Field([2, 3], description="the LoDs to localise against, each its own run; one the drive "
+                            "has no model for is left out where another of them runs on that file")
     method: str = "model_edges"
     estimators: list[str] = list(ESTIMATORS)
     out: str = "logs"

@@ -138,13 +138,14 @@ def run_drive_task(config_text: str, run_dir: str, *chunks_done) -> DriveRun:
 def localise_chunk_task(config_text: str, run_dir: str, start: int, stop: int) -> int:
     """Frames [start, stop) of an offline run localised into the run folder's cache, every LoD (the drive's
     run then finds them there, keyed to the same inputs and prior)."""
-    from fusionloc.pipeline import frame_loop, prepare_inputs
+    from fusionloc.pipeline import frame_loop, prepare_inputs, runnable_lods
     from fusionloc.runs import RunFolder
 
     cfg = _config_of(config_text)
     follow_worker_threads()
     with _plain_errors():
         inputs = prepare_inputs(cfg, progress=False)
+        cfg = runnable_lods(inputs.drive, cfg)  # the LoDs the drive's run localises
         folder = RunFolder(Path(run_dir))
         for lod in cfg.run.lods:
             cache = folder.frame_cache(lod, cfg, inputs.drive, inputs.gnss)

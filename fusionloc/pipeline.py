@@ -82,14 +82,43 @@ def degrade_gnss(drive: Drive, cfg: FusionlocConfig) -> list[GnssFix]:
                                   seed=cfg.gnss_degrade.seed)
 
 
+def lod_model(drive: Drive, lod: int, cfg: FusionlocConfig) -> tuple[Path, bool, bool]:
+    """(model file, LoD2 generalised from it, the drive has a model of this LoD) for a run at ``lod``."""
+    generalize = cfg.run.generalize_lod3_to_lod2 and lod == 2 and 3 in drive.models
+    return drive.model_path(3 if generalize else lod), generalize, generalize or lod in drive.models
+
+
+def runnable_lods(drive: Drive, cfg: FusionlocConfig) -> FusionlocConfig:
+    """``cfg`` with the LoDs of run.lods that have a model of their own: a LoD the drive has no model for would
+    repeat, on the same file, another requested LoD's run (an imported drive has its LoD2 model alone), so it
+    is left out with a counted warning; one that is all a run asks for runs on the nearest lower model."""
+    from fusionloc.counted import count
+
+    owner: dict[tuple[Path, bool], int] = {}
+    for lod in cfg.run.lods:
+        path, generalize, own = lod_model(drive, lod, cfg)
+        key = (path, generalize)
+        if key not in owner or (own and not lod_model(drive, owner[key], cfg)[2]):
+            owner[key] = lod
+    kept = [lod for lod in cfg.run.lods if lod in owner.values()]
+    for lod in cfg.run.lods:
+        if lod not in kept:
+            path, generalize, _ = lod_model(drive, lod, cfg)
+            other = owner[(path, generalize)]
+            count(f"LoD{lod} not run: the drive has no LoD{lod} model",
+                  f"LoD{other} runs on {path.name}; --lod {lod} alone would run it there too")
+    if kept == list(cfg.run.lods):
+        return cfg
+    return cfg.model_copy(update={"run": cfg.run.model_copy(update={"lods": kept})})
+
+
 def load_run_mesh(drive: Drive, lod: int, cfg: FusionlocConfig):
     """The drive's city model at ``lod`` in the drive's local frame, culled to the buildings near the track."""
     from fusionloc.citymodel.tiles import load_model_near
     from fusionloc.render import cull_near
 
-    generalize = cfg.run.generalize_lod3_to_lod2 and lod == 2 and 3 in drive.models
-    path = drive.model_path(3 if generalize else lod)
-    if not generalize and lod not in drive.models:
+    path, generalize, own = lod_model(drive, lod, cfg)
+    if not own:
         log.warning("drive has no LoD%d model; LoD%d uses %s", lod, lod, path.name)
     track = drive.reference.positions if drive.reference is not None and len(drive.reference) else \
         np.array([g.position for g in drive.gnss]).reshape(-1, 3)
@@ -357,6 +386,7 @@ def run_pipeline(cfg: FusionlocConfig, *, run_dir: Path | None = None, resume: b
     t_start = time.time()
     with os_errors():
         inputs = prepare_inputs(cfg, progress)
+        cfg = runnable_lods(inputs.drive, cfg)
         with open_run(cfg.run.out, dump_config(cfg), run_dir=run_dir, resume=resume) as run:
             run.write_gnss(inputs.gnss)
             if inputs.reference is not None:

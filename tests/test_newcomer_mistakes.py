@@ -252,3 +252,23 @@ def test_a_reference_perturbed_prior_without_a_reference_stops_before_any_frame(
                                 "--prior-attitude", "reference_perturbed", "--out", tmp_path / "runs"))
     assert "reference_perturbed needs a drive with a reference" in line and "--reference" in line
     assert not (tmp_path / "runs").exists()  # refused before a run folder was made
+
+
+def test_a_drive_with_its_lod2_model_alone_runs_lod2_once(box_drive, tmp_path, capsys, monkeypatch):
+    """The default run.lods = [2, 3] on a drive that has only a LoD2 model (as every imported drive): LoD3
+    would repeat LoD2's run on the same file, so it is left out and said so; asked for alone, it runs there."""
+    d = _broken_copy(box_drive, tmp_path)
+    man = json.loads((d / "manifest.json").read_text())
+    man["models"] = {"2": man["models"]["2"]}
+    (d / "manifest.json").write_text(json.dumps(man))
+    r = _cli(capsys, monkeypatch, "run", d, "--estimators", "gnss,ekf", "--out", tmp_path / "a", "--no-progress")
+    assert r.returncode == 0, r.stderr
+    assert "LoD3 not run: the drive has no LoD3 model" in r.stderr
+    [run] = [p for p in (tmp_path / "a").iterdir() if p.is_dir() and not p.is_symlink()]
+    assert set(json.loads((run / "metrics.json").read_text())) == {"lod2"}
+    assert "lods = [2]" in (run / "config.toml").read_text()
+    r = _cli(capsys, monkeypatch, "run", d, "--lod", "3", "--estimators", "gnss", "--out", tmp_path / "b",
+             "--no-progress")
+    assert r.returncode == 0 and "LoD3 not run" not in r.stderr, r.stderr
+    [run] = [p for p in (tmp_path / "b").iterdir() if p.is_dir() and not p.is_symlink()]
+    assert set(json.loads((run / "metrics.json").read_text())) == {"lod3"}
