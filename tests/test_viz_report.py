@@ -186,3 +186,20 @@ def test_report_and_evaluate_commands(tmp_path):
     assert m["h_median"] == pytest.approx(metrics["lod3"]["batch"]["h_median"], abs=1e-6)
     assert m["nees_mean"] == pytest.approx(metrics["lod3"]["batch"]["nees_mean"], rel=1e-3)
     assert m["frames"] == len(read_tum(tum))
+
+
+def test_feature_bars_count_the_frames_with_a_fix_where_most_fail(tmp_path):
+    """Where most frames fail, the median of matches and inliers over all frames is 0 and the bars vanish (a
+    rehearsal found so): they are over the frames that gave a fix, the features over all, and the counts kept."""
+    from fusionloc.viz.figures import feature_medians, fig_features
+    from fusionloc.viz.report import LodRun, RunData
+
+    rows = [{"frame": k, "t": float(k), "lod": 2, "method": "model_edges", "ok": k == 3, "n_features": 500 + k,
+             "n_matched": 200 if k == 3 else 0, "n_inliers": 80 if k == 3 else 0} for k in range(6)]
+    run = RunData(tmp_path, None, None, {2: LodRun(2, frames=rows)}, {}, "", [])
+    g = feature_medians(run)[("model_edges", 2)]
+    assert (g["matched"], g["inliers"], g["fixes"], g["frames"]) == (200.0, 80.0, 1, 6)
+    assert g["features"] == 502.5
+    none_ok = RunData(tmp_path, None, None, {2: LodRun(2, frames=[dict(r, ok=False) for r in rows])}, {}, "", [])
+    assert feature_medians(none_ok)[("model_edges", 2)]["inliers"] == 0.0
+    assert fig_features(run) and fig_features(none_ok)  # both draw

@@ -238,12 +238,29 @@ _LOD_COLOR = {2: (0.9, 0.55, 0.2), 3: (0.25, 0.45, 0.8)}
 _MARKERS = "o^sDv<>"
 
 
-def fig_features(run: RunData) -> str | None:
-    """Median features and inliers per matching method and LoD (from frames.jsonl), and inliers over time."""
+def feature_medians(run: RunData) -> dict[tuple[str, int], dict]:
+    """(method, LoD) -> median features per frame, median matches and inliers over the frames that gave a fix
+    (where most frames fail, the median over all of them is 0 and says nothing), fixes and frames."""
     groups: dict[tuple[str, int], list[dict]] = {}
     for lod, lr in run.lods.items():
         for r in lr.frames:
             groups.setdefault((str(r.get("method") or "?"), int(r.get("lod", lod))), []).append(r)
+
+    def med(rs, key):
+        return float(np.median([r.get(key) or 0 for r in rs])) if rs else 0.0
+
+    out = {}
+    for key, rs in groups.items():
+        ok = [r for r in rs if r.get("ok")]
+        out[key] = {"features": med(rs, "n_features"), "matched": med(ok, "n_matched"),
+                    "inliers": med(ok, "n_inliers"), "fixes": len(ok), "frames": len(rs), "rows": rs}
+    return out
+
+
+def fig_features(run: RunData) -> str | None:
+    """Median features, matches and inliers per matching method and LoD (from frames.jsonl), and inliers over
+    time."""
+    groups = feature_medians(run)
     if not groups:
         return None
     methods = sorted({m for m, _ in groups})
@@ -252,26 +269,27 @@ def fig_features(run: RunData) -> str | None:
     ax_b, ax_t = fig.subplots(1, 2)
     width = 0.8 / max(len(lods), 1)
     x = np.arange(len(methods))
+    empty = {"features": 0.0, "matched": 0.0, "inliers": 0.0, "fixes": 0, "frames": 0}
     for i, lod in enumerate(lods):
-        def med(key, m, lod=lod):
-            rs = groups.get((m, lod), [])
-            return float(np.median([r.get(key) or 0 for r in rs])) if rs else 0.0
-
+        g = [groups.get((m, lod), empty) for m in methods]
         col = _LOD_COLOR.get(lod, (0.4, 0.6, 0.3))
         pos = x - 0.4 + width * (i + 0.5)
-        ax_b.bar(pos, [med("n_features", m) for m in methods], width * 0.95, color=col, alpha=0.3,
-                 label=f"features LoD{lod}")
-        ax_b.bar(pos, [med("n_matched", m) for m in methods], width * 0.75, color=col, alpha=0.6,
-                 label=f"matched LoD{lod}")
-        ax_b.bar(pos, [med("n_inliers", m) for m in methods], width * 0.5, color=col,
-                 label=f"inliers LoD{lod}")
+        ax_b.bar(pos, [e["features"] for e in g], width * 0.95, color=col, alpha=0.3, label=f"features LoD{lod}")
+        ax_b.bar(pos, [e["matched"] for e in g], width * 0.75, color=col, alpha=0.6,
+                 label=f"matched LoD{lod} (frames with a fix)")
+        ax_b.bar(pos, [e["inliers"] for e in g], width * 0.5, color=col, label=f"inliers LoD{lod} (frames with a fix)")
+        for p, e in zip(pos, g):
+            ax_b.annotate(f"{e['fixes']}/{e['frames']} fixes", (p, e["features"]), ha="center", va="bottom",
+                          fontsize=7)
+    ax_b.set_ylim(0, 1.45 * max([e["features"] for e in groups.values()] + [1.0]))  # room for the legend
     ax_b.set_xticks(x, methods)
     ax_b.set_ylabel("per frame (median)")
     ax_b.set_title("Features, matches and inliers per method")
-    ax_b.legend(fontsize=8)
+    ax_b.legend(fontsize=8, loc="upper right")
     ax_b.grid(alpha=0.3, axis="y")
     failed_labelled = False
-    for (m, lod), rs in sorted(groups.items()):
+    for (m, lod), e in sorted(groups.items()):
+        rs = e["rows"]
         t = np.array([r.get("t", r.get("frame", k)) for k, r in enumerate(rs)], float)
         n = np.array([r.get("n_inliers") or 0 for r in rs], float)
         ok = np.array([bool(r.get("ok")) for r in rs])

@@ -215,7 +215,8 @@ def write_report(run_dir: str | Path, mesh: SemanticMesh | None) -> Path:
         figure("NEES over time", lambda: figures.fig_nees(errs),
                "Normalised estimation error squared of the reported 6-DoF covariance.")
     figure("Features per method", lambda: figures.fig_features(run),
-           "Median features found, 2D-2D matches and resection inliers per frame, per matching method, for each LoD.")
+           "Median features found per frame, and matches and resection inliers over the frames that gave a fix "
+           "(the count above each bar), per matching method, for each LoD.")
     parts.append(gallery_html(run.run_dir, sorted(run.lods)))
     parts.append("<h2>Map fixes per frame</h2>" + frames_table_html(run))
     if run.notes:
