@@ -272,3 +272,20 @@ def test_a_drive_with_its_lod2_model_alone_runs_lod2_once(box_drive, tmp_path, c
     assert r.returncode == 0 and "LoD3 not run" not in r.stderr, r.stderr
     [run] = [p for p in (tmp_path / "b").iterdir() if p.is_dir() and not p.is_symlink()]
     assert set(json.loads((run / "metrics.json").read_text())) == {"lod3"}
+
+
+def test_every_reason_model_edges_gives_is_in_the_readme_table():
+    """A refused frame's reason in frames.jsonl is what a user looks up in the README's "Why a frame fails"."""
+    import re
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    source = (root / "fusionloc" / "matching" / "model_edges" / "matcher.py").read_text()
+    reasons = set(re.findall(r'_Failed\("([^"]+)"\)', source))
+    reasons |= set(re.findall(r'return "(ambiguous fix[^"]*)"', source))
+    reasons |= set(re.findall(r'why = [^\n]*"(the two mask orders[^"]*)"', source))
+    assert {"jump beyond the gates", "ambiguous fix (a rival pose beyond the fix's sigma)",
+            "the two mask orders disagree"} <= reasons
+    table = (root / "README.md").read_text().split("### Why a frame fails", 1)[1].split("\n\n", 3)[2]
+    missing = sorted(r for r in reasons if f"`{r}`" not in table)
+    assert not missing, f"README's 'Why a frame fails' lacks {missing}"
