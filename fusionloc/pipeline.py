@@ -89,24 +89,39 @@ def lod_model(drive: Drive, lod: int, cfg: FusionlocConfig) -> tuple[Path, bool,
 
 
 def runnable_lods(drive: Drive, cfg: FusionlocConfig) -> FusionlocConfig:
-    """``cfg`` with the LoDs of run.lods that have a model of their own: a LoD the drive has no model for would
-    repeat, on the same file, another requested LoD's run (an imported drive has its LoD2 model alone), so it
-    is left out with a counted warning; one that is all a run asks for runs on the nearest lower model."""
+    """``cfg`` with the LoDs of run.lods the drive can run on its own: a LoD it has no model for would repeat,
+    on the same file, another requested LoD's run (an imported drive has its LoD2 model alone), and one with
+    no model at or below it (a LoD3 model alone asked for LoD2) has none to run on; either is left out with a
+    counted warning.  A LoD that is all a run asks for runs on the nearest lower model, or fails naming the
+    drive's models."""
     from fusionloc.counted import count
 
-    owner: dict[tuple[Path, bool], int] = {}
+    models: dict[int, tuple[Path, bool, bool]] = {}
     for lod in cfg.run.lods:
-        path, generalize, own = lod_model(drive, lod, cfg)
+        try:
+            models[lod] = lod_model(drive, lod, cfg)
+        except InputError:
+            if len(cfg.run.lods) == 1:
+                raise
+    owner: dict[tuple[Path, bool], int] = {}
+    for lod, (path, generalize, own) in models.items():
         key = (path, generalize)
-        if key not in owner or (own and not lod_model(drive, owner[key], cfg)[2]):
+        if key not in owner or (own and not models[owner[key]][2]):
             owner[key] = lod
     kept = [lod for lod in cfg.run.lods if lod in owner.values()]
+    if not kept:  # no requested LoD has a model: the first says which the drive has
+        lod_model(drive, cfg.run.lods[0], cfg)
     for lod in cfg.run.lods:
-        if lod not in kept:
-            path, generalize, _ = lod_model(drive, lod, cfg)
-            other = owner[(path, generalize)]
+        if lod in kept:
+            continue
+        if lod not in models:
+            count(f"LoD{lod} not run: the drive has no model at LoD{lod} or below",
+                  f"it has LoD {', '.join(map(str, sorted(drive.models)))}"
+                  + ("; run.generalize_lod3_to_lod2 = true derives a LoD2 from the LoD3" if lod == 2 else ""))
+        else:
+            path, generalize, _ = models[lod]
             count(f"LoD{lod} not run: the drive has no LoD{lod} model",
-                  f"LoD{other} runs on {path.name}; --lod {lod} alone would run it there too")
+                  f"LoD{owner[(path, generalize)]} runs on {path.name}; --lod {lod} alone would run it there too")
     if kept == list(cfg.run.lods):
         return cfg
     return cfg.model_copy(update={"run": cfg.run.model_copy(update={"lods": kept})})

@@ -289,3 +289,20 @@ def test_every_reason_model_edges_gives_is_in_the_readme_table():
     table = (root / "README.md").read_text().split("### Why a frame fails", 1)[1].split("\n\n", 3)[2]
     missing = sorted(r for r in reasons if f"`{r}`" not in table)
     assert not missing, f"README's 'Why a frame fails' lacks {missing}"
+
+
+def test_a_drive_with_its_lod3_model_alone_runs_lod3(box_drive, tmp_path, capsys, monkeypatch, caplog):
+    """A LoD3 model alone (an imported LoD3 city) has nothing to run LoD2 on: the default [2, 3] runs LoD3 and
+    says why LoD2 is left out; asked for LoD2 alone, one line names the models the drive has."""
+    d = _broken_copy(box_drive, tmp_path)
+    man = json.loads((d / "manifest.json").read_text())
+    man["models"] = {"3": man["models"]["3"]}
+    (d / "manifest.json").write_text(json.dumps(man))
+    r = _cli(capsys, monkeypatch, "run", d, "--estimators", "gnss", "--out", tmp_path / "a", "--no-progress")
+    assert r.returncode == 0, r.stderr
+    assert "LoD2 not run: the drive has no model at LoD2 or below" in r.stderr
+    assert "it has LoD 3; run.generalize_lod3_to_lod2 = true derives a LoD2 from the LoD3" in caplog.text
+    [run] = [p for p in (tmp_path / "a").iterdir() if p.is_dir() and not p.is_symlink()]
+    assert set(json.loads((run / "metrics.json").read_text())) == {"lod3"}
+    line = _one_error_line(_cli(capsys, monkeypatch, "run", d, "--lod", "2", "--out", tmp_path / "b", "--no-progress"))
+    assert "no city model for LoD 2 (have [3])" in line
