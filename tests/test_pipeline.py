@@ -259,7 +259,7 @@ def test_a_drive_without_reference_reports_what_it_can(small_drive, tmp_path):
     out = tmp_path / "logs"
     r = _cli("run", str(_config(tmp_path, drive, out, lods=[3], estimators=["gnss", "ekf"])), "--no-progress")
     assert r.returncode == 0, r.stderr
-    assert "map fixes used" in r.stdout and "vs GNSS" in r.stdout
+    assert "frames gave a map fix" in r.stdout and "vs GNSS" in r.stdout
     run = runs.latest(out)
     assert run.read_metrics() == {} and run.reference_path.exists() is False
     s = run.read_summary()["lod3"]
@@ -268,4 +268,4 @@ def test_a_drive_without_reference_reports_what_it_can(small_drive, tmp_path):
     a = s["estimators"]["ekf"]["gnss_agreement"]
     assert a["n"] > 0 and 0 < a["median_m"] < 20
     html = run.report_path.read_text()
-    assert "Top view" in html and "Error over time" not in html and "map fixes used" in html
+    assert "Top view" in html and "Error over time" not in html and "frames with a map fix" in html

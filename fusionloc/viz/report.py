@@ -157,7 +157,7 @@ def summary_table_html(summary: dict) -> str:
         left = "; ".join(f"{html.escape(k)} ({n})" for k, n in (s.get("fusion_left_out") or {}).items())
         if left:
             refused += f"; the fusion left out: {left}"
-        head = (f"<tr><td>{html.escape(lod_key.replace('lod', 'LoD'))}</td><td>map fixes used</td>"
+        head = (f"<tr><td>{html.escape(lod_key.replace('lod', 'LoD'))}</td><td>frames with a map fix</td>"
                 f"<td>{s.get('fixes_used')} / {s.get('frames')}</td><td>{_fmt(s.get('availability'), '.0f', 100)}%</td>"
                 f"<td>σ_h {_fmt(s.get('fix_sigma_h_median_m'), '.2f')} m, σ_rot "
                 f"{_fmt(s.get('fix_sigma_rot_median_deg'), '.2f')}°</td><td>refused: {refused}</td></tr>")

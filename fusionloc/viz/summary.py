@@ -143,7 +143,8 @@ def summary_table(summary: dict) -> str:
     lines = []
     for lod_key, s in summary.items():
         refused = ", ".join(f"{k} ({n})" for k, n in sorted(s["fixes_refused"].items(), key=lambda kv: -kv[1]))
-        lines.append(f"{lod_key.replace('lod', 'LoD')}: {s['fixes_used']} / {s['frames']} map fixes used "
+        # the frontend's fixes; which of them each estimator left out follows the table (fusion_left_out)
+        lines.append(f"{lod_key.replace('lod', 'LoD')}: {s['fixes_used']} / {s['frames']} frames gave a map fix "
                      f"(σ_h median {f(s['fix_sigma_h_median_m'], '.2f')} m, rotation "
                      f"{f(s['fix_sigma_rot_median_deg'], '.2f')}°); refused: {refused or 'none'}")
     lines += [head, "-" * len(head)]
