@@ -209,6 +209,12 @@ def localize_frames(frames: Sequence[Frame], priors: PriorSource, vc, camera: Ca
                                                                                             cfg.run.heading_starts)
                     if len(starts) > 1:
                         matching = wide_heading_search(matching, cfg.run.heading_starts)
+                        from fusionloc.counted import count
+
+                        # measured: wrong-heading fixes that confirm each other end the fusion beyond the GNSS
+                        count("heading unknown: searched, and nothing checks the heading found",
+                              "a fix in a wrong heading can take the fusion beyond the GNSS alone (docs/rehearsal.md); "
+                              "--prior-heading gives the heading where it is known")
                     tried = [localize_frame(image, mask, vc, camera, T, t=frame.t, lod=lod, method=m,
                                             matching_cfg=matching, resection_cfg=cfg.resection,
                                             T_world_cam_true=T_true, sky=sky,

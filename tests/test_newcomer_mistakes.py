@@ -306,3 +306,13 @@ def test_a_drive_with_its_lod3_model_alone_runs_lod3(box_drive, tmp_path, capsys
     assert set(json.loads((run / "metrics.json").read_text())) == {"lod3"}
     line = _one_error_line(_cli(capsys, monkeypatch, "run", d, "--lod", "2", "--out", tmp_path / "b", "--no-progress"))
     assert "no city model for LoD 2 (have [3])" in line
+
+
+def test_a_run_that_searches_the_heading_says_nothing_checks_it(box_drive, tmp_path, capsys, monkeypatch, caplog):
+    """Handheld photos with the attitude unknown: the frontend searches the heading of every frame, and the
+    run warns (counted) that no other source checks the heading it finds."""
+    r = _cli(capsys, monkeypatch, "run", box_drive, "--platform", "handheld", "--lod", "2", "--estimators", "gnss",
+             "--out", tmp_path / "a", "--no-progress")
+    assert r.returncode == 0, r.stderr
+    assert "2 x heading unknown: searched, and nothing checks the heading found" in r.stderr
+    assert "--prior-heading gives the heading" in caplog.text
