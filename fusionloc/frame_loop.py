@@ -116,17 +116,94 @@ def without_given_masks(matching: MatchingConfig) -> MatchingConfig:
     return matching if computed is me else matching.model_copy(update={"model_edges": computed})
 
 
+HEADING_NOT_BEST = "the best-fitting heading gave no fix"
+
+
 def best_of(records: list[FrameRecord]) -> FrameRecord:
-    """Of the records from several starts, the fix with the most inliers (then the smallest residual); a
-    failure names how many starts were tried."""
+    """Of the records from several heading starts, the fix with the most inliers (then the smallest residual)
+    among those whose region search ended in the heading that fits the masks best; a failure names how many
+    starts were tried.
+
+    The best-fitting heading is the region pose of lowest region cost over all starts, and a start ended
+    there when its region heading lies within half the start spacing of it.  A fix from any other heading is
+    refused: where the best-fitting heading's own matching failed, the fix another start found sees the street
+    from a heading the silhouette fits worse, and such fixes confirm each other across frames."""
     ok = [r for r in records if r.ok]
+    if len(records) > 1 and ok:
+        ok = in_best_heading(records)
+        if not ok:  # the best-fitting start failed: its record, with why
+            r = min(records, key=_region_cost)
+            return replace(r, reason=f"{HEADING_NOT_BEST} ({r.reason}; of {len(records)} headings)",
+                           match_info=dict(r.match_info, heading_starts=len(records), heading_fixes=0,
+                                           heading_cost_ratio=heading_cost_ratio(records),
+                                           headings_tried=[start_summary(x) for x in records]))
     if not ok:
         r = records[0]
         return r if len(records) == 1 else replace(r, reason=f"{r.reason} (none of {len(records)} headings)")
     best = max(ok, key=lambda r: (r.n_inliers, -(r.residual_rms_px or 0.0)))
     if len(records) > 1:
-        best = replace(best, match_info=dict(best.match_info, heading_starts=len(records), heading_fixes=len(ok)))
+        best = replace(best, match_info=dict(best.match_info, heading_starts=len(records), heading_fixes=len(ok),
+                                             heading_cost_ratio=heading_cost_ratio(records),
+                                             headings_tried=[start_summary(r) for r in records]))
     return best
+
+
+def _region_cost(r: FrameRecord) -> float:
+    c = (r.match_info or {}).get("region_cost")
+    return float(c) if c is not None and np.isfinite(c) else np.inf
+
+
+def _region_heading(r: FrameRecord) -> float | None:
+    return camera_heading_deg((r.match_info or {}).get("T_region"))
+
+
+def _best_region(records: list[FrameRecord]) -> tuple[FrameRecord, list[FrameRecord]] | None:
+    """The start whose region search ended at the lowest cost, and the starts that ended in another heading
+    (beyond half the start spacing of it); None where no start has a region pose."""
+    scored = [r for r in records if np.isfinite(_region_cost(r)) and _region_heading(r) is not None]
+    if not scored:
+        return None
+    best = min(scored, key=_region_cost)
+    h0, half_spacing = _region_heading(best), 180.0 / len(records)
+    elsewhere = [r for r in scored if abs((_region_heading(r) - h0 + 180.0) % 360.0 - 180.0) > half_spacing]
+    return best, elsewhere
+
+
+def in_best_heading(records: list[FrameRecord]) -> list[FrameRecord]:
+    """The fixes among ``records`` (one per heading start) whose region search ended in the best-fitting
+    heading (``_best_region``); all fixes where no start has a region pose."""
+    ok = [r for r in records if r.ok]
+    found = _best_region(records)
+    if found is None:
+        return ok
+    elsewhere = {id(r) for r in found[1]}
+    return [r for r in ok if _region_heading(r) is not None and id(r) not in elsewhere]
+
+
+def heading_cost_ratio(records: list[FrameRecord]) -> float | None:
+    """The lowest region cost of the starts that ended in another heading over the best start's: near 1, the
+    masks do not tell the headings apart."""
+    found = _best_region(records)
+    if found is None or not found[1] or _region_cost(found[0]) <= 0:
+        return None
+    return float(min(map(_region_cost, found[1])) / _region_cost(found[0]))
+
+
+def camera_heading_deg(T_world_cam) -> float | None:
+    """Heading of the optical axis in the world's xy plane, degrees counter-clockwise from +x (None without a
+    pose)."""
+    if T_world_cam is None:
+        return None
+    z = np.asarray(T_world_cam, float)[:3, 2]
+    return float(np.degrees(np.arctan2(z[1], z[0])))
+
+
+def start_summary(r: FrameRecord) -> dict:
+    """One heading start's outcome: where its region search ended, at what cost, and the frontend's verdict."""
+    mi = r.match_info or {}
+    return {"heading_deg": camera_heading_deg(mi.get("T_region")), "region_cost": mi.get("region_cost"),
+            "ok": r.ok, "reason_code": r.reason_code.value, "n_inliers": r.n_inliers,
+            "fix_heading_deg": camera_heading_deg(r.T_world_cam)}
 
 
 def prior_view(vc, camera: CameraModel, prior: Prior, cfg: FusionlocConfig):
@@ -211,10 +288,10 @@ def localize_frames(frames: Sequence[Frame], priors: PriorSource, vc, camera: Ca
                         matching = wide_heading_search(matching, cfg.run.heading_starts)
                         from fusionloc.counted import count
 
-                        # measured: wrong-heading fixes that confirm each other end the fusion beyond the GNSS
-                        count("heading unknown: searched, and nothing checks the heading found",
-                              "a fix in a wrong heading can take the fusion beyond the GNSS alone (docs/rehearsal.md); "
-                              "--prior-heading gives the heading where it is known")
+                        # the image alone checks the heading found: a run that can should give it
+                        count("heading unknown: searched in every frame",
+                              f"{cfg.run.heading_starts} headings tried, a fix kept only from the one the masks fit "
+                              "best; --prior-heading gives the heading where it is known")
                     tried = [localize_frame(image, mask, vc, camera, T, t=frame.t, lod=lod, method=m,
                                             matching_cfg=matching, resection_cfg=cfg.resection,
                                             T_world_cam_true=T_true, sky=sky,

@@ -289,6 +289,9 @@ def test_every_reason_model_edges_gives_is_in_the_readme_table():
     table = (root / "README.md").read_text().split("### Why a frame fails", 1)[1].split("\n\n", 3)[2]
     missing = sorted(r for r in reasons if f"`{r}`" not in table)
     assert not missing, f"README's 'Why a frame fails' lacks {missing}"
+    from fusionloc.frame_loop import HEADING_NOT_BEST  # the heading search's own refusal, reason in brackets
+
+    assert f"`{HEADING_NOT_BEST} (...)`" in table
 
 
 def test_a_drive_with_its_lod3_model_alone_runs_lod3(box_drive, tmp_path, capsys, monkeypatch, caplog):
@@ -308,11 +311,11 @@ def test_a_drive_with_its_lod3_model_alone_runs_lod3(box_drive, tmp_path, capsys
     assert "no city model for LoD 2 (have [3])" in line
 
 
-def test_a_run_that_searches_the_heading_says_nothing_checks_it(box_drive, tmp_path, capsys, monkeypatch, caplog):
+def test_a_run_that_searches_the_heading_says_so(box_drive, tmp_path, capsys, monkeypatch, caplog):
     """Handheld photos with the attitude unknown: the frontend searches the heading of every frame, and the
-    run warns (counted) that no other source checks the heading it finds."""
+    run warns (counted) that only the image checks it, naming the option that gives it."""
     r = _cli(capsys, monkeypatch, "run", box_drive, "--platform", "handheld", "--lod", "2", "--estimators", "gnss",
              "--out", tmp_path / "a", "--no-progress")
     assert r.returncode == 0, r.stderr
-    assert "2 x heading unknown: searched, and nothing checks the heading found" in r.stderr
+    assert "2 x heading unknown: searched in every frame" in r.stderr
     assert "--prior-heading gives the heading" in caplog.text
