@@ -125,6 +125,24 @@ def test_profile_recovers_a_scaled_focal(scaled_views):
     assert 0 < prof.sigma < 0.02
 
 
+@pytest.mark.slow
+def test_views_that_know_the_focal_no_better_than_its_prior_leave_it(scaled_views, small_drive):
+    """The same views refine the focal against the default prior sigma (3 %), and leave it, with the reason,
+    where the initial focal is said to be known better than the views give it."""
+    from fusionloc.config import FusionlocConfig
+    from fusionloc.datasets.drive import load_drive
+    from fusionloc.focal.config import FocalConfig
+    from fusionloc.focal.refine import estimate
+
+    views, me_cfg = scaled_views
+    cam = with_focal_scale(load_drive(small_drive).camera, 0.95)
+    idx = list(range(len(views)))
+    refined = estimate(views, idx, cam, "exif", FocalConfig(), FusionlocConfig().matching.model_edges)
+    assert refined.refined and refined.scale == pytest.approx(1 / 0.95, rel=0.01)
+    kept = estimate(views, idx, cam, "exif", FocalConfig(prior_sigma_rel=refined.sigma_rel / 2), me_cfg)
+    assert not kept.refined and kept.fx == cam.fx and "no better than the initial one" in kept.reason
+
+
 def _scaled_copy(src: Path, dst: Path, scale: float, source: str | None) -> Path:
     shutil.copytree(src, dst)
     cam = json.loads((dst / "camera.json").read_text())
@@ -222,3 +240,4 @@ def test_intrinsics_source_recorded_by_the_photo_importer(tmp_path):
     del cam["intrinsics_source"]
     (tmp_path / "exif" / "camera.json").write_text(json.dumps(cam))
     assert intrinsics_source(load_drive(tmp_path / "exif")) == "exif"
+

@@ -40,5 +40,9 @@ class FocalConfig(BaseModel):
                                        "this is not used: its view does not observe the focal (one flat facade)")
     max_change_rel: float = Field(0.12, gt=0, lt=1, description="the focal is searched within this relative "
                                   "change of the initial one (EXIF focal lengths are a few per cent off)")
+    prior_sigma_rel: float = Field(0.03, ge=0, description="the initial focal's own 1-sigma (relative; EXIF "
+                                   "focal lengths are a few per cent off): views that give the focal no better "
+                                   "than this leave it as it is (a few LoD2 views can move it the wrong way); "
+                                   "0: no such test")
     outlier_mad: float = Field(3.0, gt=0, description="frames further than this many robust sigmas (1.4826 MAD) "
                                "from the frames' median focal are left out of the combination")

@@ -113,6 +113,9 @@ def estimate(views: list[View], indices: list[int], camera: CameraModel, source:
     if not np.isfinite(s) or abs(s) > bound:
         return FocalResult.kept(camera, source, f"the focal's minimum lies outside the searched range "
                                 f"(focal.max_change_rel = {cfg.max_change_rel})", **kw)
+    if cfg.prior_sigma_rel > 0 and not sigma <= cfg.prior_sigma_rel:
+        return FocalResult.kept(camera, source, f"the views give the focal to ± {100 * sigma:.1f} %, no better than "
+                                f"the initial one (focal.prior_sigma_rel = {cfg.prior_sigma_rel})", **kw)
     return _refined(camera, source, s, sigma, n, **kw)
 
 
