@@ -68,16 +68,18 @@ class RunConfig(_Strict):
     out: str = "logs"
     platform: Literal["vehicle", "handheld"] = Field(
         "vehicle", description="vehicle: a car's motion model, the heading from the GNSS track; handheld: photos "
-        "seconds to minutes apart, no car constraints, the attitude unknown unless given (fusionloc.prior.PLATFORMS)")
+        "seconds to minutes apart, no car constraints, the heading from each photo's compass where it has one, "
+        "else searched (fusionloc.prior.PLATFORMS)")
     prior: Literal["causal", "gnss", "reference_perturbed", "offline"] = Field(
         "causal", description="the prior's position: GNSS and the map fixes so far (causal), GNSS alone (gnss), "
         "the reference moved by prior_offset_m (reference_perturbed, for evaluation), or the GNSS-only smoother "
         "over the whole drive (offline: frames independent, so `run --workers` localises them in parallel chunks)")
-    prior_attitude: Literal["auto", "track", "given", "reference_perturbed", "unknown"] = Field(
+    prior_attitude: Literal["auto", "track", "given", "compass", "reference_perturbed", "unknown"] = Field(
         "auto", description="the prior's attitude: the causal filter's (track: GNSS track and map fixes), "
-        "prior_heading_deg / prior_pitch_deg / prior_roll_deg (given), the reference turned by prior_offset_deg "
-        "(reference_perturbed), or unknown (the frontend tries heading_starts headings); auto: the reference's "
-        "with prior = reference_perturbed, else the platform's")
+        "prior_heading_deg / prior_pitch_deg / prior_roll_deg (given), each photo's EXIF GPSImgDirection with "
+        "compass_sigma_deg (compass; a photo without one is searched as unknown), the reference turned by "
+        "prior_offset_deg (reference_perturbed), or unknown (the frontend tries heading_starts headings); auto: "
+        "the reference's with prior = reference_perturbed, else the platform's")
     prior_offset_m: float = Field(5.0, ge=0, description="the position offset of prior = reference_perturbed")
     prior_offset_deg: float = Field(5.0, ge=0, description="the rotation of a reference_perturbed attitude")
     prior_heading_deg: float | None = Field(None, description="given attitude: compass heading of the body x axis "
@@ -85,8 +87,12 @@ class RunConfig(_Strict):
     prior_pitch_deg: float = Field(0.0, description="given attitude: body pitch, nose up positive")
     prior_roll_deg: float = Field(0.0, description="given attitude: body roll, right side down positive")
     prior_attitude_sigma_deg: float = Field(5.0, gt=0, description="how far off a given attitude may be")
-    heading_starts: int = Field(8, ge=1, le=72, description="unknown attitude: headings tried, evenly spaced; "
-                                "the frame's fix is the one with the most inliers")
+    compass_sigma_deg: float = Field(
+        15.0, gt=0, description="how far off a photo's compass heading may be (1 sigma): a phone's magnetometer "
+        "is pulled by steel, cars and the phone's own case; the heading starts cover twice this around it")
+    heading_starts: int = Field(8, ge=1, le=72, description="unknown attitude: headings tried, evenly spaced "
+                                "(with a compass: those of them within twice its sigma); the frame's fix comes "
+                                "from the one the masks fit best")
     align_heading_window_s: float = Field(
         5.0, ge=0, description="while the causal prior's heading sigma is above align_heading_sigma_deg, take "
         "the heading from the GNSS track within this many seconds; 0: off")

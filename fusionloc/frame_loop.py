@@ -88,14 +88,18 @@ def frame_inputs(frame: Frame, camera: CameraModel) -> tuple[np.ndarray, np.ndar
     return img, mask, sky
 
 
-def heading_starts(T_world_cam: np.ndarray, n: int) -> list[np.ndarray]:
-    """The camera turned about the world vertical through its centre to ``n`` evenly spaced headings."""
+def heading_starts(T_world_cam: np.ndarray, n: int, within_deg: float = 180.0) -> list[np.ndarray]:
+    """The camera turned about the world vertical through its centre to ``n`` evenly spaced headings, the first
+    its own; only those within ``within_deg`` of it and half a spacing (their search basins cover that much)."""
     from scipy.spatial.transform import Rotation
 
     out = []
     for k in range(n):
+        turn = (360.0 * k / n + 180.0) % 360.0 - 180.0
+        if abs(turn) > within_deg + 180.0 / n + 1e-9:
+            continue
         T = np.array(T_world_cam, float, copy=True)
-        T[:3, :3] = Rotation.from_euler("z", 2 * np.pi * k / n).as_matrix() @ T[:3, :3]
+        T[:3, :3] = Rotation.from_euler("z", np.radians(turn)).as_matrix() @ T[:3, :3]
         out.append(T)
     return out
 
@@ -114,6 +118,19 @@ def without_given_masks(matching: MatchingConfig) -> MatchingConfig:
     me = matching.model_edges
     computed = me.for_computed_masks()
     return matching if computed is me else matching.model_copy(update={"model_edges": computed})
+
+
+def _count_heading_search(prior: Prior, n_starts: int, n_all: int) -> None:
+    from fusionloc.counted import count
+
+    if n_starts >= n_all:  # the image alone checks the heading found: a run that can should give it
+        count("heading unknown: searched in every frame",
+              f"{n_all} headings tried, a fix kept only from the one the masks fit best; --prior-heading gives "
+              "the heading where it is known")
+    else:
+        count("heading from the photo's compass: searched around it",
+              f"{n_starts} of {n_all} headings tried, within twice run.compass_sigma_deg "
+              f"({prior.heading_sigma_deg:g} deg) of each photo's GPSImgDirection")
 
 
 HEADING_NOT_BEST = "the best-fitting heading gave no fix"
@@ -282,16 +299,12 @@ def localize_frames(frames: Sequence[Frame], priors: PriorSource, vc, camera: Ca
                     matching = prior.matching if m == cfg.run.method else cfg.matching
                     if not masks_given:
                         matching = without_given_masks(matching)
-                    starts = [prior.T_world_cam] if prior.heading_known else heading_starts(prior.T_world_cam,
-                                                                                            cfg.run.heading_starts)
-                    if len(starts) > 1:
+                    starts = [prior.T_world_cam]
+                    if not prior.heading_known:
+                        starts = heading_starts(prior.T_world_cam, cfg.run.heading_starts,
+                                                2.0 * float(prior.heading_sigma_deg or 180.0))
                         matching = wide_heading_search(matching, cfg.run.heading_starts)
-                        from fusionloc.counted import count
-
-                        # the image alone checks the heading found: a run that can should give it
-                        count("heading unknown: searched in every frame",
-                              f"{cfg.run.heading_starts} headings tried, a fix kept only from the one the masks fit "
-                              "best; --prior-heading gives the heading where it is known")
+                        _count_heading_search(prior, len(starts), cfg.run.heading_starts)
                     tried = [localize_frame(image, mask, vc, camera, T, t=frame.t, lod=lod, method=m,
                                             matching_cfg=matching, resection_cfg=cfg.resection,
                                             T_world_cam_true=T_true, sky=sky,

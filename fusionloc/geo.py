@@ -143,6 +143,17 @@ def utm_crs_for(lon_deg: float, lat_deg: float) -> CRS:
     return CRS(f"EPSG:{(32600 if lat_deg >= 0 else 32700) + zone}")
 
 
+def true_north_azimuth_deg(crs: CRS, lon_deg, lat_deg) -> np.ndarray:
+    """Where true north points in ``crs``'s grid: degrees clockwise from grid north at each (lon, lat), i.e. minus
+    the meridian convergence; a heading from true north plus this is the heading from grid north.  From the
+    transform of a 1 m step north, so it holds for any projected CRS pyproj knows (datum shifts included)."""
+    lon, lat = np.atleast_1d(np.asarray(lon_deg, float)), np.atleast_1d(np.asarray(lat_deg, float))
+    tr = transformer(parse_srs("EPSG:4326"), crs)
+    x0, y0 = tr.transform(lon, lat)
+    x1, y1 = tr.transform(lon, lat + 1.0 / 111_000.0)
+    return np.degrees(np.arctan2(np.asarray(x1) - x0, np.asarray(y1) - y0))
+
+
 def is_geographic(crs: CRS) -> bool:
     horizontal = crs.sub_crs_list[0] if crs.is_compound else crs
     return bool(horizontal.is_geographic)

@@ -171,9 +171,10 @@ def frame_loop(drive: Drive, frames, gnss: list[GnssFix], lod: int, cfg: Fusionl
     one made from the same inputs and prior, else computed (and stored there, and read back: a fresh run
     continues exactly as a resumed one)."""
     from fusionloc.citymodel.tiles import WindowCamera
+    from fusionloc.datasets.compass import compass_headings
     from fusionloc.frame_loop import localize_frames
     from fusionloc.frontend import with_reference_errors
-    from fusionloc.prior import make_prior
+    from fusionloc.prior import make_prior, prior_attitude
     from fusionloc.render import VirtualCamera
 
     times = np.array([f.t for f in frames])
@@ -206,7 +207,8 @@ def frame_loop(drive: Drive, frames, gnss: list[GnssFix], lod: int, cfg: Fusionl
         # a resumed run's recording shows the cached frames' renders too
         _log_frame(logger, drive, frame, lod, record.fix(), prior.T_world_cam, image, make_vc(), cfg)
 
-    priors = make_prior(gnss, drive.T_body_cam, drive.lever_arm, cfg, lod, times)
+    compass = compass_headings(drive, frames) if prior_attitude(cfg) == "compass" else None
+    priors = make_prior(gnss, drive.T_body_cam, drive.lever_arm, cfg, lod, times, compass)
     records = localize_frames(frames, priors, make_vc, drive.camera, cfg, lod=lod, T_true_cam=T_true_cam,
                               cached=cached, store=store, on_frame=on_frame, progress=progress)[cfg.run.method]
     if isinstance(state["vc"], WindowCamera):

@@ -28,7 +28,7 @@ INLIER_SIGMAS = 3.03
 PLATFORMS: dict[str, dict] = {
     "vehicle": {},
     "handheld": {
-        "run": {"prior_attitude": "unknown"},
+        "run": {"prior_attitude": "compass"},
         "fusion": {"motion": {"nonholonomic_sigma": 0.0, "upright_sigma_deg": [0.0, 0.0], "accel_sigma": 3.0,
                               "accel_axis_scale": [1.0, 1.0, 1.0], "angular_accel_sigma_deg": 90.0,
                               "angular_axis_scale": [1.0, 1.0, 1.0]},
@@ -243,7 +243,13 @@ class Prior:
     cov: np.ndarray | None
     matching: MatchingConfig
     source: str
-    heading_known: bool = True
+    #: None: the heading is the prior's; a value (degrees, 1 sigma): the frontend searches headings over twice
+    #: that around it (180: all round)
+    heading_sigma_deg: float | None = None
+
+    @property
+    def heading_known(self) -> bool:
+        return self.heading_sigma_deg is None
 
 
 def prior_attitude(cfg: FusionlocConfig) -> str:
@@ -272,8 +278,12 @@ class CausalPrior:
     of earlier frames, through the predictor, the alignment while its heading is unknown, and the guard."""
 
     def __init__(self, gnss: Sequence[GnssFix], T_body_cam: np.ndarray, lever_arm: np.ndarray,
-                 cfg: FusionlocConfig, lod: int):
+                 cfg: FusionlocConfig, lod: int, compass: tuple[np.ndarray, np.ndarray] | None = None):
+        """compass: (frame times, headings in degrees from grid north, NaN where a photo has none) for
+        prior_attitude = compass."""
         from fusionloc.fusion import CausalPredictor
+
+        self.compass = None if compass is None else (np.asarray(compass[0], float), np.asarray(compass[1], float))
 
         self.cfg = cfg
         self.T_body_cam = np.asarray(T_body_cam, float)
@@ -323,6 +333,19 @@ class CausalPrior:
                                        run.heading_guard_deg, float(np.sqrt(max(cov[2, 2], 0.0))))
             return Prior(T_body @ self.T_body_cam, T_body, cov, search_for_prior(self.cfg, T_body, cov), source)
         antenna = T_body[:3, 3] + T_body[:3, :3] @ self.lever_arm  # what GNSS measured stays where it is
+        heading_sigma = None
+        if attitude == "compass":
+            heading = self._compass_at(t)
+            if heading is None:
+                from fusionloc.counted import count
+
+                count("no compass heading: searched", "a frame's photo has no GPSImgDirection: its heading is "
+                      "searched all round")
+                attitude = "unknown"
+            else:
+                R = given_body_rotation(heading)
+                heading_sigma = run.compass_sigma_deg
+                sigma_rot = np.deg2rad(heading_sigma)
         if attitude == "given":
             if run.prior_heading_deg is None:
                 from fusionloc.errors import ConfigError
@@ -334,9 +357,9 @@ class CausalPrior:
             R_cam = perturb_pose(T_ref, self._rng, 0.0, run.prior_offset_deg)[:3, :3]
             R = R_cam @ self.T_body_cam[:3, :3].T
             sigma_rot = np.deg2rad(max(run.prior_offset_deg, 0.5))
-        else:  # unknown: level, heading searched by the frontend
+        elif attitude == "unknown":  # level, heading searched by the frontend
             R = np.eye(3)
-            sigma_rot = np.pi
+            sigma_rot, heading_sigma = np.pi, 180.0
         T_body = np.eye(4)
         T_body[:3, :3] = R
         T_body[:3, 3] = antenna - R @ self.lever_arm
@@ -344,7 +367,15 @@ class CausalPrior:
         cov[:3, :3] = np.eye(3) * sigma_rot ** 2
         cov[:3, 3:] = cov[3:, :3] = 0.0
         return Prior(T_body @ self.T_body_cam, T_body, cov, search_for_prior(self.cfg, T_body, cov),
-                     f"{source}+{attitude} attitude", heading_known=attitude != "unknown")
+                     f"{source}+{attitude} attitude", heading_sigma_deg=heading_sigma)
+
+    def _compass_at(self, t: float) -> float | None:
+        """The compass heading of the frame at time t, None where there is none."""
+        if self.compass is None or len(self.compass[0]) == 0:
+            return None
+        times, deg = self.compass
+        k = int(np.argmin(np.abs(times - t)))
+        return float(deg[k]) if abs(times[k] - t) < 1e-6 and np.isfinite(deg[k]) else None
 
     def add_map_fix(self, fix: MapFix) -> None:
         """A frame's map fix, for the frames after it (only the causal prior takes them)."""
@@ -378,8 +409,10 @@ class OfflinePrior:
 
 
 def make_prior(gnss: Sequence[GnssFix], T_body_cam: np.ndarray, lever_arm: np.ndarray, cfg: FusionlocConfig,
-               lod: int, times: np.ndarray) -> CausalPrior | OfflinePrior:
-    """The prior of ``cfg.run.prior`` for the frames at ``times``."""
+               lod: int, times: np.ndarray, compass_deg: np.ndarray | None = None) -> CausalPrior | OfflinePrior:
+    """The prior of ``cfg.run.prior`` for the frames at ``times``; compass_deg: their photos' compass headings
+    (fusionloc.datasets.compass), for prior_attitude = compass."""
     if cfg.run.prior == "offline":
         return OfflinePrior(gnss, T_body_cam, lever_arm, cfg, times)
-    return CausalPrior(gnss, T_body_cam, lever_arm, cfg, lod)
+    compass = None if compass_deg is None else (np.asarray(times, float), np.asarray(compass_deg, float))
+    return CausalPrior(gnss, T_body_cam, lever_arm, cfg, lod, compass)

@@ -68,3 +68,18 @@ def test_local_origin_is_rounded_bbox_min():
     o = local_origin(np.array([[690921.31, 5336017.5, 516.06], [690935.0, 5336030.2, 530.0]]))
     assert o.dtype == np.float64
     assert np.array_equal(o, [690921.0, 5336017.0, 516.0])
+
+
+def test_true_north_in_a_grid_is_minus_the_meridian_convergence():
+    """East of UTM 32's central meridian (9 deg E) true north lies west of grid north; pyproj's own
+    meridian convergence (Proj.get_factors) is the independent answer, in UTM and in Gauss-Krueger."""
+    from pyproj import Proj
+
+    from fusionloc.geo import parse_srs, true_north_azimuth_deg
+
+    lon, lat = np.array([11.57, 7.0]), np.array([48.15, 52.5])
+    for code in ("EPSG:25832", "EPSG:31468"):
+        got = true_north_azimuth_deg(parse_srs(code), lon, lat)
+        want = -np.asarray(Proj(code).get_factors(lon, lat).meridian_convergence)
+        assert np.allclose(got, want, atol=2e-3), (code, got, want)
+    assert true_north_azimuth_deg(parse_srs("EPSG:25832"), 11.57, 48.15)[0] < -1.5

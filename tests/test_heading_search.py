@@ -32,6 +32,14 @@ def test_camera_heading_is_the_optical_axis_direction():
     assert [round(camera_heading_deg(T)) for T in heading_starts(_camera(10.0), 4)] == [10, 100, -170, -80]
 
 
+def test_a_compass_keeps_the_heading_starts_whose_basins_cover_twice_its_sigma():
+    """8 starts 45 deg apart, each covering half a spacing: a 15 deg compass (30 deg searched) keeps the
+    compass heading and its two neighbours, a 5 deg one the compass heading alone."""
+    assert [round(camera_heading_deg(T)) for T in heading_starts(_camera(10.0), 8, 30.0)] == [10, 55, -35]
+    assert [round(camera_heading_deg(T)) for T in heading_starts(_camera(10.0), 8, 10.0)] == [10]
+    assert len(heading_starts(_camera(10.0), 8, 360.0)) == 8
+
+
 def test_a_fix_from_a_worse_fitting_heading_is_refused():
     """The start that fits best (cost 57 at 0 deg) failed; the only fix (more inliers than any) came from a
     start that ended at 105 deg with six times the cost: no fix, the best start's reason named."""

@@ -210,3 +210,25 @@ def test_an_imported_photo_drive_runs(small_drive, tmp_path, monkeypatch, capsys
     metrics = list((tmp_path / "runs").glob("*/metrics.json"))
     assert metrics and (metrics[0].parent / "report.html").is_file()
     assert json.loads(metrics[0].read_text())["lod2"]  # with a reference the run scores its estimators
+
+
+def test_the_photos_compass_comes_back_as_the_cameras_grid_heading(small_drive, tmp_path):
+    """GPSImgDirection is written from true north (drive_as_photos turns the camera's grid heading by the
+    meridian convergence) and read back as a heading from the drive's grid north; a photo without one is NaN."""
+    from fusionloc.datasets.compass import compass_headings
+    from fusionloc.datasets.importers.geotag import drive_as_photos
+    from fusionloc.datasets.tum import read_tum
+
+    photos = tmp_path / "photos"
+    drive_as_photos(small_drive, photos, frames=3, heading_sigma_deg=0.0)
+    drive_as_photos(small_drive, tmp_path / "plain", frames=4)  # the fourth photo carries no heading
+    (tmp_path / "plain" / "IMG_0003.jpg").rename(photos / "IMG_0003.jpg")
+    import_photos(photos, small_drive / "models" / "lod2.gml", tmp_path / "walk")
+    drive = load_drive(tmp_path / "walk")
+    got = compass_headings(drive, drive.frames)
+    sim = load_drive(small_drive)
+    cams = read_tum(small_drive / sim.meta["camera_reference"], name="camera")
+    axis = np.array([cams.poses[np.argmin(np.abs(cams.t - f.t))][:3, 2] for f in sim.frames[:3]])
+    want = np.degrees(np.arctan2(axis[:, 0], axis[:, 1]))
+    assert np.abs((got[:3] - want + 180) % 360 - 180).max() < 0.02, (got, want)
+    assert np.isnan(got[3])

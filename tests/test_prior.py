@@ -158,7 +158,7 @@ def test_the_handheld_platform_drops_the_car_constraints_and_the_track_heading()
 
     cfg = load_config(None, {"run": {"platform": "handheld"}})
     assert cfg.fusion.motion.nonholonomic_sigma == 0 and cfg.fusion.motion.upright_sigma_deg[0] == 0
-    assert cfg.run.prior_attitude == "unknown"
+    assert cfg.run.prior_attitude == "compass"  # the photos' own, else searched
     # the user's own settings win over the platform's
     cfg = load_config(None, {"run": {"platform": "handheld", "prior_attitude": "given", "prior_heading_deg": 10.0}})
     assert cfg.run.prior_attitude == "given"
@@ -192,6 +192,23 @@ def test_the_reference_attitude_perturbed_by_n_degrees():
 def test_an_unknown_attitude_asks_for_a_heading_search():
     p = _prior({"prior_attitude": "unknown"}).at(5.0)
     assert not p.heading_known and p.matching.model_edges.region_search
+
+
+def test_a_compass_heading_sets_the_attitude_and_a_search_around_it():
+    """prior_attitude = compass: the photo's heading (grid north 90 = east) with compass_sigma_deg; a frame
+    whose photo has none is searched all round."""
+    from fusionloc.config import load_config
+    from fusionloc.prior import CausalPrior
+
+    cfg = load_config(None, {"run": {"platform": "handheld", "compass_sigma_deg": 12.0}})
+    p = CausalPrior(_straight_track(burst=(0, 0)), np.eye(4), np.zeros(3), cfg, lod=2,
+                    compass=(np.array([5.0, 6.0]), np.array([90.0, np.nan])))
+    at5 = p.at(5.0)
+    assert np.allclose(at5.T_world_body[:3, 0], [1.0, 0.0, 0.0], atol=1e-9)  # heading 90: the body x east
+    assert at5.heading_sigma_deg == 12.0 and not at5.heading_known
+    assert np.sqrt(at5.cov[2, 2]) == pytest.approx(np.deg2rad(12.0))
+    assert p.at(6.0).heading_sigma_deg == 180.0 and "unknown" in p.at(6.0).source
+    assert p.at(7.0).heading_sigma_deg == 180.0  # no photo at that time
 
 
 @pytest.mark.slow

@@ -74,18 +74,21 @@ def write_geotagged_jpeg(path: str | Path, rgb: np.ndarray, *, lat: float | None
 
 def drive_as_photos(drive_dir: str | Path, out: str | Path, *, frames: int | None = None,
                     start: str = "2024-05-01T12:00:10+00:00", h_error: float = 1.0, noise_m: float = 0.0,
-                    seed: int = 0, reference_tum: str | Path | None = None) -> list[Path]:
+                    seed: int = 0, reference_tum: str | Path | None = None,
+                    heading_sigma_deg: float | None = None) -> list[Path]:
     """The drive's first ``frames`` frames as geotagged JPEGs in ``out``: EXIF GPS at the camera's reference
     position (camera_reference.tum, else the body reference) plus white noise of ``noise_m`` per horizontal axis
     (seeded), time = ``start`` + the frame's time, the 35 mm equivalent of the drive's focal length (EXIF stores
     it as a whole number); ``h_error`` is written as GPSHPositioningError.  ``reference_tum``: also write the true
-    camera poses T_world_cam there, in absolute CRS coordinates and UTC seconds (``import photos --reference``)."""
+    camera poses T_world_cam there, in absolute CRS coordinates and UTC seconds (``import photos --reference``).
+    ``heading_sigma_deg``: also write GPSImgDirection, where the camera looked from true north, plus white noise
+    of that sigma (a phone's compass; seeded apart from the positions, which stay as without it)."""
     from PIL import Image
 
     from fusionloc.datasets.drive import load_drive
     from fusionloc.datasets.tum import read_tum
     from fusionloc.errors import InputError
-    from fusionloc.geo import parse_srs, transformer
+    from fusionloc.geo import parse_srs, transformer, true_north_azimuth_deg
 
     drive = load_drive(drive_dir)
     cam_ref = drive.meta.get("camera_reference")
@@ -103,6 +106,7 @@ def drive_as_photos(drive_dir: str | Path, out: str | Path, *, frames: int | Non
     c = drive.camera
     f35 = c.fx * np.hypot(36.0, 24.0) / np.hypot(c.width, c.height)
     written, rng, truth = [], np.random.default_rng(seed), []
+    compass_rng = np.random.default_rng([seed, 1])
     for fr in drive.frames[:frames]:
         k = int(np.argmin(np.abs(t_ref - fr.t)))
         T_abs = T_ref[k].copy()
@@ -110,13 +114,19 @@ def drive_as_photos(drive_dir: str | Path, out: str | Path, *, frames: int | Non
         truth.append((t0.timestamp() + fr.t, T_abs))
         x, y, z = T_abs[:3, 3] + np.r_[rng.normal(0.0, noise_m, 2), 0.0]
         lon, lat = to_ll.transform(x, y)
+        heading = None
+        if heading_sigma_deg is not None:
+            axis = T_abs[:3, 2]  # the optical axis; its grid azimuth less true north's is the compass heading
+            grid = np.degrees(np.arctan2(axis[0], axis[1]))
+            north = float(true_north_azimuth_deg(parse_srs(drive.crs), lon, lat)[0])
+            heading = grid - north + compass_rng.normal(0.0, heading_sigma_deg)
         local = (t0 + dt.timedelta(seconds=fr.t)).astimezone(dt.timezone(dt.timedelta(hours=2)))
         with Image.open(fr.image) as im:
             rgb = np.asarray(im.convert("RGB"))
         written.append(write_geotagged_jpeg(
             Path(out) / f"IMG_{fr.index:04d}.jpg", rgb, lat=lat, lon=lon, alt=z,
             when=local.strftime("%Y:%m:%d %H:%M:%S"), subsec=f"{local.microsecond // 1000:03d}", offset="+02:00",
-            f35=f35, h_error=h_error))
+            f35=f35, h_error=h_error, heading_deg=heading))
     if reference_tum is not None:
         from fusionloc.datasets.tum import write_tum
         from fusionloc.types import Trajectory
