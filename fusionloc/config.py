@@ -68,8 +68,7 @@ class RunConfig(_Strict):
     out: str = "logs"
     platform: Literal["vehicle", "handheld"] = Field(
         "vehicle", description="vehicle: a car's motion model, the heading from the GNSS track; handheld: photos "
-        "seconds to minutes apart, no car constraints, the heading from each photo's compass where it has one, "
-        "else searched (fusionloc.prior.PLATFORMS)")
+        "seconds to minutes apart, no car constraints, the attitude unknown unless given (fusionloc.prior.PLATFORMS)")
     prior: Literal["causal", "gnss", "reference_perturbed", "offline"] = Field(
         "causal", description="the prior's position: GNSS and the map fixes so far (causal), GNSS alone (gnss), "
         "the reference moved by prior_offset_m (reference_perturbed, for evaluation), or the GNSS-only smoother "

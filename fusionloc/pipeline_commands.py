@@ -107,8 +107,9 @@ def register(app: typer.Typer) -> None:
                                   "reference_perturbed (the reference moved by run.prior_offset_m), or offline "
                                   "(the GNSS smoother)."),
         prior_attitude: str = typer.Option(None, help="The prior's attitude: track (the GNSS track), given (with "
-                                           "--prior-heading), reference_perturbed (the reference turned by "
-                                           "--prior-offset-deg), unknown (the frontend searches the heading)."),
+                                           "--prior-heading), compass (each photo's EXIF GPSImgDirection), "
+                                           "reference_perturbed (the reference turned by --prior-offset-deg), "
+                                           "unknown (the frontend searches the heading)."),
         prior_heading: float = typer.Option(None, help="Given attitude: compass heading, degrees from grid north."),
         prior_offset_deg: float = typer.Option(None, min=0, help="Turn of a reference_perturbed attitude (deg)."),
         no_progress: bool = typer.Option(False, "--no-progress"),

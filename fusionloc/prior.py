@@ -28,7 +28,9 @@ INLIER_SIGMAS = 3.03
 PLATFORMS: dict[str, dict] = {
     "vehicle": {},
     "handheld": {
-        "run": {"prior_attitude": "compass"},
+        # not the photos' compass: fewer headings searched lose the comparison that refuses wrong fixes
+        # (docs/rehearsal.md, "The photos' compass")
+        "run": {"prior_attitude": "unknown"},
         "fusion": {"motion": {"nonholonomic_sigma": 0.0, "upright_sigma_deg": [0.0, 0.0], "accel_sigma": 3.0,
                               "accel_axis_scale": [1.0, 1.0, 1.0], "angular_accel_sigma_deg": 90.0,
                               "angular_axis_scale": [1.0, 1.0, 1.0]},

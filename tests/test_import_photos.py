@@ -232,3 +232,35 @@ def test_the_photos_compass_comes_back_as_the_cameras_grid_heading(small_drive, 
     want = np.degrees(np.arctan2(axis[:, 0], axis[:, 1]))
     assert np.abs((got[:3] - want + 180) % 360 - 180).max() < 0.02, (got, want)
     assert np.isnan(got[3])
+
+
+def test_a_compass_run_searches_the_headings_around_each_photos_compass(small_drive, tmp_path, monkeypatch):
+    """`run --platform handheld --prior-attitude compass`: the frontend is handed the starts around each photo's
+    GPSImgDirection (3 of 8 with the default 15 deg), the compass heading among them. The frontend itself is
+    replaced by a recorder here: what is checked is what the run hands it."""
+    import fusionloc.frontend
+    from fusionloc.config import load_config
+    from fusionloc.datasets.compass import compass_headings
+    from fusionloc.datasets.importers.geotag import drive_as_photos
+    from fusionloc.frame_loop import camera_heading_deg
+    from fusionloc.pipeline import frame_loop
+    from fusionloc.types import FrameRecord, Reason
+
+    drive_as_photos(small_drive, tmp_path / "photos", frames=2, heading_sigma_deg=0.0)
+    import_photos(tmp_path / "photos", small_drive / "models" / "lod2.gml", tmp_path / "walk")
+    drive = load_drive(tmp_path / "walk")
+    handed: list[tuple[float, float]] = []
+
+    def recorder(image, mask, vc, camera, T_prior_cam, *, t, lod, method, **kw):
+        handed.append((t, camera_heading_deg(T_prior_cam)))
+        return None, FrameRecord(t=t, lod=lod, method=method, reason="recorded", reason_code=Reason.MATCHER_FAILED)
+
+    monkeypatch.setattr(fusionloc.frontend, "localize_frame", recorder)
+    cfg = load_config(None, {"drive": {"path": str(tmp_path / "walk")},
+                             "run": {"platform": "handheld", "prior_attitude": "compass", "lods": [2]}})
+    frame_loop(drive, drive.frames, drive.gnss, 2, cfg, progress=False)
+    compass = compass_headings(drive, drive.frames)
+    for fr, north_cw in zip(drive.frames, compass):
+        got = np.array([90.0 - h for tt, h in handed if tt == fr.t])  # counter-clockwise from east -> compass
+        turns = np.sort((got - north_cw + 180.0) % 360.0 - 180.0)
+        assert np.allclose(turns, [-45.0, 0.0, 45.0], atol=1e-6), (got, north_cw)

@@ -158,7 +158,7 @@ def test_the_handheld_platform_drops_the_car_constraints_and_the_track_heading()
 
     cfg = load_config(None, {"run": {"platform": "handheld"}})
     assert cfg.fusion.motion.nonholonomic_sigma == 0 and cfg.fusion.motion.upright_sigma_deg[0] == 0
-    assert cfg.run.prior_attitude == "compass"  # the photos' own, else searched
+    assert cfg.run.prior_attitude == "unknown"
     # the user's own settings win over the platform's
     cfg = load_config(None, {"run": {"platform": "handheld", "prior_attitude": "given", "prior_heading_deg": 10.0}})
     assert cfg.run.prior_attitude == "given"
@@ -200,7 +200,7 @@ def test_a_compass_heading_sets_the_attitude_and_a_search_around_it():
     from fusionloc.config import load_config
     from fusionloc.prior import CausalPrior
 
-    cfg = load_config(None, {"run": {"platform": "handheld", "compass_sigma_deg": 12.0}})
+    cfg = load_config(None, {"run": {"platform": "handheld", "prior_attitude": "compass", "compass_sigma_deg": 12.0}})
     p = CausalPrior(_straight_track(burst=(0, 0)), np.eye(4), np.zeros(3), cfg, lod=2,
                     compass=(np.array([5.0, 6.0]), np.array([90.0, np.nan])))
     at5 = p.at(5.0)
