@@ -136,7 +136,7 @@ def _count_heading_search(prior: Prior, n_starts: int, n_all: int) -> None:
 HEADING_NOT_BEST = "the best-fitting heading gave no fix"
 
 
-def best_of(records: list[FrameRecord]) -> FrameRecord:
+def best_of(records: list[FrameRecord], spacing_deg: float | None = None) -> FrameRecord:
     """Of the records from several heading starts, the fix with the most inliers (then the smallest residual)
     among those whose region search ended in the heading that fits the masks best; a failure names how many
     starts were tried.
@@ -144,15 +144,17 @@ def best_of(records: list[FrameRecord]) -> FrameRecord:
     The best-fitting heading is the region pose of lowest region cost over all starts, and a start ended
     there when its region heading lies within half the start spacing of it.  A fix from any other heading is
     refused: where the best-fitting heading's own matching failed, the fix another start found sees the street
-    from a heading the silhouette fits worse, and such fixes confirm each other across frames."""
+    from a heading the silhouette fits worse, and such fixes confirm each other across frames.  spacing_deg:
+    the starts' spacing where they do not go all round (a compass's window), else 360 over their number."""
     ok = [r for r in records if r.ok]
+    spacing = 360.0 / max(len(records), 1) if spacing_deg is None else spacing_deg
     if len(records) > 1 and ok:
-        ok = in_best_heading(records)
+        ok = in_best_heading(records, spacing)
         if not ok:  # the best-fitting start failed: its record, with why
             r = min(records, key=_region_cost)
             return replace(r, reason=f"{HEADING_NOT_BEST} ({r.reason}; of {len(records)} headings)",
                            match_info=dict(r.match_info, heading_starts=len(records), heading_fixes=0,
-                                           heading_cost_ratio=heading_cost_ratio(records),
+                                           heading_cost_ratio=heading_cost_ratio(records, spacing),
                                            headings_tried=[start_summary(x) for x in records]))
     if not ok:
         r = records[0]
@@ -160,7 +162,7 @@ def best_of(records: list[FrameRecord]) -> FrameRecord:
     best = max(ok, key=lambda r: (r.n_inliers, -(r.residual_rms_px or 0.0)))
     if len(records) > 1:
         best = replace(best, match_info=dict(best.match_info, heading_starts=len(records), heading_fixes=len(ok),
-                                             heading_cost_ratio=heading_cost_ratio(records),
+                                             heading_cost_ratio=heading_cost_ratio(records, spacing),
                                              headings_tried=[start_summary(r) for r in records]))
     return best
 
@@ -174,33 +176,34 @@ def _region_heading(r: FrameRecord) -> float | None:
     return camera_heading_deg((r.match_info or {}).get("T_region"))
 
 
-def _best_region(records: list[FrameRecord]) -> tuple[FrameRecord, list[FrameRecord]] | None:
+def _best_region(records: list[FrameRecord], spacing_deg: float
+                 ) -> tuple[FrameRecord, list[FrameRecord]] | None:
     """The start whose region search ended at the lowest cost, and the starts that ended in another heading
     (beyond half the start spacing of it); None where no start has a region pose."""
     scored = [r for r in records if np.isfinite(_region_cost(r)) and _region_heading(r) is not None]
     if not scored:
         return None
     best = min(scored, key=_region_cost)
-    h0, half_spacing = _region_heading(best), 180.0 / len(records)
+    h0, half_spacing = _region_heading(best), spacing_deg / 2.0
     elsewhere = [r for r in scored if abs((_region_heading(r) - h0 + 180.0) % 360.0 - 180.0) > half_spacing]
     return best, elsewhere
 
 
-def in_best_heading(records: list[FrameRecord]) -> list[FrameRecord]:
-    """The fixes among ``records`` (one per heading start) whose region search ended in the best-fitting
-    heading (``_best_region``); all fixes where no start has a region pose."""
+def in_best_heading(records: list[FrameRecord], spacing_deg: float) -> list[FrameRecord]:
+    """The fixes among ``records`` (one per heading start, ``spacing_deg`` apart) whose region search ended in
+    the best-fitting heading (``_best_region``); all fixes where no start has a region pose."""
     ok = [r for r in records if r.ok]
-    found = _best_region(records)
+    found = _best_region(records, spacing_deg)
     if found is None:
         return ok
     elsewhere = {id(r) for r in found[1]}
     return [r for r in ok if _region_heading(r) is not None and id(r) not in elsewhere]
 
 
-def heading_cost_ratio(records: list[FrameRecord]) -> float | None:
+def heading_cost_ratio(records: list[FrameRecord], spacing_deg: float) -> float | None:
     """The lowest region cost of the starts that ended in another heading over the best start's: near 1, the
     masks do not tell the headings apart."""
-    found = _best_region(records)
+    found = _best_region(records, spacing_deg)
     if found is None or not found[1] or _region_cost(found[0]) <= 0:
         return None
     return float(min(map(_region_cost, found[1])) / _region_cost(found[0]))
@@ -310,7 +313,7 @@ def localize_frames(frames: Sequence[Frame], priors: PriorSource, vc, camera: Ca
                                             T_world_cam_true=T_true, sky=sky,
                                             refine_masks=refine if m == "model_edges" else None)[1]
                              for T in starts]
-                    recs[m] = best_of(tried)
+                    recs[m] = best_of(tried, 360.0 / cfg.run.heading_starts)
             for m in methods:
                 recs[m] = replace(recs[m], frame=frame.index, t=frame.t, lod=lod, T_prior_cam=prior.T_world_cam)
             if store is not None:

@@ -72,6 +72,15 @@ def test_a_fix_one_start_spacing_away_is_not_the_best_heading():
                     _start(-10.0, 310.0, False)]).ok
 
 
+def test_starts_around_a_compass_keep_their_own_spacing():
+    """Three compass starts 45 deg apart: a fix whose region pose ended 40 deg from the best one is another
+    heading (beyond 22.5 deg), though three starts all round would be 120 deg apart."""
+    recs = [_start(0.0, 50.0, False), _start(40.0, 60.0, True, 700), _start(-45.0, 300.0, False)]
+    assert best_of(recs).ok  # taken as all round: within 60 deg
+    refused = best_of(recs, spacing_deg=45.0)
+    assert not refused.ok and refused.reason.startswith(HEADING_NOT_BEST)
+
+
 def test_one_start_is_taken_as_it_is():
     rec = _start(90.0, 400.0, True, 300)
     assert best_of([rec]) is rec
