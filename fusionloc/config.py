@@ -76,7 +76,8 @@ class RunConfig(_Strict):
     prior_attitude: Literal["auto", "track", "given", "compass", "reference_perturbed", "unknown"] = Field(
         "auto", description="the prior's attitude: the causal filter's (track: GNSS track and map fixes), "
         "prior_heading_deg / prior_pitch_deg / prior_roll_deg (given), each photo's EXIF GPSImgDirection with "
-        "compass_sigma_deg (compass; a photo without one is searched as unknown), the reference turned by "
+        "fusion.compass.sigma_deg (compass: the heading starts within twice that; a photo without one is "
+        "searched as unknown), the reference turned by "
         "prior_offset_deg (reference_perturbed), or unknown (the frontend tries heading_starts headings); auto: "
         "the reference's with prior = reference_perturbed, else the platform's")
     prior_offset_m: float = Field(5.0, ge=0, description="the position offset of prior = reference_perturbed")
@@ -86,9 +87,6 @@ class RunConfig(_Strict):
     prior_pitch_deg: float = Field(0.0, description="given attitude: body pitch, nose up positive")
     prior_roll_deg: float = Field(0.0, description="given attitude: body roll, right side down positive")
     prior_attitude_sigma_deg: float = Field(5.0, gt=0, description="how far off a given attitude may be")
-    compass_sigma_deg: float = Field(
-        15.0, gt=0, description="how far off a photo's compass heading may be (1 sigma): a phone's magnetometer "
-        "is pulled by steel, cars and the phone's own case; the heading starts cover twice this around it")
     heading_starts: int = Field(8, ge=1, le=72, description="unknown attitude: headings tried, evenly spaced "
                                 "(with a compass: those of them within twice its sigma); the frame's fix comes "
                                 "from the one the masks fit best")

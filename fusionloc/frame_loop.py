@@ -129,7 +129,7 @@ def _count_heading_search(prior: Prior, n_starts: int, n_all: int) -> None:
               "the heading where it is known")
     else:
         count("heading from the photo's compass: searched around it",
-              f"{n_starts} of {n_all} headings tried, within twice run.compass_sigma_deg "
+              f"{n_starts} of {n_all} headings tried, within twice fusion.compass.sigma_deg "
               f"({prior.heading_sigma_deg:g} deg) of each photo's GPSImgDirection")
 
 

@@ -323,6 +323,7 @@ def localise(run: RunFolder, inputs: RunInputs, lod: int, cfg: FusionlocConfig, 
 
 def fuse(run: RunFolder, inputs: RunInputs, res: LodResult, cfg: FusionlocConfig, logger) -> LodResult:
     """Every estimator over the GNSS and the LoD's map fixes; trajectories written, metrics where a reference is."""
+    from fusionloc.datasets.compass import compass_fixes
     from fusionloc.evaluation import evaluate
     from fusionloc.fusion import run_estimator
 
@@ -341,9 +342,12 @@ def fuse(run: RunFolder, inputs: RunInputs, res: LodResult, cfg: FusionlocConfig
         res.fusion_left_out = {k: n for k, n in map_fixes_left_out(
             inputs.gnss, ok_fixes, inputs.drive.T_body_cam, inputs.drive.lever_arm, cfg.fusion,
             tuple(cfg.run.estimators)).items() if n}
+    compass = compass_fixes(inputs.drive, inputs.frames) if cfg.fusion.compass.enabled else []
+    if compass:
+        log.info("fusion: %d photos' compass headings as measurements (fusion.compass)", len(compass))
     for name in cfg.run.estimators:
         traj = run_estimator(name, inputs.times, inputs.gnss, ok_fixes, inputs.drive.T_body_cam,
-                             inputs.drive.lever_arm, cfg.fusion)
+                             inputs.drive.lever_arm, cfg.fusion, compass)
         run.write_trajectory(res.lod, name, traj)
         res.trajectories[name] = traj
         if ref is not None:

@@ -346,7 +346,7 @@ class CausalPrior:
                 attitude = "unknown"
             else:
                 R = given_body_rotation(heading)
-                heading_sigma = run.compass_sigma_deg
+                heading_sigma = self.cfg.fusion.compass.sigma_deg
                 sigma_rot = np.deg2rad(heading_sigma)
         if attitude == "given":
             if run.prior_heading_deg is None:

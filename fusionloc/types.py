@@ -279,6 +279,14 @@ class GnssFix:
 
 
 @dataclass(frozen=True)
+class CompassFix:
+    """Where a photo's camera looked: ``heading_deg`` clockwise from the local frame's grid north (its y axis)."""
+
+    t: float
+    heading_deg: float
+
+
+@dataclass(frozen=True)
 class Trajectory:
     """Timed poses T_world_body.
 

@@ -379,3 +379,76 @@ def test_gnss_bias_chain_with_a_kernel_lets_the_bias_jump():
     values = gtsam.Values()
     values.insert(B(0), np.array([30.0, 0.0, 0.0]))
     assert p0.error(values) < 0.1 * GaussMarkovBias.prior(B(0), sigma).error(values)
+
+
+@pytest.mark.parametrize("heading_deg", [0.0, 30.0, 90.0, -135.0])
+def test_compass_jacobian_noise_and_factors(heading_deg):
+    """A photo's compass: zero residual where the optical axis looks along the heading with the image level; the
+    Jacobian against central differences and GTSAM's own; the noise is the heading, roll and elevation sigmas
+    whatever tangent basis GTSAM picks for each direction (its order flips at 0 and 90 deg)."""
+    from scipy.spatial.transform import Rotation
+
+    from fusionloc.geometry import R_BODY_CAM_FORWARD
+    from fusionloc.measurements.compass import CompassHeading
+    from fusionloc.measurements.config import CompassModelConfig
+    from fusionloc.types import CompassFix
+
+    T_bc = np.eye(4)
+    T_bc[:3, :3] = R_BODY_CAM_FORWARD  # the camera looks along the body x axis, image down = body -z
+    m = CompassHeading(CompassFix(0.0, heading_deg), T_bc,
+                       CompassModelConfig(sigma_deg=10.0, vertical_sigma_deg=40.0, roll_sigma_deg=5.0))
+
+    def looking(turn_deg=0.0, tilt_deg=0.0, roll_deg=0.0) -> State:
+        T = np.eye(4)  # body yaw from east, counter-clockwise; nose up is a negative turn about body y
+        T[:3, :3] = Rotation.from_euler("ZYX", [90.0 - heading_deg + turn_deg, -tilt_deg, roll_deg],
+                                        degrees=True).as_matrix()
+        return State(T, np.zeros(3))
+
+    assert np.abs(m.linearize(looking()).r).max() < 1e-12
+    assert abs((m.body_yaw - np.deg2rad(90.0 - heading_deg) + np.pi) % (2 * np.pi) - np.pi) < 1e-9
+    # whitened: a tenth of each sigma is 0.1; a tilt shows in both directions (optical axis, image down)
+    for (turn, tilt, roll), want in (((1.0, 0, 0), 0.1), ((0, 0, 0.5), 0.1), ((0, 4.0, 0), 0.1 * np.sqrt(2))):
+        r = m.linearize(looking(turn, tilt, roll)).r
+        assert np.sqrt(r @ np.linalg.solve(m.R, r)) == pytest.approx(want, rel=3e-3), (turn, tilt, roll)
+    x = _random_state(np.random.default_rng(int(heading_deg) % 7))
+    r, H, R = m.linearize(x)
+    np.testing.assert_allclose(H, _num_jac(lambda s: m.linearize(s).r, x), atol=1e-6)
+    assert np.all(H[:, 3:] == 0)
+    values = _values(x)
+    fs = m.factors(StateKeys(X(0), V(0), W(0)), robust=False)
+    np.testing.assert_allclose(np.concatenate([f.unwhitenedError(values) for f in fs]), r, atol=1e-9)
+    np.testing.assert_allclose(np.vstack([_factor_jacobians(f, values)[0] for f in fs]), H[:, :6], atol=1e-6)
+    np.testing.assert_allclose(2 * sum(f.error(values) for f in fs), r @ np.linalg.solve(R, r), rtol=1e-9)
+
+
+@pytest.mark.parametrize("solver", ["gtsam", "compiled"])
+def test_the_photos_compass_gives_every_estimator_the_heading(solver):
+    """Photos 0.5 s apart with 3 m GNSS: the track never becomes long enough for a heading, so without the
+    compass the filter never starts and the smoothers' heading is a guess; with it (8 deg noise) every
+    estimator looks within a few degrees of the truth, and the image stays level (roll about the optical axis)."""
+    from fusionloc.fusion import run_estimator
+    from fusionloc.geometry import R_BODY_CAM_FORWARD
+    from fusionloc.types import CompassFix
+
+    rng = np.random.default_rng(3)
+    t = np.arange(20) * 0.5
+    yaw_true = np.deg2rad(20.0)  # from east, counter-clockwise: compass 70
+    walk = np.c_[np.cos(yaw_true), np.sin(yaw_true), 0.0] * 1.2 * t[:, None]
+    gnss = [GnssFix(tt, p + np.r_[rng.normal(0, 3.0, 2), rng.normal(0, 1.0)], np.array([3.0, 3.0, 3.0]))
+            for tt, p in zip(t, walk)]
+    compass = [CompassFix(tt, 70.0 + rng.normal(0, 8.0)) for tt in t]
+    T_bc = np.eye(4)
+    T_bc[:3, :3] = R_BODY_CAM_FORWARD
+    from fusionloc.config import load_config
+
+    cfg = load_config(None, {"run": {"platform": "handheld"}, "fusion": {"lm": {"solver": solver}}}).fusion
+    # the causal filter follows each photo's compass (a handheld camera turns freely), the smoothers average them
+    for name, limit in (("ekf", 10.0), ("isam2", 5.0), ("batch", 5.0)):
+        traj = run_estimator(name, t, gnss, [], T_bc, np.zeros(3), cfg, compass)
+        yaw = np.arctan2(traj.poses[:, 1, 0], traj.poses[:, 0, 0])
+        err = np.degrees(np.abs((yaw - yaw_true + np.pi) % (2 * np.pi) - np.pi))
+        assert np.median(err) < limit, (name, np.round(err, 1))
+        roll = np.degrees(np.arctan2(traj.poses[:, 2, 1], traj.poses[:, 2, 2]))
+        assert np.abs(roll).max() < 10.0, (name, np.round(roll, 1))
+    ekf_alone = run_estimator("ekf", t, gnss, [], T_bc, np.zeros(3), cfg)
+    assert np.all(np.isclose(np.sqrt(ekf_alone.cov[:, 2, 2]), np.pi))  # no heading without it

@@ -195,12 +195,13 @@ def test_an_unknown_attitude_asks_for_a_heading_search():
 
 
 def test_a_compass_heading_sets_the_attitude_and_a_search_around_it():
-    """prior_attitude = compass: the photo's heading (grid north 90 = east) with compass_sigma_deg; a frame
+    """prior_attitude = compass: the photo's heading (grid north 90 = east) with its sigma; a frame
     whose photo has none is searched all round."""
     from fusionloc.config import load_config
     from fusionloc.prior import CausalPrior
 
-    cfg = load_config(None, {"run": {"platform": "handheld", "prior_attitude": "compass", "compass_sigma_deg": 12.0}})
+    cfg = load_config(None, {"run": {"platform": "handheld", "prior_attitude": "compass"},
+                             "fusion": {"compass": {"sigma_deg": 12.0}}})
     p = CausalPrior(_straight_track(burst=(0, 0)), np.eye(4), np.zeros(3), cfg, lod=2,
                     compass=(np.array([5.0, 6.0]), np.array([90.0, np.nan])))
     at5 = p.at(5.0)

@@ -15,6 +15,7 @@ import numpy as np
 
 from fusionloc.counted import count
 from fusionloc.datasets.drive import Drive, Frame
+from fusionloc.types import CompassFix
 
 
 def compass_headings(drive: Drive, frames: Sequence[Frame]) -> np.ndarray:
@@ -46,6 +47,11 @@ def compass_headings(drive: Drive, frames: Sequence[Frame]) -> np.ndarray:
     north = true_north_azimuth_deg(parse_srs(drive.crs, drive.root / "manifest.json"), lon, lat)
     out[k.astype(int)] = (heading + north + 180.0) % 360.0 - 180.0
     return out
+
+
+def compass_fixes(drive: Drive, frames: Sequence[Frame]) -> list[CompassFix]:
+    """The frames' compass headings as measurements for the fusion (frames without one left out)."""
+    return [CompassFix(fr.t, float(h)) for fr, h in zip(frames, compass_headings(drive, frames)) if np.isfinite(h)]
 
 
 def _finite(x) -> bool:

@@ -8,6 +8,8 @@ was measured before it.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
 from fusionloc.errors import ConfigError, InputError
@@ -35,7 +37,7 @@ from fusionloc.fusion.sparse import solve_batch_sparse
 from fusionloc.fusion.variance import _correlation_factor as _correlation_factor  # the tests' import
 from fusionloc.fusion.variance import rescale_by_residuals
 from fusionloc.measurements import GnssMeasurement, MapFixMeasurement, Measurement
-from fusionloc.types import GnssFix, MapFix, Trajectory
+from fusionloc.types import CompassFix, GnssFix, MapFix, Trajectory
 
 ESTIMATORS = ("gnss", "ekf", "isam2", "batch")
 
@@ -100,21 +102,23 @@ def _gnss_only(frame_times, meas, window_s: float = 6.0) -> Trajectory:
 
 
 def run_estimator(name: str, frame_times: np.ndarray, gnss: list[GnssFix], map_fixes: list[MapFix],
-                  T_body_cam: np.ndarray, lever_arm: np.ndarray, cfg: FusionConfig | None = None
-                  ) -> Trajectory:
-    """Body poses at ``frame_times`` from one estimator ('gnss', 'ekf', 'isam2', 'batch')."""
+                  T_body_cam: np.ndarray, lever_arm: np.ndarray, cfg: FusionConfig | None = None,
+                  compass: Sequence[CompassFix] = ()) -> Trajectory:
+    """Body poses at ``frame_times`` from one estimator ('gnss', 'ekf', 'isam2', 'batch'); ``compass``: the
+    photos' headings (fusionloc.datasets.compass), a measurement of every estimator but 'gnss'."""
     cfg = cfg or FusionConfig()
     if name not in ESTIMATORS:
         raise ConfigError(f"run.estimators: unknown estimator '{name}' (allowed: {', '.join(ESTIMATORS)})")
     frame_times = np.asarray(frame_times, float)
     digest = None
     if name == "ekf":
-        digest = inputs_digest(frame_times, gnss, map_fixes, T_body_cam, lever_arm, cfg)
+        digest = inputs_digest(frame_times, gnss, map_fixes, T_body_cam, lever_arm, cfg, compass)
     course_gnss = gnss  # every fix: the course survives the NLOS shifts the smoothers' gate refuses
     if name in ("batch", "isam2") and cfg.smoothers_gate_gnss and cfg.ekf.gate_gnss and gnss:
-        gnss = gnss_accepted_by_filter(frame_times, gnss, map_fixes, T_body_cam, lever_arm, cfg)
+        gnss = gnss_accepted_by_filter(frame_times, gnss, map_fixes, T_body_cam, lever_arm, cfg, compass)
     meas = build_measurements(gnss, [f for f in map_fixes if f.ok], T_body_cam, lever_arm, cfg,
-                              lookahead_for(name, cfg), course_gnss, course_lookahead_for(name, cfg))
+                              lookahead_for(name, cfg), course_gnss, course_lookahead_for(name, cfg),
+                              () if name == "gnss" else compass)
     if name == "gnss":
         if not gnss_of(meas):
             raise InputError("gnss", "the 'gnss' estimator needs GNSS fixes")

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import functools
 import logging
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import cast
 
@@ -27,7 +27,8 @@ from fusionloc.measurements import (
     StatePrior,
     Upright,
 )
-from fusionloc.types import GnssFix, MapFix
+from fusionloc.measurements.compass import COMPASS, CompassHeading
+from fusionloc.types import CompassFix, GnssFix, MapFix
 
 log = logging.getLogger("fusionloc.fusion")
 
@@ -198,12 +199,13 @@ def screen_records(gnss: list[GnssFix], map_fixes: list[MapFix], T_body_cam: np.
 
 def build_measurements(gnss: list[GnssFix], map_fixes: list[MapFix], T_body_cam: np.ndarray,
                        lever_arm: np.ndarray, cfg: FusionConfig, lookahead_s: float = 0.0,
-                       course_gnss: list[GnssFix] | None = None, course_lookahead_s: float | None = None
-                       ) -> list[Measurement]:
+                       course_gnss: list[GnssFix] | None = None, course_lookahead_s: float | None = None,
+                       compass: Sequence[CompassFix] = ()) -> list[Measurement]:
     """The plug-ins of the usable records (``screen_records``: skipped ones with a log line); a fix whose yaw
     contradicts the GNSS course is inflated (``course_noise_scales`` on ``course_gnss``, default ``gnss``, up
     to ``course_lookahead_s`` after it, default ``lookahead_s``); a map fix that too few neighbours confirm is
-    left out (``unconfirmed_fixes``: earlier fixes, and those up to ``lookahead_s`` later)."""
+    left out (``unconfirmed_fixes``: earlier fixes, and those up to ``lookahead_s`` later); the photos'
+    ``compass`` headings join as they are (with ``cfg.compass.enabled``)."""
     from fusionloc.fusion.corroboration import unconfirmed_fixes
 
     sc = screen_records(gnss, map_fixes, T_body_cam, lever_arm, cfg)
@@ -217,7 +219,9 @@ def build_measurements(gnss: list[GnssFix], map_fixes: list[MapFix], T_body_cam:
     if unconfirmed.any():
         log.debug("fusion: %d of %d map fixes left out: too few neighbouring fixes confirm them",
                  int(unconfirmed.sum()), len(fixes))
-    return [*sc.gnss, *(m for m, u in zip(fixes, unconfirmed) if not u)]
+    headings = [CompassHeading(c, T_body_cam, cfg.compass) for c in compass
+                if cfg.compass.enabled and np.isfinite(c.heading_deg)]
+    return [*sc.gnss, *(m for m, u in zip(fixes, unconfirmed) if not u), *headings]
 
 
 def against_course(sc: Screened, course_gnss: list[GnssFix] | None, lever_arm: np.ndarray, cfg: FusionConfig,
@@ -367,8 +371,8 @@ class CausalInitializer:
     """Decides, from the measurements seen so far, when a causal estimator can start and from what.
 
     A map fix gives the whole pose at once.  GNSS alone gives the heading only once the track is long
-    enough (``min_span_m`` and 4 sigma); until then ``fallback`` reports the latest GNSS position with an
-    unknown heading (its covariance says so)."""
+    enough (``min_span_m`` and 4 sigma), or with a photo's compass at once; until then ``fallback`` reports
+    the latest GNSS position with an unknown heading (its covariance says so)."""
 
     def __init__(self, cfg: FusionConfig, min_span_m: float = 20.0):
         self.cfg = cfg
@@ -388,12 +392,17 @@ class CausalInitializer:
             s = StatePrior.weak(t, State(np.eye(4), np.zeros(3)), self.cfg.motion).R
             self._prior_cov = s
             return State(mf.body_pose(), v_body)
-        if yaw is None:
-            return None
-        sig_h = float(np.sqrt(np.diag(self.gnss[-1].R)[:2].mean()))
+        sig_h = float(np.sqrt(np.diag(self.gnss[-1].R)[:2].mean())) if self.gnss else 0.0
+        if yaw is not None:
+            sy = np.arctan2(2 * sig_h, span)
+        else:
+            compass = next((m for m in ms if m.kind == COMPASS), None)
+            if compass is None or not self.gnss:
+                return None
+            yaw, sy = compass.body_yaw, compass.sigma
+            v_body = np.zeros(3)  # a track too short for a heading says nothing of the speed either
         R = Rotation.from_euler("z", yaw).as_matrix()
         p = self.gnss[-1].body_position(R)
-        sy = np.arctan2(2 * sig_h, span)
         mc = self.cfg.motion
         sd = np.r_[np.deg2rad(5.0), np.deg2rad(5.0), sy, 2 * np.sqrt(np.diag(self.gnss[-1].R)),
                    np.maximum(mc.first_velocity_sigma * np.asarray(mc.accel_axis_scale), 0.5),

@@ -42,6 +42,7 @@ from fusionloc.measurements import (
     StatePrior,
     Upright,
 )
+from fusionloc.measurements.compass import COMPASS
 from fusionloc.measurements.motion import _MIN_DT
 
 _UP = gtsam.Unit3(np.array([0.0, 0.0, 1.0]))
@@ -142,6 +143,8 @@ class PseudoFactors:
                 if key not in self.noises:
                     self.noises[key] = upright_noise(m.sigma, np.radians(yaw_deg))
                 out.append(gtsam.AttitudeFactorPose3(X(k), _UP, self.noises[key], _UP))
+            elif m.kind == COMPASS:  # GTSAM's own attitude factor, on the pose alone
+                out.extend(m.factors(StateKeys(X(k), V(k), W(k))))
             elif m.kind not in (GNSS, MAP_FIX):
                 raise ConfigError(f"the compiled solvers have no compiled factor for measurements of kind "
                                   f"'{m.kind}'; use fusion.lm.solver = 'gtsam' / fusion.isam2.solver = 'custom'")

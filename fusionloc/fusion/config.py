@@ -11,6 +11,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 from fusionloc.measurements.config import (
+    CompassModelConfig,
     CorroborationConfig,
     CourseCheckConfig,
     GnssBiasConfig,
@@ -22,7 +23,8 @@ from fusionloc.measurements.config import (
     RobustConfig,
 )
 
-__all__ = ["CorroborationConfig", "CourseCheckConfig", "GnssBiasConfig", "GnssCheckConfig", "GnssModelConfig",
+__all__ = ["CompassModelConfig", "CorroborationConfig", "CourseCheckConfig", "GnssBiasConfig", "GnssCheckConfig",
+           "GnssModelConfig",
            "LodModelError", "MapFixModelConfig", "MotionModelConfig", "RobustConfig", "Isam2Config", "LmConfig",
            "EkfConfig", "FusionConfig"]
 
@@ -107,6 +109,7 @@ class FusionConfig(_Strict):
 
     gnss: GnssModelConfig = GnssModelConfig()
     map_fix: MapFixModelConfig = MapFixModelConfig()
+    compass: CompassModelConfig = CompassModelConfig()
     motion: MotionModelConfig = MotionModelConfig()
     isam2: Isam2Config = Isam2Config()
     lm: LmConfig = LmConfig()

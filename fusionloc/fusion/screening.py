@@ -11,6 +11,7 @@ is the information before it, never the run itself.
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -18,7 +19,7 @@ from fusionloc.fusion.common import build_measurements, gnss_of, timeline_for
 from fusionloc.fusion.config import FusionConfig
 from fusionloc.fusion.ekf import run_ekf
 from fusionloc.measurements import Measurement
-from fusionloc.types import GnssFix, MapFix
+from fusionloc.types import CompassFix, GnssFix, MapFix
 
 # the latest filter run's refusals by the digest of its inputs: the pipeline runs the EKF before the smoothers
 # on the same inputs, and one filter pass costs about what the compiled batch does
@@ -26,7 +27,7 @@ _latest: dict[bytes, frozenset] = {}
 
 
 def inputs_digest(frame_times: np.ndarray, gnss: list[GnssFix], map_fixes: list[MapFix], T_body_cam: np.ndarray,
-                  lever_arm: np.ndarray, cfg: FusionConfig) -> bytes:
+                  lever_arm: np.ndarray, cfg: FusionConfig, compass: Sequence[CompassFix] = ()) -> bytes:
     """A digest of everything the filter's decisions depend on."""
     h = hashlib.blake2b(digest_size=16)
     h.update(np.ascontiguousarray(frame_times, float).tobytes())
@@ -34,6 +35,7 @@ def inputs_digest(frame_times: np.ndarray, gnss: list[GnssFix], map_fixes: list[
     for f in map_fixes:
         h.update(np.r_[f.t, float(f.ok), f.lod, np.ravel(f.T_world_cam), np.ravel(f.cov)].astype(float).tobytes())
     h.update(np.r_[np.ravel(T_body_cam), np.ravel(lever_arm)].astype(float).tobytes())
+    h.update(np.array([[c.t, c.heading_deg] for c in compass], float).tobytes())
     h.update(cfg.model_dump_json().encode())
     return h.digest()
 
@@ -49,13 +51,14 @@ def remember_refusals(digest: bytes, refused: list[Measurement]) -> None:
 
 
 def gnss_accepted_by_filter(frame_times: np.ndarray, gnss: list[GnssFix], map_fixes: list[MapFix],
-                            T_body_cam: np.ndarray, lever_arm: np.ndarray, cfg: FusionConfig) -> list[GnssFix]:
+                            T_body_cam: np.ndarray, lever_arm: np.ndarray, cfg: FusionConfig,
+                            compass: Sequence[CompassFix] = ()) -> list[GnssFix]:
     """``gnss`` without the fixes that the causal filter (``run_estimator('ekf')`` on the same inputs) refuses,
     in their order."""
-    digest = inputs_digest(frame_times, gnss, map_fixes, T_body_cam, lever_arm, cfg)
+    digest = inputs_digest(frame_times, gnss, map_fixes, T_body_cam, lever_arm, cfg, compass)
     if digest not in _latest:
         meas = build_measurements(gnss, [f for f in map_fixes if f.ok], T_body_cam, lever_arm, cfg,
-                                  cfg.map_fix.corroboration.ekf_lookahead_s)
+                                  cfg.map_fix.corroboration.ekf_lookahead_s, compass=compass)
         refused: list[Measurement] = []
         if meas:
             run_ekf(timeline_for(np.asarray(frame_times, float), meas, cfg), cfg, refused)

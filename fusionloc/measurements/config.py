@@ -42,6 +42,22 @@ class GnssBiasConfig(_Strict):
         "not of every fix in the episode")
 
 
+class CompassModelConfig(_Strict):
+    """How a photo's compass heading (EXIF GPSImgDirection) enters: the direction of the optical axis, with
+    ``sigma_deg`` about the vertical and ``vertical_sigma_deg`` in elevation (the compass does not measure the
+    tilt; a loose level keeps the factor to the heading), and the image's roll about the optical axis within
+    ``roll_sigma_deg`` (a photo is taken upright, the importer applies its EXIF orientation): with the heading
+    alone that roll is free, and a filter started by the compass lets it wander."""
+
+    enabled: bool = Field(default=True, description="use the photos' compass where they carry one")
+    sigma_deg: float = Field(default=15.0, gt=0, description="how far off a phone's compass may be: its "
+                             "magnetometer is pulled by steel, cars and the phone's own case")
+    vertical_sigma_deg: float = Field(default=45.0, gt=0)
+    roll_sigma_deg: float = Field(default=10.0, gt=0)
+    robust: RobustConfig = Field(default=RobustConfig(kernel="huber", parameter=1.345),
+                                 description="a compass near a steel frame is off by tens of degrees")
+
+
 class GnssModelConfig(_Strict):
     """How the GNSS fixes enter: the receiver's sigma, optionally replaced and floored.
 
