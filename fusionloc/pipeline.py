@@ -157,6 +157,7 @@ class LodResult:
     metrics: dict[str, dict] = field(default_factory=dict)
     fix_metrics: dict = field(default_factory=dict)  # the single map fixes against the reference
     fusion_left_out: dict = field(default_factory=dict)  # ok fixes the fusion did not use, per reason
+    compass_headings: int = 0  # the photos' compass headings the estimators took
 
 
 def _reference_at(drive: Drive, times: np.ndarray) -> np.ndarray | None:
@@ -343,6 +344,7 @@ def fuse(run: RunFolder, inputs: RunInputs, res: LodResult, cfg: FusionlocConfig
             inputs.gnss, ok_fixes, inputs.drive.T_body_cam, inputs.drive.lever_arm, cfg.fusion,
             tuple(cfg.run.estimators)).items() if n}
     compass = compass_fixes(inputs.drive, inputs.frames) if cfg.fusion.compass.enabled else []
+    res.compass_headings = len(compass)
     if compass:
         log.info("fusion: %d photos' compass headings as measurements (fusion.compass)", len(compass))
     for name in cfg.run.estimators:

@@ -182,7 +182,7 @@ def test_an_imported_photo_drive_runs(small_drive, tmp_path, monkeypatch, capsys
     from fusionloc.datasets.importers.geotag import drive_as_photos
 
     photos = tmp_path / "photos"
-    drive_as_photos(small_drive, photos, frames=4, reference_tum=tmp_path / "truth.tum")
+    drive_as_photos(small_drive, photos, frames=4, reference_tum=tmp_path / "truth.tum", heading_sigma_deg=5.0)
     res = import_photos(photos, small_drive / "models" / "lod2.gml", tmp_path / "walk",
                         reference=tmp_path / "truth.tum")
     assert res.frames == 4
@@ -209,6 +209,8 @@ def test_an_imported_photo_drive_runs(small_drive, tmp_path, monkeypatch, capsys
         assert ex.code in (0, None), capsys.readouterr().err
     metrics = list((tmp_path / "runs").glob("*/metrics.json"))
     assert metrics and (metrics[0].parent / "report.html").is_file()
+    summary = json.loads((metrics[0].parent / "summary.json").read_text())
+    assert summary["lod2"]["compass_headings"] == 4  # every photo's GPSImgDirection went to the fusion
     assert json.loads(metrics[0].read_text())["lod2"]  # with a reference the run scores its estimators
 
 

@@ -72,6 +72,7 @@ def run_summary(results: list[Any], gnss: list[GnssFix], n_frames: int,
                                 "availability": len(used) / max(n_frames, 1), "fix_sigma_h_median_m": sigma_h,
                                 "fix_sigma_rot_median_deg": sigma_deg, "estimators": estimators}
         out[f"lod{res.lod}"]["fusion_left_out"] = dict(getattr(res, "fusion_left_out", {}) or {})
+        out[f"lod{res.lod}"]["compass_headings"] = int(getattr(res, "compass_headings", 0) or 0)
         if getattr(res, "fix_metrics", None):  # the single fixes against the reference, where there is one
             out[f"lod{res.lod}"]["fix_metrics"] = res.fix_metrics
         if focal is not None:  # the focal length every LoD's fixes were made with (fusionloc.focal.FocalResult)
