@@ -266,3 +266,24 @@ def test_a_compass_run_searches_the_headings_around_each_photos_compass(small_dr
         got = np.array([90.0 - h for tt, h in handed if tt == fr.t])  # counter-clockwise from east -> compass
         turns = np.sort((got - north_cw + 180.0) % 360.0 - 180.0)
         assert np.allclose(turns, [-45.0, 0.0, 45.0], atol=1e-6), (got, north_cw)
+
+
+def test_a_magnetic_or_unreadable_compass_is_counted_or_left_out(small_drive, tmp_path):
+    """A magnetic heading (GPSImgDirectionRef M) is taken as true and counted; a heading that is not a number
+    is no heading (NaN), never an error."""
+    from dataclasses import replace
+
+    from fusionloc import counted
+    from fusionloc.datasets.compass import compass_headings
+    from fusionloc.datasets.importers.geotag import drive_as_photos
+
+    drive_as_photos(small_drive, tmp_path / "photos", frames=3, heading_sigma_deg=0.0)
+    import_photos(tmp_path / "photos", small_drive / "models" / "lod2.gml", tmp_path / "walk")
+    drive = load_drive(tmp_path / "walk")
+    true_north = compass_headings(drive, drive.frames)
+    photos = [dict(p) for p in drive.meta["photos"]]
+    photos[0]["heading_ref"], photos[1]["heading_deg"], photos[2]["heading_deg"] = "M", "north-ish", None
+    before = counted.COUNTS["compass heading magnetic"]
+    got = compass_headings(replace(drive, meta=dict(drive.meta, photos=photos)), drive.frames)
+    assert got[0] == pytest.approx(true_north[0]) and np.isnan(got[1]) and np.isnan(got[2])
+    assert counted.COUNTS["compass heading magnetic"] == before + 1
