@@ -286,7 +286,6 @@ class CausalPrior:
         from fusionloc.fusion import CausalPredictor
 
         self.compass = None if compass is None else (np.asarray(compass[0], float), np.asarray(compass[1], float))
-
         self.cfg = cfg
         self.T_body_cam = np.asarray(T_body_cam, float)
         self.lever_arm = np.asarray(lever_arm, float)
@@ -344,8 +343,9 @@ class CausalPrior:
                 count("no compass heading: searched", "a frame's photo has no GPSImgDirection: its heading is "
                       "searched all round")
                 attitude = "unknown"
-            else:
-                R = given_body_rotation(heading)
+            else:  # the level body turned so that the optical axis looks along the compass
+                b = self.T_body_cam[:3, :3] @ np.array([0.0, 0.0, 1.0])
+                R = given_body_rotation(heading + float(np.degrees(np.arctan2(b[1], b[0]))))
                 heading_sigma = self.cfg.fusion.compass.sigma_deg
                 sigma_rot = np.deg2rad(heading_sigma)
         if attitude == "given":

@@ -210,6 +210,12 @@ def test_a_compass_heading_sets_the_attitude_and_a_search_around_it():
     assert np.sqrt(at5.cov[2, 2]) == pytest.approx(np.deg2rad(12.0))
     assert p.at(6.0).heading_sigma_deg == 180.0 and "unknown" in p.at(6.0).source
     assert p.at(7.0).heading_sigma_deg == 180.0  # no photo at that time
+    # a camera looking out of the body's left side: the optical axis, not the body x, follows the compass
+    T_left = np.eye(4)
+    T_left[:3, :3] = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])  # columns: image x, y, axis
+    side = CausalPrior(_straight_track(burst=(0, 0)), T_left, np.zeros(3), cfg, lod=2,
+                       compass=(np.array([5.0]), np.array([90.0])))
+    assert np.allclose(side.at(5.0).T_world_cam[:3, 2], [1.0, 0.0, 0.0], atol=1e-9)
 
 
 @pytest.mark.slow
