@@ -8,8 +8,9 @@ The frame loop runs as ``fusionloc run`` runs it (the causal prior, the computed
 the fusion and the report.  Per frame: process CPU (every thread of the process, so the two cores' ray casts
 count twice) and wall from one frame's end to the next (the first frame, which loads the segmentation and
 the ray-casting scene, is left out of the medians), the frame record's ``seconds.total`` (the frontend alone),
-and process CPU in the segmentation (``segment_image``) and its model-guided refinement
-(``refine_with_model``, GrabCut included).  --out: every frame's poses and stage seconds as JSON, for
+and CPU in the segmentation (``segment_image``, its own thread's: with ``run.prefetch_frames`` it runs for the
+next frame beside this one) and in its model-guided refinement (``refine_with_model``, process CPU, GrabCut
+and the render at the prior included).  --out: every frame's poses and stage seconds as JSON, for
 bench/compare_frames.py-style checks.  The 1-minute load average is printed before and after.
 """
 
@@ -25,17 +26,17 @@ from pathlib import Path
 import numpy as np
 
 
-def _timed(module, name: str, acc: dict) -> None:
-    """Wrap module.name so that its process CPU adds to acc[name] (the callers look it up at each call)."""
+def _timed(module, name: str, acc: dict, clock=time.process_time) -> None:
+    """Wrap module.name so that its CPU by ``clock`` adds to acc[name] (the callers look it up at each call)."""
     fn = getattr(module, name)
 
     @functools.wraps(fn)
     def wrapper(*a, **k):
-        t0 = time.process_time()
+        t0 = clock()
         try:
             return fn(*a, **k)
         finally:
-            acc[name] = acc.get(name, 0.0) + time.process_time() - t0
+            acc[name] = acc.get(name, 0.0) + clock() - t0
 
     setattr(module, name, wrapper)
 
@@ -61,7 +62,8 @@ def main() -> None:
     T_true_cam = _reference_at(drive, times) @ drive.T_body_cam
     vc = VirtualCamera(load_run_mesh(drive, a.lod, cfg))
     stage: dict[str, float] = {}
-    _timed(street, "segment_image", stage)
+    # the network runs on one thread, the next frame's in the prefetch thread: that thread's CPU alone
+    _timed(street, "segment_image", stage, time.thread_time)
     _timed(refine, "refine_with_model", stage)
     rows: list[dict] = []
     load0 = os.getloadavg()[0]

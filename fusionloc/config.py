@@ -87,6 +87,8 @@ class RunConfig(_Strict):
     prior_pitch_deg: float = Field(0.0, description="given attitude: body pitch, nose up positive")
     prior_roll_deg: float = Field(0.0, description="given attitude: body roll, right side down positive")
     prior_attitude_sigma_deg: float = Field(5.0, gt=0, description="how far off a given attitude may be")
+    prefetch_frames: bool = Field(True, description="read and segment the next frame in a thread while this "
+                                  "one is localised (only where open3d may use more than one core)")
     heading_starts: int = Field(8, ge=1, le=72, description="unknown attitude: headings tried, evenly spaced "
                                 "(with a compass: those of them within twice its sigma); the frame's fix comes "
                                 "from the one the masks fit best")

@@ -88,6 +88,58 @@ def frame_inputs(frame: Frame, camera: CameraModel) -> tuple[np.ndarray, np.ndar
     return img, mask, sky
 
 
+class FramePrefetch:
+    """Reads the next frame and runs the shipped segmentation on it in a thread while the frontend works on
+    this one: neither depends on the prior, and the frontend leaves one of two cores idle for much of a frame.
+    ``take(frame)`` gives (image, building mask, sky mask, segment) for ``frame_masks``: computed ahead where
+    ``ahead(frame)`` was called for it, else now; the same values either way."""
+
+    def __init__(self, camera: CameraModel, matching: MatchingConfig, enabled: bool):
+        self.camera, self.matching = camera, matching
+        self._pool = None
+        if enabled:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="fusionloc-prefetch")
+        self._pending: tuple[Frame, object] | None = None
+
+    def _load(self, frame: Frame):
+        from fusionloc.segmentation.frames import shipped_segmentation
+
+        image, mask, sky = frame_inputs(frame, self.camera)
+        if mask is None and self.matching.shipped_segmentation and not self.matching.segmentation_model:
+            seg = shipped_segmentation(image)
+            return image, mask, sky, (lambda img: seg)
+        return image, mask, sky, shipped_segmentation
+
+    def ahead(self, frame: Frame) -> None:
+        if self._pool is not None:
+            self._pending = (frame, self._pool.submit(self._load, frame))
+
+    def take(self, frame: Frame):
+        """(image, mask, sky, segment(image) -> Segmentation or None); an unreadable frame raises here."""
+        pending, self._pending = self._pending, None
+        if pending is not None and pending[0] is frame:
+            return pending[1].result()  # type: ignore[attr-defined]
+        from fusionloc.segmentation.frames import shipped_segmentation
+
+        return (*frame_inputs(frame, self.camera), shipped_segmentation)
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+
+
+def prefetch_enabled(cfg: FusionlocConfig) -> bool:
+    """A prefetch thread where a spare core is there to run it (not in a one-thread Dask worker)."""
+    import os
+
+    from fusionloc.render.camera import ray_threads
+
+    return bool(cfg.run.prefetch_frames) and ray_threads() != 1 and (os.cpu_count() or 1) > 1
+
+
 def heading_starts(T_world_cam: np.ndarray, n: int, within_deg: float = 180.0) -> list[np.ndarray]:
     """The camera turned about the world vertical through its centre to ``n`` evenly spaced headings, the first
     its own; only those within ``within_deg`` of it and half a spacing (their search basins cover that much)."""
@@ -269,65 +321,71 @@ def localize_frames(frames: Sequence[Frame], priors: PriorSource, vc, camera: Ca
     make_vc = vc if callable(vc) and not hasattr(vc, "render") else None
     bar = tqdm(frames, desc=desc or f"LoD{lod} frames", unit="frame", disable=not progress, leave=False)
     n_ok = 0
-    for k, frame in enumerate(bar):
-        T_true = None if T_true_cam is None else np.asarray(T_true_cam[k], float)
-        prior = priors.at(frame.t, T_true, index=k)
-        image = None
-        recs: dict[str, FrameRecord] = {}
-        first = cached(frame, prior) if cached is not None else None
-        if first is not None:
-            recs[methods[0]] = first
-        else:
-            if make_vc is not None:
-                vc, make_vc = make_vc(), None
-            if hasattr(type(vc), "follow"):  # a tiled model's window moves with the drive
-                vc.follow(prior.T_world_cam[:3, 3])
-            try:
-                image, mask, sky = frame_inputs(frame, camera)
-                masks_given = mask is not None
-                me = prior.matching.model_edges
-                refine = None
-                if me.computed_masks_refined_at != "prior" and me.region_search:
-                    mask, sky, refine = frame_masks_refined_later(
-                        image, mask, sky, prior.matching, mask_counts, prior_view(vc, camera, prior, cfg),
-                        me.region_pose_sigma_m, float(np.deg2rad(me.region_pose_sigma_deg)))
-                else:
-                    mask, sky = frame_masks(image, mask, sky, prior.matching, mask_counts,
-                                            prior_view=prior_view(vc, camera, prior, cfg))
-            except FusionlocError as e:  # an unreadable frame is skipped with its reason
-                for m in methods:
-                    recs[m] = FrameRecord(t=frame.t, lod=lod, method=m, reason=str(e), reason_code=Reason.BAD_IMAGE)
+    prefetch = FramePrefetch(camera, cfg.matching, prefetch_enabled(cfg))
+    try:
+        for k, frame in enumerate(bar):
+            T_true = None if T_true_cam is None else np.asarray(T_true_cam[k], float)
+            prior = priors.at(frame.t, T_true, index=k)
+            image = None
+            recs: dict[str, FrameRecord] = {}
+            first = cached(frame, prior) if cached is not None else None
+            if first is not None:
+                recs[methods[0]] = first
             else:
+                if make_vc is not None:
+                    vc, make_vc = make_vc(), None
+                if hasattr(type(vc), "follow"):  # a tiled model's window moves with the drive
+                    vc.follow(prior.T_world_cam[:3, 3])
+                try:
+                    image, mask, sky, segment = prefetch.take(frame)
+                    if k + 1 < len(frames):
+                        prefetch.ahead(frames[k + 1])
+                    masks_given = mask is not None
+                    me = prior.matching.model_edges
+                    refine = None
+                    if me.computed_masks_refined_at != "prior" and me.region_search:
+                        mask, sky, refine = frame_masks_refined_later(
+                            image, mask, sky, prior.matching, mask_counts, prior_view(vc, camera, prior, cfg),
+                            me.region_pose_sigma_m, float(np.deg2rad(me.region_pose_sigma_deg)), segment=segment)
+                    else:
+                        mask, sky = frame_masks(image, mask, sky, prior.matching, mask_counts,
+                                                prior_view=prior_view(vc, camera, prior, cfg))
+                except FusionlocError as e:  # an unreadable frame is skipped with its reason
+                    for m in methods:
+                        recs[m] = FrameRecord(t=frame.t, lod=lod, method=m, reason=str(e), reason_code=Reason.BAD_IMAGE)
+                else:
+                    for m in methods:
+                        matching = prior.matching if m == cfg.run.method else cfg.matching
+                        if not masks_given:
+                            matching = without_given_masks(matching)
+                        starts = [prior.T_world_cam]
+                        if not prior.heading_known:
+                            starts = heading_starts(prior.T_world_cam, cfg.run.heading_starts,
+                                                    2.0 * float(prior.heading_sigma_deg or 180.0))
+                            matching = wide_heading_search(matching, cfg.run.heading_starts)
+                            _count_heading_search(prior, len(starts), cfg.run.heading_starts)
+                        tried = [localize_frame(image, mask, vc, camera, T, t=frame.t, lod=lod, method=m,
+                                                matching_cfg=matching, resection_cfg=cfg.resection,
+                                                T_world_cam_true=T_true, sky=sky,
+                                                refine_masks=refine if m == "model_edges" else None)[1]
+                                 for T in starts]
+                        recs[m] = best_of(tried, 360.0 / cfg.run.heading_starts)
                 for m in methods:
-                    matching = prior.matching if m == cfg.run.method else cfg.matching
-                    if not masks_given:
-                        matching = without_given_masks(matching)
-                    starts = [prior.T_world_cam]
-                    if not prior.heading_known:
-                        starts = heading_starts(prior.T_world_cam, cfg.run.heading_starts,
-                                                2.0 * float(prior.heading_sigma_deg or 180.0))
-                        matching = wide_heading_search(matching, cfg.run.heading_starts)
-                        _count_heading_search(prior, len(starts), cfg.run.heading_starts)
-                    tried = [localize_frame(image, mask, vc, camera, T, t=frame.t, lod=lod, method=m,
-                                            matching_cfg=matching, resection_cfg=cfg.resection,
-                                            T_world_cam_true=T_true, sky=sky,
-                                            refine_masks=refine if m == "model_edges" else None)[1]
-                             for T in starts]
-                    recs[m] = best_of(tried, 360.0 / cfg.run.heading_starts)
+                    recs[m] = replace(recs[m], frame=frame.index, t=frame.t, lod=lod, T_prior_cam=prior.T_world_cam)
+                if store is not None:
+                    recs[methods[0]] = store(frame, prior, recs[methods[0]])
+            fix = recs[methods[0]].fix()
+            if not fix.ok:
+                log.debug("frame %d (LoD%d): no map fix: %s", frame.index, lod, fix.reason)
+            priors.add_map_fix(fix)
             for m in methods:
-                recs[m] = replace(recs[m], frame=frame.index, t=frame.t, lod=lod, T_prior_cam=prior.T_world_cam)
-            if store is not None:
-                recs[methods[0]] = store(frame, prior, recs[methods[0]])
-        fix = recs[methods[0]].fix()
-        if not fix.ok:
-            log.debug("frame %d (LoD%d): no map fix: %s", frame.index, lod, fix.reason)
-        priors.add_map_fix(fix)
-        for m in methods:
-            out[m].append(recs[m])
-        if on_frame is not None:
-            on_frame(frame, recs[methods[0]], prior, image)
-        n_ok += fix.ok
-        bar.set_postfix(ok=n_ok)
+                out[m].append(recs[m])
+            if on_frame is not None:
+                on_frame(frame, recs[methods[0]], prior, image)
+            n_ok += fix.ok
+            bar.set_postfix(ok=n_ok)
+    finally:
+        prefetch.close()
     bar.close()
     warn_unsegmented(mask_counts, f"LoD{lod}")
     return out

@@ -51,7 +51,8 @@ def file_stamp(path: Path | None) -> str:
 
 
 #: configuration parts that never change a frame's map fix (the drive itself is fingerprinted by its inputs)
-_NOT_PER_FRAME = {"rerun": True, "report": True, "run": {"out", "estimators", "lods"}, "drive": {"path"}}
+_NOT_PER_FRAME = {"rerun": True, "report": True, "run": {"out", "estimators", "lods", "prefetch_frames"},
+                  "drive": {"path"}}
 
 
 def config_fingerprint(cfg: Any) -> str:

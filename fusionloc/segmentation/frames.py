@@ -35,12 +35,26 @@ def sigmas_from_cov(cov6: np.ndarray) -> tuple[float, float]:
             float(np.sqrt(max(np.linalg.eigvalsh(c[:3, :3]).max(), 0.0))))
 
 
+def shipped_segmentation(image: np.ndarray):
+    """The shipped model's ``Segmentation`` of ``image``, None where the model cannot take it (too small, not
+    RGB: the frame goes without)."""
+    from fusionloc.segmentation.street import segment_image
+
+    try:
+        return segment_image(image)
+    except ValueError as e:
+        log.debug("no segmentation: %s", e)
+        return None
+
+
 def frame_masks(image: np.ndarray, mask: np.ndarray | None, sky: np.ndarray | None, matching_cfg,
-                counts: Counter, prior_view: PriorView | None = None) -> tuple[np.ndarray | None, np.ndarray | None]:
+                counts: Counter, prior_view: PriorView | None = None,
+                segment=shipped_segmentation) -> tuple[np.ndarray | None, np.ndarray | None]:
     """(building, sky) (H,W) bool masks for ``image`` ((H,W,3) uint8 RGB); mask / sky: those read from the
     frame's mask file (None without one).  With ``prior_view`` the shipped segmentation is refined by the city
-    model rendered at the prior (``refine_with_model``).  counts gains one of 'files', 'onnx_model', 'shipped',
-    'shipped+model', 'none'."""
+    model rendered at the prior (``refine_with_model``).  segment(image): the shipped segmentation or None
+    (``shipped_segmentation``; the frame loop hands in one computed ahead).  counts gains one of 'files',
+    'onnx_model', 'shipped', 'shipped+model', 'none'."""
     if mask is not None:
         counts["files"] += 1
         return mask, sky
@@ -50,12 +64,8 @@ def frame_masks(image: np.ndarray, mask: np.ndarray | None, sky: np.ndarray | No
     if not matching_cfg.shipped_segmentation:
         counts["none"] += 1
         return None, sky
-    from fusionloc.segmentation.street import segment_image
-
-    try:
-        seg = segment_image(image)
-    except ValueError as e:  # an image the model cannot take (too small, not RGB): the frame goes without
-        log.debug("no segmentation: %s", e)
+    seg = segment(image)
+    if seg is None:
         counts["none"] += 1
         return None, sky
     if prior_view is not None:
@@ -81,20 +91,17 @@ def frame_masks(image: np.ndarray, mask: np.ndarray | None, sky: np.ndarray | No
 
 
 def frame_masks_refined_later(image: np.ndarray, mask: np.ndarray | None, sky: np.ndarray | None, matching_cfg,
-                              counts: Counter, prior_view: PriorView, sigma_pos_m: float, sigma_rot_rad: float):
+                              counts: Counter, prior_view: PriorView, sigma_pos_m: float, sigma_rot_rad: float,
+                              segment=shipped_segmentation):
     """(building, sky, refine or None): as ``frame_masks``, but the shipped segmentation unrefined, with
     refine(T_world_cam) -> (building, sky) that refines it by the city model rendered at that pose (a band of
     sigma_pos_m / sigma_rot_rad, never wider than the prior's; prior_band=True: the prior's own band, as
     frame_masks).  Given masks, a user's model or none: refine
-    None.  counts gains 'shipped, refined later' for a frame with refine."""
+    None.  segment: as frame_masks.  counts gains 'shipped, refined later' for a frame with refine."""
     if mask is not None or matching_cfg.segmentation_model or not matching_cfg.shipped_segmentation:
         return (*frame_masks(image, mask, sky, matching_cfg, counts), None)
-    from fusionloc.segmentation.street import segment_image
-
-    try:
-        seg = segment_image(image)
-    except ValueError as e:  # as frame_masks
-        log.debug("no segmentation: %s", e)
+    seg = segment(image)
+    if seg is None:  # as frame_masks
         counts["none"] += 1
         return None, sky, None
     counts["shipped, refined later"] += 1

@@ -1,0 +1,92 @@
+"""The frame loop reads and segments the next frame in a thread (``run.prefetch_frames``): the records are the
+same as without it, and an unreadable frame is still skipped with its reason."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from fusionloc.config import FusionlocConfig
+from fusionloc.types import Reason
+
+
+def _inputs(small_drive, n: int):
+    from fusionloc.datasets.drive import load_drive
+    from fusionloc.geometry import interpolate_poses, perturb_pose
+
+    drive = load_drive(small_drive)
+    frames = [replace(f, mask=None) for f in drive.frames[:n]]
+    ref = drive.reference
+    T_cam = interpolate_poses(ref.t, ref.poses, np.array([f.t for f in frames])) @ drive.T_body_cam
+    priors = [perturb_pose(T, np.random.default_rng(k), 1.0, 1.0) for k, T in enumerate(T_cam)]
+    return drive, frames, T_cam, priors
+
+
+def test_a_prefetched_frame_gives_what_reading_it_now_gives(small_drive):
+    """take() after ahead() hands back the same image, masks and segmentation as take() alone."""
+    from fusionloc.frame_loop import FramePrefetch
+
+    drive, frames, _, _ = _inputs(small_drive, 2)
+    cfg = FusionlocConfig()
+    ahead = FramePrefetch(drive.camera, cfg.matching, enabled=True)
+    now = FramePrefetch(drive.camera, cfg.matching, enabled=False)
+    try:
+        ahead.ahead(frames[1])
+        a_img, a_mask, a_sky, a_seg = ahead.take(frames[1])
+        n_img, n_mask, n_sky, n_seg = now.take(frames[1])
+    finally:
+        ahead.close()
+    assert np.array_equal(a_img, n_img) and a_mask is None and n_mask is None and a_sky is None
+    assert np.array_equal(a_seg(a_img).labels, n_seg(n_img).labels)
+    # a frame other than the one fetched ahead is read now, not mixed up with it
+    other = FramePrefetch(drive.camera, cfg.matching, enabled=True)
+    try:
+        other.ahead(frames[1])
+        img0, *_ = other.take(frames[0])
+    finally:
+        other.close()
+    assert np.array_equal(img0, now.take(frames[0])[0])
+
+
+def test_an_unreadable_next_frame_is_skipped_with_its_reason(small_drive, tmp_path):
+    """The prefetch thread's read error reaches the frame it belongs to: that frame is a bad image, the
+    frames before and after it are localised."""
+    from fusionloc.frame_loop import GivenPriors, localize_frames
+
+    drive, frames, T_cam, priors = _inputs(small_drive, 3)
+    broken = tmp_path / "broken.png"
+    broken.write_bytes(b"not a png")
+    frames[1] = replace(frames[1], image=broken)
+    cfg = FusionlocConfig.model_validate({"run": {"method": "canny"}})
+    recs = localize_frames(frames, GivenPriors(priors, cfg.matching), lambda: _vc(drive), drive.camera, cfg,
+                           lod=3, T_true_cam=T_cam)["canny"]
+    assert [r.reason_code == Reason.BAD_IMAGE for r in recs] == [False, True, False]
+    assert "broken.png" in recs[1].reason
+
+
+def _vc(drive):
+    from fusionloc.citymodel import load_city_model
+    from fusionloc.render import VirtualCamera
+
+    return VirtualCamera(load_city_model(drive.model_path(3), lod=3, origin=drive.origin))
+
+
+@pytest.mark.slow
+def test_the_frame_loop_gives_the_same_records_with_and_without_prefetch(small_drive):
+    """model_edges on computed masks (the shipped segmentation refined by the model): every pose and every
+    outcome equal to the last bit with the prefetch thread on and off."""
+    from fusionloc.frame_loop import GivenPriors, localize_frames
+
+    drive, frames, T_cam, priors = _inputs(small_drive, 4)
+    vc = _vc(drive)
+    out = {}
+    for on in (False, True):
+        cfg = FusionlocConfig.model_validate({"run": {"method": "model_edges", "prefetch_frames": on}})
+        out[on] = localize_frames(frames, GivenPriors(priors, cfg.matching), vc, drive.camera, cfg, lod=3,
+                                  T_true_cam=T_cam)["model_edges"]
+    for off, on in zip(out[False], out[True]):
+        assert off.ok == on.ok and off.reason == on.reason
+        if off.T_world_cam is not None:
+            assert np.array_equal(np.asarray(off.T_world_cam), np.asarray(on.T_world_cam))
