@@ -70,6 +70,11 @@ class ModelEdgesConfig(BaseModel):
 
     # --- image edges
     edge_detector: Literal["canny", "gradient"] = "canny"
+    skyline_edges: bool | Literal["computed_masks"] = Field(
+        False, description="the sky mask's outline as the only image edge and the model's silhouette (its "
+        "top and sides) as the only model edge, on every level: the one edge a LoD2 model explains where the "
+        "facades' texture, shadows and paving are clutter; 'computed_masks': only where the segmentation "
+        "computed the masks; photo edges where a frame has no sky mask")
     clahe_clip: float = Field(0.0, ge=0, description="contrast-limited histogram equalisation before edge "
                               "detection (clip limit; 0 = off)")
     canny_low: float = Field(40.0, gt=0, description="Canny hysteresis low threshold (on the blurred grey image)")
@@ -224,6 +229,8 @@ class ModelEdgesConfig(BaseModel):
             update["ambiguous_fix"] = "refuse"
         if self.probe_secant_floor == "computed_masks":
             update["probe_secant_floor"] = True
+        if self.skyline_edges == "computed_masks":
+            update["skyline_edges"] = True
         return self.model_copy(update=update) if update else self
 
     @field_validator("edge_kinds", "coarse_edge_kinds")

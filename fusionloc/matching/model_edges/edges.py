@@ -51,7 +51,8 @@ def model_edge_maps(render, cfg: ModelEdgesConfig) -> np.ndarray:
     kind = np.full((H, W), -1, np.int8)
     cos_c = np.float32(np.cos(np.deg2rad(cfg.crease_angle_deg)))
     rel = np.float32(cfg.depth_jump_rel)
-    want = set(cfg.edge_kinds)
+    skyline = cfg.skyline_edges is True  # the silhouette against the sky only: no bottom outline
+    want = {"silhouette"} if skyline else set(cfg.edge_kinds)
     is_open = np.isin(cls, _OPENING_CLASSES)
     for axis in (0, 1):  # compare each pixel with its neighbour below / to the right
         a = (slice(0, -1), slice(None)) if axis == 0 else (slice(None), slice(0, -1))
@@ -76,7 +77,7 @@ def model_edge_maps(render, cfg: ModelEdgesConfig) -> np.ndarray:
         if "silhouette" in want:
             # axis 0, a hit above a miss: the model's bottom outline (facade on the ground), in photos mostly
             # hidden by cars, kerbs and people; left out unless bottom_outlines
-            below = (ha & ~hb) if (axis == 1 or cfg.bottom_outlines) else np.zeros_like(ha)
+            below = (ha & ~hb) if (axis == 1 or (cfg.bottom_outlines and not skyline)) else np.zeros_like(ha)
             marks.append((below, hb & ~ha, 0))
         if "depth" in want:
             marks.append((jump & a_near, jump & ~a_near, 1))

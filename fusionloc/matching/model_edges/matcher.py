@@ -44,6 +44,8 @@ class ModelEdgesMatcher(MatcherBase):
 
     def _coarse_kinds(self) -> tuple[str, ...]:
         cfg = self.cfg
+        if cfg.skyline_edges is True:
+            return ("silhouette",)
         return tuple(k for k in cfg.coarse_edge_kinds if k in cfg.edge_kinds) or tuple(cfg.edge_kinds)
 
     # -------------------------------------------------------------------------------------------- match
@@ -55,6 +57,9 @@ class ModelEdgesMatcher(MatcherBase):
         refine_masks(T_world_cam) -> (mask, sky): unrefined computed masks refined by the model at a pose;
         given, the region search runs on the unrefined ones (region_first_cost) and the edges on the masks
         refined at its pose."""
+        if self.cfg.skyline_edges is True and sky is None:  # no sky to take the outline of: the photo's edges
+            plain = type(self)(self.cfg.model_copy(update={"skyline_edges": False}))
+            return plain.match(image, mask, render, vc, sky=sky, refine_masks=refine_masks)
         t0 = time.perf_counter()
         if refine_masks is not None and self.cfg.computed_masks_refined_at == "both":
             return self._match_both(image, mask, sky, render, vc, refine_masks, t0)

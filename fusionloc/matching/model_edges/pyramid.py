@@ -41,6 +41,8 @@ def image_edge_level(grey: np.ndarray, mask: np.ndarray | None, camera: CameraMo
         g = cv2.createCLAHE(clipLimit=cfg.clahe_clip, tileGridSize=(tiles, tiles)).apply(g)
     if cfg.blur_sigma_px > 0:
         g = cv2.GaussianBlur(g, (0, 0), cfg.blur_sigma_px)
+    if cfg.skyline_edges is True and sky_mask is not None:
+        return _edge_level(*_sky_outline(sky_mask), g.shape, camera, cfg, None, False)
     gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3)
     gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
     if mask_only and mask is not None:
@@ -83,9 +85,34 @@ def image_edge_level(grey: np.ndarray, mask: np.ndarray | None, camera: CameraMo
                 outline &= sky
             theta = np.where(outline & ~edges, np.arctan2(mgy, mgx), theta)
             edges = edges | outline
+    support = None
+    if mask is not None and cfg.occlusion_gate:
+        # where the photo shows no building (trees, cars, poles in front of the facade), the model's inner
+        # edges are hidden: such samples must not snap to the occluder's texture
+        k = 2 * cfg.occlusion_dilate_px + 1
+        support = cv2.dilate(mask.astype(np.uint8), np.ones((k, k), np.uint8)) > 0
+        if sky is not None:
+            support |= sky
+    return _edge_level(edges, theta, g.shape, camera, cfg, support,
+                       sky is not None and cfg.occlusion_gate_silhouette)
+
+
+def _sky_outline(sky_mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(edges, theta): the not-sky pixels next to the sky (the side a render marks its silhouette on) and the
+    direction of the smoothed mask's gradient there."""
+    s8 = sky_mask.astype(np.uint8)
+    edges = (cv2.dilate(s8, np.ones((3, 3), np.uint8)) > 0) & (s8 == 0)
+    sf = cv2.GaussianBlur(s8.astype(np.float32), (0, 0), 1.0)
+    theta = np.arctan2(cv2.Sobel(sf, cv2.CV_32F, 0, 1, ksize=3), cv2.Sobel(sf, cv2.CV_32F, 1, 0, ksize=3))
+    return edges, theta
+
+
+def _edge_level(edges: np.ndarray, theta: np.ndarray, shape: tuple[int, ...], camera: CameraModel,
+                cfg: ModelEdgesConfig, support: np.ndarray | None, gate_silhouette: bool) -> EdgeLevel:
+    """The oriented distance transforms of an edge map (theta: each pixel's edge normal angle)."""
     theta = np.mod(theta, np.pi)
     B = cfg.n_orientation_bins
-    H, W = g.shape
+    H, W = shape[:2]
     dist = np.empty((B, H, W), np.float32)
     nearest = np.empty((B, H, W), np.int32)
     flat_theta = theta.ravel()
@@ -108,18 +135,9 @@ def image_edge_level(grey: np.ndarray, mask: np.ndarray | None, camera: CameraMo
         dist[b] = dt
         nearest[b] = lut[lab]
     step = max(1, int(np.ceil(len(edge_idx) / max(1, cfg.max_reverse_points))))
-    support = None
-    if mask is not None and cfg.occlusion_gate:
-        # where the photo shows no building (trees, cars, poles in front of the facade), the model's inner
-        # edges are hidden: such samples must not snap to the occluder's texture
-        k = 2 * cfg.occlusion_dilate_px + 1
-        support = cv2.dilate(mask.astype(np.uint8), np.ones((k, k), np.uint8)) > 0
-        if sky is not None:
-            support |= sky
     return EdgeLevel(camera=camera, dist=dist, nearest=nearest, nx=np.cos(flat_theta).astype(np.float64),
                      ny=np.sin(flat_theta).astype(np.float64), n_edge_px=int(edges.sum()), edges=edges,
-                     theta=flat_theta, edge_idx=edge_idx[::step], support=support,
-                     gate_silhouette=sky is not None and cfg.occlusion_gate_silhouette)
+                     theta=flat_theta, edge_idx=edge_idx[::step], support=support, gate_silhouette=gate_silhouette)
 
 
 def is_mask_only_level(lv: int, cfg: ModelEdgesConfig, has_mask: bool) -> bool:
