@@ -177,6 +177,22 @@ def test_an_exif_drive_gets_the_focal_refined_in_the_run(small_drive, tmp_path):
     assert on_disk["fx"] == pytest.approx(focal["fx"])
 
 
+def test_the_focal_first_pass_matches_the_photo_edges_under_skyline_edges():
+    """The skyline alone barely tells a longer focal from a step back, so the focal's first pass localises with
+    the photo's edges; the run's own configuration and its other settings stay as they were."""
+    from fusionloc.config import FusionlocConfig
+    from fusionloc.focal.refine import first_pass_config
+
+    for value in (True, "computed_masks"):
+        cfg = FusionlocConfig.model_validate({"matching": {"model_edges": {"skyline_edges": value,
+                                                                           "probe_m": 2.0}}})
+        first = first_pass_config(cfg)
+        assert first.matching.model_edges.skyline_edges is False and first.matching.model_edges.probe_m == 2.0
+        assert cfg.matching.model_edges.skyline_edges == value
+    plain = FusionlocConfig()
+    assert first_pass_config(plain) is plain
+
+
 def test_a_calibrated_drive_keeps_its_focal(small_drive, tmp_path):
     from types import SimpleNamespace
 

@@ -221,12 +221,24 @@ def refine_run_focal(run: Any, inputs: Any, cfg: Any, progress: bool = True) -> 
     return res
 
 
+def first_pass_config(cfg: Any) -> Any:
+    """The run's configuration for the focal's first pass: the photo's edges, never the skyline alone, which
+    hardly tells the focal length from the distance along the view (a longer focal and a step back draw the
+    same roof line)."""
+    me = cfg.matching.model_edges
+    if not me.skyline_edges:
+        return cfg
+    return cfg.model_copy(update={"matching": cfg.matching.model_copy(
+        update={"model_edges": me.model_copy(update={"skyline_edges": False})})})
+
+
 def _round(run: Any, inputs: Any, drive: Any, frames: list, lod: int, cfg: Any, source: str, r: int,
            progress: bool) -> FocalResult:
     """One round: the first pass with ``drive``'s camera (cached per round), its views, the estimate."""
     from fusionloc.pipeline import frame_loop
     from fusionloc.run_cache import FrameCache, cache_base_key
 
+    cfg = first_pass_config(cfg)
     folder = run.cache_dir(lod).parent / ("focal_cache" if r == 0 else f"focal_cache_{r + 1}")
     cache = FrameCache(folder, cache_base_key(cfg, drive, inputs.gnss, lod))
     log.info("focal: localising %d frames with fx %.1f px to refine it (LoD%d)", len(frames), drive.camera.fx, lod)
