@@ -87,7 +87,7 @@ def run(which: str, seeds: list[int], out: Path, only: str | None = None, extra_
 
 
 def table(which: str, seeds: list[int], out: Path) -> str:
-    lines = ["| seed | masks | LoD | fixes used | fix h median | along / cross | fix NEES median | "
+    lines = ["| seed | masks | LoD | fixes used | fix h median | along / cross | fix NEES median (rot / pos) | "
              + " | ".join(ESTIMATORS) + " |", "| --- " * (7 + len(ESTIMATORS)) + "|"]
     for seed in seeds:
         for masks in ("masks", "nomask"):
@@ -107,7 +107,8 @@ def table(which: str, seeds: list[int], out: Path) -> str:
                 lines.append(f"| {seed} | {'yes' if masks == 'masks' else 'no'} | {lod_key[3:]} | "
                              f"{s.get('fixes_used')} / {s.get('frames')} | {m(fm.get('h_median'))} | "
                              f"{m(fm.get('along_median'))} / {m(fm.get('cross_median'))} | "
-                             f"{m(fm.get('nees_median'))} | {fused} |")
+                             f"{m(fm.get('nees_median'))} ({m(fm.get('nees_rot_median'))} / "
+                             f"{m(fm.get('nees_pos_median'))}) | {fused} |")
     return "\n".join(lines)
 
 

@@ -106,6 +106,31 @@ def test_nees_is_about_the_dof_when_errors_follow_the_covariance_and_grows_when_
     assert evaluate(Trajectory(ref.t, est, cov=covs), ref, 1.0)["nees_frames"] == len(ref) // 2
 
 
+def test_nees_parts_judge_rotation_and_position_each_against_its_marginal():
+    """A reference whose attitude is off (roll 0 from a track) shows in the rotation's NEES, not the position's."""
+    rng = np.random.default_rng(4)
+    ref = curved_reference(600)
+    A = rng.normal(size=(6, 6)) * np.array([0.005] * 3 + [0.05] * 3)[:, None]  # rotation about 0.5 deg
+    cov = A @ A.T + np.diag([1e-4] * 3 + [0.04] * 3)
+    L = np.linalg.cholesky(cov)
+    xis = (L @ rng.normal(size=(6, len(ref)))).T
+    est = np.stack([T @ se3_exp(-x) for T, x in zip(ref.poses, xis)])
+    covs = np.repeat(cov[None], len(ref), axis=0)
+    e = per_frame_errors(Trajectory(ref.t, est, cov=covs), ref)
+    # each part is exactly the Mahalanobis distance of its own slice of xi = Log(T_est^-1 T_ref)
+    k = 17
+    assert e["nees_pos"][k] == pytest.approx(xis[k, 3:] @ np.linalg.solve(cov[3:, 3:], xis[k, 3:]), rel=1e-6)
+    assert e["nees_rot"][k] == pytest.approx(xis[k, :3] @ np.linalg.solve(cov[:3, :3], xis[k, :3]), rel=1e-6)
+    m = evaluate(Trajectory(ref.t, est, cov=covs), ref, 1.0)
+    assert 2.0 < m["nees_rot_median"] < 3.2 and 2.0 < m["nees_pos_median"] < 3.2  # chi2(3) median 2.37
+    # the reference tilted by 3 deg (a roll it does not know): the rotation's NEES grows, the position's stays
+    tilt = make_T(so3_exp(np.array([np.deg2rad(3.0), 0.0, 0.0])), np.zeros(3))
+    tilted = Trajectory(ref.t, np.stack([T @ tilt for T in ref.poses]), name="reference")
+    mt = evaluate(Trajectory(ref.t, est, cov=covs), tilted, 1.0)
+    assert mt["nees_rot_median"] > 4 * m["nees_rot_median"]
+    assert mt["nees_pos_median"] < 2 * m["nees_pos_median"]
+
+
 def test_fixes_are_scored_as_body_poses_with_their_camera_frame_covariance():
     """A fix's NEES must not depend on the mount: the camera-frame covariance travels with the pose."""
     rng = np.random.default_rng(5)

@@ -17,7 +17,8 @@ from fusionloc import runs
 from fusionloc.config import load_config
 from fusionloc.pipeline import run_pipeline
 
-METRIC_KEYS = {"h_median", "h_rmse", "v_median", "rot_median_deg", "recall", "nees_mean", "availability", "frames"}
+METRIC_KEYS = {"h_median", "h_rmse", "v_median", "rot_median_deg", "recall", "nees_mean", "nees_rot_median",
+               "nees_pos_median", "availability", "frames"}
 
 
 def _config(tmp_path: Path, drive: Path, out: Path, **run) -> Path:

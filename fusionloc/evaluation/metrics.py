@@ -85,7 +85,9 @@ def per_frame_errors(est: Trajectory, ref: Trajectory) -> dict[str, np.ndarray]:
     """Per-frame errors (arrays of length len(est)) for plots; NaN where the estimate is not finite.
 
     Keys: t, idx_ref, dx, dy, dz (est - ref, ENU), h, v (|dz|), e3d, along, cross (signed; cross is positive
-    to the left of the direction of travel), rot_deg, nees (NaN without a finite, invertible covariance).
+    to the left of the direction of travel), rot_deg, nees (NaN without a finite, invertible covariance),
+    nees_rot and nees_pos (3-DoF: the rotation and the translation each against its own marginal covariance;
+    a reference whose attitude is derived from its track, roll 0, puts its own error into the rotation's).
     """
     idx = match_frames(est, ref)
     P = np.asarray(est.poses, float)
@@ -101,6 +103,7 @@ def per_frame_errors(est: Trajectory, ref: Trajectory) -> dict[str, np.ndarray]:
     finite = np.isfinite(P).all(axis=(1, 2))
     rot = np.full(n, np.nan)
     nees = np.full(n, np.nan)
+    nees_rot, nees_pos = np.full(n, np.nan), np.full(n, np.nan)
     if finite.any():
         dR = np.einsum("nji,njk->nik", R[finite, :3, :3], P[finite, :3, :3])  # R_ref^T R_est
         rot[finite] = np.degrees(np.linalg.norm(Rotation.from_matrix(dR).as_rotvec(), axis=1))
@@ -109,22 +112,28 @@ def per_frame_errors(est: Trajectory, ref: Trajectory) -> dict[str, np.ndarray]:
         use = finite & np.isfinite(cov).all(axis=(1, 2))
         if use.any():
             xi = se3_log(np.linalg.inv(P[use]) @ R[use])
-            try:
-                sol = np.linalg.solve(cov[use], xi[:, :, None])[:, :, 0]
-                nees[use] = np.einsum("ni,ni->n", xi, sol)
-            except np.linalg.LinAlgError:  # a singular covariance somewhere: go frame by frame
-                idx_use = np.nonzero(use)[0]
-                for k, x in zip(idx_use, xi):
-                    try:
-                        nees[k] = float(x @ np.linalg.solve(cov[k], x))
-                    except np.linalg.LinAlgError:
-                        pass
+            for out, part in ((nees, slice(0, 6)), (nees_rot, slice(0, 3)), (nees_pos, slice(3, 6))):
+                out[use] = _mahalanobis_sq(xi[:, part], cov[use][:, part, part])
     nan = ~finite
     for a in (d, h, e3d, along, cross):
         a[nan] = np.nan
     return {"t": np.asarray(est.t, float), "idx_ref": idx, "dx": d[:, 0], "dy": d[:, 1], "dz": d[:, 2],
             "h": h, "v": np.abs(d[:, 2]), "e3d": e3d, "along": along, "cross": cross, "rot_deg": rot,
-            "nees": nees}
+            "nees": nees, "nees_rot": nees_rot, "nees_pos": nees_pos}
+
+
+def _mahalanobis_sq(x: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """x_k^T cov_k^-1 x_k for (N,d) x and (N,d,d) cov; NaN where a covariance is singular."""
+    out = np.full(len(x), np.nan)
+    try:
+        out[:] = np.einsum("ni,ni->n", x, np.linalg.solve(cov, x[:, :, None])[:, :, 0])
+    except np.linalg.LinAlgError:  # a singular covariance somewhere: go frame by frame
+        for k in range(len(x)):
+            try:
+                out[k] = float(x[k] @ np.linalg.solve(cov[k], x[k]))
+            except np.linalg.LinAlgError:
+                pass
+    return out
 
 
 def relative_errors(est: Trajectory, ref: Trajectory, segment_m: float = SEGMENT_M) -> np.ndarray:
@@ -208,7 +217,7 @@ def evaluate_fixes(t: np.ndarray, T_world_cam: np.ndarray, cov: np.ndarray | Non
 
 def _summary(e: dict[str, np.ndarray] | None, n: int, rel: np.ndarray, availability: float) -> dict:
     if e is None:  # nothing to score: every figure undefined
-        e = {k: np.zeros(0) for k in ("h", "v", "e3d", "along", "cross", "rot_deg", "nees")}
+        e = {k: np.zeros(0) for k in ("h", "v", "e3d", "along", "cross", "rot_deg", "nees", "nees_rot", "nees_pos")}
     ok = np.isfinite(e["e3d"]) & np.isfinite(e["rot_deg"])
     recall = {}
     for key, (dm, da) in RECALL_THRESHOLDS.items():
@@ -230,6 +239,10 @@ def _summary(e: dict[str, np.ndarray] | None, n: int, rel: np.ndarray, availabil
         "nees_mean": _f(np.mean(nees)) if len(nees) else None,
         "nees_median": _f(np.median(nees)) if len(nees) else None,
         "nees_frames": int(len(nees)),
+        # the 3-DoF parts, each against its marginal (3 is honest): where a reference's attitude is only
+        # derived from its track, the position's is the one to judge
+        "nees_rot_median": _median(e["nees_rot"]),
+        "nees_pos_median": _median(e["nees_pos"]),
         "availability": float(availability),
         "frames": int(n),
         "valid_frames": int(ok.sum()),

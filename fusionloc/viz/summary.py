@@ -109,10 +109,12 @@ def fix_metrics_lines(summary: dict) -> list[str]:
         rec = fm.get("recall") or {}
         bins = ", ".join(f"{recall_label(k)} {100 * rec[k]:.0f}%" for k in ("0.5m_2deg", "2m_5deg", "5m_10deg")
                          if k in rec)
-        h, nees = fm.get("h_median"), fm.get("nees_median")
-        lines.append(f"{lod_key.replace('lod', 'LoD')} single fixes: h median "
-                     f"{'—' if h is None else format(h, '.2f')} m, NEES median "
-                     f"{'—' if nees is None else format(nees, '.1f')}; recall over all frames: {bins}")
+        def f(x, spec):
+            return "—" if x is None else format(x, spec)
+
+        lines.append(f"{lod_key.replace('lod', 'LoD')} single fixes: h median {f(fm.get('h_median'), '.2f')} m, "
+                     f"NEES median {f(fm.get('nees_median'), '.1f')} (rotation {f(fm.get('nees_rot_median'), '.1f')}"
+                     f", position {f(fm.get('nees_pos_median'), '.1f')} of 3); recall over all frames: {bins}")
     return lines
 
 
