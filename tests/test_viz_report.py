@@ -131,6 +131,9 @@ def test_report_is_self_contained_with_non_blank_figures_and_the_tables(tmp_path
         for name, m in per.items():
             assert f"<td>{lod_key.replace('lod', 'LoD')}</td><td>{name}</td>" in text
             assert f"{m['h_median']:.3f}" in text
+            if m.get("nees_pos_median") is not None:  # the NEES's parts beside the 6-DoF mean
+                assert f"<td>{m['nees_pos_median']:.2f}</td>" in text
+    assert "NEES pos. median (3 DoF)" in text
     assert "model_edges" in text and "too few inliers" in text
 
 

@@ -90,7 +90,8 @@ _COLUMNS = [("h_median", "h median [m]", ".3f", 1), ("h_rmse", "h RMSE [m]", ".3
             ("v_median", "v median [m]", ".3f", 1), ("e3d_median", "3D median [m]", ".3f", 1),
             ("along_median", "along [m]", ".3f", 1), ("cross_median", "cross [m]", ".3f", 1),
             ("rot_median_deg", "rot median [°]", ".3f", 1), ("rel_error_per_10m", "rel. per 10 m [m]", ".3f", 1),
-            ("nees_mean", "NEES mean", ".2f", 1), ("availability", "map fixes", ".0f", 100),
+            ("nees_mean", "NEES mean", ".2f", 1), ("nees_rot_median", "NEES rot. median (3 DoF)", ".2f", 1),
+            ("nees_pos_median", "NEES pos. median (3 DoF)", ".2f", 1), ("availability", "map fixes", ".0f", 100),
             ("frames", "frames", "d", 1)]
 _RECALL = [(k, recall_label(k)) for k in RECALL_THRESHOLDS]
 
