@@ -113,8 +113,9 @@ def fix_metrics_lines(summary: dict) -> list[str]:
             return "—" if x is None else format(x, spec)
 
         lines.append(f"{lod_key.replace('lod', 'LoD')} single fixes: h median {f(fm.get('h_median'), '.2f')} m, "
-                     f"NEES median {f(fm.get('nees_median'), '.1f')} (rotation {f(fm.get('nees_rot_median'), '.1f')}"
-                     f", position {f(fm.get('nees_pos_median'), '.1f')} of 3); recall over all frames: {bins}")
+                     f"NEES median {f(fm.get('nees_median'), '.1f')} (3-DoF parts: rotation "
+                     f"{f(fm.get('nees_rot_median'), '.1f')}, position {f(fm.get('nees_pos_median'), '.1f')}); "
+                     f"recall over all frames: {bins}")
     return lines
 
 
