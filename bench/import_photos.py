@@ -50,9 +50,9 @@ def main() -> None:
     res = import_photos(work / "photos", sim_dir / "models" / f"lod{a.lod}.gml", work / "walk", force=True,
                         calibration=a.calibration)
     print(res.text())
-    subprocess.run([sys.executable, "-m", "fusionloc.cli", "-q", "run", str(work / "walk"), "--out",
-                    str(work / "runs"), "--lod", str(a.lod), "--no-progress", "--fresh"], check=True,
-                   env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"})
+    subprocess.run([sys.executable, "-m", "fusionloc.cli", "-q", "run", str((work / "walk").resolve()), "--out",
+                    str((work / "runs").resolve()), "--lod", str(a.lod), "--no-progress", "--fresh"], check=True,
+                   env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"}, cwd=ROOT)
     run = sorted(p for p in (work / "runs").iterdir() if p.is_dir() and p.name != "latest")[-1]
     sim, walk = load_drive(sim_dir), load_drive(work / "walk")
     cams = read_tum(sim_dir / sim.meta["camera_reference"], name="camera")

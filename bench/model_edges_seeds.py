@@ -45,7 +45,8 @@ def drives(out: Path, seed: int, frames: int) -> tuple[Path, Path]:
     d, n = out / f"s{seed}", out / f"s{seed}_nomask"
     if not (d / "manifest.json").exists():
         subprocess.run([sys.executable, "-m", "fusionloc.cli", "simulate", "--preset", "canyon", "--frames",
-                        str(frames), "--seed", str(seed), "--rate", "1", "--out", str(d)], check=True)
+                        str(frames), "--seed", str(seed), "--rate", "1", "--out", str(d.resolve())], check=True,
+                       cwd=ROOT)  # from ROOT: `python -m` imports the current directory's fusionloc first
     if not n.exists():
         shutil.copytree(d, n)
         shutil.rmtree(n / "masks", ignore_errors=True)

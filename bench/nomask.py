@@ -53,7 +53,7 @@ def canyon_drive(out: Path, seed: int) -> Path:
     d = out / f"canyon-s{seed}"
     if not (d / "manifest.json").exists():
         subprocess.run([sys.executable, "-m", "fusionloc.cli", "-q", "simulate", "--preset", "canyon", "--seed",
-                        str(seed), "--out", str(d)], check=True)
+                        str(seed), "--out", str(d.resolve())], check=True, cwd=ROOT)
     return d
 
 
@@ -82,8 +82,10 @@ def run(which: str, seeds: list[int], out: Path, only: str | None = None, extra_
             cfg = config_for(which, drive.resolve(), seed, run_dir)
             if extra_toml:
                 cfg.write_text(cfg.read_text() + "\n" + extra_toml.replace("\\n", "\n") + "\n")
+            # from ROOT: `python -m` imports the current directory's fusionloc first, and the runs must use
+            # this bench's tree (PYTHONPATH=<tree> .venv/bin/python <tree>/bench/nomask.py from anywhere)
             subprocess.run([sys.executable, "-m", "fusionloc.cli", "run", str(cfg), "--run-dir", str(run_dir),
-                            "--no-progress"], check=True)
+                            "--no-progress"], check=True, cwd=ROOT)
 
 
 def table(which: str, seeds: list[int], out: Path) -> str:
