@@ -11,7 +11,7 @@ photo with its labels painted over (left) beside the truth (right).
 --prior truth|perturbed refines the labels with the city model rendered at the prior pose (Route 3: its
 GNSS/INS track poses; a synthetic drive: its reference) exactly (σ 5 cm / 1° on Route 3, 5 cm / 0.2° on a
 synthetic drive) or moved by 1 m / 1° in a random direction per frame (σ 1 m / 1°).  CamVid has no model.
---model FILE scores another file written by fusionloc.segmentation.train (another recipe or seed).
+--model FILE scores another file written by fusionloc.segmentation.train_cnn or .train (another recipe or seed).
 --refine-options JSON: keyword arguments of refine_with_model, e.g. '{"keep_sure_labels": true}' or
 '{"max_band_share": 0.5}' (no refinement where the band covers more than half the image; the default 1.0
 refines whatever the band covers, as matching.refine_max_band_share does).
@@ -178,7 +178,8 @@ def main() -> None:
     ap.add_argument("--overlays", type=Path, help="write overlay PNGs under this folder")
     ap.add_argument("--prior", choices=("none", "truth", "perturbed"), default="none",
                     help="refine with the city model at the reference pose, or at it moved by 1 m / 1 deg")
-    ap.add_argument("--model", type=Path, help="another model file trained by fusionloc.segmentation.train")
+    ap.add_argument("--model", type=Path,
+                    help="another model file trained by fusionloc.segmentation.train_cnn or .train")
     ap.add_argument("--lod", type=int, default=2, help="the city model's LoD a synthetic drive's prior renders")
     ap.add_argument("--refine-options", type=json.loads, default={}, help="JSON of refine_with_model's keywords")
     a = ap.parse_args()

@@ -37,7 +37,7 @@ def test_shipped_model_loads_and_is_small():
     out = seg(np.full((100, 120, 3), 128, np.uint8))
     assert out.labels.shape == (100, 120) and out.labels.dtype == np.uint8 and out.labels.max() < len(CLASSES)
     meta = seg.session.get_modelmeta().custom_metadata_map  # how to retrain it, and on what
-    assert meta["command"].startswith("python -m fusionloc.segmentation.train --camvid ")
+    assert meta["command"].startswith("python -m fusionloc.segmentation.train_cnn --camvid ")
     assert "--seed 0" in meta["command"]
     assert meta["data"].startswith("CamVid train (367 frames")
 
@@ -140,6 +140,69 @@ def test_training_learns_a_separable_problem():
     h = np.maximum(X @ layers[0][0].T + layers[0][1], 0)
     pred = np.argmax(h @ layers[1][0].T + layers[1][1], axis=1)
     assert np.mean(pred == y) > 0.95  # the folded-in standardisation works on raw features
+
+
+def test_cnn_training_crops_keep_labels_and_weights_balance():
+    """The CNN's training crops: the working size, the labels only those of the frame (nearest neighbour), the
+    image still 0-255; the class weights' pixel-weighted mean is 1 and rarer classes weigh more."""
+    from fusionloc.segmentation.train_cnn import CROP_HW, augment, class_weights
+
+    rng = np.random.default_rng(0)
+    rgb = rng.integers(0, 255, (360, 480, 3), dtype=np.uint8)
+    lab = np.zeros((360, 480), np.uint8)
+    lab[200:] = 2
+    lab[250:260, :40] = 4
+    lab[:5] = 255
+    for _ in range(5):
+        x, y = augment(rgb, lab, rng)
+        assert x.shape == (*CROP_HW, 3) and x.dtype == np.float32 and y.shape == CROP_HW
+        assert set(np.unique(y)) <= {0, 2, 4, 255} and 0 <= x.min() and x.max() <= 255
+    cw = class_weights([lab], 6)
+    counts = np.bincount(lab[lab != 255], minlength=6)[:6]
+    assert abs((cw * counts).sum() / counts.sum() - 1) < 1e-5
+    assert cw[4] > cw[2] > cw[0]
+
+
+def test_cnn_learns_a_toy_street_and_exports_the_shipped_interface(tmp_path):
+    """A few steps of the StreetNet on images whose top is sky-blue and bottom grey learn the split; the ONNX
+    file it would ship takes any image size at the working width and gives logits of that size."""
+    torch = pytest.importorskip("torch", reason="PyTorch is a training-only dependency (pip install fusionloc[train])")
+    import onnxruntime as ort
+    from torch.nn import functional as F
+
+    from fusionloc.segmentation.train_cnn import build_network
+
+    rng = np.random.default_rng(0)
+
+    def street(rows: list[int], h: int, w: int) -> np.ndarray:
+        x = np.empty((len(rows), 3, h, w), np.float32)
+        for i, r in enumerate(rows):
+            x[i, :, :r] = np.array([120, 170, 230])[:, None, None] + rng.normal(0, 8, (3, r, w))
+            x[i, :, r:] = 90 + rng.normal(0, 25, (1, h - r, w))
+        return x
+
+    torch.manual_seed(0)
+    net = build_network(len(CLASSES))
+    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
+    for _ in range(40):
+        rows = rng.integers(20, 44, 4).tolist()
+        y = np.empty((4, 64, 96), np.int64)
+        for i, r in enumerate(rows):
+            y[i, :r], y[i, r:] = SKY, BUILDING
+        loss = F.cross_entropy(net(torch.from_numpy(street(rows, 64, 96))), torch.from_numpy(y))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    net.eval()
+    path = tmp_path / "toy.onnx"
+    torch.onnx.export(net, (torch.zeros(1, 3, 64, 96),), str(path), input_names=["image"], output_names=["logits"],
+                      dynamic_axes={"image": {2: "h", 3: "w"}, "logits": {2: "h", 3: "w"}}, opset_version=17,
+                      dynamo=False)
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    logits = sess.run(None, {"image": street([30], 70, 100)})[0]
+    assert logits.shape == (1, len(CLASSES), 70, 100)
+    pred = logits[0].argmax(0)
+    assert np.mean(pred[:25] == SKY) > 0.9 and np.mean(pred[35:] == BUILDING) > 0.9, pred
 
 
 def test_orientation_features_tell_a_window_grid_from_foliage():

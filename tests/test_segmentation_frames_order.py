@@ -9,7 +9,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from test_segmentation_refine import _iou, _scene
+from test_segmentation_refine import _corrupted, _iou, _scene, network_says
 
 from fusionloc.geometry import perturb_pose
 from fusionloc.matching.config import MatchingConfig
@@ -17,10 +17,11 @@ from fusionloc.segmentation.frames import PriorView, frame_masks_refined_later
 from fusionloc.segmentation.labels import BUILDING
 
 
-def test_the_later_refinement_follows_the_pose_it_is_given():
+def test_the_later_refinement_follows_the_pose_it_is_given(monkeypatch):
     """Refined at the true pose the building mask is closer to the truth than refined at a prior 3 m / 3 deg
     off; given masks get no refinement."""
     img, truth, vc, cam, T = _scene(1)
+    network_says(monkeypatch, _corrupted(truth))
     T_prior = perturb_pose(T, np.random.default_rng(2), 3.0, 3.0)
     counts: Counter = Counter()
     view = PriorView(vc, cam, T_prior, 3.0, np.deg2rad(3.0))

@@ -51,6 +51,14 @@ def _corrupted(truth: np.ndarray) -> np.ndarray:
     return bad
 
 
+def network_says(monkeypatch, labels: np.ndarray) -> None:
+    """The shipped network, as frame_masks calls it, answers ``labels``: the tests of the refinement's plumbing
+    then see the failures they are about, not what a network makes of a flat-coloured toy street."""
+    import fusionloc.segmentation.street as street_module
+
+    monkeypatch.setattr(street_module, "segment_image", lambda image, **kw: Segmentation(labels.copy()))
+
+
 def test_refinement_repairs_facades_and_sky_from_1m_1deg_priors():
     img, truth, vc, cam, T = _scene()
     bad = Segmentation(_corrupted(truth))
@@ -84,11 +92,12 @@ def test_band_width_is_the_prior_sigma_projected():
         assert abs(left - expected) <= 1.5, (sig_pos, left, expected)
 
 
-def test_frame_masks_refines_with_the_prior_view():
+def test_frame_masks_refines_with_the_prior_view(monkeypatch):
     from fusionloc.matching.config import MatchingConfig
     from fusionloc.segmentation.frames import PriorView, frame_masks, sigmas_from_cov
 
     img, truth, vc, cam, T = _scene(1)
+    network_says(monkeypatch, _corrupted(truth))
     counts: Counter = Counter()
     cov = np.diag([np.deg2rad(1.0) ** 2] * 3 + [1.0] * 3)
     view = PriorView(vc, cam, T, *sigmas_from_cov(cov))
@@ -214,7 +223,7 @@ def test_only_open_sky_adds_no_sky_where_the_photo_is_cluttered():
     assert added[cluttered_full].mean() < 0.01
 
 
-def test_vegetation_on_a_rendered_wall_becomes_building_at_a_wide_band():
+def test_vegetation_on_a_rendered_wall_becomes_building_at_a_wide_band(monkeypatch):
     """refine_vegetation_on_wall: at a band covering most of the image (σ 3 m / 15°) the labels' vegetation
     where the render shows a wall is probable building, so the facades the labels call foliage come back;
     without it the labels' vote keeps them out."""
@@ -230,6 +239,7 @@ def test_vegetation_on_a_rendered_wall_becomes_building_at_a_wide_band():
     plain = _iou(refine_with_model(img, bad, r, wide).building, truth == BUILDING)
     on_wall = _iou(refine_with_model(img, bad, r, wide, vegetation_on_wall=True).building, truth == BUILDING)
     assert plain < 0.7 < on_wall
+    network_says(monkeypatch, bad.labels)
     view = PriorView(vc, cam, Tp, 3.0, np.deg2rad(15.0))
     building, _ = frame_masks(img, None, None, MatchingConfig(refine_vegetation_on_wall=True), Counter(),
                               prior_view=view)

@@ -1,7 +1,7 @@
 """Sky, building, ground, vegetation and vehicles of real street images, computed by fusionloc itself.
 
-``segment_image(image)`` runs the shipped model (``street.onnx``, trained on CamVid by
-``python -m fusionloc.segmentation.train``); a user's own ONNX network runs through ``OnnxSegmenter``
+``segment_image(image)`` runs the shipped model (``street.onnx``, a small convolutional network trained on CamVid
+by ``python -m fusionloc.segmentation.train_cnn``); a user's own ONNX network runs through ``OnnxSegmenter``
 (``matching.segmentation_model``) and given mask files take precedence over both.  The names load lazily, so
 that the training script can set its thread limits before numpy loads.
 """

@@ -58,7 +58,7 @@ def segment_command(
     out: Path = typer.Option(..., "--out", help="Folder for <stem>_seg.png (created)."),
     overlay: bool = typer.Option(False, "--overlay", help="Also write <stem>_overlay.png (classes over the photo)."),
     model: Path | None = typer.Option(None, "--model", help="A model file from `python -m "
-                                      "fusionloc.segmentation.train` instead of the shipped one."),
+                                      "fusionloc.segmentation.train_cnn` or `.train` instead of the shipped one."),
 ):
     """Segment street photos into sky, building, ground, vegetation, vehicle and other (Cityscapes palette PNGs).
 
@@ -75,7 +75,8 @@ def segment_command(
 
     log = logging.getLogger("fusionloc")
     if model is not None and not model.is_file():
-        raise InputError(model, "segmentation model not found (a .onnx file of python -m fusionloc.segmentation.train)")
+        raise InputError(model, "segmentation model not found (a .onnx file of python -m "
+                                "fusionloc.segmentation.train_cnn or .train)")
     images = expand_images(images)
     out.mkdir(parents=True, exist_ok=True)
     shares = []

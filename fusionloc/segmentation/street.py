@@ -1,4 +1,4 @@
-"""The shipped street segmentation: ``street.onnx`` (trained by fusionloc.segmentation.train) at low resolution,
+"""The shipped street segmentation: ``street.onnx`` (trained by fusionloc.segmentation.train_cnn) at low resolution,
 the sky kept where it reaches the top of the image, the class scores interpolated up.
 
 The network sees the image at ``WORK_WIDTH`` px; the scores are upsampled bilinearly to at most ``REFINE_WIDTH``
@@ -84,7 +84,7 @@ class StreetSegmenter:
         self.grow_sky = grow_sky
         if not self.path.is_file():
             raise InputError(self.path, "the shipped segmentation model is missing (reinstall fusionloc or "
-                             "retrain it: python -m fusionloc.segmentation.train)")
+                             "retrain it: python -m fusionloc.segmentation.train_cnn)")
         self.session = open_session(self.path, threads)
         meta = self.session.get_modelmeta().custom_metadata_map
         self.work_width = int(meta.get("work_width", WORK_WIDTH))
@@ -158,7 +158,7 @@ _SEGMENTER: dict[str, StreetSegmenter] = {}
 
 def segment_image(image: np.ndarray, *, model: str | Path | None = None) -> Segmentation:
     """Sky, building, ground, vegetation, vehicle and other of a street photo ((H,W,3) uint8 RGB) by the shipped
-    model (or another file trained by fusionloc.segmentation.train)."""
+    model (or another file trained by fusionloc.segmentation.train_cnn or .train)."""
     key = str(model or MODEL_PATH)
     seg = _SEGMENTER.get(key)
     if seg is None:
