@@ -37,9 +37,28 @@ def test_shipped_model_loads_and_is_small():
     out = seg(np.full((100, 120, 3), 128, np.uint8))
     assert out.labels.shape == (100, 120) and out.labels.dtype == np.uint8 and out.labels.max() < len(CLASSES)
     meta = seg.session.get_modelmeta().custom_metadata_map  # how to retrain it, and on what
+    assert meta["command"].startswith("python -m fusionloc.segmentation.train --camvid ")
+    assert "--seed 0" in meta["command"]
+    assert meta["data"].startswith("CamVid train (367 frames")
+
+
+def test_the_cnn_is_shipped_too_and_chosen_by_the_config():
+    from fusionloc.matching.config import MatchingConfig
+    from fusionloc.segmentation.frames import shipped_segmentation
+    from fusionloc.segmentation.street import SHIPPED_MODELS
+
+    cnn = StreetSegmenter(SHIPPED_MODELS["cnn"])
+    assert cnn.classes == CLASSES and cnn.work_width == 320
+    assert SHIPPED_MODELS["cnn"].stat().st_size < 1 << 20
+    meta = cnn.session.get_modelmeta().custom_metadata_map
     assert meta["command"].startswith("python -m fusionloc.segmentation.train_cnn --camvid ")
     assert "--seed 0" in meta["command"]
     assert meta["data"].startswith("CamVid train (367 frames")
+    assert MatchingConfig().shipped_network == "per_pixel"
+    img = np.full((90, 120, 3), 128, np.uint8)
+    assert shipped_segmentation(img).method == "street.onnx"
+    out = shipped_segmentation(img, MatchingConfig(shipped_network="cnn").shipped_network)
+    assert out.method == "street_cnn.onnx" and out.labels.shape == (90, 120)
 
 
 def test_rejects_a_grey_image():
@@ -250,6 +269,25 @@ def test_cli_writes_palette_pngs(tmp_path):
     seg = segment_image(img)
     assert np.array_equal(read_building_mask(tmp_path / "masks" / "street_seg.png"), seg.labels == BUILDING)
     assert np.array_equal(read_sky_mask(tmp_path / "masks" / "street_seg.png"), seg.labels == SKY)
+
+
+def test_cli_takes_the_shipped_cnn_and_names_an_unknown_network(tmp_path):
+    img = np.zeros((120, 160, 3), np.uint8)
+    img[:40] = (150, 190, 235)
+    img[40:] = (90, 90, 95)
+    cv2.imwrite(str(tmp_path / "street.png"), img[..., ::-1])
+    r = subprocess.run([sys.executable, "-m", "fusionloc.cli", "segment", str(tmp_path / "street.png"),
+                        "--out", str(tmp_path / "masks"), "--network", "cnn"], capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    from fusionloc.segmentation.street import SHIPPED_MODELS
+
+    cnn = segment_image(img, model=SHIPPED_MODELS["cnn"])
+    from fusionloc.matching.masks import read_sky_mask
+
+    assert np.array_equal(read_sky_mask(tmp_path / "masks" / "street_seg.png"), cnn.labels == SKY)
+    r = subprocess.run([sys.executable, "-m", "fusionloc.cli", "segment", str(tmp_path / "street.png"),
+                        "--out", str(tmp_path / "m2"), "--network", "resnet"], capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 2 and "resnet" in r.stderr and "Traceback" not in r.stderr
 
 
 def test_cli_names_a_missing_image(tmp_path):

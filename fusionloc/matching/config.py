@@ -106,6 +106,10 @@ class MatchingConfig(_Strict):
                                     "empty: masks from files / the drive, else the shipped segmentation")
     shipped_segmentation: bool = Field(True, description="frames without mask files or segmentation_model get "
                                        "their building and sky masks from fusionloc's own street segmentation")
+    shipped_network: Literal["per_pixel", "cnn"] = Field(
+        "per_pixel", description="which shipped segmentation: the per-pixel model (street.onnx) or the small CNN "
+        "(street_cnn.onnx: far better on real photos, weaker on the simulator's rendered streets, where its "
+        "fixes end further off; docs/segmentation.md)")
     refine_band: Literal["largest_axis", "per_axis"] = Field(
         "largest_axis", description="the uncertain band of the model-guided refinement of computed masks: from "
         "the prior's largest rotation sigma, or from its rotation covariance per axis (a yaw error leaves the "

@@ -1,7 +1,8 @@
 """Sky, building, ground, vegetation and vehicles of real street images, computed by fusionloc itself.
 
-``segment_image(image)`` runs the shipped model (``street.onnx``, a small convolutional network trained on CamVid
-by ``python -m fusionloc.segmentation.train_cnn``); a user's own ONNX network runs through ``OnnxSegmenter``
+``segment_image(image)`` runs the shipped model (``street.onnx``, per-pixel MLPs trained on CamVid by
+``python -m fusionloc.segmentation.train``; ``street_cnn.onnx``, a small CNN by ``.train_cnn``, is the
+``matching.shipped_network = "cnn"`` option); a user's own ONNX network runs through ``OnnxSegmenter``
 (``matching.segmentation_model``) and given mask files take precedence over both.  The names load lazily, so
 that the training script can set its thread limits before numpy loads.
 """

@@ -58,7 +58,9 @@ def segment_command(
     out: Path = typer.Option(..., "--out", help="Folder for <stem>_seg.png (created)."),
     overlay: bool = typer.Option(False, "--overlay", help="Also write <stem>_overlay.png (classes over the photo)."),
     model: Path | None = typer.Option(None, "--model", help="A model file from `python -m "
-                                      "fusionloc.segmentation.train_cnn` or `.train` instead of the shipped one."),
+                                      "fusionloc.segmentation.train` or `.train_cnn` instead of the shipped one."),
+    network: str = typer.Option("per_pixel", "--network", help="The shipped network: per_pixel (street.onnx) or "
+                                "cnn (street_cnn.onnx), as matching.shipped_network."),
 ):
     """Segment street photos into sky, building, ground, vegetation, vehicle and other (Cityscapes palette PNGs).
 
@@ -70,13 +72,16 @@ def segment_command(
     import numpy as np
     from tqdm import tqdm
 
-    from fusionloc.segmentation import segment_image
     from fusionloc.segmentation.labels import overlay as blend  # the name 'overlay' is the option
+    from fusionloc.segmentation.street import SHIPPED_MODELS, segment_image
 
     log = logging.getLogger("fusionloc")
     if model is not None and not model.is_file():
         raise InputError(model, "segmentation model not found (a .onnx file of python -m "
                                 "fusionloc.segmentation.train_cnn or .train)")
+    if network not in SHIPPED_MODELS:
+        raise InputError("--network", f"unknown shipped network {network!r} (allowed: {', '.join(SHIPPED_MODELS)})")
+    model = model or SHIPPED_MODELS[network]
     images = expand_images(images)
     out.mkdir(parents=True, exist_ok=True)
     shares = []

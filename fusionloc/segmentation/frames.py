@@ -35,13 +35,13 @@ def sigmas_from_cov(cov6: np.ndarray) -> tuple[float, float]:
             float(np.sqrt(max(np.linalg.eigvalsh(c[:3, :3]).max(), 0.0))))
 
 
-def shipped_segmentation(image: np.ndarray):
-    """The shipped model's ``Segmentation`` of ``image``, None where the model cannot take it (too small, not
-    RGB: the frame goes without)."""
-    from fusionloc.segmentation.street import segment_image
+def shipped_segmentation(image: np.ndarray, network: str = "per_pixel"):
+    """The shipped model's ``Segmentation`` of ``image`` (``network``: a ``matching.shipped_network`` name), None
+    where the model cannot take it (too small, not RGB: the frame goes without)."""
+    from fusionloc.segmentation.street import SHIPPED_MODELS, segment_image
 
     try:
-        return segment_image(image)
+        return segment_image(image, model=SHIPPED_MODELS[network])
     except ValueError as e:
         log.debug("no segmentation: %s", e)
         return None

@@ -1,5 +1,6 @@
-"""The shipped street segmentation: ``street.onnx`` (trained by fusionloc.segmentation.train_cnn) at low resolution,
-the sky kept where it reaches the top of the image, the class scores interpolated up.
+"""The shipped street segmentation: ``street.onnx`` (the per-pixel model of fusionloc.segmentation.train) or
+``street_cnn.onnx`` (the small CNN of fusionloc.segmentation.train_cnn, ``matching.shipped_network = "cnn"``) at
+low resolution, the sky kept where it reaches the top of the image, the class scores interpolated up.
 
 The network sees the image at ``WORK_WIDTH`` px; the scores are upsampled bilinearly to at most ``REFINE_WIDTH``
 px and the labels taken there, then enlarged to the image with nearest neighbour (the outline is smooth to a
@@ -21,6 +22,8 @@ from fusionloc.segmentation.onnx_model import open_session
 from fusionloc.segmentation.sky import grow_sky
 
 MODEL_PATH = Path(__file__).with_name("street.onnx")
+#: the shipped networks by their ``matching.shipped_network`` name
+SHIPPED_MODELS = {"per_pixel": MODEL_PATH, "cnn": Path(__file__).with_name("street_cnn.onnx")}
 #: width (px) at which the labels are taken from the interpolated scores
 REFINE_WIDTH = 640
 #: a sky region not touching the top border is kept only above this share of the image (sky seen through
@@ -84,7 +87,7 @@ class StreetSegmenter:
         self.grow_sky = grow_sky
         if not self.path.is_file():
             raise InputError(self.path, "the shipped segmentation model is missing (reinstall fusionloc or "
-                             "retrain it: python -m fusionloc.segmentation.train_cnn)")
+                             "retrain it: python -m fusionloc.segmentation.train or .train_cnn)")
         self.session = open_session(self.path, threads)
         meta = self.session.get_modelmeta().custom_metadata_map
         self.work_width = int(meta.get("work_width", WORK_WIDTH))

@@ -1,6 +1,6 @@
-"""Train the per-pixel MLP street segmentation (shipped before ``train_cnn``'s network) on CamVid's training split.
+"""Train the shipped street segmentation (``fusionloc/segmentation/street.onnx``) on CamVid's training split.
 
-    python -m fusionloc.segmentation.train --camvid ../shared/data/camvid/train --out street_mlp.onnx
+    python -m fusionloc.segmentation.train --camvid ../shared/data/camvid/train --out fusionloc/segmentation/street.onnx
 
 Needs ``onnx`` (``pip install fusionloc[train]``); the trained file runs with onnxruntime alone.  The data: CamVid
 (Brostow et al. 2009, the 11-class SegNet release), 367 frames 480x360, labels 0 sky, 1 building, 2 pole, 3 road,
@@ -199,8 +199,7 @@ def train(camvid: Path, out: Path, *, variants: int = 3, pixels: int = 1200, epo
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--camvid", type=Path, required=True, help="CamVid split folder with images/ and labels/")
-    # not the shipped file: that is train_cnn's network
-    ap.add_argument("--out", type=Path, default=Path("street_mlp.onnx"))
+    ap.add_argument("--out", type=Path, default=Path(__file__).with_name("street.onnx"))
     ap.add_argument("--variants", type=int, default=3, help="random crops / colour changes per frame")
     ap.add_argument("--pixels", type=int, default=1200, help="sampled pixels per variant")
     ap.add_argument("--epochs", type=int, default=8)

@@ -1,7 +1,8 @@
-"""Train the shipped street segmentation as a small convolutional network on CamVid's training split.
+"""Train the shipped CNN street segmentation (``street_cnn.onnx``, ``matching.shipped_network = "cnn"``) on CamVid's
+training split.
 
     python -m fusionloc.segmentation.train_cnn --camvid ../shared/data/camvid/train \
-        --out fusionloc/segmentation/street.onnx
+        --out fusionloc/segmentation/street_cnn.onnx
 
 Needs PyTorch and onnx (``pip install fusionloc[train]``); the file it writes runs with onnxruntime alone and
 has the interface of ``fusionloc.segmentation.train``'s: input ``image`` (1, 3, h, w) RGB 0-255 at the working
@@ -195,7 +196,7 @@ def train(camvid: Path, out: Path, *, epochs: int = 40, batch: int = 8, lr: floa
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--camvid", type=Path, required=True, help="CamVid split folder with images/ and labels/")
-    ap.add_argument("--out", type=Path, default=Path(__file__).with_name("street.onnx"))
+    ap.add_argument("--out", type=Path, default=Path(__file__).with_name("street_cnn.onnx"))
     ap.add_argument("--epochs", type=int, default=40)
     ap.add_argument("--batch", type=int, default=8)
     ap.add_argument("--lr", type=float, default=3e-3)

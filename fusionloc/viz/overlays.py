@@ -49,10 +49,11 @@ def frame_labels(image: np.ndarray, mask_path: Path | None, matching_cfg) -> np.
         return labels
     if matching_cfg is not None and (matching_cfg.segmentation_model or not matching_cfg.shipped_segmentation):
         return None
-    from fusionloc.segmentation import segment_image
+    from fusionloc.segmentation.street import SHIPPED_MODELS, segment_image
 
+    network = matching_cfg.shipped_network if matching_cfg is not None else "per_pixel"
     try:
-        return segment_image(image).labels
+        return segment_image(image, model=SHIPPED_MODELS[network]).labels
     except ValueError as e:  # an image the model cannot take: shown without segmentation
         log.debug("no segmentation to show: %s", e)
         return None
