@@ -6,6 +6,7 @@ benchmarks (given priors) all go through ``localize_frames``; what differs is th
 
 from __future__ import annotations
 
+import functools
 import logging
 from collections import Counter
 from collections.abc import Callable, Sequence
@@ -108,9 +109,9 @@ class FramePrefetch:
 
         image, mask, sky = frame_inputs(frame, self.camera)
         if mask is None and self.matching.shipped_segmentation and not self.matching.segmentation_model:
-            seg = shipped_segmentation(image)
+            seg = shipped_segmentation(image, self.matching.shipped_network)
             return image, mask, sky, (lambda img: seg)
-        return image, mask, sky, shipped_segmentation
+        return image, mask, sky, functools.partial(shipped_segmentation, network=self.matching.shipped_network)
 
     def ahead(self, frame: Frame) -> None:
         if self._pool is not None:
@@ -123,7 +124,8 @@ class FramePrefetch:
             return pending[1].result()  # type: ignore[attr-defined]
         from fusionloc.segmentation.frames import shipped_segmentation
 
-        return (*frame_inputs(frame, self.camera), shipped_segmentation)
+        return (*frame_inputs(frame, self.camera),
+                functools.partial(shipped_segmentation, network=self.matching.shipped_network))
 
     def close(self) -> None:
         if self._pool is not None:
@@ -349,7 +351,7 @@ def localize_frames(frames: Sequence[Frame], priors: PriorSource, vc, camera: Ca
                             me.region_pose_sigma_m, float(np.deg2rad(me.region_pose_sigma_deg)), segment=segment)
                     else:
                         mask, sky = frame_masks(image, mask, sky, prior.matching, mask_counts,
-                                                prior_view=prior_view(vc, camera, prior, cfg))
+                                                prior_view=prior_view(vc, camera, prior, cfg), segment=segment)
                 except FusionlocError as e:  # an unreadable frame is skipped with its reason
                     for m in methods:
                         recs[m] = FrameRecord(t=frame.t, lod=lod, method=m, reason=str(e), reason_code=Reason.BAD_IMAGE)

@@ -90,3 +90,27 @@ def test_the_frame_loop_gives_the_same_records_with_and_without_prefetch(small_d
         assert off.ok == on.ok and off.reason == on.reason
         if off.T_world_cam is not None:
             assert np.array_equal(np.asarray(off.T_world_cam), np.asarray(on.T_world_cam))
+
+
+@pytest.mark.parametrize("prefetch", [False, True])
+def test_the_frame_loop_segments_each_frame_once_with_the_configured_network(small_drive, monkeypatch, prefetch):
+    """The masks the loop uses are the segmentation the prefetch made (not a second one of the same image), by
+    the network matching.shipped_network names."""
+    import fusionloc.segmentation.street as street_module
+    from fusionloc.frame_loop import GivenPriors, localize_frames
+
+    calls = []
+    real = street_module.segment_image
+
+    def counted(image, **kw):
+        calls.append(kw.get("model"))
+        return real(image, **kw)
+
+    monkeypatch.setattr(street_module, "segment_image", counted)
+    drive, frames, T_cam, priors = _inputs(small_drive, 3)
+    cfg = FusionlocConfig.model_validate({"run": {"method": "canny", "prefetch_frames": prefetch},
+                                          "matching": {"shipped_network": "cnn"}})
+    recs = localize_frames(frames, GivenPriors(priors, cfg.matching), lambda: _vc(drive), drive.camera, cfg,
+                           lod=3, T_true_cam=T_cam)["canny"]
+    assert len(recs) == 3
+    assert len(calls) == 3 and {p.name for p in calls} == {"street_cnn.onnx"}, calls
