@@ -8,6 +8,7 @@ summary; the run never fails for it.
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import time
@@ -141,7 +142,7 @@ def views_of_fixes(drive: Any, frames: list, records: list, lod: int, cfg: Any) 
     from fusionloc.matching.model_edges.pyramid import image_pyramid
     from fusionloc.pipeline import load_run_mesh
     from fusionloc.render import VirtualCamera
-    from fusionloc.segmentation.frames import PriorView, frame_masks, sigmas_from_cov
+    from fusionloc.segmentation.frames import PriorView, frame_masks, shipped_segmentation, sigmas_from_cov
 
     fcfg: FocalConfig = cfg.focal
     me_cfg = cfg.matching.model_edges
@@ -155,12 +156,14 @@ def views_of_fixes(drive: Any, frames: list, records: list, lod: int, cfg: Any) 
     render_cam = camera if f >= 1.0 else camera.scaled(f)
     views, indices = [], []
     counts: Counter = Counter()
+    segment = functools.partial(shipped_segmentation, network=cfg.matching.shipped_network)
     for frame, rec in chosen:
         T = np.asarray(rec.T_world_cam, float)
         try:
             image, mask, sky = frame_inputs(frame, camera)
             sp, sr = sigmas_from_cov(rec.cov) if rec.cov is not None else (1.0, np.deg2rad(1.0))
-            mask, sky = frame_masks(image, mask, sky, cfg.matching, counts, prior_view=PriorView(vc, camera, T, sp, sr))
+            mask, sky = frame_masks(image, mask, sky, cfg.matching, counts, prior_view=PriorView(vc, camera, T, sp, sr),
+                                    segment=segment)
             levels = image_pyramid(image, mask, sky, camera, me_cfg)[:max(1, fcfg.levels)]
             me = RenderEdges(vc.render(render_cam, T), me_cfg, camera.width).sample()
         except Exception as e:  # one unreadable view costs that view, never the run
