@@ -101,6 +101,27 @@ def sample_features(model, frames, n_per_frame: int, rng: np.random.Generator) -
     return np.concatenate(xs).astype(np.float32), np.concatenate(ys).astype(np.int64)
 
 
+def class_weights(counts: np.ndarray) -> np.ndarray:
+    """Per-class loss weights from pixel counts: the square root of inverse frequency (between no weighting and
+    full balancing, so rare classes count without drowning the sky and the facades), normalised to a
+    pixel-weighted mean of 1."""
+    cw = (counts.sum() / np.maximum(counts, 1)) ** 0.5
+    return (cw / (cw * counts).sum() * counts.sum()).astype(np.float32)
+
+
+def write_model(model, out: Path, record: dict) -> None:
+    """``model`` with ``record`` added to its metadata (how to retrain it, and on what), checked and saved."""
+    import onnx
+
+    props = {p.key: p.value for p in model.metadata_props}
+    props.update({k: v if isinstance(v, str) else json.dumps(v) for k, v in record.items()})
+    onnx.helper.set_model_props(model, props)
+    onnx.checker.check_model(model)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    onnx.save(model, str(out))
+    log.info("wrote %s (%d bytes) in %.0f s", out, out.stat().st_size, record["train_seconds"])
+
+
 def train_mlp(X: np.ndarray, y: np.ndarray, hidden: list[int], n_classes: int, rng: np.random.Generator, *,
               epochs: int, lr: float = 3e-3, batch: int = 2048, weight_decay: float = 1e-4):
     """A ReLU MLP by Adam on class-weighted softmax cross-entropy.  Returns [(W (out,in), b)] with the input
@@ -108,8 +129,7 @@ def train_mlp(X: np.ndarray, y: np.ndarray, hidden: list[int], n_classes: int, r
     mean, std = X.mean(0), X.std(0) + 1e-6
     Z = (X - mean) / std
     counts = np.bincount(y, minlength=n_classes).astype(float)
-    cw = (counts.sum() / np.maximum(counts, 1)) ** 0.5  # between no weighting and full balancing
-    cw = (cw / (cw * counts).sum() * counts.sum()).astype(np.float32)
+    cw = class_weights(counts)
     sizes = [X.shape[1], *hidden, n_classes]
     params = []
     for a, b in zip(sizes[:-1], sizes[1:]):
@@ -161,7 +181,6 @@ def train_mlp(X: np.ndarray, y: np.ndarray, hidden: list[int], n_classes: int, r
 
 def train(camvid: Path, out: Path, *, variants: int = 3, pixels: int = 1200, epochs: int = 8, seed: int = 0,
           hidden: int = 32) -> dict:
-    import onnx
 
     from fusionloc.segmentation import graph
 
@@ -186,13 +205,7 @@ def train(camvid: Path, out: Path, *, variants: int = 3, pixels: int = 1200, epo
                          f"--variants {variants} "
                          f"--pixels {pixels} --epochs {epochs} --seed {seed} --hidden {hidden}",
               "train_seconds": round(time.perf_counter() - t0, 1)}
-    for k, v in record.items():
-        onnx.helper.set_model_props(model, {**{p.key: p.value for p in model.metadata_props},
-                                            k: v if isinstance(v, str) else json.dumps(v)})
-    onnx.checker.check_model(model)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    onnx.save(model, str(out))
-    log.info("wrote %s (%d bytes) in %.0f s", out, out.stat().st_size, record["train_seconds"])
+    write_model(model, out, record)
     return record
 
 

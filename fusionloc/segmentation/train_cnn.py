@@ -14,13 +14,12 @@ The network normalises each image by its own channel means and spreads first, so
 balance CamVid does not have (its frames are darker than most cameras') does not shift its inputs.  Training
 frames are random crops (scale and horizon), flips and colour, gamma, blur and noise changes of each frame,
 drawn anew every epoch; class-weighted cross-entropy (CamVid's unlabelled pixels not scored), AdamW with a
-cosine schedule.  Deterministic for a seed on one machine (one thread per operation order).
+one-cycle schedule.  Deterministic for a seed and a thread count.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import os
 import time
@@ -30,7 +29,8 @@ import cv2
 import numpy as np
 
 from fusionloc.segmentation.labels import CLASSES
-from fusionloc.segmentation.train import load_camvid
+from fusionloc.segmentation.train import class_weights as train_class_weights
+from fusionloc.segmentation.train import load_camvid, write_model
 
 log = logging.getLogger("fusionloc.segmentation.train_cnn")
 
@@ -124,13 +124,11 @@ def build_network(n_classes: int):
 
 
 def class_weights(labels: list[np.ndarray], n_classes: int) -> np.ndarray:
-    """The square root of inverse class frequency, normalised to a pixel-weighted mean of 1: between no
-    weighting and full balancing, so rare classes count without drowning the sky and the facades."""
+    """``train.class_weights`` of the labelled pixels (255: not scored) of ``labels``."""
     counts = np.zeros(n_classes)
     for lab in labels:
         counts += np.bincount(lab[lab != 255].ravel(), minlength=n_classes)[:n_classes]
-    cw = (counts.sum() / np.maximum(counts, 1)) ** 0.5
-    return (cw / (cw * counts).sum() * counts.sum()).astype(np.float32)
+    return train_class_weights(counts)
 
 
 def train(camvid: Path, out: Path, *, epochs: int = 40, batch: int = 8, lr: float = 3e-3, seed: int = 0,
@@ -186,10 +184,7 @@ def train(camvid: Path, out: Path, *, epochs: int = 40, batch: int = 8, lr: floa
                          f"--epochs {epochs} --batch {batch} --lr {lr} --seed {seed} --threads {threads}",
               "torch": torch.__version__,
               "train_seconds": round(time.perf_counter() - t0, 1)}
-    onnx.helper.set_model_props(model, {k: v if isinstance(v, str) else json.dumps(v) for k, v in record.items()})
-    onnx.checker.check_model(model)
-    onnx.save(model, str(out))
-    log.info("wrote %s (%d bytes) in %.0f s", out, out.stat().st_size, record["train_seconds"])
+    write_model(model, out, record)
     return record
 
 
