@@ -90,13 +90,14 @@ def frame_inputs(frame: Frame, camera: CameraModel) -> tuple[np.ndarray, np.ndar
 
 
 class FramePrefetch:
-    """Reads the next frame and runs the shipped segmentation on it in a thread while the frontend works on
-    this one: neither depends on the prior, and the frontend leaves one of two cores idle for much of a frame.
-    ``take(frame)`` gives (image, building mask, sky mask, segment) for ``frame_masks``: computed ahead where
-    ``ahead(frame)`` was called for it, else now; the same values either way."""
+    """Reads the next frame, runs the shipped segmentation on it and makes what the matcher takes from the
+    image alone (``frontend.prepare_frame``), in a thread while the frontend works on this one: none of it
+    depends on the prior, and the frontend leaves one of two cores idle for much of a frame.  ``take(frame)``
+    gives (image, building mask, sky mask, segment, prepared) for ``frame_masks`` and ``localize_frame``:
+    computed ahead where ``ahead(frame)`` was called for it, else now; the same values either way."""
 
-    def __init__(self, camera: CameraModel, matching: MatchingConfig, enabled: bool):
-        self.camera, self.matching = camera, matching
+    def __init__(self, camera: CameraModel, matching: MatchingConfig, enabled: bool, method: str = "model_edges"):
+        self.camera, self.matching, self.method = camera, matching, method
         self._pool = None
         if enabled:
             from concurrent.futures import ThreadPoolExecutor
@@ -104,28 +105,31 @@ class FramePrefetch:
             self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="fusionloc-prefetch")
         self._pending: tuple[Frame, object] | None = None
 
-    def _load(self, frame: Frame):
+    def _load(self, frame: Frame, segment_ahead: bool = True):
+        from fusionloc.frontend import prepare_frame
         from fusionloc.segmentation.frames import shipped_segmentation
 
         image, mask, sky = frame_inputs(frame, self.camera)
-        if mask is None and self.matching.shipped_segmentation and not self.matching.segmentation_model:
+        matching = self.matching if mask is not None else without_given_masks(self.matching)
+        prepared = prepare_frame(image, self.camera, self.method, matching)
+        segment = functools.partial(shipped_segmentation, network=self.matching.shipped_network)
+        if segment_ahead and mask is None and self.matching.shipped_segmentation and \
+                not self.matching.segmentation_model:
             seg = shipped_segmentation(image, self.matching.shipped_network)
-            return image, mask, sky, (lambda img: seg)
-        return image, mask, sky, functools.partial(shipped_segmentation, network=self.matching.shipped_network)
+            segment = (lambda img: seg)  # noqa: E731
+        return image, mask, sky, segment, prepared
 
     def ahead(self, frame: Frame) -> None:
         if self._pool is not None:
             self._pending = (frame, self._pool.submit(self._load, frame))
 
     def take(self, frame: Frame):
-        """(image, mask, sky, segment(image) -> Segmentation or None); an unreadable frame raises here."""
+        """(image, mask, sky, segment(image) -> Segmentation or None, prepared); an unreadable frame raises
+        here."""
         pending, self._pending = self._pending, None
         if pending is not None and pending[0] is frame:
             return pending[1].result()  # type: ignore[attr-defined]
-        from fusionloc.segmentation.frames import shipped_segmentation
-
-        return (*frame_inputs(frame, self.camera),
-                functools.partial(shipped_segmentation, network=self.matching.shipped_network))
+        return self._load(frame, segment_ahead=False)
 
     def close(self) -> None:
         if self._pool is not None:
@@ -323,7 +327,7 @@ def localize_frames(frames: Sequence[Frame], priors: PriorSource, vc, camera: Ca
     make_vc = vc if callable(vc) and not hasattr(vc, "render") else None
     bar = tqdm(frames, desc=desc or f"LoD{lod} frames", unit="frame", disable=not progress, leave=False)
     n_ok = 0
-    prefetch = FramePrefetch(camera, cfg.matching, prefetch_enabled(cfg))
+    prefetch = FramePrefetch(camera, cfg.matching, prefetch_enabled(cfg), methods[0])
     try:
         for k, frame in enumerate(bar):
             T_true = None if T_true_cam is None else np.asarray(T_true_cam[k], float)
@@ -339,7 +343,7 @@ def localize_frames(frames: Sequence[Frame], priors: PriorSource, vc, camera: Ca
                 if hasattr(type(vc), "follow"):  # a tiled model's window moves with the drive
                     vc.follow(prior.T_world_cam[:3, 3])
                 try:
-                    image, mask, sky, segment = prefetch.take(frame)
+                    image, mask, sky, segment, prepared = prefetch.take(frame)
                     if k + 1 < len(frames):
                         prefetch.ahead(frames[k + 1])
                     masks_given = mask is not None
@@ -369,7 +373,8 @@ def localize_frames(frames: Sequence[Frame], priors: PriorSource, vc, camera: Ca
                         tried = [localize_frame(image, mask, vc, camera, T, t=frame.t, lod=lod, method=m,
                                                 matching_cfg=matching, resection_cfg=cfg.resection,
                                                 T_world_cam_true=T_true, sky=sky,
-                                                refine_masks=refine if m == "model_edges" else None)[1]
+                                                refine_masks=refine if m == "model_edges" else None,
+                                                prepared=prepared if m == methods[0] else None)[1]
                                  for T in starts]
                         recs[m] = best_of(tried, 360.0 / cfg.run.heading_starts)
                 for m in methods:

@@ -74,10 +74,28 @@ def _check_image(image, camera: CameraModel) -> tuple[np.ndarray | None, str]:
     return np.ascontiguousarray(image), ""
 
 
+def prepare_frame(image: np.ndarray, camera: CameraModel, method: str,
+                  matching_cfg: MatchingConfig | None = None) -> object | None:
+    """What ``method``'s matcher takes from ``image`` alone (``MatcherBase.prepare``), for ``localize_frame``'s
+    ``prepared``: made ahead of the frame, beside the previous one.  None for an image the frontend refuses, and
+    where the matcher fails on it (``localize_frame`` then meets the failure and records it)."""
+    img, _ = _check_image(image, camera)
+    if img is None:
+        return None
+    try:
+        matcher = _matcher(method, matching_cfg if matching_cfg is not None else MatchingConfig())
+        prepare = getattr(matcher, "prepare", None)
+        return None if prepare is None else prepare(img, camera)
+    except Exception:
+        log.debug("matcher %s could not prepare the image", method, exc_info=True)
+        return None
+
+
 def localize_frame(image: np.ndarray, mask: np.ndarray | None, vc, camera: CameraModel, T_prior_cam: np.ndarray, *,
                    t: float, lod: int, method: str, matching_cfg: MatchingConfig | None = None,
                    resection_cfg=None, T_world_cam_true: np.ndarray | None = None,
-                   sky: np.ndarray | None = None, refine_masks=None) -> tuple[MapFix, FrameRecord]:
+                   sky: np.ndarray | None = None, refine_masks=None,
+                   prepared: object | None = None) -> tuple[MapFix, FrameRecord]:
     """The map fix of one image.
 
     image: (H,W,3) uint8 RGB; mask: (H,W) bool building mask or None (then the ONNX model of
@@ -85,7 +103,8 @@ def localize_frame(image: np.ndarray, mask: np.ndarray | None, vc, camera: Camer
     Cityscapes mask; model_edges' region search uses it); vc: VirtualCamera of the city model (local frame);
     T_prior_cam: (4,4) prior T_world_cam where the model is rendered and the resection starts;
     T_world_cam_true: the reference camera pose, for the error fields of the record;
-    refine_masks: model_edges' hook that refines computed masks at its region search's pose (frame_loop).
+    refine_masks: model_edges' hook that refines computed masks at its region search's pose (frame_loop);
+    prepared: ``prepare_frame(image, camera, method, ...)`` of this image, made ahead (None: made here).
     Returns (MapFix, FrameRecord).
     """
     cfg = matching_cfg if matching_cfg is not None else MatchingConfig()
@@ -159,6 +178,8 @@ def localize_frame(image: np.ndarray, mask: np.ndarray | None, vc, camera: Camer
         try:
             sky_ok = sky is not None and sky.shape == img.shape[:2]
             later = {"refine_masks": refine_masks} if refine_masks is not None and rnd == 0 else {}
+            if prepared is not None:
+                later["prepared"] = prepared
             res = matcher.match(img, mask, render, vc, sky=np.asarray(sky, bool) if sky_ok else None, **later)
         except Exception as e:
             sec["match"] += time.perf_counter() - t1

@@ -1,5 +1,6 @@
-"""The frame loop reads and segments the next frame in a thread (``run.prefetch_frames``): the records are the
-same as without it, and an unreadable frame is still skipped with its reason."""
+"""The frame loop reads and segments the next frame, and makes its matcher's image-only part, in a thread
+(``run.prefetch_frames``): the records are the same as without it, and an unreadable frame is still skipped
+with its reason."""
 
 from __future__ import annotations
 
@@ -25,7 +26,8 @@ def _inputs(small_drive, n: int):
 
 
 def test_a_prefetched_frame_gives_what_reading_it_now_gives(small_drive):
-    """take() after ahead() hands back the same image, masks and segmentation as take() alone."""
+    """take() after ahead() hands back the same image, masks, segmentation and image gradients as take()
+    alone."""
     from fusionloc.frame_loop import FramePrefetch
 
     drive, frames, _, _ = _inputs(small_drive, 2)
@@ -34,12 +36,15 @@ def test_a_prefetched_frame_gives_what_reading_it_now_gives(small_drive):
     now = FramePrefetch(drive.camera, cfg.matching, enabled=False)
     try:
         ahead.ahead(frames[1])
-        a_img, a_mask, a_sky, a_seg = ahead.take(frames[1])
-        n_img, n_mask, n_sky, n_seg = now.take(frames[1])
+        a_img, a_mask, a_sky, a_seg, a_prep = ahead.take(frames[1])
+        n_img, n_mask, n_sky, n_seg, n_prep = now.take(frames[1])
     finally:
         ahead.close()
     assert np.array_equal(a_img, n_img) and a_mask is None and n_mask is None and a_sky is None
     assert np.array_equal(a_seg(a_img).labels, n_seg(n_img).labels)
+    assert a_prep.key == n_prep.key and len(a_prep.levels) == len(n_prep.levels) > 1
+    for a, n in zip(a_prep.levels, n_prep.levels):
+        assert np.array_equal(a.edges, n.edges) and np.array_equal(a.gx, n.gx)
     # a frame other than the one fetched ahead is read now, not mixed up with it
     other = FramePrefetch(drive.camera, cfg.matching, enabled=True)
     try:
@@ -114,3 +119,34 @@ def test_the_frame_loop_segments_each_frame_once_with_the_configured_network(sma
                            lod=3, T_true_cam=T_cam)["canny"]
     assert len(recs) == 3
     assert len(calls) == 3 and {p.name for p in calls} == {"street_cnn.onnx"}, calls
+
+
+@pytest.mark.parametrize("prefetch", [False, True])
+def test_the_image_gradients_are_made_once_a_frame_and_reach_the_matcher(small_drive, monkeypatch, prefetch):
+    """model_edges' image-only pyramid is made once a frame (ahead, with the prefetch), not again by the matcher,
+    however many heading starts search the frame."""
+    import fusionloc.matching.model_edges.matcher as matcher_module
+    import fusionloc.matching.model_edges.pyramid as pyramid_module
+    from fusionloc.frame_loop import GivenPriors, localize_frames
+
+    made = []
+    real = pyramid_module.image_gradients
+
+    def counted(image, full_cam, cfg):
+        made.append(full_cam)
+        return real(image, full_cam, cfg)
+
+    monkeypatch.setattr(pyramid_module, "image_gradients", counted)
+    monkeypatch.setattr(matcher_module, "image_gradients", counted)
+    drive, frames, T_cam, priors = _inputs(small_drive, 2)
+    cfg = FusionlocConfig.model_validate({"run": {"method": "model_edges", "prefetch_frames": prefetch},
+                                          "matching": {"model_edges": {"region_search": False}}})
+
+    class NoHeading(GivenPriors):  # a prior without a heading: the frame is searched from several starts
+        def at(self, t, T_true_cam=None, index=-1):
+            return replace(super().at(t, T_true_cam, index), heading_sigma_deg=180.0)
+
+    recs = localize_frames(frames, NoHeading(priors, cfg.matching), _vc(drive), drive.camera, cfg, lod=3,
+                           T_true_cam=T_cam)["model_edges"]
+    assert len(recs) == 2 and cfg.run.heading_starts > 1
+    assert len(made) == 2, made

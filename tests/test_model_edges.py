@@ -398,3 +398,33 @@ def test_probe_steps_reach_further_along_the_street(scene):
     fwd = T[:3, 2] * np.r_[1, 1, 0] / np.linalg.norm(T[:3, 2] * np.r_[1, 1, 0])
     along = {k: float(fwd @ f.cov[3:, 3:] @ fwd) for k, f in fixes.items()}
     assert along[3] >= along[1] * 0.999
+
+
+def test_the_pyramid_from_gradients_made_ahead_is_the_pyramid_made_at_once():
+    """image_pyramid on image_gradients made beforehand gives every level bit for bit as it gives alone;
+    gradients made with other settings are not taken."""
+    from fusionloc.matching.model_edges.pyramid import image_gradients, image_pyramid
+    from fusionloc.types import CameraModel
+
+    rng = np.random.default_rng(3)
+    img = (rng.random((180, 240, 3)) * 60).astype(np.uint8)
+    img[40:120, 30:200] += 150  # a bright facade with a window grid
+    img[60:100:12, 40:190:15] = 20
+    mask = np.zeros(img.shape[:2], bool)
+    mask[40:120, 30:200] = True
+    sky = np.zeros_like(mask)
+    sky[:40] = True
+    cam = CameraModel(240, 180, 200.0, 200.0, 119.5, 89.5)
+    cfg = ModelEdgesConfig(work_width=240, pyramid_levels=3)
+    alone = image_pyramid(img, mask, sky, cam, cfg)
+    ahead = image_pyramid(img, mask, sky, cam, cfg, image_gradients(img, cam, cfg))
+    assert len(alone) == len(ahead) == 3
+    for a, b in zip(alone, ahead):
+        assert a.camera == b.camera and a.n_edge_px == b.n_edge_px > 0
+        for name in ("dist", "nearest", "nx", "ny", "edges", "theta", "edge_idx", "support"):
+            assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    # made for another Canny threshold: not used (the pyramid would otherwise show the other edges)
+    other = image_gradients(img, cam, cfg.model_copy(update={"canny_low": 5, "canny_high": 10}))
+    assert not np.array_equal(other.levels[0].edges, image_gradients(img, cam, cfg).levels[0].edges)
+    again = image_pyramid(img, mask, sky, cam, cfg, other)
+    assert all(np.array_equal(a.edges, b.edges) for a, b in zip(alone, again))

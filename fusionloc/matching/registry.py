@@ -88,7 +88,9 @@ class Matcher(Protocol):
 
     name: the registered name; defers_render: True to get the render at the prior as a DeferredRender (cast
     when first read: a matcher that renders its own views may never need it); render_camera: the camera the
-    frontend renders the virtual image with for an image of ``camera`` (e.g. a coarser one)."""
+    frontend renders the virtual image with for an image of ``camera`` (e.g. a coarser one).  Optional:
+    ``prepare(image, camera)``, what the matcher takes from the image alone, made ahead of the frame (in the
+    frame loop's prefetch thread); where it is not None, ``match`` gets it as ``prepared=``."""
 
     name: str
     defers_render: bool
@@ -113,6 +115,11 @@ class MatcherBase:
 
     def render_camera(self, camera: CameraModel) -> CameraModel:
         return camera
+
+    def prepare(self, image: np.ndarray, camera: CameraModel) -> object | None:
+        """What the matcher takes from ``image`` alone (at ``camera``), made ahead of its frame; the frontend
+        hands a result other than None to ``match`` as ``prepared``.  None: nothing to make ahead."""
+        return None
 
 
 #: what register_matcher checks a matcher class for

@@ -10,7 +10,7 @@ from fusionloc.geometry import inv_T, se3_log
 from fusionloc.matching.model_edges.config import ModelEdgesConfig
 from fusionloc.matching.model_edges.cost import associate, bins_for, robust_weight
 from fusionloc.matching.model_edges.edges import ModelEdges, RenderEdges
-from fusionloc.matching.model_edges.pyramid import EdgeLevel, image_pyramid
+from fusionloc.matching.model_edges.pyramid import EdgeLevel, ImageGradients, image_gradients, image_pyramid
 from fusionloc.matching.model_edges.search import Candidate, EdgeSearch, EdgeSets, along_street_starts
 from fusionloc.matching.region_align import region_align
 from fusionloc.matching.registry import MatcherBase, MatcherFix, MatchResult, register_matcher
@@ -48,30 +48,37 @@ class ModelEdgesMatcher(MatcherBase):
             return ("silhouette",)
         return tuple(k for k in cfg.coarse_edge_kinds if k in cfg.edge_kinds) or tuple(cfg.edge_kinds)
 
+    def prepare(self, image: np.ndarray, camera: CameraModel) -> ImageGradients:
+        """The image's gradient pyramid (step 1's part that neither the prior nor the masks enter)."""
+        full_cam = _image_camera(self.render_camera(camera), image.shape[1], image.shape[0])
+        return image_gradients(image, full_cam, self.cfg)
+
     # -------------------------------------------------------------------------------------------- match
     def match(self, image: np.ndarray, mask: np.ndarray | None, render, vc,
-              sky: np.ndarray | None = None, refine_masks=None) -> MatchResult:
+              sky: np.ndarray | None = None, refine_masks=None,
+              prepared: ImageGradients | None = None) -> MatchResult:
         """Align the model edges of ``render`` (the model at the prior pose) to ``image``.  mask: (H,W) bool
         building mask or None; sky: (H,W) bool sky mask or None (from a Cityscapes mask: the region search
         then knows where the model must not be); vc: the VirtualCamera (re-renders; None = no re-render).
         refine_masks(T_world_cam) -> (mask, sky): unrefined computed masks refined by the model at a pose;
         given, the region search runs on the unrefined ones (region_first_cost) and the edges on the masks
-        refined at its pose."""
+        refined at its pose.  prepared: ``prepare(image, ...)``, made ahead (else step 1 makes it)."""
         if self.cfg.skyline_edges is True and sky is None:  # no sky to take the outline of: the photo's edges
             plain = type(self)(self.cfg.model_copy(update={"skyline_edges": False}))
-            return plain.match(image, mask, render, vc, sky=sky, refine_masks=refine_masks)
+            return plain.match(image, mask, render, vc, sky=sky, refine_masks=refine_masks, prepared=prepared)
         t0 = time.perf_counter()
         if refine_masks is not None and self.cfg.computed_masks_refined_at == "both":
-            return self._match_both(image, mask, sky, render, vc, refine_masks, t0)
+            return self._match_both(image, mask, sky, render, vc, refine_masks, t0, prepared)
         info: dict = {"seconds": {}}
         try:
-            fix, corr = self._match_once(image, mask, sky, render, vc, refine_masks, info)
+            fix, corr = self._match_once(image, mask, sky, render, vc, refine_masks, info, prepared)
         except _Failed as e:
             return self._fail(str(e), info, t0)
         info["seconds"]["total"] = time.perf_counter() - t0
         return MatchResult(correspondences=corr, fix=fix, info=info)
 
-    def _match_once(self, image, mask, sky, render, vc, refine_masks, info: dict) -> tuple[MatcherFix, Correspondences]:
+    def _match_once(self, image, mask, sky, render, vc, refine_masks, info: dict,
+                    prepared: ImageGradients | None = None) -> tuple[MatcherFix, Correspondences]:
         """The steps of one frame on one set of masks (refine_masks: as match); raises _Failed."""
         full_cam = _image_camera(render.camera, image.shape[1], image.shape[0])
         T_prior = np.asarray(render.T_world_cam, float)
@@ -82,9 +89,9 @@ class ModelEdgesMatcher(MatcherBase):
             mask, sky = refine_masks(T_start)
             info["seconds"]["refine_masks"] = time.perf_counter() - t1
             info["masks_refined_offset_m"] = float(np.linalg.norm(T_start[:3, 3] - T_prior[:3, 3]))
-            levels = self._image_edges(image, mask, sky, full_cam, info)
+            levels = self._image_edges(image, mask, sky, full_cam, info, prepared)
         else:
-            levels = self._image_edges(image, mask, sky, full_cam, info)
+            levels = self._image_edges(image, mask, sky, full_cam, info, prepared)
             T_start, start_edges, region_moved = self._region_start(vc, full_cam, mask, sky, render, info)
         sets_start = self._model_edges(start_edges, render, full_cam.width, info)
         search = EdgeSearch(self.cfg, levels, T_prior, vc, self.render_camera(full_cam), full_cam.width,
@@ -94,14 +101,15 @@ class ModelEdgesMatcher(MatcherBase):
         best, me_fine, rivals, probes = self._search(search, T_start, sets_start, render, region_moved, wide, info)
         return self._fix(best, me_fine, rivals, probes, levels[0], full_cam, T_prior, info)
 
-    def _match_both(self, image, mask, sky, render, vc, refine_masks, t0: float) -> MatchResult:
+    def _match_both(self, image, mask, sky, render, vc, refine_masks, t0: float,
+                    prepared: ImageGradients | None = None) -> MatchResult:
         """computed_masks_refined_at 'both': the search on the masks refined at the prior, and where it finds
         no fix, the region-pose order's fix if it lies within orders_agree_sigmas of the prior order's
         candidate (two cuts drawn from different poses that end at one pose are no circular pull of
         either); the record says which order gave the fix (mask_order) and why the other refused."""
         info_r: dict = {"seconds": {}}
         try:
-            got_r, why_r = self._match_once(image, mask, sky, render, vc, refine_masks, info_r), ""
+            got_r, why_r = self._match_once(image, mask, sky, render, vc, refine_masks, info_r, prepared), ""
         except _Failed as e:
             got_r, why_r = None, str(e)
         info: dict = {"seconds": {}}
@@ -110,7 +118,7 @@ class ModelEdgesMatcher(MatcherBase):
         info["seconds"]["refine_masks"] = time.perf_counter() - t1
         other = {"reason": why_r, "T_candidate": info_r.get("T_candidate"), "seconds": info_r["seconds"]}
         try:
-            fix, corr = self._match_once(image, mask_p, sky_p, render, vc, None, info)
+            fix, corr = self._match_once(image, mask_p, sky_p, render, vc, None, info, prepared)
             info.update(mask_order="prior", other_order=other)
         except _Failed as e:
             d = orders_sigma(info, info_r, got_r[0].cov) if got_r is not None else None
@@ -126,10 +134,11 @@ class ModelEdgesMatcher(MatcherBase):
         return MatchResult(correspondences=corr, fix=fix, info=info)
 
     # -------------------------------------------------------------------------------------------- steps
-    def _image_edges(self, image, mask, sky, full_cam: CameraModel, info: dict) -> list[EdgeLevel]:
+    def _image_edges(self, image, mask, sky, full_cam: CameraModel, info: dict,
+                     prepared: ImageGradients | None = None) -> list[EdgeLevel]:
         """Step 1: the image's edge pyramid."""
         t0 = time.perf_counter()
-        levels = image_pyramid(image, mask, sky, full_cam, self.cfg)
+        levels = image_pyramid(image, mask, sky, full_cam, self.cfg, prepared)
         info["seconds"]["image_edges"] = time.perf_counter() - t0
         info["n_image_edge_px"] = int(levels[0].n_edge_px)
         if levels[0].n_edge_px < self.cfg.min_image_edge_px:

@@ -30,28 +30,47 @@ class EdgeLevel:
     gate_silhouette: bool = False
 
 
-def image_edge_level(grey: np.ndarray, mask: np.ndarray | None, camera: CameraModel, cfg: ModelEdgesConfig,
-                      mask_only: bool, sky_mask: np.ndarray | None = None) -> EdgeLevel:
-    """The edges and distance transforms of one pyramid level.  sky_mask: the segmentation's sky (a
-    Cityscapes mask), which says where the building mask's outline is a true building outline; without it
-    the sky is guessed from smooth non-building pixels (sky_std_max > 0) or not used."""
+@dataclass(frozen=True)
+class LevelGradients:
+    """What one pyramid level takes from the image alone (neither the prior nor the masks enter): the level's
+    grey image as resized, as filtered (CLAHE, blur), its Sobel gradients and the detector's edges."""
+
+    grey: np.ndarray
+    filtered: np.ndarray
+    gx: np.ndarray
+    gy: np.ndarray
+    edges: np.ndarray
+
+
+def level_gradients(grey: np.ndarray, cfg: ModelEdgesConfig) -> LevelGradients:
+    """The image-only part of one pyramid level (grey: the level's uint8 grey image)."""
     g = grey
     if cfg.clahe_clip > 0:  # local contrast: windows in a shaded facade are as visible as in a sunlit one
         tiles = max(2, int(round(g.shape[1] / 80)))
         g = cv2.createCLAHE(clipLimit=cfg.clahe_clip, tileGridSize=(tiles, tiles)).apply(g)
     if cfg.blur_sigma_px > 0:
         g = cv2.GaussianBlur(g, (0, 0), cfg.blur_sigma_px)
-    if cfg.skyline_edges is True and sky_mask is not None:
-        return _edge_level(*_sky_outline(sky_mask), g.shape, camera, cfg, None, False)
     gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3)
     gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
-    if mask_only and mask is not None:
-        edges = np.zeros(g.shape, bool)
-    elif cfg.edge_detector == "canny":
+    if cfg.edge_detector == "canny":
         edges = cv2.Canny(g, cfg.canny_low, cfg.canny_high, L2gradient=True) > 0
     else:
-        mag = np.hypot(gx, gy) / 8.0
-        edges = mag > cfg.gradient_threshold
+        edges = np.hypot(gx, gy) / 8.0 > cfg.gradient_threshold
+    return LevelGradients(grey, g, gx, gy, edges)
+
+
+def image_edge_level(grey: np.ndarray | LevelGradients, mask: np.ndarray | None, camera: CameraModel,
+                     cfg: ModelEdgesConfig, mask_only: bool, sky_mask: np.ndarray | None = None) -> EdgeLevel:
+    """The edges and distance transforms of one pyramid level (grey: its uint8 grey image, or what
+    ``level_gradients`` made of it with the same cfg).  sky_mask: the segmentation's sky (a Cityscapes mask),
+    which says where the building mask's outline is a true building outline; without it the sky is guessed
+    from smooth non-building pixels (sky_std_max > 0) or not used."""
+    lg = grey if isinstance(grey, LevelGradients) else level_gradients(grey, cfg)
+    grey, g, gx, gy = lg.grey, lg.filtered, lg.gx, lg.gy
+    if cfg.skyline_edges is True and sky_mask is not None:
+        return _edge_level(*_sky_outline(sky_mask), g.shape, camera, cfg, None, False)
+    # a copy: the mask's terms below change it in place, and the gradients may serve several calls
+    edges = np.zeros(g.shape, bool) if mask_only and mask is not None else lg.edges.copy()
     theta = np.arctan2(gy, gx)
     sky = None
     if mask is not None and sky_mask is not None:
@@ -145,26 +164,55 @@ def is_mask_only_level(lv: int, cfg: ModelEdgesConfig, has_mask: bool) -> bool:
     return has_mask and lv >= cfg.pyramid_levels - cfg.mask_only_levels and lv > 0
 
 
-def image_pyramid(image: np.ndarray, mask: np.ndarray | None, sky: np.ndarray | None, full_cam: CameraModel,
-                  cfg: ModelEdgesConfig) -> list[EdgeLevel]:
-    """The edge levels of ``image`` (RGB or grey, full size), finest first: the finest at most work_width wide,
-    each coarser one half as wide, none under 32 px.  sky is used only with cfg.use_sky_mask."""
+@dataclass(frozen=True)
+class ImageGradients:
+    """The image-only part of an image's pyramid (``image_gradients``), finest level first, with what it was
+    made from: ``image_pyramid`` takes it only where the image's size, the camera and the settings match."""
+
+    key: tuple
+    cameras: tuple[CameraModel, ...]
+    levels: tuple[LevelGradients, ...]
+
+
+def _gradients_key(image: np.ndarray, full_cam: CameraModel, cfg: ModelEdgesConfig) -> tuple:
+    return (image.shape, image.dtype.str, full_cam, cfg.work_width, cfg.pyramid_levels, cfg.clahe_clip,
+            cfg.blur_sigma_px, cfg.edge_detector, cfg.canny_low, cfg.canny_high, cfg.gradient_threshold)
+
+
+def image_gradients(image: np.ndarray, full_cam: CameraModel, cfg: ModelEdgesConfig) -> ImageGradients:
+    """Every pyramid level's grey image, gradients and edges (RGB or grey ``image``, full size): the levels
+    at most work_width wide, each coarser one half as wide, none under 32 px.  They do not depend on the prior
+    or the masks, so the frame loop makes them ahead, beside the previous frame (``ModelEdgesMatcher.prepare``)."""
     grey_full = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
     f0 = min(1.0, cfg.work_width / image.shape[1])
-    levels: list[EdgeLevel] = []
-    # bool -> uint8 once for every level (a view: the same bytes)
-    mask_u8 = None if mask is None else np.ascontiguousarray(mask, bool).view(np.uint8)
-    sky_u8 = None if sky is None or not cfg.use_sky_mask else np.ascontiguousarray(sky, bool).view(np.uint8)
+    cameras, levels = [], []
     for lv in range(cfg.pyramid_levels):
         cam_l = full_cam.scaled(f0 / 2**lv)
         if cam_l.width < 32:
             break
+        g = cv2.resize(grey_full, (cam_l.width, cam_l.height), interpolation=cv2.INTER_AREA)
+        cameras.append(cam_l)
+        levels.append(level_gradients(g, cfg))
+    return ImageGradients(_gradients_key(image, full_cam, cfg), tuple(cameras), tuple(levels))
+
+
+def image_pyramid(image: np.ndarray, mask: np.ndarray | None, sky: np.ndarray | None, full_cam: CameraModel,
+                  cfg: ModelEdgesConfig, gradients: ImageGradients | None = None) -> list[EdgeLevel]:
+    """The edge levels of ``image`` (RGB or grey, full size), finest first (``image_gradients``' levels).
+    sky is used only with cfg.use_sky_mask.  gradients: ``image_gradients`` of this image, made ahead; made
+    here where it is None or was made for another size, camera or settings."""
+    if gradients is None or gradients.key != _gradients_key(image, full_cam, cfg):
+        gradients = image_gradients(image, full_cam, cfg)
+    levels: list[EdgeLevel] = []
+    # bool -> uint8 once for every level (a view: the same bytes)
+    mask_u8 = None if mask is None else np.ascontiguousarray(mask, bool).view(np.uint8)
+    sky_u8 = None if sky is None or not cfg.use_sky_mask else np.ascontiguousarray(sky, bool).view(np.uint8)
+    for lv, (cam_l, lg) in enumerate(zip(gradients.cameras, gradients.levels)):
         size = (cam_l.width, cam_l.height)
-        g = cv2.resize(grey_full, size, interpolation=cv2.INTER_AREA)
         m = s_l = None
         if mask_u8 is not None:
             m = cv2.resize(mask_u8, size, interpolation=cv2.INTER_NEAREST) > 0
         if sky_u8 is not None:
             s_l = cv2.resize(sky_u8, size, interpolation=cv2.INTER_NEAREST) > 0
-        levels.append(image_edge_level(g, m, cam_l, cfg, is_mask_only_level(lv, cfg, mask is not None), s_l))
+        levels.append(image_edge_level(lg, m, cam_l, cfg, is_mask_only_level(lv, cfg, mask is not None), s_l))
     return levels
