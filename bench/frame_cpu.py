@@ -3,6 +3,7 @@
     .venv/bin/python bench/nomask.py route3 --seeds 0 --only nomask --out OUT          # writes the run's toml
     .venv/bin/python bench/frame_cpu.py OUT/route3_nomask_s0.toml --out poses.json
     PYTHONPATH=/path/to/other/tree .venv/bin/python bench/frame_cpu.py ...             # the same on another tree
+    .venv/bin/python bench/frame_cpu.py OUT/route3_nomask_s0.toml --scale 0.5       # Route 3 at 1232x1028
 
 The frame loop runs as ``fusionloc run`` runs it (the causal prior, the computed masks, model_edges), without
 the fusion and the report.  Per frame: process CPU (every thread of the process, so the two cores' ray casts
@@ -11,7 +12,9 @@ the ray-casting scene, is left out of the medians), the frame record's ``seconds
 and CPU in the segmentation (``segment_image``, its own thread's: with ``run.prefetch_frames`` it runs for the
 next frame beside this one) and in its model-guided refinement (``refine_with_model``, process CPU, GrabCut
 and the render at the prior included).  --out: every frame's poses and stage seconds as JSON, for
-bench/compare_frames.py-style checks.  The 1-minute load average is printed before and after.
+bench/compare_frames.py-style checks.  --scale: the camera scaled and each image resized to it as it is read
+(in the prefetch thread), e.g. Route 3's 2464x2056 photos at 1232x1028.  The 1-minute load average is printed
+before and after.
 """
 
 from __future__ import annotations
@@ -46,6 +49,7 @@ def main() -> None:
     ap.add_argument("config", type=Path)
     ap.add_argument("--lod", type=int, default=2)
     ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--scale", type=float, default=1.0, help="the camera (and the images) at this scale")
     a = ap.parse_args()
 
     import fusionloc.segmentation.refine as refine
@@ -80,15 +84,16 @@ def main() -> None:
         last[:] = [time.process_time(), time.perf_counter()]
 
     priors = make_prior(inputs.gnss, drive.T_body_cam, drive.lever_arm, cfg, a.lod, times)
-    localize_frames(inputs.frames, priors, vc, drive.camera, cfg, lod=a.lod, T_true_cam=T_true_cam,
-                    on_frame=on_frame)
+    camera = drive.camera if a.scale == 1.0 else drive.camera.scaled(a.scale)
+    localize_frames(inputs.frames, priors, vc, camera, cfg, lod=a.lod, T_true_cam=T_true_cam, on_frame=on_frame)
     load1 = os.getloadavg()[0]
     rest = rows[1:] or rows
 
     def med(f):
         return float(np.median([f(r) for r in rest]))
 
-    print(f"{len(rows)} frames ({a.config}), load average {load0:.1f} -> {load1:.1f}; medians over frames 1..:")
+    print(f"{len(rows)} frames ({a.config}, {camera.width}x{camera.height}), load average {load0:.1f} -> "
+          f"{load1:.1f}; medians over frames 1..:")
     print(f"  process CPU {med(lambda r: r['cpu']):.3f} s/frame, wall {med(lambda r: r['wall']):.3f} s/frame, "
           f"seconds.total {med(lambda r: r['total'] or 0.0):.3f} s")
     print(f"  CPU in segment_image {med(lambda r: r['stages'].get('segment_image', 0.0)):.3f} s, "
