@@ -15,9 +15,10 @@ from __future__ import annotations
 
 import os
 
-# BLAS threads that wait for each other on a busy machine make the small matrix products many times slower
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-os.environ.setdefault("OMP_NUM_THREADS", "1")
+if __name__ == "__main__":  # run as the training script, before numpy loads BLAS; never where it is imported
+    # BLAS threads that wait for each other on a busy machine make the small matrix products many times slower
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
 import json  # noqa: E402
