@@ -434,6 +434,8 @@ def test_the_pyramid_beside_the_region_search_gives_the_serial_answer(scene, mon
     """Steps 1 and 2 run beside each other where a second core is there: the fix, its covariance and the
     record's info are those of running them one after the other, and too few image edges still fail the frame
     before the region search counts."""
+    from concurrent.futures import ThreadPoolExecutor
+
     import fusionloc.matching.model_edges.matcher as matcher_module
 
     cam = camera(480, 400)
@@ -442,7 +444,8 @@ def test_the_pyramid_beside_the_region_search_gives_the_serial_answer(scene, mon
     img, building, sky = photo(rw, seed=1), rw.hit & (rw.building >= 0), ~rw.hit
     Tp = perturb(T, np.random.default_rng(5), 3.0, 3.0)
     M = ModelEdgesMatcher()
-    assert matcher_module._step_pool() is not None or (__import__("os").cpu_count() or 1) < 2
+    pool = ThreadPoolExecutor(max_workers=1)  # as on two cores, whatever this machine has
+    monkeypatch.setattr(matcher_module, "_step_pool", lambda: pool)
     beside = M.match(img, building, scene[3].render(cam, Tp), scene[3], sky=sky)
     monkeypatch.setattr(matcher_module, "_step_pool", lambda: None)
     serial = M.match(img, building, scene[3].render(cam, Tp), scene[3], sky=sky)
@@ -452,7 +455,8 @@ def test_the_pyramid_beside_the_region_search_gives_the_serial_answer(scene, mon
     assert list(beside.info) == list(serial.info)
     assert {k: v for k, v in beside.info.items() if k != "seconds"} == \
         {k: v for k, v in serial.info.items() if k != "seconds"}
-    monkeypatch.undo()
+    monkeypatch.setattr(matcher_module, "_step_pool", lambda: pool)
     blank, no_building = np.full_like(img, 128), np.zeros_like(building)
     res = M.match(blank, no_building, scene[3].render(cam, Tp), scene[3], sky=sky)
     assert res.reason == "too few image edges" and "region_ran" not in res.info
+    pool.shutdown()

@@ -30,15 +30,25 @@ class ModelEdges:
     n_edge_px: int
 
 
-def edge_normal_angle(edge: np.ndarray, sigma: float = 1.5) -> np.ndarray:
-    """Angle in [0, pi) of the normal of the edge lines in a binary edge map (structure tensor)."""
+def edge_structure_tensor(edge: np.ndarray, sigma: float = 1.5) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(jxx, jyy, jxy): the smoothed structure tensor of a binary edge map, (H,W) float32 each."""
     e = cv2.GaussianBlur(edge.astype(np.float32), (0, 0), sigma)
     gx = cv2.Sobel(e, cv2.CV_32F, 1, 0, ksize=3)
     gy = cv2.Sobel(e, cv2.CV_32F, 0, 1, ksize=3)
-    jxx = cv2.GaussianBlur(gx * gx, (0, 0), sigma)
-    jyy = cv2.GaussianBlur(gy * gy, (0, 0), sigma)
-    jxy = cv2.GaussianBlur(gx * gy, (0, 0), sigma)
+    return (cv2.GaussianBlur(gx * gx, (0, 0), sigma), cv2.GaussianBlur(gy * gy, (0, 0), sigma),
+            cv2.GaussianBlur(gx * gy, (0, 0), sigma))
+
+
+def normal_angle_at(tensor: tuple[np.ndarray, np.ndarray, np.ndarray], v, u) -> np.ndarray:
+    """Angle in [0, pi) of the edge normal at pixels (v, u) (or at every pixel: v = u = slice(None)) from
+    ``edge_structure_tensor``: the arctangent only where it is read, most of a render's cost otherwise."""
+    jxx, jyy, jxy = (j[v, u] for j in tensor)
     return np.mod(0.5 * np.arctan2(2 * jxy, jxx - jyy), np.pi)
+
+
+def edge_normal_angle(edge: np.ndarray, sigma: float = 1.5) -> np.ndarray:
+    """Angle in [0, pi) of the normal of the edge lines in a binary edge map (structure tensor), every pixel."""
+    return normal_angle_at(edge_structure_tensor(edge, sigma), slice(None), slice(None))
 
 
 def model_edge_maps(render, cfg: ModelEdgesConfig) -> np.ndarray:
@@ -103,7 +113,7 @@ class RenderEdges:
     def __init__(self, render, cfg: ModelEdgesConfig, full_width: int):
         self.render, self.cfg = render, cfg
         self.kind = model_edge_maps(render, cfg)
-        self.theta = edge_normal_angle(self.kind >= 0)
+        self._tensor = edge_structure_tensor(self.kind >= 0)  # the normals are read at the samples only
         self.scale = full_width / render.hit.shape[1]
         self.n_edge_px = int((self.kind >= 0).sum())
 
@@ -130,7 +140,8 @@ class RenderEdges:
                 sel = np.sort(np.random.default_rng(1).choice(sel, max_points, replace=False))
             u, v = u[sel], v[sel]
         r = self.render
-        return ModelEdges(xyz=r.xyz_at(v, u).astype(np.float64), theta=self.theta[v, u].astype(np.float64),
+        theta = normal_angle_at(self._tensor, v, u).astype(np.float64)
+        return ModelEdges(xyz=r.xyz_at(v, u).astype(np.float64), theta=theta,
                           kind=kind[v, u].astype(np.int8), cls=r.surface_class[v, u].astype(np.uint8),
                           uv=(np.column_stack([u, v]) + 0.5) * self.scale - 0.5,
                           spacing_px=float(cell * self.scale), n_edge_px=int(n_edge))
