@@ -428,35 +428,3 @@ def test_the_pyramid_from_gradients_made_ahead_is_the_pyramid_made_at_once():
     assert not np.array_equal(other.levels[0].edges, image_gradients(img, cam, cfg).levels[0].edges)
     again = image_pyramid(img, mask, sky, cam, cfg, other)
     assert all(np.array_equal(a.edges, b.edges) for a, b in zip(alone, again))
-
-
-def test_the_pyramid_beside_the_region_search_gives_the_serial_answer(scene, monkeypatch):
-    """Steps 1 and 2 run beside each other where a second core is there: the fix, its covariance and the
-    record's info are those of running them one after the other, and too few image edges still fail the frame
-    before the region search counts."""
-    from concurrent.futures import ThreadPoolExecutor
-
-    import fusionloc.matching.model_edges.matcher as matcher_module
-
-    cam = camera(480, 400)
-    T = true_pose(33.0, y=-1.2)
-    rw = scene["world"].render(cam, T)
-    img, building, sky = photo(rw, seed=1), rw.hit & (rw.building >= 0), ~rw.hit
-    Tp = perturb(T, np.random.default_rng(5), 3.0, 3.0)
-    M = ModelEdgesMatcher()
-    pool = ThreadPoolExecutor(max_workers=1)  # as on two cores, whatever this machine has
-    monkeypatch.setattr(matcher_module, "_step_pool", lambda: pool)
-    beside = M.match(img, building, scene[3].render(cam, Tp), scene[3], sky=sky)
-    monkeypatch.setattr(matcher_module, "_step_pool", lambda: None)
-    serial = M.match(img, building, scene[3].render(cam, Tp), scene[3], sky=sky)
-    assert beside.ok and serial.ok and beside.info["region_ran"]
-    np.testing.assert_array_equal(beside.T_world_cam, serial.T_world_cam)
-    np.testing.assert_array_equal(beside.cov, serial.cov)
-    assert list(beside.info) == list(serial.info)
-    assert {k: v for k, v in beside.info.items() if k != "seconds"} == \
-        {k: v for k, v in serial.info.items() if k != "seconds"}
-    monkeypatch.setattr(matcher_module, "_step_pool", lambda: pool)
-    blank, no_building = np.full_like(img, 128), np.zeros_like(building)
-    res = M.match(blank, no_building, scene[3].render(cam, Tp), scene[3], sky=sky)
-    assert res.reason == "too few image edges" and "region_ran" not in res.info
-    pool.shutdown()

@@ -91,8 +91,8 @@ class ModelEdgesMatcher(MatcherBase):
             info["masks_refined_offset_m"] = float(np.linalg.norm(T_start[:3, 3] - T_prior[:3, 3]))
             levels = self._image_edges(image, mask, sky, full_cam, info, prepared)
         else:
-            levels, T_start, start_edges, region_moved = self._edges_and_region(image, mask, sky, full_cam, render,
-                                                                                vc, info, prepared)
+            levels = self._image_edges(image, mask, sky, full_cam, info, prepared)
+            T_start, start_edges, region_moved = self._region_start(vc, full_cam, mask, sky, render, info)
         sets_start = self._model_edges(start_edges, render, full_cam.width, info)
         search = EdgeSearch(self.cfg, levels, T_prior, vc, self.render_camera(full_cam), full_cam.width,
                             mask is not None, self._coarse_kinds())
@@ -144,28 +144,6 @@ class ModelEdgesMatcher(MatcherBase):
         if levels[0].n_edge_px < self.cfg.min_image_edge_px:
             raise _Failed("too few image edges")
         return levels
-
-    def _edges_and_region(self, image, mask, sky, full_cam: CameraModel, render, vc, info: dict,
-                          prepared: ImageGradients | None):
-        """Steps 1 and 2 on the same masks: the pyramid in a thread while the region search runs (neither
-        reads the other; OpenCV leaves the interpreter to the search while it works), where a second core is
-        there.  The record is as if they ran one after the other: too few image edges fail the frame first."""
-        pool = _step_pool()
-        if pool is None:
-            levels = self._image_edges(image, mask, sky, full_cam, info, prepared)
-            return (levels, *self._region_start(vc, full_cam, mask, sky, render, info))
-        info_e: dict = {"seconds": {}}
-        pending = pool.submit(self._image_edges, image, mask, sky, full_cam, info_e, prepared)
-        info_r: dict = {"seconds": {}}
-        try:
-            start = self._region_start(vc, full_cam, mask, sky, render, info_r)
-        finally:
-            try:
-                levels = pending.result()
-            finally:
-                _merge_info(info, info_e)
-        _merge_info(info, info_r)
-        return (levels, *start)
 
     def _region_start(self, vc, full_cam: CameraModel, mask, sky, render, info: dict,
                       cost: str | None = None) -> tuple[np.ndarray, RenderEdges | None, bool]:
@@ -420,32 +398,6 @@ def widen_towards_probes(cov: np.ndarray, best: Candidate, probes: list[Candidat
         xi = se3_log(T_inv @ p.T)
         cov = cov + w * np.outer(xi, xi)
     return cov, int(np.sum(weights > 0.01))
-
-
-_STEP_POOL: list = []
-
-
-def _step_pool():
-    """One worker thread for the frame's steps that run beside each other, or None on one core (a one-thread
-    Dask worker: OMP_NUM_THREADS=1)."""
-    import os
-
-    from fusionloc.render.camera import ray_threads
-
-    if ray_threads() == 1 or (os.cpu_count() or 1) < 2:
-        return None
-    if not _STEP_POOL:
-        from concurrent.futures import ThreadPoolExecutor
-
-        _STEP_POOL.append(ThreadPoolExecutor(max_workers=1, thread_name_prefix="fusionloc-edges"))
-    return _STEP_POOL[0]
-
-
-def _merge_info(info: dict, part: dict) -> None:
-    """Adds a step's own info (its seconds into info's) to the frame's."""
-    seconds = part.pop("seconds", {})
-    info.update(part)
-    info["seconds"].update(seconds)
 
 
 def _image_camera(render_cam: CameraModel, width: int, height: int) -> CameraModel:
