@@ -110,8 +110,9 @@ class FramePrefetch:
         from fusionloc.segmentation.frames import shipped_segmentation
 
         image, mask, sky = frame_inputs(frame, self.camera)
-        matching = self.matching if mask is not None else without_given_masks(self.matching)
-        prepared = prepare_frame(image, self.camera, self.method, matching)
+        # the run's settings: what the image alone gives does not depend on the per-frame choices (the matcher
+        # takes it only where the settings it was made with match)
+        prepared = prepare_frame(image, self.camera, self.method, self.matching)
         segment = functools.partial(shipped_segmentation, network=self.matching.shipped_network)
         if segment_ahead and mask is None and self.matching.shipped_segmentation and \
                 not self.matching.segmentation_model:
