@@ -125,6 +125,21 @@ def test_lod3_has_holes_reveals_and_underpasses_the_lod2_lacks(city):
     assert not np.isfinite(VirtualCamera(buildings_to_mesh(g3)).cast(p[None], d[None])["t_hit"][0])
 
 
+def test_a_start_heading_turns_the_whole_city_about_the_origin():
+    """heading_deg gives the same city turned: every building's footprint is the heading-0 one rotated, its
+    heights unchanged, and the route starts in that direction."""
+    east = generate_city(seed=3, preset="canyon", length=200.0, s_max=110.0)
+    turned = generate_city(seed=3, preset="canyon", length=200.0, s_max=110.0, heading_deg=60.0)
+    a = np.deg2rad(60.0)
+    R = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    assert turned.route.heading[0] == pytest.approx(a)
+    assert np.allclose(turned.route.xy, east.route.xy @ R.T, atol=1e-9)
+    assert len(turned.buildings) == len(east.buildings) > 10
+    for b0, b1 in zip(east.buildings, turned.buildings):
+        assert np.allclose(b1.corners(), b0.corners() @ R.T, atol=1e-6)
+        assert b1.height == b0.height and b1.roof == b0.roof
+
+
 def test_presets_differ_as_documented():
     assert set(PRESETS) >= {"canyon", "one_side", "lod2_blocks", "square"}
     one = generate_city(seed=0, preset="one_side", length=200.0)

@@ -50,7 +50,7 @@ def simulate_drive(out_dir, preset: str = "canyon", frames: int = 60, seed: int 
                    height: int = 514, rate_hz: float = 2.0, *, mount: str = "forward", gnss_rate_hz: float = 5.0,
                    distortion=(0.0, 0.0, 0.0, 0.0, 0.0), gnss_model=None, write_cityjson: bool = True,
                    progress: bool = False, workers: int = 0, image_format: str = "png",
-                   tile_size_m: float | None = None) -> Path:
+                   tile_size_m: float | None = None, heading_deg: float = 0.0) -> Path:
     """Simulate a drive and write it as a drive folder; returns the folder.  Deterministic for a seed
     (whatever ``workers``: each frame's noise and exposure jitter are seeded by the frame index).
 
@@ -61,6 +61,8 @@ def simulate_drive(out_dir, preset: str = "canyon", frames: int = 60, seed: int 
     smaller, ~35 ms a frame less to write); masks are always PNG.
     tile_size_m: also write the city as tiles of this size (models/tiles/lod{2,3}: CityGML;
       models/tiles/lod{2,3}_json: gzipped CityJSON), listed under meta["tiles"].
+    heading_deg: the route's direction at the drive's start (degrees from east, counter-clockwise): the same
+      city turned, so that a run's first frames do not start along an axis of the local frame.
     """
     from fusionloc.citymodel.writers import write_citygml
     from fusionloc.citymodel.writers import write_cityjson as _write_cityjson
@@ -86,10 +88,10 @@ def simulate_drive(out_dir, preset: str = "canyon", frames: int = 60, seed: int 
     rng_drive = np.random.default_rng(np.random.SeedSequence([seed, 1]))
     # the route first (long enough), the drive on it, then the city only where the drive goes
     route_len = 25.0 + duration * 10.5 + 120.0
-    spec_route = generate_city(seed, preset, length=route_len, s_max=0.0)
+    spec_route = generate_city(seed, preset, length=route_len, s_max=0.0, heading_deg=heading_deg)
     plan = plan_drive(spec_route.route, cfg, rng_drive, max(duration, 0.5))
     s_end = float(plan.s.max())
-    spec = generate_city(seed, preset, length=route_len, s_max=s_end + 60.0)
+    spec = generate_city(seed, preset, length=route_len, s_max=s_end + 60.0, heading_deg=heading_deg)
     T_body_cam, lever = camera_mount(mount, rng=rng_drive)
     camera = default_camera(width, height, distortion)
 
@@ -212,6 +214,7 @@ def simulate_drive(out_dir, preset: str = "canyon", frames: int = 60, seed: int 
     models = {2: "models/lod2.gml", 3: "models/lod3.gml"}
     meta = {
         "generator": "fusionloc.datasets.synthetic", "preset": preset, "rate_hz": rate_hz, "mount": mount,
+        "heading_deg": heading_deg,
         "gnss_model": gm.model_dump(mode="json"), "gnss_truth": "gnss_truth.csv",
         "camera_reference": "camera_reference.tum",
         "cityjson": {"2": "models/lod2.city.json", "3": "models/lod3.city.json"} if write_cityjson else {},

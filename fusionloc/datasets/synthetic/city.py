@@ -105,8 +105,10 @@ class Route:
         return float(self.s[-1])
 
 
-def make_route(rng: np.random.Generator, length: float, cfg: CityConfig, ds: float = 0.5) -> Route:
-    """Straight segments joined by circular arcs, heading kept within +-70 deg of east (no loops)."""
+def make_route(rng: np.random.Generator, length: float, cfg: CityConfig, ds: float = 0.5,
+               start_heading: float = 0.0) -> Route:
+    """Straight segments joined by circular arcs from the origin, heading ``start_heading`` (rad from east,
+    counter-clockwise) at the start and kept within +-70 deg of it (no loops)."""
     kappa = []
     total = 0.0
     heading = 0.0
@@ -130,7 +132,7 @@ def make_route(rng: np.random.Generator, length: float, cfg: CityConfig, ds: flo
         total += n * ds
     kappa = np.asarray(kappa[: int(length / ds) + 1] or [0.0])
     s = np.arange(len(kappa)) * ds
-    h = np.concatenate([[0.0], np.cumsum(kappa[:-1] * ds)])
+    h = start_heading + np.concatenate([[0.0], np.cumsum(kappa[:-1] * ds)])
     xy = np.zeros((len(s), 2))
     xy[1:, 0] = np.cumsum(np.cos(h[:-1] + 0.5 * kappa[:-1] * ds) * ds)
     xy[1:, 1] = np.cumsum(np.sin(h[:-1] + 0.5 * kappa[:-1] * ds) * ds)
@@ -316,17 +318,18 @@ def _make_building(rng, cfg: CityConfig, bid: str, c0, e, L, D, side, s, lod3, e
     return b
 
 
-def generate_city(seed: int = 0, preset: str = "canyon", length: float = 300.0, s_max: float | None = None
-                  ) -> CitySpec:
+def generate_city(seed: int = 0, preset: str = "canyon", length: float = 300.0, s_max: float | None = None,
+                  heading_deg: float = 0.0) -> CitySpec:
     """The city description along a route of ``length`` metres, buildings up to arc length ``s_max``
-    (deterministic for a seed; the route depends only on seed, preset and length)."""
+    (deterministic for a seed; the route depends only on seed, preset, length and ``heading_deg``, its
+    direction at the start, degrees from east counter-clockwise)."""
     if preset not in PRESETS:
         from fusionloc.errors import ConfigError
 
         raise ConfigError(f"unknown preset '{preset}' (have {', '.join(PRESETS)})")
     cfg = PRESETS[preset]
     rng = np.random.default_rng(np.random.SeedSequence([seed, 7331]))
-    route = make_route(rng, length, cfg)
+    route = make_route(rng, length, cfg, start_heading=float(np.deg2rad(heading_deg)))
     spec = CitySpec(seed=seed, preset=preset, config=cfg, route=route, buildings=[])
     bl = spec.building_line
     # street centrelines with their clearances, for the collision test

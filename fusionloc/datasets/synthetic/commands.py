@@ -21,6 +21,8 @@ def register(app: typer.Typer) -> None:
         mount: str = typer.Option("forward", help="Camera mount: forward (looking ahead, 7 deg down) or side."),
         workers: int = typer.Option(0, help="Processes rendering frames (0 = auto)."),
         image_format: str = typer.Option("png", "--image-format", help="png (lossless) or jpg (smaller, faster)."),
+        heading_deg: float = typer.Option(0.0, "--heading-deg", help="The route's direction at the start, degrees "
+                                          "from east counter-clockwise."),
         list_presets: bool = typer.Option(False, "--list", help="List the presets and exit."),
     ):
         """Simulate a drive through a synthetic city.
@@ -39,7 +41,7 @@ def register(app: typer.Typer) -> None:
         out = out or Path("drives") / f"{preset}-seed{seed}"
         path = simulate_drive(out, preset=preset, frames=frames, seed=seed, width=width, height=height,
                               rate_hz=rate, mount=mount, gnss_rate_hz=gnss_rate, progress=True,
-                              workers=workers, image_format=image_format)
+                              workers=workers, image_format=image_format, heading_deg=heading_deg)
         typer.echo(summary(path))
         typer.echo(f"drive written to {path}")
 
