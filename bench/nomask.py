@@ -49,11 +49,11 @@ def route3_drive(out: Path) -> Path:
     return d
 
 
-def canyon_drive(out: Path, seed: int) -> Path:
-    d = out / f"canyon-s{seed}"
+def canyon_drive(out: Path, seed: int, heading_deg: float = 0.0) -> Path:
+    d = out / (f"canyon-s{seed}" + (f"-h{heading_deg:g}" if heading_deg else ""))
     if not (d / "manifest.json").exists():
         subprocess.run([sys.executable, "-m", "fusionloc.cli", "-q", "simulate", "--preset", "canyon", "--seed",
-                        str(seed), "--out", str(d.resolve())], check=True, cwd=ROOT)
+                        str(seed), "--heading-deg", str(heading_deg), "--out", str(d.resolve())], check=True, cwd=ROOT)
     return d
 
 
@@ -70,10 +70,11 @@ def config_for(which: str, drive: Path, seed: int, run_dir: Path) -> Path:
     return path
 
 
-def run(which: str, seeds: list[int], out: Path, only: str | None = None, extra_toml: str = "") -> None:
+def run(which: str, seeds: list[int], out: Path, only: str | None = None, extra_toml: str = "",
+        heading_deg: float = 0.0) -> None:
     out.mkdir(parents=True, exist_ok=True)
     for seed in seeds:
-        base = route3_drive(out) if which == "route3" else canyon_drive(out, seed)
+        base = route3_drive(out) if which == "route3" else canyon_drive(out, seed, heading_deg)
         bare = without_masks(base, out / f"{base.name}-nomask")
         for masks, drive in (("masks", base), ("nomask", bare)):
             run_dir = out / f"{which}_{masks}_s{seed}"
@@ -124,10 +125,12 @@ def main() -> None:
                     "its masks")
     ap.add_argument("--extra-toml", default="", help="TOML appended to every run's config (\\n for a new line), "
                     "e.g. '[matching]\\nrefine_band = \"per_axis\"'; use its own --out")
+    ap.add_argument("--heading-deg", type=float, default=0.0, help="canyon: the drive's heading at its start "
+                    "(fusionloc simulate --heading-deg; the demo's is 0, east); use its own --out")
     a = ap.parse_args()
     seeds = [int(s) for s in a.seeds.split(",")]
     if not a.table_only:
-        run(a.which, seeds, a.out.resolve(), a.only, a.extra_toml)
+        run(a.which, seeds, a.out.resolve(), a.only, a.extra_toml, a.heading_deg)
     print(table(a.which, seeds, a.out.resolve()))
 
 
