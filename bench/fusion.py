@@ -205,16 +205,15 @@ def _cached_fix(entry: dict, read_record_entry):
     return read_record_entry(entry).fix()
 
 
-def replay(run_dir: Path, cfg: FusionConfig) -> dict:
-    """{lod: {estimator: (h_median, nees_mean)}} on a pipeline run's cached fixes."""
+def replay_inputs(run_dir: Path):
+    """What a pipeline run's fusion read: (drive, GNSS fixes, reference, {lod: the usable cached map fixes})."""
     import tomllib
 
     from fusionloc.config import FusionlocConfig, load_config
     from fusionloc.datasets.tum import read_tum
-    from fusionloc.evaluation import evaluate
     from fusionloc.pipeline import prepare_drive
     from fusionloc.runs import read_record_entry
-    from fusionloc.types import GnssFix, Trajectory
+    from fusionloc.types import GnssFix
 
     try:
         run_cfg = load_config(run_dir / "config.toml")
@@ -226,20 +225,31 @@ def replay(run_dir: Path, cfg: FusionConfig) -> dict:
     g = np.loadtxt(run_dir / "gnss.csv", delimiter=",", skiprows=1, ndmin=2)
     gnss = [GnssFix(t=r[0], position=r[1:4], sigma=r[4:7]) for r in g]
     ref = read_tum(run_dir / "reference.tum")
-    out = {}
+    fixes_by_lod = {}
     for lod_dir in sorted(run_dir.glob("lod*")):
         files = sorted((lod_dir / "cache").glob("*.json"))
         try:
             fixes = [_cached_fix(json.loads(f.read_text()), read_record_entry) for f in files]
         except (KeyError, TypeError, ValueError):
             raise SystemExit(f"{lod_dir}: cache entries of an older version (no FrameRecord): rerun it") from None
-        ok = [f for f in fixes if f.ok]
+        fixes_by_lod[lod_dir.name] = [f for f in fixes if f.ok]
+    return drive, gnss, ref, fixes_by_lod
+
+
+def replay(run_dir: Path, cfg: FusionConfig) -> dict:
+    """{lod: {estimator: (h_median, nees_mean)}} on a pipeline run's cached fixes."""
+    from fusionloc.evaluation import evaluate
+    from fusionloc.types import Trajectory
+
+    drive, gnss, ref, fixes_by_lod = replay_inputs(run_dir)
+    out = {}
+    for lod, ok in fixes_by_lod.items():
         row = {}
         for name in ("gnss", "ekf", "isam2", "batch"):
             tr = run_estimator(name, ref.t, gnss, ok, drive.T_body_cam, drive.lever_arm, cfg)
             m = evaluate(tr, Trajectory(ref.t, ref.poses), availability=len(ok) / len(ref.t))
             row[name] = (m["h_median"], m["nees_mean"])
-        out[lod_dir.name] = row
+        out[lod] = row
     return out
 
 
