@@ -32,10 +32,11 @@ def _main(debug: bool = typer.Option(False, "--debug", help="Show full traceback
     """
     _STATE["debug"] = debug
     level = logging.DEBUG if debug else (logging.WARNING if quiet else logging.INFO)
-    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    from fusionloc.counted import StderrHandler, capture_library_warnings
+
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", handlers=[StderrHandler()])
     for noisy in ("matplotlib", "PIL", "numexpr"):
         logging.getLogger(noisy).setLevel(logging.WARNING)
-    from fusionloc.counted import capture_library_warnings
 
     capture_library_warnings()  # numpy / OpenCV / PIL warnings counted, not printed per frame
 

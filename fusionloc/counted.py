@@ -4,6 +4,10 @@ the log once per kind and are counted, instead of one stderr line per frame that
 ``count(kind)`` records one; ``capture_library_warnings()`` routes Python's ``warnings`` here and quiets OpenCV's
 own logger; ``captured_stderr()`` catches what C libraries write straight to file descriptor 2 (libpng's
 "iCCP: known incorrect sRGB profile") around a call; ``summary_line()`` is the tally the CLI prints at the end.
+
+File descriptor 2 is the process's, and the frame loop reads images (inside ``captured_stderr``) in a thread
+beside the one that logs and draws the progress bar: the run's own stderr output goes through ``StderrHandler``
+and ``STDERR``, which wait while a capture holds the descriptor, so that its lines are not taken for a library's.
 """
 
 from __future__ import annotations
@@ -23,6 +27,34 @@ log = logging.getLogger("fusionloc.warnings")
 COUNTS: Counter = Counter()
 _LOCK = threading.Lock()
 _INSTALLED = {"done": False}
+#: held by captured_stderr while file descriptor 2 is redirected, and by the run's own writes to stderr
+_FD2 = threading.RLock()
+
+
+class StderrHandler(logging.StreamHandler):
+    """The log on stderr, its lock the capture's: a record logged while another thread captures waits for it.
+    (One lock, not two: a library warning logged inside a capture takes the handler's lock there.)"""
+
+    def createLock(self) -> None:  # noqa: N802 (logging's name)
+        self.lock = _FD2
+
+
+class _SerialStderr:
+    """sys.stderr for the progress bar: each write waits while another thread's capture holds the descriptor."""
+
+    def write(self, s: str) -> int:
+        with _FD2:
+            return sys.stderr.write(s)
+
+    def flush(self) -> None:
+        with _FD2:
+            sys.stderr.flush()
+
+    def __getattr__(self, name: str):
+        return getattr(sys.stderr, name)
+
+
+STDERR = _SerialStderr()
 
 
 def count(kind: str, detail: str = "") -> None:
@@ -84,7 +116,7 @@ def captured_stderr(source: str):
     """Run the block with file descriptor 2 sent to a temporary file; each line it got becomes a counted warning
     of ``source`` (e.g. the image file)."""
     fd = 2  # the descriptor C libraries write to, whatever sys.stderr is
-    with tempfile.TemporaryFile() as tmp:
+    with _FD2, tempfile.TemporaryFile() as tmp:
         with contextlib.suppress(Exception):
             sys.stderr.flush()
         saved = os.dup(fd)

@@ -319,6 +319,7 @@ def localize_frames(frames: Sequence[Frame], priors: PriorSource, vc, camera: Ca
     learns from them)."""
     from tqdm import tqdm
 
+    from fusionloc.counted import STDERR
     from fusionloc.frontend import localize_frame
     from fusionloc.segmentation.frames import frame_masks, frame_masks_refined_later, warn_unsegmented
 
@@ -326,7 +327,8 @@ def localize_frames(frames: Sequence[Frame], priors: PriorSource, vc, camera: Ca
     methods = list(methods or [cfg.run.method])
     out: dict[str, list[FrameRecord]] = {m: [] for m in methods}
     make_vc = vc if callable(vc) and not hasattr(vc, "render") else None
-    bar = tqdm(frames, desc=desc or f"LoD{lod} frames", unit="frame", disable=not progress, leave=False)
+    bar = tqdm(frames, desc=desc or f"LoD{lod} frames", unit="frame", disable=not progress, leave=False,
+               file=STDERR)
     n_ok = 0
     prefetch = FramePrefetch(camera, cfg.matching, prefetch_enabled(cfg), methods[0])
     try:
