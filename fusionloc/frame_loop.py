@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, Protocol
 import numpy as np
 
 from fusionloc.errors import FusionlocError
-from fusionloc.prior import Prior
+from fusionloc.prior import NO_HEADING_YET, Prior
 from fusionloc.types import CameraModel, FrameRecord, MapFix, Reason
 
 if TYPE_CHECKING:
@@ -182,7 +182,11 @@ def without_given_masks(matching: MatchingConfig) -> MatchingConfig:
 def _count_heading_search(prior: Prior, n_starts: int, n_all: int) -> None:
     from fusionloc.counted import count
 
-    if n_starts >= n_all:  # the image alone checks the heading found: a run that can should give it
+    if prior.source.endswith(NO_HEADING_YET):
+        count("heading not known yet: searched",
+              f"{n_starts} of {n_all} headings tried on the drive's first frames, before the GNSS track or a map "
+              "fix gives the heading")
+    elif n_starts >= n_all:  # the image alone checks the heading found: a run that can should give it
         count("heading unknown: searched in every frame",
               f"{n_all} headings tried, a fix kept only from the one the masks fit best; --prior-heading gives "
               "the heading where it is known")

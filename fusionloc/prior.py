@@ -235,6 +235,10 @@ def search_for_prior(cfg: FusionlocConfig, T_world_body: np.ndarray, cov6: np.nd
     return cfg.matching.model_copy(update={"model_edges": me.model_copy(update=update)})
 
 
+#: the end of a causal prior's source while its heading is not known yet (the frontend searches it)
+NO_HEADING_YET = "+no heading yet"
+
+
 @dataclass(frozen=True)
 class Prior:
     """One frame's prior: the camera pose to render at, the body pose and its covariance (None where the
@@ -318,6 +322,7 @@ class CausalPrior:
                 return Prior(T, None, None, self.cfg.matching, "reference_perturbed")
             T_body = T @ np.linalg.inv(self.T_body_cam)  # the position part; the attitude follows below
             source = "reference_perturbed position"
+        heading_sigma = None
         if attitude == "track":
             if run.align_heading_window_s > 0 and np.sqrt(cov[2, 2]) > np.deg2rad(run.align_heading_sigma_deg):
                 upright = self.cfg.fusion.motion.upright_sigma_deg
@@ -329,12 +334,17 @@ class CausalPrior:
                     source += "+track heading"
                     if run.honest_aligned_cov:
                         cov = aligned_covariance(cov, yaw_sigma, upright, level)
+                else:
+                    # neither the predictor nor a track knows the heading yet (the drive's first frames): the
+                    # frontend searches it, where the prior's own heading is an arbitrary one
+                    source += NO_HEADING_YET
+                    heading_sigma = min(180.0, float(np.degrees(np.sqrt(cov[2, 2]))))
             elif run.heading_guard_deg > 0:
                 T_body = guard_heading(T_body, past, t, self.lever_arm, run.align_heading_window_s,
                                        run.heading_guard_deg, float(np.sqrt(max(cov[2, 2], 0.0))))
-            return Prior(T_body @ self.T_body_cam, T_body, cov, search_for_prior(self.cfg, T_body, cov), source)
+            return Prior(T_body @ self.T_body_cam, T_body, cov, search_for_prior(self.cfg, T_body, cov), source,
+                         heading_sigma_deg=heading_sigma)
         antenna = T_body[:3, 3] + T_body[:3, :3] @ self.lever_arm  # what GNSS measured stays where it is
-        heading_sigma = None
         if attitude == "compass":
             heading = self._compass_at(t)
             if heading is None:

@@ -194,6 +194,22 @@ def test_an_unknown_attitude_asks_for_a_heading_search():
     assert not p.heading_known and p.matching.model_edges.region_search
 
 
+def test_a_track_prior_without_a_heading_yet_asks_for_a_heading_search():
+    """The vehicle's track attitude on the drive's first frames: one GNSS fix (no track) leaves the prior's
+    heading an arbitrary one, so the frontend searches it all round; later the heading is known (the track's,
+    then the predictor's), within twice its sigma."""
+    from fusionloc.prior import NO_HEADING_YET
+
+    p = _prior({})
+    first = p.at(0.0)
+    assert not first.heading_known and first.heading_sigma_deg == pytest.approx(180.0)
+    assert first.source.endswith(NO_HEADING_YET)
+    later = p.at(3.0)
+    assert later.heading_known and not later.source.endswith(NO_HEADING_YET)
+    yaw = np.arctan2(later.T_world_body[1, 0], later.T_world_body[0, 0])
+    assert _angle(yaw, YAW_TRUE) < 2 * np.sqrt(later.cov[2, 2])
+
+
 def test_a_compass_heading_sets_the_attitude_and_a_search_around_it():
     """prior_attitude = compass: the photo's heading (grid north 90 = east) with its sigma; a frame
     whose photo has none is searched all round."""
