@@ -263,3 +263,34 @@ def test_the_heading_search_finds_the_camera_from_a_heading_20_degrees_off(small
     best = best_of(recs)
     assert best.ok and best.pos_error < 0.6 and best.rot_error_deg < 1.5, [(r.ok, r.pos_error) for r in recs]
     assert best.match_info["heading_starts"] == 8
+
+
+@pytest.mark.slow
+def test_a_drive_heading_west_gets_its_first_fixes_right(tmp_path):
+    """A canyon turned to 150 deg (the causal prior's default heading, east, is 150 deg off): the first two
+    frames search the heading and fix the camera within a few degrees and metres, with the truth masks (taken as
+    a known heading, the first fix kept one 150 deg off, or none)."""
+    from fusionloc.config import load_config
+    from fusionloc.datasets.drive import load_drive
+    from fusionloc.datasets.synthetic import simulate_drive
+    from fusionloc.frame_loop import localize_frames
+    from fusionloc.geometry import interpolate_poses
+    from fusionloc.pipeline import load_run_mesh
+    from fusionloc.prior import make_prior
+    from fusionloc.render import VirtualCamera
+
+    path = simulate_drive(tmp_path / "west", preset="canyon", frames=3, seed=1, width=320, height=256,
+                          heading_deg=150.0)
+    d = load_drive(path)
+    cfg = load_config(None, {"drive": {"path": str(path)}, "run": {"lods": [3]}})
+    frames = d.frames[:2]
+    times = np.array([f.t for f in frames])
+    T_cam = interpolate_poses(d.reference.t, d.reference.poses, times) @ d.T_body_cam
+    priors = make_prior(d.gnss, d.T_body_cam, d.lever_arm, cfg, 3, times)
+    assert not priors.at(frames[0].t).heading_known
+    priors = make_prior(d.gnss, d.T_body_cam, d.lever_arm, cfg, 3, times)  # afresh: at() took in the GNSS
+    recs = localize_frames(frames, priors, VirtualCamera(load_run_mesh(d, 3, cfg)), d.camera, cfg, lod=3,
+                           T_true_cam=T_cam)["model_edges"]
+    assert recs[0].match_info.get("heading_starts") == cfg.run.heading_starts
+    for r in recs:
+        assert r.ok and r.rot_error_deg < 3.0 and r.pos_error < 3.0, (r.reason, r.rot_error_deg, r.pos_error)
