@@ -199,20 +199,23 @@ def _count_heading_search(prior: Prior, n_starts: int, n_all: int) -> None:
 HEADING_NOT_BEST = "the best-fitting heading gave no fix"
 
 
-def best_of(records: list[FrameRecord], spacing_deg: float | None = None) -> FrameRecord:
+def best_of(records: list[FrameRecord], spacing_deg: float | None = None,
+            region_sigma_m: float | None = None) -> FrameRecord:
     """Of the records from several heading starts, the fix with the most inliers (then the smallest residual)
     among those whose region search ended in the heading that fits the masks best; a failure names how many
     starts were tried.
 
     The best-fitting heading is the region pose of lowest region cost over all starts, and a start ended
-    there when its region heading lies within half the start spacing of it.  A fix from any other heading is
-    refused: where the best-fitting heading's own matching failed, the fix another start found sees the street
-    from a heading the silhouette fits worse, and such fixes confirm each other across frames.  spacing_deg:
-    the starts' spacing where they do not go all round (a compass's window), else 360 over their number."""
+    there when its region heading lies within half the start spacing of it (and, with ``region_sigma_m``, the
+    region search's own position error, its region position within what two such errors explain).  A fix from
+    any other heading is refused: where the best-fitting heading's own matching failed, the fix another start
+    found sees the street from a heading the silhouette fits worse, and such fixes confirm each other across
+    frames.  spacing_deg: the starts' spacing where they do not go all round (a compass's window), else 360 over
+    their number."""
     ok = [r for r in records if r.ok]
     spacing = 360.0 / max(len(records), 1) if spacing_deg is None else spacing_deg
     if len(records) > 1 and ok:
-        ok = in_best_heading(records, spacing)
+        ok = in_best_heading(records, spacing, region_sigma_m)
         if not ok:  # the best-fitting start failed: its record, with why
             r = min(records, key=_region_cost)
             return replace(r, reason=f"{HEADING_NOT_BEST} ({r.reason}; of {len(records)} headings)",
@@ -239,24 +242,37 @@ def _region_heading(r: FrameRecord) -> float | None:
     return camera_heading_deg((r.match_info or {}).get("T_region"))
 
 
-def _best_region(records: list[FrameRecord], spacing_deg: float
+#: two region poses are one when their horizontal distance is within this many sigmas of its spread (the
+#: chi-square 99 % quantile of 2 degrees of freedom), each pose off by the region search's own position error
+SAME_REGION_POSE_SIGMAS = float(np.sqrt(9.21))
+
+
+def _region_xy(r: FrameRecord) -> np.ndarray:
+    return np.asarray(r.match_info["T_region"], float)[:2, 3]
+
+
+def _best_region(records: list[FrameRecord], spacing_deg: float, region_sigma_m: float | None = None
                  ) -> tuple[FrameRecord, list[FrameRecord]] | None:
-    """The start whose region search ended at the lowest cost, and the starts that ended in another heading
-    (beyond half the start spacing of it); None where no start has a region pose."""
+    """The start whose region search ended at the lowest cost, and the starts that ended elsewhere: in another
+    heading (beyond half the start spacing of it) or, with ``region_sigma_m``, at a position farther from it
+    than two region poses each that far off explain; None where no start has a region pose."""
     scored = [r for r in records if np.isfinite(_region_cost(r)) and _region_heading(r) is not None]
     if not scored:
         return None
     best = min(scored, key=_region_cost)
     h0, half_spacing = _region_heading(best), spacing_deg / 2.0
-    elsewhere = [r for r in scored if abs((_region_heading(r) - h0 + 180.0) % 360.0 - 180.0) > half_spacing]
+    reach = np.inf if region_sigma_m is None else SAME_REGION_POSE_SIGMAS * np.sqrt(2.0) * region_sigma_m
+    elsewhere = [r for r in scored if abs((_region_heading(r) - h0 + 180.0) % 360.0 - 180.0) > half_spacing
+                 or np.linalg.norm(_region_xy(r) - _region_xy(best)) > reach]
     return best, elsewhere
 
 
-def in_best_heading(records: list[FrameRecord], spacing_deg: float) -> list[FrameRecord]:
+def in_best_heading(records: list[FrameRecord], spacing_deg: float, region_sigma_m: float | None = None
+                    ) -> list[FrameRecord]:
     """The fixes among ``records`` (one per heading start, ``spacing_deg`` apart) whose region search ended in
     the best-fitting heading (``_best_region``); all fixes where no start has a region pose."""
     ok = [r for r in records if r.ok]
-    found = _best_region(records, spacing_deg)
+    found = _best_region(records, spacing_deg, region_sigma_m)
     if found is None:
         return ok
     elsewhere = {id(r) for r in found[1]}
@@ -383,7 +399,8 @@ def localize_frames(frames: Sequence[Frame], priors: PriorSource, vc, camera: Ca
                                                 refine_masks=refine if m == "model_edges" else None,
                                                 prepared=prepared if m == methods[0] else None)[1]
                                  for T in starts]
-                        recs[m] = best_of(tried, 360.0 / cfg.run.heading_starts)
+                        recs[m] = best_of(tried, 360.0 / cfg.run.heading_starts,
+                                          matching.model_edges.region_pose_sigma_m)
                 for m in methods:
                     recs[m] = replace(recs[m], frame=frame.index, t=frame.t, lod=lod, T_prior_cam=prior.T_world_cam)
                 if store is not None:

@@ -17,8 +17,9 @@ def _camera(heading_deg: float) -> np.ndarray:
     return T
 
 
-def _start(heading_deg: float, cost: float, ok: bool, inliers: int = 0) -> FrameRecord:
+def _start(heading_deg: float, cost: float, ok: bool, inliers: int = 0, at=(0.0, 0.0)) -> FrameRecord:
     T = _camera(heading_deg)
+    T[:2, 3] = at
     return FrameRecord(t=0.0, lod=2, method="model_edges", ok=ok, n_inliers=inliers,
                        reason="" if ok else "ambiguous fix (a rival pose beyond the fix's sigma)",
                        reason_code=Reason.OK if ok else Reason.MATCHER_FAILED,
@@ -70,6 +71,18 @@ def test_a_fix_one_start_spacing_away_is_not_the_best_heading():
                         _start(-10.0, 310.0, False)]).ok
     assert best_of([_start(170.0, 50.0, False), _start(-150.0, 60.0, True, 700), _start(80.0, 300.0, False),
                     _start(-10.0, 310.0, False)]).ok
+
+
+def test_a_fix_from_the_best_heading_but_another_place_is_refused():
+    """The best-fitting start (cost 50) failed; another start ended 6 deg from its heading but 10.5 m from its
+    region position, twice the cost: with the region search's own position error (2 m) that is another pose (two
+    such errors explain up to 8.6 m), so no fix; 3 m away it is the same pose and its fix is kept."""
+    far = [_start(1.0, 50.0, False), _start(-6.0, 106.0, True, 400, at=(10.5, 0.0)), _start(130.0, 306.0, False)]
+    assert best_of(far).ok  # by heading alone, as without the position error
+    refused = best_of(far, region_sigma_m=2.0)
+    assert not refused.ok and refused.reason.startswith(HEADING_NOT_BEST)
+    near = [_start(1.0, 50.0, False), _start(-6.0, 56.0, True, 400, at=(3.0, 0.0)), _start(130.0, 306.0, False)]
+    assert best_of(near, region_sigma_m=2.0).ok
 
 
 def test_starts_around_a_compass_keep_their_own_spacing():
