@@ -79,11 +79,13 @@ def sim(seeds: list[int], frames: int) -> None:
 
 
 def _h_medians(drive, gnss, ref, fixes) -> dict:
-    out = {}
-    for n in ("gnss", *NAMES):
-        tr = run_estimator(n, ref.t, gnss, fixes, drive.T_body_cam, drive.lever_arm, ON)
-        out[n] = float(np.median(np.linalg.norm(tr.poses[:, :2, 3] - ref.poses[:, :2, 3], axis=1)))
-    return out
+    return {n: float(np.median(errors(run_estimator(n, ref.t, gnss, fixes, drive.T_body_cam, drive.lever_arm, ON),
+                                      ref)["h"])) for n in ("gnss", *NAMES)}
+
+
+def _reference_body(ref, t: float) -> np.ndarray:
+    """The reference body pose at a fix's time (the fixes are at the reference's frame times)."""
+    return ref.poses[int(np.argmin(np.abs(ref.t - t)))]
 
 
 def honest_fixes(fixes, ref, T_body_cam, rng):
@@ -91,28 +93,27 @@ def honest_fixes(fixes, ref, T_body_cam, rng):
     (T_true = T_fix Exp(xi), xi ~ N(0, cov): the convention of fusionloc.types)."""
     out = []
     for f in fixes:
-        T_true = ref.poses[int(np.argmin(np.abs(ref.t - f.t)))] @ T_body_cam
         xi = rng.multivariate_normal(np.zeros(6), f.cov)
-        out.append(dataclasses.replace(f, T_world_cam=T_true @ se3_exp(-xi)))
+        out.append(dataclasses.replace(f, T_world_cam=_reference_body(ref, f.t) @ T_body_cam @ se3_exp(-xi)))
     return out
-
-
-def _honest_row(drive: str, label: str, m: dict, tail: str = " | | ") -> None:
-    print(f"| {drive} | {label} | {m['gnss']:.2f} | {m['ekf']:.2f} | {m['isam2']:.2f} | {m['batch']:.2f} | {tail} |",
-          flush=True)
 
 
 def without_along_error(fixes, ref, T_body_cam):
     """Each fix's position error less its part along the reference body's horizontal heading."""
     out = []
     for f in fixes:
-        T_body = ref.poses[int(np.argmin(np.abs(ref.t - f.t)))]
+        T_body = _reference_body(ref, f.t)
         fwd = np.r_[T_body[:2, 0], 0.0] / np.linalg.norm(T_body[:2, 0])
         e = f.T_world_cam[:3, 3] - (T_body @ T_body_cam)[:3, 3]
         T = f.T_world_cam.copy()
         T[:3, 3] -= (e @ fwd) * fwd
         out.append(dataclasses.replace(f, T_world_cam=T))
     return out
+
+
+def _honest_row(drive: str, label: str, m: dict, tail: str = " | | ") -> None:
+    print(f"| {drive} | {label} | {m['gnss']:.2f} | {m['ekf']:.2f} | {m['isam2']:.2f} | {m['batch']:.2f} | {tail} |",
+          flush=True)
 
 
 def honest(dirs: list[Path], draws: int) -> None:
